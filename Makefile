@@ -1,0 +1,36 @@
+# Two commands: `make demo` and `make test`. Both create .venv (if absent) and install the
+# project with the pinned constraints first.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-stamp
+DEMO_OUT := out/demo
+
+.PHONY: setup demo test lint lock clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/assemblyopt inspect bundled:shelf_frame --out $(DEMO_OUT)
+
+test: setup
+	$(PY) -m pytest -q
+
+lint: setup
+	$(VENV)/bin/ruff check assemblyopt formulations solvers tests experiments
+	$(VENV)/bin/ruff format --check assemblyopt formulations solvers tests experiments
+
+# Re-resolve the lock file in a throw-away venv (needs network; not used by demo/test).
+lock:
+	rm -rf /tmp/assemblyopt-lock && $(PYTHON) -m venv /tmp/assemblyopt-lock
+	/tmp/assemblyopt-lock/bin/pip install --quiet -e '.[dev]'
+	/tmp/assemblyopt-lock/bin/pip freeze --exclude-editable > constraints.txt.new
+	@echo "review constraints.txt.new, then move it over constraints.txt"
+
+clean:
+	rm -rf $(VENV) out build *.egg-info

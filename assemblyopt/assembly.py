@@ -1,0 +1,566 @@
+"""Parts and assemblies: meshes in the assembled pose, mass properties, the contact graph.
+
+An assembly is loaded from a folder with one mesh per part (the file stem is the part id),
+already in the assembled pose, or from a generator of the project (``bundled:NAME``).
+Inside, everything is in SI metres; ``units`` converts on load.
+
+Each part's frame is the assembly frame: its mesh vertices are given in assembly
+coordinates, so a part's goal pose is the assembly's pose ``T_world_assembly`` and a pose
+along a disassembly path is a rigid motion applied to those vertices.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import re
+import warnings
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import coal
+import networkx as nx
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+from assemblyopt.coal_utils import bvh_from_mesh
+from assemblyopt.errors import (
+    AssemblyNotFound,
+    ConfigError,
+    MeshReadError,
+    NoMeshesFound,
+    NonWatertightMesh,
+    PartNotFound,
+    PartsInterpenetrate,
+)
+
+UNIT_SCALES: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+MESH_SUFFIXES: tuple[str, ...] = (".obj", ".stl", ".ply", ".off")
+#: PLA, the usual material of 3D-printed benchmark parts (kg/m³)
+DEFAULT_DENSITY_KG_M3 = 1240.0
+#: distance under which two parts count as touching (Fabrica's default, 0.1 cm)
+DEFAULT_CONTACT_EPS_M = 1e-3
+#: the assembly's largest extent outside which its scale is suspect (metres)
+PLAUSIBLE_EXTENT_M = (0.005, 2.0)
+
+
+class AssemblyWarning(UserWarning):
+    """A problem with an assembly that the loader worked around (repair, odd scale)."""
+
+
+def natural_key(text: str) -> list[Any]:
+    """Sort key so that part '2' comes before part '10'."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text)]
+
+
+def unit_scale(units: str | float) -> float:
+    """Metres per file unit for ``"m"``, ``"cm"``, ``"mm"``, ``"in"`` or a positive number."""
+    if isinstance(units, int | float) and not isinstance(units, bool):
+        if units <= 0:
+            raise ConfigError(f"units scale {units} is not positive.", "Pass e.g. units='cm'.")
+        return float(units)
+    key = str(units).strip().lower()
+    if key not in UNIT_SCALES:
+        raise ConfigError(
+            f"unknown units {units!r}.", f"Use one of {', '.join(UNIT_SCALES)} or a number."
+        )
+    return UNIT_SCALES[key]
+
+
+# --- parts -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MassProperties:
+    """Uniform-density mass properties; CoM and inertia in the part (assembly) frame."""
+
+    mass_kg: float
+    volume_m3: float
+    density_kg_m3: float
+    com_m: NDArray[np.float64]
+    #: inertia tensor about the centre of mass, kg·m²
+    inertia_kg_m2: NDArray[np.float64]
+
+    @classmethod
+    def of_mesh(cls, mesh: trimesh.Trimesh, density_kg_m3: float) -> MassProperties:
+        props = mesh.mass_properties  # unit density
+        volume = float(props["volume"])
+        return cls(
+            mass_kg=volume * density_kg_m3,
+            volume_m3=volume,
+            density_kg_m3=density_kg_m3,
+            com_m=np.asarray(props["center_mass"], float),
+            inertia_kg_m2=np.asarray(props["inertia"], float) * density_kg_m3,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "mass_kg": self.mass_kg,
+            "volume_m3": self.volume_m3,
+            "density_kg_m3": self.density_kg_m3,
+            "com_m": self.com_m.tolist(),
+            "inertia_kg_m2": self.inertia_kg_m2.tolist(),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Part:
+    """One rigid part: a watertight mesh in metres, in the assembled pose."""
+
+    id: str
+    mesh: trimesh.Trimesh
+    mass: MassProperties
+    source: Path | None = None
+
+    @property
+    def bounds_m(self) -> NDArray[np.float64]:
+        """(2, 3) axis-aligned bounds in the assembled pose."""
+        return np.asarray(self.mesh.bounds, float)
+
+    @property
+    def extent_m(self) -> NDArray[np.float64]:
+        return self.bounds_m[1] - self.bounds_m[0]
+
+    @cached_property
+    def collision_geometry(self) -> coal.BVHModelOBBRSS:
+        """Coal BVH of the mesh, built once."""
+        return bvh_from_mesh(self.mesh.vertices, self.mesh.faces)
+
+
+# --- contacts --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Contact:
+    """Where two parts touch (within ``contact_eps``) in the assembled pose.
+
+    ``normals[k]`` is the unit normal at ``points_m[k]`` pointing from part ``a`` into part
+    ``b`` (the direction in which ``a`` pushes ``b``). ``distance_m`` is the gap (≥ 0) or,
+    when negative, the estimated penetration depth.
+    """
+
+    a: str
+    b: str
+    distance_m: float
+    points_m: NDArray[np.float64]
+    normals: NDArray[np.float64]
+
+    @property
+    def penetration_m(self) -> float:
+        return max(0.0, -self.distance_m)
+
+    def oriented(self, a: str) -> Contact:
+        """The same contact seen from part ``a`` (normals flipped if needed)."""
+        if a == self.a:
+            return self
+        if a != self.b:
+            raise PartNotFound(a, (self.a, self.b), "this contact")
+        return Contact(self.b, self.a, self.distance_m, self.points_m, -self.normals)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "parts": [self.a, self.b],
+            "distance_m": self.distance_m,
+            "points_m": np.round(self.points_m, 9).tolist(),
+            "normals": np.round(self.normals, 9).tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class ContactGraph:
+    """Which parts touch. Keys are (a, b) in natural order of the ids."""
+
+    part_ids: tuple[str, ...]
+    contacts: Mapping[tuple[str, str], Contact]
+
+    def pairs(self) -> list[tuple[str, str]]:
+        return sorted(self.contacts, key=lambda p: (natural_key(p[0]), natural_key(p[1])))
+
+    def between(self, a: str, b: str) -> Contact | None:
+        """The contact between two parts, oriented from ``a`` to ``b``, or None."""
+        c = self.contacts.get((a, b)) or self.contacts.get((b, a))
+        return None if c is None else c.oriented(a)
+
+    def neighbours(self, part_id: str) -> list[str]:
+        if part_id not in self.part_ids:
+            raise PartNotFound(part_id, self.part_ids)
+        out = [b if a == part_id else a for a, b in self.contacts if part_id in (a, b)]
+        return sorted(out, key=natural_key)
+
+    def to_networkx(self) -> nx.Graph:
+        g = nx.Graph()
+        g.add_nodes_from(self.part_ids)
+        g.add_edges_from(self.contacts)
+        return g
+
+    def is_connected(self, subset: Iterable[str]) -> bool:
+        """True if the parts in ``subset`` form one connected piece (empty and single: True)."""
+        nodes = list(subset)
+        if len(nodes) <= 1:
+            return True
+        return nx.is_connected(self.to_networkx().subgraph(nodes))
+
+    def to_json(self) -> list[dict[str, Any]]:
+        return [self.contacts[p].to_json() for p in self.pairs()]
+
+
+def _surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
+    pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.vstack([mesh.vertices, pts])
+
+
+def _signed_distance_to(mesh: trimesh.Trimesh, pts: NDArray) -> tuple[NDArray, NDArray]:
+    """(signed distance, outward normal of the closest face); positive outside ``mesh``."""
+    closest, dist, tri = trimesh.proximity.closest_point(mesh, pts)
+    normals = mesh.face_normals[tri]
+    side = np.einsum("ij,ij->i", pts - closest, normals)
+    return np.where(side < 0.0, -dist, dist), normals
+
+
+def _downsample(points: NDArray, normals: NDArray, voxel_m: float, cap: int) -> tuple[NDArray, NDArray]:
+    keys = np.floor(points / voxel_m).astype(np.int64)
+    _, idx = np.unique(keys, axis=0, return_index=True)
+    idx = np.sort(idx)
+    if len(idx) > cap:
+        idx = idx[np.linspace(0, len(idx) - 1, cap).round().astype(int)]
+    n = normals[idx]
+    return points[idx], n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def compute_contacts(
+    parts: Mapping[str, Part],
+    contact_eps_m: float,
+    samples_per_part: int = 4000,
+    max_points_per_contact: int = 256,
+    seed: int = 0,
+) -> ContactGraph:
+    """Contact graph of parts at their assembled poses.
+
+    Pairs with overlapping AABBs are tested with Coal's distance; pairs within
+    ``contact_eps_m`` get contact points from dense surface samples of both parts that lie
+    within ``contact_eps_m`` of (or inside) the other part, reduced on a voxel grid.
+    """
+    ids = list(parts)
+    samples = {
+        pid: _surface_samples(parts[pid].mesh, samples_per_part, seed + k) for k, pid in enumerate(ids)
+    }
+    identity = coal.Transform3s()
+    contacts: dict[tuple[str, str], Contact] = {}
+    voxel = max(2.0 * contact_eps_m, 0.002)
+    for a, b in itertools.combinations(ids, 2):
+        A, B = parts[a], parts[b]
+        if np.any(A.bounds_m[0] > B.bounds_m[1] + contact_eps_m) or np.any(
+            B.bounds_m[0] > A.bounds_m[1] + contact_eps_m
+        ):
+            continue
+        dreq, dres = coal.DistanceRequest(), coal.DistanceResult()
+        gap = float(
+            coal.distance(A.collision_geometry, identity, B.collision_geometry, identity, dreq, dres)
+        )
+        if gap > contact_eps_m:
+            continue
+        pts_list, nrm_list, sd_list = [], [], []
+        for src, dst, flip in ((A, B, -1.0), (B, A, 1.0)):
+            P = samples[src.id]
+            lo, hi = dst.bounds_m[0] - contact_eps_m, dst.bounds_m[1] + contact_eps_m
+            P = P[np.all((P >= lo) & (P <= hi), axis=1)]
+            if len(P) == 0:
+                continue
+            sd, n_out = _signed_distance_to(dst.mesh, P)
+            near = sd <= contact_eps_m
+            pts_list.append(P[near])
+            # dst's outward normal points toward src: from a to b is -n for dst=B, +n for dst=A
+            nrm_list.append(flip * n_out[near])
+            sd_list.append(sd[near])
+        if pts_list and sum(len(p) for p in pts_list):
+            pts, nrm = np.vstack(pts_list), np.vstack(nrm_list)
+            sd_all = np.concatenate(sd_list)
+            depth = max(0.0, -float(sd_all.min()))
+            pts, nrm = _downsample(pts, nrm, voxel, max_points_per_contact)
+        else:  # sampling missed a tiny contact: use Coal's nearest points
+            p1, p2 = np.asarray(dres.getNearestPoint1()), np.asarray(dres.getNearestPoint2())
+            pts = ((p1 + p2) / 2.0)[None]
+            n = np.asarray(dres.normal, float)
+            nrm = (n / (np.linalg.norm(n) or 1.0))[None]
+            depth = 0.0
+        distance = -depth if depth > 0.0 else max(gap, 0.0)
+        contacts[(a, b)] = Contact(a, b, distance, pts, nrm)
+    return ContactGraph(tuple(ids), contacts)
+
+
+# --- assemblies ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Assembly:
+    """Parts in their assembled pose, in metres, with their contact graph."""
+
+    name: str
+    parts: Mapping[str, Part]
+    contacts: ContactGraph
+    contact_eps_m: float
+    source: str
+    unit_scale: float = 1.0
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def part_ids(self) -> list[str]:
+        return list(self.parts)
+
+    def part(self, part_id: str) -> Part:
+        """The part with this id; raises :class:`PartNotFound` listing the valid ids."""
+        if part_id not in self.parts:
+            raise PartNotFound(part_id, self.parts, f"assembly {self.name!r}")
+        return self.parts[part_id]
+
+    def __len__(self) -> int:
+        return len(self.parts)
+
+    @property
+    def bounds_m(self) -> NDArray[np.float64]:
+        b = np.array([p.bounds_m for p in self.parts.values()])
+        return np.array([b[:, 0].min(axis=0), b[:, 1].max(axis=0)])
+
+    @property
+    def extent_m(self) -> NDArray[np.float64]:
+        return self.bounds_m[1] - self.bounds_m[0]
+
+    @property
+    def total_mass_kg(self) -> float:
+        return sum(p.mass.mass_kg for p in self.parts.values())
+
+    @classmethod
+    def from_meshes(
+        cls,
+        name: str,
+        meshes: Mapping[str, trimesh.Trimesh],
+        *,
+        source: str,
+        unit_scale: float = 1.0,
+        contact_eps_m: float = DEFAULT_CONTACT_EPS_M,
+        density_kg_m3: float = DEFAULT_DENSITY_KG_M3,
+        max_penetration_m: float | None = None,
+        mesh_sources: Mapping[str, Path] | None = None,
+    ) -> Assembly:
+        """Validate meshes (in file units), scale them to metres, build parts and contacts.
+
+        Raises :class:`NonWatertightMesh` for an open mesh trimesh cannot close and
+        :class:`PartsInterpenetrate` for two parts overlapping deeper than
+        ``max_penetration_m`` (default: ``contact_eps_m``).
+        """
+        if not meshes:
+            raise NoMeshesFound(f"assembly {name!r} has no parts.", "Give at least one mesh.")
+        notes: list[str] = []
+        parts: dict[str, Part] = {}
+        for pid in sorted(meshes, key=natural_key):
+            mesh = meshes[pid].copy()
+            if unit_scale != 1.0:
+                mesh.apply_scale(unit_scale)
+            mesh, note = _ensure_volume(mesh, pid, (mesh_sources or {}).get(pid))
+            if note:
+                notes.append(note)
+            src = (mesh_sources or {}).get(pid)
+            parts[pid] = Part(pid, mesh, MassProperties.of_mesh(mesh, density_kg_m3), src)
+        extent = float(
+            np.max(
+                np.max([p.bounds_m[1] for p in parts.values()], axis=0)
+                - np.min([p.bounds_m[0] for p in parts.values()], axis=0)
+            )
+        )
+        lo, hi = PLAUSIBLE_EXTENT_M
+        if not lo <= extent <= hi:
+            hint = "units='cm' or units='mm'" if extent > hi else "units='m' with a larger scale"
+            notes.append(
+                f"assembly {name!r} is {extent:.4g} m across after scaling by {unit_scale:g}; "
+                f"if that is not intended, pass {hint}."
+            )
+        graph = compute_contacts(parts, contact_eps_m)
+        tolerance = contact_eps_m if max_penetration_m is None else max_penetration_m
+        for contact in graph.contacts.values():
+            if contact.penetration_m > tolerance:
+                raise PartsInterpenetrate((contact.a, contact.b), contact.penetration_m, tolerance)
+        for note in notes:
+            warnings.warn(note, AssemblyWarning, stacklevel=2)
+        return cls(
+            name=name,
+            parts=parts,
+            contacts=graph,
+            contact_eps_m=contact_eps_m,
+            source=source,
+            unit_scale=unit_scale,
+            warnings=tuple(notes),
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Plain-data description: parts (sizes, mass) and contact pairs."""
+        return {
+            "name": self.name,
+            "source": self.source,
+            "unit_scale": self.unit_scale,
+            "contact_eps_m": self.contact_eps_m,
+            "extent_m": self.extent_m.tolist(),
+            "total_mass_kg": self.total_mass_kg,
+            "parts": {
+                pid: {
+                    "mesh": str(p.source) if p.source else None,
+                    "faces": len(p.mesh.faces),
+                    "extent_m": p.extent_m.tolist(),
+                    "mass": p.mass.to_json(),
+                }
+                for pid, p in self.parts.items()
+            },
+            "contacts": [
+                {
+                    "parts": [c.a, c.b],
+                    "distance_m": c.distance_m,
+                    "points": len(c.points_m),
+                }
+                for c in (self.contacts.contacts[k] for k in self.contacts.pairs())
+            ],
+            "warnings": list(self.warnings),
+        }
+
+
+def _ensure_volume(
+    mesh: trimesh.Trimesh, pid: str, path: Path | None
+) -> tuple[trimesh.Trimesh, str | None]:
+    """Return a watertight, outward-facing mesh, repairing it when trimesh can."""
+    where = f"part {pid!r}" + (f" ({path})" if path else "")
+    note = None
+    if not mesh.is_watertight:
+        fixed = mesh.copy()
+        fixed.merge_vertices()
+        fixed.update_faces(fixed.nondegenerate_faces())
+        fixed.remove_unreferenced_vertices()
+        trimesh.repair.fill_holes(fixed)
+        trimesh.repair.fix_normals(fixed)
+        if not fixed.is_watertight:
+            raise NonWatertightMesh(
+                f"{where} is not watertight ({len(mesh.faces)} faces, open edges remain "
+                "after repair).",
+                "Close the mesh in a CAD or mesh tool (every edge shared by two faces).",
+            )
+        mesh = fixed
+        note = f"{where} was not watertight; repaired by merging vertices and filling holes."
+    if mesh.volume < 0.0:
+        mesh.invert()
+    if mesh.volume <= 0.0:
+        raise NonWatertightMesh(f"{where} encloses no volume.", "Check the mesh.")
+    return mesh, note
+
+
+def read_mesh(path: Path) -> trimesh.Trimesh:
+    """Read one mesh file; raises :class:`MeshReadError` naming the file."""
+    try:
+        loaded = trimesh.load(path, force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise MeshReadError(
+            f"cannot read mesh {path}: {exc}.", "Check that the file is a valid OBJ/STL/PLY/OFF."
+        ) from exc
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise MeshReadError(
+            f"mesh {path} holds no triangles.", "Check that the file is a valid OBJ/STL/PLY/OFF."
+        )
+    return loaded
+
+
+def read_assembly_config(folder: Path) -> dict[str, Any]:
+    """``config.json`` of an assembly folder (``{}`` if absent)."""
+    path = folder / "config.json"
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot parse {path}: {exc}.", "Fix its JSON syntax.") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} must hold a JSON object.", 'Write e.g. {"contact_eps": 0.1}.')
+    known = {"contact_eps"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        warnings.warn(f"{path}: ignoring unknown keys {unknown}", AssemblyWarning, stacklevel=2)
+    eps = data.get("contact_eps")
+    if eps is not None and (not isinstance(eps, int | float) or eps <= 0):
+        raise ConfigError(f"{path}: contact_eps must be a positive number.", "E.g. 0.1 (file units).")
+    return data
+
+
+def load_assembly(
+    source: str | Path,
+    units: str | float = "m",
+    *,
+    density_kg_m3: float = DEFAULT_DENSITY_KG_M3,
+    contact_eps_m: float | None = None,
+    max_penetration_m: float | None = None,
+) -> Assembly:
+    """Load an assembly from a mesh folder or ``bundled:NAME``.
+
+    Args:
+        source: folder with one mesh per part (OBJ/STL/PLY/OFF; stem = part id) and an
+            optional ``config.json`` (``contact_eps`` in the files' units), or
+            ``bundled:NAME`` for an assembly generated by the project.
+        units: unit of the mesh files (``"m"``, ``"cm"``, ``"mm"``, ``"in"`` or metres per
+            unit). The Fabrica benchmark is in ``"cm"``.
+        density_kg_m3: uniform density for mass properties.
+        contact_eps_m: overrides config.json; default 1 mm.
+        max_penetration_m: deepest tolerated overlap of two parts; default ``contact_eps``.
+    """
+    text = str(source)
+    if text.startswith("bundled:"):
+        from assemblyopt.bundled import bundled_meshes
+
+        name = text.split(":", 1)[1]
+        meshes = bundled_meshes(name)
+        return Assembly.from_meshes(
+            name,
+            meshes,
+            source=text,
+            unit_scale=1.0,
+            contact_eps_m=contact_eps_m or DEFAULT_CONTACT_EPS_M,
+            density_kg_m3=density_kg_m3,
+            max_penetration_m=max_penetration_m,
+        )
+    folder = Path(source)
+    if not folder.exists():
+        raise AssemblyNotFound(
+            f"assembly folder {folder} does not exist.",
+            "Pass a folder with one mesh per part, or bundled:NAME (see `assemblyopt bundled`).",
+        )
+    if not folder.is_dir():
+        raise AssemblyNotFound(f"{folder} is not a folder.", "Pass the folder holding the meshes.")
+    files = sorted(
+        (p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES and p.is_file()),
+        key=lambda p: natural_key(p.stem),
+    )
+    if not files:
+        raise NoMeshesFound(
+            f"no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}.",
+            "Put one mesh per part in the folder; the file stem is the part id.",
+        )
+    stems = [p.stem for p in files]
+    dupes = sorted({s for s in stems if stems.count(s) > 1})
+    if dupes:
+        raise ConfigError(
+            f"part ids {dupes} appear in more than one file in {folder}.",
+            "Keep one mesh file per part id.",
+        )
+    scale = unit_scale(units)
+    config = read_assembly_config(folder)
+    eps = contact_eps_m
+    if eps is None:
+        eps = float(config["contact_eps"]) * scale if "contact_eps" in config else DEFAULT_CONTACT_EPS_M
+    meshes = {p.stem: read_mesh(p) for p in files}
+    return Assembly.from_meshes(
+        folder.resolve().name,
+        meshes,
+        source=str(folder.resolve()),
+        unit_scale=scale,
+        contact_eps_m=eps,
+        density_kg_m3=density_kg_m3,
+        max_penetration_m=max_penetration_m,
+        mesh_sources={p.stem: p.resolve() for p in files},
+    )

@@ -1,0 +1,296 @@
+"""Collision queries with Coal: an AABB broad phase in numpy, then Coal's narrow phase.
+
+Geometry is built once (:class:`BodyGroup`), narrow-phase functors are cached per
+geometry pair, and only placements change between calls. Every body has a class
+(``arm``, ``hand``, ``finger``, ``part``, ``table``, ``fixture``); two bodies count as
+colliding when closer than the sum of their class buffers (Coal's security margin).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import coal
+import numpy as np
+from numpy.typing import NDArray
+
+from assemblyopt.coal_utils import bvh_from_mesh, to_coal
+from assemblyopt.geometry import Mat4, matrix_from_quat_wxyz, quat_wxyz_from_matrix
+from assemblyopt.robots import Robot
+
+__all__ = ["BodyGroup", "CollisionChecker", "Hit", "bvh_from_mesh", "densify_path", "to_coal"]
+
+
+def _local_corners(geom: coal.CollisionGeometry) -> NDArray[np.float64]:
+    geom.computeLocalAABB()
+    lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+@dataclass(eq=False)
+class BodyGroup:
+    """Named collision geometries of one kind of object, built once.
+
+    ``names[i]``, ``classes[i]`` and ``geometries[i]`` describe body ``i``; placements are
+    passed per query as an (n, 4, 4) array of world poses.
+    """
+
+    names: list[str]
+    classes: list[str]
+    geometries: list[coal.CollisionGeometry]
+    corners: NDArray[np.float64] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not (len(self.names) == len(self.classes) == len(self.geometries)):
+            raise ValueError("names, classes and geometries must have equal lengths")
+        self.corners = (
+            np.stack([_local_corners(g) for g in self.geometries])
+            if self.geometries
+            else np.zeros((0, 8, 3))
+        )
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def world_aabbs(self, poses: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+        """(lo, hi), each (n, 3): world AABBs of the bodies at ``poses`` (n, 4, 4)."""
+        pts = np.einsum("nij,nkj->nki", poses[:, :3, :3], self.corners) + poses[:, None, :3, 3]
+        return pts.min(axis=1), pts.max(axis=1)
+
+    @classmethod
+    def boxes(cls, named: Mapping[str, tuple[str, Sequence[float]]]) -> BodyGroup:
+        """Group of boxes: ``{name: (body_class, (sx, sy, sz))}``, each centred at its pose."""
+        return cls(
+            names=list(named),
+            classes=[c for c, _ in named.values()],
+            geometries=[coal.Box(*map(float, size)) for _, size in named.values()],
+        )
+
+
+@dataclass(frozen=True)
+class Hit:
+    """One colliding pair of bodies, by name and class."""
+
+    a: str
+    b: str
+    class_a: str
+    class_b: str
+
+
+def stack_poses(poses: Sequence[Mat4] | NDArray) -> NDArray[np.float64]:
+    arr = np.asarray(poses, dtype=float)
+    return arr.reshape(-1, 4, 4)
+
+
+class CollisionChecker:
+    """Reusable collision queries with per-class buffers (metres)."""
+
+    def __init__(self, buffers_m: Mapping[str, float] | None = None) -> None:
+        self.buffers_m: dict[str, float] = dict(buffers_m or {})
+        self._functors: dict[tuple[int, int], coal.ComputeCollision] = {}
+        self._robot_groups: dict[int, BodyGroup] = {}
+        self._request = coal.CollisionRequest()
+        self._result = coal.CollisionResult()
+        self.narrow_phase_calls = 0
+
+    # --- primitives ------------------------------------------------------------------
+
+    def margin(self, class_a: str, class_b: str) -> float:
+        """Security margin of a pair: the sum of the two class buffers."""
+        return self.buffers_m.get(class_a, 0.0) + self.buffers_m.get(class_b, 0.0)
+
+    def collide(
+        self,
+        geom_a: coal.CollisionGeometry,
+        T_a: Mat4,
+        geom_b: coal.CollisionGeometry,
+        T_b: Mat4,
+        margin_m: float = 0.0,
+    ) -> bool:
+        """Narrow phase: True if the two geometries are closer than ``margin_m``."""
+        key = (id(geom_a), id(geom_b))
+        fn = self._functors.get(key)
+        if fn is None:
+            fn = self._functors[key] = coal.ComputeCollision(geom_a, geom_b)
+        self._request.security_margin = margin_m
+        self._result.clear()
+        self.narrow_phase_calls += 1
+        return bool(fn(to_coal(T_a), to_coal(T_b), self._request, self._result))
+
+    @staticmethod
+    def distance(
+        geom_a: coal.CollisionGeometry, T_a: Mat4, geom_b: coal.CollisionGeometry, T_b: Mat4
+    ) -> float:
+        """Minimum distance in metres (0 or below when the geometries intersect)."""
+        req, res = coal.DistanceRequest(), coal.DistanceResult()
+        return float(coal.distance(geom_a, to_coal(T_a), geom_b, to_coal(T_b), req, res))
+
+    def group_vs_group(
+        self,
+        A: BodyGroup,
+        poses_a: NDArray,
+        B: BodyGroup,
+        poses_b: NDArray,
+        skip: set[tuple[int, int]] | None = None,
+        first_only: bool = False,
+    ) -> list[Hit]:
+        """All colliding pairs (i in A, j in B): AABB broad phase, then narrow phase."""
+        if len(A) == 0 or len(B) == 0:
+            return []
+        poses_a, poses_b = stack_poses(poses_a), stack_poses(poses_b)
+        lo_a, hi_a = A.world_aabbs(poses_a)
+        lo_b, hi_b = B.world_aabbs(poses_b)
+        buf_a = np.array([self.buffers_m.get(c, 0.0) for c in A.classes])
+        buf_b = np.array([self.buffers_m.get(c, 0.0) for c in B.classes])
+        pad = (buf_a[:, None] + buf_b[None, :])[..., None]
+        overlap = np.all(
+            (lo_a[:, None] - pad <= hi_b[None]) & (lo_b[None] - pad <= hi_a[:, None]), axis=-1
+        )
+        hits: list[Hit] = []
+        for i, j in zip(*np.nonzero(overlap), strict=True):
+            if skip and (int(i), int(j)) in skip:
+                continue
+            m = self.margin(A.classes[i], B.classes[j])
+            if self.collide(A.geometries[i], poses_a[i], B.geometries[j], poses_b[j], m):
+                hits.append(Hit(A.names[i], B.names[j], A.classes[i], B.classes[j]))
+                if first_only:
+                    break
+        return hits
+
+    # --- robots ----------------------------------------------------------------------
+
+    def robot_group(self, robot: Robot) -> BodyGroup:
+        """The robot's collision geometries as a group (built once per robot)."""
+        group = self._robot_groups.get(id(robot))
+        if group is None:
+            objs = robot.geometry.geometryObjects
+            group = BodyGroup(
+                names=[f"{robot.name}/{o.name}" for o in objs],
+                classes=list(robot.body_classes),
+                geometries=[o.geometry for o in objs],
+            )
+            self._robot_groups[id(robot)] = group
+        return group
+
+    @staticmethod
+    def robot_poses(robot: Robot, q: NDArray, aperture_m: float) -> NDArray[np.float64]:
+        return robot.geometry_placements(q, aperture_m)
+
+    def self_collisions(self, robot: Robot, q: NDArray, aperture_m: float) -> list[Hit]:
+        """Colliding pairs among the robot's active self-collision pairs (SRDF-filtered)."""
+        group = self.robot_group(robot)
+        poses = self.robot_poses(robot, q, aperture_m)
+        hits = []
+        for i, j in robot.self_collision_pairs:
+            # within one robot no buffer: the links' own meshes already carry clearance
+            if self.collide(group.geometries[i], poses[i], group.geometries[j], poses[j], 0.0):
+                hits.append(Hit(group.names[i], group.names[j], group.classes[i], group.classes[j]))
+        return hits
+
+    def robot_vs_bodies(
+        self, robot: Robot, q: NDArray, aperture_m: float, bodies: BodyGroup, poses: NDArray
+    ) -> list[Hit]:
+        """Robot (arm, hand, fingers) against other bodies at their world poses."""
+        group = self.robot_group(robot)
+        return self.group_vs_group(group, self.robot_poses(robot, q, aperture_m), bodies, poses)
+
+    def robot_vs_robot(
+        self,
+        robot_a: Robot,
+        q_a: NDArray,
+        aperture_a_m: float,
+        robot_b: Robot,
+        q_b: NDArray,
+        aperture_b_m: float,
+    ) -> list[Hit]:
+        """Every body of one robot against every body of the other."""
+        return self.group_vs_group(
+            self.robot_group(robot_a),
+            self.robot_poses(robot_a, q_a, aperture_a_m),
+            self.robot_group(robot_b),
+            self.robot_poses(robot_b, q_b, aperture_b_m),
+        )
+
+    def gripper_vs_bodies(
+        self, robot: Robot, T_world_tcp: Mat4, aperture_m: float, bodies: BodyGroup, poses: NDArray
+    ) -> list[Hit]:
+        """Hand and fingers alone, with the TCP at ``T_world_tcp`` (no arm, no IK)."""
+        parts = robot.gripper_geometry_in_tcp(aperture_m)
+        group = BodyGroup(
+            names=[f"{robot.name}/{robot.geometry.geometryObjects[i].name}" for i, _, _ in parts],
+            classes=[robot.body_classes[i] for i, _, _ in parts],
+            geometries=[g for _, g, _ in parts],
+        )
+        grip_poses = np.stack([T_world_tcp @ T for _, _, T in parts])
+        return self.group_vs_group(group, grip_poses, bodies, poses)
+
+    # --- moving bodies ---------------------------------------------------------------
+
+    def motion_collisions(
+        self,
+        moving: BodyGroup,
+        index: int,
+        path: Sequence[Mat4],
+        others: BodyGroup,
+        poses_others: NDArray,
+        margin_m: float = 0.0,
+        ignore: set[str] | None = None,
+    ) -> dict[str, int]:
+        """First waypoint at which body ``index`` of ``moving`` hits each body of ``others``.
+
+        ``path`` should already be dense enough (see :func:`densify_path`). Returns
+        ``{other name: first colliding waypoint index}``.
+        """
+        geom = moving.geometries[index]
+        poses_others = stack_poses(poses_others)
+        first: dict[str, int] = {}
+        lo_o, hi_o = others.world_aabbs(poses_others)
+        corners = moving.corners[index]
+        for k, T in enumerate(path):
+            pts = corners @ T[:3, :3].T + T[:3, 3]
+            lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
+            near = np.nonzero(np.all((lo <= hi_o) & (lo_o <= hi), axis=1))[0]
+            for j in near:
+                name = others.names[j]
+                if name in first or (ignore and name in ignore):
+                    continue
+                if self.collide(geom, T, others.geometries[j], poses_others[j], margin_m):
+                    first[name] = k
+        return first
+
+
+def densify_path(
+    path: Sequence[Mat4], max_step_m: float = 5e-4, max_step_rad: float = 0.01
+) -> list[Mat4]:
+    """Insert poses so that consecutive ones differ by ≤ ``max_step_m`` and ≤ ``max_step_rad``.
+
+    Translation is interpolated linearly, rotation by quaternion slerp.
+    """
+    out: list[Mat4] = [np.asarray(path[0], float)]
+    for T0, T1 in zip(path[:-1], path[1:], strict=True):
+        T0, T1 = np.asarray(T0, float), np.asarray(T1, float)
+        dp = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+        q0, q1 = quat_wxyz_from_matrix(T0[:3, :3]), quat_wxyz_from_matrix(T1[:3, :3])
+        if np.dot(q0, q1) < 0.0:
+            q1 = -q1
+        angle = 2.0 * float(np.arccos(np.clip(abs(np.dot(q0, q1)), -1.0, 1.0)))
+        n = max(1, int(np.ceil(max(dp / max_step_m, angle / max_step_rad))))
+        for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+            T = np.eye(4)
+            T[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
+            T[:3, :3] = matrix_from_quat_wxyz(_slerp(q0, q1, s))
+            out.append(T)
+    return out
+
+
+def _slerp(q0: NDArray, q1: NDArray, s: float) -> NDArray:
+    d = float(np.clip(np.dot(q0, q1), -1.0, 1.0))
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(d)
+    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)

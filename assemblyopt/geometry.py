@@ -1,0 +1,131 @@
+"""Rigid transforms as 4×4 numpy arrays, and their JSON form.
+
+Frames are named in variables: ``T_world_part`` maps part coordinates to world coordinates.
+Quaternions are (w, x, y, z), unit norm, with w ≥ 0 in JSON so that the text is canonical.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Mat4 = NDArray[np.float64]
+Mat3 = NDArray[np.float64]
+
+
+def make_pose(rotation: ArrayLike | None = None, translation: ArrayLike | None = None) -> Mat4:
+    """4×4 pose from a 3×3 rotation (default identity) and a translation in metres."""
+    T = np.eye(4)
+    if rotation is not None:
+        T[:3, :3] = np.asarray(rotation, dtype=float)
+    if translation is not None:
+        T[:3, 3] = np.asarray(translation, dtype=float)
+    return T
+
+
+def rot_x(angle_rad: float) -> Mat3:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(angle_rad: float) -> Mat3:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(angle_rad: float) -> Mat3:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rpy_matrix(roll: float, pitch: float, yaw: float) -> Mat3:
+    """URDF convention: R = Rz(yaw) · Ry(pitch) · Rx(roll)."""
+    return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
+
+
+def invert_pose(T: Mat4) -> Mat4:
+    """Inverse of a rigid transform (no general matrix inverse)."""
+    R = T[:3, :3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def transform_points(T: Mat4, points: ArrayLike) -> NDArray[np.float64]:
+    """Apply T to an (N, 3) array of points."""
+    P = np.asarray(points, dtype=float)
+    return P @ T[:3, :3].T + T[:3, 3]
+
+
+def quat_wxyz_from_matrix(R: ArrayLike) -> NDArray[np.float64]:
+    """Unit quaternion (w, x, y, z) with w ≥ 0 of a rotation matrix (Shepperd's method)."""
+    M = np.asarray(R, dtype=float)
+    tr = np.trace(M)
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array(
+            [0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s]
+        )
+    elif M[0, 0] > M[1, 1] and M[0, 0] > M[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + M[0, 0] - M[1, 1] - M[2, 2])
+        q = np.array(
+            [(M[2, 1] - M[1, 2]) / s, 0.25 * s, (M[0, 1] + M[1, 0]) / s, (M[0, 2] + M[2, 0]) / s]
+        )
+    elif M[1, 1] > M[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + M[1, 1] - M[0, 0] - M[2, 2])
+        q = np.array(
+            [(M[0, 2] - M[2, 0]) / s, (M[0, 1] + M[1, 0]) / s, 0.25 * s, (M[1, 2] + M[2, 1]) / s]
+        )
+    else:
+        s = 2.0 * np.sqrt(1.0 + M[2, 2] - M[0, 0] - M[1, 1])
+        q = np.array(
+            [(M[1, 0] - M[0, 1]) / s, (M[0, 2] + M[2, 0]) / s, (M[1, 2] + M[2, 1]) / s, 0.25 * s]
+        )
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0.0 else q
+
+
+def matrix_from_quat_wxyz(q: ArrayLike) -> Mat3:
+    """Rotation matrix of a quaternion (w, x, y, z); the quaternion is normalised first."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_angle(R: ArrayLike) -> float:
+    """Geodesic angle of a rotation in radians, in [0, π] (angle of its axis-angle form)."""
+    c = (np.trace(np.asarray(R, dtype=float)) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def rotation_distance(R_a: ArrayLike, R_b: ArrayLike) -> float:
+    """Geodesic distance between two rotations, in radians: angle of R_aᵀ R_b."""
+    return rotation_angle(np.asarray(R_a).T @ np.asarray(R_b))
+
+
+def pose_to_json(T: Mat4, decimals: int = 12) -> dict[str, list[float]]:
+    """``{"xyz": [3], "quat_wxyz": [4]}``, rounded so that the text is stable."""
+    xyz = np.round(np.asarray(T)[:3, 3], decimals) + 0.0  # + 0.0 turns -0.0 into 0.0
+    q = np.round(quat_wxyz_from_matrix(np.asarray(T)[:3, :3]), decimals) + 0.0
+    return {"xyz": [float(v) for v in xyz], "quat_wxyz": [float(v) for v in q]}
+
+
+def pose_from_json(data: Mapping[str, Any]) -> Mat4:
+    """Inverse of :func:`pose_to_json`; raises ``ValueError`` naming a missing key."""
+    for key in ("xyz", "quat_wxyz"):
+        if key not in data:
+            raise ValueError(f"pose needs keys 'xyz' and 'quat_wxyz', got {sorted(data)}")
+    xyz: Sequence[float] = data["xyz"]
+    quat: Sequence[float] = data["quat_wxyz"]
+    if len(xyz) != 3 or len(quat) != 4:
+        raise ValueError("pose 'xyz' needs 3 numbers and 'quat_wxyz' needs 4")
+    return make_pose(matrix_from_quat_wxyz(quat), xyz)

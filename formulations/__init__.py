@@ -1,0 +1,1 @@
+"""Formulations: the assembly planning problem as objects (terms, constraints, objectives)."""

@@ -1,0 +1,1 @@
+"""Solvers: algorithms that solve the formulations (search, DP, CP-SAT, NLPs, planning)."""
