@@ -89,6 +89,9 @@ def stack_poses(poses: Sequence[Mat4] | NDArray) -> NDArray[np.float64]:
 class CollisionChecker:
     """Reusable collision queries with per-class buffers (metres)."""
 
+    #: class pairs never checked: a robot's base is bolted to the table
+    IGNORED_CLASS_PAIRS: frozenset[frozenset[str]] = frozenset({frozenset({"base", "table"})})
+
     def __init__(self, buffers_m: Mapping[str, float] | None = None) -> None:
         self.buffers_m: dict[str, float] = dict(buffers_m or {})
         self._functors: dict[tuple[int, int], coal.ComputeCollision] = {}
@@ -154,6 +157,8 @@ class CollisionChecker:
         for i, j in zip(*np.nonzero(overlap), strict=True):
             if skip and (int(i), int(j)) in skip:
                 continue
+            if frozenset((A.classes[i], B.classes[j])) in self.IGNORED_CLASS_PAIRS:
+                continue
             m = self.margin(A.classes[i], B.classes[j])
             if self.collide(A.geometries[i], poses_a[i], B.geometries[j], poses_b[j], m):
                 hits.append(Hit(A.names[i], B.names[j], A.classes[i], B.classes[j]))
@@ -181,15 +186,15 @@ class CollisionChecker:
         return robot.geometry_placements(q, aperture_m)
 
     def self_collisions(self, robot: Robot, q: NDArray, aperture_m: float) -> list[Hit]:
-        """Colliding pairs among the robot's active self-collision pairs (SRDF-filtered)."""
+        """Colliding pairs among the robot's active self-collision pairs (SRDF-filtered).
+
+        No buffer within one robot: adjacent-but-one links are close by design.
+        """
         group = self.robot_group(robot)
-        poses = self.robot_poses(robot, q, aperture_m)
-        hits = []
-        for i, j in robot.self_collision_pairs:
-            # within one robot no buffer: the links' own meshes already carry clearance
-            if self.collide(group.geometries[i], poses[i], group.geometries[j], poses[j], 0.0):
-                hits.append(Hit(group.names[i], group.names[j], group.classes[i], group.classes[j]))
-        return hits
+        return [
+            Hit(group.names[i], group.names[j], group.classes[i], group.classes[j])
+            for i, j in robot.self_collisions_full(robot.q_full(q, aperture_m))
+        ]
 
     def robot_vs_bodies(
         self, robot: Robot, q: NDArray, aperture_m: float, bodies: BodyGroup, poses: NDArray

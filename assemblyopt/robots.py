@@ -28,7 +28,7 @@ from assemblyopt.coal_utils import to_coal
 from assemblyopt.errors import FrameNotFound, JointNotFound, WorkcellError
 from assemblyopt.geometry import Mat4
 
-BodyClass = Literal["arm", "hand", "finger"]
+BodyClass = Literal["base", "arm", "hand", "finger"]
 
 
 def robot_data_share_dir() -> Path:
@@ -251,10 +251,9 @@ def _generic_gripper_model(g: GripperSpec) -> tuple[pin.Model, pin.GeometryModel
             np.array([lo / 2]),
             np.array([hi / 2]),
         )
+        joint_frame = model.addJointFrame(joint, palm)
         model.appendBodyToJoint(joint, pin.Inertia.FromBox(0.05, fx, fy, fz), pin.SE3.Identity())
-        frame = model.addFrame(
-            pin.Frame(f"gripper_finger_{side}", joint, palm, pin.SE3.Identity(), pin.FrameType.BODY)
-        )
+        frame = model.addBodyFrame(f"gripper_finger_{side}", joint, pin.SE3.Identity(), joint_frame)
         geom.addGeometryObject(
             pin.GeometryObject(
                 f"gripper_finger_{side}_0",
@@ -346,8 +345,10 @@ class Robot:
 
         link_of = [model.frames[o.parentFrame].name for o in geom.geometryObjects]
         classes: list[BodyClass] = []
-        for link in link_of:
-            if link in g.finger_links:
+        for link, obj in zip(link_of, geom.geometryObjects, strict=True):
+            if obj.parentJoint == 0:
+                classes.append("base")  # fixed to the mounting surface
+            elif link in g.finger_links:
                 classes.append("finger")
             elif link in g.hand_links:
                 classes.append("hand")
@@ -365,6 +366,10 @@ class Robot:
             _finger_q_idx=finger_q_idx,
         )
         robot.self_collision_pairs = robot._active_self_pairs(link_of)
+        geom.removeAllCollisionPairs()
+        for i, j in robot.self_collision_pairs:
+            geom.addCollisionPair(pin.CollisionPair(i, j))
+        robot.__dict__.pop("_geometry_data", None)  # rebuilt for the new pair list
         return robot
 
     def _active_self_pairs(self, link_of: list[str]) -> tuple[tuple[int, int], ...]:
@@ -492,6 +497,23 @@ class Robot:
         return pin.computeFrameJacobian(
             self.arm_model, self._arm_data, np.asarray(q, float), fid, pin.LOCAL_WORLD_ALIGNED
         )
+
+    def self_collisions_full(self, q_full: NDArray[np.float64], stop_at_first: bool = False) -> list[tuple[int, int]]:
+        """Active self-collision pairs (geometry indices) in contact at ``q_full``.
+
+        Runs Pinocchio's ``computeCollisions`` over the SRDF-filtered pairs (C++ loop).
+        """
+        gdata = self._geometry_data
+        hit = pin.computeCollisions(
+            self.model, self._data, self.geometry, gdata, q_full, stop_at_first
+        )
+        if not hit:
+            return []
+        return [
+            self.self_collision_pairs[k]
+            for k, res in enumerate(gdata.collisionResults)
+            if res.isCollision()
+        ]
 
     def geometry_placements_full(self, q_full: NDArray[np.float64]) -> NDArray[np.float64]:
         """World poses (n, 4, 4) of every collision geometry at a full-model configuration."""

@@ -34,6 +34,7 @@ DEFAULT_BUFFERS_M: dict[str, float] = {
     "finger": 0.0025,
     "hand": 0.01,
     "arm": 0.01,
+    "base": 0.0,
     "part": 0.0,
     "table": 0.0,
     "fixture": 0.0,

@@ -1,0 +1,178 @@
+"""Command line: ``assemblyopt COMMAND ...``. Errors print one line and exit non-zero.
+
+Stage commands read an assembly (folder or ``bundled:NAME``, with ``--units``) and write
+into ``--out DIR``; later stages read earlier stages' outputs from that folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from assemblyopt import __version__
+from assemblyopt.assembly import AssemblyWarning
+from assemblyopt.errors import AssemblyOptError
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+
+console = Console(highlight=False, width=None if sys.stdout.isatty() else 120)
+err_console = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 400)
+
+
+def _add_assembly_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("assembly", help="folder with one mesh per part, or bundled:NAME")
+    p.add_argument(
+        "--units",
+        default="m",
+        help="unit of the mesh files: m (default), cm (Fabrica benchmark), mm, in, or metres per unit",
+    )
+
+
+def _units(text: str) -> str | float:
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.io import write_json_atomic
+
+    t0 = time.perf_counter()
+    asm = load_assembly(args.assembly, units=_units(args.units))
+    seconds = time.perf_counter() - t0
+    ext = asm.extent_m * 1e3
+    console.print(
+        f"[bold]{asm.name}[/bold]  {len(asm)} parts  extent {ext[0]:.1f} × {ext[1]:.1f} × "
+        f"{ext[2]:.1f} mm  mass {asm.total_mass_kg * 1e3:.1f} g  "
+        f"(contact_eps {asm.contact_eps_m * 1e3:.2f} mm, loaded in {seconds:.2f} s)"
+    )
+    parts = Table(title="parts", title_justify="left")
+    for col in ("id", "faces", "size x × y × z (mm)", "volume (cm³)", "mass (g)", "contacts"):
+        parts.add_column(col, justify="right" if col != "id" else "left")
+    for pid, p in asm.parts.items():
+        e = p.extent_m * 1e3
+        parts.add_row(
+            pid,
+            str(len(p.mesh.faces)),
+            f"{e[0]:.1f} × {e[1]:.1f} × {e[2]:.1f}",
+            f"{p.mass.volume_m3 * 1e6:.2f}",
+            f"{p.mass.mass_kg * 1e3:.1f}",
+            ", ".join(asm.contacts.neighbours(pid)) or "-",
+        )
+    console.print(parts)
+    pairs = Table(title=f"contact pairs ({len(asm.contacts.contacts)})", title_justify="left")
+    for col in ("a", "b", "gap (mm)", "points"):
+        pairs.add_column(col, justify="right")
+    for a, b in asm.contacts.pairs():
+        c = asm.contacts.contacts[(a, b)]
+        pairs.add_row(a, b, f"{c.distance_m * 1e3:.3f}", str(len(c.points_m)))
+    console.print(pairs)
+    if args.out:
+        data: dict[str, Any] = {
+            "format": "assemblyopt.assembly/1",
+            "created_by": __version__,
+            **asm.summary(),
+            "contact_details": asm.contacts.to_json(),
+        }
+        path = write_json_atomic(Path(args.out) / "assembly.json", data)
+        console.print(f"wrote {path}")
+    return EXIT_OK
+
+
+def cmd_workcells(args: argparse.Namespace) -> int:
+    from assemblyopt.workcell import PRESETS, load_workcell
+
+    names = [args.name] if args.name else sorted(PRESETS)
+    table = Table(title="workcells", title_justify="left")
+    for col in ("name", "role", "robot", "dof", "gripper", "aperture (mm)", "base xyz (m)", "self pairs"):
+        table.add_column(col)
+    for name in names:
+        wc = load_workcell(name)
+        for role, info in wc.summary()["arms"].items():
+            lo, hi = info["aperture_range_m"]
+            table.add_row(
+                name,
+                role,
+                info["robot"],
+                str(info["dof"]),
+                info["gripper"],
+                f"{lo * 1e3:.0f}–{hi * 1e3:.0f}",
+                ", ".join(f"{v:.2f}" for v in info["base_xyz_m"]),
+                str(info["self_collision_pairs"]),
+            )
+    console.print(table)
+    if not args.name:
+        for name, (desc, _) in sorted(PRESETS.items()):
+            console.print(f"  {name}: {desc}")
+    return EXIT_OK
+
+
+def cmd_bundled(args: argparse.Namespace) -> int:
+    from assemblyopt.bundled import BUNDLED, bundled_meshes, write_bundled
+
+    if args.name is None:
+        for name, (desc, _) in sorted(BUNDLED.items()):
+            console.print(f"bundled:{name}  {desc}")
+        return EXIT_OK
+    if args.out is None:
+        bundled_meshes(args.name)  # validates the name
+        console.print("pass --out DIR to write the meshes")
+        return EXIT_USAGE
+    files = write_bundled(args.name, args.out)
+    console.print(f"wrote {len(files)} meshes (metres) to {args.out}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="assemblyopt", description="Dual-arm robotic assembly planning."
+    )
+    parser.add_argument("--version", action="version", version=f"assemblyopt {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("inspect", help="load an assembly; print parts, sizes, masses, contacts")
+    _add_assembly_args(p)
+    p.add_argument("--out", help="also write assembly.json into this folder")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("workcells", help="list workcell presets and their robots")
+    p.add_argument("name", nargs="?", help="one preset or a workcell file")
+    p.set_defaults(func=cmd_workcells)
+
+    p = sub.add_parser("bundled", help="list bundled assemblies, or write one's meshes")
+    p.add_argument("name", nargs="?", help="bundled assembly name")
+    p.add_argument("--out", help="folder to write the meshes into")
+    p.set_defaults(func=cmd_bundled)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            code = int(args.func(args))
+        for w in caught:
+            if issubclass(w.category, AssemblyWarning):
+                err_console.print(f"warning: {w.message}", soft_wrap=True)
+        return code
+    except AssemblyOptError as exc:
+        err_console.print(f"error: {exc}", soft_wrap=True)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
