@@ -214,11 +214,19 @@ def _surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np
 
 
 def _signed_distance_to(mesh: trimesh.Trimesh, pts: NDArray) -> tuple[NDArray, NDArray]:
-    """(signed distance, outward normal of the closest face); positive outside ``mesh``."""
+    """(signed distance, outward normal of the closest face); positive outside ``mesh``.
+
+    The closest face's normal gives the side; where it says "inside" (unreliable when the
+    closest point is on an edge or vertex) a ray-parity containment test decides.
+    """
     closest, dist, tri = trimesh.proximity.closest_point(mesh, pts)
     normals = mesh.face_normals[tri]
     side = np.einsum("ij,ij->i", pts - closest, normals)
-    return np.where(side < 0.0, -dist, dist), normals
+    inside = (side < 0.0) & (dist > 1e-9)
+    if inside.any():
+        idx = np.nonzero(inside)[0]
+        inside[idx] = mesh.contains(pts[idx])
+    return np.where(inside, -dist, dist), normals
 
 
 def _downsample(points: NDArray, normals: NDArray, voxel_m: float, cap: int) -> tuple[NDArray, NDArray]:

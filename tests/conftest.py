@@ -1,0 +1,40 @@
+"""Shared fixtures: bundled assemblies and workcells are built once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from assemblyopt.assembly import Assembly, load_assembly
+from assemblyopt.workcell import Workcell, load_workcell
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "assemblies" / "fabrica"
+
+
+def shared_assembly_dir(name: str) -> Path:
+    """Folder of a shared Fabrica assembly, or skip with the reason."""
+    path = SHARED / name
+    if not path.is_dir():
+        pytest.skip(f"shared benchmark data not found at {path} (needs ../shared/assemblies)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def peg_beam() -> Assembly:
+    return load_assembly("bundled:peg_beam")
+
+
+@pytest.fixture(scope="session")
+def shelf_frame() -> Assembly:
+    return load_assembly("bundled:shelf_frame")
+
+
+@pytest.fixture(scope="session")
+def dual_panda() -> Workcell:
+    return load_workcell("dual_panda")
+
+
+@pytest.fixture(scope="session", params=["dual_panda", "dual_ur5", "dual_xarm"])
+def any_workcell(request: pytest.FixtureRequest) -> Workcell:
+    return load_workcell(request.param)
