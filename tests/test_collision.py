@@ -1,0 +1,78 @@
+import numpy as np
+import pytest
+
+from assemblyopt.collision import BodyGroup, CollisionChecker, densify_path
+from assemblyopt.geometry import make_pose, rot_x
+from assemblyopt.workcell import ArmSpec, WorkcellSpec, preset_robot_specs
+
+
+def _parts_group(asm):
+    return BodyGroup(
+        names=asm.part_ids,
+        classes=["part"] * len(asm),
+        geometries=[asm.part(p).collision_geometry for p in asm.part_ids],
+    )
+
+
+def test_box_pairs_with_margins_match_the_gap():
+    checker = CollisionChecker({"part": 0.002, "table": 0.0})
+    boxes = BodyGroup.boxes({"a": ("part", (0.02, 0.02, 0.02))})
+    table = BodyGroup.boxes({"t": ("table", (0.2, 0.2, 0.02))})
+    T_table = make_pose(translation=(0, 0, -0.01))
+    for gap, expected in ((0.001, True), (0.003, False)):  # buffer 2 mm on the part
+        T_box = make_pose(translation=(0, 0, 0.01 + gap))
+        hits = checker.group_vs_group(boxes, T_box[None], table, T_table[None])
+        assert bool(hits) is expected, gap
+        d = checker.distance(boxes.geometries[0], T_box, table.geometries[0], T_table)
+        assert d == pytest.approx(gap, abs=1e-9)
+
+
+def test_gripper_alone_around_a_block(dual_panda):
+    """A 30 mm block between the Franka fingers: free when open, hit when closing on it."""
+    robot = dual_panda.robot("assemble")
+    checker = CollisionChecker({"finger": 0.0, "hand": 0.0, "part": 0.0})
+    block = BodyGroup.boxes({"block": ("part", (0.03, 0.03, 0.03))})
+    T_tcp = make_pose(rot_x(np.pi), (0.0, 0.0, 0.3))  # pointing down
+    T_block = make_pose(translation=(0.0, 0.0, 0.3))
+    assert checker.gripper_vs_bodies(robot, T_tcp, 0.04, block, T_block[None]) == []
+    hits = checker.gripper_vs_bodies(robot, T_tcp, 0.02, block, T_block[None])
+    assert hits and all(h.class_a == "finger" for h in hits)
+    # the same check through the whole arm model agrees once IK puts the TCP there
+    q = robot.rest_q
+    T_world_tcp = robot.fk(q)
+    assert (checker.gripper_vs_bodies(robot, T_world_tcp, 0.02, block, T_world_tcp[None]) != []) == (
+        checker.robot_vs_bodies(robot, q, 0.02, block, T_world_tcp[None]) != []
+    )
+
+
+def test_arms_too_close_collide():
+    spec = preset_robot_specs()["panda"]
+    near = make_pose(translation=(0.0, 0.20, 0.0))
+    cell = WorkcellSpec(
+        name="cramped",
+        arms=(ArmSpec("assemble", spec, make_pose(translation=(0.05, 0.2, 0))), ArmSpec("hold", spec, near)),
+    ).build()
+    checker = CollisionChecker(cell.buffers_m)
+    a, h = cell.robot("assemble"), cell.robot("hold")
+    assert checker.robot_vs_robot(a, a.rest_q, 0.04, h, h.rest_q, 0.04)
+
+
+def test_peg_slides_out_of_its_hole_but_not_sideways(peg_beam):
+    checker = CollisionChecker({"part": 0.0})
+    group = _parts_group(peg_beam)
+    poses = np.repeat(np.eye(4)[None], len(peg_beam), axis=0)
+    i = group.index("peg_left")
+    others = BodyGroup(
+        names=[n for n in group.names if n != "peg_left"],
+        classes=["part"] * (len(group) - 1),
+        geometries=[g for n, g in zip(group.names, group.geometries, strict=True) if n != "peg_left"],
+    )
+    up = densify_path([np.eye(4), make_pose(translation=(0, 0, 0.05))], max_step_m=5e-4)
+    # at the start the head rests on the beam (touching faces); once lifted, nothing is hit
+    assert checker.motion_collisions(group, i, up[:1], others, poses[:-1]) == {"beam": 0}
+    assert checker.motion_collisions(group, i, up[1:], others, poses[:-1]) == {}
+    side = densify_path([np.eye(4), make_pose(translation=(0.01, 0, 0))], max_step_m=5e-4)
+    first = checker.motion_collisions(group, i, side[1:], others, poses[:-1])
+    assert set(first) == {"beam", "post_left"}
+    # the radial clearance is 0.2 mm: the shaft hits the post's hole wall at the first step
+    assert first["post_left"] == 0

@@ -1,0 +1,75 @@
+"""CasADi transcription vs Pinocchio, and vs CasADi's own autodiff and finite differences."""
+
+import casadi as ca
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from assemblyopt.formulations.kinematics import CasadiKinematics, UnsupportedJoint
+
+REFS = {
+    "local_world_aligned": pin.LOCAL_WORLD_ALIGNED,
+    "world": pin.WORLD,
+    "local": pin.LOCAL,
+}
+
+
+@pytest.mark.parametrize("role", ["assemble", "hold"])
+def test_fk_and_jacobians_match_pinocchio_on_100_configurations(any_workcell, role):
+    robot = any_workcell.robot(role)
+    for model in (robot.arm_model, robot.model):  # arm only, and with finger joints
+        kin = CasadiKinematics.from_pinocchio(model)
+        data = model.createData()
+        rng = np.random.default_rng(7)
+        frames = [robot.tcp_frame, model.frames[model.nframes // 2].name]
+        worst = 0.0
+        for _ in range(100):
+            lo = np.maximum(model.lowerPositionLimit, -np.pi)
+            hi = np.minimum(model.upperPositionLimit, np.pi)
+            q = rng.uniform(lo, hi)
+            pin.framesForwardKinematics(model, data, q)
+            for frame in frames:
+                fid = model.getFrameId(frame)
+                worst = max(worst, np.abs(kin.pose_numeric(frame, q) - data.oMf[fid].homogeneous).max())
+                for ref, pref in REFS.items():
+                    J = pin.computeFrameJacobian(model, data, q, fid, pref)
+                    worst = max(worst, np.abs(kin.jacobian_numeric(frame, q, ref) - J).max())
+        assert worst < 1e-10, (any_workcell.name, model.nq, worst)
+
+
+def test_position_jacobian_matches_autodiff_and_finite_differences(dual_panda):
+    robot = dual_panda.robot("assemble")
+    kin = CasadiKinematics.from_pinocchio(robot.arm_model)
+    _, p = kin.frame_pose(robot.tcp_frame, kin.q)
+    autodiff = ca.Function("jp", [kin.q], [ca.jacobian(p, kin.q)])
+    q = robot.rest_q + 0.1
+    J = kin.jacobian_numeric(robot.tcp_frame, q)
+    assert np.allclose(np.asarray(autodiff(q)), J[:3], atol=1e-12)
+    h = 1e-6
+    fd = np.column_stack(
+        [
+            (kin.pose_numeric(robot.tcp_frame, q + h * e)[:3, 3] - kin.pose_numeric(robot.tcp_frame, q - h * e)[:3, 3])
+            / (2 * h)
+            for e in np.eye(robot.dof)
+        ]
+    )
+    assert np.allclose(fd, J[:3], atol=1e-8)
+
+
+def test_expressions_work_with_mx_symbols(dual_panda):
+    robot = dual_panda.robot("hold")
+    kin = CasadiKinematics.from_pinocchio(robot.arm_model)
+    q = ca.MX.sym("q", robot.dof)
+    R, p = kin.frame_pose(robot.tcp_frame, q)
+    f = ca.Function("f", [q], [p])
+    assert np.allclose(np.asarray(f(robot.rest_q)).ravel(), robot.fk(robot.rest_q)[:3, 3], atol=1e-12)
+
+
+def test_unknown_frame_and_unsupported_joint(dual_panda):
+    kin = CasadiKinematics.from_pinocchio(dual_panda.robot("assemble").arm_model)
+    with pytest.raises(KeyError, match="panda_hand_tcp"):
+        kin.fk("nope")
+    model = pin.Model()
+    model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "floating")
+    with pytest.raises(UnsupportedJoint, match="floating"):
+        CasadiKinematics.from_pinocchio(model)
