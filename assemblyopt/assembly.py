@@ -229,7 +229,9 @@ def _signed_distance_to(mesh: trimesh.Trimesh, pts: NDArray) -> tuple[NDArray, N
     return np.where(inside, -dist, dist), normals
 
 
-def _downsample(points: NDArray, normals: NDArray, voxel_m: float, cap: int) -> tuple[NDArray, NDArray]:
+def _downsample(
+    points: NDArray, normals: NDArray, voxel_m: float, cap: int
+) -> tuple[NDArray, NDArray]:
     keys = np.floor(points / voxel_m).astype(np.int64)
     _, idx = np.unique(keys, axis=0, return_index=True)
     idx = np.sort(idx)
@@ -254,7 +256,8 @@ def compute_contacts(
     """
     ids = list(parts)
     samples = {
-        pid: _surface_samples(parts[pid].mesh, samples_per_part, seed + k) for k, pid in enumerate(ids)
+        pid: _surface_samples(parts[pid].mesh, samples_per_part, seed + k)
+        for k, pid in enumerate(ids)
     }
     identity = coal.Transform3s()
     contacts: dict[tuple[str, str], Contact] = {}
@@ -267,7 +270,9 @@ def compute_contacts(
             continue
         dreq, dres = coal.DistanceRequest(), coal.DistanceResult()
         gap = float(
-            coal.distance(A.collision_geometry, identity, B.collision_geometry, identity, dreq, dres)
+            coal.distance(
+                A.collision_geometry, identity, B.collision_geometry, identity, dreq, dres
+            )
         )
         if gap > contact_eps_m:
             continue
@@ -275,7 +280,7 @@ def compute_contacts(
         for src, dst, flip in ((A, B, -1.0), (B, A, 1.0)):
             P = samples[src.id]
             lo, hi = dst.bounds_m[0] - contact_eps_m, dst.bounds_m[1] + contact_eps_m
-            P = P[np.all((P >= lo) & (P <= hi), axis=1)]
+            P = P[np.all((lo <= P) & (hi >= P), axis=1)]
             if len(P) == 0:
                 continue
             sd, n_out = _signed_distance_to(dst.mesh, P)
@@ -493,7 +498,9 @@ def read_assembly_config(folder: Path) -> dict[str, Any]:
         warnings.warn(f"{path}: ignoring unknown keys {unknown}", AssemblyWarning, stacklevel=2)
     eps = data.get("contact_eps")
     if eps is not None and (not isinstance(eps, int | float) or eps <= 0):
-        raise ConfigError(f"{path}: contact_eps must be a positive number.", "E.g. 0.1 (file units).")
+        raise ConfigError(
+            f"{path}: contact_eps must be a positive number.", "E.g. 0.1 (file units)."
+        )
     return data
 
 
@@ -560,7 +567,11 @@ def load_assembly(
     config = read_assembly_config(folder)
     eps = contact_eps_m
     if eps is None:
-        eps = float(config["contact_eps"]) * scale if "contact_eps" in config else DEFAULT_CONTACT_EPS_M
+        eps = (
+            float(config["contact_eps"]) * scale
+            if "contact_eps" in config
+            else DEFAULT_CONTACT_EPS_M
+        )
     meshes = {p.stem: read_mesh(p) for p in files}
     return Assembly.from_meshes(
         folder.resolve().name,

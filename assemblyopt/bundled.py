@@ -81,7 +81,9 @@ def shelf_frame(clearance_mm: float = 0.2) -> dict[str, trimesh.Trimesh]:
         xm = (xo + xi) / 2
         # tenon 9 x 40 x 5 under the upright; pocket in the base with clearance
         base = base - _box((xm - 4.5 - c, -20 - c, 5), (xm + 4.5 + c, 20 + c, 11))
-        upright = _box((x_lo, -30, 10), (x_hi, 30, 110)) + _box((xm - 4.5, -20, 5), (xm + 4.5, 20, 10))
+        upright = _box((x_lo, -30, 10), (x_hi, 30, 110)) + _box(
+            (xm - 4.5, -20, 5), (xm + 4.5, 20, 10)
+        )
         # groove on the inner face, 5 deep, z 50..60, open along y
         g_lo, g_hi = (xi - 5, xi + 1) if sign < 0 else (xi - 1, xi + 5)
         upright = upright - _box((g_lo, -31, 50), (g_hi, 31, 60))

@@ -32,7 +32,7 @@ def _add_assembly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--units",
         default="m",
-        help="unit of the mesh files: m (default), cm (Fabrica benchmark), mm, in, or metres per unit",
+        help="unit of the mesh files: m (default), cm (Fabrica), mm, in, or metres per unit",
     )
 
 
@@ -94,7 +94,16 @@ def cmd_workcells(args: argparse.Namespace) -> int:
 
     names = [args.name] if args.name else sorted(PRESETS)
     table = Table(title="workcells", title_justify="left")
-    for col in ("name", "role", "robot", "dof", "gripper", "aperture (mm)", "base xyz (m)", "self pairs"):
+    for col in (
+        "name",
+        "role",
+        "robot",
+        "dof",
+        "gripper",
+        "aperture (mm)",
+        "base xyz (m)",
+        "self pairs",
+    ):
         table.add_column(col)
     for name in names:
         wc = load_workcell(name)

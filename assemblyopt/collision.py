@@ -8,6 +8,7 @@ colliding when closer than the sum of their class buffers (Coal's security margi
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -25,7 +26,9 @@ __all__ = ["BodyGroup", "CollisionChecker", "Hit", "bvh_from_mesh", "densify_pat
 def _local_corners(geom: coal.CollisionGeometry) -> NDArray[np.float64]:
     geom.computeLocalAABB()
     lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    return np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
 
 
 @dataclass(eq=False)
@@ -276,7 +279,7 @@ def densify_path(
     Translation is interpolated linearly, rotation by quaternion slerp.
     """
     out: list[Mat4] = [np.asarray(path[0], float)]
-    for T0, T1 in zip(path[:-1], path[1:], strict=True):
+    for T0, T1 in itertools.pairwise(path):
         T0, T1 = np.asarray(T0, float), np.asarray(T1, float)
         dp = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         q0, q1 = quat_wxyz_from_matrix(T0[:3, :3]), quat_wxyz_from_matrix(T1[:3, :3])

@@ -89,7 +89,8 @@ class GripperSpec:
         lo, hi = self.aperture_range_m
         if not 0.0 <= lo < hi:
             raise WorkcellError(
-                f"gripper {self.name!r}: aperture range {self.aperture_range_m} is not 0 ≤ min < max.",
+                f"gripper {self.name!r}: aperture range {self.aperture_range_m} is not "
+                "0 ≤ min < max.",
                 "Give the finger opening range in metres, e.g. [0.0, 0.08].",
             )
         if self.kind == "generic" and (self.mount_frame is None or self.generic is None):
@@ -498,7 +499,9 @@ class Robot:
             self.arm_model, self._arm_data, np.asarray(q, float), fid, pin.LOCAL_WORLD_ALIGNED
         )
 
-    def self_collisions_full(self, q_full: NDArray[np.float64], stop_at_first: bool = False) -> list[tuple[int, int]]:
+    def self_collisions_full(
+        self, q_full: NDArray[np.float64], stop_at_first: bool = False
+    ) -> list[tuple[int, int]]:
         """Active self-collision pairs (geometry indices) in contact at ``q_full``.
 
         Runs Pinocchio's ``computeCollisions`` over the SRDF-filtered pairs (C++ loop).
@@ -539,7 +542,9 @@ class Robot:
         T_world_tcp = self._data.oMf[self.model.getFrameId(self.tcp_frame)].homogeneous
         T_tcp_world = np.linalg.inv(T_world_tcp)
         out = []
-        for i, (cls_, obj) in enumerate(zip(self.body_classes, self.geometry.geometryObjects, strict=True)):
+        for i, (cls_, obj) in enumerate(
+            zip(self.body_classes, self.geometry.geometryObjects, strict=True)
+        ):
             if cls_ in ("hand", "finger"):
                 T = T_tcp_world @ placements[i]
                 out.append((i, obj.geometry, T))

@@ -52,9 +52,7 @@ class Table:
     @property
     def T_world_table(self) -> Mat4:
         """Pose of the slab's centre."""
-        return make_pose(
-            translation=(*self.center_xy_m, self.top_z_m - self.size_m[2] / 2)
-        )
+        return make_pose(translation=(*self.center_xy_m, self.top_z_m - self.size_m[2] / 2))
 
 
 @dataclass(frozen=True)
@@ -171,9 +169,18 @@ def _dual(name: str, robot: str) -> WorkcellSpec:
 
 
 PRESETS: dict[str, tuple[str, Callable[[], WorkcellSpec]]] = {
-    "dual_panda": ("two Franka Panda arms with the Franka hand (reference setup)", lambda: _dual("dual_panda", "panda")),
-    "dual_ur5": ("two UR5 arms with a generic 85 mm parallel-jaw gripper", lambda: _dual("dual_ur5", "ur5")),
-    "dual_xarm": ("two xArm7 arms with a generic 85 mm parallel-jaw gripper", lambda: _dual("dual_xarm", "xarm7")),
+    "dual_panda": (
+        "two Franka Panda arms with the Franka hand (reference setup)",
+        lambda: _dual("dual_panda", "panda"),
+    ),
+    "dual_ur5": (
+        "two UR5 arms with a generic 85 mm parallel-jaw gripper",
+        lambda: _dual("dual_ur5", "ur5"),
+    ),
+    "dual_xarm": (
+        "two xArm7 arms with a generic 85 mm parallel-jaw gripper",
+        lambda: _dual("dual_xarm", "xarm7"),
+    ),
 }
 DEFAULT_WORKCELL = "dual_panda"
 
@@ -205,7 +212,9 @@ def _pose_from_mapping(data: Any, what: str) -> Mat4:
     if data is None:
         return np.eye(4)
     if not isinstance(data, Mapping):
-        raise ConfigError(f"{what}: a pose must be a mapping.", "Write {xyz: [x, y, z], rpy: [r, p, y]}.")
+        raise ConfigError(
+            f"{what}: a pose must be a mapping.", "Write {xyz: [x, y, z], rpy: [r, p, y]}."
+        )
     xyz = data.get("xyz", [0.0, 0.0, 0.0])
     if "quat_wxyz" in data:
         R = matrix_from_quat_wxyz(data["quat_wxyz"])
@@ -239,7 +248,9 @@ def _robot_from_mapping(data: Mapping[str, Any], root: Path, what: str) -> Robot
         raise ConfigError(f"{what}: gripper must be a mapping.", "See README, 'Workcell files'.")
     if g.get("kind", "urdf") == "generic":
         if "mount_frame" not in g:
-            raise ConfigError(f"{what}: generic gripper needs mount_frame.", "Name the flange frame.")
+            raise ConfigError(
+                f"{what}: generic gripper needs mount_frame.", "Name the flange frame."
+            )
         gripper = generic_gripper(str(g["mount_frame"]))
         if "aperture_range_m" in g or "geometry" in g:
             geo = g.get("geometry", {})

@@ -124,7 +124,9 @@ class Objective(Term):
 class SumObjective(Objective):
     """Weighted sum ``Σ w_k f_k`` (built by ``+`` and ``*``; leaves are kept flat)."""
 
-    def __init__(self, weighted: Sequence[tuple[float, Objective]], name: str | None = None) -> None:
+    def __init__(
+        self, weighted: Sequence[tuple[float, Objective]], name: str | None = None
+    ) -> None:
         merged: dict[int, list[Any]] = {}
         for w, t in weighted:
             key = id(t)
@@ -157,7 +159,9 @@ class Lexicographic:
     ties within ``tol`` (relative to magnitude) treated as equal.
     """
 
-    def __init__(self, objectives: Sequence[Objective], tol: float = 1e-9, name: str | None = None) -> None:
+    def __init__(
+        self, objectives: Sequence[Objective], tol: float = 1e-9, name: str | None = None
+    ) -> None:
         if not objectives:
             raise ValueError("Lexicographic needs at least one objective")
         self.objectives: tuple[Objective, ...] = tuple(objectives)
@@ -225,7 +229,11 @@ class Problem:
     def objective_leaves(self) -> list[Objective]:
         if self.objective is None:
             return []
-        objs = self.objective.objectives if isinstance(self.objective, Lexicographic) else (self.objective,)
+        objs = (
+            self.objective.objectives
+            if isinstance(self.objective, Lexicographic)
+            else (self.objective,)
+        )
         return [t for o in objs for _, t in o.terms()]
 
     @property
@@ -267,7 +275,9 @@ class Problem:
     def without(self, name: str) -> Problem:
         """The problem minus the constraint called ``name``."""
         if name not in {c.name for c in self.constraints}:
-            raise KeyError(f"no constraint {name!r}; constraints: {[c.name for c in self.constraints]}")
+            raise KeyError(
+                f"no constraint {name!r}; constraints: {[c.name for c in self.constraints]}"
+            )
         return replace(self, constraints=tuple(c for c in self.constraints if c.name != name))
 
     def evaluate(self, candidate: Candidate, tol: float = 1e-9) -> Evaluation:

@@ -38,7 +38,11 @@ class _Joint:
     p_placement: np.ndarray
 
 
-_AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]), "Z": np.array([0.0, 0.0, 1.0])}
+_AXES = {
+    "X": np.array([1.0, 0.0, 0.0]),
+    "Y": np.array([0.0, 1.0, 0.0]),
+    "Z": np.array([0.0, 0.0, 1.0]),
+}
 
 
 def _joint_kind(jm: pin.JointModel) -> tuple[Literal["revolute", "prismatic"], np.ndarray]:
@@ -77,7 +81,9 @@ class CasadiKinematics:
     Build with :meth:`from_pinocchio`. ``q`` is the model's configuration vector (nq).
     """
 
-    def __init__(self, joints: list[_Joint], frames: dict[str, tuple[int, np.ndarray]], nq: int) -> None:
+    def __init__(
+        self, joints: list[_Joint], frames: dict[str, tuple[int, np.ndarray]], nq: int
+    ) -> None:
         self._joints = joints
         self._frames = frames
         self.nq = nq
@@ -190,7 +196,9 @@ class CasadiKinematics:
     def jacobian(self, frame: str, reference: Reference = "local_world_aligned") -> ca.Function:
         """``q -> J`` (6×nq), in Pinocchio's reference-frame conventions."""
         if reference not in ("local_world_aligned", "world", "local"):
-            raise ValueError(f"reference must be local_world_aligned, world or local, not {reference!r}")
+            raise ValueError(
+                f"reference must be local_world_aligned, world or local, not {reference!r}"
+            )
         J = self.frame_jacobian_expr(frame, self.q, reference)
         return ca.Function(f"jac_{frame}_{reference}", [self.q], [J], ["q"], ["J"])
 

@@ -28,7 +28,9 @@ def _write(folder, meshes):
 
 
 def _box(size, center):
-    return trimesh.creation.box(extents=size, transform=trimesh.transformations.translation_matrix(center))
+    return trimesh.creation.box(
+        extents=size, transform=trimesh.transformations.translation_matrix(center)
+    )
 
 
 # --- bundled assemblies ------------------------------------------------------------------
@@ -87,7 +89,9 @@ def test_bundled_meshes_are_watertight_and_round_trip(tmp_path):
     assert again.part_ids == direct.part_ids
     assert set(again.contacts.pairs()) == set(direct.contacts.pairs())
     for pid in direct.part_ids:
-        assert again.part(pid).mass.mass_kg == pytest.approx(direct.part(pid).mass.mass_kg, rel=1e-6)
+        assert again.part(pid).mass.mass_kg == pytest.approx(
+            direct.part(pid).mass.mass_kg, rel=1e-6
+        )
 
 
 def test_unknown_bundled_name_lists_valid_ones():
@@ -156,14 +160,17 @@ def test_broken_obj_names_the_file(tmp_path):
     folder = tmp_path / "broken"
     _write(folder, {"good": _box((0.02, 0.02, 0.02), (0, 0, 0.01))})
     (folder / "bad.obj").write_text("this is not an obj file\nf 1 2 three\n")
-    with pytest.raises(MeshReadError, match="bad.obj"):
+    with pytest.raises(MeshReadError, match=r"bad\.obj"):
         load_assembly(folder)
 
 
 def test_overlapping_parts_name_the_pair_and_depth(tmp_path):
     folder = _write(
         tmp_path / "overlap",
-        {"left": _box((0.02, 0.02, 0.02), (0, 0, 0.01)), "right": _box((0.02, 0.02, 0.02), (0.015, 0, 0.01))},
+        {
+            "left": _box((0.02, 0.02, 0.02), (0, 0, 0.01)),
+            "right": _box((0.02, 0.02, 0.02), (0.015, 0, 0.01)),
+        },
     )
     with pytest.raises(PartsInterpenetrate) as info:
         load_assembly(folder)

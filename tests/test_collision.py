@@ -40,9 +40,9 @@ def test_gripper_alone_around_a_block(dual_panda):
     # the same check through the whole arm model agrees once IK puts the TCP there
     q = robot.rest_q
     T_world_tcp = robot.fk(q)
-    assert (checker.gripper_vs_bodies(robot, T_world_tcp, 0.02, block, T_world_tcp[None]) != []) == (
-        checker.robot_vs_bodies(robot, q, 0.02, block, T_world_tcp[None]) != []
-    )
+    assert (
+        checker.gripper_vs_bodies(robot, T_world_tcp, 0.02, block, T_world_tcp[None]) != []
+    ) == (checker.robot_vs_bodies(robot, q, 0.02, block, T_world_tcp[None]) != [])
 
 
 def test_arms_too_close_collide():
@@ -50,7 +50,10 @@ def test_arms_too_close_collide():
     near = make_pose(translation=(0.0, 0.20, 0.0))
     cell = WorkcellSpec(
         name="cramped",
-        arms=(ArmSpec("assemble", spec, make_pose(translation=(0.05, 0.2, 0))), ArmSpec("hold", spec, near)),
+        arms=(
+            ArmSpec("assemble", spec, make_pose(translation=(0.05, 0.2, 0))),
+            ArmSpec("hold", spec, near),
+        ),
     ).build()
     checker = CollisionChecker(cell.buffers_m)
     a, h = cell.robot("assemble"), cell.robot("hold")
@@ -65,7 +68,9 @@ def test_peg_slides_out_of_its_hole_but_not_sideways(peg_beam):
     others = BodyGroup(
         names=[n for n in group.names if n != "peg_left"],
         classes=["part"] * (len(group) - 1),
-        geometries=[g for n, g in zip(group.names, group.geometries, strict=True) if n != "peg_left"],
+        geometries=[
+            g for n, g in zip(group.names, group.geometries, strict=True) if n != "peg_left"
+        ],
     )
     up = densify_path([np.eye(4), make_pose(translation=(0, 0, 0.05))], max_step_m=5e-4)
     # at the start the head rests on the beam (touching faces); once lifted, nothing is hit

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from assemblyopt.formulations.base import (
     Constraint,
     Lexicographic,
@@ -103,7 +102,9 @@ class BruteForce(Solver):
         self.candidates = candidates
 
     def unsupported(self, problem):
-        return [f"constraint {c.name!r} is an equality" for c in problem.constraints if c.sense == "=="]
+        return [
+            f"constraint {c.name!r} is an equality" for c in problem.constraints if c.sense == "=="
+        ]
 
     def _solve(self, problem, **options):
         feasible = [x for x in self.candidates if problem.evaluate(x).feasible]

@@ -1,3 +1,5 @@
+import itertools
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -48,7 +50,7 @@ def test_densify_path_respects_step_bounds():
     T1 = make_pose(rpy_matrix(0.0, 0.5, 0.0), [0.0, 0.0, 0.05])
     path = densify_path([T0, T1], max_step_m=1e-3, max_step_rad=0.01)
     assert np.allclose(path[0], T0) and np.allclose(path[-1], T1)
-    for A, B in zip(path[:-1], path[1:], strict=True):
+    for A, B in itertools.pairwise(path):
         assert np.linalg.norm(B[:3, 3] - A[:3, 3]) <= 1e-3 + 1e-12
         assert rotation_distance(A[:3, :3], B[:3, :3]) <= 0.01 + 1e-9
     assert len(path) >= 51

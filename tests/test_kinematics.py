@@ -4,7 +4,6 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 import pytest
-
 from assemblyopt.formulations.kinematics import CasadiKinematics, UnsupportedJoint
 
 REFS = {
@@ -30,7 +29,9 @@ def test_fk_and_jacobians_match_pinocchio_on_100_configurations(any_workcell, ro
             pin.framesForwardKinematics(model, data, q)
             for frame in frames:
                 fid = model.getFrameId(frame)
-                worst = max(worst, np.abs(kin.pose_numeric(frame, q) - data.oMf[fid].homogeneous).max())
+                worst = max(
+                    worst, np.abs(kin.pose_numeric(frame, q) - data.oMf[fid].homogeneous).max()
+                )
                 for ref, pref in REFS.items():
                     J = pin.computeFrameJacobian(model, data, q, fid, pref)
                     worst = max(worst, np.abs(kin.jacobian_numeric(frame, q, ref) - J).max())
@@ -48,7 +49,10 @@ def test_position_jacobian_matches_autodiff_and_finite_differences(dual_panda):
     h = 1e-6
     fd = np.column_stack(
         [
-            (kin.pose_numeric(robot.tcp_frame, q + h * e)[:3, 3] - kin.pose_numeric(robot.tcp_frame, q - h * e)[:3, 3])
+            (
+                kin.pose_numeric(robot.tcp_frame, q + h * e)[:3, 3]
+                - kin.pose_numeric(robot.tcp_frame, q - h * e)[:3, 3]
+            )
             / (2 * h)
             for e in np.eye(robot.dof)
         ]
@@ -60,9 +64,11 @@ def test_expressions_work_with_mx_symbols(dual_panda):
     robot = dual_panda.robot("hold")
     kin = CasadiKinematics.from_pinocchio(robot.arm_model)
     q = ca.MX.sym("q", robot.dof)
-    R, p = kin.frame_pose(robot.tcp_frame, q)
+    _, p = kin.frame_pose(robot.tcp_frame, q)
     f = ca.Function("f", [q], [p])
-    assert np.allclose(np.asarray(f(robot.rest_q)).ravel(), robot.fk(robot.rest_q)[:3, 3], atol=1e-12)
+    assert np.allclose(
+        np.asarray(f(robot.rest_q)).ravel(), robot.fk(robot.rest_q)[:3, 3], atol=1e-12
+    )
 
 
 def test_unknown_frame_and_unsupported_joint(dual_panda):

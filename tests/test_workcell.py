@@ -2,7 +2,13 @@ import numpy as np
 import pytest
 
 from assemblyopt.collision import BodyGroup, CollisionChecker
-from assemblyopt.errors import ConfigError, FrameNotFound, UnknownRobot, UnknownWorkcell, WorkcellError
+from assemblyopt.errors import (
+    ConfigError,
+    FrameNotFound,
+    UnknownRobot,
+    UnknownWorkcell,
+    WorkcellError,
+)
 from assemblyopt.robots import robot_data_dir
 from assemblyopt.workcell import load_workcell, preset_names
 
@@ -83,7 +89,8 @@ arms:
   hold:
     urdf: {urdf}
     package_dirs: [{robot_data_dir().parents[1]}]
-    arm_joints: [panda_joint1, panda_joint2, panda_joint3, panda_joint4, panda_joint5, panda_joint6, panda_joint7]
+    arm_joints: [panda_joint1, panda_joint2, panda_joint3, panda_joint4,
+                 panda_joint5, panda_joint6, panda_joint7]
     rest_q: [0, -0.785, 0, -2.356, 0, 1.571, 0.785]
     gripper:
       aperture_range_m: [0.0, 0.08]
