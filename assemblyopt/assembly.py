@@ -209,22 +209,31 @@ class ContactGraph:
 
 
 def _surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
+    """``count`` area-weighted surface samples plus up to ``count`` of the vertices (corners
+    and edges matter for contacts), evenly strided when the mesh has more."""
     pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
-    return np.vstack([mesh.vertices, pts])
+    verts = np.asarray(mesh.vertices)
+    if len(verts) > count:
+        verts = verts[np.linspace(0, len(verts) - 1, count).round().astype(int)]
+    return np.vstack([verts, pts])
 
 
-def _signed_distance_to(mesh: trimesh.Trimesh, pts: NDArray) -> tuple[NDArray, NDArray]:
+def _signed_distance_to(
+    mesh: trimesh.Trimesh, pts: NDArray, exact_beyond_m: float = 0.0
+) -> tuple[NDArray, NDArray]:
     """(signed distance, outward normal of the closest face); positive outside ``mesh``.
 
-    The closest face's normal gives the side; where it says "inside" (unreliable when the
-    closest point is on an edge or vertex) a ray-parity containment test decides.
+    The closest face's normal gives the side; where it says "inside" farther than
+    ``exact_beyond_m`` (the normal is unreliable when the closest point is on an edge or
+    vertex) a ray-parity containment test decides.
     """
     closest, dist, tri = trimesh.proximity.closest_point(mesh, pts)
     normals = mesh.face_normals[tri]
     side = np.einsum("ij,ij->i", pts - closest, normals)
-    inside = (side < 0.0) & (dist > 1e-9)
-    if inside.any():
-        idx = np.nonzero(inside)[0]
+    inside = side < 0.0
+    check = inside & (dist > exact_beyond_m)
+    if check.any():
+        idx = np.nonzero(check)[0]
         inside[idx] = mesh.contains(pts[idx])
     return np.where(inside, -dist, dist), normals
 
@@ -283,7 +292,8 @@ def compute_contacts(
             P = P[np.all((lo <= P) & (hi >= P), axis=1)]
             if len(P) == 0:
                 continue
-            sd, n_out = _signed_distance_to(dst.mesh, P)
+            # within contact_eps the sign does not change the verdict (a contact point)
+            sd, n_out = _signed_distance_to(dst.mesh, P, exact_beyond_m=contact_eps_m)
             near = sd <= contact_eps_m
             pts_list.append(P[near])
             # dst's outward normal points toward src: from a to b is -n for dst=B, +n for dst=A

@@ -311,12 +311,18 @@ def read_workcell_file(path: Path) -> WorkcellSpec:
         arm = data["arms"][role]
         robot = _robot_from_mapping(arm, root, f"{path}: arms.{role}")
         arms.append(ArmSpec(role, robot, _pose_from_mapping(arm.get("base"), f"arms.{role}.base")))
-    table = Table(**data["table"]) if "table" in data else Table()
-    region = (
-        FixtureRegion(**{k: tuple(v) for k, v in data["fixture_region"].items()})
-        if "fixture_region" in data
-        else FixtureRegion()
-    )
+    try:
+        table = Table(**data["table"]) if "table" in data else Table()
+        region = (
+            FixtureRegion(**{k: tuple(v) for k, v in data["fixture_region"].items()})
+            if "fixture_region" in data
+            else FixtureRegion()
+        )
+    except (TypeError, AttributeError) as exc:
+        raise ConfigError(
+            f"workcell file {path}: bad table or fixture_region: {exc}.",
+            "table takes size_m, center_xy_m, top_z_m; fixture_region takes x_range_m, y_range_m.",
+        ) from exc
     buffers = {**DEFAULT_BUFFERS_M, **{k: float(v) for k, v in data.get("buffers_m", {}).items()}}
     return WorkcellSpec(
         name=str(data.get("name", path.stem)),
