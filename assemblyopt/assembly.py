@@ -28,6 +28,7 @@ import trimesh
 from numpy.typing import NDArray
 
 from assemblyopt.coal_utils import bvh_from_mesh
+from assemblyopt.sdf import MeshSDF
 from assemblyopt.errors import (
     AssemblyNotFound,
     ConfigError,
@@ -130,6 +131,11 @@ class Part:
         """Coal BVH of the mesh, built once."""
         return bvh_from_mesh(self.mesh.vertices, self.mesh.faces)
 
+    @cached_property
+    def sdf(self) -> MeshSDF:
+        """Exact signed distance to the mesh (part frame), built once."""
+        return MeshSDF(self.mesh)
+
 
 # --- contacts --------------------------------------------------------------------------
 
@@ -218,26 +224,6 @@ def _surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np
     return np.vstack([verts, pts])
 
 
-def _signed_distance_to(
-    mesh: trimesh.Trimesh, pts: NDArray, exact_beyond_m: float = 0.0
-) -> tuple[NDArray, NDArray]:
-    """(signed distance, outward normal of the closest face); positive outside ``mesh``.
-
-    The closest face's normal gives the side; where it says "inside" farther than
-    ``exact_beyond_m`` (the normal is unreliable when the closest point is on an edge or
-    vertex) a ray-parity containment test decides.
-    """
-    closest, dist, tri = trimesh.proximity.closest_point(mesh, pts)
-    normals = mesh.face_normals[tri]
-    side = np.einsum("ij,ij->i", pts - closest, normals)
-    inside = side < 0.0
-    check = inside & (dist > exact_beyond_m)
-    if check.any():
-        idx = np.nonzero(check)[0]
-        inside[idx] = mesh.contains(pts[idx])
-    return np.where(inside, -dist, dist), normals
-
-
 def _downsample(
     points: NDArray, normals: NDArray, voxel_m: float, cap: int
 ) -> tuple[NDArray, NDArray]:
@@ -261,7 +247,8 @@ def compute_contacts(
 
     Pairs with overlapping AABBs are tested with Coal's distance; pairs within
     ``contact_eps_m`` get contact points from dense surface samples of both parts that lie
-    within ``contact_eps_m`` of (or inside) the other part, reduced on a voxel grid.
+    within ``contact_eps_m`` of (or inside) the other part (exact signed distance), reduced
+    on a voxel grid.
     """
     ids = list(parts)
     samples = {
@@ -292,8 +279,7 @@ def compute_contacts(
             P = P[np.all((lo <= P) & (hi >= P), axis=1)]
             if len(P) == 0:
                 continue
-            # within contact_eps the sign does not change the verdict (a contact point)
-            sd, n_out = _signed_distance_to(dst.mesh, P, exact_beyond_m=contact_eps_m)
+            sd, _, n_out = dst.sdf.query(P)
             near = sd <= contact_eps_m
             pts_list.append(P[near])
             # dst's outward normal points toward src: from a to b is -n for dst=B, +n for dst=A

@@ -49,7 +49,9 @@ def test_bundled_peg_beam_parts_and_contacts(peg_beam):
     }
     # the beam rests on the posts: normals from beam into post point down
     c = peg_beam.contacts.between("beam", "post_left")
-    assert np.mean(c.normals[:, 2] < -0.99) > 0.8
+    # (points on the coinciding hole rims get the 45° edge pseudonormal)
+    assert np.mean(c.normals[:, 2] < -0.99) > 0.6
+    assert np.all(c.normals[:, 2] < -0.7)
     assert np.allclose(c.points_m[:, 2].mean(), 0.040, atol=1e-3)
     # seen from the post the normals flip
     assert np.allclose(peg_beam.contacts.between("post_left", "beam").normals, -c.normals)

@@ -1,0 +1,71 @@
+"""Exact signed distance to a closed triangle mesh (libigl AABB tree + pseudonormal sign).
+
+The AABB tree is built once per mesh; each query is a vectorised call. The sign comes from
+the angle-weighted pseudonormal of the closest feature (face, edge or vertex), which is
+exact for closed, consistently oriented meshes (Bærentzen & Aanæs, 2005).
+"""
+
+from __future__ import annotations
+
+import igl
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+
+class MeshSDF:
+    """Signed distance to one mesh in its own frame: negative inside, metres."""
+
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
+        self.V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+        self.F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+        self.bounds = np.asarray(mesh.bounds, float)
+        self._tree = igl.AABB()
+        self._tree.init(self.V, self.F)
+        self._FN = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
+        self._VN = igl.per_vertex_normals(self.V, self.F, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_ANGLE)
+        self._EN, _, self._EMAP = igl.per_edge_normals(
+            self.V, self.F, igl.PER_EDGE_NORMALS_WEIGHTING_TYPE_UNIFORM
+        )
+
+    def __call__(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Signed distances of ``points`` (n, 3)."""
+        return self.query(points)[0]
+
+    def query(self, points: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
+        """(signed distance, closest point, outward pseudonormal at it) for each point."""
+        P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(P) == 0:
+            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+        sqr, face, C = self._tree.squared_distance(self.V, self.F, P)
+        tri = self.V[self.F[face]]  # (n, 3, 3)
+        bary = _barycentric(C, tri)
+        zero = bary <= 1e-6
+        n_zero = zero.sum(axis=1)
+        N = self._FN[face].copy()
+        on_edge = n_zero == 1
+        if on_edge.any():
+            k = np.argmax(zero[on_edge], axis=1)  # the edge opposite vertex k
+            N[on_edge] = self._EN[self._EMAP[face[on_edge] + k * len(self.F)]]
+        on_vertex = n_zero >= 2
+        if on_vertex.any():
+            j = np.argmax(bary[on_vertex], axis=1)
+            N[on_vertex] = self._VN[self.F[face[on_vertex], j]]
+        side = np.einsum("ij,ij->i", P - C, N)
+        dist = np.sqrt(np.maximum(sqr, 0.0))
+        return np.where(side < 0.0, -dist, dist), C, N
+
+
+def _barycentric(p: NDArray, tri: NDArray) -> NDArray:
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    v0, v1, v2 = b - a, c - a, p - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    den = np.where(np.abs(den) < 1e-300, 1e-300, den)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    return np.column_stack([1.0 - v - w, v, w])
