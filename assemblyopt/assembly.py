@@ -28,7 +28,6 @@ import trimesh
 from numpy.typing import NDArray
 
 from assemblyopt.coal_utils import bvh_from_mesh
-from assemblyopt.sdf import MeshSDF
 from assemblyopt.errors import (
     AssemblyNotFound,
     ConfigError,
@@ -38,6 +37,7 @@ from assemblyopt.errors import (
     PartNotFound,
     PartsInterpenetrate,
 )
+from assemblyopt.sdf import MeshSDF
 
 UNIT_SCALES: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 MESH_SUFFIXES: tuple[str, ...] = (".obj", ".stl", ".ply", ".off")
@@ -214,7 +214,7 @@ class ContactGraph:
         return [self.contacts[p].to_json() for p in self.pairs()]
 
 
-def _surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
+def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
     """``count`` area-weighted surface samples plus up to ``count`` of the vertices (corners
     and edges matter for contacts), evenly strided when the mesh has more."""
     pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
@@ -252,7 +252,7 @@ def compute_contacts(
     """
     ids = list(parts)
     samples = {
-        pid: _surface_samples(parts[pid].mesh, samples_per_part, seed + k)
+        pid: surface_samples(parts[pid].mesh, samples_per_part, seed + k)
         for k, pid in enumerate(ids)
     }
     identity = coal.Transform3s()

@@ -125,3 +125,25 @@ class WorkcellError(AssemblyOptError):
 
 class UnreachableWorkcell(WorkcellError):
     """The assembly or fixture region lies out of an arm's reach."""
+
+
+# --- planning --------------------------------------------------------------------------
+
+
+class DisassemblyError(AssemblyOptError):
+    """Some parts can never be removed; names them and what blocks them.
+
+    Attributes:
+        stuck: part id -> the parts that block it (in its candidate directions).
+    """
+
+    def __init__(self, stuck: dict[str, list[str]]) -> None:
+        self.stuck = stuck
+        text = "; ".join(
+            f"{p!r} blocked by {', '.join(map(repr, b)) or 'the ground'}" for p, b in stuck.items()
+        )
+        super().__init__(
+            f"{len(stuck)} part(s) cannot be disassembled: {text}.",
+            "Check for interlocked or overlapping parts, or raise the time limit and allow "
+            "compliant (multi-segment) paths.",
+        )

@@ -23,7 +23,9 @@ class MeshSDF:
         self._tree = igl.AABB()
         self._tree.init(self.V, self.F)
         self._FN = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
-        self._VN = igl.per_vertex_normals(self.V, self.F, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_ANGLE)
+        self._VN = igl.per_vertex_normals(
+            self.V, self.F, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_ANGLE
+        )
         self._EN, _, self._EMAP = igl.per_edge_normals(
             self.V, self.F, igl.PER_EDGE_NORMALS_WEIGHTING_TYPE_UNIFORM
         )

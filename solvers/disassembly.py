@@ -1,0 +1,462 @@
+"""Disassembly paths for one part: straight escapes first, then compliant multi-segment pushes.
+
+Contact tolerance works the way physics-based planners treat touching CAD faces: for each
+pair, the allowed penetration is its initial penetration plus ``penetration_eps_m``.
+Penetration is measured exactly with signed distances (libigl) of dense surface samples
+of each part against the other part, in both directions, at every pose along the motion
+(steps ≤ ``step_m``). Sliding along a mating face keeps the depth at zero; moving into a
+neighbour raises it and is rejected. The table (z = 0 plane) is an obstacle too.
+
+A part is free once it is ``clearance_m`` from every remaining part (Coal distance).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections import deque
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import coal
+import numpy as np
+from numpy.typing import NDArray
+
+from assemblyopt.assembly import Assembly, surface_samples
+from assemblyopt.coal_utils import to_coal
+from assemblyopt.geometry import Mat4, make_pose
+from assemblyopt.precedence import DisassemblyPath
+
+GROUND = "<ground>"
+
+
+@dataclass(frozen=True)
+class DisassemblyConfig:
+    """Parameters of the disassembly search (metres, seconds)."""
+
+    step_m: float = 5e-4
+    clearance_m: float = 5e-3
+    penetration_eps_m: float = 2e-4
+    samples_per_part: int = 3000
+    #: how far a push may go before giving up; default: the assembly's diagonal + clearance
+    max_travel_m: float | None = None
+    time_limit_s: float = 20.0
+    compliant: bool = True
+    compliant_max_segments: int = 3
+    compliant_min_segment_m: float = 1e-3
+    ground: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Violation:
+    """First pose at which a motion penetrates an obstacle too deeply."""
+
+    index: int
+    obstacle: str
+    depth_m: float
+    #: outward normal of the obstacle at the deepest point (assembly frame)
+    normal: NDArray[np.float64]
+
+
+@dataclass
+class PartResult:
+    """Outcome of planning one part: its path, or what blocked each direction."""
+
+    part: str
+    path: DisassemblyPath | None
+    blockers: dict[str, list[str]] = field(default_factory=dict)  # direction label -> obstacles
+    directions_tried: int = 0
+    compliant_used: bool = False
+    seconds: float = 0.0
+
+    @property
+    def success(self) -> bool:
+        return self.path is not None
+
+
+def _translation(p: NDArray) -> Mat4:
+    return make_pose(translation=p)
+
+
+class DisassemblyPlanner:
+    """Plans how each part leaves a set of remaining parts (assembly frame, parts static)."""
+
+    def __init__(self, assembly: Assembly, config: DisassemblyConfig | None = None) -> None:
+        self.assembly = assembly
+        self.config = config or DisassemblyConfig()
+        c = self.config
+        self._samples = {
+            pid: surface_samples(assembly.part(pid).mesh, c.samples_per_part, c.seed + k)
+            for k, pid in enumerate(assembly.part_ids)
+        }
+        self._d0: dict[tuple[str, str], float] = {}
+        diag = float(np.linalg.norm(assembly.extent_m))
+        self.max_travel_m = c.max_travel_m or diag + 2 * c.clearance_m
+
+    # --- penetration ---------------------------------------------------------------
+
+    def initial_penetration(self, a: str, b: str) -> float:
+        """Penetration depth (≥ 0) between two parts at their assembled poses."""
+        key = (a, b) if a <= b else (b, a)
+        if key not in self._d0:
+            if b == GROUND or a == GROUND:
+                part = b if a == GROUND else a
+                depth = max(0.0, -float(self._samples[part][:, 2].min()))
+            else:
+                A, B = self.assembly.part(a), self.assembly.part(b)
+                d_ab = B.sdf(self._samples[a]).min()
+                d_ba = A.sdf(self._samples[b]).min()
+                depth = max(0.0, -float(min(d_ab, d_ba)))
+            self._d0[key] = depth
+        return self._d0[key]
+
+    def first_violation(
+        self, part: str, poses: NDArray[np.float64], obstacles: Iterable[str], chunk: int = 24
+    ) -> Violation | None:
+        """Earliest pose (index into ``poses``) penetrating an obstacle beyond tolerance."""
+        obstacles = list(obstacles)
+        for start in range(0, len(poses), chunk):
+            found = self._violations_in(part, poses[start : start + chunk], obstacles, first=True)
+            if found:
+                v = min(found, key=lambda x: (x.index, x.obstacle))
+                return Violation(start + v.index, v.obstacle, v.depth_m, v.normal)
+        return None
+
+    def colliding_obstacles(
+        self, part: str, poses: NDArray[np.float64], obstacles: Iterable[str], chunk: int = 24
+    ) -> set[str]:
+        """Every obstacle penetrated beyond tolerance anywhere along ``poses``."""
+        remaining = set(obstacles)
+        hit: set[str] = set()
+        for start in range(0, len(poses), chunk):
+            if not remaining:
+                break
+            for v in self._violations_in(
+                part, poses[start : start + chunk], sorted(remaining), False
+            ):
+                hit.add(v.obstacle)
+            remaining -= hit
+        return hit
+
+    def _violations_in(
+        self, part: str, poses: NDArray[np.float64], obstacles: Sequence[str], first: bool
+    ) -> list[Violation]:
+        c = self.config
+        P = self.assembly.part(part)
+        S = self._samples[part]
+        R = poses[:, :3, :3]
+        t = poses[:, :3, 3]
+        translation_only = bool(np.allclose(R, np.eye(3), atol=1e-12))
+        # world AABB swept by the moving part over the chunk (conservative for rotations)
+        if translation_only:
+            sweep_lo, sweep_hi = P.bounds_m[0] + t.min(0), P.bounds_m[1] + t.max(0)
+        else:
+            corners = np.array(list(itertools.product(*zip(*P.bounds_m, strict=True))))
+            W = np.einsum("kij,nj->kni", R, corners) + t[:, None]
+            sweep_lo, sweep_hi = W.min(axis=(0, 1)), W.max(axis=(0, 1))
+
+        def to_world(pts: NDArray) -> NDArray:  # (n,3) part frame -> (K,n,3) world
+            if translation_only:
+                return pts[None] + t[:, None]
+            return np.einsum("kij,nj->kni", R, pts) + t[:, None]
+
+        def to_part(pts: NDArray) -> NDArray:  # (n,3) world -> (K,n,3) moving part frame
+            if translation_only:
+                return pts[None] - t[:, None]
+            return np.einsum("kji,kni->knj", R, pts[None] - t[:, None])
+
+        out: list[Violation] = []
+        for ob in obstacles:
+            if ob == GROUND:
+                continue
+            thr = -(self.initial_penetration(part, ob) + c.penetration_eps_m)
+            O = self.assembly.part(ob)
+            lo, hi = O.bounds_m[0] - thr, O.bounds_m[1] + thr  # deeper than |thr|: bounds shrunk
+            if np.any(sweep_lo > hi) or np.any(lo > sweep_hi):
+                continue
+            best: tuple[int, float, NDArray] | None = None
+            # samples of the moving part inside the obstacle
+            span_lo, span_hi = lo - t.max(0), hi - t.min(0)  # part-frame box that can reach O
+            Sp = S[np.all((span_lo < S) & (span_hi > S), axis=1)] if translation_only else S
+            if len(Sp):
+                X = to_world(Sp)
+                mask = np.all((lo < X) & (hi > X), axis=2)
+                if mask.any():
+                    kk, nn = np.nonzero(mask)
+                    sd, _, N = O.sdf.query(X[kk, nn])
+                    bad = sd < thr
+                    if bad.any():
+                        k = int(kk[bad].min())
+                        j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
+                        best = (k, float(-sd[j]), N[j])
+            # samples of the obstacle inside the moving part (in the part's moved frame)
+            So = self._samples[ob]
+            So = So[np.all((So > sweep_lo - thr) & (So < sweep_hi + thr), axis=1)]
+            if len(So):
+                lo_p, hi_p = P.bounds_m[0] - thr, P.bounds_m[1] + thr
+                Y = to_part(So)
+                mask = np.all((lo_p < Y) & (hi_p > Y), axis=2)
+                if mask.any():
+                    kk, nn = np.nonzero(mask)
+                    sd, _, N = P.sdf.query(Y[kk, nn])
+                    bad = sd < thr
+                    if bad.any():
+                        k = int(kk[bad].min())
+                        if best is None or k < best[0]:
+                            j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
+                            # the part's outward normal, in the world, points at the obstacle
+                            best = (k, float(-sd[j]), -(R[k] @ N[j]))
+            if best is not None:
+                out.append(Violation(best[0], ob, best[1], best[2]))
+        if c.ground and GROUND in obstacles:
+            thr = -(self.initial_penetration(part, GROUND) + c.penetration_eps_m)
+            zmin = P.bounds_m[0][2] + t[:, 2] if translation_only else to_world(S)[:, :, 2].min(1)
+            bad = zmin < thr
+            if bad.any():
+                k = int(np.nonzero(bad)[0][0])
+                # refine with the samples (the AABB bottom may be lower than the mesh's)
+                z = to_world(S[S[:, 2] < P.bounds_m[0][2] + 0.01])[:, :, 2].min(1)
+                bad = z < thr
+                if bad.any():
+                    k = int(np.nonzero(bad)[0][0])
+                    out.append(Violation(k, GROUND, float(-z[k]), np.array([0.0, 0.0, 1.0])))
+        if first and out:
+            k_min = min(v.index for v in out)
+            out = [v for v in out if v.index == k_min]
+        return out
+
+    # --- freedom -------------------------------------------------------------------
+
+    def is_free(self, part: str, T: Mat4, obstacles: Iterable[str]) -> bool:
+        """True if the part at ``T`` is at least ``clearance_m`` from every obstacle part."""
+        c = self.config
+        P = self.assembly.part(part)
+        corners = np.array(list(itertools.product(*zip(*P.bounds_m, strict=True))))
+        pts = corners @ T[:3, :3].T + T[:3, 3]
+        lo, hi = pts.min(0), pts.max(0)
+        identity = coal.Transform3s()
+        Tc = to_coal(T)
+        for ob in obstacles:
+            if ob == GROUND:
+                continue
+            O = self.assembly.part(ob)
+            gap = np.maximum(O.bounds_m[0] - hi, lo - O.bounds_m[1])
+            if np.max(gap) >= c.clearance_m:
+                continue
+            req, res = coal.DistanceRequest(), coal.DistanceResult()
+            d = coal.distance(P.collision_geometry, Tc, O.collision_geometry, identity, req, res)
+            if d < c.clearance_m:
+                return False
+        return True
+
+    # --- pushes --------------------------------------------------------------------
+
+    def candidate_directions(self, part: str, obstacles: Iterable[str]) -> list[NDArray]:
+        """±x, ±y, ±z, then mating directions of the part's contacts with ``obstacles``.
+
+        Per contact: the mean normal of each large planar patch (normals within 10° of one
+        another, ≥ 10 % of the points), and ±axis where the normals all lie in a plane
+        (cylindrical pins and holes slide along their axis).
+        """
+        dirs: list[NDArray] = [
+            np.array(v, float)
+            for v in ((0, 0, 1), (0, 0, -1), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))
+        ]
+
+        def add(d: NDArray) -> None:
+            d = d / np.linalg.norm(d)
+            if all(float(d @ e) < 0.995 for e in dirs):
+                dirs.append(d)
+
+        for ob in sorted(set(obstacles) - {GROUND}):
+            contact = self.assembly.contacts.between(part, ob)
+            if contact is None or len(contact.normals) == 0:
+                continue
+            N = np.asarray(contact.normals, float)
+            left = np.ones(len(N), bool)
+            while left.any():  # greedy clustering, largest patch first
+                seed = N[left][np.argmax((N[left] @ N[left].T > np.cos(np.radians(10))).sum(1))]
+                members = left & (N @ seed > np.cos(np.radians(10)))
+                if members.sum() < max(3, 0.1 * len(N)):
+                    break
+                add(-N[members].mean(axis=0))  # away from the neighbour
+                left &= ~members
+            if len(N) >= 6:
+                _, sv, Vt = np.linalg.svd(N, full_matrices=False)
+                if sv[1] > 0.3 * sv[0] and sv[2] < 0.1 * sv[0]:  # normals fan out in a plane
+                    axis = Vt[-1]
+                    add(axis)
+                    add(-axis)
+        return dirs
+
+    def push(
+        self,
+        part: str,
+        start: NDArray,
+        direction: NDArray,
+        obstacles: Sequence[str],
+        limit_m: float,
+    ) -> tuple[float, bool, Violation | None]:
+        """Move from translation ``start`` along ``direction``: (travel, free, violation)."""
+        c = self.config
+        step = c.step_m
+        n_max = int(np.ceil(limit_m / step))
+        check_every = max(1, int(round(2e-3 / step)))  # freedom check every 2 mm
+        k = 0
+        chunk = 2  # most blocked pushes fail in the first steps: grow the chunk geometrically
+        while k < n_max:
+            chunk = min(2 * chunk, 32)
+            ks = np.arange(k + 1, min(n_max, k + chunk) + 1)
+            poses = np.repeat(np.eye(4)[None], len(ks), axis=0)
+            poses[:, :3, 3] = start + np.outer(ks * step, direction)
+            v = self.first_violation(part, poses, obstacles, chunk=len(ks))
+            last_ok = len(ks) if v is None else v.index
+            for idx in range(check_every - 1, last_ok, check_every):
+                if self.is_free(part, poses[idx], obstacles):
+                    return float(ks[idx] * step), True, None
+            if v is not None:
+                return float((ks[v.index] - 1) * step), False, v
+            k = int(ks[-1])
+        return (
+            float(n_max * step),
+            self.is_free(part, _translation(start + n_max * step * direction), obstacles),
+            None,
+        )
+
+    def plan(
+        self,
+        part: str,
+        obstacles: Iterable[str],
+        known_blockers: dict[str, list[str]] | None = None,
+        compliant: bool | None = None,
+    ) -> PartResult:
+        """Disassembly path of ``part`` out of ``obstacles`` (+ the ground), or the blockers.
+
+        Straight pushes along every candidate direction are tried and the shortest free
+        one wins. ``known_blockers`` (direction label -> obstacles, from an earlier call)
+        skips directions whose first blocker is still present: with fewer obstacles a push
+        can only get farther, and the same blocker stops it at the same place. If no
+        straight push frees the part and ``compliant`` (default: the config), a bounded
+        multi-segment search follows.
+        """
+        c = self.config
+        t0 = time.perf_counter()
+        obs = sorted(set(obstacles) - {part}) + ([GROUND] if c.ground else [])
+        present = set(obs)
+        dirs = self.candidate_directions(part, obs)
+        result = PartResult(part, None)
+        best: tuple[float, int] | None = None
+        blocked: list[tuple[NDArray, Violation, float]] = []
+        for i, d in enumerate(dirs):
+            label = _label(d)
+            prior = (known_blockers or {}).get(label)
+            if prior and prior[0] in present:
+                result.blockers[label] = list(prior)
+                continue
+            if time.perf_counter() - t0 > c.time_limit_s:
+                break
+            limit = self.max_travel_m if best is None else min(self.max_travel_m, best[0])
+            travel, free, v = self.push(part, np.zeros(3), d, obs, limit)
+            result.directions_tried += 1
+            if free:
+                if best is None or travel < best[0] - 1e-9:
+                    best = (travel, i)
+            elif v is not None:
+                result.blockers[label] = [v.obstacle]
+                blocked.append((d, v, travel))
+        path: DisassemblyPath | None = None
+        if best is not None:
+            d = dirs[best[1]]
+            path = DisassemblyPath(
+                part,
+                (np.eye(4), _translation(best[0] * d)),
+                "straight",
+                (tuple(float(x) for x in d),),
+                tuple(o for o in obs if o != GROUND),
+            )
+        elif c.compliant if compliant is None else compliant:
+            result.compliant_used = True
+            if not blocked:  # all directions known blocked: re-run them for the contact normals
+                for d in dirs:
+                    travel, free, v = self.push(part, np.zeros(3), d, obs, self.max_travel_m)
+                    if v is not None:
+                        blocked.append((d, v, travel))
+            path = self._compliant(part, obs, dirs, blocked, t0)
+        result.seconds = time.perf_counter() - t0
+        if path is not None:
+            result.path = DisassemblyPath(
+                path.part, path.poses, path.method, path.directions, path.obstacles, result.seconds
+            )
+        return result
+
+    def _compliant(
+        self,
+        part: str,
+        obs: Sequence[str],
+        dirs: list[NDArray],
+        blocked: list[tuple[NDArray, Violation, float]],
+        t0: float,
+    ) -> DisassemblyPath | None:
+        """Breadth-first search over piecewise-linear pushes that slide along contacts.
+
+        From each reached position, push along every candidate direction and along each
+        blocked push projected onto the tangent plane of the contact that stopped it;
+        keep segments ≥ ``compliant_min_segment_m``; stop at the first free position.
+        """
+        c = self.config
+        queue: deque[tuple[NDArray, list[NDArray], list[NDArray]]] = deque()
+        seen = {(0, 0, 0)}
+
+        def expand(pos: NDArray, verts: list[NDArray], segs: list[NDArray], blocks) -> None:
+            options = list(dirs)
+            for d, v, _ in blocks:
+                n = v.normal / (np.linalg.norm(v.normal) or 1.0)
+                t = d - float(d @ n) * n
+                if np.linalg.norm(t) > 1e-3:
+                    options.append(t / np.linalg.norm(t))
+            for d in options:
+                if segs and float(d @ segs[-1]) < -0.999:
+                    continue  # no immediate reversal
+                queue.append((pos, verts, [*segs, d]))
+
+        expand(np.zeros(3), [np.zeros(3)], [], blocked)
+        while queue:
+            if time.perf_counter() - t0 > c.time_limit_s:
+                return None
+            pos, verts, segs = queue.popleft()
+            d = segs[-1]
+            travel, free, v = self.push(part, pos, d, obs, self.max_travel_m)
+            if travel < c.compliant_min_segment_m and not free:
+                continue
+            new = pos + travel * d
+            if free:
+                poses = tuple(_translation(p) for p in [*verts, new])
+                return DisassemblyPath(
+                    part,
+                    poses,
+                    "compliant",
+                    tuple(tuple(map(float, s)) for s in segs),
+                    tuple(o for o in obs if o != GROUND),
+                )
+            key = tuple(np.round(new / 1e-3).astype(int))
+            if key in seen or len(segs) >= c.compliant_max_segments:
+                continue
+            seen.add(key)
+            expand(new, [*verts, new], segs, [(d, v, travel)] if v is not None else [])
+        return None
+
+
+def _label(d: NDArray) -> str:
+    names = {
+        (0, 0, 1): "+z",
+        (0, 0, -1): "-z",
+        (1, 0, 0): "+x",
+        (-1, 0, 0): "-x",
+        (0, 1, 0): "+y",
+        (0, -1, 0): "-y",
+    }
+    key = tuple(int(round(v)) for v in d)
+    if np.allclose(d, key) and key in names:
+        return names[key]
+    return "(" + ", ".join(f"{v:.3f}" for v in d) + ")"

@@ -1,0 +1,213 @@
+"""Precedence planning (Alg. 1): tiers of removable parts, then the precedence edges.
+
+Tier generation: every remaining part that can leave the others forms the next tier.
+Straight pushes are tried for all remaining parts first; only when none of them can leave
+does the compliant (multi-segment) search run, so that a part blocked by a part of the
+same round is not searched at length while a simple removal exists. Parts of one round
+are independent and are planned in parallel (``jobs`` processes).
+
+Graph: each part's path is re-checked, at full resolution, against the parts of earlier
+tiers at their assembled poses; every part it would hit gets an edge
+``[part, hit]`` (``hit`` is removed first, i.e. assembled after ``part``). The last tier
+is split by ground contact (floating parts are removed first) and redundant
+(transitively implied) edges are removed.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+import networkx as nx
+import numpy as np
+from assemblyopt.solvers.disassembly import (
+    GROUND,
+    DisassemblyConfig,
+    DisassemblyPlanner,
+    PartResult,
+)
+
+from assemblyopt.assembly import Assembly
+from assemblyopt.collision import densify_path
+from assemblyopt.errors import DisassemblyError
+from assemblyopt.precedence import PrecedenceGraph
+
+_PLANNER: DisassemblyPlanner | None = None  # set in the parent before forking workers
+
+
+def _plan_task(args: tuple[str, tuple[str, ...], dict[str, list[str]], bool]) -> PartResult:
+    part, obstacles, hints, compliant = args
+    assert _PLANNER is not None
+    return _PLANNER.plan(part, obstacles, hints, compliant)
+
+
+def _edge_task(args: tuple[str, Any, tuple[str, ...]]) -> tuple[str, set[str]]:
+    part, poses, earlier = args
+    assert _PLANNER is not None
+    return part, _PLANNER.colliding_obstacles(part, poses, earlier)
+
+
+class _Runner:
+    """Maps tasks inline (jobs=1) or over a forked process pool."""
+
+    def __init__(self, jobs: int) -> None:
+        self.jobs = max(1, jobs)
+        self.pool = None
+        if self.jobs > 1:
+            self.pool = mp.get_context("fork").Pool(self.jobs)
+
+    def map(self, fn: Callable, items: Sequence) -> list:
+        if self.pool is None or len(items) <= 1:
+            return [fn(x) for x in items]
+        return self.pool.map(fn, items, chunksize=1)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool.join()
+
+
+def plan_precedence(
+    assembly: Assembly,
+    config: DisassemblyConfig | None = None,
+    jobs: int = 1,
+    progress: Callable[[str], None] | None = None,
+) -> PrecedenceGraph:
+    """Tiers, edges and disassembly paths of ``assembly`` (Alg. 1).
+
+    Raises :class:`DisassemblyError` naming the parts that can never be removed and the
+    parts that block them.
+    """
+    global _PLANNER
+    t0 = time.perf_counter()
+    planner = DisassemblyPlanner(assembly, config)
+    _PLANNER = planner
+    say = progress or (lambda _msg: None)
+    runner = _Runner(jobs)
+    try:
+        remaining = list(assembly.part_ids)
+        hints: dict[str, dict[str, list[str]]] = {p: {} for p in remaining}
+        tiers: list[list[str]] = []
+        results: dict[str, PartResult] = {}
+        tier_seconds: list[float] = []
+        compliant_parts: list[str] = []
+        while remaining:
+            t_tier = time.perf_counter()
+            tier, round_results = _round(runner, remaining, hints, compliant=False)
+            if not tier and planner.config.compliant:
+                say(
+                    f"tier {len(tiers)}: no straight escape, compliant search for {len(remaining)} parts"
+                )
+                tier, round_results = _round(runner, remaining, hints, compliant=True)
+                compliant_parts += tier
+            if not tier:
+                stuck = {
+                    p: sorted(
+                        {b for bs in round_results[p].blockers.values() for b in bs if b != GROUND}
+                    )
+                    for p in remaining
+                }
+                raise DisassemblyError(stuck)
+            for p in tier:
+                results[p] = round_results[p]
+            tiers.append(tier)
+            remaining = [p for p in remaining if p not in tier]
+            tier_seconds.append(time.perf_counter() - t_tier)
+            say(f"tier {len(tiers) - 1}: {', '.join(tier)} ({tier_seconds[-1]:.2f} s)")
+        tiers, split = _split_last_tier(assembly, tiers)
+        if split:
+            # the resting parts were planned with the floating ones present; they will be
+            # inserted before those, so plan their paths among themselves
+            resting = tiers[-1]
+            tasks = [(p, tuple(q for q in resting if q != p), {}, False) for p in resting]
+            for p, r in zip(resting, runner.map(_plan_task, tasks), strict=True):
+                if r.success:
+                    results[p] = r
+        t_edges = time.perf_counter()
+        raw_edges = _edges(runner, planner, tiers, results)
+        edges_seconds = time.perf_counter() - t_edges
+    finally:
+        runner.close()
+        _PLANNER = None
+    graph = nx.DiGraph()
+    graph.add_nodes_from(assembly.part_ids)
+    graph.add_edges_from(raw_edges)
+    reduced = nx.transitive_reduction(graph)
+    order = {p: i for i, p in enumerate(assembly.part_ids)}
+    edges = tuple(sorted(reduced.edges, key=lambda e: (order[e[0]], order[e[1]])))
+    stats = {
+        "seconds": time.perf_counter() - t0,
+        "tier_seconds": tier_seconds,
+        "edge_seconds": edges_seconds,
+        "jobs": runner.jobs,
+        "tiers": len(tiers),
+        "edges": len(edges),
+        "raw_edges": len(raw_edges),
+        "compliant_parts": compliant_parts,
+        "parts": {
+            p: {
+                "method": r.path.method if r.path else None,
+                "seconds": r.seconds,
+                "directions_tried": r.directions_tried,
+                "length_m": r.path.length_m if r.path else None,
+            }
+            for p, r in results.items()
+        },
+    }
+    return PrecedenceGraph(
+        tiers=tuple(tuple(t) for t in tiers),
+        edges=edges,
+        paths={p: results[p].path for p in assembly.part_ids},  # type: ignore[misc]
+        raw_edges=tuple(raw_edges),
+        stats=stats,
+    )
+
+
+def _round(
+    runner: _Runner,
+    remaining: list[str],
+    hints: dict[str, dict[str, list[str]]],
+    compliant: bool,
+) -> tuple[list[str], dict[str, PartResult]]:
+    tasks = [(p, tuple(q for q in remaining if q != p), hints[p], compliant) for p in remaining]
+    out = dict(zip(remaining, runner.map(_plan_task, tasks), strict=True))
+    for p, r in out.items():
+        hints[p].update(r.blockers)
+    return [p for p in remaining if out[p].success], out
+
+
+def _split_last_tier(assembly: Assembly, tiers: list[list[str]]) -> tuple[list[list[str]], bool]:
+    """Floating parts of the last tier are removed before those resting on the ground."""
+    last = tiers[-1]
+    eps = assembly.contact_eps_m
+    z0 = float(assembly.bounds_m[0][2])
+    resting = [p for p in last if assembly.part(p).bounds_m[0][2] <= z0 + eps]
+    floating = [p for p in last if p not in resting]
+    if resting and floating:
+        return [*tiers[:-1], floating, resting], True
+    return tiers, False
+
+
+def _edges(
+    runner: _Runner,
+    planner: DisassemblyPlanner,
+    tiers: Iterable[Sequence[str]],
+    results: dict[str, PartResult],
+) -> list[tuple[str, str]]:
+    step = planner.config.step_m
+    tasks = []
+    earlier: list[str] = []
+    for tier in tiers:
+        for p in tier:
+            path = results[p].path
+            assert path is not None
+            if earlier:
+                poses = densify_path(list(path.poses), max_step_m=step, max_step_rad=0.01)
+                tasks.append((p, np.stack(poses), tuple(earlier)))
+        earlier += list(tier)
+    edges = []
+    for part, hits in runner.map(_edge_task, tasks):
+        edges += [(part, h) for h in sorted(hits)]
+    return edges
