@@ -338,6 +338,14 @@ class Assembly:
     def extent_m(self) -> NDArray[np.float64]:
         return self.bounds_m[1] - self.bounds_m[0]
 
+    def resting_on_ground(self) -> list[str]:
+        """Parts whose lowest point is within ``contact_eps`` of the assembly's lowest point
+        (the table top when the assembly stands on it)."""
+        z0 = float(self.bounds_m[0][2])
+        return [
+            p for p, part in self.parts.items() if part.bounds_m[0][2] <= z0 + self.contact_eps_m
+        ]
+
     @property
     def total_mass_kg(self) -> float:
         return sum(p.mass.mass_kg for p in self.parts.values())

@@ -28,16 +28,16 @@ from assemblyopt.io import write_bytes_atomic
 SEGMENTS = 48
 
 
-def _box(lo: tuple[float, float, float], hi: tuple[float, float, float]) -> mf.Manifold:
+def box_mm(lo: tuple[float, float, float], hi: tuple[float, float, float]) -> mf.Manifold:
     size = [h - lo_ for lo_, h in zip(lo, hi, strict=True)]
     return mf.Manifold.cube(size).translate(list(lo))
 
 
-def _cyl_z(x: float, y: float, z0: float, z1: float, r: float) -> mf.Manifold:
+def cyl_z_mm(x: float, y: float, z0: float, z1: float, r: float) -> mf.Manifold:
     return mf.Manifold.cylinder(z1 - z0, r, circular_segments=SEGMENTS).translate([x, y, z0])
 
 
-def _cyl_x(x0: float, x1: float, y: float, z: float, r: float) -> mf.Manifold:
+def cyl_x_mm(x0: float, x1: float, y: float, z: float, r: float) -> mf.Manifold:
     # a z-cylinder rotated +90° about y points along +x
     return (
         mf.Manifold.cylinder(x1 - x0, r, circular_segments=SEGMENTS)
@@ -46,7 +46,7 @@ def _cyl_x(x0: float, x1: float, y: float, z: float, r: float) -> mf.Manifold:
     )
 
 
-def _to_trimesh(solid: mf.Manifold) -> trimesh.Trimesh:
+def mm_to_trimesh(solid: mf.Manifold) -> trimesh.Trimesh:
     mesh = solid.to_mesh()
     verts = np.asarray(mesh.vert_properties)[:, :3] * 1e-3  # mm -> m
     return trimesh.Trimesh(verts, np.asarray(mesh.tri_verts), process=True)
@@ -59,50 +59,50 @@ def peg_beam(clearance_mm: float = 0.2, span_mm: float = 110.0) -> dict[str, tri
     r_peg, r_hole = 4.0, 4.0 + c
     parts: dict[str, mf.Manifold] = {}
     for side, x in zip(("left", "right"), xs, strict=True):
-        post = _box((x - 15, -15, 0), (x + 15, 15, 40)) - _cyl_z(x, 0, 24, 41, r_hole)
+        post = box_mm((x - 15, -15, 0), (x + 15, 15, 40)) - cyl_z_mm(x, 0, 24, 41, r_hole)
         parts[f"post_{side}"] = post
-        parts[f"peg_{side}"] = _cyl_z(x, 0, 26, 55, r_peg) + _cyl_z(x, 0, 55, 63, 7.0)
+        parts[f"peg_{side}"] = cyl_z_mm(x, 0, 26, 55, r_peg) + cyl_z_mm(x, 0, 55, 63, 7.0)
     half = span_mm / 2 + 20
-    beam = _box((-half, -12, 40), (half, 12, 55))
+    beam = box_mm((-half, -12, 40), (half, 12, 55))
     for x in xs:
-        beam = beam - _cyl_z(x, 0, 39, 56, r_hole)
+        beam = beam - cyl_z_mm(x, 0, 39, 56, r_hole)
     parts["beam"] = beam
-    return {k: _to_trimesh(v) for k, v in parts.items()}
+    return {k: mm_to_trimesh(v) for k, v in parts.items()}
 
 
 def shelf_frame(clearance_mm: float = 0.2) -> dict[str, trimesh.Trimesh]:
     """Base, two uprights, a sliding shelf, a top plate and two side pins."""
     c = clearance_mm
     parts: dict[str, mf.Manifold] = {}
-    base = _box((-85, -40, 0), (85, 40, 10))
+    base = box_mm((-85, -40, 0), (85, 40, 10))
     for sign, side in ((-1.0, "left"), (1.0, "right")):
         xo, xi = sign * 70.0, sign * 55.0  # outer and inner face of the upright
         x_lo, x_hi = min(xo, xi), max(xo, xi)
         xm = (xo + xi) / 2
         # tenon 9 x 40 x 5 under the upright; pocket in the base with clearance
-        base = base - _box((xm - 4.5 - c, -20 - c, 5), (xm + 4.5 + c, 20 + c, 11))
-        upright = _box((x_lo, -30, 10), (x_hi, 30, 110)) + _box(
+        base = base - box_mm((xm - 4.5 - c, -20 - c, 5), (xm + 4.5 + c, 20 + c, 11))
+        upright = box_mm((x_lo, -30, 10), (x_hi, 30, 110)) + box_mm(
             (xm - 4.5, -20, 5), (xm + 4.5, 20, 10)
         )
         # groove on the inner face, 5 deep, z 50..60, open along y
         g_lo, g_hi = (xi - 5, xi + 1) if sign < 0 else (xi - 1, xi + 5)
-        upright = upright - _box((g_lo, -31, 50), (g_hi, 31, 60))
+        upright = upright - box_mm((g_lo, -31, 50), (g_hi, 31, 60))
         # through hole for the pin, along x at y=0, z=55
-        upright = upright - _cyl_x(x_lo - 1, x_hi + 1, 0, 55, 3.0 + c)
+        upright = upright - cyl_x_mm(x_lo - 1, x_hi + 1, 0, 55, 3.0 + c)
         parts[f"upright_{side}"] = upright
         # pin: head outside the upright, shaft through it into the shelf
         if sign < 0:
-            pin = _cyl_x(-76, -70, 0, 55, 6.0) + _cyl_x(-70, -48, 0, 55, 3.0)
+            pin = cyl_x_mm(-76, -70, 0, 55, 6.0) + cyl_x_mm(-70, -48, 0, 55, 3.0)
         else:
-            pin = _cyl_x(70, 76, 0, 55, 6.0) + _cyl_x(48, 70, 0, 55, 3.0)
+            pin = cyl_x_mm(70, 76, 0, 55, 6.0) + cyl_x_mm(48, 70, 0, 55, 3.0)
         parts[f"pin_{side}"] = pin
     parts["base"] = base
-    shelf = _box((-60 + c + 0.1, -30, 50 + c + 0.1), (60 - c - 0.1, 30, 60 - c - 0.1))
+    shelf = box_mm((-60 + c + 0.1, -30, 50 + c + 0.1), (60 - c - 0.1, 30, 60 - c - 0.1))
     # blind holes for the pins' shafts, 15 deep from each end
-    shelf = shelf - _cyl_x(-61, -45, 0, 55, 3.0 + c) - _cyl_x(45, 61, 0, 55, 3.0 + c)
+    shelf = shelf - cyl_x_mm(-61, -45, 0, 55, 3.0 + c) - cyl_x_mm(45, 61, 0, 55, 3.0 + c)
     parts["shelf"] = shelf
-    parts["top"] = _box((-75, -35, 110), (75, 35, 120))
-    return {k: _to_trimesh(v) for k, v in parts.items()}
+    parts["top"] = box_mm((-75, -35, 110), (75, 35, 120))
+    return {k: mm_to_trimesh(v) for k, v in parts.items()}
 
 
 BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {

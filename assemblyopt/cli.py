@@ -142,6 +142,55 @@ def cmd_bundled(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_precedence(args: argparse.Namespace) -> int:
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.charts import precedence_graph_png
+    from assemblyopt.io import write_bytes_atomic, write_json_atomic
+    from assemblyopt.solvers.disassembly import DisassemblyConfig
+    from assemblyopt.solvers.precedence import plan_precedence
+
+    out = Path(args.out)
+    asm = load_assembly(args.assembly, units=_units(args.units))
+    config = DisassemblyConfig(time_limit_s=args.time_limit, seed=args.seed)
+    console.print(f"[bold]{asm.name}[/bold]: {len(asm)} parts, planning with {args.jobs} job(s)")
+    graph = plan_precedence(asm, config, jobs=args.jobs, progress=lambda m: console.print("  " + m))
+    data = {
+        "created_by": __version__,
+        "assembly": {
+            "name": asm.name,
+            "source": asm.source,
+            "unit_scale": asm.unit_scale,
+            "contact_eps_m": asm.contact_eps_m,
+            "resting_on_ground": asm.resting_on_ground(),
+        },
+        "config": {k: v for k, v in config.__dict__.items()},
+        **graph.to_json(contacts=asm.contacts.to_json()),
+    }
+    write_json_atomic(out / "precedence.json", data)
+    write_bytes_atomic(
+        out / "precedence.png", precedence_graph_png(graph, f"{asm.name}: precedence")
+    )
+    table = Table(title="tiers (removed first = 0)", title_justify="left")
+    for col in ("tier", "part", "method", "direction", "length (mm)", "time (s)"):
+        table.add_column(col)
+    for k, tier in enumerate(graph.tiers):
+        for p in tier:
+            path = graph.paths[p]
+            d = " → ".join("(" + ", ".join(f"{v:+.2f}" for v in s) + ")" for s in path.directions)
+            table.add_row(
+                str(k), p, path.method, d, f"{path.length_m * 1e3:.1f}", f"{path.seconds:.2f}"
+            )
+    console.print(table)
+    edges = ", ".join(f"{u}→{v}" for u, v in graph.edges)
+    console.print(f"edges (u assembled before v): {edges or 'none'}")
+    console.print(
+        f"{len(graph.tiers)} tiers, {len(graph.edges)} edges ({len(graph.raw_edges)} before "
+        f"reduction) in {graph.stats['seconds']:.2f} s; wrote {out / 'precedence.json'} and "
+        f"{out / 'precedence.png'}"
+    )
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="assemblyopt", description="Dual-arm robotic assembly planning."
@@ -153,6 +202,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_assembly_args(p)
     p.add_argument("--out", help="also write assembly.json into this folder")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("precedence", help="disassembly paths, tiers and precedence graph (Alg. 1)")
+    _add_assembly_args(p)
+    p.add_argument("--out", required=True, help="folder for precedence.json and precedence.png")
+    p.add_argument("--jobs", type=int, default=1, help="processes for the parts of a tier")
+    p.add_argument("--time-limit", type=float, default=20.0, help="seconds per part (default 20)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_precedence)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")
     p.add_argument("name", nargs="?", help="one preset or a workcell file")

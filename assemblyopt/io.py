@@ -24,6 +24,9 @@ def _atomic(path: Path, mode: str, fill: Callable[[IO[Any]], None]) -> Path:
             fill(handle)
             handle.flush()
             os.fsync(handle.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

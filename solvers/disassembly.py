@@ -171,8 +171,8 @@ class DisassemblyPlanner:
             if ob == GROUND:
                 continue
             thr = -(self.initial_penetration(part, ob) + c.penetration_eps_m)
-            O = self.assembly.part(ob)
-            lo, hi = O.bounds_m[0] - thr, O.bounds_m[1] + thr  # deeper than |thr|: bounds shrunk
+            Ob = self.assembly.part(ob)
+            lo, hi = Ob.bounds_m[0] - thr, Ob.bounds_m[1] + thr  # deeper than |thr|: bounds shrunk
             if np.any(sweep_lo > hi) or np.any(lo > sweep_hi):
                 continue
             best: tuple[int, float, NDArray] | None = None
@@ -184,7 +184,7 @@ class DisassemblyPlanner:
                 mask = np.all((lo < X) & (hi > X), axis=2)
                 if mask.any():
                     kk, nn = np.nonzero(mask)
-                    sd, _, N = O.sdf.query(X[kk, nn])
+                    sd, _, N = Ob.sdf.query(X[kk, nn])
                     bad = sd < thr
                     if bad.any():
                         k = int(kk[bad].min())
@@ -240,12 +240,12 @@ class DisassemblyPlanner:
         for ob in obstacles:
             if ob == GROUND:
                 continue
-            O = self.assembly.part(ob)
-            gap = np.maximum(O.bounds_m[0] - hi, lo - O.bounds_m[1])
+            Ob = self.assembly.part(ob)
+            gap = np.maximum(Ob.bounds_m[0] - hi, lo - Ob.bounds_m[1])
             if np.max(gap) >= c.clearance_m:
                 continue
             req, res = coal.DistanceRequest(), coal.DistanceResult()
-            d = coal.distance(P.collision_geometry, Tc, O.collision_geometry, identity, req, res)
+            d = coal.distance(P.collision_geometry, Tc, Ob.collision_geometry, identity, req, res)
             if d < c.clearance_m:
                 return False
         return True
@@ -302,7 +302,7 @@ class DisassemblyPlanner:
         c = self.config
         step = c.step_m
         n_max = int(np.ceil(limit_m / step))
-        check_every = max(1, int(round(2e-3 / step)))  # freedom check every 2 mm
+        check_every = max(1, round(2e-3 / step))  # freedom check every 2 mm
         k = 0
         chunk = 2  # most blocked pushes fail in the first steps: grow the chunk geometrically
         while k < n_max:
@@ -456,7 +456,7 @@ def _label(d: NDArray) -> str:
         (0, 1, 0): "+y",
         (0, -1, 0): "-y",
     }
-    key = tuple(int(round(v)) for v in d)
+    key = tuple(int(np.rint(v)) for v in d)
     if np.allclose(d, key) and key in names:
         return names[key]
     return "(" + ", ".join(f"{v:.3f}" for v in d) + ")"

@@ -98,7 +98,8 @@ def plan_precedence(
             tier, round_results = _round(runner, remaining, hints, compliant=False)
             if not tier and planner.config.compliant:
                 say(
-                    f"tier {len(tiers)}: no straight escape, compliant search for {len(remaining)} parts"
+                    f"tier {len(tiers)}: no straight escape; compliant search for "
+                    f"{len(remaining)} parts"
                 )
                 tier, round_results = _round(runner, remaining, hints, compliant=True)
                 compliant_parts += tier
@@ -181,9 +182,8 @@ def _round(
 def _split_last_tier(assembly: Assembly, tiers: list[list[str]]) -> tuple[list[list[str]], bool]:
     """Floating parts of the last tier are removed before those resting on the ground."""
     last = tiers[-1]
-    eps = assembly.contact_eps_m
-    z0 = float(assembly.bounds_m[0][2])
-    resting = [p for p in last if assembly.part(p).bounds_m[0][2] <= z0 + eps]
+    on_ground = set(assembly.resting_on_ground())
+    resting = [p for p in last if p in on_ground]
     floating = [p for p in last if p not in resting]
     if resting and floating:
         return [*tiers[:-1], floating, resting], True

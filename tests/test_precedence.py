@@ -1,0 +1,224 @@
+"""Precedence planning on synthetic cases with known answers, re-checked independently."""
+
+import json
+from importlib.resources import files
+
+import jsonschema
+import numpy as np
+import pytest
+import trimesh
+from assemblyopt.formulations.precedence import (
+    AssemblySequence,
+    InvalidCandidate,
+    PrecedenceConstraint,
+    orders_respecting,
+)
+from assemblyopt.solvers.disassembly import DisassemblyConfig, DisassemblyPlanner
+from assemblyopt.solvers.precedence import plan_precedence
+
+from assemblyopt.assembly import Assembly, load_assembly
+from assemblyopt.bundled import box_mm, cyl_x_mm, cyl_z_mm, mm_to_trimesh
+from assemblyopt.cli import main
+from assemblyopt.collision import densify_path
+from assemblyopt.errors import DisassemblyError
+from assemblyopt.precedence import PrecedenceGraph
+from tests.conftest import shared_assembly_dir
+
+
+def _assembly(name, solids):
+    return Assembly.from_meshes(
+        name, {k: mm_to_trimesh(v) for k, v in solids.items()}, source="test"
+    )
+
+
+def _stack():
+    """Three blocks, each with a boss on top that sits in a recess of the next one."""
+    solids = {}
+    for i, name in enumerate(("bottom", "middle", "top")):
+        z0 = i * 20.0
+        block = box_mm((-15, -15, z0), (15, 15, z0 + 20))
+        if i > 0:
+            block = block - cyl_z_mm(0, 0, z0 - 1, z0 + 5, 5.2)
+        if i < 2:
+            block = block + cyl_z_mm(0, 0, z0 + 20, z0 + 25, 5.0)
+        solids[name] = block
+    return _assembly("stack", solids)
+
+
+def _independent_max_penetration(asm, part, poses, obstacles):
+    """Deepest penetration of surface samples of the moving part into any obstacle, by
+    trimesh (closest point + ray containment), at every pose given."""
+    mesh = asm.part(part).mesh
+    verts = trimesh.sample.sample_surface(mesh, 2000, seed=99)[0]
+    worst = 0.0
+    for ob in obstacles:
+        q = trimesh.proximity.ProximityQuery(asm.part(ob).mesh)
+        for T in poses:
+            pts = verts @ T[:3, :3].T + T[:3, 3]
+            lo, hi = asm.part(ob).bounds_m
+            near = np.all((pts > lo - 1e-3) & (pts < hi + 1e-3), axis=1)
+            if near.any():
+                worst = max(worst, float(q.signed_distance(pts[near]).max()))  # >0 inside
+    return worst
+
+
+# --- known answers ---------------------------------------------------------------------
+
+
+def test_peg_in_a_blind_hole_leaves_along_its_axis():
+    block = box_mm((-20, -20, 0), (20, 20, 30)) - cyl_x_mm(5, 21, 0, 15, 4.2)  # hole from +x
+    peg = cyl_x_mm(6, 32, 0, 15, 4.0)
+    asm = _assembly("blind", {"block": block, "peg": peg})
+    result = DisassemblyPlanner(asm).plan("peg", ["block"])
+    assert result.success and result.path.method == "straight"
+    assert np.allclose(result.path.directions[0], [1, 0, 0])
+    assert result.path.length_m == pytest.approx(0.015 + 0.005, abs=2.5e-3)  # 15 mm in + clearance
+    assert set(result.blockers) >= {"+z", "-z", "+y", "-y", "-x"}
+
+
+def test_stack_comes_apart_top_down():
+    graph = plan_precedence(_stack())
+    assert graph.tiers == (("top",), ("middle",), ("bottom",))
+    assert set(graph.edges) == {("bottom", "middle"), ("middle", "top")}
+    assert all(np.allclose(graph.paths[p].directions[0], [0, 0, 1]) for p in ("top", "middle"))
+
+
+def test_interlocked_slider_exits_by_sliding_only():
+    """A T-shaped slider in a T-slot: only ±y (along the slot) frees it."""
+    base = (
+        box_mm((-20, -30, 0), (20, 30, 20))
+        - box_mm((-5, -31, 8), (5, 31, 21))
+        - box_mm((-12, -31, 8), (12, 31, 14))
+    )
+    slider = box_mm((-11.8, -20, 8.2), (11.8, 20, 13.8)) + box_mm((-4.8, -20, 13.8), (4.8, 20, 30))
+    asm = _assembly("tslot", {"base": base, "slider": slider})
+    result = DisassemblyPlanner(asm).plan("slider", ["base"])
+    assert result.success
+    assert abs(result.path.directions[0][1]) == pytest.approx(1.0)
+    assert result.blockers["+z"] == ["base"] and result.blockers["+x"] == ["base"]
+
+
+def test_key_in_an_l_slot_needs_the_compliant_search():
+    base = (
+        box_mm((-30, -10, 0), (30, 10, 40))
+        - box_mm((-25, -6, 10), (25, 6, 22))
+        - box_mm((-25, -6, 10), (-11, 6, 41))
+    )
+    key = box_mm((8, -5.5, 10), (20, 5.5, 21.5))
+    asm = _assembly("lslot", {"base": base, "key": key})
+    config = DisassemblyConfig(time_limit_s=30.0)
+    planner = DisassemblyPlanner(asm, config)
+    assert not planner.plan("key", ["base"], compliant=False).success
+    result = planner.plan("key", ["base"])
+    assert result.success and result.compliant_used and result.path.method == "compliant"
+    assert len(result.path.directions) == 2
+    assert result.path.directions[0][0] < -0.99 and result.path.directions[-1][2] > 0.99
+    dense = np.stack(densify_path(list(result.path.poses), max_step_m=2.5e-4))
+    assert _independent_max_penetration(asm, "key", dense, ["base"]) < 2e-4 + 1e-4
+
+
+def test_trapped_part_gives_an_error_naming_it():
+    shell = box_mm((-20, -20, 0), (20, 20, 40)) - box_mm((-12, -12, 8), (12, 12, 32))
+    ball = box_mm((-8, -8, 12), (8, 8, 28))
+    asm = _assembly("trapped", {"shell": shell, "cube": ball})
+    with pytest.raises(DisassemblyError) as info:
+        plan_precedence(asm, DisassemblyConfig(time_limit_s=2.0, compliant_max_segments=2))
+    assert info.value.stuck == {"cube": ["shell"], "shell": ["cube"]}
+    assert "'cube' blocked by 'shell'" in str(info.value)
+
+
+# --- bundled and shared assemblies -----------------------------------------------------
+
+
+def test_shelf_frame_graph_and_independent_recheck(shelf_frame):
+    graph = plan_precedence(shelf_frame, jobs=2)
+    assert graph.tiers[0] == ("pin_left", "pin_right", "top")
+    assert graph.tiers[-1] == ("base",)
+    assert np.allclose(graph.paths["pin_left"].directions[0], [-1, 0, 0])
+    assert np.allclose(graph.paths["pin_right"].directions[0], [1, 0, 0])
+    assert abs(graph.paths["shelf"].directions[0][1]) == pytest.approx(1.0)  # slides out along y
+    assert ("shelf", "pin_left") in graph.edges and ("upright_left", "shelf") in graph.edges
+    # every path, re-checked with an independent query at 0.25 mm, penetrates no obstacle
+    for tier_index, tier in enumerate(graph.tiers):
+        present = [p for t in graph.tiers[tier_index:] for p in t]
+        for part in tier:
+            path = graph.paths[part]
+            # 0.25 mm spacing; the odd poses lie between the planner's own 0.5 mm steps
+            dense = np.stack(densify_path(list(path.poses), max_step_m=2.5e-4))[1::2]
+            others = [p for p in path.obstacles if p != part]
+            assert set(others) <= set(present)
+            assert _independent_max_penetration(shelf_frame, part, dense, others) < 3e-4, part
+            end = path.poses[-1]
+            for ob in others:
+                moved = shelf_frame.part(part).mesh.copy().apply_transform(end)
+                gap = trimesh.proximity.closest_point(shelf_frame.part(ob).mesh, moved.vertices)[1]
+                assert gap.min() >= 0.005 - 1e-4, (part, ob)
+
+
+def test_precedence_is_deterministic_and_round_trips(peg_beam):
+    a = plan_precedence(peg_beam)
+    b = plan_precedence(peg_beam, jobs=2)
+
+    def strip(g):
+        data = g.to_json()
+        data.pop("stats")
+        for p in data["paths"].values():
+            p.pop("seconds")
+        return json.dumps(data, sort_keys=True)
+
+    assert strip(a) == strip(b)
+    again = PrecedenceGraph.from_json(json.loads(json.dumps(a.to_json())))
+    assert again.edges == a.edges and again.tiers == a.tiers
+    assert np.allclose(again.paths["peg_left"].poses[-1], a.paths["peg_left"].poses[-1])
+
+
+def test_c_prec_checks_edges_and_anchoring(shelf_frame):
+    graph = plan_precedence(shelf_frame)
+    c = PrecedenceConstraint(graph, shelf_frame.contacts, shelf_frame.resting_on_ground())
+    orders = orders_respecting(graph)
+    assert orders and all(graph.is_valid_order(o) for o in orders)
+    good = AssemblySequence(orders[0])
+    assert c.is_satisfied(good)
+    # pins before the shelf break the edges, and a pin alone is anchored by nothing
+    bad = AssemblySequence(("pin_left", *[p for p in orders[0] if p != "pin_left"]))
+    lines = c.explain(bad)
+    assert any("shelf before pin_left" in line for line in lines)
+    assert any("step 0 (pin_left) anchored" in line for line in lines)
+    # held by the holding arm, the lone pin is anchored
+    held = AssemblySequence(bad.order, held=("pin_left",) + (None,) * (len(bad.order) - 1))
+    assert not any("step 0" in line for line in c.explain(held))
+    with pytest.raises(InvalidCandidate, match="missing"):
+        c.evaluate(AssemblySequence(("base",)))
+
+
+@pytest.mark.shared
+def test_cli_precedence_on_shared_beam(tmp_path, capsys):
+    assert (
+        main(
+            [
+                "precedence",
+                str(shared_assembly_dir("beam")),
+                "--units",
+                "cm",
+                "--out",
+                str(tmp_path),
+                "--jobs",
+                "2",
+            ]
+        )
+        == 0
+    )
+    data = json.loads((tmp_path / "precedence.json").read_text())
+    schema = json.loads(files("assemblyopt").joinpath("schemas/precedence.schema.json").read_text())
+    jsonschema.validate(data, schema)
+    assert data["tiers"] == [["0", "1"], ["2", "3"], ["6"]]
+    assert sorted(map(tuple, data["edges"])) == [("2", "0"), ("3", "1"), ("6", "2"), ("6", "3")]
+    assert (tmp_path / "precedence.png").read_bytes()[:4] == b"\x89PNG"
+    assert "3 tiers" in capsys.readouterr().out
+
+
+def test_cli_precedence_bundled(tmp_path):
+    assert main(["precedence", "bundled:peg_beam", "--out", str(tmp_path)]) == 0
+    graph = PrecedenceGraph.from_json(json.loads((tmp_path / "precedence.json").read_text()))
+    assert graph.tiers[0] == ("peg_left", "peg_right")
+    assert load_assembly("bundled:peg_beam").part_ids == sorted(graph.parts)
