@@ -216,12 +216,19 @@ class ContactGraph:
 
 def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
     """``count`` area-weighted surface samples plus up to ``count`` of the vertices (corners
-    and edges matter for contacts), evenly strided when the mesh has more."""
-    pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    and edges matter for penetration), evenly strided when the mesh has more."""
     verts = np.asarray(mesh.vertices)
     if len(verts) > count:
         verts = verts[np.linspace(0, len(verts) - 1, count).round().astype(int)]
-    return np.vstack([verts, pts])
+    return np.vstack([verts, face_samples(mesh, count, seed)[0]])
+
+
+def face_samples(
+    mesh: trimesh.Trimesh, count: int, seed: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``count`` area-weighted surface samples and the outward normal of each one's face."""
+    pts, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(pts), np.asarray(mesh.face_normals[face], float)
 
 
 def _downsample(
@@ -248,12 +255,17 @@ def compute_contacts(
     Pairs with overlapping AABBs are tested with Coal's distance; pairs within
     ``contact_eps_m`` get contact points from dense surface samples of both parts that lie
     within ``contact_eps_m`` of (or inside) the other part (exact signed distance), reduced
-    on a voxel grid.
+    on a voxel grid. A contact point's normal is that of the face it was sampled on (not
+    the other part's edge pseudonormal, which would tilt normals at patch borders); the
+    penetration depth also uses the vertices.
     """
     ids = list(parts)
     samples = {
         pid: surface_samples(parts[pid].mesh, samples_per_part, seed + k)
         for k, pid in enumerate(ids)
+    }
+    on_faces = {
+        pid: face_samples(parts[pid].mesh, samples_per_part, seed + k) for k, pid in enumerate(ids)
     }
     identity = coal.Transform3s()
     contacts: dict[tuple[str, str], Contact] = {}
@@ -272,24 +284,34 @@ def compute_contacts(
         )
         if gap > contact_eps_m:
             continue
-        pts_list, nrm_list, sd_list = [], [], []
-        for src, dst, flip in ((A, B, -1.0), (B, A, 1.0)):
-            P = samples[src.id]
+        pts_list, nrm_list = [], []
+        depth = 0.0
+        for src, dst, sign in ((A, B, 1.0), (B, A, -1.0)):
             lo, hi = dst.bounds_m[0] - contact_eps_m, dst.bounds_m[1] + contact_eps_m
+            P = samples[src.id]
             P = P[np.all((lo <= P) & (hi >= P), axis=1)]
-            if len(P) == 0:
+            if len(P):
+                depth = max(depth, -float(dst.sdf(P).min()))
+            Q, Nq = on_faces[src.id]
+            keep = np.all((lo <= Q) & (hi >= Q), axis=1)
+            Q, Nq = Q[keep], Nq[keep]
+            if len(Q) == 0:
                 continue
-            sd, _, n_out = dst.sdf.query(P)
-            near = sd <= contact_eps_m
-            pts_list.append(P[near])
-            # dst's outward normal points toward src: from a to b is -n for dst=B, +n for dst=A
-            nrm_list.append(flip * n_out[near])
-            sd_list.append(sd[near])
+            sd, _, n_dst, on_face = dst.sdf.query_features(Q)
+            # facing surfaces only: a sample beside a coplanar face of the other part (or
+            # on a side face next to its edge) is no contact
+            opposed = np.einsum("ij,ij->i", Nq, n_dst) < -0.5
+            near = (sd <= contact_eps_m) & opposed
+            # the normal of the face in contact: dst's where the closest point is inside one
+            # of its faces (an edge of src touching it), else src's own (src's face touching
+            # an edge of dst). From a to b: src's +n or dst's -n for src = a.
+            n = np.where(on_face[:, None], -n_dst, Nq)
+            pts_list.append(Q[near])
+            nrm_list.append(sign * n[near])
         if pts_list and sum(len(p) for p in pts_list):
-            pts, nrm = np.vstack(pts_list), np.vstack(nrm_list)
-            sd_all = np.concatenate(sd_list)
-            depth = max(0.0, -float(sd_all.min()))
-            pts, nrm = _downsample(pts, nrm, voxel, max_points_per_contact)
+            pts, nrm = _downsample(
+                np.vstack(pts_list), np.vstack(nrm_list), voxel, max_points_per_contact
+            )
         else:  # sampling missed a tiny contact: use Coal's nearest points
             p1, p2 = np.asarray(dres.getNearestPoint1()), np.asarray(dres.getNearestPoint2())
             pts = ((p1 + p2) / 2.0)[None]

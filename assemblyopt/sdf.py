@@ -36,9 +36,17 @@ class MeshSDF:
 
     def query(self, points: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
         """(signed distance, closest point, outward pseudonormal at it) for each point."""
+        sd, C, N, _ = self.query_features(points)
+        return sd, C, N
+
+    def query_features(
+        self, points: NDArray[np.float64]
+    ) -> tuple[NDArray, NDArray, NDArray, NDArray[np.bool_]]:
+        """Like :meth:`query`, plus whether the closest point lies inside a face (not on an
+        edge or a vertex)."""
         P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if len(P) == 0:
-            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, bool)
         sqr, face, C = self._tree.squared_distance(self.V, self.F, P)
         tri = self.V[self.F[face]]  # (n, 3, 3)
         bary = _barycentric(C, tri)
@@ -55,7 +63,7 @@ class MeshSDF:
             N[on_vertex] = self._VN[self.F[face[on_vertex], j]]
         side = np.einsum("ij,ij->i", P - C, N)
         dist = np.sqrt(np.maximum(sqr, 0.0))
-        return np.where(side < 0.0, -dist, dist), C, N
+        return np.where(side < 0.0, -dist, dist), C, N, n_zero == 0
 
 
 def _barycentric(p: NDArray, tri: NDArray) -> NDArray:

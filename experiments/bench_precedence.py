@@ -1,0 +1,86 @@
+"""Precedence planning benchmark over the bundled and the shared Fabrica assemblies.
+
+Writes ``experiments/results/precedence.json`` and ``precedence.md``: per assembly the
+tiers, edges, path lengths, wall time (median of ``--repeats`` runs) and how many parts
+needed the compliant search.
+
+    .venv/bin/python experiments/bench_precedence.py [--jobs 2] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+from assemblyopt.solvers.precedence import plan_precedence
+
+from assemblyopt.assembly import load_assembly
+from assemblyopt.io import write_json_atomic, write_text_atomic
+
+ROOT = Path(__file__).resolve().parent
+SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
+
+
+def sources() -> list[tuple[str, str]]:
+    out = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
+    if SHARED.is_dir():
+        out += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    args = parser.parse_args()
+    rows = []
+    for src, units in sources():
+        asm = load_assembly(src, units=units)
+        times, graph = [], None
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            graph = plan_precedence(asm, jobs=args.jobs)
+            times.append(time.perf_counter() - t0)
+        assert graph is not None
+        lengths = [graph.paths[p].length_m * 1e3 for p in graph.parts]
+        rows.append(
+            {
+                "assembly": asm.name,
+                "parts": len(asm),
+                "disassembled": sorted(graph.parts) == sorted(asm.part_ids),
+                "tiers": [list(t) for t in graph.tiers],
+                "edges": [list(e) for e in graph.edges],
+                "raw_edges": len(graph.raw_edges),
+                "path_length_mm": {p: round(graph.paths[p].length_m * 1e3, 1) for p in graph.parts},
+                "path_length_mm_median": statistics.median(lengths),
+                "compliant_parts": list(graph.stats["compliant_parts"]),
+                "wall_s": times,
+                "wall_s_median": statistics.median(times),
+                "jobs": args.jobs,
+            }
+        )
+        print(f"{asm.name}: {statistics.median(times):.2f} s, tiers {rows[-1]['tiers']}")
+    write_json_atomic(args.out / "precedence.json", {"rows": rows})
+    lines = [
+        f"# Precedence planning ({args.jobs} jobs, median of {args.repeats} runs)",
+        "",
+        "| assembly | parts | tiers | edges (raw) | median path (mm) | compliant | wall (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        tiers = " / ".join(",".join(t) for t in r["tiers"])
+        lines.append(
+            f"| {r['assembly']} | {r['parts']} | {tiers} | {len(r['edges'])} ({r['raw_edges']}) | "
+            f"{r['path_length_mm_median']:.1f} | {len(r['compliant_parts'])} | "
+            f"{r['wall_s_median']:.2f} |"
+        )
+    md = "\n".join(lines) + "\n"
+    write_text_atomic(args.out / "precedence.md", md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,153 @@
+"""Quasi-static stability under gravity: the data of the convex program and its constraint.
+
+A partial assembly (the parts present, one of them possibly held by the holding arm) is
+stable if contact forces inside friction cones balance gravity on every free part (force
+and torque about its centre of mass). The program is a second-order-cone feasibility
+problem; :mod:`assemblyopt.solvers.stability` lowers it to cvxpy + Clarabel.
+
+This module holds the solver-free parts: the reduction of contact patches to a few
+well-spread points (:func:`support_points`), the problem data (:class:`StabilityData`),
+and :class:`StabilityConstraint`, which plugs into C_prec through any object with a
+``check(present, held)`` method (the solver's oracle).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from assemblyopt.formulations.base import Constraint
+from assemblyopt.formulations.precedence import AssemblySequence
+from numpy.typing import NDArray
+
+from assemblyopt.assembly import Assembly, surface_samples
+
+GRAVITY_M_S2 = 9.81
+TABLE = "<table>"
+
+
+def farthest_point_indices(features: NDArray[np.float64], k: int) -> NDArray[np.int64]:
+    """Deterministic farthest-point sampling: ``k`` well-spread rows of ``features``."""
+    n = len(features)
+    if n <= k:
+        return np.arange(n)
+    centre = features.mean(axis=0)
+    chosen = [int(np.argmax(np.linalg.norm(features - centre, axis=1)))]
+    dist = np.linalg.norm(features - features[chosen[0]], axis=1)
+    for _ in range(k - 1):
+        j = int(np.argmax(dist))
+        chosen.append(j)
+        dist = np.minimum(dist, np.linalg.norm(features - features[j], axis=1))
+    return np.array(sorted(chosen))
+
+
+def support_points(
+    points: NDArray[np.float64], normals: NDArray[np.float64], k: int = 12
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """At most ``k`` points of a contact spread over its extent and its normal directions.
+
+    Farthest-point sampling on (position / contact size, normal): on a flat patch it picks
+    the hull corners first; on a curved one it also spreads over the normal directions.
+    """
+    P, N = np.asarray(points, float), np.asarray(normals, float)
+    size = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0))) or 1.0
+    idx = farthest_point_indices(np.hstack([P / size, N]), k)
+    n = N[idx] / np.linalg.norm(N[idx], axis=1, keepdims=True)
+    return P[idx], n
+
+
+@dataclass(frozen=True)
+class ContactPoint:
+    """A point contact: force on ``b`` from ``a`` is ``λ n + t`` with ``‖t‖ ≤ μ λ``."""
+
+    a: str  # part id or TABLE
+    b: str
+    point_m: NDArray[np.float64]
+    #: unit normal from a into b
+    normal: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StabilityData:
+    """Per-assembly data: every candidate contact point, masses and centres of mass."""
+
+    parts: tuple[str, ...]
+    contacts: tuple[ContactPoint, ...]
+    mass_kg: Mapping[str, float]
+    com_m: Mapping[str, NDArray[np.float64]]
+
+    @classmethod
+    def from_assembly(
+        cls, assembly: Assembly, points_per_contact: int = 12, points_on_table: int = 8
+    ) -> StabilityData:
+        """Contacts between parts (from the contact graph) and with the table (z = z_min)."""
+        pts: list[ContactPoint] = []
+        for a, b in assembly.contacts.pairs():
+            c = assembly.contacts.contacts[(a, b)]
+            P, N = support_points(c.points_m, c.normals, points_per_contact)
+            pts += [ContactPoint(a, b, p, n) for p, n in zip(P, N, strict=True)]
+        z0 = float(assembly.bounds_m[0][2])
+        up = np.array([0.0, 0.0, 1.0])
+        for pid in assembly.resting_on_ground():
+            S = surface_samples(assembly.part(pid).mesh, 2000, seed=7)
+            base = S[S[:, 2] <= z0 + assembly.contact_eps_m]
+            if len(base) == 0:
+                continue
+            idx = farthest_point_indices(base[:, :2], points_on_table)
+            pts += [ContactPoint(TABLE, pid, np.array([*base[i, :2], z0]), up) for i in idx]
+        return cls(
+            parts=tuple(assembly.part_ids),
+            contacts=tuple(pts),
+            mass_kg={p: assembly.part(p).mass.mass_kg for p in assembly.part_ids},
+            com_m={p: assembly.part(p).mass.com_m for p in assembly.part_ids},
+        )
+
+    def active(self, present: Iterable[str]) -> list[int]:
+        """Indices of the contact points between present parts (or a present part and the table)."""
+        have = set(present) | {TABLE}
+        return [i for i, c in enumerate(self.contacts) if c.a in have and c.b in have]
+
+
+@dataclass(frozen=True)
+class StabilityVerdict:
+    """Outcome of one stability check."""
+
+    stable: bool
+    #: smallest friction coefficient at which it is stable (None: unstable at any friction
+    #: up to the search bound, or not computed)
+    min_friction: float | None
+    #: μ - min_friction (≥ 0 when stable), or None
+    margin: float | None
+    solve_seconds: float
+    status: str
+
+
+class StabilityOracle(Protocol):
+    """Anything that can tell whether a partial assembly stands (a solver provides it)."""
+
+    def check(self, present: frozenset[str], held: str | None) -> StabilityVerdict: ...
+
+
+class StabilityConstraint(Constraint):
+    """Every partial assembly of a sequence stands under gravity (part of C_prec).
+
+    Residual per step: 1 if the parts assembled so far, with the step's held part fixed,
+    do not stand; else 0.
+    """
+
+    def __init__(self, oracle: StabilityOracle, name: str = "C_stab") -> None:
+        super().__init__(name)
+        self.oracle = oracle
+
+    def evaluate(self, candidate: AssemblySequence) -> NDArray[np.float64]:
+        out = []
+        for i in range(len(candidate.order)):
+            present = frozenset(candidate.order[: i + 1])
+            verdict = self.oracle.check(present, candidate.held_at(i))
+            out.append(0.0 if verdict.stable else 1.0)
+        return np.array(out)
+
+    def labels(self, candidate: AssemblySequence) -> list[str]:
+        return [f"step {i} ({p}) stands" for i, p in enumerate(candidate.order)]

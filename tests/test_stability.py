@@ -1,0 +1,136 @@
+"""Gravity stability: cases with hand-computed answers, and the C_prec plug-in."""
+
+import numpy as np
+import pytest
+import trimesh
+from assemblyopt.formulations.precedence import AssemblySequence
+from assemblyopt.formulations.stability import (
+    StabilityConstraint,
+    StabilityData,
+    farthest_point_indices,
+    support_points,
+)
+from assemblyopt.solvers.stability import StabilitySolver
+
+from assemblyopt.assembly import Assembly
+from assemblyopt.geometry import make_pose, rot_y
+
+
+def _box(lo, hi):
+    lo, hi = np.asarray(lo, float) * 1e-3, np.asarray(hi, float) * 1e-3
+    return trimesh.creation.box(extents=hi - lo, transform=make_pose(translation=(lo + hi) / 2))
+
+
+def _solver(meshes, **kw):
+    asm = Assembly.from_meshes("case", meshes, source="test")
+    return StabilitySolver(StabilityData.from_assembly(asm), **kw), asm
+
+
+def _slope(theta_deg):
+    th = np.radians(theta_deg)
+    L, W = 0.15, 0.06
+    h = L * np.tan(th)
+    verts = [(x, y, z) for y in (-W / 2, W / 2) for x, z in ((0, 0), (L, 0), (0, h))]
+    ramp = trimesh.convex.convex_hull(np.array(verts))
+    x0 = 0.075
+    T = make_pose(rot_y(th), (x0, 0.0, (L - x0) * np.tan(th)))  # z' = slope normal
+    block = trimesh.creation.box(
+        extents=(0.02, 0.02, 0.02), transform=T @ make_pose(translation=(0, 0, 0.01))
+    )
+    return {"ramp": ramp, "block": block}
+
+
+def test_block_on_table_stands_without_friction():
+    solver, _ = _solver({"block": _box((-10, -10, 0), (10, 10, 20))})
+    v = solver.check({"block"}, margin=True)
+    assert v.stable and v.min_friction == 0.0 and v.margin == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(("theta", "stable"), [(20.0, True), (35.0, False)])
+def test_block_on_a_slope_needs_friction_tan_theta(theta, stable):
+    solver, asm = _solver(_slope(theta), friction=0.5)
+    assert asm.contacts.between("ramp", "block") is not None
+    v = solver.check({"ramp", "block"}, margin=True)
+    assert v.stable is stable
+    assert v.min_friction == pytest.approx(np.tan(np.radians(theta)), abs=3e-3)
+    # the ramp alone stands; holding the block makes it stand at any slope
+    assert solver.check({"ramp"}).stable
+    assert solver.check({"ramp", "block"}, held="block").stable
+
+
+def test_beam_on_two_posts_stands_and_cantilever_does_not():
+    posts = {
+        "post_a": _box((-70, -10, 0), (-50, 10, 40)),
+        "post_b": _box((50, -10, 0), (70, 10, 40)),
+    }
+    bridge = {**posts, "beam": _box((-75, -10, 40), (75, 10, 50))}
+    solver, _ = _solver(bridge)
+    v = solver.check({"post_a", "post_b", "beam"}, margin=True)
+    assert v.stable and v.min_friction == 0.0
+    # without post_b the beam's centre of mass (x=0) lies outside post_a's support
+    v = solver.check({"post_a", "beam"}, margin=True)
+    assert not v.stable and v.min_friction is None
+    assert solver.check({"post_a", "beam"}, held="beam").stable
+    assert not solver.check({"post_a", "beam"}, held="post_a").stable
+    # a bounded grip (force at most 10 % of the weight) holds it only with enough torque:
+    # the post then carries >= 90 % of the weight >= 50 mm from the centre of mass
+    asm = Assembly.from_meshes("c", bridge, source="test")
+    w = asm.part("beam").mass.mass_kg * 9.81
+    data = StabilityData.from_assembly(asm)
+    weak = StabilitySolver(data, grip_force_n=0.1 * w, grip_torque_nm=0.04 * w)
+    strong = StabilitySolver(data, grip_force_n=0.1 * w, grip_torque_nm=0.07 * w)
+    assert not weak.check({"post_a", "beam"}, held="beam").stable
+    assert strong.check({"post_a", "beam"}, held="beam").stable
+
+
+def test_pegs_in_holes_stand(peg_beam):
+    solver = StabilitySolver(StabilityData.from_assembly(peg_beam))
+    assert solver.check(set(peg_beam.part_ids)).stable
+    assert solver.check({"post_left", "post_right", "beam"}).stable
+    assert not solver.check({"beam"}).stable  # the beam alone is not on the table
+    needs = solver.holding_needs(["post_left", "post_right", "beam", "peg_left", "peg_right"])
+    assert all(n["stands_alone"] for n in needs)
+
+
+def test_shelf_frame_holding_report(shelf_frame):
+    solver = StabilitySolver(StabilityData.from_assembly(shelf_frame))
+    order = ["base", "upright_left", "upright_right", "shelf", "pin_left", "pin_right", "top"]
+    needs = solver.holding_needs(order)
+    assert [n["stands_alone"] for n in needs] == [True] * 7
+    # one upright in its pocket with nothing else: the tenon pocket keeps it up
+    assert solver.check({"base", "upright_left"}).stable
+    # a pin alone floats
+    v = solver.check({"pin_left"})
+    assert not v.stable
+    assert solver.check({"pin_left"}, held="pin_left").stable
+
+
+def test_cached_and_reused_problems(shelf_frame):
+    solver = StabilitySolver(StabilityData.from_assembly(shelf_frame))
+    present = frozenset(shelf_frame.part_ids)
+    first = solver.check(present)
+    n = solver.solves
+    assert solver.check(present) is first and solver.solves == n  # verdict cache
+    solver.check(present, margin=True)  # re-solves the same cvxpy problem with new mu
+    assert len(solver._programs) == 1
+
+
+def test_c_prec_stability_term(shelf_frame):
+    solver = StabilitySolver(StabilityData.from_assembly(shelf_frame))
+    c = StabilityConstraint(solver)
+    good = AssemblySequence(
+        ("base", "upright_left", "upright_right", "shelf", "pin_left", "pin_right", "top")
+    )
+    assert c.is_satisfied(good)
+    bad = AssemblySequence(("top", *[p for p in good.order if p != "top"]))
+    assert c.explain(bad)[0].startswith("C_stab[step 0 (top) stands]")
+
+
+def test_support_points_spread_over_a_patch():
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 11), np.linspace(0, 1, 11)), -1).reshape(-1, 2)
+    P = np.column_stack([g, np.zeros(len(g))])
+    N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    Q, n = support_points(P, N, k=4)
+    corners = {(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)}
+    assert {tuple(q[:2]) for q in Q} == corners and np.allclose(n, [0, 0, 1])
+    assert len(farthest_point_indices(P, 200)) == len(P)
