@@ -154,6 +154,18 @@ def cmd_precedence(args: argparse.Namespace) -> int:
     config = DisassemblyConfig(time_limit_s=args.time_limit, seed=args.seed)
     console.print(f"[bold]{asm.name}[/bold]: {len(asm)} parts, planning with {args.jobs} job(s)")
     graph = plan_precedence(asm, config, jobs=args.jobs, progress=lambda m: console.print("  " + m))
+    stability = None
+    if args.friction > 0:
+        from assemblyopt.formulations.stability import StabilityData
+        from assemblyopt.solvers.stability import StabilitySolver
+
+        order = [p for tier in reversed(graph.tiers) for p in tier]
+        solver = StabilitySolver(StabilityData.from_assembly(asm), friction=args.friction)
+        stability = {
+            "friction": args.friction,
+            "order": order,
+            "steps": solver.holding_needs(order),
+        }
     data = {
         "created_by": __version__,
         "assembly": {
@@ -166,6 +178,8 @@ def cmd_precedence(args: argparse.Namespace) -> int:
         "config": {k: v for k, v in config.__dict__.items()},
         **graph.to_json(contacts=asm.contacts.to_json()),
     }
+    if stability is not None:
+        data["stability"] = stability
     write_json_atomic(out / "precedence.json", data)
     write_bytes_atomic(
         out / "precedence.png", precedence_graph_png(graph, f"{asm.name}: precedence")
@@ -181,6 +195,20 @@ def cmd_precedence(args: argparse.Namespace) -> int:
                 str(k), p, path.method, d, f"{path.length_m * 1e3:.1f}", f"{path.seconds:.2f}"
             )
     console.print(table)
+    if stability is not None:
+        unstable = [s for s in stability["steps"] if not s["stands_alone"]]
+        if unstable:
+            for s in unstable:
+                holders = ", ".join(s["stands_if_holding"]) or "no single part"
+                console.print(
+                    f"step {s['step']} (+{s['part']}) does not stand alone; holding {holders} "
+                    "makes it stand"
+                )
+        else:
+            console.print(
+                f"every partial assembly of the order {' '.join(stability['order'])} stands "
+                f"without holding (μ = {stability['friction']})"
+            )
     edges = ", ".join(f"{u}→{v}" for u, v in graph.edges)
     console.print(f"edges (u assembled before v): {edges or 'none'}")
     console.print(
@@ -209,6 +237,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="processes for the parts of a tier")
     p.add_argument("--time-limit", type=float, default=20.0, help="seconds per part (default 20)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--friction",
+        type=float,
+        default=0.5,
+        help="friction coefficient for the gravity-stability report (0: skip it)",
+    )
     p.set_defaults(func=cmd_precedence)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")
