@@ -1,0 +1,358 @@
+"""IK solvers for :func:`assemblyopt.formulations.ik.ik_problem` programs.
+
+- :class:`CasadiIK` (default): box-constrained Levenberg–Marquardt on the pose residual,
+  with the residual and its exact Jacobian generated once per robot frame by CasADi from
+  the transcribed Pinocchio model. Posture regularisation steers the first iterations and
+  is dropped for the final convergence, so the target is met exactly.
+- :class:`IpoptIK`: the same kinematics as an NLP solved by IPOPT (posture cost, pose
+  equality constraints, joint bounds); slower, an independent cross-check.
+- :class:`DampedLeastSquaresIK`: Pinocchio's closed-loop IK (damped least squares on
+  ``log6``), the usual baseline.
+
+All take several seeds (the given ones, the rest pose, then seeded random ones) and
+return a :class:`Result` whose solution is the joint vector.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import pinocchio as pin
+from assemblyopt.formulations.base import Problem, Result, Status
+from assemblyopt.formulations.ik import (
+    FramePoseTask,
+    JointLimits,
+    JointStep,
+    PostureTask,
+    ik_problem,
+)
+from assemblyopt.formulations.kinematics import CasadiKinematics
+from assemblyopt.solvers.base import Solver
+from numpy.typing import NDArray
+
+from assemblyopt.geometry import Mat4
+from assemblyopt.robots import Robot
+
+
+@dataclass
+class _IKSpec:
+    robot: Robot
+    task: FramePoseTask
+    q_ref: NDArray[np.float64]
+    posture_weight: float
+    lower: NDArray[np.float64]
+    upper: NDArray[np.float64]
+
+
+def _parse(problem: Problem) -> tuple[_IKSpec | None, list[str]]:
+    """Extract the supported terms; list the others as reasons."""
+    reasons: list[str] = []
+    tasks, postures = [], []
+    for term in problem.objective_leaves():
+        if isinstance(term, FramePoseTask):
+            tasks.append(term)
+        elif isinstance(term, PostureTask):
+            postures.append(term)
+        else:
+            reasons.append(f"objective {term.name!r} ({type(term).__name__}) has no IK lowering")
+    if len(tasks) != 1:
+        reasons.append(f"IK needs exactly one FramePoseTask, got {len(tasks)}")
+        return None, reasons
+    task = tasks[0]
+    robot = task.robot
+    lower, upper = robot.lower_limits, robot.upper_limits
+    for c in problem.constraints:
+        if isinstance(c, JointLimits):
+            lower, upper = np.maximum(lower, c.lower), np.minimum(upper, c.upper)
+        elif isinstance(c, JointStep):
+            lower = np.maximum(lower, c.q_prev - c.max_step)
+            upper = np.minimum(upper, c.q_prev + c.max_step)
+        else:
+            reasons.append(f"constraint {c.name!r} ({type(c).__name__}) has no IK lowering")
+    q_ref = postures[0].q_ref if postures else robot.rest_q
+    w = postures[0].weight if postures else 0.0
+    return _IKSpec(robot, task, q_ref, w, lower, upper), reasons
+
+
+def _seeds(spec: _IKSpec, seeds: Sequence[NDArray] | None, n_random: int, rng_seed: int) -> list:
+    rng = np.random.default_rng(rng_seed)
+    out = [np.asarray(s, float) for s in (seeds or [])]
+    out.append(np.clip(spec.robot.rest_q, spec.lower, spec.upper))
+    lo = np.maximum(spec.lower, -np.pi)
+    hi = np.minimum(spec.upper, np.pi)
+    out += [rng.uniform(lo, hi) for _ in range(n_random)]
+    return [np.clip(s, spec.lower, spec.upper) for s in out]
+
+
+class _IKBase(Solver):
+    """Shared seed loop and result building."""
+
+    def __init__(
+        self,
+        position_tol_m: float = 1e-4,
+        orientation_tol_rad: float = 1e-3,
+        random_seeds: int = 8,
+        seed: int = 0,
+    ) -> None:
+        self.position_tol_m = position_tol_m
+        self.orientation_tol_rad = orientation_tol_rad
+        self.random_seeds = random_seeds
+        self.seed = seed
+
+    def unsupported(self, problem: Problem) -> list[str]:
+        return _parse(problem)[1]
+
+    def _solve(self, problem: Problem, seeds: Sequence[NDArray] | None = None, **_: Any) -> Result:
+        spec, _ = _parse(problem)
+        assert spec is not None
+        t0 = time.perf_counter()
+        iterations = 0
+        best: tuple[float, NDArray] | None = None
+        tried = 0
+        for k, q0 in enumerate(_seeds(spec, seeds, self.random_seeds, self.seed)):
+            tried += 1
+            q, its = self._from_seed(spec, q0)
+            iterations += its
+            dp, dr = spec.task.errors(q)
+            if dp <= self.position_tol_m and dr <= self.orientation_tol_rad:
+                return self._result(Status.OPTIMAL, q, spec, t0, iterations, tried, k)
+            score = dp + 0.1 * dr
+            if best is None or score < best[0]:
+                best = (score, q)
+        assert best is not None
+        return self._result(Status.INFEASIBLE, best[1], spec, t0, iterations, tried, None)
+
+    def _result(self, status, q, spec, t0, iterations, tried, seed_index) -> Result:
+        dp, dr = spec.task.errors(q)
+        return Result(
+            status=status,
+            solver=self.id,
+            solution=q if status is Status.OPTIMAL else None,
+            cost=float(dp),
+            values={"position_error_m": dp, "orientation_error_rad": dr},
+            stats={
+                "seconds": time.perf_counter() - t0,
+                "iterations": iterations,
+                "seeds_tried": tried,
+                "seed_index": seed_index,
+                "closest_q": q.tolist(),
+            },
+            message=""
+            if status is Status.OPTIMAL
+            else "no seed reached the target within tolerance",
+        )
+
+    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
+        raise NotImplementedError
+
+    def solve_pose(
+        self,
+        robot: Robot,
+        T_target: Mat4,
+        seeds: Sequence[NDArray] | None = None,
+        q_prev: NDArray | None = None,
+        max_step: float | None = None,
+    ) -> Result:
+        """Convenience: build :func:`ik_problem` for the TCP and solve it."""
+        problem = ik_problem(robot, T_target, q_prev=q_prev, max_step=max_step)
+        return self.solve(problem, seeds=seeds)
+
+
+class CasadiIK(_IKBase):
+    """Box-constrained Levenberg–Marquardt with CasADi-generated residual and Jacobian."""
+
+    id = "casadi-lm"
+
+    def __init__(self, max_iterations: int = 60, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.max_iterations = max_iterations
+        self._functions: dict[tuple[int, str], ca.Function] = {}
+
+    def residual_function(self, robot: Robot, frame: str) -> ca.Function:
+        """``(q, p*, R*, w_p, w_o, w_q, q_ref) -> (r, J)``, built once per robot frame."""
+        key = (id(robot), frame)
+        if key not in self._functions:
+            kin = CasadiKinematics.from_pinocchio(robot.arm_model)
+            q = kin.q
+            p_t, R_t = ca.SX.sym("p_t", 3), ca.SX.sym("R_t", 3, 3)
+            wp, wo, wq = ca.SX.sym("wp"), ca.SX.sym("wo"), ca.SX.sym("wq")
+            q_ref = ca.SX.sym("q_ref", kin.nq)
+            R, p = kin.frame_pose(frame, q)
+            # chordal orientation error ‖R - R*‖_F = 2√2 sin(θ/2): monotonic on [0, π], so
+            # no spurious minimum at θ = π (which the sin θ "vee" error has)
+            e_o = ca.reshape(R - R_t, 9, 1)
+            r = ca.vertcat(ca.sqrt(wp) * (p - p_t), ca.sqrt(wo) * e_o, ca.sqrt(wq) * (q - q_ref))
+            self._functions[key] = ca.Function(
+                f"ik_res_{frame}", [q, p_t, R_t, wp, wo, wq, q_ref], [r, ca.jacobian(r, q)]
+            )
+        return self._functions[key]
+
+    @staticmethod
+    def _step(J: NDArray, r: NDArray, lam: float, q: NDArray, spec: _IKSpec) -> NDArray:
+        """Damped Gauss-Newton step with joints at a bound that would leave it frozen
+        (projected LM), scaled to at most 0.5 rad."""
+        n = len(q)
+        free = np.ones(n, bool)
+        for _ in range(n):
+            Jf = J[:, free]
+            step_f = -np.linalg.solve(Jf.T @ Jf + lam * np.eye(int(free.sum())), Jf.T @ r)
+            step = np.zeros(n)
+            step[free] = step_f
+            out = ((q <= spec.lower + 1e-12) & (step < 0)) | (
+                (q >= spec.upper - 1e-12) & (step > 0)
+            )
+            if not out.any():
+                break
+            free &= ~out
+            if not free.any():
+                return np.zeros(n)
+        norm = float(np.linalg.norm(step))
+        return step * (0.5 / norm) if norm > 0.5 else step
+
+    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
+        f = self.residual_function(spec.robot, spec.task.frame)
+        T = spec.task.T_target
+        wp, wo = 1.0, spec.task.orientation_weight
+        q = q0.copy()
+        lam = 1e-2
+        # the posture only regularises (it must not compete with the task): tiny weight,
+        # and none at all for the final convergence
+        wq = min(spec.posture_weight, 1e-6)
+
+        def eval_at(qv, wq_):
+            r, J = f(qv, T[:3, 3], T[:3, :3], wp, wo, wq_, spec.q_ref)
+            return np.asarray(r).ravel(), np.asarray(J)
+
+        r, J = eval_at(q, wq)
+        cost = float(r @ r)
+        its = 0
+        while its < self.max_iterations:
+            its += 1
+            task = r[:12]
+            if np.linalg.norm(task[:3]) < 0.2 * self.position_tol_m and np.linalg.norm(
+                task[3:12]
+            ) < 0.2 * self.orientation_tol_rad * np.sqrt(2 * wo):
+                break
+            if wq and float(task @ task) < 1e-6:
+                wq = 0.0  # close to the target: converge on the task alone
+                r, J = eval_at(q, wq)
+                cost = float(r @ r)
+            step = self._step(J, r, lam, q, spec)
+            q_try = np.clip(q + step, spec.lower, spec.upper)
+            r_try, J_try = eval_at(q_try, wq)
+            cost_try = float(r_try @ r_try)
+            if cost_try < cost:
+                q, r, J, cost = q_try, r_try, J_try, cost_try
+                lam = max(lam * 0.3, 1e-7)
+            else:
+                lam *= 10.0
+                if lam > 1e8:
+                    break
+        return q, its
+
+
+class IpoptIK(_IKBase):
+    """IPOPT: minimise posture subject to the pose equalities and joint bounds."""
+
+    id = "casadi-ipopt"
+
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(**kw)
+        self._solvers: dict[tuple[int, str], ca.Function] = {}
+
+    def _nlp(self, robot: Robot, frame: str) -> ca.Function:
+        key = (id(robot), frame)
+        if key not in self._solvers:
+            kin = CasadiKinematics.from_pinocchio(robot.arm_model)
+            q = kin.q
+            P = ca.SX.sym("P", 3 + 9 + kin.nq + 1)
+            p_t, R_t = P[:3], ca.reshape(P[3:12], 3, 3)
+            q_ref, wq = P[12 : 12 + kin.nq], P[-1]
+            R, p = kin.frame_pose(frame, q)
+            M = ca.mtimes(R_t.T, R)
+            e_o = 0.5 * ca.vertcat(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1])
+            # sin θ = 0 also at θ = π: keep cos θ >= 0 to exclude that branch
+            g = ca.vertcat(p - p_t, e_o, ca.trace(M) - 1.0)
+            nlp = {"x": q, "p": P, "f": wq * ca.sumsqr(q - q_ref), "g": g}
+            opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-10}
+            self._solvers[key] = ca.nlpsol(f"ik_ipopt_{frame}", "ipopt", nlp, opts)
+        return self._solvers[key]
+
+    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
+        solver = self._nlp(spec.robot, spec.task.frame)
+        T = spec.task.T_target
+        P = np.concatenate(
+            [T[:3, 3], T[:3, :3].ravel(order="F"), spec.q_ref, [max(spec.posture_weight, 1e-8)]]
+        )
+        lbg = np.zeros(7)
+        ubg = np.array([0.0] * 6 + [np.inf])
+        sol = solver(x0=q0, p=P, lbx=spec.lower, ubx=spec.upper, lbg=lbg, ubg=ubg)
+        its = int(solver.stats().get("iter_count", 0))
+        return np.clip(np.asarray(sol["x"]).ravel(), spec.lower, spec.upper), its
+
+
+class DampedLeastSquaresIK(_IKBase):
+    """Pinocchio CLIK: ``v = -Jᵀ (J Jᵀ + λ I)⁻¹ e`` on ``log6`` of the frame error."""
+
+    id = "pinocchio-dls"
+
+    def __init__(
+        self, max_iterations: int = 1000, damping: float = 1e-6, dt: float = 0.1, **kw: Any
+    ) -> None:
+        super().__init__(**kw)
+        self.max_iterations = max_iterations
+        self.damping = damping
+        self.dt = dt
+
+    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
+        model = spec.robot.arm_model
+        data = model.createData()
+        fid = model.getFrameId(spec.task.frame)
+        target = pin.SE3(spec.task.T_target[:3, :3], spec.task.T_target[:3, 3])
+        q = q0.copy()
+        its = 0
+        while its < self.max_iterations:
+            its += 1
+            pin.framesForwardKinematics(model, data, q)
+            iMd = data.oMf[fid].actInv(target)
+            err = pin.log6(iMd).vector
+            if (
+                np.linalg.norm(err[:3]) < 0.2 * self.position_tol_m
+                and np.linalg.norm(err[3:]) < 0.2 * self.orientation_tol_rad
+            ):
+                break
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
+            J = -pin.Jlog6(iMd.inverse()) @ J
+            v = -J.T @ np.linalg.solve(J @ J.T + self.damping * np.eye(6), err)
+            q = np.clip(pin.integrate(model, q, v * self.dt), spec.lower, spec.upper)
+        return q, its
+
+
+def solve_along(
+    ik: _IKBase,
+    robot: Robot,
+    targets: Sequence[Mat4],
+    q_start: NDArray | None = None,
+    max_step_rad: float = 0.3,
+) -> tuple[list[NDArray] | None, int]:
+    """IK at each waypoint, seeded from the previous solution, joint motion bounded per step.
+
+    Returns (joint vectors, -1) or (None, index of the first waypoint without a solution).
+    """
+    qs: list[NDArray] = []
+    q_prev = q_start
+    for i, T in enumerate(targets):
+        if q_prev is None:
+            res = ik.solve_pose(robot, T)
+        else:
+            res = ik.solve_pose(robot, T, seeds=[q_prev], q_prev=q_prev, max_step=max_step_rad)
+        if not res.success:
+            return None, i
+        q_prev = res.solution
+        qs.append(q_prev)
+    return qs, -1

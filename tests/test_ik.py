@@ -1,0 +1,110 @@
+"""IK: success on reachable targets, agreement of two solvers, limits, continuity."""
+
+import numpy as np
+import pytest
+from assemblyopt.formulations.base import Objective, Problem, Status
+from assemblyopt.formulations.ik import FramePoseTask, JointLimits, ik_problem, pose_error
+from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, solve_along
+
+
+def _targets(robot, n, seed=0):
+    rng = np.random.default_rng(seed)
+    lim = JointLimits(robot, 0.05)
+    return [robot.fk(rng.uniform(lim.lower, lim.upper)) for _ in range(n)]
+
+
+def test_casadi_ik_reaches_random_reachable_targets(any_workcell):
+    robot = any_workcell.robot("assemble")
+    ik = CasadiIK()
+    results = [ik.solve_pose(robot, T) for T in _targets(robot, 25)]
+    assert sum(r.success for r in results) >= 24
+    for r, T in zip(results, _targets(robot, 25), strict=True):
+        if r.success:
+            dp, dr = pose_error(robot.fk(r.solution), T)
+            assert dp <= 1e-4 and dr <= 1e-3
+            assert JointLimits(robot, 0.02).is_satisfied(r.solution, tol=1e-9)
+
+
+def test_ipopt_and_lm_agree_from_the_same_seed():
+    """Non-redundant UR5: the solution near a seed is unique, so both give the same joints.
+    Redundant Panda: both meet the pose; IPOPT, which minimises the posture cost, ends no
+    farther from the rest pose than LM."""
+    from assemblyopt.workcell import load_workcell
+
+    rng = np.random.default_rng(3)
+    for name in ("dual_ur5", "dual_panda"):
+        robot = load_workcell(name).robot("hold")
+        for _ in range(5):
+            q_true = robot.rest_q + rng.normal(0, 0.3, robot.dof)
+            T = robot.fk(q_true)
+            seed = q_true + rng.normal(0, 0.05, robot.dof)
+            a = CasadiIK(random_seeds=0).solve_pose(robot, T, seeds=[seed])
+            b = IpoptIK(random_seeds=0).solve_pose(robot, T, seeds=[seed])
+            assert a.success and b.success
+            assert pose_error(robot.fk(a.solution), robot.fk(b.solution))[0] < 2e-4
+            if robot.dof == 6:
+                assert np.max(np.abs(a.solution - b.solution)) < 1e-3
+            else:
+                rest = robot.rest_q
+                assert np.linalg.norm(b.solution - rest) <= np.linalg.norm(a.solution - rest) + 1e-6
+
+
+def test_dls_baseline_and_unreachable_target(dual_panda):
+    robot = dual_panda.robot("assemble")
+    T = _targets(robot, 1, seed=5)[0]
+    assert DampedLeastSquaresIK().solve_pose(robot, T).success
+    far = T.copy()
+    far[:3, 3] += [3.0, 0.0, 0.0]  # 3 m away: out of reach
+    res = CasadiIK(random_seeds=2).solve_pose(robot, far)
+    assert res.status is Status.INFEASIBLE and res.solution is None
+    assert res.values["position_error_m"] > 1.0
+
+
+def test_joint_step_bounds_the_motion_along_a_path(dual_panda):
+    robot = dual_panda.robot("assemble")
+    q0 = robot.rest_q
+    T0 = robot.fk(q0)
+    path = []
+    for k in range(10):
+        T = T0.copy()
+        T[:3, 3] += [0.0, 0.0, 0.005 * (k + 1)]  # 5 cm straight up
+        path.append(T)
+    qs, bad = solve_along(CasadiIK(), robot, path, q_start=q0, max_step_rad=0.05)
+    assert bad == -1 and len(qs) == 10
+    steps = np.abs(np.diff(np.vstack([q0, *qs]), axis=0))
+    assert steps.max() <= 0.05 + 1e-9
+    for q, T in zip(qs, path, strict=True):
+        assert pose_error(robot.fk(q), T)[0] <= 1e-4
+
+
+def test_unsupported_term_is_named(dual_panda):
+    class Elbow(Objective):
+        def evaluate(self, q):
+            return float(q[3])
+
+    robot = dual_panda.robot("assemble")
+    problem = ik_problem(robot, robot.fk(robot.rest_q)) + Elbow("elbow_up")
+    res = CasadiIK().solve(problem)
+    assert res.status is Status.UNSUPPORTED and "elbow_up" in res.message
+    assert "FramePoseTask" in CasadiIK().solve(Problem(Elbow("only"))).message
+
+
+def test_lm_residual_jacobian_matches_finite_differences():
+    from assemblyopt.workcell import load_workcell
+
+    robot = load_workcell("dual_ur5").robot("assemble")
+    f = CasadiIK().residual_function(robot, robot.tcp_frame)
+    T = robot.fk(robot.rest_q + 0.3)
+    q = robot.rest_q
+    args = (T[:3, 3], T[:3, :3], 1.0, 0.1, 1e-4, robot.rest_q)
+    _, J = (np.asarray(v) for v in f(q, *args))
+    h = 1e-6
+    fd = np.column_stack(
+        [
+            (np.asarray(f(q + h * e, *args)[0]) - np.asarray(f(q - h * e, *args)[0])).ravel()
+            / (2 * h)
+            for e in np.eye(robot.dof)
+        ]
+    )
+    assert np.allclose(fd, J, atol=1e-7)
+    assert FramePoseTask(robot, T).evaluate(robot.rest_q + 0.3) == pytest.approx(0.0, abs=1e-20)
