@@ -99,6 +99,7 @@ class CollisionChecker:
         self.buffers_m: dict[str, float] = dict(buffers_m or {})
         self._functors: dict[tuple[int, int], coal.ComputeCollision] = {}
         self._robot_groups: dict[int, BodyGroup] = {}
+        self._gripper_groups: dict[tuple[int, float], tuple[BodyGroup, NDArray]] = {}
         self._request = coal.CollisionRequest()
         self._result = coal.CollisionResult()
         self.narrow_phase_calls = 0
@@ -143,8 +144,12 @@ class CollisionChecker:
         poses_b: NDArray,
         skip: set[tuple[int, int]] | None = None,
         first_only: bool = False,
+        exclude_classes_a: frozenset[str] | set[str] = frozenset(),
     ) -> list[Hit]:
-        """All colliding pairs (i in A, j in B): AABB broad phase, then narrow phase."""
+        """All colliding pairs (i in A, j in B): AABB broad phase, then narrow phase.
+
+        Bodies of A whose class is in ``exclude_classes_a`` are not checked.
+        """
         if len(A) == 0 or len(B) == 0:
             return []
         poses_a, poses_b = stack_poses(poses_a), stack_poses(poses_b)
@@ -159,6 +164,8 @@ class CollisionChecker:
         hits: list[Hit] = []
         for i, j in zip(*np.nonzero(overlap), strict=True):
             if skip and (int(i), int(j)) in skip:
+                continue
+            if A.classes[i] in exclude_classes_a:
                 continue
             if frozenset((A.classes[i], B.classes[j])) in self.IGNORED_CLASS_PAIRS:
                 continue
@@ -200,11 +207,25 @@ class CollisionChecker:
         ]
 
     def robot_vs_bodies(
-        self, robot: Robot, q: NDArray, aperture_m: float, bodies: BodyGroup, poses: NDArray
+        self,
+        robot: Robot,
+        q: NDArray,
+        aperture_m: float,
+        bodies: BodyGroup,
+        poses: NDArray,
+        exclude_classes: frozenset[str] | set[str] = frozenset(),
+        robot_poses: NDArray | None = None,
     ) -> list[Hit]:
-        """Robot (arm, hand, fingers) against other bodies at their world poses."""
+        """Robot (arm, hand, fingers; minus ``exclude_classes``) against other bodies.
+
+        ``robot_poses`` (from :meth:`robot_poses`) skips recomputing the kinematics.
+        """
         group = self.robot_group(robot)
-        return self.group_vs_group(group, self.robot_poses(robot, q, aperture_m), bodies, poses)
+        if robot_poses is None:
+            robot_poses = self.robot_poses(robot, q, aperture_m)
+        return self.group_vs_group(
+            group, robot_poses, bodies, poses, exclude_classes_a=exclude_classes
+        )
 
     def robot_vs_robot(
         self,
@@ -224,17 +245,30 @@ class CollisionChecker:
         )
 
     def gripper_vs_bodies(
-        self, robot: Robot, T_world_tcp: Mat4, aperture_m: float, bodies: BodyGroup, poses: NDArray
+        self,
+        robot: Robot,
+        T_world_tcp: Mat4,
+        aperture_m: float,
+        bodies: BodyGroup,
+        poses: NDArray,
+        exclude_classes: frozenset[str] | set[str] = frozenset(),
     ) -> list[Hit]:
         """Hand and fingers alone, with the TCP at ``T_world_tcp`` (no arm, no IK)."""
-        parts = robot.gripper_geometry_in_tcp(aperture_m)
-        group = BodyGroup(
-            names=[f"{robot.name}/{robot.geometry.geometryObjects[i].name}" for i, _, _ in parts],
-            classes=[robot.body_classes[i] for i, _, _ in parts],
-            geometries=[g for _, g, _ in parts],
+        key = (id(robot), round(float(aperture_m), 7))
+        cached = self._gripper_groups.get(key)
+        if cached is None:
+            parts = robot.gripper_geometry_in_tcp(aperture_m)
+            group = BodyGroup(
+                names=[f"{robot.name}/{robot.geometry.geometryObjects[i].name}" for i, _, _ in parts],
+                classes=[robot.body_classes[i] for i, _, _ in parts],
+                geometries=[g for _, g, _ in parts],
+            )
+            cached = self._gripper_groups[key] = (group, np.stack([T for _, _, T in parts]))
+        group, T_tcp_geoms = cached
+        grip_poses = np.einsum("ij,njk->nik", T_world_tcp, T_tcp_geoms)
+        return self.group_vs_group(
+            group, grip_poses, bodies, poses, exclude_classes_a=exclude_classes
         )
-        grip_poses = np.stack([T_world_tcp @ T for _, _, T in parts])
-        return self.group_vs_group(group, grip_poses, bodies, poses)
 
     # --- moving bodies ---------------------------------------------------------------
 

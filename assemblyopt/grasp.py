@@ -1,0 +1,123 @@
+"""Parallel-jaw grasps of a part, and their feasibility records.
+
+A grasp is a TCP pose in the part frame (``T_part_tcp``: z = approach, y = finger axis)
+and the jaw opening at the contacts. Feasibility records carry the arm's joint solutions
+and the *conditional* collision sets of Alg. 2–4: parts that only matter if present.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from assemblyopt.geometry import Mat4, pose_from_json, pose_to_json
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """An antipodal grasp candidate of one part (part frame, metres)."""
+
+    id: int
+    part: str
+    T_part_tcp: Mat4
+    #: distance between the two contact points (jaw opening at the grasp)
+    width_m: float
+    #: the two antipodal contact points
+    contacts_m: NDArray[np.float64]
+    #: part surface points under the finger pads (the grasp's contact points for f3/f4)
+    pad_points_m: NDArray[np.float64]
+    #: |n_p · n_q| of the contact normals (1 = perfectly antipodal)
+    antipodality: float
+
+    @property
+    def approach(self) -> NDArray[np.float64]:
+        return self.T_part_tcp[:3, 2]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "part": self.part,
+            "T_part_tcp": pose_to_json(self.T_part_tcp),
+            "width_m": self.width_m,
+            "contacts_m": np.round(self.contacts_m, 9).tolist(),
+            "pad_points_m": np.round(self.pad_points_m, 9).tolist(),
+            "antipodality": self.antipodality,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Grasp:
+        return cls(
+            id=int(data["id"]),
+            part=str(data["part"]),
+            T_part_tcp=pose_from_json(data["T_part_tcp"]),
+            width_m=float(data["width_m"]),
+            contacts_m=np.asarray(data["contacts_m"], float).reshape(-1, 3),
+            pad_points_m=np.asarray(data["pad_points_m"], float).reshape(-1, 3),
+            antipodality=float(data["antipodality"]),
+        )
+
+
+@dataclass(frozen=True)
+class FeasibleGrasp:
+    """A grasp that passed the assembling (Alg. 3) or holding (Alg. 4) checks."""
+
+    grasp: Grasp
+    role: str  # "assemble" or "hold"
+    aperture_m: float
+    #: joint vector at the goal (assembled) pose
+    q_goal: NDArray[np.float64]
+    #: assembling: joint vectors along the disassembly path (goal first) and at retract
+    q_path: tuple[NDArray[np.float64], ...] = ()
+    q_retract: NDArray[np.float64] | None = None
+    #: parts that collide with the arm or gripper (must not be present when used)
+    collides_with: frozenset[str] = field(default_factory=frozenset)
+    #: holding: parts whose insertion path the holding arm obstructs
+    blocks_insertion_of: frozenset[str] = field(default_factory=frozenset)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "grasp": self.grasp.id,
+            "role": self.role,
+            "aperture_m": self.aperture_m,
+            "q_goal": np.round(self.q_goal, 9).tolist(),
+            "q_path": [np.round(q, 9).tolist() for q in self.q_path],
+            "q_retract": None if self.q_retract is None else np.round(self.q_retract, 9).tolist(),
+            "collides_with": sorted(self.collides_with),
+            "blocks_insertion_of": sorted(self.blocks_insertion_of),
+        }
+
+
+@dataclass
+class PartGrasps:
+    """Everything about one part's grasps: candidates, feasible ones, rejections."""
+
+    part: str
+    candidates: list[Grasp]
+    assembling: list[FeasibleGrasp] = field(default_factory=list)
+    holding: list[FeasibleGrasp] = field(default_factory=list)
+    #: reason -> count, per role ("assemble"/"hold")
+    rejected: dict[str, dict[str, int]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def reject(self, role: str, reason: str) -> None:
+        counts = self.rejected.setdefault(role, {})
+        counts[reason] = counts.get(reason, 0) + 1
+
+    def explanation(self, role: str) -> str:
+        """Why no grasp of this role survived (empty if some did)."""
+        feasible = self.assembling if role == "assemble" else self.holding
+        if feasible:
+            return ""
+        if not self.candidates:
+            return "no antipodal candidate fits the gripper"
+        counts = self.rejected.get(role, {})
+        parts = ", ".join(f"{n} × {r}" for r, n in sorted(counts.items(), key=lambda x: -x[1]))
+        return f"all {len(self.candidates)} candidates rejected: {parts}"
+
+
+def grasp_table(items: Sequence[FeasibleGrasp]) -> dict[int, FeasibleGrasp]:
+    return {f.grasp.id: f for f in items}
