@@ -70,38 +70,45 @@ def peg_beam(clearance_mm: float = 0.2, span_mm: float = 110.0) -> dict[str, tri
     return {k: mm_to_trimesh(v) for k, v in parts.items()}
 
 
-def shelf_frame(clearance_mm: float = 0.2) -> dict[str, trimesh.Trimesh]:
-    """Base, two uprights, a sliding shelf, a top plate and two side pins."""
-    c = clearance_mm
+def shelf_frame(
+    clearance_mm: float = 0.2, base_mm: float = 16.0, pin_head_mm: float = 24.0
+) -> dict[str, trimesh.Trimesh]:
+    """Base, two uprights, a sliding shelf, a top plate and two side pins.
+
+    The base is thick and narrow enough (64 mm) for a parallel gripper to pick it from
+    the table, and the pin heads are long enough for a finger pad beside the upright.
+    """
+    c, z0 = clearance_mm, base_mm  # z0: top of the base; everything above stands on it
+    zs = z0 + 45.0  # shelf and pin axis height
     parts: dict[str, mf.Manifold] = {}
-    base = box_mm((-85, -40, 0), (85, 40, 10))
+    base = box_mm((-85, -32, 0), (85, 32, z0))
     for sign, side in ((-1.0, "left"), (1.0, "right")):
         xo, xi = sign * 70.0, sign * 55.0  # outer and inner face of the upright
         x_lo, x_hi = min(xo, xi), max(xo, xi)
         xm = (xo + xi) / 2
         # tenon 9 x 40 x 5 under the upright; pocket in the base with clearance
-        base = base - box_mm((xm - 4.5 - c, -20 - c, 5), (xm + 4.5 + c, 20 + c, 11))
-        upright = box_mm((x_lo, -30, 10), (x_hi, 30, 110)) + box_mm(
-            (xm - 4.5, -20, 5), (xm + 4.5, 20, 10)
+        base = base - box_mm((xm - 4.5 - c, -20 - c, z0 - 5), (xm + 4.5 + c, 20 + c, z0 + 1))
+        upright = box_mm((x_lo, -30, z0), (x_hi, 30, z0 + 100)) + box_mm(
+            (xm - 4.5, -20, z0 - 5), (xm + 4.5, 20, z0)
         )
-        # groove on the inner face, 5 deep, z 50..60, open along y
+        # groove on the inner face, 5 deep, 10 high, open along y
         g_lo, g_hi = (xi - 5, xi + 1) if sign < 0 else (xi - 1, xi + 5)
-        upright = upright - box_mm((g_lo, -31, 50), (g_hi, 31, 60))
-        # through hole for the pin, along x at y=0, z=55
-        upright = upright - cyl_x_mm(x_lo - 1, x_hi + 1, 0, 55, 3.0 + c)
+        upright = upright - box_mm((g_lo, -31, zs - 5), (g_hi, 31, zs + 5))
+        # through hole for the pin, along x at y=0
+        upright = upright - cyl_x_mm(x_lo - 1, x_hi + 1, 0, zs, 3.0 + c)
         parts[f"upright_{side}"] = upright
         # pin: head outside the upright, shaft through it into the shelf
-        if sign < 0:
-            pin = cyl_x_mm(-76, -70, 0, 55, 6.0) + cyl_x_mm(-70, -48, 0, 55, 3.0)
-        else:
-            pin = cyl_x_mm(70, 76, 0, 55, 6.0) + cyl_x_mm(48, 70, 0, 55, 3.0)
-        parts[f"pin_{side}"] = pin
+        head = (xo, xo + sign * pin_head_mm)
+        shaft = (sign * 48.0, xo)
+        parts[f"pin_{side}"] = cyl_x_mm(min(head), max(head), 0, zs, 6.0) + cyl_x_mm(
+            min(shaft), max(shaft), 0, zs, 3.0
+        )
     parts["base"] = base
-    shelf = box_mm((-60 + c + 0.1, -30, 50 + c + 0.1), (60 - c - 0.1, 30, 60 - c - 0.1))
+    shelf = box_mm((-60 + c + 0.1, -30, zs - 5 + c + 0.1), (60 - c - 0.1, 30, zs + 5 - c - 0.1))
     # blind holes for the pins' shafts, 15 deep from each end
-    shelf = shelf - cyl_x_mm(-61, -45, 0, 55, 3.0 + c) - cyl_x_mm(45, 61, 0, 55, 3.0 + c)
+    shelf = shelf - cyl_x_mm(-61, -45, 0, zs, 3.0 + c) - cyl_x_mm(45, 61, 0, zs, 3.0 + c)
     parts["shelf"] = shelf
-    parts["top"] = box_mm((-75, -35, 110), (75, 35, 120))
+    parts["top"] = box_mm((-75, -35, z0 + 100), (75, 35, z0 + 110))
     return {k: mm_to_trimesh(v) for k, v in parts.items()}
 
 

@@ -259,7 +259,9 @@ class CollisionChecker:
         if cached is None:
             parts = robot.gripper_geometry_in_tcp(aperture_m)
             group = BodyGroup(
-                names=[f"{robot.name}/{robot.geometry.geometryObjects[i].name}" for i, _, _ in parts],
+                names=[
+                    f"{robot.name}/{robot.geometry.geometryObjects[i].name}" for i, _, _ in parts
+                ],
                 classes=[robot.body_classes[i] for i, _, _ in parts],
                 geometries=[g for _, g, _ in parts],
             )

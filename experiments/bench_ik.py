@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from assemblyopt.formulations.ik import JointLimits
-from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK
+
+from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.workcell import load_workcell, preset_names
 
 ROOT = Path(__file__).resolve().parent
@@ -58,7 +58,9 @@ def main() -> None:
                 }
             )
             r = rows[-1]
-            print(f"{name} {solver.id}: {100 * r['success_rate']:.1f} %, median {r['median_ms']:.2f} ms")
+            print(
+                f"{name} {solver.id}: {100 * r['success_rate']:.1f} %, median {r['median_ms']:.2f} ms"
+            )
     write_json_atomic(args.out / "ik.json", {"rows": rows})
     lines = [
         "# IK on reachable random targets (tolerance 0.1 mm, 1 mrad; up to 9 seeds)",

@@ -74,6 +74,8 @@ def _parse(problem: Problem) -> tuple[_IKSpec | None, list[str]]:
             upper = np.minimum(upper, c.q_prev + c.max_step)
         else:
             reasons.append(f"constraint {c.name!r} ({type(c).__name__}) has no IK lowering")
+    # a previous solution just outside the limit margin: keep the interval non-empty
+    lower = np.minimum(lower, upper)
     q_ref = postures[0].q_ref if postures else robot.rest_q
     w = postures[0].weight if postures else 0.0
     return _IKSpec(robot, task, q_ref, w, lower, upper), reasons
@@ -83,8 +85,8 @@ def _seeds(spec: _IKSpec, seeds: Sequence[NDArray] | None, n_random: int, rng_se
     rng = np.random.default_rng(rng_seed)
     out = [np.asarray(s, float) for s in (seeds or [])]
     out.append(np.clip(spec.robot.rest_q, spec.lower, spec.upper))
-    lo = np.maximum(spec.lower, -np.pi)
-    hi = np.minimum(spec.upper, np.pi)
+    hi = np.maximum(np.minimum(spec.upper, np.pi), spec.lower)
+    lo = np.minimum(np.maximum(spec.lower, -np.pi), hi)
     out += [rng.uniform(lo, hi) for _ in range(n_random)]
     return [np.clip(s, spec.lower, spec.upper) for s in out]
 

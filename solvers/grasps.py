@@ -1,0 +1,499 @@
+"""Dual-arm grasp generation and filtering (Alg. 2–5).
+
+Candidates: antipodal point pairs found by casting a ray from surface samples along the
+inward normal, several rolls about the finger axis, widths within the gripper's range,
+finger room checked with the gripper alone. Then, per part and arm role:
+
+- single pose (Alg. 2): gripper-only collision first (cheap), IK, then the whole arm; the
+  grasped part, the parts that must already be assembled and the table are hard obstacles,
+  every other part goes into the grasp's conditional set;
+- assembling (Alg. 3): feasible at every pose of the part's disassembly path (≤ 5 mm /
+  0.05 rad apart), IK continuous along it (bounded joint steps), release and retract at
+  the goal;
+- holding (Alg. 4): feasible at the goal; the parts whose insertion paths the holding arm
+  obstructs are recorded;
+- pairs (Alg. 5): assembling × holding grasps whose arms do not collide along the
+  insertion.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from assemblyopt.solvers.ik import CasadiIK
+from numpy.typing import NDArray
+
+from assemblyopt.assembly import Assembly, face_samples
+from assemblyopt.collision import BodyGroup, CollisionChecker, densify_path
+from assemblyopt.geometry import Mat4, make_pose
+from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
+from assemblyopt.precedence import PrecedenceGraph
+from assemblyopt.robots import Robot
+from assemblyopt.workcell import Workcell
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """Parameters of grasp generation and filtering (metres, radians)."""
+
+    surface_points: int = 200
+    antipodal_threshold: float = 0.95
+    rolls: int = 10
+    max_grasps: int = 100
+    #: jaw opening for the checks while holding: width × (1 + grasp_margin)
+    grasp_margin: float = 0.05
+    #: jaw opening at release and retract: width × (1 + release_margin)
+    release_margin: float = 0.10
+    path_step_m: float = 5e-3
+    path_step_rad: float = 0.05
+    retract_m: float = 0.05
+    max_joint_step_rad: float = 0.35
+    #: grasps per part and role used for pairs (best first)
+    pair_grasps: int = 25
+    seed: int = 0
+
+
+def sample_grasps(
+    assembly: Assembly,
+    part: str,
+    robot: Robot,
+    config: GraspConfig,
+    keep: Callable[[Grasp, float], bool] | None = None,
+    stats: dict[str, int] | None = None,
+) -> list[Grasp]:
+    """Antipodal candidates of one part for ``robot``'s gripper, ranked and capped.
+
+    ``keep(grasp, aperture)`` is an optional cheap filter (e.g. the gripper alone against
+    the table and the parts that must already be assembled). The survivors are taken
+    round-robin over contact pairs (best antipodality first) so that the cap keeps many
+    distinct pairs, and within a pair the rolls in a spread order.
+    """
+    P = assembly.part(part)
+    mesh = P.mesh
+    lo_ap, hi_ap = robot.spec.gripper.aperture_range_m
+    pts, normals = face_samples(mesh, config.surface_points, config.seed)
+    origins = pts - 1e-6 * normals
+    hits, ray_idx, tri = mesh.ray.intersects_location(origins, -normals, multiple_hits=True)
+    # first exit point per ray (the nearest hit beyond the start)
+    exits: dict[int, tuple[NDArray, int]] = {}
+    for h, r, t in zip(hits, ray_idx, tri, strict=True):
+        d = float(np.linalg.norm(h - pts[r]))
+        if d < 1e-4:
+            continue
+        if r not in exits or d < float(np.linalg.norm(exits[r][0] - pts[r])):
+            exits[r] = (h, int(t))
+    pad_w, pad_l = robot.spec.gripper.finger_pad_m
+    dense, _ = face_samples(mesh, 6000, config.seed + 1)
+    checker = CollisionChecker({})  # the grasped part itself: no buffer, fingers may touch
+    part_group = BodyGroup([part], ["part"], [P.collision_geometry])
+    identity = np.eye(4)[None]
+    counts = stats if stats is not None else {}
+    pairs = []
+    for r in sorted(exits):
+        q, t = exits[r]
+        p, n_p = pts[r], normals[r]
+        quality = -float(n_p @ mesh.face_normals[t])
+        width = float(np.linalg.norm(q - p))
+        if quality < config.antipodal_threshold:
+            counts["not antipodal"] = counts.get("not antipodal", 0) + 1
+            continue
+        if width * (1 + config.release_margin) > hi_ap or width < max(lo_ap, 2e-3):
+            counts["width out of range"] = counts.get("width out of range", 0) + 1
+            continue
+        dist_com = float(np.linalg.norm(0.5 * (p + q) - P.mass.com_m))
+        pairs.append((-round(quality, 2), round(dist_com, 4), r, p, q, quality, width))
+    pairs.sort(key=lambda x: x[:3])
+    # roll order 0, 5, 2, 7, 4, 9, ...: successive picks spread around the finger axis
+    rolls = sorted(range(config.rolls), key=lambda k: ((k * 3) % config.rolls, k))
+    per_pair: list[list[Grasp]] = []
+    gid = 0
+    for *_, p, q, quality, width in pairs:
+        y = (q - p) / width
+        centre = 0.5 * (p + q)
+        helper = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        u = np.cross(y, helper)
+        u /= np.linalg.norm(u)
+        w = np.cross(y, u)
+        ap_grasp = width * (1 + config.grasp_margin)
+        ap_release = width * (1 + config.release_margin)
+        options: list[Grasp] = []
+        # depth: contacts at the pad centre, or near the fingertips (shallow, for small
+        # features such as a peg's head above the parts around it)
+        depths = (0.0, max(0.0, pad_l / 2 - 2e-3))
+        for k, depth in ((k, d) for d in depths for k in rolls):
+            a = 2 * np.pi * k / config.rolls
+            z = np.cos(a) * u + np.sin(a) * w
+            R = np.column_stack([np.cross(y, z), y, z])
+            T = make_pose(R, centre - depth * z)
+            # finger room: the gripper alone, open at the grasp and release widths, may
+            # touch the part only with the finger pads
+            if checker.gripper_vs_bodies(
+                robot, T, ap_grasp, part_group, identity, {"finger"}
+            ) or checker.gripper_vs_bodies(robot, T, ap_release, part_group, identity):
+                counts["no finger room"] = counts.get("no finger room", 0) + 1
+                continue
+            local = (dense - T[:3, 3]) @ R
+            on_pads = (
+                (np.abs(local[:, 0]) <= pad_w / 2)
+                & (np.abs(local[:, 2]) <= pad_l / 2)
+                & (np.abs(local[:, 1]) >= width / 2 - 1e-3)
+            )
+            grasp = Grasp(gid, part, T, width, np.vstack([p, q]), dense[on_pads][:64], quality)
+            if keep is not None and not keep(grasp, ap_release):
+                counts["gripper collides at the goal"] = (
+                    counts.get("gripper collides at the goal", 0) + 1
+                )
+                continue
+            gid += 1
+            options.append(grasp)
+        if options:
+            per_pair.append(options)
+    out: list[Grasp] = []
+    for round_ in range(max((len(o) for o in per_pair), default=0)):
+        for options in per_pair:
+            if round_ < len(options) and len(out) < config.max_grasps:
+                out.append(options[round_])
+    counts["kept"] = len(out)
+    return out
+
+
+class GraspPlanner:
+    """Feasibility of grasps for both arms in a workcell, for one assembly and graph."""
+
+    def __init__(
+        self,
+        assembly: Assembly,
+        workcell: Workcell,
+        graph: PrecedenceGraph,
+        config: GraspConfig | None = None,
+    ) -> None:
+        self.assembly = assembly
+        self.workcell = workcell
+        self.graph = graph
+        self.config = config or GraspConfig()
+        self.checker = CollisionChecker(workcell.buffers_m)
+        self.tight = CollisionChecker({})  # against the grasped part: contact is intended
+        self.ik = CasadiIK(random_seeds=4, seed=self.config.seed)
+        ids = assembly.part_ids
+        self.parts = BodyGroup(
+            ids, ["part"] * len(ids), [assembly.part(p).collision_geometry for p in ids]
+        )
+        self.table = BodyGroup.boxes({"table": ("table", workcell.table.size_m)})
+        self.T_world_table = workcell.table.T_world_table[None]
+        self.T_world_asm = workcell.T_world_assembly
+        self._dense_paths: dict[str, list[Mat4]] = {}
+
+    # --- helpers ---------------------------------------------------------------------
+
+    def dense_path(self, part: str) -> list[Mat4]:
+        """World poses of the part along its disassembly path (goal first)."""
+        if part not in self._dense_paths:
+            c = self.config
+            path = densify_path(list(self.graph.paths[part].poses), c.path_step_m, c.path_step_rad)
+            self._dense_paths[part] = [self.T_world_asm @ T for T in path]
+        return self._dense_paths[part]
+
+    def _group(self, names: Sequence[str]) -> BodyGroup:
+        idx = [self.parts.index(n) for n in names]
+        return BodyGroup(
+            [self.parts.names[i] for i in idx],
+            ["part"] * len(idx),
+            [self.parts.geometries[i] for i in idx],
+        )
+
+    def _goal_poses(self, n: int) -> NDArray:
+        return np.repeat(self.T_world_asm[None], n, axis=0)
+
+    def check_pose(
+        self,
+        robot: Robot,
+        grasp: Grasp,
+        T_world_part: Mat4,
+        hard: Sequence[str],
+        soft: Sequence[str],
+        apertures: Sequence[float],
+        seeds: Sequence[NDArray] | None,
+        q_prev: NDArray | None = None,
+    ) -> tuple[NDArray | None, str, set[str]]:
+        """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits)."""
+        T_tcp = T_world_part @ grasp.T_part_tcp
+        own = self._group([grasp.part])
+        hard_g, soft_g = self._group(hard), self._group(soft)
+        # cheap gripper-only checks first
+        for ap in apertures:
+            if self.checker.gripper_vs_bodies(robot, T_tcp, ap, self.table, self.T_world_table):
+                return None, "gripper hits table", set()
+            if hard and self.checker.gripper_vs_bodies(
+                robot, T_tcp, ap, hard_g, self._goal_poses(len(hard))
+            ):
+                return None, "gripper hits a preceding part", set()
+        if q_prev is None:
+            res = self.ik.solve_pose(robot, T_tcp, seeds=seeds)
+        else:
+            res = self.ik.solve_pose(
+                robot, T_tcp, seeds=[q_prev], q_prev=q_prev, max_step=self.config.max_joint_step_rad
+            )
+        if not res.success:
+            return None, "ik", set()
+        q = res.solution
+        soft_hits: set[str] = set()
+        for k, ap in enumerate(apertures):
+            poses = self.checker.robot_poses(robot, q, ap)
+            if self.checker.self_collisions(robot, q, ap):
+                return None, "self collision", set()
+            if self.checker.robot_vs_bodies(
+                robot, q, ap, self.table, self.T_world_table, robot_poses=poses
+            ):
+                return None, "arm hits table", set()
+            if hard and self.checker.robot_vs_bodies(
+                robot, q, ap, hard_g, self._goal_poses(len(hard)), robot_poses=poses
+            ):
+                return None, "arm hits a preceding part", set()
+            # the grasped part: the fingers hold it at the grasp width, clear it at release
+            exclude = {"finger"} if k == 0 else set()
+            if self.tight.robot_vs_bodies(
+                robot, q, ap, own, T_world_part[None], exclude_classes=exclude, robot_poses=poses
+            ):
+                return None, "arm hits the grasped part", set()
+            if soft:
+                hits = self.checker.robot_vs_bodies(
+                    robot, q, ap, soft_g, self._goal_poses(len(soft)), robot_poses=poses
+                )
+                soft_hits |= {h.b for h in hits}
+        return q, "", soft_hits
+
+    # --- Alg. 3 and 4 ----------------------------------------------------------------
+
+    def plan_part(self, part: str) -> PartGrasps:
+        t0 = time.perf_counter()
+        c = self.config
+        arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")
+        before = sorted(self.graph.assembled_before(part))
+        hard_g = self._group(before)
+        hard_poses = self._goal_poses(len(before))
+
+        def keep(g: Grasp, aperture: float) -> bool:
+            """Gripper alone at the assembled pose: clear of the table and preceding parts."""
+            T = self.T_world_asm @ g.T_part_tcp
+            if self.checker.gripper_vs_bodies(arm_a, T, aperture, self.table, self.T_world_table):
+                return False
+            return not (
+                before and self.checker.gripper_vs_bodies(arm_a, T, aperture, hard_g, hard_poses)
+            )
+
+        sampling: dict[str, int] = {}
+        out = PartGrasps(part, sample_grasps(self.assembly, part, arm_a, c, keep, sampling))
+        out.rejected["sampling"] = sampling
+        others = [p for p in self.assembly.part_ids if p != part and p not in before]
+        for g in out.candidates:
+            fa = self.assembling(arm_a, g, before, others, out)
+            if fa is not None:
+                out.assembling.append(fa)
+            fh = self.holding(arm_h, g, before, others, out)
+            if fh is not None:
+                out.holding.append(fh)
+        out.seconds = time.perf_counter() - t0
+        return out
+
+    def assembling(
+        self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
+    ) -> FeasibleGrasp | None:
+        c = self.config
+        ap_grasp = g.width_m * (1 + c.grasp_margin)
+        ap_release = g.width_m * (1 + c.release_margin)
+        path = self.dense_path(g.part)
+        q, why, soft = self.check_pose(
+            robot, g, path[0], before, others, [ap_grasp, ap_release], None
+        )
+        if q is None:
+            out.reject("assemble", f"goal: {why}")
+            return None
+        qs = [q]
+        for T in path[1:]:
+            q, why, hits = self.check_pose(
+                robot, g, T, before, others, [ap_grasp], None, q_prev=qs[-1]
+            )
+            if q is None:
+                out.reject("assemble", f"path: {why}")
+                return None
+            soft |= hits
+            qs.append(q)
+        # release at the goal, then retract along the approach
+        T_tcp_goal = path[0] @ g.T_part_tcp
+        q_r = qs[0]
+        own = self._group([g.part])
+        for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
+            T = T_tcp_goal @ make_pose(translation=(0.0, 0.0, -d))
+            res = self.ik.solve_pose(
+                robot, T, seeds=[q_r], q_prev=q_r, max_step=c.max_joint_step_rad
+            )
+            if not res.success:
+                out.reject("assemble", "retract: ik")
+                return None
+            q_r = res.solution
+            poses = self.checker.robot_poses(robot, q_r, ap_release)
+            if self.tight.robot_vs_bodies(
+                robot, q_r, ap_release, own, path[0][None], robot_poses=poses
+            ) or (
+                before
+                and self.checker.robot_vs_bodies(
+                    robot,
+                    q_r,
+                    ap_release,
+                    self._group(before),
+                    self._goal_poses(len(before)),
+                    robot_poses=poses,
+                )
+            ):
+                out.reject("assemble", "retract: collision")
+                return None
+        return FeasibleGrasp(
+            g, "assemble", ap_grasp, qs[0], tuple(qs), q_r, frozenset(soft), frozenset()
+        )
+
+    def holding(
+        self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
+    ) -> FeasibleGrasp | None:
+        c = self.config
+        ap_grasp = g.width_m * (1 + c.grasp_margin)
+        ap_release = g.width_m * (1 + c.release_margin)
+        T_goal = self.T_world_asm
+        q, why, soft = self.check_pose(
+            robot, g, T_goal, before, others, [ap_grasp, ap_release], None
+        )
+        if q is None:
+            out.reject("hold", f"goal: {why}")
+            return None
+        # which other parts' insertion paths this holding configuration obstructs
+        blocks: set[str] = set()
+        poses = self.checker.robot_poses(robot, q, ap_grasp)
+        robot_group = self.checker.robot_group(robot)
+        for other in self.assembly.part_ids:
+            if other == g.part:
+                continue
+            path = self.dense_path(other)
+            group = self._group([other])
+            for T in path[1:]:
+                if self.checker.group_vs_group(robot_group, poses, group, T[None], first_only=True):
+                    blocks.add(other)
+                    break
+        return FeasibleGrasp(g, "hold", ap_grasp, q, (), None, frozenset(soft), frozenset(blocks))
+
+    # --- Alg. 5 ----------------------------------------------------------------------
+
+    def pairs(self, a: PartGrasps, h: PartGrasps) -> list[tuple[int, int]]:
+        """(assembling grasp id of a, holding grasp id of h) whose arms do not collide."""
+        if a.part == h.part or a.part in self.graph.assembled_before(h.part):
+            return []
+        c = self.config
+        arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")
+        ga_list = a.assembling[: c.pair_grasps]
+        gh_list = [f for f in h.holding if a.part not in f.blocks_insertion_of][: c.pair_grasps]
+        out = []
+        group_a, group_h = self.checker.robot_group(arm_a), self.checker.robot_group(arm_h)
+        a_poses = {
+            fa.grasp.id: [
+                self.checker.robot_poses(arm_a, q, fa.aperture_m)
+                for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
+            ]
+            for fa in ga_list
+        }
+        h_poses = {
+            fh.grasp.id: self.checker.robot_poses(arm_h, fh.q_goal, fh.aperture_m) for fh in gh_list
+        }
+        for fa in ga_list:
+            for fh in gh_list:
+                hp = h_poses[fh.grasp.id]
+                if not any(
+                    self.checker.group_vs_group(group_a, ap, group_h, hp, first_only=True)
+                    for ap in a_poses[fa.grasp.id]
+                ):
+                    out.append((fa.grasp.id, fh.grasp.id))
+        return out
+
+
+# --- running it --------------------------------------------------------------------------
+
+_PLANNER: GraspPlanner | None = None
+
+
+def _part_task(part: str) -> PartGrasps:
+    assert _PLANNER is not None
+    return _PLANNER.plan_part(part)
+
+
+def _pair_task(args: tuple[PartGrasps, list[PartGrasps]]) -> dict[str, list[tuple[int, int]]]:
+    assert _PLANNER is not None
+    a, holds = args
+    return {h.part: _PLANNER.pairs(a, h) for h in holds}
+
+
+@dataclass
+class GraspResult:
+    """Per part grasps and the dual-arm pairs ``{(assembled part, held part): [(ga, gh)]}``."""
+
+    parts: dict[str, PartGrasps]
+    pairs: dict[tuple[str, str], list[tuple[int, int]]]
+    stats: dict[str, Any]
+
+
+def plan_grasps(
+    assembly: Assembly,
+    workcell: Workcell,
+    graph: PrecedenceGraph,
+    config: GraspConfig | None = None,
+    jobs: int = 1,
+    progress: Callable[[str], None] | None = None,
+) -> GraspResult:
+    """Alg. 5: feasible assembling and holding grasps per part, then the grasp pairs."""
+    global _PLANNER
+    t0 = time.perf_counter()
+    planner = GraspPlanner(assembly, workcell, graph, config)
+    _PLANNER = planner
+    say = progress or (lambda _m: None)
+    pool = mp.get_context("fork").Pool(jobs) if jobs > 1 else None
+    try:
+        ids = assembly.part_ids
+        mapper = pool.map if pool is not None else lambda f, xs: [f(x) for x in xs]
+        results = mapper(_part_task, ids)
+        parts = dict(zip(ids, results, strict=True))
+        for p in ids:
+            r = parts[p]
+            say(
+                f"{p}: {len(r.candidates)} candidates, {len(r.assembling)} assembling, "
+                f"{len(r.holding)} holding ({r.seconds:.1f} s)"
+            )
+        t_pairs = time.perf_counter()
+        tasks = [(parts[a], [parts[h] for h in ids if h != a]) for a in ids]
+        pair_maps = mapper(_pair_task, tasks)
+        pairs = {(a, h): lst for a, m in zip(ids, pair_maps, strict=True) for h, lst in m.items()}
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        _PLANNER = None
+    stats = {
+        "seconds": time.perf_counter() - t0,
+        "pair_seconds": time.perf_counter() - t_pairs,
+        "jobs": jobs,
+        "parts": {
+            p: {
+                "candidates": len(r.candidates),
+                "assembling": len(r.assembling),
+                "holding": len(r.holding),
+                "seconds": r.seconds,
+                "rejected": r.rejected,
+            }
+            for p, r in parts.items()
+        },
+        "pairs": sum(len(v) for v in pairs.values()),
+    }
+    return GraspResult(parts, pairs, stats)
+
+
+__all__ = ["GraspConfig", "GraspPlanner", "GraspResult", "plan_grasps", "sample_grasps"]
