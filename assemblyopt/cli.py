@@ -144,46 +144,22 @@ def cmd_bundled(args: argparse.Namespace) -> int:
 
 def cmd_precedence(args: argparse.Namespace) -> int:
     from assemblyopt.assembly import load_assembly
-    from assemblyopt.charts import precedence_graph_png
-    from assemblyopt.io import write_bytes_atomic, write_json_atomic
     from assemblyopt.solvers.disassembly import DisassemblyConfig
-    from assemblyopt.solvers.precedence import plan_precedence
+    from assemblyopt.solvers.pipeline import precedence_stage
 
     out = Path(args.out)
     asm = load_assembly(args.assembly, units=_units(args.units))
     config = DisassemblyConfig(time_limit_s=args.time_limit, seed=args.seed)
     console.print(f"[bold]{asm.name}[/bold]: {len(asm)} parts, planning with {args.jobs} job(s)")
-    graph = plan_precedence(asm, config, jobs=args.jobs, progress=lambda m: console.print("  " + m))
-    stability = None
-    if args.friction > 0:
-        from assemblyopt.formulations.stability import StabilityData
-        from assemblyopt.solvers.stability import StabilitySolver
-
-        order = [p for tier in reversed(graph.tiers) for p in tier]
-        solver = StabilitySolver(StabilityData.from_assembly(asm), friction=args.friction)
-        stability = {
-            "friction": args.friction,
-            "order": order,
-            "steps": solver.holding_needs(order),
-        }
-    data = {
-        "created_by": __version__,
-        "assembly": {
-            "name": asm.name,
-            "source": asm.source,
-            "unit_scale": asm.unit_scale,
-            "contact_eps_m": asm.contact_eps_m,
-            "resting_on_ground": asm.resting_on_ground(),
-        },
-        "config": {k: v for k, v in config.__dict__.items()},
-        **graph.to_json(contacts=asm.contacts.to_json()),
-    }
-    if stability is not None:
-        data["stability"] = stability
-    write_json_atomic(out / "precedence.json", data)
-    write_bytes_atomic(
-        out / "precedence.png", precedence_graph_png(graph, f"{asm.name}: precedence")
+    graph, data = precedence_stage(
+        asm,
+        out,
+        config,
+        jobs=args.jobs,
+        friction=args.friction,
+        progress=lambda m: console.print("  " + m),
     )
+    stability = data.get("stability")
     table = Table(title="tiers (removed first = 0)", title_justify="left")
     for col in ("tier", "part", "method", "direction", "length (mm)", "time (s)"):
         table.add_column(col)
@@ -219,6 +195,55 @@ def cmd_precedence(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_grasps(args: argparse.Namespace) -> int:
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.solvers.grasps import GraspConfig
+    from assemblyopt.solvers.pipeline import grasps_stage, load_or_plan_precedence
+    from assemblyopt.workcell import load_workcell
+
+    out = Path(args.out)
+    asm = load_assembly(args.assembly, units=_units(args.units))
+    workcell = load_workcell(args.workcell)
+    say = lambda m: console.print("  " + m)  # noqa: E731
+    graph, reused = load_or_plan_precedence(asm, out, jobs=args.jobs, progress=say)
+    console.print(
+        f"[bold]{asm.name}[/bold] in {workcell.name}: precedence "
+        f"{'read from ' + str(out / 'precedence.json') if reused else 'planned'}; grasps with "
+        f"{args.jobs} job(s)"
+    )
+    config = GraspConfig(max_grasps=args.grasps, surface_points=args.points, seed=args.seed)
+    result, _ = grasps_stage(asm, workcell, graph, out, config, jobs=args.jobs, progress=say)
+    table = Table(title="grasps per part", title_justify="left")
+    for col in (
+        "part",
+        "candidates",
+        "assembling",
+        "holding",
+        "pairs (as assembled)",
+        "time (s)",
+        "note",
+    ):
+        table.add_column(col)
+    for p, r in result.parts.items():
+        n_pairs = sum(len(v) for (a, _), v in result.pairs.items() if a == p)
+        note = "; ".join(x for x in (r.explanation("assemble"), r.explanation("hold")) if x)
+        table.add_row(
+            p,
+            str(len(r.candidates)),
+            str(len(r.assembling)),
+            str(len(r.holding)),
+            str(n_pairs),
+            f"{r.seconds:.1f}",
+            note,
+        )
+    console.print(table)
+    console.print(
+        f"{result.stats['pairs']} grasp pairs; {result.stats['seconds']:.1f} s; "
+        f"wrote {out / 'grasps.json'}"
+    )
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="assemblyopt", description="Dual-arm robotic assembly planning."
@@ -244,6 +269,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="friction coefficient for the gravity-stability report (0: skip it)",
     )
     p.set_defaults(func=cmd_precedence)
+
+    p = sub.add_parser("grasps", help="assembling and holding grasps, dual-arm pairs (Alg. 2-5)")
+    _add_assembly_args(p)
+    p.add_argument("--out", required=True, help="folder: reads precedence.json, writes grasps.json")
+    p.add_argument("--workcell", default="dual_panda", help="preset name or workcell file")
+    p.add_argument("--grasps", type=int, default=100, help="candidates kept per part")
+    p.add_argument("--points", type=int, default=200, help="surface points sampled per part")
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_grasps)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")
     p.add_argument("name", nargs="?", help="one preset or a workcell file")

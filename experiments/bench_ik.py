@@ -59,7 +59,8 @@ def main() -> None:
             )
             r = rows[-1]
             print(
-                f"{name} {solver.id}: {100 * r['success_rate']:.1f} %, median {r['median_ms']:.2f} ms"
+                f"{name} {solver.id}: {100 * r['success_rate']:.1f} %, "
+                f"median {r['median_ms']:.2f} ms"
             )
     write_json_atomic(args.out / "ik.json", {"rows": rows})
     lines = [

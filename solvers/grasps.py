@@ -441,6 +441,27 @@ class GraspResult:
     pairs: dict[tuple[str, str], list[tuple[int, int]]]
     stats: dict[str, Any]
 
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "parts": {
+                p: {
+                    "candidates": [g.to_json() for g in r.candidates],
+                    "assembling": [f.to_json() for f in r.assembling],
+                    "holding": [f.to_json() for f in r.holding],
+                    "rejected": r.rejected,
+                    "explanation": {role: r.explanation(role) for role in ("assemble", "hold")},
+                    "seconds": r.seconds,
+                }
+                for p, r in self.parts.items()
+            },
+            "pairs": [
+                {"assemble": a, "hold": h, "grasps": [list(x) for x in lst]}
+                for (a, h), lst in sorted(self.pairs.items())
+                if lst
+            ],
+            "stats": self.stats,
+        }
+
 
 def plan_grasps(
     assembly: Assembly,

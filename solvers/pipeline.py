@@ -1,0 +1,118 @@
+"""The staged pipeline: each stage reads the earlier stages' files from the output folder
+when they match the inputs, computes what is missing, and writes its own files atomically.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from assemblyopt.solvers.disassembly import DisassemblyConfig
+from assemblyopt.solvers.precedence import plan_precedence
+
+from assemblyopt import __version__
+from assemblyopt.assembly import Assembly
+from assemblyopt.precedence import PrecedenceGraph
+
+Progress = Callable[[str], None]
+
+
+def assembly_record(asm: Assembly) -> dict[str, Any]:
+    """What identifies the assembly in every stage file."""
+    return {
+        "name": asm.name,
+        "source": asm.source,
+        "unit_scale": asm.unit_scale,
+        "contact_eps_m": asm.contact_eps_m,
+        "resting_on_ground": asm.resting_on_ground(),
+    }
+
+
+def precedence_stage(
+    asm: Assembly,
+    out: Path,
+    config: DisassemblyConfig | None = None,
+    jobs: int = 1,
+    friction: float = 0.5,
+    progress: Progress | None = None,
+) -> tuple[PrecedenceGraph, dict[str, Any]]:
+    """Plan precedence (and the holding report) and write precedence.json / .png."""
+    from assemblyopt.charts import precedence_graph_png
+    from assemblyopt.io import write_bytes_atomic, write_json_atomic
+
+    config = config or DisassemblyConfig()
+    graph = plan_precedence(asm, config, jobs=jobs, progress=progress)
+    data: dict[str, Any] = {
+        "created_by": __version__,
+        "assembly": assembly_record(asm),
+        "config": dict(config.__dict__),
+        **graph.to_json(contacts=asm.contacts.to_json()),
+    }
+    if friction > 0:
+        from assemblyopt.formulations.stability import StabilityData
+        from assemblyopt.solvers.stability import StabilitySolver
+
+        order = [p for tier in reversed(graph.tiers) for p in tier]
+        solver = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
+        data["stability"] = {
+            "friction": friction,
+            "order": order,
+            "steps": solver.holding_needs(order),
+        }
+    write_json_atomic(out / "precedence.json", data)
+    write_bytes_atomic(
+        out / "precedence.png", precedence_graph_png(graph, f"{asm.name}: precedence")
+    )
+    return graph, data
+
+
+def load_or_plan_precedence(
+    asm: Assembly, out: Path, jobs: int = 1, progress: Progress | None = None
+) -> tuple[PrecedenceGraph, bool]:
+    """precedence.json from ``out`` if it was made for this assembly, else plan it.
+
+    Returns (graph, reused).
+    """
+    path = out / "precedence.json"
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+            record = data.get("assembly", {})
+            if record.get("source") == asm.source and record.get("unit_scale") == asm.unit_scale:
+                return PrecedenceGraph.from_json(data), True
+        except (json.JSONDecodeError, KeyError, ValueError):
+            pass
+        if progress:
+            progress(f"{path} is for another assembly or unreadable; planning precedence again")
+    graph, _ = precedence_stage(asm, out, jobs=jobs, progress=progress)
+    return graph, False
+
+
+def grasps_stage(
+    asm: Assembly,
+    workcell: Any,
+    graph: PrecedenceGraph,
+    out: Path,
+    config: Any = None,
+    jobs: int = 1,
+    progress: Progress | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """Grasp generation and filtering; writes grasps.json."""
+    from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
+
+    from assemblyopt.io import write_json_atomic
+
+    config = config or GraspConfig()
+    result = plan_grasps(asm, workcell, graph, config, jobs=jobs, progress=progress)
+    data = {
+        "format": "assemblyopt.grasps/1",
+        "created_by": __version__,
+        "assembly": assembly_record(asm),
+        "workcell": workcell.summary(),
+        "config": dict(config.__dict__),
+        **result.to_json(),
+    }
+    write_json_atomic(out / "grasps.json", data)
+    return result, data

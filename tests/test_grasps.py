@@ -1,0 +1,162 @@
+"""Grasp generation and the feasibility rules of Alg. 2-5, re-checked independently."""
+
+import json
+from importlib.resources import files
+
+import jsonschema
+import numpy as np
+import pytest
+from assemblyopt.formulations.ik import pose_error
+from assemblyopt.solvers.grasps import GraspConfig, GraspPlanner, plan_grasps, sample_grasps
+from assemblyopt.solvers.precedence import plan_precedence
+
+from assemblyopt.cli import main
+from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.geometry import make_pose, rotation_angle
+from assemblyopt.grasp import Grasp
+from assemblyopt.workcell import WorkcellSpec, load_workcell
+from tests.conftest import shared_assembly_dir
+
+
+@pytest.fixture(scope="module")
+def peg_setup(peg_beam, dual_panda):
+    graph = plan_precedence(peg_beam)
+    result = plan_grasps(peg_beam, dual_panda, graph, GraspConfig(max_grasps=40), jobs=2)
+    return peg_beam, dual_panda, graph, result
+
+
+def test_candidates_are_antipodal_and_fit_the_gripper(peg_beam, dual_panda):
+    robot = dual_panda.robot("assemble")
+    config = GraspConfig(max_grasps=60)
+    grasps = sample_grasps(peg_beam, "beam", robot, config)
+    assert 0 < len(grasps) <= 60
+    again = sample_grasps(peg_beam, "beam", robot, config)
+    assert [g.T_part_tcp.tolist() for g in grasps] == [g.T_part_tcp.tolist() for g in again]
+    mesh = peg_beam.part("beam").mesh
+    hi = robot.spec.gripper.aperture_range_m[1]
+    for g in grasps:
+        R = g.T_part_tcp[:3, :3]
+        assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+        assert g.antipodality >= 0.95 and g.width_m * 1.1 <= hi
+        p, q = g.contacts_m
+        assert np.allclose(np.abs((q - p) / np.linalg.norm(q - p) @ R[:, 1]), 1.0)  # finger axis
+        assert np.abs(mesh.nearest.signed_distance(g.contacts_m)).max() < 1e-6
+    assert len({tuple(np.round(g.contacts_m.ravel(), 4)) for g in grasps}) > 10  # many pairs
+
+
+def test_grasp_on_a_part_inside_a_preceding_part_is_rejected(peg_setup):
+    asm, wc, graph, _ = peg_setup
+    planner = GraspPlanner(asm, wc, graph)
+    # a grasp on the peg's shaft, which sits inside the beam and the post
+    centre = np.array([-0.055, 0.0, 0.047])
+    R = np.column_stack([[0, 1, 0], [1, 0, 0], [0, 0, -1]]).astype(float)  # approach down
+    g = Grasp(
+        0,
+        "peg_left",
+        make_pose(R, centre),
+        0.008,
+        centre + np.array([[-0.004, 0.0, 0.0], [0.004, 0.0, 0.0]]),
+        np.zeros((0, 3)),
+        1.0,
+    )
+    before = sorted(graph.assembled_before("peg_left"))
+    assert {"beam", "post_left"} <= set(before)
+    q, why, _ = planner.check_pose(
+        wc.robot("assemble"), g, wc.T_world_assembly, before, [], [0.0084], None
+    )
+    assert q is None and why == "gripper hits a preceding part"
+
+
+def test_collision_with_a_later_part_goes_to_the_conditional_set(peg_setup):
+    asm, wc, _, result = peg_setup
+    robot = wc.robot("assemble")
+    posts = result.parts["post_left"].assembling
+    with_beam = [f for f in posts if "beam" in f.collides_with]
+    assert with_beam, "some grasps of the post reach over where the beam will be"
+    checker = CollisionChecker(wc.buffers_m)
+    beam = BodyGroup(["beam"], ["part"], [asm.part("beam").collision_geometry])
+    for f in with_beam[:5]:
+        # independent re-check: the arm at the recorded joints reaches the grasp and hits the beam
+        T = wc.T_world_assembly @ f.grasp.T_part_tcp
+        dp, dr = pose_error(robot.fk(f.q_goal), T)
+        assert dp < 1e-3 and dr < 1e-2
+        assert checker.robot_vs_bodies(
+            robot, f.q_goal, f.aperture_m, beam, wc.T_world_assembly[None]
+        )
+    # along the insertion path, joint steps stay bounded (continuous IK)
+    for f in posts[:10]:
+        steps = np.abs(np.diff(np.array(f.q_path), axis=0))
+        assert steps.size == 0 or steps.max() <= GraspConfig().max_joint_step_rad + 1e-9
+
+
+def test_pairs_have_no_arm_collision_and_respect_blocking(peg_setup):
+    _, wc, graph, result = peg_setup
+    checker = CollisionChecker(wc.buffers_m)
+    arm_a, arm_h = wc.robot("assemble"), wc.robot("hold")
+    assert result.pairs, "some dual-arm pairs exist"
+    for (a, h), pairs in list(result.pairs.items()):
+        if not pairs:
+            continue
+        assert a not in graph.assembled_before(h)
+        ga = {f.grasp.id: f for f in result.parts[a].assembling}
+        gh = {f.grasp.id: f for f in result.parts[h].holding}
+        for ia, ih in pairs[:3]:
+            fa, fh = ga[ia], gh[ih]
+            assert a not in fh.blocks_insertion_of
+            assert not checker.robot_vs_robot(
+                arm_a, fa.q_goal, fa.aperture_m, arm_h, fh.q_goal, fh.aperture_m
+            )
+
+
+def test_unreachable_part_has_no_grasps(peg_beam):
+    spec = load_workcell("dual_panda").spec
+    far = WorkcellSpec(
+        spec.name, spec.arms, spec.table, make_pose(translation=(0.0, -1.4, 0.0))
+    ).build()
+    graph = plan_precedence(peg_beam)
+    planner = GraspPlanner(peg_beam, far, graph, GraspConfig(max_grasps=10))
+    out = planner.plan_part("beam")
+    assert out.candidates and not out.assembling and not out.holding
+    assert "ik" in out.explanation("assemble") and "ik" in out.explanation("hold")
+    assert rotation_angle(np.eye(3)) == 0.0
+
+
+def test_cli_grasps_writes_schema_valid_json(tmp_path, capsys):
+    assert (
+        main(
+            ["grasps", "bundled:peg_beam", "--out", str(tmp_path), "--grasps", "20", "--jobs", "2"]
+        )
+        == 0
+    )
+    data = json.loads((tmp_path / "grasps.json").read_text())
+    schema = json.loads(files("assemblyopt").joinpath("schemas/grasps.schema.json").read_text())
+    jsonschema.validate(data, schema)
+    assert all(v["assembling"] and v["holding"] for v in data["parts"].values())
+    assert "precedence planned" in capsys.readouterr().out
+    # a second run reads the precedence stage from the folder
+    assert main(["grasps", "bundled:peg_beam", "--out", str(tmp_path), "--grasps", "5"]) == 0
+    assert "read from" in capsys.readouterr().out
+
+
+@pytest.mark.shared
+def test_shared_beam_every_part_has_grasps(tmp_path):
+    assert (
+        main(
+            [
+                "grasps",
+                str(shared_assembly_dir("beam")),
+                "--units",
+                "cm",
+                "--out",
+                str(tmp_path),
+                "--grasps",
+                "30",
+                "--jobs",
+                "2",
+            ]
+        )
+        == 0
+    )
+    data = json.loads((tmp_path / "grasps.json").read_text())
+    for part, v in data["parts"].items():
+        assert v["assembling"] and v["holding"], (part, v["explanation"])
