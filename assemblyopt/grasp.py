@@ -113,7 +113,13 @@ class PartGrasps:
         if feasible:
             return ""
         if not self.candidates:
-            return "no antipodal candidate fits the gripper"
+            counts = self.rejected.get("sampling", {})
+            why = ", ".join(
+                f"{n} × {r}"
+                for r, n in sorted(counts.items(), key=lambda x: -x[1])
+                if r not in ("kept", "resampled_points")
+            )
+            return f"no candidate survived sampling ({why or 'no surface pairs'})"
         counts = self.rejected.get(role, {})
         parts = ", ".join(f"{n} × {r}" for r, n in sorted(counts.items(), key=lambda x: -x[1]))
         return f"all {len(self.candidates)} candidates rejected: {parts}"

@@ -79,14 +79,17 @@ def sample_grasps(
     pts, normals = face_samples(mesh, config.surface_points, config.seed)
     origins = pts - 1e-6 * normals
     hits, ray_idx, tri = mesh.ray.intersects_location(origins, -normals, multiple_hits=True)
-    # first exit point per ray (the nearest hit beyond the start)
-    exits: dict[int, tuple[NDArray, int]] = {}
+    # where each inward ray leaves the solid: the 1st, 3rd, 5th surface crossing (the
+    # 1st is the far side of a wall; later ones reach across holes, e.g. a tube's diameter)
+    along: dict[int, list[tuple[float, NDArray, int]]] = {}
     for h, r, t in zip(hits, ray_idx, tri, strict=True):
         d = float(np.linalg.norm(h - pts[r]))
-        if d < 1e-4:
-            continue
-        if r not in exits or d < float(np.linalg.norm(exits[r][0] - pts[r])):
-            exits[r] = (h, int(t))
+        if d >= 1e-4:
+            along.setdefault(int(r), []).append((d, h, int(t)))
+    exits: list[tuple[int, NDArray, int]] = []
+    for r in sorted(along):
+        crossings = sorted(along[r], key=lambda x: x[0])
+        exits += [(r, h, t) for _, h, t in crossings[0:6:2]]
     pad_w, pad_l = robot.spec.gripper.finger_pad_m
     dense, _ = face_samples(mesh, 6000, config.seed + 1)
     checker = CollisionChecker({})  # the grasped part itself: no buffer, fingers may touch
@@ -94,8 +97,7 @@ def sample_grasps(
     identity = np.eye(4)[None]
     counts = stats if stats is not None else {}
     pairs = []
-    for r in sorted(exits):
-        q, t = exits[r]
+    for r, q, t in exits:
         p, n_p = pts[r], normals[r]
         quality = -float(n_p @ mesh.face_normals[t])
         width = float(np.linalg.norm(q - p))
@@ -106,58 +108,75 @@ def sample_grasps(
             counts["width out of range"] = counts.get("width out of range", 0) + 1
             continue
         dist_com = float(np.linalg.norm(0.5 * (p + q) - P.mass.com_m))
-        pairs.append((-round(quality, 2), round(dist_com, 4), r, p, q, quality, width))
+        pairs.append((-round(quality, 2), round(dist_com, 4), r, width, p, q, quality))
     pairs.sort(key=lambda x: x[:3])
-    # roll order 0, 5, 2, 7, 4, 9, ...: successive picks spread around the finger axis
+    # roll order 0, 3, 6, 9, 2, ...: successive picks spread around the finger axis
     rolls = sorted(range(config.rolls), key=lambda k: ((k * 3) % config.rolls, k))
-    per_pair: list[list[Grasp]] = []
-    gid = 0
-    for *_, p, q, quality, width in pairs:
+    # depth: contacts at the pad centre, or near the fingertips (shallow, for small
+    # features such as a peg's head above the parts around it)
+    depths = (0.0, max(0.0, pad_l / 2 - 2e-3))
+
+    def options(width: float, p: NDArray, q: NDArray, quality: float):
+        """The pair's surviving grasps, lazily, in roll/depth order."""
         y = (q - p) / width
         centre = 0.5 * (p + q)
         helper = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         u = np.cross(y, helper)
         u /= np.linalg.norm(u)
         w = np.cross(y, u)
-        ap_grasp = width * (1 + config.grasp_margin)
         ap_release = width * (1 + config.release_margin)
-        options: list[Grasp] = []
-        # depth: contacts at the pad centre, or near the fingertips (shallow, for small
-        # features such as a peg's head above the parts around it)
-        depths = (0.0, max(0.0, pad_l / 2 - 2e-3))
-        for k, depth in ((k, d) for d in depths for k in rolls):
-            a = 2 * np.pi * k / config.rolls
-            z = np.cos(a) * u + np.sin(a) * w
-            R = np.column_stack([np.cross(y, z), y, z])
-            T = make_pose(R, centre - depth * z)
-            # finger room: the gripper alone, open at the grasp and release widths, may
-            # touch the part only with the finger pads
-            if checker.gripper_vs_bodies(
-                robot, T, ap_grasp, part_group, identity, {"finger"}
-            ) or checker.gripper_vs_bodies(robot, T, ap_release, part_group, identity):
-                counts["no finger room"] = counts.get("no finger room", 0) + 1
-                continue
-            local = (dense - T[:3, 3]) @ R
-            on_pads = (
-                (np.abs(local[:, 0]) <= pad_w / 2)
-                & (np.abs(local[:, 2]) <= pad_l / 2)
-                & (np.abs(local[:, 1]) >= width / 2 - 1e-3)
-            )
-            grasp = Grasp(gid, part, T, width, np.vstack([p, q]), dense[on_pads][:64], quality)
-            if keep is not None and not keep(grasp, ap_release):
-                counts["gripper collides at the goal"] = (
-                    counts.get("gripper collides at the goal", 0) + 1
-                )
-                continue
-            gid += 1
-            options.append(grasp)
-        if options:
-            per_pair.append(options)
+        for depth in depths:
+            for k in rolls:
+                a = 2 * np.pi * k / config.rolls
+                z = np.cos(a) * u + np.sin(a) * w
+                R = np.column_stack([np.cross(y, z), y, z])
+                T = make_pose(R, centre - depth * z)
+                # finger room: the gripper alone, open at the release width, clears the
+                # part (at the grasp width only the pads touch it; the hand is the same)
+                if checker.gripper_vs_bodies(robot, T, ap_release, part_group, identity):
+                    counts["no finger room"] = counts.get("no finger room", 0) + 1
+                    continue
+                grasp = Grasp(-1, part, T, width, np.vstack([p, q]), np.zeros((0, 3)), quality)
+                if keep is not None and not keep(grasp, ap_release):
+                    counts["gripper collides at the goal"] = (
+                        counts.get("gripper collides at the goal", 0) + 1
+                    )
+                    continue
+                yield grasp
+
+    # round-robin over the pairs (best first): the r-th survivor of every pair, then the
+    # (r+1)-th, ... until the cap; candidates beyond the cap are never evaluated
+    live = [options(width, p, q, quality) for _, _, _, width, p, q, quality in pairs]
+    chosen: list[Grasp] = []
+    while live and len(chosen) < config.max_grasps:
+        still = []
+        for gen in live:
+            if len(chosen) >= config.max_grasps:
+                break
+            g = next(gen, None)
+            if g is not None:
+                chosen.append(g)
+                still.append(gen)
+        live = still
     out: list[Grasp] = []
-    for round_ in range(max((len(o) for o in per_pair), default=0)):
-        for options in per_pair:
-            if round_ < len(options) and len(out) < config.max_grasps:
-                out.append(options[round_])
+    for gid, g in enumerate(chosen):
+        local = (dense - g.T_part_tcp[:3, 3]) @ g.T_part_tcp[:3, :3]
+        on_pads = (
+            (np.abs(local[:, 0]) <= pad_w / 2)
+            & (np.abs(local[:, 2]) <= pad_l / 2)
+            & (np.abs(local[:, 1]) >= g.width_m / 2 - 1e-3)
+        )
+        out.append(
+            Grasp(
+                gid,
+                part,
+                g.T_part_tcp,
+                g.width_m,
+                g.contacts_m,
+                dense[on_pads][:64],
+                g.antipodality,
+            )
+        )
     counts["kept"] = len(out)
     return out
 
@@ -287,7 +306,14 @@ class GraspPlanner:
             )
 
         sampling: dict[str, int] = {}
-        out = PartGrasps(part, sample_grasps(self.assembly, part, arm_a, c, keep, sampling))
+        candidates = sample_grasps(self.assembly, part, arm_a, c, keep, sampling)
+        if len(candidates) < min(10, c.max_grasps):
+            # few survivors (small or enclosed part): sample 4x denser once
+            dense = GraspConfig(**{**c.__dict__, "surface_points": 4 * c.surface_points})
+            sampling = {}
+            candidates = sample_grasps(self.assembly, part, arm_a, dense, keep, sampling)
+            sampling["resampled_points"] = dense.surface_points
+        out = PartGrasps(part, candidates)
         out.rejected["sampling"] = sampling
         others = [p for p in self.assembly.part_ids if p != part and p not in before]
         for g in out.candidates:
