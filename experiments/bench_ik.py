@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 from assemblyopt.formulations.ik import JointLimits
-from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK
+from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK
 
 from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.workcell import load_workcell, preset_names
@@ -37,6 +37,7 @@ def main() -> None:
         for solver, n in (
             (CasadiIK(), args.targets),
             (DampedLeastSquaresIK(), args.targets),
+            (PlacoIK(), args.targets),
             (IpoptIK(), args.ipopt_targets),
         ):
             times, ok = [], 0

@@ -8,6 +8,7 @@
   equality constraints, joint bounds); slower, an independent cross-check.
 - :class:`DampedLeastSquaresIK`: Pinocchio's closed-loop IK (damped least squares on
   ``log6``), the usual baseline.
+- :class:`PlacoIK`: placo's QP-based differential IK behind the same interface.
 
 All take several seeds (the given ones, the rest pose, then seeded random ones) and
 return a :class:`Result` whose solution is the joint vector.
@@ -18,6 +19,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -30,6 +32,7 @@ from assemblyopt.formulations.ik import (
     JointStep,
     PostureTask,
     ik_problem,
+    pose_error,
 )
 from assemblyopt.formulations.kinematics import CasadiKinematics
 from assemblyopt.solvers.base import Solver
@@ -333,6 +336,66 @@ class DampedLeastSquaresIK(_IKBase):
             v = -J.T @ np.linalg.solve(J @ J.T + self.damping * np.eye(6), err)
             q = np.clip(pin.integrate(model, q, v * self.dt), spec.lower, spec.upper)
         return q, its
+
+
+class PlacoIK(_IKBase):
+    """placo's QP-based differential IK (task-space frame task), iterated to convergence.
+
+    placo loads the robot's URDF itself (``package://`` resolved against the robot's
+    package dirs). Robots whose TCP is not in the URDF (generic grippers) are driven by
+    their mount frame with the fixed mount-to-TCP offset. The base pose is applied to the
+    targets, since placo's model stands at the origin.
+    """
+
+    id = "placo"
+
+    def __init__(self, max_iterations: int = 300, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.max_iterations = max_iterations
+        self._robots: dict[int, tuple[Any, Any, str, Mat4]] = {}
+
+    def _placo(self, robot: Robot) -> tuple[Any, Any, str, Mat4]:
+        key = id(robot)
+        if key not in self._robots:
+            import placo
+
+            text = Path(robot.spec.urdf).read_text()
+            for d in robot.spec.package_dirs:
+                text = text.replace("package://", f"{d}/")
+            wrapper = placo.RobotWrapper("", placo.Flags.ignore_collisions, text)
+            solver = placo.KinematicsSolver(wrapper)
+            solver.mask_fbase(True)
+            solver.enable_joint_limits(True)
+            solver.enable_velocity_limits(False)
+            g = robot.spec.gripper
+            frame = g.tcp_frame if g.kind == "urdf" else str(g.mount_frame)
+            q = robot.rest_q
+            T_frame_tcp = np.linalg.inv(robot.fk(q, frame)) @ robot.fk(q)
+            self._robots[key] = (wrapper, solver, frame, T_frame_tcp)
+        return self._robots[key]
+
+    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
+        robot = spec.robot
+        wrapper, solver, frame, T_frame_tcp = self._placo(robot)
+        T = np.linalg.inv(robot.T_world_base) @ spec.task.T_target @ np.linalg.inv(T_frame_tcp)
+        for name, v in zip(robot.joint_names, q0, strict=True):
+            wrapper.set_joint(name, float(v))
+        wrapper.update_kinematics()
+        task = solver.add_frame_task(frame, T)
+        task.configure("target", "soft", 1.0, 1.0)
+        its = 0
+        try:
+            while its < self.max_iterations:
+                its += 1
+                solver.solve(True)
+                wrapper.update_kinematics()
+                dp, dr = pose_error(wrapper.get_T_world_frame(frame), T)
+                if dp < 0.2 * self.position_tol_m and dr < 0.2 * self.orientation_tol_rad:
+                    break
+        finally:
+            solver.remove_task(task)
+        q = np.array([wrapper.get_joint(n) for n in robot.joint_names])
+        return np.clip(q, spec.lower, spec.upper), its
 
 
 def solve_along(

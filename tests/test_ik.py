@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from assemblyopt.formulations.base import Objective, Problem, Status
 from assemblyopt.formulations.ik import FramePoseTask, JointLimits, ik_problem, pose_error
-from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, solve_along
+from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK, solve_along
 
 
 def _targets(robot, n, seed=0):
@@ -108,3 +108,23 @@ def test_lm_residual_jacobian_matches_finite_differences():
     )
     assert np.allclose(fd, J, atol=1e-7)
     assert FramePoseTask(robot, T).evaluate(robot.rest_q + 0.3) == pytest.approx(0.0, abs=1e-20)
+
+
+@pytest.mark.parametrize("name", ["dual_panda", "dual_ur5"])
+def test_placo_backend_agrees_with_casadi(name):
+    """Same interface, same targets: both reach them; on the 6-dof UR5 from the same seed
+    they find the same joints."""
+    from assemblyopt.workcell import load_workcell
+
+    robot = load_workcell(name).robot("assemble")
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        q_true = robot.rest_q + rng.normal(0, 0.3, robot.dof)
+        T = robot.fk(q_true)
+        seed = q_true + rng.normal(0, 0.03, robot.dof)
+        a = CasadiIK(random_seeds=0).solve_pose(robot, T, seeds=[seed])
+        b = PlacoIK(random_seeds=2).solve_pose(robot, T, seeds=[seed])
+        assert a.success and b.success
+        assert pose_error(robot.fk(b.solution), T)[0] <= 1e-4
+        if robot.dof == 6 and b.stats["seed_index"] == 0:
+            assert np.max(np.abs(a.solution - b.solution)) < 1e-3
