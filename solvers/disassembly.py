@@ -26,6 +26,7 @@ from assemblyopt.assembly import Assembly, surface_samples
 from assemblyopt.coal_utils import to_coal
 from assemblyopt.geometry import Mat4, make_pose
 from assemblyopt.precedence import DisassemblyPath
+from assemblyopt.sdf import MeshSDF
 
 GROUND = "<ground>"
 
@@ -175,38 +176,19 @@ class DisassemblyPlanner:
             lo, hi = Ob.bounds_m[0] - thr, Ob.bounds_m[1] + thr  # deeper than |thr|: bounds shrunk
             if np.any(sweep_lo > hi) or np.any(lo > sweep_hi):
                 continue
-            best: tuple[int, float, NDArray] | None = None
             # samples of the moving part inside the obstacle
             span_lo, span_hi = lo - t.max(0), hi - t.min(0)  # part-frame box that can reach O
             Sp = S[np.all((span_lo < S) & (span_hi > S), axis=1)] if translation_only else S
-            if len(Sp):
-                X = to_world(Sp)
-                mask = np.all((lo < X) & (hi > X), axis=2)
-                if mask.any():
-                    kk, nn = np.nonzero(mask)
-                    sd, _, N = Ob.sdf.query(X[kk, nn])
-                    bad = sd < thr
-                    if bad.any():
-                        k = int(kk[bad].min())
-                        j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
-                        best = (k, float(-sd[j]), N[j])
+            best = _first_deep(Ob.sdf, to_world(Sp), lo, hi, thr) if len(Sp) else None
             # samples of the obstacle inside the moving part (in the part's moved frame)
             So = self._samples[ob]
             So = So[np.all((So > sweep_lo - thr) & (So < sweep_hi + thr), axis=1)]
             if len(So):
                 lo_p, hi_p = P.bounds_m[0] - thr, P.bounds_m[1] + thr
-                Y = to_part(So)
-                mask = np.all((lo_p < Y) & (hi_p > Y), axis=2)
-                if mask.any():
-                    kk, nn = np.nonzero(mask)
-                    sd, _, N = P.sdf.query(Y[kk, nn])
-                    bad = sd < thr
-                    if bad.any():
-                        k = int(kk[bad].min())
-                        if best is None or k < best[0]:
-                            j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
-                            # the part's outward normal, in the world, points at the obstacle
-                            best = (k, float(-sd[j]), -(R[k] @ N[j]))
+                rev = _first_deep(P.sdf, to_part(So), lo_p, hi_p, thr)
+                if rev is not None and (best is None or rev[0] < best[0]):
+                    # the part's outward normal, in the world, points at the obstacle
+                    best = (rev[0], rev[1], -(R[rev[0]] @ rev[2]))
             if best is not None:
                 out.append(Violation(best[0], ob, best[1], best[2]))
         if c.ground and GROUND in obstacles:
@@ -445,6 +427,24 @@ class DisassemblyPlanner:
             seen.add(key)
             expand(new, [*verts, new], segs, [(d, v, travel)] if v is not None else [])
         return None
+
+
+def _first_deep(
+    sdf: MeshSDF, X: NDArray, lo: NDArray, hi: NDArray, thr: float
+) -> tuple[int, float, NDArray] | None:
+    """Earliest pose k at which a point of ``X`` (K, n, 3) lies deeper than ``-thr`` inside
+    the mesh: (k, depth, outward normal at the deepest such point of pose k)."""
+    mask = np.all((lo < X) & (hi > X), axis=2)
+    if not mask.any():
+        return None
+    kk, nn = np.nonzero(mask)
+    sd, _, N = sdf.query(X[kk, nn])
+    bad = sd < thr
+    if not bad.any():
+        return None
+    k = int(kk[bad].min())
+    j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
+    return k, float(-sd[j]), N[j]
 
 
 def _label(d: NDArray) -> str:
