@@ -128,7 +128,8 @@ class SumObjective(Objective):
         self, weighted: Sequence[tuple[float, Objective]], name: str | None = None
     ) -> None:
         merged: dict[int, list[Any]] = {}
-        for w, t in weighted:
+        flat = [(w * w2, t2) for w, t in weighted for w2, t2 in t.terms()]
+        for w, t in flat:
             key = id(t)
             if key in merged:
                 merged[key][0] += w

@@ -1,0 +1,350 @@
+"""Sequence-grasp optimisation (Alg. 6) as a program: variables, constraints, objectives.
+
+A candidate is a :class:`SequencePlan`: the insertion order, each part's assembling
+grasp, and at each step the part the holding arm holds (or none) with its grasp. The data
+(:class:`SequenceData`) comes from the precedence and grasp stages, or is built directly
+(small random instances in tests).
+
+Every objective is a sum of per-step terms (:class:`StepObjective`), so the dynamic
+programme in :mod:`assemblyopt.solvers.sequence` takes any user term of that kind; the
+CP-SAT solver needs a linear lowering and says so by name when a term has none.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from assemblyopt.formulations.base import Constraint, Lexicographic, Maximize, Objective, Problem
+from numpy.typing import NDArray
+
+from assemblyopt.errors import AssemblyOptError
+from assemblyopt.geometry import rotation_distance
+
+
+class InfeasibleSequence(AssemblyOptError):
+    """No sequence satisfies the constraints; names the step and part that fails."""
+
+
+@dataclass(frozen=True)
+class GraspOption:
+    """One feasible grasp of a part for one arm role, reduced to what sequencing needs."""
+
+    id: int
+    #: parts the arm would hit if they are already assembled
+    collides_with: frozenset[str] = frozenset()
+    #: holding: parts whose insertion this hold obstructs
+    blocks: frozenset[str] = frozenset()
+    #: assembling: approximate torque score, Eq. 4
+    torque: float = 0.0
+    #: world rotation of the TCP with the part at its assembled pose
+    R_world_tcp: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    #: number of contact points under the finger pads (N_hold in Eq. 5)
+    contacts: int = 0
+
+
+@dataclass(frozen=True)
+class SequenceData:
+    """Everything the sequence search needs, per part."""
+
+    parts: tuple[str, ...]
+    #: parts that must already be assembled when a part is inserted (precedence)
+    before: Mapping[str, frozenset[str]]
+    assembling: Mapping[str, tuple[GraspOption, ...]]
+    holding: Mapping[str, tuple[GraspOption, ...]]
+    #: (inserted part, held part) -> allowed (assembling grasp id, holding grasp id)
+    pairs: Mapping[tuple[str, str], frozenset[tuple[int, int]]]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "_a", {p: {g.id: g for g in v} for p, v in self.assembling.items()}
+        )
+        object.__setattr__(self, "_h", {p: {g.id: g for g in v} for p, v in self.holding.items()})
+
+    def assembling_option(self, part: str, gid: int) -> GraspOption | None:
+        return self._a.get(part, {}).get(gid)  # type: ignore[attr-defined]
+
+    def holding_option(self, part: str, gid: int) -> GraspOption | None:
+        return self._h.get(part, {}).get(gid)  # type: ignore[attr-defined]
+
+    @classmethod
+    def from_stages(
+        cls,
+        assembly: Any,
+        graph: Any,
+        grasps: Any,
+        T_world_assembly: NDArray | None = None,
+        max_assembling: int = 10,
+        max_holding: int = 5,
+    ) -> SequenceData:
+        """From an Assembly, its PrecedenceGraph and a GraspResult.
+
+        Keeps the ``max_assembling`` assembling grasps of lowest torque score and the
+        ``max_holding`` holding grasps with the most pad contacts per part (the search is
+        exact over what is kept).
+        """
+        T0 = np.eye(4) if T_world_assembly is None else np.asarray(T_world_assembly)
+        assembling, holding = {}, {}
+        for p in assembly.part_ids:
+            pg = grasps.parts[p]
+            d = graph.paths[p].insertion_direction
+            opts = [
+                GraspOption(
+                    id=f.grasp.id,
+                    collides_with=frozenset(f.collides_with),
+                    torque=torque_score(assembly, p, f.grasp.pad_points_m, d, graph),
+                    R_world_tcp=(T0 @ f.grasp.T_part_tcp)[:3, :3],
+                    contacts=len(f.grasp.pad_points_m),
+                )
+                for f in pg.assembling
+            ]
+            assembling[p] = tuple(
+                sorted(opts, key=lambda g: (round(g.torque, 9), g.id))[:max_assembling]
+            )
+            hopts = [
+                GraspOption(
+                    id=f.grasp.id,
+                    collides_with=frozenset(f.collides_with),
+                    blocks=frozenset(f.blocks_insertion_of),
+                    R_world_tcp=(T0 @ f.grasp.T_part_tcp)[:3, :3],
+                    contacts=len(f.grasp.pad_points_m),
+                )
+                for f in pg.holding
+            ]
+            holding[p] = tuple(sorted(hopts, key=lambda g: (-g.contacts, g.id))[:max_holding])
+        kept_a = {p: {g.id for g in v} for p, v in assembling.items()}
+        kept_h = {p: {g.id for g in v} for p, v in holding.items()}
+        pairs = {
+            (a, h): frozenset((ga, gh) for ga, gh in lst if ga in kept_a[a] and gh in kept_h[h])
+            for (a, h), lst in grasps.pairs.items()
+        }
+        return cls(
+            parts=tuple(assembly.part_ids),
+            before={p: frozenset(graph.assembled_before(p)) for p in assembly.part_ids},
+            assembling=assembling,
+            holding=holding,
+            pairs=pairs,
+        )
+
+
+def torque_score(
+    assembly: Any, part: str, grasp_points: NDArray, direction: NDArray, graph: Any
+) -> float:
+    """Eq. 4: ‖τ_part + τ_grasp‖ / N_grasp about the part's centre of mass.
+
+    τ_part sums (r_i - c) × d / N_part over the part's contact points with the parts
+    assembled before it (where the insertion pushes), τ_grasp sums (r_j - c) × (-d) / N_grasp
+    over the grasp's pad contact points; d is the insertion direction.
+    """
+    c = assembly.part(part).mass.com_m
+    d = np.asarray(direction, float)
+    pts = [
+        contact.points_m
+        for other in graph.assembled_before(part)
+        if (contact := assembly.contacts.between(part, other)) is not None
+    ]
+    tau = np.zeros(3)
+    if pts:
+        P = np.vstack(pts)
+        tau += np.cross(P - c, d).sum(axis=0) / len(P)
+    G = np.asarray(grasp_points, float).reshape(-1, 3)
+    if len(G) == 0:
+        return float(np.linalg.norm(tau))
+    tau += np.cross(G - c, -d).sum(axis=0) / len(G)
+    return float(np.linalg.norm(tau) / len(G))
+
+
+# --- candidates ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Step:
+    part: str
+    grasp: int
+    held: str | None = None
+    hold_grasp: int | None = None
+
+    @property
+    def hold(self) -> tuple[str, int] | None:
+        return None if self.held is None else (self.held, int(self.hold_grasp))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    steps: tuple[Step, ...]
+
+    @property
+    def order(self) -> tuple[str, ...]:
+        return tuple(s.part for s in self.steps)
+
+    def to_json(self) -> list[dict[str, Any]]:
+        return [
+            {"part": s.part, "grasp": s.grasp, "held": s.held, "hold_grasp": s.hold_grasp}
+            for s in self.steps
+        ]
+
+
+# --- constraints -----------------------------------------------------------------------
+
+
+class StepConstraint(Constraint):
+    """A constraint checked step by step: :meth:`step_residual` ≤ 0 for each step."""
+
+    def __init__(self, data: SequenceData, name: str | None = None) -> None:
+        super().__init__(name)
+        self.data = data
+
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        raise NotImplementedError
+
+    def evaluate(self, candidate: SequencePlan) -> NDArray[np.float64]:
+        out, assembled, prev = [], frozenset(), None
+        for s in candidate.steps:
+            out.append(self.step_residual(assembled, prev, s))
+            assembled, prev = assembled | {s.part}, s
+        return np.array(out, dtype=float)
+
+    def labels(self, candidate: SequencePlan) -> list[str]:
+        return [f"step {i} ({s.part})" for i, s in enumerate(candidate.steps)]
+
+
+class OrderRespectsPrecedence(StepConstraint):
+    """Every part's preceding parts are assembled before it (residual: how many are not)."""
+
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        return float(len(self.data.before[step.part] - assembled))
+
+
+class ValidGrasps(StepConstraint):
+    """The assembling grasp is feasible with the parts present (conditional set), the held
+    part is assembled and its grasp feasible, and the two grasps form a valid pair."""
+
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        d = self.data
+        a = d.assembling_option(step.part, step.grasp)
+        if a is None:
+            return 1.0
+        bad = float(len(a.collides_with & assembled))
+        if step.held is None:
+            return bad
+        h = (
+            d.holding_option(step.held, int(step.hold_grasp))
+            if step.hold_grasp is not None
+            else None
+        )
+        if step.held not in assembled or h is None:
+            return bad + 1.0
+        bad += len(h.collides_with & (assembled | {step.part})) + (step.part in h.blocks)
+        if (step.grasp, step.hold_grasp) not in d.pairs.get((step.part, step.held), frozenset()):
+            bad += 1.0
+        return bad
+
+
+# --- objectives ------------------------------------------------------------------------
+
+
+class StepObjective(Objective):
+    """An objective that is a sum over steps of :meth:`step_cost` (to minimise).
+
+    ``step_cost(assembled, prev, step)`` may use the parts assembled before the step, the
+    step itself and, of the previous step, only its hold (``prev.held``,
+    ``prev.hold_grasp``): that is the state of the dynamic programme.
+    """
+
+    def __init__(self, data: SequenceData, name: str | None = None) -> None:
+        super().__init__(name)
+        self.data = data
+
+    def step_cost(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        raise NotImplementedError
+
+    def evaluate(self, candidate: SequencePlan) -> float:
+        total, assembled, prev = 0.0, frozenset(), None
+        for s in candidate.steps:
+            total += self.step_cost(assembled, prev, s)
+            assembled, prev = assembled | {s.part}, s
+        return float(total)
+
+
+class SupportiveHolds(StepObjective):
+    """f1: steps whose held part precedes the inserted part (to be maximised)."""
+
+    def step_cost(self, assembled, prev, step) -> float:
+        return float(step.held is not None and step.held in self.data.before[step.part])
+
+
+class HoldSwitches(StepObjective):
+    """f2: changes of the holding grasp between consecutive holding steps."""
+
+    def step_cost(self, assembled, prev, step) -> float:
+        if prev is None or step.hold is None:
+            return 0.0
+        return float(prev.hold is not None and prev.hold != step.hold)
+
+
+class AssemblingTorque(StepObjective):
+    """f3: the torque score (Eq. 4) of each step's assembling grasp."""
+
+    def step_cost(self, assembled, prev, step) -> float:
+        return self.data.assembling_option(step.part, step.grasp).torque
+
+
+class HoldContactRotation(StepObjective):
+    """f4: N_hold × geodesic angle between holding and assembling grasps (Eq. 5), to be
+    maximised."""
+
+    def step_cost(self, assembled, prev, step) -> float:
+        if step.held is None:
+            return 0.0
+        a = self.data.assembling_option(step.part, step.grasp)
+        h = self.data.holding_option(step.held, int(step.hold_grasp))  # type: ignore[arg-type]
+        return h.contacts * rotation_distance(h.R_world_tcp, a.R_world_tcp)
+
+
+def default_objective(data: SequenceData) -> Lexicographic:
+    """Φ of Eq. 2: max f1, then min f2, then min f3, then max f4."""
+    return Lexicographic(
+        [
+            Maximize(SupportiveHolds(data, "f1_supportive_holds")),
+            HoldSwitches(data, "f2_hold_switches"),
+            AssemblingTorque(data, "f3_torque"),
+            Maximize(HoldContactRotation(data, "f4_hold_contact_rotation")),
+        ],
+        tol=1e-9,
+    )
+
+
+def sequence_problem(data: SequenceData, objective: Any = None) -> Problem:
+    """The sequence-grasp program with its standard constraints."""
+    return Problem(
+        default_objective(data) if objective is None else objective,
+        (OrderRespectsPrecedence(data, "precedence"), ValidGrasps(data, "grasps")),
+    )
+
+
+def level_terms(objective: Any) -> list[list[tuple[float, StepObjective]]]:
+    """Per lexicographic level, its weighted step objectives."""
+    levels = objective.objectives if isinstance(objective, Lexicographic) else (objective,)
+    return [[(w, t) for w, t in level.terms()] for level in levels]  # type: ignore[misc]
+
+
+__all__: Sequence[str] = [
+    "AssemblingTorque",
+    "GraspOption",
+    "HoldContactRotation",
+    "HoldSwitches",
+    "InfeasibleSequence",
+    "OrderRespectsPrecedence",
+    "SequenceData",
+    "SequencePlan",
+    "Step",
+    "StepConstraint",
+    "StepObjective",
+    "SupportiveHolds",
+    "ValidGrasps",
+    "default_objective",
+    "level_terms",
+    "sequence_problem",
+]

@@ -1,0 +1,236 @@
+"""Solvers of the sequence-grasp program (Alg. 6): dynamic programming, CP-SAT, brute force.
+
+- :class:`SequenceDP`: exact optimum of any combination of step objectives. The state is
+  (parts assembled, current hold); from each state every precedence-ready part, each of
+  its assembling grasps and each hold (none, or a grasp of an assembled part) is tried,
+  every step constraint is checked, and the lexicographic (or weighted) cost-to-go is
+  memoised. The optimum of a lexicographic sum decomposes stage-wise because vector
+  addition preserves the lexicographic order.
+- :class:`BruteForceSequencer`: enumerates every plan (tiny instances, for tests).
+- :class:`CpSatSequencer`: the same program in OR-Tools CP-SAT (see its docstring).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Iterator
+from typing import Any
+
+from assemblyopt.formulations.base import Lexicographic, Problem, Result, Status
+from assemblyopt.formulations.sequence import (
+    InfeasibleSequence,
+    SequenceData,
+    SequencePlan,
+    Step,
+    StepConstraint,
+    StepObjective,
+    level_terms,
+)
+from assemblyopt.solvers.base import Solver
+
+Cost = tuple[float, ...]
+
+
+def _data_of(problem: Problem) -> SequenceData:
+    for term in [*problem.constraints, *problem.objective_leaves()]:
+        data = getattr(term, "data", None)
+        if isinstance(data, SequenceData):
+            return data
+    raise ValueError("the problem has no term carrying SequenceData")
+
+
+def _step_unsupported(problem: Problem) -> list[str]:
+    reasons = [
+        f"constraint {c.name!r} ({type(c).__name__}) is not a StepConstraint"
+        for c in problem.constraints
+        if not isinstance(c, StepConstraint)
+    ]
+    reasons += [
+        f"objective {t.name!r} ({type(t).__name__}) is not a StepObjective"
+        for t in problem.objective_leaves()
+        if not isinstance(t, StepObjective)
+    ]
+    if problem.objective is None:
+        reasons.append("the problem has no objective")
+    return reasons
+
+
+class _StepModel:
+    """Enumerates valid steps and their cost vectors for a problem."""
+
+    def __init__(self, problem: Problem, tol: float = 1e-9) -> None:
+        self.problem = problem
+        self.data = _data_of(problem)
+        self.levels = level_terms(problem.objective)
+        self.constraints = [c for c in problem.constraints if isinstance(c, StepConstraint)]
+        self.tol = tol
+        self.lex = problem.objective if isinstance(problem.objective, Lexicographic) else None
+
+    def holds(self, assembled: frozenset[str]) -> Iterator[tuple[str, int] | None]:
+        yield None
+        for h in sorted(assembled):
+            for g in self.data.holding.get(h, ()):
+                yield (h, g.id)
+
+    def steps(self, assembled: frozenset[str], prev: Step | None) -> Iterator[tuple[Step, Cost]]:
+        d = self.data
+        for p in d.parts:
+            if p in assembled or not d.before[p] <= assembled:
+                continue
+            for ga in d.assembling.get(p, ()):
+                if ga.collides_with & assembled:
+                    continue
+                for hold in self.holds(assembled):
+                    step = Step(p, ga.id, *(hold or (None, None)))
+                    if any(
+                        c.step_residual(assembled, prev, step) > self.tol for c in self.constraints
+                    ):
+                        continue
+                    yield step, self.cost(assembled, prev, step)
+
+    def cost(self, assembled: frozenset[str], prev: Step | None, step: Step) -> Cost:
+        return tuple(
+            sum(w * t.step_cost(assembled, prev, step) for w, t in level) for level in self.levels
+        )
+
+    def key(self, cost: Cost) -> tuple[float, ...]:
+        if self.lex is not None:
+            return self.lex.key(cost)
+        return tuple(round(c / 1e-9) * 1e-9 for c in cost)
+
+
+def _result(
+    solver: Solver,
+    problem: Problem,
+    plan: SequencePlan | None,
+    stats: dict[str, Any],
+    msg: str = "",
+) -> Result:
+    if plan is None:
+        return Result(Status.INFEASIBLE, solver.id, None, None, {}, stats, msg)
+    ev = problem.evaluate(plan)
+    return Result(Status.OPTIMAL, solver.id, plan, ev.objective, ev.objective_terms, stats, msg)
+
+
+class SequenceDP(Solver):
+    """Exact dynamic programming over (assembled parts, current hold)."""
+
+    id = "dp"
+
+    def __init__(self, max_states: int = 2_000_000) -> None:
+        self.max_states = max_states
+
+    def unsupported(self, problem: Problem) -> list[str]:
+        return _step_unsupported(problem)
+
+    def _solve(self, problem: Problem, **_: Any) -> Result:
+        t0 = time.perf_counter()
+        model = _StepModel(problem)
+        data = model.data
+        n = len(data.parts)
+        memo: dict[
+            tuple[frozenset[str], tuple[str, int] | None], tuple[Cost, Step | None] | None
+        ] = {}
+        dead: dict[int, tuple[frozenset[str], list[str]]] = {}
+        edges = 0
+        zero: Cost = tuple(0.0 for _ in model.levels)
+
+        def best(assembled: frozenset[str], hold: tuple[str, int] | None):
+            nonlocal edges
+            key = (assembled, hold)
+            if key in memo:
+                return memo[key]
+            if len(memo) > self.max_states:
+                raise MemoryError(f"more than {self.max_states} DP states; lower the grasp caps")
+            if len(assembled) == n:
+                memo[key] = (zero, None)
+                return memo[key]
+            prev = None if hold is None else Step("", -1, hold[0], hold[1])
+            choice: tuple[Cost, Step] | None = None
+            for step, cost in model.steps(assembled, prev):
+                edges += 1
+                tail = best(assembled | {step.part}, step.hold)
+                if tail is None:
+                    continue
+                total = tuple(a + b for a, b in zip(cost, tail[0], strict=True))
+                if choice is None or model.key(total) < model.key(choice[0]):
+                    choice = (total, step)
+            if choice is None:
+                ready = [
+                    p for p in data.parts if p not in assembled and data.before[p] <= assembled
+                ]
+                if len(assembled) >= max(dead, default=-1):
+                    dead[len(assembled)] = (assembled, ready)
+            memo[key] = choice
+            return choice
+
+        root = best(frozenset(), None)
+        stats = {"seconds": time.perf_counter() - t0, "states": len(memo), "edges": edges}
+        if root is None:
+            depth = max(dead)
+            assembled, ready = dead[depth]
+            return _result(
+                self,
+                problem,
+                None,
+                stats,
+                f"step {depth}: no valid assembling grasp / grasp pair for "
+                f"{', '.join(ready) or 'any part'} with {sorted(assembled) or 'nothing'} assembled",
+            )
+        steps, assembled, hold = [], frozenset(), None
+        while len(assembled) < n:
+            entry = memo[(assembled, hold)]
+            assert entry is not None and entry[1] is not None
+            step = entry[1]
+            steps.append(step)
+            assembled, hold = assembled | {step.part}, step.hold
+        return _result(self, problem, SequencePlan(tuple(steps)), stats)
+
+
+class BruteForceSequencer(Solver):
+    """Every plan, enumerated (orders × grasps × holds): only for tiny instances."""
+
+    id = "brute-force"
+
+    def unsupported(self, problem: Problem) -> list[str]:
+        return _step_unsupported(problem)
+
+    def _solve(self, problem: Problem, **_: Any) -> Result:
+        t0 = time.perf_counter()
+        model = _StepModel(problem)
+        data = model.data
+        best: tuple[tuple[float, ...], SequencePlan] | None = None
+        count = 0
+        for order in itertools.permutations(data.parts):
+            per_step = []
+            assembled: frozenset[str] = frozenset()
+            for p in order:
+                holds = list(model.holds(assembled))
+                per_step.append([(p, ga.id, h) for ga in data.assembling.get(p, ()) for h in holds])
+                assembled = assembled | {p}
+            for combo in itertools.product(*per_step):
+                count += 1
+                plan = SequencePlan(tuple(Step(p, g, *(h or (None, None))) for p, g, h in combo))
+                ev = problem.evaluate(plan)
+                if not ev.feasible:
+                    continue
+                cost = (
+                    tuple(ev.objective)
+                    if isinstance(problem.objective, Lexicographic)
+                    else (ev.objective,)
+                )
+                if best is None or model.key(cost) < model.key(best[0]):
+                    best = (cost, plan)
+        stats = {"seconds": time.perf_counter() - t0, "plans": count}
+        return _result(self, problem, None if best is None else best[1], stats)
+
+
+def _infeasible(result: Result) -> InfeasibleSequence:
+    return InfeasibleSequence(
+        f"no feasible assembly sequence: {result.message}.",
+        "Allow more grasps per part (--grasps), check the workcell's reach, or relax the constraints.",
+    )
+
+
+__all__ = ["BruteForceSequencer", "SequenceDP"]

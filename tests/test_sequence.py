@@ -1,0 +1,142 @@
+"""Sequence-grasp optimisation: DP vs brute force (and CP-SAT) on random instances."""
+
+import itertools
+
+import numpy as np
+import pytest
+from assemblyopt.formulations.base import Lexicographic, Maximize, Status
+from assemblyopt.formulations.sequence import (
+    GraspOption,
+    SequenceData,
+    StepObjective,
+    default_objective,
+    sequence_problem,
+)
+from assemblyopt.solvers.sequence import BruteForceSequencer, SequenceDP
+from scipy.spatial.transform import Rotation
+
+
+def random_instance(seed: int, n_parts: int = 4) -> SequenceData:
+    rng = np.random.default_rng(seed)
+    parts = tuple(f"p{i}" for i in range(n_parts))
+    before = {p: set() for p in parts}
+    for i, j in itertools.combinations(range(n_parts), 2):
+        if rng.random() < 0.3:
+            before[parts[j]].add(parts[i])
+    for p in parts:  # transitive closure
+        stack = list(before[p])
+        while stack:
+            q = stack.pop()
+            for r in before[q] - before[p]:
+                before[p].add(r)
+                stack.append(r)
+    rots = Rotation.random(4 * n_parts, random_state=seed).as_matrix()
+    k = iter(range(4 * n_parts))
+    assembling, holding = {}, {}
+    for p in parts:
+        others = [q for q in parts if q != p and q not in before[p]]
+        assembling[p] = tuple(
+            GraspOption(
+                g,
+                frozenset(q for q in others if rng.random() < 0.25),
+                torque=float(rng.integers(0, 5)),
+                R_world_tcp=rots[next(k)],
+            )
+            for g in range(2)
+        )
+        holding[p] = tuple(
+            GraspOption(
+                10 + g,
+                frozenset(q for q in others if rng.random() < 0.15),
+                blocks=frozenset(q for q in parts if q != p and rng.random() < 0.15),
+                R_world_tcp=rots[next(k)],
+                contacts=int(rng.integers(1, 20)),
+            )
+            for g in range(2)
+        )
+    pairs = {
+        (a, h): frozenset(
+            (ga.id, gh.id) for ga in assembling[a] for gh in holding[h] if rng.random() < 0.7
+        )
+        for a in parts
+        for h in parts
+        if a != h
+    }
+    return SequenceData(
+        parts, {p: frozenset(v) for p, v in before.items()}, assembling, holding, pairs
+    )
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_dp_matches_brute_force(seed):
+    data = random_instance(seed)
+    problem = sequence_problem(data)
+    dp = SequenceDP().solve(problem)
+    bf = BruteForceSequencer().solve(problem)
+    assert dp.status == bf.status
+    if dp.success:
+        assert np.allclose(dp.cost, bf.cost, atol=1e-9)
+        assert problem.evaluate(dp.solution).feasible
+        assert dp.stats["states"] > 0 and dp.stats["edges"] > 0
+
+
+def test_user_objective_changes_the_solution():
+    """ "Keep holding one part all the way": penalise every change of the held part."""
+
+    class KeepHolding(StepObjective):
+        def step_cost(self, assembled, prev, step):
+            if prev is None or prev.held is None:
+                return 0.0
+            return float(step.held != prev.held)
+
+    for seed in range(30):
+        data = random_instance(seed)
+        base = default_objective(data)
+        plain = SequenceDP().solve(sequence_problem(data, base))
+        if not plain.success:
+            continue
+        keep = KeepHolding(data, "keep_holding")
+        if keep.evaluate(plain.solution) == 0:
+            continue
+        lex = Lexicographic([keep, *base.objectives])
+        steady = SequenceDP().solve(sequence_problem(data, lex))
+        assert steady.success
+        assert keep.evaluate(steady.solution) < keep.evaluate(plain.solution)
+        assert steady.cost[0] == BruteForceSequencer().solve(sequence_problem(data, lex)).cost[0]
+        return
+    pytest.skip("no random instance where the default plan switches the held part")
+
+
+def test_infeasible_instance_names_step_and_part():
+    data = random_instance(1, n_parts=3)
+    # p1 can only be inserted with a grasp that hits every other part
+    blocked = tuple(
+        GraspOption(g.id, frozenset(data.parts) - {"p1"}) for g in data.assembling["p1"]
+    )
+    data = SequenceData(
+        data.parts,
+        {"p0": frozenset(), "p1": frozenset({"p0"}), "p2": frozenset()},
+        {**data.assembling, "p1": blocked},
+        data.holding,
+        data.pairs,
+    )
+    res = SequenceDP().solve(sequence_problem(data))
+    assert res.status is Status.INFEASIBLE
+    assert "p1" in res.message and "step" in res.message
+
+
+def test_weighted_sum_and_unsupported_term():
+    data = random_instance(3)
+    objective = default_objective(data)
+    weighted = objective.weighted([100.0, 10.0, 1.0, 0.1])
+    res = SequenceDP().solve(sequence_problem(data, weighted))
+    assert res.success
+
+    from assemblyopt.formulations.base import Objective
+
+    class NotStepwise(Objective):
+        def evaluate(self, plan):
+            return 0.0
+
+    bad = SequenceDP().solve(sequence_problem(data, Maximize(NotStepwise("global_term"))))
+    assert bad.status is Status.UNSUPPORTED and "global_term" in bad.message
