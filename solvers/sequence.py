@@ -226,11 +226,243 @@ class BruteForceSequencer(Solver):
         return _result(self, problem, None if best is None else best[1], stats)
 
 
-def _infeasible(result: Result) -> InfeasibleSequence:
+class CpSatSequencer(Solver):
+    """The sequence program in OR-Tools CP-SAT, lexicographic levels solved in order.
+
+    Booleans ``x[p,k]`` (part p at step k), ``a[p,g]`` (assembling grasp), ``h[k,q,g]``
+    (hold at step k); precedence on the positions; conditional collisions, blocking and
+    grasp pairs as implications; f1, f2 and f4 through product booleans. Each level is
+    minimised with the earlier levels fixed at their optimum. Costs are scaled to
+    integers (``scale``). Only the built-in terms have a linear lowering; any other term
+    is refused by name.
+    """
+
+    id = "cpsat"
+    LOWERED = ("SupportiveHolds", "HoldSwitches", "AssemblingTorque", "HoldContactRotation")
+
+    def __init__(self, time_limit_s: float = 30.0, workers: int = 2, scale: float = 1e6) -> None:
+        self.time_limit_s = time_limit_s
+        self.workers = workers
+        self.scale = scale
+
+    def unsupported(self, problem: Problem) -> list[str]:
+        from assemblyopt.formulations.sequence import OrderRespectsPrecedence, ValidGrasps
+
+        reasons = [
+            f"constraint {c.name!r} ({type(c).__name__}) has no CP-SAT lowering"
+            for c in problem.constraints
+            if not isinstance(c, OrderRespectsPrecedence | ValidGrasps)
+        ]
+        reasons += [
+            f"objective {t.name!r} ({type(t).__name__}) has no linear lowering for CP-SAT; "
+            "use SequenceDP"
+            for t in problem.objective_leaves()
+            if type(t).__name__ not in self.LOWERED
+        ]
+        if problem.objective is None:
+            reasons.append("the problem has no objective")
+        return reasons
+
+    def _solve(self, problem: Problem, **_: Any) -> Result:
+        from ortools.sat.python import cp_model
+
+        t0 = time.perf_counter()
+        d = _data_of(problem)
+        parts = list(d.parts)
+        n = len(parts)
+        m = cp_model.CpModel()
+        K = range(n)
+        x = {(p, k): m.NewBoolVar(f"x[{p},{k}]") for p in parts for k in K}
+        a = {
+            (p, g.id): m.NewBoolVar(f"a[{p},{g.id}]")
+            for p in parts
+            for g in d.assembling.get(p, ())
+        }
+        h = {
+            (k, q, g.id): m.NewBoolVar(f"h[{k},{q},{g.id}]")
+            for k in K
+            for q in parts
+            for g in d.holding.get(q, ())
+        }
+        pos = {p: sum(k * x[(p, k)] for k in K) for p in parts}
+        for p in parts:
+            m.AddExactlyOne(x[(p, k)] for k in K)
+            options = [a[(p, g.id)] for g in d.assembling.get(p, ())]
+            if not options:
+                return _result(
+                    self, problem, None, {"seconds": 0.0}, f"no assembling grasp for {p}"
+                )
+            m.AddExactlyOne(options)
+            for u in d.before[p]:
+                m.Add(pos[u] < pos[p])
+        for k in K:
+            m.AddExactlyOne(x[(p, k)] for p in parts)
+            m.AddAtMostOne(v for (kk, _, _), v in h.items() if kk == k)
+        order: dict[tuple[str, str], Any] = {}
+
+        def before_lit(r: str, p: str):
+            if (r, p) not in order:
+                o = m.NewBoolVar(f"o[{r}<{p}]")
+                m.Add(pos[r] < pos[p]).OnlyEnforceIf(o)
+                m.Add(pos[r] > pos[p]).OnlyEnforceIf(o.Not())
+                order[(r, p)] = o
+            return order[(r, p)]
+
+        for p in parts:
+            for g in d.assembling.get(p, ()):
+                for r in g.collides_with:
+                    m.AddBoolOr([a[(p, g.id)].Not(), before_lit(r, p).Not()])
+        for (k, q, gid), v in h.items():
+            g = d.holding_option(q, gid)
+            assert g is not None
+            m.Add(pos[q] <= k - 1).OnlyEnforceIf(v)
+            for r in g.collides_with:
+                m.Add(pos[r] >= k + 1).OnlyEnforceIf(v)
+            for p in parts:
+                if p == q:
+                    continue
+                if p in g.blocks:
+                    m.AddBoolOr([v.Not(), x[(p, k)].Not()])
+                    continue
+                valid = [
+                    a[(p, ga)]
+                    for ga, gh in d.pairs.get((p, q), frozenset())
+                    if gh == gid and (p, ga) in a
+                ]
+                if valid:
+                    m.AddBoolOr([v.Not(), x[(p, k)].Not(), *valid])
+                else:
+                    m.AddBoolOr([v.Not(), x[(p, k)].Not()])
+        held_q = {
+            (k, q): sum(v for (kk, qq, _), v in h.items() if kk == k and qq == q)
+            for k in K
+            for q in parts
+        }
+        cache: dict[str, Any] = {}
+
+        def lowered(term: StepObjective) -> Any:
+            name = type(term).__name__
+            if name in cache:
+                return cache[name]
+            if name == "AssemblingTorque":
+                expr = sum(
+                    round(self.scale * g.torque) * a[(p, g.id)]
+                    for p in parts
+                    for g in d.assembling[p]
+                )
+            elif name == "SupportiveHolds":
+                terms = []
+                for k in K:
+                    for p in parts:
+                        for q in d.before[p]:
+                            y = m.NewBoolVar("")
+                            m.Add(y <= x[(p, k)])
+                            m.Add(y <= held_q[(k, q)])
+                            m.Add(y >= x[(p, k)] + held_q[(k, q)] - 1)
+                            terms.append(y)
+                expr = round(self.scale) * sum(terms)
+            elif name == "HoldSwitches":
+                terms = []
+                for k in range(1, n):
+                    s = m.NewBoolVar(f"switch[{k}]")
+                    for (kk, q, gid), v in h.items():
+                        if kk != k:
+                            continue
+                        others = [
+                            w
+                            for (k2, q2, g2), w in h.items()
+                            if k2 == k - 1 and (q2, g2) != (q, gid)
+                        ]
+                        if others:
+                            m.Add(s >= v + sum(others) - 1)
+                    terms.append(s)
+                expr = round(self.scale) * sum(terms)
+            else:  # HoldContactRotation
+                from assemblyopt.geometry import rotation_distance
+
+                terms = []
+                for (k, q, gid), v in h.items():
+                    gh = d.holding_option(q, gid)
+                    assert gh is not None
+                    for p in parts:
+                        if p == q:
+                            continue
+                        for ga in d.assembling.get(p, ()):
+                            c = round(
+                                self.scale
+                                * gh.contacts
+                                * rotation_distance(gh.R_world_tcp, ga.R_world_tcp)
+                            )
+                            if c == 0:
+                                continue
+                            z = m.NewBoolVar("")
+                            m.Add(z <= v)
+                            m.Add(z <= x[(p, k)])
+                            m.Add(z <= a[(p, ga.id)])
+                            m.Add(z >= v + x[(p, k)] + a[(p, ga.id)] - 2)
+                            terms.append(c * z)
+                expr = sum(terms)
+            cache[name] = expr
+            return expr
+
+        levels = level_terms(problem.objective)
+        solver = cp_model.CpSolver()
+        solver.parameters.num_workers = self.workers
+        solver.parameters.max_time_in_seconds = self.time_limit_s
+        status_names = []
+        optimal = True
+        for level in levels:
+            obj = sum(
+                round(w) * lowered(t) if float(w).is_integer() else w * lowered(t) for w, t in level
+            )
+            m.Minimize(obj)
+            status = solver.Solve(m)
+            status_names.append(solver.StatusName(status))
+            if status not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
+                stats = {"seconds": time.perf_counter() - t0, "levels": status_names}
+                return _result(self, problem, None, stats, f"CP-SAT: {solver.StatusName(status)}")
+            optimal &= status == cp_model.OPTIMAL
+            value = int(round(solver.ObjectiveValue()))
+            m.Add(obj <= value)  # keep this level's optimum while optimising the next
+            hint_vars = list(x.values()) + list(a.values()) + list(h.values())
+            m.ClearHints()
+            for var in hint_vars:
+                m.AddHint(var, solver.Value(var))
+        steps = []
+        for k in K:
+            p = next(p for p in parts if solver.Value(x[(p, k)]))
+            g = next(g.id for g in d.assembling[p] if solver.Value(a[(p, g.id)]))
+            hold = next(
+                ((q, gid) for (kk, q, gid), v in h.items() if kk == k and solver.Value(v)), None
+            )
+            steps.append(Step(p, g, *(hold or (None, None))))
+        stats = {
+            "seconds": time.perf_counter() - t0,
+            "levels": status_names,
+            "variables": len(m.Proto().variables),
+            "constraints": len(m.Proto().constraints),
+        }
+        res = _result(self, problem, SequencePlan(tuple(steps)), stats)
+        if not optimal:
+            res = Result(
+                Status.FEASIBLE,
+                res.solver,
+                res.solution,
+                res.cost,
+                res.values,
+                res.stats,
+                "time limit",
+            )
+        return res
+
+
+def infeasible_error(result: Result) -> InfeasibleSequence:
+    """The typed error for an infeasible sequence result."""
     return InfeasibleSequence(
         f"no feasible assembly sequence: {result.message}.",
-        "Allow more grasps per part (--grasps), check the workcell's reach, or relax the constraints.",
+        "Allow more grasps per part (--grasps), check the workcell's reach, or relax "
+        "the constraints.",
     )
 
 
-__all__ = ["BruteForceSequencer", "SequenceDP"]
+__all__ = ["BruteForceSequencer", "CpSatSequencer", "SequenceDP", "infeasible_error"]

@@ -12,7 +12,7 @@ from assemblyopt.formulations.sequence import (
     default_objective,
     sequence_problem,
 )
-from assemblyopt.solvers.sequence import BruteForceSequencer, SequenceDP
+from assemblyopt.solvers.sequence import BruteForceSequencer, CpSatSequencer, SequenceDP
 from scipy.spatial.transform import Rotation
 
 
@@ -73,9 +73,12 @@ def test_dp_matches_brute_force(seed):
     problem = sequence_problem(data)
     dp = SequenceDP().solve(problem)
     bf = BruteForceSequencer().solve(problem)
+    cp = CpSatSequencer().solve(problem)
     assert dp.status == bf.status
+    assert cp.success == dp.success
     if dp.success:
         assert np.allclose(dp.cost, bf.cost, atol=1e-9)
+        assert np.allclose(cp.cost, dp.cost, atol=1e-5)  # CP-SAT costs scaled to 1e-6
         assert problem.evaluate(dp.solution).feasible
         assert dp.stats["states"] > 0 and dp.stats["edges"] > 0
 
@@ -140,3 +143,12 @@ def test_weighted_sum_and_unsupported_term():
 
     bad = SequenceDP().solve(sequence_problem(data, Maximize(NotStepwise("global_term"))))
     assert bad.status is Status.UNSUPPORTED and "global_term" in bad.message
+
+    # a user step objective: DP takes it, CP-SAT says it has no linear lowering
+    class Custom(StepObjective):
+        def step_cost(self, assembled, prev, step):
+            return 0.0
+
+    refused = CpSatSequencer().solve(sequence_problem(data, Custom(data, "my_term")))
+    assert refused.status is Status.UNSUPPORTED and "my_term" in refused.message
+    assert SequenceDP().solve(sequence_problem(data, Custom(data, "my_term"))).success
