@@ -244,6 +244,36 @@ def cmd_grasps(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_sequence(args: argparse.Namespace) -> int:
+    from assemblyopt.solvers.pipeline import sequence_stage
+
+    out = Path(args.dir)
+    _, result, data = sequence_stage(out, args.solver, args.assembling_grasps, args.holding_grasps)
+    table = Table(title="sequence (insertion order)", title_justify="left")
+    levels = data["objective"]["levels"]
+    for col in ("step", "part", "grasp", "held", "hold grasp", *levels):
+        table.add_column(col)
+    for i, s in enumerate(data["steps"]):
+        table.add_row(
+            str(i),
+            s["part"],
+            str(s["assembling_grasp"]["id"]),
+            s["held"] or "-",
+            "-" if s["holding_grasp"] is None else str(s["holding_grasp"]["id"]),
+            *(f"{v:.3g}" for v in s["objective"]),
+        )
+    console.print(table)
+    totals = ", ".join(
+        f"{n} {v:.4g}" for n, v in zip(levels, data["objective"]["totals"], strict=True)
+    )
+    st = data["solver"]
+    console.print(
+        f"{st['id']} ({st['status']}) in {st['seconds']:.2f} s; totals: {totals}; "
+        f"wrote {out / 'sequence.json'}"
+    )
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="assemblyopt", description="Dual-arm robotic assembly planning."
@@ -279,6 +309,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_grasps)
+
+    p = sub.add_parser("sequence", help="optimal assembly-hold sequence and grasps (Alg. 6)")
+    p.add_argument("dir", help="folder with precedence.json and grasps.json")
+    p.add_argument("--solver", default="dp", choices=["dp", "cpsat"])
+    p.add_argument("--assembling-grasps", type=int, default=10, help="kept per part (lowest f3)")
+    p.add_argument("--holding-grasps", type=int, default=5, help="kept per part (most contacts)")
+    p.set_defaults(func=cmd_sequence)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")
     p.add_argument("name", nargs="?", help="one preset or a workcell file")

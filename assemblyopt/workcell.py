@@ -16,7 +16,14 @@ import numpy as np
 import yaml
 
 from assemblyopt.errors import ConfigError, UnknownRobot, UnknownWorkcell, WorkcellError
-from assemblyopt.geometry import Mat4, make_pose, matrix_from_quat_wxyz, rot_z, rpy_matrix
+from assemblyopt.geometry import (
+    Mat4,
+    make_pose,
+    matrix_from_quat_wxyz,
+    pose_to_json,
+    rot_z,
+    rpy_matrix,
+)
 from assemblyopt.robots import (
     GenericGripperGeometry,
     GripperSpec,
@@ -132,7 +139,12 @@ class Workcell:
 
     def summary(self) -> dict[str, Any]:
         """Plain-data description (for the CLI and plan files)."""
-        out: dict[str, Any] = {"name": self.name, "source": self.spec.source, "arms": {}}
+        out: dict[str, Any] = {
+            "name": self.name,
+            "source": self.spec.source,
+            "T_world_assembly": pose_to_json(self.T_world_assembly),
+            "arms": {},
+        }
         for role, r in self.robots.items():
             g = r.spec.gripper
             out["arms"][role] = {

@@ -74,51 +74,62 @@ class SequenceData:
         cls,
         assembly: Any,
         graph: Any,
-        grasps: Any,
+        grasps: Mapping[str, Any],
         T_world_assembly: NDArray | None = None,
         max_assembling: int = 10,
         max_holding: int = 5,
     ) -> SequenceData:
-        """From an Assembly, its PrecedenceGraph and a GraspResult.
+        """From an Assembly, its PrecedenceGraph and the grasp stage's ``grasps.json`` data.
 
         Keeps the ``max_assembling`` assembling grasps of lowest torque score and the
         ``max_holding`` holding grasps with the most pad contacts per part (the search is
         exact over what is kept).
         """
+        from assemblyopt.grasp import Grasp
+
         T0 = np.eye(4) if T_world_assembly is None else np.asarray(T_world_assembly)
         assembling, holding = {}, {}
         for p in assembly.part_ids:
-            pg = grasps.parts[p]
+            entry = grasps["parts"][p]
+            cands = {c["id"]: Grasp.from_json(c) for c in entry["candidates"]}
             d = graph.paths[p].insertion_direction
-            opts = [
-                GraspOption(
-                    id=f.grasp.id,
-                    collides_with=frozenset(f.collides_with),
-                    torque=torque_score(assembly, p, f.grasp.pad_points_m, d, graph),
-                    R_world_tcp=(T0 @ f.grasp.T_part_tcp)[:3, :3],
-                    contacts=len(f.grasp.pad_points_m),
+            opts = []
+            for f in entry["assembling"]:
+                g = cands[f["grasp"]]
+                opts.append(
+                    GraspOption(
+                        id=g.id,
+                        collides_with=frozenset(f["collides_with"]),
+                        torque=torque_score(assembly, p, g.pad_points_m, d, graph),
+                        R_world_tcp=(T0 @ g.T_part_tcp)[:3, :3],
+                        contacts=len(g.pad_points_m),
+                    )
                 )
-                for f in pg.assembling
-            ]
             assembling[p] = tuple(
                 sorted(opts, key=lambda g: (round(g.torque, 9), g.id))[:max_assembling]
             )
-            hopts = [
-                GraspOption(
-                    id=f.grasp.id,
-                    collides_with=frozenset(f.collides_with),
-                    blocks=frozenset(f.blocks_insertion_of),
-                    R_world_tcp=(T0 @ f.grasp.T_part_tcp)[:3, :3],
-                    contacts=len(f.grasp.pad_points_m),
+            hopts = []
+            for f in entry["holding"]:
+                g = cands[f["grasp"]]
+                hopts.append(
+                    GraspOption(
+                        id=g.id,
+                        collides_with=frozenset(f["collides_with"]),
+                        blocks=frozenset(f["blocks_insertion_of"]),
+                        R_world_tcp=(T0 @ g.T_part_tcp)[:3, :3],
+                        contacts=len(g.pad_points_m),
+                    )
                 )
-                for f in pg.holding
-            ]
             holding[p] = tuple(sorted(hopts, key=lambda g: (-g.contacts, g.id))[:max_holding])
         kept_a = {p: {g.id for g in v} for p, v in assembling.items()}
         kept_h = {p: {g.id for g in v} for p, v in holding.items()}
         pairs = {
-            (a, h): frozenset((ga, gh) for ga, gh in lst if ga in kept_a[a] and gh in kept_h[h])
-            for (a, h), lst in grasps.pairs.items()
+            (e["assemble"], e["hold"]): frozenset(
+                (ga, gh)
+                for ga, gh in e["grasps"]
+                if ga in kept_a[e["assemble"]] and gh in kept_h[e["hold"]]
+            )
+            for e in grasps["pairs"]
         }
         return cls(
             parts=tuple(assembly.part_ids),

@@ -116,3 +116,93 @@ def grasps_stage(
     }
     write_json_atomic(out / "grasps.json", data)
     return result, data
+
+
+def sequence_stage(
+    out: Path,
+    solver_name: str = "dp",
+    max_assembling: int = 10,
+    max_holding: int = 5,
+) -> tuple[Any, Any, dict[str, Any]]:
+    """Read precedence.json and grasps.json from ``out``; solve; write sequence.json.
+
+    Returns (problem, result, data written).
+    """
+    from assemblyopt.formulations.sequence import SequenceData, sequence_problem
+    from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP, infeasible_error
+
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.errors import ConfigError
+    from assemblyopt.geometry import pose_from_json
+    from assemblyopt.io import write_json_atomic
+
+    files = {name: out / f"{name}.json" for name in ("precedence", "grasps")}
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        raise ConfigError(
+            f"missing stage outputs: {', '.join(missing)}.",
+            f"Run `assemblyopt precedence` and `assemblyopt grasps` with --out {out} first.",
+        )
+    grasps = json.loads(files["grasps"].read_text())
+    graph = PrecedenceGraph.from_json(json.loads(files["precedence"].read_text()))
+    record = grasps["assembly"]
+    asm = load_assembly(record["source"], units=record["unit_scale"])
+    base = grasps["workcell"].get("T_world_assembly")
+    T_world_asm = None if base is None else pose_from_json(base)
+    data = SequenceData.from_stages(asm, graph, grasps, T_world_asm, max_assembling, max_holding)
+    problem = sequence_problem(data)
+    solvers = {"dp": SequenceDP, "cpsat": CpSatSequencer}
+    if solver_name not in solvers:
+        raise ConfigError(f"unknown solver {solver_name!r}.", f"Use one of {', '.join(solvers)}.")
+    result = solvers[solver_name]().solve(problem)
+    if not result.success:
+        raise infeasible_error(result)
+    plan = result.solution
+    lex = problem.objective
+    steps = []
+    assembled: frozenset[str] = frozenset()
+    prev = None
+    cands = {p: {c["id"]: c for c in v["candidates"]} for p, v in grasps["parts"].items()}
+    feas_a = {p: {f["grasp"]: f for f in v["assembling"]} for p, v in grasps["parts"].items()}
+    feas_h = {p: {f["grasp"]: f for f in v["holding"]} for p, v in grasps["parts"].items()}
+    for s in plan.steps:
+        vector = [
+            sum(w * t.step_cost(assembled, prev, s) for w, t in level.terms())
+            for level in lex.objectives
+        ]
+        steps.append(
+            {
+                "part": s.part,
+                "assembling_grasp": {
+                    "id": s.grasp,
+                    "T_part_tcp": cands[s.part][s.grasp]["T_part_tcp"],
+                    "aperture_m": feas_a[s.part][s.grasp]["aperture_m"],
+                },
+                "held": s.held,
+                "holding_grasp": None
+                if s.held is None
+                else {
+                    "id": s.hold_grasp,
+                    "T_part_tcp": cands[s.held][s.hold_grasp]["T_part_tcp"],
+                    "aperture_m": feas_h[s.held][s.hold_grasp]["aperture_m"],
+                },
+                "objective": vector,
+            }
+        )
+        assembled, prev = assembled | {s.part}, s
+    written = {
+        "format": "assemblyopt.sequence/1",
+        "created_by": __version__,
+        "assembly": record,
+        "objective": {
+            "combination": "lexicographic",
+            "levels": [o.name for o in lex.objectives],
+            "totals": [float(v) for v in result.cost],
+            "terms": dict(result.values),
+        },
+        "steps": steps,
+        "solver": {"id": result.solver, "status": result.status.value, **result.stats},
+        "caps": {"assembling_grasps": max_assembling, "holding_grasps": max_holding},
+    }
+    write_json_atomic(out / "sequence.json", written)
+    return problem, result, written

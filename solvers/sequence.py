@@ -232,15 +232,15 @@ class CpSatSequencer(Solver):
     Booleans ``x[p,k]`` (part p at step k), ``a[p,g]`` (assembling grasp), ``h[k,q,g]``
     (hold at step k); precedence on the positions; conditional collisions, blocking and
     grasp pairs as implications; f1, f2 and f4 through product booleans. Each level is
-    minimised with the earlier levels fixed at their optimum. Costs are scaled to
-    integers (``scale``). Only the built-in terms have a linear lowering; any other term
+    minimised with the earlier levels fixed at their optimum. Each level's costs are scaled
+    to integers, its largest coefficient to ``scale`` (integral costs stay exact). Only the built-in terms have a linear lowering; any other term
     is refused by name.
     """
 
     id = "cpsat"
     LOWERED = ("SupportiveHolds", "HoldSwitches", "AssemblingTorque", "HoldContactRotation")
 
-    def __init__(self, time_limit_s: float = 30.0, workers: int = 2, scale: float = 1e6) -> None:
+    def __init__(self, time_limit_s: float = 30.0, workers: int = 2, scale: float = 1e7) -> None:
         self.time_limit_s = time_limit_s
         self.workers = workers
         self.scale = scale
@@ -338,20 +338,17 @@ class CpSatSequencer(Solver):
             for k in K
             for q in parts
         }
-        cache: dict[str, Any] = {}
+        cache: dict[str, list[tuple[float, Any]]] = {}
 
-        def lowered(term: StepObjective) -> Any:
+        def lowered(term: StepObjective) -> list[tuple[float, Any]]:
+            """The term as (float coefficient, boolean) pairs."""
             name = type(term).__name__
             if name in cache:
                 return cache[name]
+            pairs: list[tuple[float, Any]] = []
             if name == "AssemblingTorque":
-                expr = sum(
-                    round(self.scale * g.torque) * a[(p, g.id)]
-                    for p in parts
-                    for g in d.assembling[p]
-                )
+                pairs = [(g.torque, a[(p, g.id)]) for p in parts for g in d.assembling[p]]
             elif name == "SupportiveHolds":
-                terms = []
                 for k in K:
                     for p in parts:
                         for q in d.before[p]:
@@ -359,12 +356,10 @@ class CpSatSequencer(Solver):
                             m.Add(y <= x[(p, k)])
                             m.Add(y <= held_q[(k, q)])
                             m.Add(y >= x[(p, k)] + held_q[(k, q)] - 1)
-                            terms.append(y)
-                expr = round(self.scale) * sum(terms)
+                            pairs.append((1.0, y))
             elif name == "HoldSwitches":
-                terms = []
                 for k in range(1, n):
-                    s = m.NewBoolVar(f"switch[{k}]")
+                    sw = m.NewBoolVar(f"switch[{k}]")
                     for (kk, q, gid), v in h.items():
                         if kk != k:
                             continue
@@ -374,13 +369,11 @@ class CpSatSequencer(Solver):
                             if k2 == k - 1 and (q2, g2) != (q, gid)
                         ]
                         if others:
-                            m.Add(s >= v + sum(others) - 1)
-                    terms.append(s)
-                expr = round(self.scale) * sum(terms)
+                            m.Add(sw >= v + sum(others) - 1)
+                    pairs.append((1.0, sw))
             else:  # HoldContactRotation
                 from assemblyopt.geometry import rotation_distance
 
-                terms = []
                 for (k, q, gid), v in h.items():
                     gh = d.holding_option(q, gid)
                     assert gh is not None
@@ -388,22 +381,17 @@ class CpSatSequencer(Solver):
                         if p == q:
                             continue
                         for ga in d.assembling.get(p, ()):
-                            c = round(
-                                self.scale
-                                * gh.contacts
-                                * rotation_distance(gh.R_world_tcp, ga.R_world_tcp)
-                            )
-                            if c == 0:
+                            c = gh.contacts * rotation_distance(gh.R_world_tcp, ga.R_world_tcp)
+                            if c == 0.0:
                                 continue
                             z = m.NewBoolVar("")
                             m.Add(z <= v)
                             m.Add(z <= x[(p, k)])
                             m.Add(z <= a[(p, ga.id)])
                             m.Add(z >= v + x[(p, k)] + a[(p, ga.id)] - 2)
-                            terms.append(c * z)
-                expr = sum(terms)
-            cache[name] = expr
-            return expr
+                            pairs.append((c, z))
+            cache[name] = pairs
+            return pairs
 
         levels = level_terms(problem.objective)
         solver = cp_model.CpSolver()
@@ -412,9 +400,12 @@ class CpSatSequencer(Solver):
         status_names = []
         optimal = True
         for level in levels:
-            obj = sum(
-                round(w) * lowered(t) if float(w).is_integer() else w * lowered(t) for w, t in level
-            )
+            weighted = [(w * c, v) for w, t in level for c, v in lowered(t)]
+            # integer coefficients: the largest maps to `scale`, integral costs stay exact
+            biggest = max((abs(c) for c, _ in weighted), default=0.0)
+            integral = all(float(c).is_integer() for c, _ in weighted)
+            factor = 1.0 if integral or biggest == 0.0 else self.scale / biggest
+            obj = sum(round(factor * c) * v for c, v in weighted)
             m.Minimize(obj)
             status = solver.Solve(m)
             status_names.append(solver.StatusName(status))
@@ -422,7 +413,7 @@ class CpSatSequencer(Solver):
                 stats = {"seconds": time.perf_counter() - t0, "levels": status_names}
                 return _result(self, problem, None, stats, f"CP-SAT: {solver.StatusName(status)}")
             optimal &= status == cp_model.OPTIMAL
-            value = int(round(solver.ObjectiveValue()))
+            value = round(solver.ObjectiveValue())
             m.Add(obj <= value)  # keep this level's optimum while optimising the next
             hint_vars = list(x.values()) + list(a.values()) + list(h.values())
             m.ClearHints()
