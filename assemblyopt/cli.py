@@ -248,7 +248,7 @@ def cmd_sequence(args: argparse.Namespace) -> int:
     from assemblyopt.solvers.pipeline import sequence_stage
 
     out = Path(args.dir)
-    _, result, data = sequence_stage(out, args.solver, args.assembling_grasps, args.holding_grasps)
+    _, _, data = sequence_stage(out, args.solver, args.assembling_grasps, args.holding_grasps)
     table = Table(title="sequence (insertion order)", title_justify="left")
     levels = data["objective"]["levels"]
     for col in ("step", "part", "grasp", "held", "hold grasp", *levels):

@@ -233,8 +233,8 @@ class CpSatSequencer(Solver):
     (hold at step k); precedence on the positions; conditional collisions, blocking and
     grasp pairs as implications; f1, f2 and f4 through product booleans. Each level is
     minimised with the earlier levels fixed at their optimum. Each level's costs are scaled
-    to integers, its largest coefficient to ``scale`` (integral costs stay exact). Only the built-in terms have a linear lowering; any other term
-    is refused by name.
+    to integers, its largest coefficient to ``scale`` (integral costs stay exact). Only the
+    built-in terms have a linear lowering; any other term is refused by name.
     """
 
     id = "cpsat"

@@ -136,6 +136,14 @@ def test_cli_grasps_writes_schema_valid_json(tmp_path, capsys):
     # a second run reads the precedence stage from the folder
     assert main(["grasps", "bundled:peg_beam", "--out", str(tmp_path), "--grasps", "5"]) == 0
     assert "read from" in capsys.readouterr().out
+    assert main(["sequence", str(tmp_path)]) == 0
+    seq = json.loads((tmp_path / "sequence.json").read_text())
+    order = [s["part"] for s in seq["steps"]]
+    assert order.index("beam") < order.index("peg_left") and order.index("post_left") < order.index(
+        "beam"
+    )
+    assert main(["sequence", str(tmp_path / "nowhere")]) == 1
+    assert "missing stage outputs" in capsys.readouterr().err
 
 
 @pytest.mark.shared
@@ -160,3 +168,13 @@ def test_shared_beam_every_part_has_grasps(tmp_path):
     data = json.loads((tmp_path / "grasps.json").read_text())
     for part, v in data["parts"].items():
         assert v["assembling"] and v["holding"], (part, v["explanation"])
+    # the sequence stage on the same folder: DP and CP-SAT reach the same objective
+    totals = {}
+    schema = json.loads(files("assemblyopt").joinpath("schemas/sequence.schema.json").read_text())
+    for solver in ("dp", "cpsat"):
+        assert main(["sequence", str(tmp_path), "--solver", solver]) == 0
+        seq = json.loads((tmp_path / "sequence.json").read_text())
+        jsonschema.validate(seq, schema)
+        assert sorted(s["part"] for s in seq["steps"]) == sorted(data["parts"])
+        totals[solver] = seq["objective"]["totals"]
+    assert np.allclose(totals["dp"], totals["cpsat"], rtol=1e-6, atol=1e-9)
