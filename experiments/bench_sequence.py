@@ -1,0 +1,96 @@
+"""Sequence benchmark: DP vs CP-SAT per assembly (time, objective, search size).
+
+Runs precedence and grasps (2 jobs) per assembly, then solves the same sequence program
+with both solvers. Writes ``experiments/results/sequence.json`` and ``sequence.md``.
+
+    .venv/bin/python experiments/bench_sequence.py [--assembling 10] [--holding 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from assemblyopt.formulations.sequence import SequenceData, sequence_problem
+from assemblyopt.solvers.grasps import plan_grasps
+from assemblyopt.solvers.precedence import plan_precedence
+from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP
+
+from assemblyopt.assembly import load_assembly
+from assemblyopt.io import write_json_atomic, write_text_atomic
+from assemblyopt.workcell import load_workcell
+
+ROOT = Path(__file__).resolve().parent
+SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--assembling", type=int, default=10, help="assembling grasps kept per part"
+    )
+    parser.add_argument("--holding", type=int, default=5, help="holding grasps kept per part")
+    parser.add_argument("--workcell", default="dual_panda")
+    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    args = parser.parse_args()
+    sources = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
+    if SHARED.is_dir():
+        sources += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    cell = load_workcell(args.workcell)
+    rows = []
+    for src, units in sources:
+        asm = load_assembly(src, units=units)
+        graph = plan_precedence(asm, jobs=2)
+        grasps = plan_grasps(asm, cell, graph, jobs=2)
+        data = SequenceData.from_stages(
+            asm, graph, grasps.to_json(), cell.T_world_assembly, args.assembling, args.holding
+        )
+        problem = sequence_problem(data)
+        dp = SequenceDP().solve(problem)
+        cp = CpSatSequencer().solve(problem)
+        same = bool(
+            dp.success and cp.success and np.allclose(dp.cost, cp.cost, rtol=1e-6, atol=1e-9)
+        )
+        rows.append(
+            {
+                "assembly": asm.name,
+                "parts": len(asm),
+                "dp_status": dp.status.value,
+                "dp_s": dp.stats.get("seconds"),
+                "dp_states": dp.stats.get("states"),
+                "dp_edges": dp.stats.get("edges"),
+                "dp_cost": None if dp.cost is None else [float(v) for v in dp.cost],
+                "cpsat_status": cp.status.value,
+                "cpsat_s": cp.stats.get("seconds"),
+                "cpsat_variables": cp.stats.get("variables"),
+                "cpsat_cost": None if cp.cost is None else [float(v) for v in cp.cost],
+                "same_objective": same,
+                "order": None if dp.solution is None else list(dp.solution.order),
+            }
+        )
+        r = rows[-1]
+        print(f"{asm.name}: dp {r['dp_s']:.2f} s, cpsat {r['cpsat_s']:.2f} s, same {same}")
+    write_json_atomic(args.out / "sequence.json", {"rows": rows})
+    lines = [
+        f"# Sequence: DP vs CP-SAT ({args.assembling} assembling / {args.holding} holding grasps "
+        "per part)",
+        "",
+        "| assembly | parts | DP (s) | DP states / edges | CP-SAT (s) | CP-SAT vars | same optimum "
+        "| f1, f2, f3, f4 (costs) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cost = ", ".join(f"{v:.4g}" for v in (r["dp_cost"] or []))
+        lines.append(
+            f"| {r['assembly']} | {r['parts']} | {r['dp_s']:.2f} | {r['dp_states']} / "
+            f"{r['dp_edges']} | {r['cpsat_s']:.2f} | {r['cpsat_variables']} | "
+            f"{'yes' if r['same_objective'] else 'NO'} | {cost} |"
+        )
+    md = "\n".join(lines) + "\n"
+    write_text_atomic(args.out / "sequence.md", md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
