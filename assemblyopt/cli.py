@@ -248,7 +248,9 @@ def cmd_sequence(args: argparse.Namespace) -> int:
     from assemblyopt.solvers.pipeline import sequence_stage
 
     out = Path(args.dir)
-    _, _, data = sequence_stage(out, args.solver, args.assembling_grasps, args.holding_grasps)
+    _, _, data = sequence_stage(
+        out, args.solver, args.assembling_grasps, args.holding_grasps, args.stability
+    )
     table = Table(title="sequence (insertion order)", title_justify="left")
     levels = data["objective"]["levels"]
     for col in ("step", "part", "grasp", "held", "hold grasp", *levels):
@@ -315,6 +317,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", default="dp", choices=["dp", "cpsat"])
     p.add_argument("--assembling-grasps", type=int, default=10, help="kept per part (lowest f3)")
     p.add_argument("--holding-grasps", type=int, default=5, help="kept per part (most contacts)")
+    p.add_argument(
+        "--stability",
+        type=float,
+        default=0.0,
+        metavar="MU",
+        help="require every partial assembly to stand under gravity with friction MU (DP only)",
+    )
     p.set_defaults(func=cmd_sequence)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")

@@ -253,6 +253,20 @@ class ValidGrasps(StepConstraint):
         return bad
 
 
+class StandsUnderGravity(StepConstraint):
+    """After each insertion the partial assembly stands, with the step's held part fixed
+    (C_stab inside C_prec). ``oracle`` is anything with ``check(present, held)``, e.g.
+    :class:`assemblyopt.solvers.stability.StabilitySolver`."""
+
+    def __init__(self, data: SequenceData, oracle: Any, name: str | None = None) -> None:
+        super().__init__(data, name)
+        self.oracle = oracle
+
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        verdict = self.oracle.check(assembled | {step.part}, step.held)
+        return 0.0 if verdict.stable else 1.0
+
+
 # --- objectives ------------------------------------------------------------------------
 
 
@@ -287,12 +301,13 @@ class SupportiveHolds(StepObjective):
 
 
 class HoldSwitches(StepObjective):
-    """f2: changes of the holding grasp between consecutive holding steps."""
+    """f2: consecutive steps whose holding grasps differ (taking, releasing or changing
+    the held part or grasp each count once)."""
 
     def step_cost(self, assembled, prev, step) -> float:
-        if prev is None or step.hold is None:
+        if prev is None:
             return 0.0
-        return float(prev.hold is not None and prev.hold != step.hold)
+        return float(prev.hold != step.hold)
 
 
 class AssemblingTorque(StepObjective):
@@ -327,12 +342,16 @@ def default_objective(data: SequenceData) -> Lexicographic:
     )
 
 
-def sequence_problem(data: SequenceData, objective: Any = None) -> Problem:
-    """The sequence-grasp program with its standard constraints."""
-    return Problem(
-        default_objective(data) if objective is None else objective,
-        (OrderRespectsPrecedence(data, "precedence"), ValidGrasps(data, "grasps")),
-    )
+def sequence_problem(data: SequenceData, objective: Any = None, stability: Any = None) -> Problem:
+    """The sequence-grasp program with its standard constraints; with a ``stability``
+    oracle, every partial assembly must also stand under gravity."""
+    constraints: list[Constraint] = [
+        OrderRespectsPrecedence(data, "precedence"),
+        ValidGrasps(data, "grasps"),
+    ]
+    if stability is not None:
+        constraints.append(StandsUnderGravity(data, stability, "stability"))
+    return Problem(default_objective(data) if objective is None else objective, tuple(constraints))
 
 
 def level_terms(objective: Any) -> list[list[tuple[float, StepObjective]]]:

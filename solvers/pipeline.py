@@ -123,6 +123,7 @@ def sequence_stage(
     solver_name: str = "dp",
     max_assembling: int = 10,
     max_holding: int = 5,
+    friction: float = 0.0,
 ) -> tuple[Any, Any, dict[str, Any]]:
     """Read precedence.json and grasps.json from ``out``; solve; write sequence.json.
 
@@ -150,11 +151,22 @@ def sequence_stage(
     base = grasps["workcell"].get("T_world_assembly")
     T_world_asm = None if base is None else pose_from_json(base)
     data = SequenceData.from_stages(asm, graph, grasps, T_world_asm, max_assembling, max_holding)
-    problem = sequence_problem(data)
+    oracle = None
+    if friction > 0:
+        from assemblyopt.formulations.stability import StabilityData
+        from assemblyopt.solvers.stability import StabilitySolver
+
+        oracle = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
+    problem = sequence_problem(data, stability=oracle)
     solvers = {"dp": SequenceDP, "cpsat": CpSatSequencer}
     if solver_name not in solvers:
         raise ConfigError(f"unknown solver {solver_name!r}.", f"Use one of {', '.join(solvers)}.")
     result = solvers[solver_name]().solve(problem)
+    if result.status.value == "unsupported":
+        raise ConfigError(
+            f"solver {solver_name!r} cannot take this program: {result.message}.",
+            "Use --solver dp.",
+        )
     if not result.success:
         raise infeasible_error(result)
     plan = result.solution
@@ -203,6 +215,7 @@ def sequence_stage(
         "steps": steps,
         "solver": {"id": result.solver, "status": result.status.value, **result.stats},
         "caps": {"assembling_grasps": max_assembling, "holding_grasps": max_holding},
+        "stability_friction": friction if friction > 0 else None,
     }
     write_json_atomic(out / "sequence.json", written)
     return problem, result, written

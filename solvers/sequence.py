@@ -146,7 +146,8 @@ class SequenceDP(Solver):
             if len(assembled) == n:
                 memo[key] = (zero, None)
                 return memo[key]
-            prev = None if hold is None else Step("", -1, hold[0], hold[1])
+            # no previous step at the root; later, a stand-in carrying the previous hold
+            prev = None if not assembled else Step("", -1, *(hold or (None, None)))
             choice: tuple[Cost, Step] | None = None
             for step, cost in model.steps(assembled, prev):
                 edges += 1
@@ -361,15 +362,9 @@ class CpSatSequencer(Solver):
                 for k in range(1, n):
                     sw = m.NewBoolVar(f"switch[{k}]")
                     for (kk, q, gid), v in h.items():
-                        if kk != k:
-                            continue
-                        others = [
-                            w
-                            for (k2, q2, g2), w in h.items()
-                            if k2 == k - 1 and (q2, g2) != (q, gid)
-                        ]
-                        if others:
-                            m.Add(sw >= v + sum(others) - 1)
+                        if kk == k:  # any hold that is not the same at k-1 and k
+                            m.Add(sw >= v - h[(k - 1, q, gid)])
+                            m.Add(sw >= h[(k - 1, q, gid)] - v)
                     pairs.append((1.0, sw))
             else:  # HoldContactRotation
                 from assemblyopt.geometry import rotation_distance

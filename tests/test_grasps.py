@@ -136,6 +136,11 @@ def test_cli_grasps_writes_schema_valid_json(tmp_path, capsys):
     # a second run reads the precedence stage from the folder
     assert main(["grasps", "bundled:peg_beam", "--out", str(tmp_path), "--grasps", "5"]) == 0
     assert "read from" in capsys.readouterr().out
+    assert main(["sequence", str(tmp_path), "--stability", "0.5"]) == 0
+    seq = json.loads((tmp_path / "sequence.json").read_text())
+    assert seq["stability_friction"] == 0.5
+    assert main(["sequence", str(tmp_path), "--stability", "0.5", "--solver", "cpsat"]) == 1
+    assert "StandsUnderGravity" in capsys.readouterr().err
     assert main(["sequence", str(tmp_path)]) == 0
     seq = json.loads((tmp_path / "sequence.json").read_text())
     order = [s["part"] for s in seq["steps"]]

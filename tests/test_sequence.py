@@ -152,3 +152,26 @@ def test_weighted_sum_and_unsupported_term():
     refused = CpSatSequencer().solve(sequence_problem(data, Custom(data, "my_term")))
     assert refused.status is Status.UNSUPPORTED and "my_term" in refused.message
     assert SequenceDP().solve(sequence_problem(data, Custom(data, "my_term"))).success
+
+
+def test_stability_constraint_plugs_into_the_dp():
+    """A toy oracle: a partial assembly of two or more parts stands only if something is
+    held. The DP then holds at every later step, as brute force does."""
+    from assemblyopt.formulations.stability import StabilityVerdict
+
+    class NeedsHolding:
+        def check(self, present, held):
+            ok = len(present) == 1 or held is not None
+            return StabilityVerdict(ok, None, None, 0.0, "toy")
+
+    for seed in range(12):
+        data = random_instance(seed, n_parts=3)
+        problem = sequence_problem(data, stability=NeedsHolding())
+        dp = SequenceDP().solve(problem)
+        bf = BruteForceSequencer().solve(problem)
+        assert dp.status == bf.status
+        if dp.success:
+            assert all(s.held is not None for s in dp.solution.steps[1:])
+            assert np.allclose(dp.cost, bf.cost)
+    refused = CpSatSequencer().solve(sequence_problem(data, stability=NeedsHolding()))
+    assert refused.status is Status.UNSUPPORTED and "stability" in refused.message
