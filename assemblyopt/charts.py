@@ -58,3 +58,35 @@ def precedence_graph_png(graph: PrecedenceGraph, title: str = "") -> bytes:
     fig.savefig(buf, format="png", bbox_inches="tight")
     plt.close(fig)
     return buf.getvalue()
+
+
+def fixture_layout_png(result, title: str = "") -> bytes:
+    """Top view of the fixture board: each part's rectangle and its footprint outline."""
+    from matplotlib.patches import Rectangle
+
+    W, H = result.board_mm
+    fig, ax = plt.subplots(figsize=(2 + W / 60, 1.5 + H / 60), dpi=110)
+    ax.add_patch(Rectangle((0, 0), W, H, fill=False, lw=1.5, color="0.2"))
+    for p, pl in result.placements.items():
+        x, y, w, h = pl.rect_mm
+        ax.add_patch(Rectangle((x, y), w, h, alpha=0.25, color="#4C72B0"))
+        ax.text(
+            x + w / 2,
+            y + h / 2,
+            f"{p}\n{pl.depth_m * 1e3:.0f} mm",
+            ha="center",
+            va="center",
+            fontsize=7,
+        )
+        tcp = (pl.T_world_tcp[:3, 3] - result.T_world_board[:3, 3]) * 1000
+        ax.plot([tcp[0]], [tcp[1]], "x", color="#DD8452")
+    ax.set_xlim(-10, W + 10)
+    ax.set_ylim(-10, H + 10)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_title(title or "pickup fixture (top view; x: grasp centre)", fontsize=9)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()

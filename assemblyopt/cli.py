@@ -276,6 +276,32 @@ def cmd_sequence(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_fixture(args: argparse.Namespace) -> int:
+    from assemblyopt.solvers.pipeline import fixture_stage
+
+    out = Path(args.dir)
+    result, data = fixture_stage(out, args.workcell)
+    table = Table(title="pickup fixture", title_justify="left")
+    for col in ("part", "rect x, y, w, h (mm)", "pocket depth (mm)", "grasp centre (world, m)"):
+        table.add_column(col)
+    for p, pl in result.placements.items():
+        table.add_row(
+            p,
+            ", ".join(map(str, pl.rect_mm)),
+            f"{pl.depth_m * 1e3:.1f}",
+            ", ".join(f"{v:.3f}" for v in pl.T_world_tcp[:3, 3]),
+        )
+    console.print(table)
+    W, H = data["board_mm"]
+    console.print(
+        f"board {W} × {H} mm (MaxRects {data['maxrects_area_mm2']} mm², CP-SAT "
+        f"{data['cpsat_area_mm2']} mm²), material {data['material_volume_m3'] * 1e6:.0f} cm³, "
+        f"watertight {result.mesh.is_watertight}; "
+        f"wrote {out / 'fixture.stl'}, pickup.json, fixture.png"
+    )
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="assemblyopt", description="Dual-arm robotic assembly planning."
@@ -325,6 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="require every partial assembly to stand under gravity with friction MU (DP only)",
     )
     p.set_defaults(func=cmd_sequence)
+
+    p = sub.add_parser("fixture", help="pickup fixture: layout, mold STL (mm), pickup poses")
+    p.add_argument("dir", help="folder with sequence.json and grasps.json")
+    p.add_argument("--workcell", default=None, help="override the workcell recorded in grasps.json")
+    p.set_defaults(func=cmd_fixture)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")
     p.add_argument("name", nargs="?", help="one preset or a workcell file")

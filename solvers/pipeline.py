@@ -219,3 +219,78 @@ def sequence_stage(
     }
     write_json_atomic(out / "sequence.json", written)
     return problem, result, written
+
+
+def fixture_stage(
+    out: Path, workcell_name: str | None = None, config: Any = None
+) -> tuple[Any, dict[str, Any]]:
+    """Read sequence.json (and grasps.json for the workcell); write fixture.stl (mm),
+    pickup.json and fixture.png."""
+    from assemblyopt.solvers.fixture import FixtureConfig, design_fixture
+
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.charts import fixture_layout_png
+    from assemblyopt.errors import ConfigError
+    from assemblyopt.geometry import pose_from_json, pose_to_json
+    from assemblyopt.io import write_bytes_atomic, write_json_atomic
+    from assemblyopt.workcell import load_workcell
+
+    files = {name: out / f"{name}.json" for name in ("sequence", "grasps")}
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        raise ConfigError(
+            f"missing stage outputs: {', '.join(missing)}.",
+            f"Run `assemblyopt grasps` and `assemblyopt sequence` with --out {out} first.",
+        )
+    seq = json.loads(files["sequence"].read_text())
+    grasps_data = json.loads(files["grasps"].read_text())
+    record = seq["assembly"]
+    asm = load_assembly(record["source"], units=record["unit_scale"])
+    wc_record = grasps_data["workcell"]
+    name = workcell_name or (
+        wc_record["name"] if wc_record["source"] == "preset" else wc_record["source"]
+    )
+    workcell = load_workcell(name)
+    order = [s["part"] for s in seq["steps"]]
+    grasps = {
+        s["part"]: (
+            pose_from_json(s["assembling_grasp"]["T_part_tcp"]),
+            s["assembling_grasp"]["aperture_m"],
+        )
+        for s in seq["steps"]
+    }
+    config = config or FixtureConfig()
+    result = design_fixture(asm, workcell, order, grasps, config)
+    mesh_mm = result.mesh.copy()
+    mesh_mm.apply_scale(1000.0)
+    write_bytes_atomic(out / "fixture.stl", mesh_mm.export(file_type="stl"))
+    data = {
+        "format": "assemblyopt.pickup/1",
+        "created_by": __version__,
+        "assembly": record,
+        "workcell": name,
+        "fixture_stl": "fixture.stl",
+        "stl_units": "mm",
+        "board_mm": list(result.board_mm),
+        "T_world_board": pose_to_json(result.T_world_board),
+        "maxrects_area_mm2": result.maxrects_area_mm2,
+        "cpsat_area_mm2": result.cpsat_area_mm2,
+        "material_volume_m3": float(result.mesh.volume),
+        "parts": {
+            p: {
+                "T_world_part": pose_to_json(pl.T_world_part),
+                "T_world_tcp": pose_to_json(pl.T_world_tcp),
+                "aperture_m": pl.aperture_m,
+                "rect_mm": list(pl.rect_mm),
+                "pocket_depth_m": pl.depth_m,
+            }
+            for p, pl in result.placements.items()
+        },
+        "order": order,
+        "stats": {k: v for k, v in result.stats.items()},
+    }
+    write_json_atomic(out / "pickup.json", data)
+    write_bytes_atomic(
+        out / "fixture.png", fixture_layout_png(result, f"{asm.name}: pickup fixture")
+    )
+    return result, data
