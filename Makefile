@@ -21,6 +21,7 @@ demo: setup
 	$(VENV)/bin/assemblyopt precedence bundled:shelf_frame --out $(DEMO_OUT) --jobs 2
 	$(VENV)/bin/assemblyopt grasps bundled:shelf_frame --out $(DEMO_OUT) --jobs 2
 	$(VENV)/bin/assemblyopt sequence $(DEMO_OUT)
+	$(VENV)/bin/assemblyopt fixture $(DEMO_OUT)
 
 test: setup
 	$(PY) -m pytest -q

@@ -51,7 +51,14 @@ def _inputs(out):
 
 
 def test_layout_is_disjoint_inside_the_board_and_cpsat_not_worse(planned):
+    from importlib.resources import files
+
+    import jsonschema
+
     data = json.loads((planned / "pickup.json").read_text())
+    schema = json.loads(files("assemblyopt").joinpath("schemas/pickup.schema.json").read_text())
+    jsonschema.validate(data, schema)
+    assert (planned / "fixture.png").read_bytes()[:4] == b"\x89PNG"
     W, H = data["board_mm"]
     rects = [v["rect_mm"] for v in data["parts"].values()]
     for i, (x, y, w, h) in enumerate(rects):
