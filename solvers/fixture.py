@@ -270,16 +270,15 @@ def _box(lo: NDArray, hi: NDArray) -> mf.Manifold:
 def finger_sweeps(
     robot: Robot, T_world_tcp: Mat4, aperture: float, buffer: float, up: float
 ) -> list[mf.Manifold]:
-    """Finger boxes at the release width, inflated, swept up along the approach."""
-    import coal
-
+    """Hand and finger bounding boxes at the release width, inflated, swept up along the
+    vertical approach: the room the pickup motion needs."""
     out = []
-    for i, geom, T in robot.gripper_geometry_in_tcp(aperture):
-        if robot.body_classes[i] != "finger" or not isinstance(geom, coal.Box):
-            continue
-        half = np.asarray(geom.halfSide) + buffer
-        corners = (
-            np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    for _, geom, T in robot.gripper_geometry_in_tcp(aperture):
+        geom.computeLocalAABB()
+        lo = np.asarray(geom.aabb_local.min_) - buffer
+        hi = np.asarray(geom.aabb_local.max_) + buffer
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
         )
         W = T_world_tcp @ T
         pts = corners @ W[:3, :3].T + W[:3, 3]
@@ -405,9 +404,8 @@ def design_fixture(
         z_floor = float(Sw[:, 2].min())
         silhouette = mf.Manifold.extrude(part_m.project(), 1.0).translate([0.0, 0.0, z_floor])
         cavities.append(silhouette)
-        cavities += finger_sweeps(
-            robot, pl.T_world_tcp, pl.aperture_m * 1.1, c.finger_buffer_m, 1.0
-        )
+        for ap in (pl.aperture_m, pl.aperture_m * 1.1):  # closing on it and releasing it
+            cavities += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)
     base = _box(T_board[:3, 3], T_board[:3, 3] + np.array([W / 1000, H / 1000, c.base_m]))
     solid = mf.Manifold.batch_boolean([base, *pieces], mf.OpType.Add)
     # four countersunk holes for M6 screws, half a pitch in from each corner
@@ -428,6 +426,18 @@ def design_fixture(
     mesh = trimesh.Trimesh(
         np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts), process=True
     )
+    # verify: the gripper at each pickup (grasp and release widths) clears the mold
+    from assemblyopt.coal_utils import bvh_from_mesh
+
+    mold = BodyGroup(["fixture"], ["fixture"], [bvh_from_mesh(mesh.vertices, mesh.faces)])
+    exact = CollisionChecker({})
+    clear = {
+        p: not any(
+            exact.gripper_vs_bodies(robot, pl.T_world_tcp, ap, mold, np.eye(4)[None])
+            for ap in (pl.aperture_m, pl.aperture_m * 1.1)
+        )
+        for p, pl in placements.items()
+    }
     return FixtureResult(
         placements=placements,
         board_mm=(W, H),
@@ -435,5 +445,10 @@ def design_fixture(
         maxrects_area_mm2=mr[0] * mr[1],
         cpsat_area_mm2=W * H,
         mesh=mesh,
-        stats={"seconds": time.perf_counter() - t0, "rounds": rounds, "grown_m": grow},
+        stats={
+            "seconds": time.perf_counter() - t0,
+            "rounds": rounds,
+            "grown_m": grow,
+            "gripper_clear_of_fixture": clear,
+        },
     )

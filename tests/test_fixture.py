@@ -66,6 +66,7 @@ def test_layout_is_disjoint_inside_the_board_and_cpsat_not_worse(planned):
         for x2, y2, w2, h2 in rects[i + 1 :]:
             assert x + w <= x2 or x2 + w2 <= x or y + h <= y2 or y2 + h2 <= y
     assert data["cpsat_area_mm2"] <= data["maxrects_area_mm2"]
+    assert all(data["stats"]["gripper_clear_of_fixture"].values())
     assert W % 25 == 0 and H % 25 == 0
 
 
