@@ -19,6 +19,27 @@ from assemblyopt.precedence import PrecedenceGraph
 Progress = Callable[[str], None]
 
 
+def read_stages(out: Path, names: tuple[str, ...]) -> dict[str, Any]:
+    """The JSON of earlier stages from ``out``; a typed error names the missing ones."""
+    from assemblyopt.errors import ConfigError
+
+    files = {name: out / f"{name}.json" for name in names}
+    missing = [name for name, p in files.items() if not p.is_file()]
+    if missing:
+        raise ConfigError(
+            f"missing stage outputs in {out}: {', '.join(f'{m}.json' for m in missing)}.",
+            "Run "
+            + ", then ".join(f"`assemblyopt {m}`" for m in missing)
+            + f" with --out {out} first.",
+        )
+    try:
+        return {name: json.loads(p.read_text()) for name, p in files.items()}
+    except json.JSONDecodeError as exc:
+        raise ConfigError(
+            f"a stage file in {out} is not valid JSON: {exc}.", "Re-run that stage."
+        ) from exc
+
+
 def assembly_record(asm: Assembly) -> dict[str, Any]:
     """What identifies the assembly in every stage file."""
     return {
@@ -137,15 +158,9 @@ def sequence_stage(
     from assemblyopt.geometry import pose_from_json
     from assemblyopt.io import write_json_atomic
 
-    files = {name: out / f"{name}.json" for name in ("precedence", "grasps")}
-    missing = [str(p) for p in files.values() if not p.is_file()]
-    if missing:
-        raise ConfigError(
-            f"missing stage outputs: {', '.join(missing)}.",
-            f"Run `assemblyopt precedence` and `assemblyopt grasps` with --out {out} first.",
-        )
-    grasps = json.loads(files["grasps"].read_text())
-    graph = PrecedenceGraph.from_json(json.loads(files["precedence"].read_text()))
+    stages = read_stages(out, ("precedence", "grasps"))
+    grasps = stages["grasps"]
+    graph = PrecedenceGraph.from_json(stages["precedence"])
     record = grasps["assembly"]
     asm = load_assembly(record["source"], units=record["unit_scale"])
     base = grasps["workcell"].get("T_world_assembly")
@@ -230,20 +245,12 @@ def fixture_stage(
 
     from assemblyopt.assembly import load_assembly
     from assemblyopt.charts import fixture_layout_png
-    from assemblyopt.errors import ConfigError
     from assemblyopt.geometry import pose_from_json, pose_to_json
     from assemblyopt.io import write_bytes_atomic, write_json_atomic
     from assemblyopt.workcell import load_workcell
 
-    files = {name: out / f"{name}.json" for name in ("sequence", "grasps")}
-    missing = [str(p) for p in files.values() if not p.is_file()]
-    if missing:
-        raise ConfigError(
-            f"missing stage outputs: {', '.join(missing)}.",
-            f"Run `assemblyopt grasps` and `assemblyopt sequence` with --out {out} first.",
-        )
-    seq = json.loads(files["sequence"].read_text())
-    grasps_data = json.loads(files["grasps"].read_text())
+    stages = read_stages(out, ("sequence", "grasps"))
+    seq, grasps_data = stages["sequence"], stages["grasps"]
     record = seq["assembly"]
     asm = load_assembly(record["source"], units=record["unit_scale"])
     wc_record = grasps_data["workcell"]
