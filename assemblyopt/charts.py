@@ -12,6 +12,14 @@ import matplotlib.pyplot as plt
 from assemblyopt.precedence import PrecedenceGraph
 
 
+def _png(fig: plt.Figure) -> bytes:
+    """Render and close a figure."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def precedence_graph_png(graph: PrecedenceGraph, title: str = "") -> bytes:
     """The precedence graph by tiers: columns in assembly order (last tier removed = first
     assembled, left), arrows u -> v meaning u is assembled before v."""
@@ -54,10 +62,7 @@ def precedence_graph_png(graph: PrecedenceGraph, title: str = "") -> bytes:
     ax.set_ylim(-height / 2.0 - 0.3, height / 2.0 + 0.6)
     ax.axis("off")
     ax.set_title(title or "precedence (left: assembled first; orange: compliant path)", fontsize=9)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
+    return _png(fig)
 
 
 def fixture_layout_png(result, title: str = "") -> bytes:
@@ -86,7 +91,4 @@ def fixture_layout_png(result, title: str = "") -> bytes:
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_title(title or "pickup fixture (top view; x: grasp centre)", fontsize=9)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
+    return _png(fig)

@@ -19,23 +19,18 @@ from assemblyopt.solvers.pipeline import (
     precedence_stage,
     sequence_stage,
 )
+from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
-from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.workcell import load_workcell
-
-ROOT = Path(__file__).resolve().parent
-SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workcell", default="dual_panda")
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    sources = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
-    if SHARED.is_dir():
-        sources += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    sources = benchmark_sources()
     cell = load_workcell(args.workcell)
     rows = []
     for src, units in sources:
@@ -63,7 +58,6 @@ def main() -> None:
         )
         r = rows[-1]
         print(f"{asm.name}: {r['board_mm']} mm, {r['wall_s']:.1f} s")
-    write_json_atomic(args.out / "fixture.json", {"rows": rows})
     lines = [
         f"# Pickup fixture ({args.workcell})",
         "",
@@ -77,9 +71,7 @@ def main() -> None:
             f"{r['maxrects_area_mm2'] / 100:.0f} | {r['cpsat_area_mm2'] / 100:.0f} | "
             f"{r['material_cm3']:.0f} | {r['watertight']} | {r['rounds']} | {r['wall_s']:.1f} |"
         )
-    md = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "fixture.md", md)
-    print(md)
+    write_results(args.out, "fixture", {"rows": rows}, lines)
 
 
 if __name__ == "__main__":

@@ -15,14 +15,11 @@ from pathlib import Path
 
 import numpy as np
 from assemblyopt.formulations.kinematics import CasadiKinematics
+from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker
-from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.workcell import load_workcell, preset_names
-
-ROOT = Path(__file__).resolve().parent
-SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
 
 
 def median_us(fn, repeats: int) -> float:
@@ -37,10 +34,7 @@ def median_us(fn, repeats: int) -> float:
 
 
 def bench_assemblies() -> list[dict]:
-    sources = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
-    sources += (
-        [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()] if SHARED.is_dir() else []
-    )
+    sources = benchmark_sources()
     rows = []
     for src, units in sources:
         times = []
@@ -150,14 +144,16 @@ def markdown(assemblies: list[dict], robots: list[dict]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2000)
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     assemblies = bench_assemblies()
     robots = bench_robots(args.repeats)
-    write_json_atomic(args.out / "foundation.json", {"assemblies": assemblies, "robots": robots})
-    md = markdown(assemblies, robots)
-    write_text_atomic(args.out / "foundation.md", md)
-    print(md)
+    write_results(
+        args.out,
+        "foundation",
+        {"assemblies": assemblies, "robots": robots},
+        markdown(assemblies, robots).splitlines(),
+    )
 
 
 if __name__ == "__main__":

@@ -15,13 +15,10 @@ from pathlib import Path
 
 from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
 from assemblyopt.solvers.precedence import plan_precedence
+from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
-from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.workcell import load_workcell
-
-ROOT = Path(__file__).resolve().parent
-SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
 
 
 def main() -> None:
@@ -30,11 +27,9 @@ def main() -> None:
     parser.add_argument("--workcell", nargs="+", default=["dual_panda"])
     parser.add_argument("--points", type=int, default=200)
     parser.add_argument("--grasps", type=int, default=100)
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    sources = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
-    if SHARED.is_dir():
-        sources += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    sources = benchmark_sources()
     config = GraspConfig(surface_points=args.points, max_grasps=args.grasps)
     rows = []
     for name in args.workcell:
@@ -72,7 +67,6 @@ def main() -> None:
             )
             r = rows[-1]
             print(f"{name} {asm.name}: {wall:.1f} s, missing {list(missing)}")
-    write_json_atomic(args.out / "grasps.json", {"rows": rows, "config": dict(config.__dict__)})
     lines = [
         f"# Grasps ({args.points} surface points, ≤ {args.grasps} grasps per part, "
         f"{args.jobs} jobs)",
@@ -88,9 +82,7 @@ def main() -> None:
             f"{min(a)} / {sum(a)} | {min(h)} / {sum(h)} | {r['pairs']} | "
             f"{', '.join(r['parts_without_grasps']) or '-'} | {r['wall_s']:.1f} |"
         )
-    md = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "grasps.md", md)
-    print(md)
+    write_results(args.out, "grasps", {"rows": rows, "config": dict(config.__dict__)}, lines)
 
 
 if __name__ == "__main__":

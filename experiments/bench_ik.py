@@ -15,18 +15,16 @@ from pathlib import Path
 import numpy as np
 from assemblyopt.formulations.ik import JointLimits
 from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK
+from common import RESULTS, write_results
 
-from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.workcell import load_workcell, preset_names
-
-ROOT = Path(__file__).resolve().parent
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--targets", type=int, default=500)
     parser.add_argument("--ipopt-targets", type=int, default=100, help="IPOPT is slower")
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     rows = []
     for name in preset_names():
@@ -63,7 +61,6 @@ def main() -> None:
                 f"{name} {solver.id}: {100 * r['success_rate']:.1f} %, "
                 f"median {r['median_ms']:.2f} ms"
             )
-    write_json_atomic(args.out / "ik.json", {"rows": rows})
     lines = [
         "# IK on reachable random targets (tolerance 0.1 mm, 1 mrad; up to 9 seeds)",
         "",
@@ -75,9 +72,7 @@ def main() -> None:
             f"| {r['robot']} | {r['solver']} | {r['targets']} | {100 * r['success_rate']:.1f} % | "
             f"{r['median_ms']:.2f} | {r['p95_ms']:.2f} |"
         )
-    md = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "ik.md", md)
-    print(md)
+    write_results(args.out, "ik", {"rows": rows}, lines)
 
 
 if __name__ == "__main__":

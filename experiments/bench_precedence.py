@@ -15,29 +15,19 @@ import time
 from pathlib import Path
 
 from assemblyopt.solvers.precedence import plan_precedence
+from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
-from assemblyopt.io import write_json_atomic, write_text_atomic
-
-ROOT = Path(__file__).resolve().parent
-SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
-
-
-def sources() -> list[tuple[str, str]]:
-    out = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
-    if SHARED.is_dir():
-        out += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
-    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     rows = []
-    for src, units in sources():
+    for src, units in benchmark_sources():
         asm = load_assembly(src, units=units)
         times, graph = [], None
         for _ in range(args.repeats):
@@ -63,7 +53,6 @@ def main() -> None:
             }
         )
         print(f"{asm.name}: {statistics.median(times):.2f} s, tiers {rows[-1]['tiers']}")
-    write_json_atomic(args.out / "precedence.json", {"rows": rows})
     lines = [
         f"# Precedence planning ({args.jobs} jobs, median of {args.repeats} runs)",
         "",
@@ -77,9 +66,7 @@ def main() -> None:
             f"{r['path_length_mm_median']:.1f} | {len(r['compliant_parts'])} | "
             f"{r['wall_s_median']:.2f} |"
         )
-    md = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "precedence.md", md)
-    print(md)
+    write_results(args.out, "precedence", {"rows": rows}, lines)
 
 
 if __name__ == "__main__":

@@ -16,13 +16,10 @@ from assemblyopt.formulations.sequence import SequenceData, sequence_problem
 from assemblyopt.solvers.grasps import plan_grasps
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP
+from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
-from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.workcell import load_workcell
-
-ROOT = Path(__file__).resolve().parent
-SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
 
 
 def main() -> None:
@@ -32,11 +29,9 @@ def main() -> None:
     )
     parser.add_argument("--holding", type=int, default=5, help="holding grasps kept per part")
     parser.add_argument("--workcell", default="dual_panda")
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    sources = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
-    if SHARED.is_dir():
-        sources += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    sources = benchmark_sources()
     cell = load_workcell(args.workcell)
     rows = []
     for src, units in sources:
@@ -71,7 +66,6 @@ def main() -> None:
         )
         r = rows[-1]
         print(f"{asm.name}: dp {r['dp_s']:.2f} s, cpsat {r['cpsat_s']:.2f} s, same {same}")
-    write_json_atomic(args.out / "sequence.json", {"rows": rows})
     lines = [
         f"# Sequence: DP vs CP-SAT ({args.assembling} assembling / {args.holding} holding grasps "
         "per part)",
@@ -87,9 +81,7 @@ def main() -> None:
             f"{r['dp_edges']} | {r['cpsat_s']:.2f} | {r['cpsat_variables']} | "
             f"{'yes' if r['same_objective'] else 'NO'} | {cost} |"
         )
-    md = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "sequence.md", md)
-    print(md)
+    write_results(args.out, "sequence", {"rows": rows}, lines)
 
 
 if __name__ == "__main__":

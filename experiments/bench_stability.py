@@ -23,22 +23,17 @@ from assemblyopt.formulations.precedence import orders_respecting
 from assemblyopt.formulations.stability import StabilityData
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.stability import StabilitySolver
+from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
-from assemblyopt.io import write_json_atomic, write_text_atomic
-
-ROOT = Path(__file__).resolve().parent
-SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--orders", type=int, default=20)
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    sources = [("bundled:peg_beam", "m"), ("bundled:shelf_frame", "m")]
-    if SHARED.is_dir():
-        sources += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    sources = benchmark_sources()
     rows = []
     for src, units in sources:
         asm = load_assembly(src, units=units)
@@ -82,7 +77,6 @@ def main() -> None:
             f"{asm.name}: {r['shapes']} shapes, "
             f"median first solve {r['first_solve_ms_median']:.1f} ms"
         )
-    write_json_atomic(args.out / "stability.json", {"rows": rows})
     lines = [
         "# Gravity stability (cvxpy + Clarabel), per solve",
         "",
@@ -97,9 +91,7 @@ def main() -> None:
             f"{r['first_solve_ms_median']:.1f} / {r['first_solve_ms_p95']:.1f} | "
             f"{r['resolve_ms_median']:.1f} / {r['resolve_ms_p95']:.1f} |"
         )
-    md = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "stability.md", md)
-    print(md)
+    write_results(args.out, "stability", {"rows": rows}, lines)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,30 @@
+"""Shared by the benchmark scripts: which assemblies to run, and how results are written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from assemblyopt.bundled import bundled_names
+from assemblyopt.io import write_json_atomic, write_text_atomic
+
+ROOT = Path(__file__).resolve().parent
+RESULTS = ROOT / "results"
+SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
+
+
+def benchmark_sources() -> list[tuple[str, str]]:
+    """(source, units): the bundled assemblies, then the shared Fabrica ones if present."""
+    out = [(f"bundled:{name}", "m") for name in bundled_names()]
+    if SHARED.is_dir():
+        out += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    return out
+
+
+def write_results(out: Path, name: str, data: Any, lines: list[str]) -> str:
+    """Write ``name``.json and ``name``.md (the Markdown lines) atomically; print the table."""
+    write_json_atomic(out / f"{name}.json", data)
+    md = "\n".join(lines) + "\n"
+    write_text_atomic(out / f"{name}.md", md)
+    print(md)
+    return md
