@@ -1,0 +1,20 @@
+"""The README's Python examples run as written (a new user's first steps)."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_python_blocks_run(tmp_path, monkeypatch):
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert len(blocks) >= 4
+    code = "\n".join(blocks)
+    if "../shared/assemblies" in code and not (README.parent / "../shared/assemblies").is_dir():
+        pytest.skip("the README's first example reads ../shared/assemblies (absent here)")
+    monkeypatch.chdir(README.parent)
+    namespace: dict = {}
+    exec(compile(code, str(README), "exec"), namespace)  # noqa: S102 - our own README
+    assert namespace["plan"].order  # the last example produced a sequence
