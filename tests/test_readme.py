@@ -16,5 +16,5 @@ def test_readme_python_blocks_run(tmp_path, monkeypatch):
         pytest.skip("the README's first example reads ../shared/assemblies (absent here)")
     monkeypatch.chdir(README.parent)
     namespace: dict = {}
-    exec(compile(code, str(README), "exec"), namespace)  # noqa: S102 - our own README
+    exec(compile(code, str(README), "exec"), namespace)  # our own README
     assert namespace["plan"].order  # the last example produced a sequence
