@@ -1,0 +1,213 @@
+"""Joint-space motion for one arm: collision checking along motions, RRT-Connect,
+shortcut smoothing, and time parametrisation within velocity and acceleration limits.
+
+The building blocks of the transit/transfer motions (Sec. 3.5). Motions are checked at
+the validator's resolution: consecutive checked configurations differ by at most
+``max_joint_step_rad`` per joint and move the TCP by at most ``max_tcp_step_m``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.robots import Robot
+
+
+@dataclass
+class ArmScene:
+    """What one arm must avoid: bodies at fixed poses, and optionally the other arm."""
+
+    robot: Robot
+    checker: CollisionChecker
+    obstacles: list[tuple[BodyGroup, NDArray[np.float64]]] = field(default_factory=list)
+    other: tuple[Robot, NDArray[np.float64], float] | None = None
+    aperture_m: float = 0.04
+    max_joint_step_rad: float = 0.02
+    max_tcp_step_m: float = 0.005
+    checks: int = 0
+
+    def is_free(self, q: NDArray[np.float64]) -> bool:
+        """No self-collision, no collision with obstacles or the other arm, within limits."""
+        self.checks += 1
+        r = self.robot
+        if np.any(q < r.lower_limits - 1e-9) or np.any(q > r.upper_limits + 1e-9):
+            return False
+        if self.checker.self_collisions(r, q, self.aperture_m):
+            return False
+        poses = self.checker.robot_poses(r, q, self.aperture_m)
+        for group, group_poses in self.obstacles:
+            if self.checker.robot_vs_bodies(
+                r, q, self.aperture_m, group, group_poses, robot_poses=poses
+            ):
+                return False
+        if self.other is not None:
+            o, q_o, ap_o = self.other
+            hits = self.checker.group_vs_group(
+                self.checker.robot_group(r),
+                poses,
+                self.checker.robot_group(o),
+                self.checker.robot_poses(o, q_o, ap_o),
+                first_only=True,
+            )
+            if hits:
+                return False
+        return True
+
+    def interpolate(
+        self, q0: NDArray[np.float64], q1: NDArray[np.float64]
+    ) -> list[NDArray[np.float64]]:
+        """Configurations from q0 to q1 (both included) at the checking resolution."""
+        dq = float(np.max(np.abs(q1 - q0)))
+        dp = float(np.linalg.norm(self.robot.fk(q1)[:3, 3] - self.robot.fk(q0)[:3, 3]))
+        n = max(1, int(np.ceil(max(dq / self.max_joint_step_rad, dp / self.max_tcp_step_m))))
+        out = [q0 + (q1 - q0) * s for s in np.linspace(0.0, 1.0, n + 1)]
+        # a straight joint line can bow in Cartesian space: refine where the TCP jumps
+        refined = [out[0]]
+        for a, b in itertools.pairwise(out):
+            jump = float(np.linalg.norm(self.robot.fk(b)[:3, 3] - self.robot.fk(a)[:3, 3]))
+            k = max(1, int(np.ceil(jump / self.max_tcp_step_m)))
+            refined += [a + (b - a) * s for s in np.linspace(0.0, 1.0, k + 1)[1:]]
+        return refined
+
+    def segment_free(self, q0: NDArray[np.float64], q1: NDArray[np.float64]) -> bool:
+        return all(self.is_free(q) for q in self.interpolate(q0, q1)[1:])
+
+
+def path_length(path: Sequence[NDArray[np.float64]]) -> float:
+    """Sum of joint-space distances (radians, Euclidean per segment)."""
+    return float(sum(np.linalg.norm(b - a) for a, b in itertools.pairwise(path)))
+
+
+def rrt_connect(
+    scene: ArmScene,
+    q_start: NDArray[np.float64],
+    q_goal: NDArray[np.float64],
+    seed: int = 0,
+    max_iterations: int = 4000,
+    step_rad: float = 0.3,
+) -> list[NDArray[np.float64]] | None:
+    """Bidirectional RRT (Kuffner & LaValle 2000) with CONNECT extension; deterministic."""
+    if not scene.is_free(q_start) or not scene.is_free(q_goal):
+        return None
+    if scene.segment_free(q_start, q_goal):
+        return [q_start, q_goal]
+    rng = np.random.default_rng(seed)
+    r = scene.robot
+    lo = np.maximum(r.lower_limits, -np.pi)
+    hi = np.minimum(r.upper_limits, np.pi)
+    trees = [([q_start], [-1]), ([q_goal], [-1])]
+
+    def nearest(tree, q):
+        nodes = np.asarray(tree[0])
+        return int(np.argmin(np.linalg.norm(nodes - q, axis=1)))
+
+    def extend(tree, q_target) -> tuple[str, int]:
+        i = nearest(tree, q_target)
+        q_near = tree[0][i]
+        d = q_target - q_near
+        dist = float(np.linalg.norm(d))
+        q_new = q_target if dist <= step_rad else q_near + d * (step_rad / dist)
+        if not scene.segment_free(q_near, q_new):
+            return "trapped", i
+        tree[0].append(q_new)
+        tree[1].append(i)
+        return ("reached" if dist <= step_rad else "advanced"), len(tree[0]) - 1
+
+    def branch(tree, i):
+        out = []
+        while i != -1:
+            out.append(tree[0][i])
+            i = tree[1][i]
+        return out
+
+    for it in range(max_iterations):
+        a, b = trees[it % 2], trees[(it + 1) % 2]
+        q_rand = rng.uniform(lo, hi)
+        status, i_new = extend(a, q_rand)
+        if status == "trapped":
+            continue
+        q_new = a[0][i_new]
+        while True:  # CONNECT the other tree towards q_new
+            status_b, j = extend(b, q_new)
+            if status_b != "advanced":
+                break
+        if status_b == "reached":
+            pa, pb = branch(a, i_new), branch(b, j)
+            path = pa[::-1] + pb[1:]
+            if it % 2 == 1:  # tree a grew from the goal
+                path = path[::-1]
+            return path
+    return None
+
+
+def shortcut(
+    scene: ArmScene, path: list[NDArray[np.float64]], iterations: int = 100, seed: int = 0
+) -> list[NDArray[np.float64]]:
+    """Random shortcutting: replace a sub-path by a straight segment when it is free."""
+    rng = np.random.default_rng(seed)
+    path = list(path)
+    for _ in range(iterations):
+        if len(path) < 3:
+            break
+        i, j = sorted(rng.choice(len(path), size=2, replace=False))
+        if j - i < 2:
+            continue
+        if scene.segment_free(path[i], path[j]):
+            path = path[: i + 1] + path[j:]
+    return path
+
+
+def _trapezoid(t: float, T: float, t_acc: float, t_cruise: float, acc: float, peak: float) -> float:
+    """Position s(t) in [0, 1] of a trapezoidal profile of duration T."""
+    if t < t_acc:
+        return 0.5 * acc * t * t
+    if t < t_acc + t_cruise:
+        return 0.5 * acc * t_acc * t_acc + peak * (t - t_acc)
+    rem = T - t
+    return 1.0 - 0.5 * acc * rem * rem
+
+
+def time_parametrize(
+    path: Sequence[NDArray[np.float64]],
+    v_max: NDArray[np.float64],
+    a_max: NDArray[np.float64],
+    dt: float = 0.01,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Times and configurations along a piecewise-linear path, stopping at each waypoint.
+
+    Each segment follows a synchronised trapezoidal (or triangular) velocity profile, so
+    every joint stays within ``v_max`` and ``a_max``. Returns (t (n,), q (n, dof)) sampled
+    at ``dt`` with every waypoint included.
+    """
+    ts, qs = [0.0], [np.asarray(path[0], float)]
+    t0 = 0.0
+    for a, b in itertools.pairwise(path):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        d = np.abs(b - a)
+        if float(d.max()) < 1e-12:
+            continue
+        # the segment parameter s in [0, 1]: limits on ds/dt and d2s/dt2
+        with np.errstate(divide="ignore"):
+            sv = float(np.min(np.where(d > 0, v_max / d, np.inf)))
+            sa = float(np.min(np.where(d > 0, a_max / d, np.inf)))
+        if sv * sv / sa >= 1.0:  # triangular: never reaches sv
+            t_acc = np.sqrt(1.0 / sa)
+            T, t_cruise, peak = 2 * t_acc, 0.0, sa * t_acc
+        else:
+            t_acc = sv / sa
+            t_cruise = (1.0 - sv * t_acc) / sv
+            T, peak = 2 * t_acc + t_cruise, sv
+
+        n = max(1, int(np.ceil(T / dt)))
+        for k in range(1, n + 1):
+            t = min(T, k * T / n)
+            ts.append(t0 + t)
+            qs.append(a + (b - a) * _trapezoid(t, T, t_acc, t_cruise, sa, peak))
+        t0 += T
+    return np.array(ts), np.stack(qs)
