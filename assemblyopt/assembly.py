@@ -217,10 +217,14 @@ class ContactGraph:
 def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
     """``count`` area-weighted surface samples plus up to ``count`` of the vertices (corners
     and edges matter for penetration), evenly strided when the mesh has more."""
+    return np.vstack([_strided_vertices(mesh, count), face_samples(mesh, count, seed)[0]])
+
+
+def _strided_vertices(mesh: trimesh.Trimesh, count: int) -> NDArray[np.float64]:
     verts = np.asarray(mesh.vertices)
     if len(verts) > count:
         verts = verts[np.linspace(0, len(verts) - 1, count).round().astype(int)]
-    return np.vstack([verts, face_samples(mesh, count, seed)[0]])
+    return verts
 
 
 def face_samples(
@@ -260,12 +264,13 @@ def compute_contacts(
     penetration depth also uses the vertices.
     """
     ids = list(parts)
-    samples = {
-        pid: surface_samples(parts[pid].mesh, samples_per_part, seed + k)
-        for k, pid in enumerate(ids)
-    }
     on_faces = {
         pid: face_samples(parts[pid].mesh, samples_per_part, seed + k) for k, pid in enumerate(ids)
+    }
+    # the same points as surface_samples(), without sampling the faces a second time
+    samples = {
+        pid: np.vstack([_strided_vertices(parts[pid].mesh, samples_per_part), on_faces[pid][0]])
+        for pid in ids
     }
     identity = coal.Transform3s()
     contacts: dict[tuple[str, str], Contact] = {}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Literal
 
 import networkx as nx
@@ -95,17 +96,21 @@ class PrecedenceGraph:
         g.add_edges_from(self.edges)
         return g
 
+    @cached_property
+    def _digraph(self) -> nx.DiGraph:
+        return self.to_networkx()
+
     def assembled_before(self, part: str) -> set[str]:
         """Parts that must already be assembled when ``part`` is inserted."""
         if part not in self.paths:
             raise PartNotFound(part, self.parts, "the precedence graph")
-        return set(nx.ancestors(self.to_networkx(), part))
+        return set(nx.ancestors(self._digraph, part))
 
     def assembled_after(self, part: str) -> set[str]:
         """Parts that can only be inserted once ``part`` is in."""
         if part not in self.paths:
             raise PartNotFound(part, self.parts, "the precedence graph")
-        return set(nx.descendants(self.to_networkx(), part))
+        return set(nx.descendants(self._digraph, part))
 
     def is_valid_order(self, order: Sequence[str]) -> bool:
         pos = {p: i for i, p in enumerate(order)}

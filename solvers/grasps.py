@@ -206,6 +206,7 @@ class GraspPlanner:
         self.T_world_table = workcell.table.T_world_table[None]
         self.T_world_asm = workcell.T_world_assembly
         self._dense_paths: dict[str, list[Mat4]] = {}
+        self._groups: dict[tuple[str, ...], BodyGroup] = {}
 
     # --- helpers ---------------------------------------------------------------------
 
@@ -218,12 +219,17 @@ class GraspPlanner:
         return self._dense_paths[part]
 
     def _group(self, names: Sequence[str]) -> BodyGroup:
-        idx = [self.parts.index(n) for n in names]
-        return BodyGroup(
-            [self.parts.names[i] for i in idx],
-            ["part"] * len(idx),
-            [self.parts.geometries[i] for i in idx],
-        )
+        """Parts as a collision group, built once per set of names (hot path)."""
+        key = tuple(names)
+        group = self._groups.get(key)
+        if group is None:
+            idx = [self.parts.index(n) for n in names]
+            group = self._groups[key] = BodyGroup(
+                [self.parts.names[i] for i in idx],
+                ["part"] * len(idx),
+                [self.parts.geometries[i] for i in idx],
+            )
+        return group
 
     def _goal_poses(self, n: int) -> NDArray:
         return np.repeat(self.T_world_asm[None], n, axis=0)

@@ -18,7 +18,6 @@ from assemblyopt.geometry import (
 
 
 def test_quaternion_matches_scipy_on_random_rotations():
-    rng = np.random.default_rng(0)
     for R in Rotation.random(200, random_state=3).as_matrix():
         q = quat_wxyz_from_matrix(R)
         x, y, z, w = Rotation.from_matrix(R).as_quat()
@@ -26,7 +25,6 @@ def test_quaternion_matches_scipy_on_random_rotations():
         assert np.allclose(q, ref, atol=1e-12)
         assert q[0] >= 0
         assert np.allclose(matrix_from_quat_wxyz(q), R, atol=1e-12)
-    assert rng is not None
 
 
 def test_pose_json_round_trip_and_inverse():

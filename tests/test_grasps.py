@@ -12,7 +12,7 @@ from assemblyopt.solvers.precedence import plan_precedence
 
 from assemblyopt.cli import main
 from assemblyopt.collision import BodyGroup, CollisionChecker
-from assemblyopt.geometry import make_pose, rotation_angle
+from assemblyopt.geometry import make_pose
 from assemblyopt.grasp import Grasp
 from assemblyopt.workcell import WorkcellSpec, load_workcell
 from tests.conftest import shared_assembly_dir
@@ -118,7 +118,6 @@ def test_unreachable_part_has_no_grasps(peg_beam):
     out = planner.plan_part("beam")
     assert out.candidates and not out.assembling and not out.holding
     assert "ik" in out.explanation("assemble") and "ik" in out.explanation("hold")
-    assert rotation_angle(np.eye(3)) == 0.0
 
 
 def test_cli_grasps_writes_schema_valid_json(tmp_path, capsys):
