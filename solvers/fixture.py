@@ -48,6 +48,8 @@ class FixtureConfig:
     base_m: float = 0.005
     min_depth_m: float = 0.003
     finger_buffer_m: float = 0.0025
+    #: the pickup gripper's lowest point stays this far above the table top
+    table_clearance_m: float = 0.005
     approach_m: float = 0.10
     yaw_steps: int = 12
     cpsat_time_s: float = 5.0
@@ -228,6 +230,20 @@ def pack_cpsat(
 # --- depth and mold ----------------------------------------------------------------------
 
 
+def gripper_lowest_z(robot: Robot, T_world_tcp: Mat4, aperture_m: float) -> float:
+    """Lowest world z of the hand and fingers (corners of their local boxes) at a TCP pose."""
+    z = np.inf
+    for _, geom, T_tcp_geom in robot.gripper_geometry_in_tcp(aperture_m):
+        geom.computeLocalAABB()
+        lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
+        corners = np.array(
+            [[x, y, zz] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for zz in (lo[2], hi[2])]
+        )
+        T = T_world_tcp @ T_tcp_geom
+        z = min(z, float((corners @ T[:3, :3].T + T[:3, 3])[:, 2].min()))
+    return z
+
+
 def stable_depth(
     points_world: NDArray, com_world: NDArray, min_depth: float, tol: float = 5e-4
 ) -> float:
@@ -311,6 +327,16 @@ def design_fixture(
         rot[p] = R
         V = np.asarray(assembly.part(p).mesh.vertices) @ R[:3, :3].T
         foot[p] = (V.min(0), V.max(0))
+    # raise parts whose pickup grasp reaches below their lowest point, so that the fingers
+    # clear the table (the mold below them is cut away by the finger sweeps)
+    lift: dict[str, float] = {}
+    for p in order:
+        T_part = make_pose(rot[p][:3, :3], (0.0, 0.0, -float(foot[p][0][2])))
+        T_tcp = T_part @ grasps[p][0]
+        z_grip = min(
+            gripper_lowest_z(robot, T_tcp, ap) for ap in (grasps[p][1], grasps[p][1] * 1.1)
+        )
+        lift[p] = max(0.0, c.table_clearance_m - c.base_m - z_grip)
     grow = dict.fromkeys(order, 0.0)
     checker = CollisionChecker({"finger": c.finger_buffer_m, "hand": 0.005, "part": 0.0})
     group = BodyGroup(
@@ -350,7 +376,7 @@ def design_fixture(
             t = (
                 T_board[:3, 3]
                 + centre
-                - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] - c.base_m])
+                - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] - c.base_m - lift[p]])
             )
             T_world_part = make_pose(rot[p][:3, :3], t)
             T_world_tcp = T_world_part @ grasps[p][0]
@@ -398,7 +424,7 @@ def design_fixture(
         # (which would make the union non-manifold there)
         inset = np.array([5e-5, 5e-5, 0.0])
         lo = T_board[:3, 3] + np.array([x / 1000, y / 1000, 0.0]) + inset
-        hi = lo - 2 * inset + np.array([w / 1000, h / 1000, c.base_m + pl.depth_m])
+        hi = lo - 2 * inset + np.array([w / 1000, h / 1000, c.base_m + lift[p] + pl.depth_m])
         pieces.append(_box(lo, hi))
         part_m = _manifold(assembly.part(p).mesh.copy().apply_transform(pl.T_world_part))
         z_floor = float(Sw[:, 2].min())
@@ -431,9 +457,13 @@ def design_fixture(
 
     mold = BodyGroup(["fixture"], ["fixture"], [bvh_from_mesh(mesh.vertices, mesh.faces)])
     exact = CollisionChecker({})
+    table = BodyGroup.boxes({"table": ("table", workcell.table.size_m)})
     clear = {
         p: not any(
             exact.gripper_vs_bodies(robot, pl.T_world_tcp, ap, mold, np.eye(4)[None])
+            or exact.gripper_vs_bodies(
+                robot, pl.T_world_tcp, ap, table, workcell.table.T_world_table[None]
+            )
             for ap in (pl.aperture_m, pl.aperture_m * 1.1)
         )
         for p, pl in placements.items()
@@ -449,6 +479,7 @@ def design_fixture(
             "seconds": time.perf_counter() - t0,
             "rounds": rounds,
             "grown_m": grow,
+            "lift_m": lift,
             "gripper_clear_of_fixture": clear,
         },
     )

@@ -16,48 +16,86 @@ import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.geometry import Mat4
 from assemblyopt.robots import Robot
+
+
+@dataclass(frozen=True)
+class Attached:
+    """A body carried by the gripper (the part being assembled), rigidly at ``T_tcp_body``."""
+
+    group: BodyGroup
+    T_tcp_body: Mat4
+    #: obstacle names the carried body may touch on this motion (lifting out of the fixture
+    #: pocket, sliding into the assembly); checked with a penetration tolerance elsewhere
+    may_touch: frozenset[str] = frozenset()
 
 
 @dataclass
 class ArmScene:
-    """What one arm must avoid: bodies at fixed poses, and optionally the other arm."""
+    """What one arm must avoid: bodies at fixed poses, the other arm, and what it carries."""
 
     robot: Robot
     checker: CollisionChecker
     obstacles: list[tuple[BodyGroup, NDArray[np.float64]]] = field(default_factory=list)
     other: tuple[Robot, NDArray[np.float64], float] | None = None
     aperture_m: float = 0.04
+    attached: Attached | None = None
     max_joint_step_rad: float = 0.02
     max_tcp_step_m: float = 0.005
     checks: int = 0
+    #: obstacle names the robot itself may touch (none by default)
+    robot_may_touch: frozenset[str] = frozenset()
 
-    def is_free(self, q: NDArray[np.float64]) -> bool:
-        """No self-collision, no collision with obstacles or the other arm, within limits."""
+    def collisions(self, q: NDArray[np.float64], first_only: bool = True) -> list[str]:
+        """What is in collision at ``q`` (``"limits"``, ``"self"``, or ``"a/b"`` pairs)."""
         self.checks += 1
         r = self.robot
         if np.any(q < r.lower_limits - 1e-9) or np.any(q > r.upper_limits + 1e-9):
-            return False
+            return ["limits"]
         if self.checker.self_collisions(r, q, self.aperture_m):
-            return False
+            return ["self"]
+        out: list[str] = []
         poses = self.checker.robot_poses(r, q, self.aperture_m)
+        own = self.checker.robot_group(r)
         for group, group_poses in self.obstacles:
-            if self.checker.robot_vs_bodies(
-                r, q, self.aperture_m, group, group_poses, robot_poses=poses
-            ):
-                return False
+            hits = self.checker.group_vs_group(own, poses, group, group_poses)
+            out += [f"{h.a}/{h.b}" for h in hits if h.b not in self.robot_may_touch]
+            if out and first_only:
+                return out
+        other_poses = None
         if self.other is not None:
             o, q_o, ap_o = self.other
+            other_poses = self.checker.robot_poses(o, q_o, ap_o)
             hits = self.checker.group_vs_group(
-                self.checker.robot_group(r),
-                poses,
-                self.checker.robot_group(o),
-                self.checker.robot_poses(o, q_o, ap_o),
-                first_only=True,
+                own, poses, self.checker.robot_group(o), other_poses, first_only=True
             )
-            if hits:
-                return False
-        return True
+            out += [f"{h.a}/{h.b}" for h in hits]
+            if out and first_only:
+                return out
+        a = self.attached
+        if a is not None:
+            T_body = (r.fk(q) @ a.T_tcp_body)[None]
+            for group, group_poses in self.obstacles:
+                hits = self.checker.group_vs_group(a.group, T_body, group, group_poses)
+                out += [f"{h.a}/{h.b}" for h in hits if h.b not in a.may_touch]
+                if out and first_only:
+                    return out
+            if self.other is not None:
+                hits = self.checker.group_vs_group(
+                    a.group, T_body, self.checker.robot_group(self.other[0]), other_poses
+                )
+                out += [f"{h.a}/{h.b}" for h in hits]
+            # the carried body against its own arm and hand (the fingers hold it)
+            hits = self.checker.group_vs_group(
+                own, poses, a.group, T_body, exclude_classes_a={"finger"}
+            )
+            out += [f"{h.a}/{h.b}" for h in hits]
+        return out
+
+    def is_free(self, q: NDArray[np.float64]) -> bool:
+        """No self-collision, no collision with obstacles or the other arm, within limits."""
+        return not self.collisions(q, first_only=True)
 
     def interpolate(
         self, q0: NDArray[np.float64], q1: NDArray[np.float64]
@@ -76,7 +114,47 @@ class ArmScene:
         return refined
 
     def segment_free(self, q0: NDArray[np.float64], q1: NDArray[np.float64]) -> bool:
-        return all(self.is_free(q) for q in self.interpolate(q0, q1)[1:])
+        """Every configuration of the straight joint segment is free (end included, start
+        not), checked coarse to fine so that blocked segments fail early."""
+        steps = self.interpolate(q0, q1)[1:]
+        return all(self.is_free(steps[i]) for i in _bisection_order(len(steps)))
+
+    def path_collisions(self, path: Sequence[NDArray[np.float64]]) -> list[str]:
+        """What the first colliding configuration along the path (start excluded) hits."""
+        for a, b in itertools.pairwise(path):
+            for q in self.interpolate(a, b)[1:]:
+                hits = self.collisions(q)
+                if hits:
+                    return hits
+        return []
+
+    def path_free(self, path: Sequence[NDArray[np.float64]]) -> bool:
+        """Start configuration and every segment of a piecewise-linear path are free."""
+        return self.is_free(path[0]) and all(
+            self.segment_free(a, b) for a, b in itertools.pairwise(path)
+        )
+
+
+def _bisection_order(n: int) -> list[int]:
+    """Indices 0..n-1, the last first, then midpoints of ever finer halves."""
+    if n <= 0:
+        return []
+    order, seen = [n - 1], {n - 1}
+    spans = [(0, n - 1)]
+    while spans:
+        nxt = []
+        for lo, hi in spans:
+            mid = (lo + hi) // 2
+            if mid not in seen:
+                seen.add(mid)
+                order.append(mid)
+            if mid - lo > 0:
+                nxt.append((lo, mid))
+            if hi - mid > 1:
+                nxt.append((mid + 1, hi))
+        spans = nxt
+    order += [i for i in range(n) if i not in seen]
+    return order
 
 
 def path_length(path: Sequence[NDArray[np.float64]]) -> float:
@@ -211,3 +289,62 @@ def time_parametrize(
             qs.append(a + (b - a) * _trapezoid(t, T, t_acc, t_cruise, sa, peak))
         t0 += T
     return np.array(ts), np.stack(qs)
+
+
+def time_parametrize_through(
+    path: Sequence[NDArray[np.float64]],
+    v_max: NDArray[np.float64],
+    a_max: NDArray[np.float64],
+    dt: float = 0.01,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One trapezoidal profile along a dense piecewise-linear path, not stopping between.
+
+    For Cartesian paths (approach, insertion, retract) whose waypoints are a few millimetres
+    apart and nearly collinear. The path parameter advances so that every joint stays within
+    ``v_max`` on every segment, and its acceleration within ``a_max`` (exact on straight
+    stretches; the small corners between waypoints are passed without stopping). Rows are
+    the samples every ``dt`` plus every waypoint, so interpolating the rows linearly gives
+    back exactly the path that was checked.
+    """
+    P = np.asarray(path, float)
+    if len(P) < 2:
+        return np.zeros(1), P[:1].copy()
+    dq = np.abs(np.diff(P, axis=0))
+    # unit-speed duration of each segment: the slowest joint at its velocity limit
+    seg = np.max(dq / v_max, axis=1)
+    keep = np.concatenate([[True], seg > 1e-12])
+    P, seg = P[keep], seg[seg > 1e-12]
+    if len(seg) == 0:
+        return np.zeros(1), P[:1].copy()
+    s_way = np.concatenate([[0.0], np.cumsum(seg)])
+    S = float(s_way[-1])
+    acc = float(np.min(a_max / v_max))  # on ds/dt^2 so every joint stays within a_max
+    if S * acc <= 1.0:  # triangular: never reaches full speed
+        t_acc = np.sqrt(S / acc)
+        T, t_cruise, peak = 2 * t_acc, 0.0, acc * t_acc
+    else:
+        t_acc = 1.0 / acc
+        t_cruise = (S - t_acc) / 1.0
+        T, peak = 2 * t_acc + t_cruise, 1.0
+
+    def s_of(t: float) -> float:
+        return S * _trapezoid(t, T, t_acc, t_cruise, acc / S, peak / S)
+
+    def t_of(s: float) -> float:  # inverse of s_of by bisection (monotone)
+        lo, hi = 0.0, T
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if s_of(mid) < s else (lo, mid)
+        return 0.5 * (lo + hi)
+
+    n = max(1, int(np.ceil(T / dt)))
+    t_rows = np.union1d(np.linspace(0.0, T, n + 1), [t_of(s) for s in s_way[1:-1]])
+    s_rows = np.clip(np.array([s_of(t) for t in t_rows]), 0.0, S)
+    s_rows[0], s_rows[-1] = 0.0, S
+    q_rows = np.stack([np.interp(s_rows, s_way, P[:, j]) for j in range(P.shape[1])], axis=1)
+    # waypoints exactly (their rows were placed at their times up to bisection accuracy)
+    idx = np.searchsorted(t_rows, [t_of(s) for s in s_way[1:-1]])
+    for k, i in enumerate(idx, start=1):
+        if i < len(q_rows):
+            q_rows[i] = P[k]
+    return t_rows, q_rows

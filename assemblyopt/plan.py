@@ -1,0 +1,83 @@
+"""The executable plan: time-parametrised trajectories of both arms, in execution order.
+
+A :class:`Trajectory` is one motion (or gripper action) of one arm while the other arm
+stands still. ``plan.json`` (``assemblyopt.plan/1``, schema in
+``assemblyopt/schemas/plan.schema.json``) holds them with everything needed to re-check the
+plan from the files alone (:mod:`assemblyopt.validate`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+PLAN_FORMAT = "assemblyopt.plan/1"
+
+Kind = Literal["transit", "transfer", "insert", "retract", "regrasp", "gripper"]
+KINDS: tuple[str, ...] = ("transit", "transfer", "insert", "retract", "regrasp", "gripper")
+
+
+@dataclass
+class Trajectory:
+    """One arm's motion: rows of (time s, joint vector rad, gripper aperture m)."""
+
+    arm: str
+    kind: Kind
+    #: the part carried (transfer, insert), or gripped / released (gripper); else None
+    part: str | None
+    #: parts in their assembled pose when the motion starts
+    assembled: tuple[str, ...]
+    t: NDArray[np.float64]
+    q: NDArray[np.float64]
+    aperture_m: NDArray[np.float64]
+    #: index of the sequence step this motion serves (-1: final return home)
+    step: int = -1
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1] - self.t[0])
+
+    def shifted(self, t0: float) -> Trajectory:
+        """The same motion starting at time ``t0``."""
+        return Trajectory(
+            self.arm,
+            self.kind,
+            self.part,
+            self.assembled,
+            self.t - self.t[0] + t0,
+            self.q,
+            self.aperture_m,
+            self.step,
+            self.stats,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "arm": self.arm,
+            "kind": self.kind,
+            "part": self.part,
+            "assembled": list(self.assembled),
+            "step": self.step,
+            "t": np.round(self.t, 6).tolist(),
+            "q": np.round(self.q, 9).tolist(),
+            "aperture_m": np.round(self.aperture_m, 9).tolist(),
+            "stats": self.stats,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Trajectory:
+        return cls(
+            arm=data["arm"],
+            kind=data["kind"],
+            part=data["part"],
+            assembled=tuple(data["assembled"]),
+            t=np.asarray(data["t"], float),
+            q=np.asarray(data["q"], float).reshape(len(data["t"]), -1),
+            aperture_m=np.asarray(data["aperture_m"], float),
+            step=int(data.get("step", -1)),
+            stats=dict(data.get("stats", {})),
+        )
