@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from assemblyopt.solvers.disassembly import DisassemblyConfig
 from assemblyopt.solvers.precedence import plan_precedence
 
@@ -301,3 +302,140 @@ def fixture_stage(
         out / "fixture.png", fixture_layout_png(result, f"{asm.name}: pickup fixture")
     )
     return result, data
+
+
+# --- motion and the whole plan -------------------------------------------------------
+
+
+def workcell_record(workcell: Any) -> dict[str, Any]:
+    """The plan's ``workcell`` section: arms with everything needed to rebuild them."""
+    from assemblyopt.geometry import pose_to_json
+    from assemblyopt.robots import robot_data_share_dir
+
+    arms = {}
+    for role, r in workcell.robots.items():
+        g = r.spec.gripper
+        arms[role] = {
+            "robot": r.name,
+            "urdf": str(r.spec.urdf),
+            "package_root": str(
+                r.spec.package_dirs[0] if r.spec.package_dirs else robot_data_share_dir()
+            ),
+            "T_world_base": pose_to_json(r.T_world_base),
+            "joint_names": list(r.joint_names),
+            "tcp_frame": r.tcp_frame,
+            "gripper": {
+                "name": g.name,
+                "kind": g.kind,
+                "aperture_range_m": list(g.aperture_range_m),
+            },
+            "home_q": r.rest_q.tolist(),
+            "lower_limits": r.lower_limits.tolist(),
+            "upper_limits": r.upper_limits.tolist(),
+            "velocity_limits": r.velocity_limits.tolist(),
+        }
+    table = workcell.table
+    return {
+        "name": workcell.name,
+        "source": workcell.spec.source,
+        "T_world_assembly": pose_to_json(workcell.T_world_assembly),
+        "arms": arms,
+        "obstacles": [
+            {
+                "name": "table",
+                "kind": "box",
+                "size_m": list(table.size_m),
+                "pose": pose_to_json(table.T_world_table),
+            },
+            {
+                "name": "fixture",
+                "kind": "mesh",
+                "file": "fixture.stl",
+                "scale": 0.001,
+                "pose": pose_to_json(np.eye(4)),
+            },
+        ],
+    }
+
+
+def motion_stage(
+    out: Path,
+    config: Any = None,
+    progress: Progress | None = None,
+) -> tuple[list[Any], dict[str, Any]]:
+    """Read every earlier stage from ``out``, plan the motions, write plan.json.
+
+    Returns (trajectories, motion stats). Raises :class:`MotionError` when a step has no
+    motion (plan.json is then not written).
+    """
+    import trimesh
+    from assemblyopt.solvers.plan import MotionConfig, MotionPlanner, steps_from_stages
+
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.geometry import pose_from_json, pose_to_json
+    from assemblyopt.io import write_json_atomic
+    from assemblyopt.plan import PLAN_FORMAT
+    from assemblyopt.workcell import load_workcell
+
+    config = config or MotionConfig()
+    stages = read_stages(out, ("precedence", "grasps", "sequence", "pickup"))
+    seq, grasps, pickup = stages["sequence"], stages["grasps"], stages["pickup"]
+    record = seq["assembly"]
+    asm = load_assembly(record["source"], units=record["unit_scale"])
+    wc_record = grasps["workcell"]
+    workcell = load_workcell(
+        wc_record["name"] if wc_record["source"] == "preset" else wc_record["source"]
+    )
+    stl = out / pickup["fixture_stl"]
+    mesh = trimesh.load(stl, file_type="stl", force="mesh")
+    mesh.apply_scale(0.001)
+    steps = steps_from_stages(seq, grasps)
+    poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
+    planner = MotionPlanner(asm, workcell, steps, poses, mesh, config, progress)
+    trajectories = planner.plan()
+    graph = PrecedenceGraph.from_json(stages["precedence"])
+    T_asm = workcell.T_world_assembly
+    data = {
+        "format": PLAN_FORMAT,
+        "seed": config.seed,
+        "created_by": __version__,
+        "assembly": {
+            **assembly_record(asm),
+            "parts": {
+                p: {
+                    "mesh": str(asm.part(p).source) if asm.part(p).source else f"{asm.source}#{p}",
+                    "T_world_goal": pose_to_json(T_asm),
+                    "mass": asm.part(p).mass.to_json(),
+                }
+                for p in asm.part_ids
+            },
+        },
+        "workcell": workcell_record(workcell),
+        "precedence": {
+            "tiers": [list(t) for t in graph.tiers],
+            "edges": [list(e) for e in graph.edges],
+            "edge_meaning": "[u, v]: v is removed before u (u is assembled before v)",
+            "paths": {
+                p: [pose_to_json(T_asm @ T) for T in graph.paths[p].poses] for p in graph.parts
+            },
+        },
+        "sequence": {"steps": seq["steps"]},
+        "objective": seq["objective"],
+        "fixture": {
+            "stl": pickup["fixture_stl"],
+            "units": pickup["stl_units"],
+            "parts": {p: {"T_world_part": v["T_world_part"]} for p, v in pickup["parts"].items()},
+        },
+        "validation": {
+            "max_joint_step_rad": config.max_joint_step_rad,
+            "max_tcp_step_m": config.max_tcp_step_m,
+            "contact_tolerance_m": 0.0005,
+            "grasp_tolerance_m": 0.001,
+            "grasp_tolerance_rad": 0.01,
+            "velocity_tolerance": 0.02,
+        },
+        "motion": {"config": dict(config.__dict__), "stats": planner.stats},
+        "trajectories": [t.to_json() for t in trajectories],
+    }
+    write_json_atomic(out / "plan.json", data)
+    return trajectories, planner.stats

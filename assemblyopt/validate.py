@@ -1,0 +1,606 @@
+"""Independent re-check of a plan from its files alone (``assemblyopt validate OUT``).
+
+Reads ``plan.json``, the part meshes it names, the robots' URDFs and ``fixture.stl``;
+replays the trajectories in order and checks, as ../shared/PLAN_FORMAT.md asks:
+
+- collisions at ≤ ``max_joint_step_rad`` / ≤ ``max_tcp_step_m`` spacing along every
+  trajectory (the rows are re-interpolated here, whatever their spacing): each arm against
+  itself (SRDF-filtered pairs), the other arm, the table, the fixture and every part; the
+  carried part against everything but the fingers holding it. Geometry is exact (Coal, no
+  safety margin). The only contacts allowed: the fingers of an arm on the part it grips,
+  and a carried part on the fixture, the table or an assembled part up to a penetration of
+  ``contact_tolerance_m`` beyond what the pair already has in its reference poses
+  (assembled, or on the fixture), measured by signed distances in both directions;
+- every grasp: the TCP by forward kinematics within ``grasp_tolerance_m`` /
+  ``grasp_tolerance_rad`` of the part pose × the planned grasp when the gripper closes, and
+  every part released within the same tolerance of its assembled pose;
+- joint position limits at every row, velocity limits between rows, continuous
+  trajectories (each starts where its arm stopped), increasing time;
+- the sequence: parts assembled in the order of the steps, that order respecting the
+  precedence edges, the step's held part gripped by the holding arm during its insertion,
+  and both arms home at the end.
+
+It shares no planning code: collision queries go to Coal directly, kinematics to Pinocchio
+through the robot models rebuilt from the URDFs named in the plan.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import coal
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+from assemblyopt.errors import ConfigError
+from assemblyopt.geometry import Mat4, pose_from_json, rotation_distance
+
+__all__ = ["ValidationReport", "Violation", "validate_plan"]
+
+
+@dataclass(frozen=True)
+class Violation:
+    """One failed check: where (trajectory index, row) and what."""
+
+    check: str
+    message: str
+    trajectory: int | None = None
+    row: int | None = None
+
+    def __str__(self) -> str:
+        where = "" if self.trajectory is None else f"trajectory {self.trajectory}"
+        if self.row is not None:
+            where += f" row {self.row}"
+        return f"[{self.check}] {where + ': ' if where else ''}{self.message}"
+
+
+@dataclass
+class ValidationReport:
+    violations: list[Violation] = field(default_factory=list)
+    trajectories: int = 0
+    configurations: int = 0
+    #: carried-part contacts measured by signed distance, and the deepest one (m)
+    contacts: int = 0
+    max_contact_depth_m: float = 0.0
+    seconds: float = 0.0
+    truncated: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "ok": self.ok,
+            "violations": [str(v) for v in self.violations],
+            "trajectories": self.trajectories,
+            "configurations_checked": self.configurations,
+            "contacts_measured": self.contacts,
+            "max_contact_depth_m": self.max_contact_depth_m,
+            "seconds": self.seconds,
+            "truncated": self.truncated,
+        }
+
+
+class _TooMany(Exception):
+    pass
+
+
+def _tf(T: Mat4) -> coal.Transform3s:
+    return coal.Transform3s(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
+
+
+def _bvh(mesh: trimesh.Trimesh) -> coal.BVHModelOBBRSS:
+    m = coal.BVHModelOBBRSS()
+    m.beginModel(len(mesh.faces), len(mesh.vertices))
+    m.addVertices(np.ascontiguousarray(mesh.vertices, float))
+    m.addTriangles(np.ascontiguousarray(mesh.faces, np.int32))
+    m.endModel()
+    return m
+
+
+def _sphere(geom: coal.CollisionGeometry) -> tuple[NDArray, float]:
+    """Bounding sphere (centre in the body frame, radius) from the local AABB."""
+    geom.computeLocalAABB()
+    lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
+    return (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2)
+
+
+@dataclass(eq=False)
+class _Body:
+    """A rigid body the validator checks: Coal geometry, bounding sphere, and (for contact
+    depth) a signed-distance function and surface samples in the body frame."""
+
+    name: str
+    kind: str  # "part", "table", "fixture"
+    geometry: coal.CollisionGeometry
+    mesh: trimesh.Trimesh | None = None
+    centre: NDArray = field(init=False)
+    radius: float = field(init=False)
+    _sdf: Any = None
+    _samples: NDArray | None = None
+
+    def __post_init__(self) -> None:
+        self.centre, self.radius = _sphere(self.geometry)
+
+    def sdf(self, points: NDArray) -> NDArray:
+        if self._sdf is None:
+            from assemblyopt.sdf import MeshSDF
+
+            self._sdf = MeshSDF(self.mesh)
+        return self._sdf(points)
+
+    def samples(self) -> NDArray:
+        if self._samples is None:
+            n = 20000 if self.kind == "fixture" else 4000
+            pts, _ = trimesh.sample.sample_surface_even(self.mesh, n, seed=11)
+            self._samples = np.vstack([pts, self.mesh.vertices])
+        return self._samples
+
+
+def _penetration(a: _Body, T_a: Mat4, b: _Body, T_b: Mat4) -> float:
+    """Deepest penetration between two bodies (m), from signed distances both ways."""
+    T_ba = np.linalg.inv(T_b) @ T_a
+    depth = 0.0
+    for x, y, T_yx in ((a, b, T_ba), (b, a, np.linalg.inv(T_ba))):
+        S = x.samples()
+        P = S @ T_yx[:3, :3].T + T_yx[:3, 3]
+        # only points inside y's bounding box can penetrate it
+        lo, hi = np.asarray(y.mesh.bounds[0]), np.asarray(y.mesh.bounds[1])
+        near = np.all((lo - 1e-4 <= P) & (hi + 1e-4 >= P), axis=1)
+        if near.any():
+            d = y.sdf(P[near])
+            depth = max(depth, float(-d.min()))
+    return depth
+
+
+@dataclass(eq=False)
+class _Arm:
+    role: str
+    robot: Any
+    names: list[str]
+    classes: list[str]
+    geometries: list[coal.CollisionGeometry]
+    centres: NDArray
+    radii: NDArray
+    home: NDArray
+    vmax: NDArray
+
+
+def _collide(g_a: Any, T_a: Mat4, g_b: Any, T_b: Mat4) -> bool:
+    req, res = coal.CollisionRequest(), coal.CollisionResult()
+    return coal.collide(g_a, _tf(T_a), g_b, _tf(T_b), req, res) > 0
+
+
+class _Replay:
+    def __init__(self, plan: dict[str, Any], out: Path, report: ValidationReport, limit: int):
+        from assemblyopt.assembly import load_assembly
+        from assemblyopt.workcell import workcell_spec
+
+        self.plan, self.out, self.report, self.limit = plan, out, report, limit
+        v = plan["validation"]
+        self.dq_max = float(v["max_joint_step_rad"])
+        self.dp_max = float(v["max_tcp_step_m"])
+        self.tol = float(v["contact_tolerance_m"])
+        self.grasp_m = float(v["grasp_tolerance_m"])
+        self.grasp_rad = float(v["grasp_tolerance_rad"])
+        self.v_tol = float(v["velocity_tolerance"])
+        rec = plan["assembly"]
+        asm = load_assembly(rec["source"], units=rec["unit_scale"])
+        if sorted(asm.part_ids) != sorted(rec["parts"]):
+            raise ConfigError(
+                f"the meshes in {rec['source']} are {sorted(asm.part_ids)}, the plan has "
+                f"{sorted(rec['parts'])}.",
+                "Validate against the assembly folder the plan was made from.",
+            )
+        self.parts = {
+            p: _Body(p, "part", _bvh(asm.part(p).mesh), asm.part(p).mesh) for p in rec["parts"]
+        }
+        self.goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
+        # the environment
+        wc = plan["workcell"]
+        self.static: list[tuple[_Body, Mat4]] = []
+        for ob in wc["obstacles"]:
+            if ob["kind"] == "box":
+                mesh = trimesh.creation.box(ob["size_m"])
+                body = _Body(ob["name"], ob["name"], coal.Box(*ob["size_m"]), mesh)
+            else:
+                path = out / ob["file"]
+                if not path.is_file():
+                    raise ConfigError(f"{path} is missing.", "Re-run `assemblyopt plan`.")
+                mesh = trimesh.load(path, file_type="stl", force="mesh")
+                mesh.apply_scale(float(ob["scale"]))
+                body = _Body(ob["name"], ob["name"], _bvh(mesh), mesh)
+            self.static.append((body, pose_from_json(ob["pose"])))
+        # the arms, rebuilt from their descriptions
+        spec = workcell_spec(wc["name"] if wc["source"] == "preset" else wc["source"])
+        specs = {a.role: a.robot for a in spec.arms}
+        from assemblyopt.robots import Robot
+
+        self.arms: dict[str, _Arm] = {}
+        for role, a in wc["arms"].items():
+            rs = specs[role]
+            if str(rs.urdf) != a["urdf"] or not Path(a["urdf"]).is_file():
+                raise ConfigError(
+                    f"the {role} arm's URDF {a['urdf']} is not the workcell's or is missing.",
+                    "Validate on a machine with the same example-robot-data install.",
+                )
+            robot = Robot.build(rs, pose_from_json(a["T_world_base"]))
+            if list(robot.joint_names) != a["joint_names"]:
+                raise ConfigError(
+                    f"the {role} arm's joints {list(robot.joint_names)} differ from the plan's.",
+                    "Validate with the robot the plan was made for.",
+                )
+            objs = robot.geometry.geometryObjects
+            spheres = [_sphere(o.geometry) for o in objs]
+            self.arms[role] = _Arm(
+                role,
+                robot,
+                [o.name for o in objs],
+                list(robot.body_classes),
+                [o.geometry for o in objs],
+                np.array([c for c, _ in spheres]),
+                np.array([r for _, r in spheres]),
+                np.asarray(a["home_q"], float),
+                robot.velocity_limits,
+            )
+        self.steps = plan["sequence"]["steps"]
+        self.fixture_pose = {
+            p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()
+        }
+        self._reference: dict[tuple[str, str], float] = {}
+
+    # --- reporting -------------------------------------------------------------------
+
+    def fail(self, check: str, message: str, k: int | None = None, row: int | None = None) -> None:
+        self.report.violations.append(Violation(check, message, k, row))
+        if len(self.report.violations) >= self.limit:
+            raise _TooMany
+
+    # --- geometry --------------------------------------------------------------------
+
+    def reference_depth(self, part: str, other: _Body, T_other: Mat4) -> float:
+        """Penetration the pair already has in its reference poses (assembled / fixture)."""
+        key = (part, other.name)
+        if key not in self._reference:
+            body = self.parts[part]
+            refs = [self.goal[part]]
+            if other.kind != "part":
+                refs.append(self.fixture_pose[part])
+            T_o = self.goal[other.name] if other.kind == "part" else T_other
+            self._reference[key] = max(
+                _penetration(body, T, other, T_o)
+                if _collide(body.geometry, T, other.geometry, T_o)
+                else 0.0
+                for T in refs
+            )
+        return self._reference[key]
+
+    def arm_poses(self, arm: _Arm, q: NDArray, ap: float) -> NDArray:
+        return arm.robot.geometry_placements(q, ap)
+
+    def check_config(
+        self,
+        k: int,
+        row: int,
+        role: str,
+        q: NDArray,
+        ap: float,
+        other_poses: NDArray,
+        grips: dict[str, str | None],
+        T_tcp_part: dict[str, Mat4],
+        part_pose: dict[str, Mat4],
+        touch_ok: str | None,
+    ) -> None:
+        arm = self.arms[role]
+        other = self.arms["hold" if role == "assemble" else "assemble"]
+        robot = arm.robot
+        if robot.self_collisions_full(robot.q_full(q, ap), stop_at_first=True):
+            pairs = robot.self_collisions_full(robot.q_full(q, ap))
+            i, j = pairs[0]
+            self.fail(
+                "collision", f"{role} arm self-collision {arm.names[i]}/{arm.names[j]}", k, row
+            )
+            return
+        P = self.arm_poses(arm, q, ap)
+        C = np.einsum("nij,nj->ni", P[:, :3, :3], arm.centres) + P[:, :3, 3]
+        P_o = other_poses
+        C_o = np.einsum("nij,nj->ni", P_o[:, :3, :3], other.centres) + P_o[:, :3, 3]
+        # arm vs other arm
+        near = (
+            np.linalg.norm(C[:, None] - C_o[None], axis=2) <= arm.radii[:, None] + other.radii[None]
+        )
+        for i, j in zip(*np.nonzero(near), strict=True):
+            if _collide(arm.geometries[i], P[i], other.geometries[j], P_o[j]):
+                self.fail(
+                    "collision",
+                    f"{role} {arm.names[i]} hits the other arm's {other.names[j]}",
+                    k,
+                    row,
+                )
+                return
+        gripped = grips[role]
+        bodies: list[tuple[_Body, Mat4]] = list(self.static)
+        bodies += [(self.parts[p], part_pose[p]) for p in self.parts if p != gripped]
+        for body, T in bodies:
+            c = T[:3, :3] @ body.centre + T[:3, 3]
+            near_i = np.nonzero(np.linalg.norm(C - c, axis=1) <= arm.radii + body.radius)[0]
+            for i in near_i:
+                cls = arm.classes[i]
+                if cls == "base" and body.kind == "table":
+                    continue
+                if cls == "finger" and body.name in (grips[role], touch_ok):
+                    continue
+                if _collide(arm.geometries[i], P[i], body.geometry, T):
+                    self.fail("collision", f"{role} {arm.names[i]} hits {body.name}", k, row)
+                    return
+        if gripped is None:
+            return
+        # the carried part
+        part = self.parts[gripped]
+        T_p = robot.fk(q) @ T_tcp_part[role]
+        c = T_p[:3, :3] @ part.centre + T_p[:3, 3]
+        for body, T in bodies:
+            if np.linalg.norm(c - (T[:3, :3] @ body.centre + T[:3, 3])) > part.radius + body.radius:
+                continue
+            if not _collide(part.geometry, T_p, body.geometry, T):
+                continue
+            depth = _penetration(part, T_p, body, T)
+            self.report.contacts += 1
+            self.report.max_contact_depth_m = max(self.report.max_contact_depth_m, depth)
+            allowed = self.tol + self.reference_depth(gripped, body, T)
+            if depth > allowed:
+                self.fail(
+                    "collision",
+                    f"carried {gripped} penetrates {body.name} by {depth * 1e3:.2f} mm "
+                    f"(allowed {allowed * 1e3:.2f} mm)",
+                    k,
+                    row,
+                )
+                return
+        for arm_x, P_x, own in ((other, P_o, False), (arm, P, True)):
+            C_x = C_o if arm_x is other else C
+            near_i = np.nonzero(np.linalg.norm(C_x - c, axis=1) <= arm_x.radii + part.radius)[0]
+            for i in near_i:
+                if own and arm_x.classes[i] == "finger":
+                    continue
+                if _collide(arm_x.geometries[i], P_x[i], part.geometry, T_p):
+                    who = role if own else ("hold" if role == "assemble" else "assemble")
+                    self.fail(
+                        "collision",
+                        f"carried {gripped} hits the {who} arm's {arm_x.names[i]}",
+                        k,
+                        row,
+                    )
+                    return
+
+    # --- replay ----------------------------------------------------------------------
+
+    def dense(self, arm: _Arm, q: NDArray, ap: NDArray) -> list[tuple[int, NDArray, float]]:
+        """(row index, q, aperture) at the checking resolution between every pair of rows."""
+        robot = arm.robot
+        out = [(0, q[0], float(ap[0]))]
+        tcp = [robot.fk(x)[:3, 3] for x in q]
+        for i in range(len(q) - 1):
+            dq = float(np.abs(q[i + 1] - q[i]).max())
+            dp = float(np.linalg.norm(tcp[i + 1] - tcp[i]))
+            da = abs(float(ap[i + 1] - ap[i]))
+            n = max(1, int(np.ceil(max(dq / self.dq_max, dp / self.dp_max, da / 0.001) - 1e-9)))
+            while True:
+                ss = np.linspace(0.0, 1.0, n + 1)[1:]
+                qs = [q[i] + (q[i + 1] - q[i]) * s for s in ss]
+                pts = [tcp[i]] + [robot.fk(x)[:3, 3] for x in qs]
+                if (
+                    max(np.linalg.norm(b - a) for a, b in itertools.pairwise(pts)) <= self.dp_max
+                    or n > 4096
+                ):
+                    break
+                n *= 2
+            out += [
+                (i + 1 if s == 1.0 else i, x, float(ap[i] + (ap[i + 1] - ap[i]) * s))
+                for s, x in zip(ss, qs, strict=True)
+            ]
+        return out
+
+    def run(self) -> None:
+        plan, R = self.plan, self.report
+        q_cur = {r: a.home.copy() for r, a in self.arms.items()}
+        ap_cur: dict[str, float | None] = dict.fromkeys(self.arms)
+        for tr in plan["trajectories"]:  # grippers start as their first motion has them
+            if tr["arm"] in ap_cur and ap_cur[tr["arm"]] is None and tr["aperture_m"]:
+                ap_cur[tr["arm"]] = float(tr["aperture_m"][0])
+        grips: dict[str, str | None] = dict.fromkeys(self.arms)
+        T_tcp_part: dict[str, Mat4] = {}
+        part_pose = dict(self.fixture_pose)
+        assembled: list[str] = []
+        t_prev = -np.inf
+        step_of = {s["part"]: i for i, s in enumerate(self.steps)}
+        for k, tr in enumerate(plan["trajectories"]):
+            R.trajectories += 1
+            role = tr["arm"]
+            if role not in self.arms:
+                self.fail("format", f"unknown arm {role!r}", k)
+                continue
+            arm = self.arms[role]
+            other = "hold" if role == "assemble" else "assemble"
+            t = np.asarray(tr["t"], float)
+            q = np.asarray(tr["q"], float).reshape(len(t), -1)
+            ap = np.asarray(tr["aperture_m"], float)
+            if len(q) != len(t) or len(ap) != len(t) or q.shape[1] != len(arm.home):
+                self.fail("format", "t, q and aperture_m rows differ or q has the wrong width", k)
+                continue
+            if np.abs(q[0] - q_cur[role]).max() > 1e-6:
+                self.fail(
+                    "continuity",
+                    f"{role} arm starts {np.abs(q[0] - q_cur[role]).max():.4f} rad from "
+                    "where it stopped",
+                    k,
+                )
+            if ap_cur[role] is not None and abs(ap[0] - ap_cur[role]) > 1e-6:
+                self.fail(
+                    "continuity",
+                    f"{role} gripper starts at {ap[0]:.4f} m, was {ap_cur[role]:.4f} m",
+                    k,
+                )
+            if t[0] < t_prev - 1e-9 or np.any(np.diff(t) <= 0):
+                self.fail("time", "times do not increase", k)
+            t_prev = float(t[-1])
+            lo, hi = arm.robot.lower_limits, arm.robot.upper_limits
+            bad = np.nonzero(np.any((q < lo - 1e-9) | (q > hi + 1e-9), axis=1))[0]
+            if len(bad):
+                self.fail("joint limits", f"{role} arm outside its joint limits", k, int(bad[0]))
+            if len(t) > 1:
+                vel = np.abs(np.diff(q, axis=0)) / np.maximum(np.diff(t), 1e-12)[:, None]
+                over = np.nonzero(np.any(vel > arm.vmax * (1 + self.v_tol), axis=1))[0]
+                if len(over):
+                    self.fail(
+                        "velocity", f"{role} arm exceeds its velocity limits", k, int(over[0])
+                    )
+            if sorted(tr["assembled"]) != sorted(assembled):
+                self.fail(
+                    "state",
+                    f"says assembled {sorted(tr['assembled'])}, replay has {sorted(assembled)}",
+                    k,
+                )
+            kind = tr["kind"]
+            part = tr["part"]
+            if kind in ("transfer", "insert") and part != grips[role]:
+                self.fail(
+                    "state", f"{kind} of {part!r} but the {role} arm grips {grips[role]!r}", k
+                )
+            if kind == "insert" and part in step_of:
+                s = self.steps[step_of[part]]
+                if s["held"] is not None and grips["hold"] != s["held"]:
+                    self.fail("sequence", f"{part} inserted while {s['held']} is not held", k)
+            moving = np.abs(q - q[0]).max() > 1e-9
+            if moving and grips[role] is not None and grips[role] == grips[other]:
+                self.fail(
+                    "state", f"{role} arm moves {grips[role]} while the other arm grips it", k
+                )
+            touch = part if kind == "gripper" else None
+            P_o = self.arms[other].robot.geometry_placements(q_cur[other], ap_cur[other] or 0.04)
+            dense = self.dense(arm, q, ap)
+            for row, x, a in dense[1:] if k > 0 else dense:
+                R.configurations += 1
+                self.check_config(k, row, role, x, a, P_o, grips, T_tcp_part, part_pose, touch)
+            q_cur[role], ap_cur[role] = q[-1].copy(), float(ap[-1])
+            if grips[role] is not None and moving:
+                part_pose[grips[role]] = arm.robot.fk(q[-1]) @ T_tcp_part[role]
+            if kind == "insert" and part is not None and part == grips[role]:
+                self.arrive(k, part, part_pose, assembled)
+            if kind == "gripper" and part is not None:
+                closing = ap[-1] < ap[0]
+                if closing:
+                    self.grasp(k, role, part, q[-1], part_pose)
+                    grips[role] = part
+                    T_tcp_part[role] = np.linalg.inv(arm.robot.fk(q[-1])) @ part_pose[part]
+                else:
+                    if grips[role] != part:
+                        self.fail("state", f"{role} arm releases {part} it does not grip", k)
+                    grips[role] = None
+                    if part not in assembled:
+                        self.arrive(k, part, part_pose, assembled)
+        # the end
+        order = [s["part"] for s in self.steps]
+        if assembled != order:
+            self.fail(
+                "sequence", f"parts were assembled in the order {assembled}, the steps say {order}"
+            )
+        pos = {p: i for i, p in enumerate(assembled)}
+        for u, v in plan["precedence"]["edges"]:
+            if u in pos and v in pos and pos[u] > pos[v]:
+                self.fail("precedence", f"{v} is assembled before {u}, against edge [{u}, {v}]")
+        missing = sorted(set(self.parts) - set(assembled))
+        if missing:
+            self.fail("sequence", f"never assembled: {', '.join(missing)}")
+        for role, arm in self.arms.items():
+            if np.abs(q_cur[role] - arm.home).max() > 1e-6:
+                self.fail("home", f"the {role} arm does not end at home")
+            if grips[role] is not None:
+                self.fail("home", f"the {role} arm still grips {grips[role]}")
+
+    def arrive(self, k: int, part: str, part_pose: dict[str, Mat4], assembled: list[str]) -> None:
+        """The part reached (inserted or released at) its assembled pose."""
+        err = _pose_error(part_pose[part], self.goal[part])
+        if err[0] > self.grasp_m or err[1] > self.grasp_rad:
+            self.fail(
+                "grasp",
+                f"{part} ends {err[0] * 1e3:.2f} mm / {err[1]:.4f} rad from its assembled pose",
+                k,
+            )
+        part_pose[part] = self.goal[part]
+        assembled.append(part)
+
+    def grasp(self, k: int, role: str, part: str, q: NDArray, part_pose: dict[str, Mat4]) -> None:
+        """The TCP at gripper closing against the part pose × the planned grasp."""
+        candidates = []
+        for s in self.steps:
+            if role == "assemble" and s["part"] == part:
+                candidates.append(s["assembling_grasp"])
+            if role == "hold" and s["held"] == part and s["holding_grasp"] is not None:
+                candidates.append(s["holding_grasp"])
+        if not candidates:
+            self.fail("grasp", f"the {role} arm grips {part}, which no step grips with it", k)
+            return
+        T_tcp = self.arms[role].robot.fk(q)
+        errs = [
+            _pose_error(T_tcp, part_pose[part] @ pose_from_json(g["T_part_tcp"]))
+            for g in candidates
+        ]
+        best = min(errs, key=lambda e: e[0] / self.grasp_m + e[1] / self.grasp_rad)
+        if best[0] > self.grasp_m or best[1] > self.grasp_rad:
+            self.fail(
+                "grasp",
+                f"{role} TCP is {best[0] * 1e3:.2f} mm / {best[1]:.4f} rad from the planned "
+                f"grasp of {part}",
+                k,
+            )
+
+
+def _pose_error(A: Mat4, B: Mat4) -> tuple[float, float]:
+    return float(np.linalg.norm(A[:3, 3] - B[:3, 3])), float(
+        rotation_distance(A[:3, :3], B[:3, :3])
+    )
+
+
+def validate_plan(out: Path | str, max_violations: int = 50) -> ValidationReport:
+    """Re-check ``out/plan.json`` from the files alone; see the module docstring."""
+    import jsonschema
+
+    out = Path(out)
+    t0 = time.perf_counter()
+    path = out / "plan.json"
+    if not path.is_file():
+        raise ConfigError(
+            f"{path} does not exist.", "Run `assemblyopt plan ASSEMBLY --out DIR` first."
+        )
+    try:
+        plan = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(
+            f"{path} is not valid JSON: {exc}.", "Re-run `assemblyopt plan`."
+        ) from exc
+    report = ValidationReport()
+    schema = json.loads(files("assemblyopt").joinpath("schemas/plan.schema.json").read_text())
+    errors = sorted(
+        jsonschema.Draft202012Validator(schema).iter_errors(plan), key=lambda e: list(e.path)
+    )
+    if errors:
+        for e in errors[:max_violations]:
+            where = "/".join(map(str, e.path))
+            report.violations.append(Violation("format", f"{where}: {e.message}"))
+        report.seconds = time.perf_counter() - t0
+        return report
+    try:
+        _Replay(plan, out, report, max_violations).run()
+    except _TooMany:
+        report.truncated = True
+    report.seconds = time.perf_counter() - t0
+    return report
