@@ -302,6 +302,93 @@ def cmd_fixture(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _stage_table(stats: dict[str, Any]) -> Table:
+    table = Table(title="stages", title_justify="left")
+    for col in ("stage", "result", "time (s)", "peak RSS (MB)", "figures"):
+        table.add_column(col)
+    from assemblyopt.solvers.pipeline import STAGES
+
+    for name in [n for n in STAGES if n in stats["stages"]]:
+        st = stats["stages"][name]
+        counts = st.get("counts", {})
+        figures = ", ".join(
+            f"{k} {v}"
+            for k, v in counts.items()
+            if not isinstance(v, dict | list) and v is not None
+        )
+        result = "reused" if st.get("reused") else ("ok" if st.get("success") else "FAILED")
+        table.add_row(
+            name, result, f"{st.get('seconds', 0):.2f}", str(st.get("peak_rss_mb")), figures
+        )
+    return table
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from assemblyopt.solvers.pipeline import run_plan
+
+    out = Path(args.out)
+    console.print(
+        f"[bold]assemblyopt plan[/bold] {args.assembly} → {out} "
+        f"({args.workcell}, seed {args.seed}, {args.jobs} job(s))"
+    )
+    try:
+        stats = run_plan(
+            args.assembly,
+            out,
+            units=_units(args.units),
+            workcell_name=args.workcell,
+            seed=args.seed,
+            jobs=args.jobs,
+            progress=lambda m: console.print("  " + m),
+        )
+    except AssemblyOptError:
+        stats_path = out / "stats.json"
+        if stats_path.is_file():
+            import json
+
+            console.print(_stage_table(json.loads(stats_path.read_text())))
+        raise
+    console.print(_stage_table(stats))
+    for v in stats["stages"]["validate"]["violations"]:
+        console.print(f"  {v}", soft_wrap=True)
+    if not stats["success"]:
+        err_console.print(
+            f"error: the plan fails validation ({stats['stages']['validate']['reason']}); "
+            f"see {out / 'stats.json'}. Re-run with another --seed, or report it.",
+            soft_wrap=True,
+        )
+        return EXIT_ERROR
+    motion = stats["stages"]["motion"]["counts"]
+    console.print(
+        f"valid plan: {len(stats['stages']) and motion['trajectories']} trajectories, "
+        f"{motion['plan_duration_s']:.1f} s of robot motion, planned in "
+        f"{stats['total_seconds']:.1f} s; wrote {out / 'plan.json'}, stats.json, fixture.stl"
+    )
+    return EXIT_OK
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from assemblyopt.validate import validate_plan
+
+    out = Path(args.dir)
+    report = validate_plan(out, max_violations=args.max_violations)
+    for v in report.violations:
+        console.print(str(v), soft_wrap=True)
+    summary = (
+        f"{report.trajectories} trajectories, {report.configurations} configurations, "
+        f"{report.contacts} contacts measured (deepest {report.max_contact_depth_m * 1e3:.3f} mm) "
+        f"in {report.seconds:.1f} s"
+    )
+    if report.ok:
+        console.print(f"valid: {summary}")
+        return EXIT_OK
+    more = " (stopped early)" if report.truncated else ""
+    err_console.print(
+        f"error: {len(report.violations)} violation(s){more}: {summary}", soft_wrap=True
+    )
+    return EXIT_ERROR
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="assemblyopt", description="Dual-arm robotic assembly planning."
@@ -356,6 +443,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="folder with sequence.json and grasps.json")
     p.add_argument("--workcell", default=None, help="override the workcell recorded in grasps.json")
     p.set_defaults(func=cmd_fixture)
+
+    p = sub.add_parser("plan", help="every stage end to end, then validate (writes plan.json)")
+    _add_assembly_args(p)
+    p.add_argument("--out", required=True, help="output folder (stage outputs are reused)")
+    p.add_argument("--workcell", default="dual_panda", help="preset name or workcell file")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=1, help="processes for precedence and grasps")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("validate", help="re-check OUT/plan.json from its files alone")
+    p.add_argument("dir", help="folder with plan.json and fixture.stl")
+    p.add_argument("--max-violations", type=int, default=50)
+    p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")
     p.add_argument("name", nargs="?", help="one preset or a workcell file")

@@ -401,6 +401,55 @@ class GraspPlanner:
         if q is None:
             out.reject("hold", f"goal: {why}")
             return None
+        # the arm must be able to come in: a straight approach along the TCP axis with the
+        # jaw open, its end retract_m back (as the assembling arm's retract)
+        q_a = q
+        poses_table = self.T_world_table
+        hard_g = self._group(before)
+        soft_g = self._group(others)
+        own = self._group([g.part])
+        for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
+            T = T_goal @ g.T_part_tcp @ make_pose(translation=(0.0, 0.0, -d))
+            res = self.ik.solve_pose(
+                robot, T, seeds=[q_a], q_prev=q_a, max_step=c.max_joint_step_rad
+            )
+            if not res.success:
+                out.reject("hold", "approach: ik")
+                return None
+            q_a = res.solution
+            poses = self.checker.robot_poses(robot, q_a, ap_release)
+            if (
+                self.checker.self_collisions(robot, q_a, ap_release)
+                or self.checker.robot_vs_bodies(
+                    robot, q_a, ap_release, self.table, poses_table, robot_poses=poses
+                )
+                or self.tight.robot_vs_bodies(
+                    robot, q_a, ap_release, own, T_goal[None], robot_poses=poses
+                )
+                or (
+                    before
+                    and self.checker.robot_vs_bodies(
+                        robot,
+                        q_a,
+                        ap_release,
+                        hard_g,
+                        self._goal_poses(len(before)),
+                        robot_poses=poses,
+                    )
+                )
+            ):
+                out.reject("hold", "approach: collision")
+                return None
+            if others:
+                hits = self.checker.robot_vs_bodies(
+                    robot,
+                    q_a,
+                    ap_release,
+                    soft_g,
+                    self._goal_poses(len(others)),
+                    robot_poses=poses,
+                )
+                soft |= {h.b for h in hits}
         # which other parts' insertion paths this holding configuration obstructs
         blocks: set[str] = set()
         poses = self.checker.robot_poses(robot, q, ap_grasp)

@@ -439,3 +439,241 @@ def motion_stage(
     }
     write_json_atomic(out / "plan.json", data)
     return trajectories, planner.stats
+
+
+# --- end to end ------------------------------------------------------------------------
+
+STAGES: tuple[str, ...] = ("precedence", "grasps", "sequence", "fixture", "motion", "validate")
+
+
+def _digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def _key(inputs: Any) -> str:
+    import hashlib
+
+    text = json.dumps(inputs, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process and its finished children, MB (Linux)."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return round(max(own, kids) / 1024.0, 1)
+
+
+def _counts(name: str, out: Path) -> dict[str, Any]:
+    """The figures stats.json reports for a stage, read from the stage's own files."""
+    if name == "precedence":
+        d = json.loads((out / "precedence.json").read_text())
+        methods = [p["method"] for p in d["paths"].values()]
+        return {
+            "tiers": len(d["tiers"]),
+            "edges": len(d["edges"]),
+            "edges_before_reduction": len(d["raw_edges"]),
+            "compliant_paths": sum(m == "compliant" for m in methods),
+        }
+    if name == "grasps":
+        d = json.loads((out / "grasps.json").read_text())
+        parts = {
+            p: {
+                "candidates": len(v["candidates"]),
+                "assembling": len(v["assembling"]),
+                "holding": len(v["holding"]),
+            }
+            for p, v in d["parts"].items()
+        }
+        return {"per_part": parts, "grasp_pairs": d.get("stats", {}).get("pairs")}
+    if name == "sequence":
+        d = json.loads((out / "sequence.json").read_text())
+        solver = d["solver"]
+        return {
+            "steps": len(d["steps"]),
+            "solver": solver["id"],
+            "dp_states": solver.get("states"),
+            "dp_edges": solver.get("edges"),
+            "objective_totals": d["objective"]["totals"],
+        }
+    if name == "fixture":
+        d = json.loads((out / "pickup.json").read_text())
+        return {
+            "board_mm": d["board_mm"],
+            "area_mm2": d["cpsat_area_mm2"],
+            "maxrects_area_mm2": d["maxrects_area_mm2"],
+            "material_cm3": round(d["material_volume_m3"] * 1e6, 1),
+        }
+    if name == "motion":
+        d = json.loads((out / "plan.json").read_text())
+        st = d["motion"]["stats"]
+        return {
+            "trajectories": len(d["trajectories"]),
+            "rrt_calls": st["rrt_calls"],
+            "rrt_seconds": round(st["rrt_seconds"], 3),
+            "path_length_rrt_rad": round(st["path_length_rrt_rad"], 3),
+            "path_length_smoothed_rad": round(st["path_length_smoothed_rad"], 3),
+            "plan_duration_s": round(st["duration_s"], 2),
+        }
+    return {}
+
+
+def run_plan(
+    source: str,
+    out: Path,
+    units: str | float = "m",
+    workcell_name: str = "dual_panda",
+    seed: int = 0,
+    jobs: int = 1,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Every stage into ``out``, reusing stage outputs whose inputs have not changed.
+
+    Writes stats.json (after every stage, so a failure leaves its reason) and returns it.
+    Raises the failing stage's typed error; the plan is a success only if it validates.
+    """
+    import time
+
+    from assemblyopt.solvers.disassembly import DisassemblyConfig
+    from assemblyopt.solvers.grasps import GraspConfig
+    from assemblyopt.solvers.plan import MotionConfig
+
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.errors import AssemblyOptError
+    from assemblyopt.io import write_json_atomic
+    from assemblyopt.validate import validate_plan
+    from assemblyopt.workcell import load_workcell
+
+    say = progress or (lambda _m: None)
+    out.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    asm = load_assembly(source, units=units)
+    workcell = load_workcell(workcell_name)
+    record_path = out / "stages.json"
+    try:
+        records: dict[str, Any] = json.loads(record_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        records = {}
+    stats: dict[str, Any] = {
+        "format": "assemblyopt.stats/1",
+        "created_by": __version__,
+        "assembly": asm.name,
+        "source": asm.source,
+        "workcell": workcell.name,
+        "seed": seed,
+        "jobs": jobs,
+        "stages": {},
+        "success": False,
+    }
+    mesh_digests = {
+        p: _digest(asm.part(p).source) if asm.part(p).source else __version__ for p in asm.part_ids
+    }
+    d_cfg = DisassemblyConfig(seed=seed)
+    g_cfg = GraspConfig(seed=seed)
+    m_cfg = MotionConfig(seed=seed)
+    outputs = {
+        "precedence": ("precedence.json",),
+        "grasps": ("grasps.json",),
+        "sequence": ("sequence.json",),
+        "fixture": ("pickup.json", "fixture.stl"),
+        "motion": ("plan.json",),
+    }
+
+    def upstream(*names: str) -> dict[str, str]:
+        return {f: _digest(out / f) for n in names for f in outputs[n]}
+
+    def inputs(name: str) -> Any:
+        if name == "precedence":
+            return {
+                "assembly": assembly_record(asm),
+                "meshes": mesh_digests,
+                "config": d_cfg.__dict__,
+                "friction": 0.5,
+            }
+        if name == "grasps":
+            return {
+                **upstream("precedence"),
+                "workcell": workcell.summary(),
+                "config": g_cfg.__dict__,
+            }
+        if name == "sequence":
+            return {**upstream("precedence", "grasps"), "solver": "dp", "caps": [10, 5]}
+        if name == "fixture":
+            return upstream("sequence", "grasps")
+        return {**upstream("sequence", "grasps", "fixture"), "config": m_cfg.__dict__}
+
+    def compute(name: str) -> None:
+        if name == "precedence":
+            precedence_stage(asm, out, d_cfg, jobs=jobs, progress=say)
+        elif name == "grasps":
+            graph = PrecedenceGraph.from_json(json.loads((out / "precedence.json").read_text()))
+            grasps_stage(asm, workcell, graph, out, g_cfg, jobs=jobs, progress=say)
+        elif name == "sequence":
+            sequence_stage(out)
+        elif name == "fixture":
+            fixture_stage(out, workcell_name)
+        else:
+            motion_stage(out, m_cfg, progress=say)
+
+    def save() -> None:
+        stats["total_seconds"] = round(time.perf_counter() - t_all, 3)
+        write_json_atomic(out / "stats.json", stats)
+        write_json_atomic(record_path, records)
+
+    for name in STAGES[:-1]:
+        t0 = time.perf_counter()
+        key = _key(inputs(name))
+        files = outputs[name]
+        rec = records.get(name, {})
+        reused = (
+            rec.get("key") == key
+            and all((out / f).is_file() for f in files)
+            and all(rec.get("files", {}).get(f) == _digest(out / f) for f in files)
+        )
+        entry: dict[str, Any] = {"reused": reused}
+        stats["stages"][name] = entry
+        if reused:
+            say(f"{name}: inputs unchanged, reusing {', '.join(files)}")
+        else:
+            say(f"{name}: running")
+            records.pop(name, None)
+            try:
+                compute(name)
+            except AssemblyOptError as exc:
+                entry.update(
+                    success=False,
+                    reason=str(exc),
+                    seconds=round(time.perf_counter() - t0, 3),
+                    peak_rss_mb=_peak_rss_mb(),
+                )
+                save()
+                raise
+            records[name] = {"key": key, "files": {f: _digest(out / f) for f in files}}
+        entry.update(
+            success=True,
+            seconds=round(time.perf_counter() - t0, 3),
+            peak_rss_mb=_peak_rss_mb(),
+            counts=_counts(name, out),
+        )
+        save()
+    t0 = time.perf_counter()
+    say("validate: re-checking plan.json from the files")
+    report = validate_plan(out)
+    stats["stages"]["validate"] = {
+        "reused": False,
+        "success": report.ok,
+        "reason": None if report.ok else f"{len(report.violations)} violation(s)",
+        "seconds": round(time.perf_counter() - t0, 3),
+        "peak_rss_mb": _peak_rss_mb(),
+        "counts": {
+            k: v for k, v in report.to_json().items() if k not in ("ok", "seconds", "violations")
+        },
+        "violations": [str(v) for v in report.violations],
+    }
+    stats["success"] = report.ok
+    save()
+    return stats

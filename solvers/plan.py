@@ -361,6 +361,32 @@ class MotionPlanner:
             return None, f"collision {hits[0]}"
         return path, ""
 
+    def _backoff(
+        self, scene: ArmScene, q: NDArray, distance_m: float
+    ) -> tuple[list[NDArray] | None, str]:
+        """A straight move of the TCP away from a grasp: back along the approach first,
+        then straight up, then towards the robot's base, then sideways along the jaw."""
+        robot = scene.robot
+        T = robot.fk(q)
+        base = robot.T_world_base[:3, 3] - T[:3, 3]
+        base[2] = 0.0
+        directions = [
+            -T[:3, 2],
+            np.array([0.0, 0.0, 1.0]),
+            base / max(np.linalg.norm(base), 1e-9),
+            T[:3, 0],
+            -T[:3, 0],
+        ]
+        why = ""
+        for d in directions:
+            for dist in (distance_m, 0.6 * distance_m):
+                T_end = T.copy()
+                T_end[:3, 3] += dist * d
+                path, why = self._cartesian(scene, q, T_end)
+                if path is not None:
+                    return path, ""
+        return None, why
+
     def _free(
         self, state: _State, role: str, q_goal: NDArray, carried: tuple[str, Mat4] | None, step: int
     ) -> tuple[list[NDArray], dict[str, Any]]:
@@ -430,8 +456,8 @@ class MotionPlanner:
         self._gripper(state, "hold", release_m, part, step)
         state.hold = None
         robot = self.workcell.robot("hold")
-        T_back = robot.fk(state.q["hold"]) @ make_pose(translation=(0, 0, -self.config.retract_m))
-        path, why = self._cartesian(self.scene(state, "hold", True), state.q["hold"], T_back)
+        scene = self.scene(state, "hold", True)
+        path, why = self._backoff(scene, state.q["hold"], self.config.retract_m)
         if path is None:
             raise MotionError(f"step {step}: holding arm cannot retract ({why}).", "")
         self._emit(state, "hold", "retract", None, path, self.config.cartesian_speed, True, step)
@@ -443,7 +469,6 @@ class MotionPlanner:
 
     def _take_hold(self, state: _State, s: StepInput) -> None:
         c = self.config
-        robot = self.workcell.robot("hold")
         assert s.hold_q is not None and s.hold_release_m is not None and s.held is not None
         if abs(state.aperture["hold"] - s.hold_release_m) > 1e-9:
             self._gripper(state, "hold", s.hold_release_m, None, s.index)
@@ -458,8 +483,7 @@ class MotionPlanner:
                 f"step {s.index}: the holding configuration for {s.held!r} collides ({hits[0]}).",
                 "Re-plan grasps.",
             )
-        T_back = robot.fk(s.hold_q) @ make_pose(translation=(0, 0, -c.retract_m))
-        back, why = self._cartesian(scene, s.hold_q, T_back)
+        back, why = self._backoff(scene, s.hold_q, c.retract_m)
         if back is None:
             raise MotionError(f"step {s.index}: no approach to the hold of {s.held!r} ({why}).", "")
         path, stats = self._free(state, "hold", back[-1], None, s.index)
