@@ -1,0 +1,193 @@
+"""End to end: `assemblyopt plan` on a bundled assembly, and the validator catching faults
+planted into a valid plan (an obstacle moved into a motion, broken limits, grasps, order)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shutil
+from importlib.resources import files
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from assemblyopt.solvers.pipeline import run_plan
+
+from assemblyopt.cli import main
+from assemblyopt.geometry import pose_from_json, pose_to_json
+from assemblyopt.validate import validate_plan
+from tests.conftest import shared_assembly_dir
+
+
+@pytest.fixture(scope="module")
+def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("plan_peg_beam")
+    stats = run_plan("bundled:peg_beam", out, jobs=2)
+    assert stats["success"], stats["stages"]["validate"]["violations"]
+    return out
+
+
+def _copy(planned: Path, tmp_path: Path) -> tuple[Path, dict]:
+    out = tmp_path / "plan"
+    shutil.copytree(planned, out)
+    return out, json.loads((out / "plan.json").read_text())
+
+
+def _write(out: Path, plan: dict) -> None:
+    (out / "plan.json").write_text(json.dumps(plan))
+
+
+def test_plan_writes_the_documented_files_and_validates(planned: Path) -> None:
+    for name in ("plan.json", "stats.json", "fixture.stl"):
+        assert (planned / name).is_file(), name
+    plan = json.loads((planned / "plan.json").read_text())
+    schema = json.loads(files("assemblyopt").joinpath("schemas/plan.schema.json").read_text())
+    jsonschema.validate(plan, schema)
+    kinds = {t["kind"] for t in plan["trajectories"]}
+    assert {"transit", "transfer", "insert", "retract", "gripper"} <= kinds
+    inserted = [t["part"] for t in plan["trajectories"] if t["kind"] == "insert"]
+    assert inserted == [s["part"] for s in plan["sequence"]["steps"]]
+    # time runs forward over the whole plan
+    ends = [(t["t"][0], t["t"][-1]) for t in plan["trajectories"]]
+    assert all(b[0] >= a[1] - 1e-9 for a, b in itertools.pairwise(ends))
+    report = validate_plan(planned)
+    assert report.ok and report.configurations > 1000 and report.contacts > 0
+    stats = json.loads((planned / "stats.json").read_text())
+    assert stats["success"] and all(s["success"] for s in stats["stages"].values())
+
+
+def test_insertion_is_slower_than_free_motion(planned: Path) -> None:
+    plan = json.loads((planned / "plan.json").read_text())
+    v_lim = np.asarray(plan["workcell"]["arms"]["assemble"]["velocity_limits"])
+
+    def peak(kind: str) -> float:
+        out = 0.0
+        for t in plan["trajectories"]:
+            if t["kind"] == kind and t["arm"] == "assemble" and len(t["t"]) > 1:
+                v = np.abs(np.diff(t["q"], axis=0)) / np.diff(t["t"])[:, None]
+                out = max(out, float((v / v_lim).max()))
+        return out
+
+    assert 0 < peak("insert") < 0.5 * peak("transit") <= 1.0
+
+
+def test_second_run_reuses_every_stage(planned: Path, tmp_path: Path) -> None:
+    out, _ = _copy(planned, tmp_path)
+    before = (out / "plan.json").read_bytes()
+    stats = run_plan("bundled:peg_beam", out, jobs=1)
+    assert stats["success"]
+    assert all(stats["stages"][s]["reused"] for s in ("precedence", "grasps", "motion"))
+    assert (out / "plan.json").read_bytes() == before
+
+
+def test_validator_rejects_an_obstacle_moved_into_a_motion(planned: Path, tmp_path: Path) -> None:
+    out, plan = _copy(planned, tmp_path)
+    # a 6 cm cube where the assembling arm's TCP passes midway through its first transit
+    from assemblyopt.workcell import load_workcell
+
+    robot = load_workcell(plan["workcell"]["name"]).robot("assemble")
+    k, tr = next(
+        (i, t)
+        for i, t in enumerate(plan["trajectories"])
+        if t["kind"] == "transit" and t["arm"] == "assemble" and len(t["t"]) > 10
+    )
+    q_mid = np.asarray(tr["q"][len(tr["q"]) // 2])
+    T = np.eye(4)
+    T[:3, 3] = robot.fk(q_mid)[:3, 3]
+    plan["workcell"]["obstacles"].append(
+        {"name": "intruder", "kind": "box", "size_m": [0.06, 0.06, 0.06], "pose": pose_to_json(T)}
+    )
+    _write(out, plan)
+    report = validate_plan(out)
+    assert not report.ok
+    hits = [v for v in report.violations if v.check == "collision" and "intruder" in v.message]
+    assert hits and hits[0].trajectory == k
+    # the CLI prints the violations and exits non-zero
+    assert main(["validate", str(out)]) == 1
+
+
+def test_validator_rejects_a_part_moved_into_the_transfer(planned: Path, tmp_path: Path) -> None:
+    out, plan = _copy(planned, tmp_path)
+    # put a part still waiting on the fixture where the carried part passes
+    trs = plan["trajectories"]
+    k = next(i for i, t in enumerate(trs) if t["kind"] == "transfer" and len(t["t"]) > 10)
+    carried = trs[k]["part"]
+    later = [s["part"] for s in plan["sequence"]["steps"]]
+    waiting = later[later.index(carried) + 1]
+    from assemblyopt.workcell import load_workcell
+
+    robot = load_workcell(plan["workcell"]["name"]).robot("assemble")
+    q_mid = np.asarray(trs[k]["q"][len(trs[k]["q"]) // 2])
+    T_tcp = robot.fk(q_mid)
+    step = next(s for s in plan["sequence"]["steps"] if s["part"] == carried)
+    T_part = T_tcp @ np.linalg.inv(pose_from_json(step["assembling_grasp"]["T_part_tcp"]))
+    plan["fixture"]["parts"][waiting]["T_world_part"] = pose_to_json(T_part)
+    _write(out, plan)
+    report = validate_plan(out)
+    assert any(
+        v.check == "collision" and waiting in v.message and v.trajectory == k
+        for v in report.violations
+    ), [str(v) for v in report.violations[:5]]
+
+
+@pytest.mark.parametrize("fault", ["limits", "jump", "speed", "grasp", "order"])
+def test_validator_rejects_planted_faults(planned: Path, tmp_path: Path, fault: str) -> None:
+    out, plan = _copy(planned, tmp_path)
+    trs = plan["trajectories"]
+    expected = {
+        "limits": "joint limits",
+        "jump": "continuity",
+        "speed": "velocity",
+        "grasp": "grasp",
+        "order": "precedence",
+    }[fault]
+    if fault == "limits":
+        tr = next(t for t in trs if t["kind"] == "transit")
+        hi = plan["workcell"]["arms"][tr["arm"]]["upper_limits"]
+        tr["q"][-2][0] = hi[0] + 0.05
+    elif fault == "jump":
+        del trs[3]
+    elif fault == "speed":
+        tr = next(t for t in trs if t["kind"] == "transit" and len(t["t"]) > 10)
+        t0 = tr["t"][0]
+        tr["t"] = [t0 + (x - t0) * 0.2 for x in tr["t"]]
+    elif fault == "grasp":
+        g = plan["sequence"]["steps"][0]["assembling_grasp"]["T_part_tcp"]
+        g["xyz"][0] += 0.004
+    elif fault == "order":
+        plan["precedence"]["edges"] = [[v, u] for u, v in plan["precedence"]["edges"]]
+    _write(out, plan)
+    report = validate_plan(out)
+    assert any(v.check == expected for v in report.violations), [
+        str(v) for v in report.violations[:5]
+    ]
+
+
+def test_validate_without_a_plan_is_a_one_line_error(tmp_path: Path, capsys) -> None:
+    assert main(["validate", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "plan.json does not exist" in err and "assemblyopt plan" in err
+
+
+def test_plan_rejects_an_unknown_workcell(tmp_path: Path, capsys) -> None:
+    code = main(["plan", "bundled:peg_beam", "--out", str(tmp_path), "--workcell", "nope"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "dual_panda" in err  # the valid names are listed
+    assert not (tmp_path / "plan.json").exists()
+
+
+def test_shared_beam_end_to_end(tmp_path: Path) -> None:
+    """Smoke test of every stage on one shared Fabrica assembly."""
+    src = shared_assembly_dir("beam")
+    stats = run_plan(str(src), tmp_path, units="cm", jobs=2)
+    assert stats["success"], stats["stages"]["validate"]["violations"][:5]
+    assert set(stats["stages"]) == {
+        "precedence",
+        "grasps",
+        "sequence",
+        "fixture",
+        "motion",
+        "validate",
+    }
