@@ -15,13 +15,9 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
-# Until `assemblyopt plan` lands: the stages so far, one by one, on a bundled assembly.
+# The main job on a bundled assembly: every stage, the motions, the validator, a summary.
 demo: setup
-	$(VENV)/bin/assemblyopt inspect bundled:shelf_frame --out $(DEMO_OUT)
-	$(VENV)/bin/assemblyopt precedence bundled:shelf_frame --out $(DEMO_OUT) --jobs 2
-	$(VENV)/bin/assemblyopt grasps bundled:shelf_frame --out $(DEMO_OUT) --jobs 2
-	$(VENV)/bin/assemblyopt sequence $(DEMO_OUT)
-	$(VENV)/bin/assemblyopt fixture $(DEMO_OUT)
+	$(VENV)/bin/assemblyopt plan bundled:shelf_frame --out $(DEMO_OUT) --jobs 2
 
 test: setup
 	$(PY) -m pytest -q
