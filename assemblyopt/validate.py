@@ -140,7 +140,7 @@ class _Body:
     def samples(self) -> NDArray:
         if self._samples is None:
             n = 20000 if self.kind == "fixture" else 4000
-            pts, _ = trimesh.sample.sample_surface_even(self.mesh, n, seed=11)
+            pts, _ = trimesh.sample.sample_surface(self.mesh, n, seed=11)
             self._samples = np.vstack([pts, self.mesh.vertices])
         return self._samples
 

@@ -70,7 +70,7 @@ class ArmScene:
             hits = self.checker.group_vs_group(
                 own, poses, self.checker.robot_group(o), other_poses, first_only=True
             )
-            out += [f"{h.a}/{h.b}" for h in hits]
+            out += [f"{h.a}/other arm {h.b}" for h in hits]
             if out and first_only:
                 return out
         a = self.attached
@@ -85,7 +85,7 @@ class ArmScene:
                 hits = self.checker.group_vs_group(
                     a.group, T_body, self.checker.robot_group(self.other[0]), other_poses
                 )
-                out += [f"{h.a}/{h.b}" for h in hits]
+                out += [f"{h.a}/other arm {h.b}" for h in hits]
             # the carried body against its own arm and hand (the fingers hold it)
             hits = self.checker.group_vs_group(
                 own, poses, a.group, T_body, exclude_classes_a={"finger"}

@@ -5,7 +5,7 @@ when they match the inputs, computes what is missing, and writes its own files a
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -146,10 +146,13 @@ def sequence_stage(
     max_assembling: int = 10,
     max_holding: int = 5,
     friction: float = 0.0,
+    exclude: Sequence[tuple[str, str, int]] = (),
 ) -> tuple[Any, Any, dict[str, Any]]:
     """Read precedence.json and grasps.json from ``out``; solve; write sequence.json.
 
-    Returns (problem, result, data written).
+    ``exclude`` lists grasps, as (role, part, grasp id), to leave out of the search (the
+    motion stage names them when it cannot execute them). Returns (problem, result, data
+    written).
     """
     from assemblyopt.formulations.sequence import SequenceData, sequence_problem
     from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP, infeasible_error
@@ -161,6 +164,10 @@ def sequence_stage(
 
     stages = read_stages(out, ("precedence", "grasps"))
     grasps = stages["grasps"]
+    for role, part, gid in exclude:
+        key = "assembling" if role == "assemble" else "holding"
+        entry = grasps["parts"][part]
+        entry[key] = [f for f in entry[key] if f["grasp"] != gid]
     graph = PrecedenceGraph.from_json(stages["precedence"])
     record = grasps["assembly"]
     asm = load_assembly(record["source"], units=record["unit_scale"])
@@ -232,6 +239,7 @@ def sequence_stage(
         "solver": {"id": result.solver, "status": result.status.value, **result.stats},
         "caps": {"assembling_grasps": max_assembling, "holding_grasps": max_holding},
         "stability_friction": friction if friction > 0 else None,
+        "excluded_grasps": [list(e) for e in exclude],
     }
     write_json_atomic(out / "sequence.json", written)
     return problem, result, written
@@ -530,6 +538,7 @@ def run_plan(
     seed: int = 0,
     jobs: int = 1,
     progress: Progress | None = None,
+    max_feedback_rounds: int = 4,
 ) -> dict[str, Any]:
     """Every stage into ``out``, reusing stage outputs whose inputs have not changed.
 
@@ -617,7 +626,32 @@ def run_plan(
         elif name == "fixture":
             fixture_stage(out, workcell_name)
         else:
-            motion_stage(out, m_cfg, progress=say)
+            motion_with_feedback()
+
+    excluded: list[tuple[str, str, int]] = []
+
+    def motion_with_feedback() -> None:
+        """Motion; when a grasp cannot be executed, re-plan the sequence (and the fixture)
+        without it and try again."""
+        from assemblyopt.solvers.plan import MotionError
+
+        for round_ in range(max_feedback_rounds + 1):
+            try:
+                motion_stage(out, m_cfg, progress=say)
+                return
+            except MotionError as exc:
+                new = [c for c in exc.culprits if c not in excluded]
+                if not new or round_ == max_feedback_rounds:
+                    raise
+                excluded.extend(new)
+                say(
+                    f"motion: {exc.problem} Re-planning the sequence without "
+                    + ", ".join(f"{r} grasp {g} of {p}" for r, p, g in new)
+                )
+                sequence_stage(out, exclude=excluded)
+                fixture_stage(out, workcell_name)
+                for n in ("sequence", "fixture"):
+                    records[n]["files"] = {f: _digest(out / f) for f in outputs[n]}
 
     def save() -> None:
         stats["total_seconds"] = round(time.perf_counter() - t_all, 3)
@@ -652,13 +686,19 @@ def run_plan(
                 )
                 save()
                 raise
-            records[name] = {"key": key, "files": {f: _digest(out / f) for f in files}}
+            # (inputs again: the motion stage may have re-planned its upstream stages)
+            records[name] = {
+                "key": _key(inputs(name)),
+                "files": {f: _digest(out / f) for f in files},
+            }
         entry.update(
             success=True,
             seconds=round(time.perf_counter() - t0, 3),
             peak_rss_mb=_peak_rss_mb(),
             counts=_counts(name, out),
         )
+        if name == "motion" and not reused:
+            entry["excluded_grasps"] = [list(e) for e in excluded]
         save()
     t0 = time.perf_counter()
     say("validate: re-checking plan.json from the files")

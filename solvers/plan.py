@@ -18,6 +18,7 @@ inserting (the validator bounds the penetration).
 from __future__ import annotations
 
 import copy
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -49,7 +50,17 @@ Progress = Callable[[str], None]
 
 
 class MotionError(AssemblyOptError):
-    """No collision-free motion was found for a step of the plan."""
+    """No collision-free motion was found for a step of the plan.
+
+    ``culprits`` names the grasps, as (role, part, grasp id), whose removal from the
+    sequence search would most likely avoid the failure (the pipeline re-plans without them).
+    """
+
+    def __init__(
+        self, problem: str, fix: str = "", culprits: Sequence[tuple[str, str, int]] = ()
+    ) -> None:
+        super().__init__(problem, fix)
+        self.culprits = list(culprits)
 
 
 @dataclass(frozen=True)
@@ -94,6 +105,7 @@ class StepInput:
 
     index: int
     part: str
+    grasp_id: int
     T_part_tcp: Mat4
     aperture_m: float
     release_m: float
@@ -103,6 +115,17 @@ class StepInput:
     hold_aperture_m: float | None
     hold_release_m: float | None
     hold_q: NDArray[np.float64] | None
+    hold_grasp_id: int | None = None
+
+    @property
+    def assembling_culprit(self) -> tuple[str, str, int]:
+        return ("assemble", self.part, self.grasp_id)
+
+    @property
+    def hold_culprits(self) -> list[tuple[str, str, int]]:
+        if self.held is None or self.hold_grasp_id is None:
+            return []
+        return [("hold", self.held, self.hold_grasp_id)]
 
 
 @dataclass
@@ -111,10 +134,35 @@ class _State:
     aperture: dict[str, float]
     assembled: list[str]
     on_fixture: list[str]
-    #: what the holding arm grips: (part, T_part_tcp, release aperture)
-    hold: tuple[str, Mat4, float] | None = None
+    #: what the holding arm grips: (part, T_part_tcp, release aperture, grasp id)
+    hold: tuple[str, Mat4, float, int] | None = None
     t: float = 0.0
     trajectories: list[Trajectory] = field(default_factory=list)
+    #: the next part is already at the start of its insertion
+    transferred: bool = False
+
+
+def _blames(role: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """Name the grasp most likely at fault when a motion of step ``s`` fails."""
+
+    def deco(fn: Callable[..., None]) -> Callable[..., None]:
+        @functools.wraps(fn)
+        def wrapper(self: MotionPlanner, state: _State, s: StepInput, *args: Any) -> None:
+            try:
+                fn(self, state, s, *args)
+            except MotionError as exc:
+                if not exc.culprits:
+                    if role == "hold":
+                        exc.culprits = s.hold_culprits
+                    elif "other arm" in str(exc) and state.hold is not None:
+                        exc.culprits = [("hold", state.hold[0], state.hold[3])]
+                    else:
+                        exc.culprits = [s.assembling_culprit]
+                raise
+
+        return wrapper
+
+    return deco
 
 
 def _snapshot(state: _State) -> _State:
@@ -126,6 +174,7 @@ def _snapshot(state: _State) -> _State:
         state.hold,
         state.t,
         list(state.trajectories),
+        state.transferred,
     )
 
 
@@ -157,6 +206,7 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
             StepInput(
                 index=i,
                 part=p,
+                grasp_id=int(ag["id"]),
                 T_part_tcp=pose_from_json(ag["T_part_tcp"]),
                 aperture_m=float(ag["aperture_m"]),
                 release_m=float(ag["aperture_m"]) * release_factor,
@@ -166,6 +216,7 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
                 hold_aperture_m=None if hg is None else float(hg["aperture_m"]),
                 hold_release_m=None if hg is None else float(hg["aperture_m"]) * release_factor,
                 hold_q=hold_q,
+                hold_grasp_id=None if hg is None else int(hg["id"]),
             )
         )
     return out
@@ -404,7 +455,7 @@ class MotionPlanner:
                 continue
             t0 = time.perf_counter()
             for attempt in range(c.rrt_attempts):
-                seed = c.seed * 1000 + step * 10 + attempt
+                seed = c.seed * 1000 + (step + 1) * 10 + attempt
                 raw = rrt_connect(scene, q_start, q_goal, seed, c.rrt_iterations, c.rrt_step_rad)
                 if raw is None:
                     last = f"no path after {c.rrt_iterations} iterations"
@@ -434,9 +485,11 @@ class MotionPlanner:
 
     def _ik_free(
         self, scene: ArmScene, T: Mat4, seeds: Sequence[NDArray], tries: int
-    ) -> list[NDArray]:
-        """Distinct collision-free IK solutions at ``T`` (seeded first, then random)."""
+    ) -> tuple[list[NDArray], list[str]]:
+        """Distinct collision-free IK solutions at ``T`` (seeded first, then random), and
+        what the colliding solutions hit."""
         out: list[NDArray] = []
+        hits: list[str] = []
         rng = np.random.default_rng(self.config.seed)
         for k in range(tries):
             start = list(seeds) if k == 0 else [scene.robot.random_q(rng)]
@@ -444,15 +497,18 @@ class MotionPlanner:
             if not res.success:
                 continue
             q = res.solution
-            if scene.is_free(q) and all(np.abs(q - o).max() > 1e-3 for o in out):
+            found = scene.collisions(q)
+            if found:
+                hits += found[:1]
+            elif all(np.abs(q - o).max() > 1e-3 for o in out):
                 out.append(q)
-        return out
+        return out, hits
 
     # --- holding arm -----------------------------------------------------------------
 
     def _release_hold(self, state: _State, step: int, go_home: bool) -> None:
         assert state.hold is not None
-        part, _, release_m = state.hold
+        part, _, release_m, _ = state.hold
         self._gripper(state, "hold", release_m, part, step)
         state.hold = None
         robot = self.workcell.robot("hold")
@@ -467,6 +523,7 @@ class MotionPlanner:
                 state, "hold", "transit", None, path, self.config.free_speed, False, step, stats
             )
 
+    @_blames("hold")
     def _take_hold(self, state: _State, s: StepInput) -> None:
         c = self.config
         assert s.hold_q is not None and s.hold_release_m is not None and s.held is not None
@@ -490,7 +547,7 @@ class MotionPlanner:
         self._emit(state, "hold", "regrasp", None, path, c.free_speed, False, s.index, stats)
         self._emit(state, "hold", "regrasp", None, back[::-1], c.cartesian_speed, True, s.index)
         self._gripper(state, "hold", s.hold_aperture_m, s.held, s.index)  # type: ignore[arg-type]
-        state.hold = (s.held, s.hold_T_part_tcp, s.hold_release_m)  # type: ignore[assignment]
+        state.hold = (s.held, s.hold_T_part_tcp, s.hold_release_m, s.hold_grasp_id)  # type: ignore[assignment]
 
     def _switch_hold(self, state: _State, s: StepInput | None, step: int) -> None:
         """Make the holding arm grip what step ``s`` needs (nothing at the end)."""
@@ -510,7 +567,9 @@ class MotionPlanner:
 
     # --- assembling arm --------------------------------------------------------------
 
-    def _assemble(self, state: _State, s: StepInput, next_step: StepInput | None) -> None:
+    @_blames("assemble")
+    def _pick(self, state: _State, s: StepInput) -> None:
+        """Transit to the part on the fixture, approach, close, lift it out of its pocket."""
         c = self.config
         robot = self.workcell.robot("assemble")
         p = s.part
@@ -524,9 +583,11 @@ class MotionPlanner:
         probe.aperture = {**state.aperture, "assemble": s.release_m}
         pick_scene = self.scene(probe, "assemble", exact=True)
         seeds = [s.q_path[-1], state.q["assemble"], robot.rest_q]
-        picks = self._ik_free(pick_scene, T_pick, seeds, c.pick_ik_tries)
+        picks, hits = self._ik_free(pick_scene, T_pick, seeds, c.pick_ik_tries)
         T_pre = T_pick @ make_pose(translation=(0, 0, -c.approach_m))
-        failure = "no collision-free IK at the pickup pose"
+        failure = "no collision-free IK at the pickup pose" + (
+            f": {', '.join(sorted(set(hits)))}" if hits else ""
+        )
         for q_pick in picks:
             up, why = self._cartesian(pick_scene, q_pick, T_pre)
             if up is None:
@@ -556,9 +617,22 @@ class MotionPlanner:
         self._gripper(state, "assemble", s.aperture_m, p, s.index)
         state.on_fixture = [x for x in state.on_fixture if x != p]
         self._emit(state, "assemble", "transfer", p, lift, c.cartesian_speed, True, s.index)
-        # carry it to the free end of its disassembly path
+
+    @_blames("assemble")
+    def _transfer(self, state: _State, s: StepInput) -> None:
+        """Carry the part to the free end of its disassembly path."""
+        c = self.config
+        p = s.part
+        T_tcp_part = np.linalg.inv(s.T_part_tcp)
         path, stats = self._free(state, "assemble", s.q_path[-1], (p, T_tcp_part), s.index)
         self._emit(state, "assemble", "transfer", p, path, c.free_speed, False, s.index, stats)
+
+    @_blames("assemble")
+    def _insert(self, state: _State, s: StepInput) -> None:
+        """Insert the part along the reversed disassembly path."""
+        c = self.config
+        p = s.part
+        T_tcp_part = np.linalg.inv(s.T_part_tcp)
         # insert along the reversed disassembly path; touching the assembly is expected
         touch = frozenset(state.assembled) | {"table"}
         ins_scene = self.scene(state, "assemble", True, (p, T_tcp_part), touch)
@@ -571,36 +645,93 @@ class MotionPlanner:
             )
         self._emit(state, "assemble", "insert", p, insert, c.insert_speed, True, s.index)
         state.assembled = [*state.assembled, p]
-        # regrasp now, while this arm still grips the part it inserted; if the arm is in
-        # the way, after it has retracted
-        regrasp_later = False
-        if next_step is not None:
-            saved = _snapshot(state)
-            try:
-                self._switch_hold(state, next_step, s.index)
-            except MotionError:
-                _restore(state, saved)
-                regrasp_later = True
-        self._gripper(state, "assemble", s.release_m, p, s.index)
-        T_back = robot.fk(state.q["assemble"]) @ make_pose(translation=(0, 0, -c.retract_m))
-        back, why = self._cartesian(
-            self.scene(state, "assemble", True), state.q["assemble"], T_back
-        )
+
+    @_blames("assemble")
+    def _leave(self, state: _State, s: StepInput) -> None:
+        """Release the inserted part and retract."""
+        c = self.config
+        self._gripper(state, "assemble", s.release_m, s.part, s.index)
+        scene = self.scene(state, "assemble", True)
+        back, why = self._backoff(scene, state.q["assemble"], c.retract_m)
         if back is None:
-            raise MotionError(f"step {s.index}: cannot retract from {p!r} ({why}).", "")
+            raise MotionError(f"step {s.index}: cannot retract from {s.part!r} ({why}).", "")
         self._emit(state, "assemble", "retract", None, back, c.cartesian_speed, True, s.index)
-        if regrasp_later:
-            saved = _snapshot(state)
+
+    def _home(self, state: _State, role: str, step: int) -> None:
+        robot = self.workcell.robot(role)
+        if np.abs(state.q[role] - robot.rest_q).max() < 1e-9:
+            return
+        path, stats = self._free(state, role, robot.rest_q, None, step)
+        self._emit(state, role, "transit", None, path, self.config.free_speed, False, step, stats)
+
+    def _between(self, state: _State, s: StepInput, nxt: StepInput) -> None:
+        """Leave step ``s`` and pick the part of step ``nxt``, switching the hold on the way.
+
+        The hold switches, in order of preference: while the assembling arm still grips the
+        part it inserted (the assembly stays supported); after it retracted; after it went
+        home; after it picked the next part; after it carried the next part to the start of
+        its insertion. The first variant with which the next pick also succeeds is kept.
+        """
+        if not self._needs_switch(state, nxt):
+            self._leave(state, s)
+            self._pick(state, nxt)
+            return
+        variants = {
+            "while gripping": lambda: (
+                self._switch_hold(state, nxt, s.index),
+                self._leave(state, s),
+                self._pick(state, nxt),
+            ),
+            "after retract": lambda: (
+                self._leave(state, s),
+                self._switch_hold(state, nxt, s.index),
+                self._pick(state, nxt),
+            ),
+            "after home": lambda: (
+                self._leave(state, s),
+                self._home(state, "assemble", s.index),
+                self._switch_hold(state, nxt, s.index),
+                self._pick(state, nxt),
+            ),
+            "after next pick": lambda: (
+                self._leave(state, s),
+                self._pick(state, nxt),
+                self._switch_hold(state, nxt, nxt.index),
+            ),
+            "after next transfer": lambda: (
+                self._leave(state, s),
+                self._pick(state, nxt),
+                self._transfer(state, nxt),
+                self._switch_hold(state, nxt, nxt.index),
+            ),
+        }
+        saved = _snapshot(state)
+        errors = []
+        for name, run in variants.items():
             try:
-                self._switch_hold(state, next_step, s.index)
-            except MotionError:
-                # the assembling arm is still in the way: send it home first
+                run()
+                state.transferred = name == "after next transfer"
+                self.stats.setdefault("hold_switches", {}).setdefault(name, 0)
+                self.stats["hold_switches"][name] += 1
+                return
+            except MotionError as exc:
+                errors.append(f"{name}: {exc.args[0] if exc.args else exc}")
                 _restore(state, saved)
-                path, stats = self._free(state, "assemble", robot.rest_q, None, s.index)
-                self._emit(
-                    state, "assemble", "transit", None, path, c.free_speed, False, s.index, stats
-                )
-                self._switch_hold(state, next_step, s.index)
+                saved = _snapshot(state)
+        raise MotionError(
+            f"step {nxt.index}: no order of the hold switch works ({'; '.join(errors)}).",
+            "Try another --seed, or re-plan the sequence with other holding grasps.",
+            nxt.hold_culprits or [nxt.assembling_culprit],
+        )
+
+    def _needs_switch(self, state: _State, s: StepInput) -> bool:
+        if state.hold is None:
+            return s.held is not None
+        return not (
+            s.held == state.hold[0]
+            and s.hold_T_part_tcp is not None
+            and np.allclose(state.hold[1], s.hold_T_part_tcp)
+        )
 
     # --- the whole plan --------------------------------------------------------------
 
@@ -619,24 +750,25 @@ class MotionPlanner:
             on_fixture=[s.part for s in self.steps],
         )
         if first is not None:
-            self._switch_hold(state, first, 0)
+            if self._needs_switch(state, first):
+                self._switch_hold(state, first, 0)
+            self._pick(state, first)
         for k, s in enumerate(self.steps):
             if self.progress:
                 self.progress(f"motion: step {k + 1}/{len(self.steps)} ({s.part})")
-            nxt = self.steps[k + 1] if k + 1 < len(self.steps) else None
-            self._assemble(state, s, nxt)
+            if not state.transferred:
+                self._transfer(state, s)
+            self._insert(state, s)
+            state.transferred = False
+            if k + 1 < len(self.steps):
+                self._between(state, s, self.steps[k + 1])
+            else:
+                self._leave(state, s)
         end = len(self.steps)
         if state.hold is not None:
             self._release_hold(state, end, go_home=True)
-        path, stats = self._free(state, "assemble", a.rest_q, None, end)
-        self._emit(
-            state, "assemble", "transit", None, path, self.config.free_speed, False, -1, stats
-        )
-        if np.abs(state.q["hold"] - h.rest_q).max() > 1e-9:
-            path, stats = self._free(state, "hold", h.rest_q, None, end)
-            self._emit(
-                state, "hold", "transit", None, path, self.config.free_speed, False, -1, stats
-            )
+        self._home(state, "assemble", -1)
+        self._home(state, "hold", -1)
         self.stats["trajectories"] = len(state.trajectories)
         self.stats["duration_s"] = state.t
         return state.trajectories
