@@ -47,6 +47,34 @@ class ArmScene:
     #: obstacle names the robot itself may touch (none by default)
     robot_may_touch: frozenset[str] = frozenset()
 
+    _static: tuple[BodyGroup, NDArray[np.float64]] | None = field(
+        default=None, init=False, repr=False
+    )
+
+    def static_bodies(self) -> tuple[BodyGroup, NDArray[np.float64]]:
+        """Every obstacle and the other arm (its bodies named ``other arm ...``) as one
+        group with world poses, built once: one broad phase per query."""
+        if self._static is None:
+            names: list[str] = []
+            classes: list[str] = []
+            geoms: list = []
+            poses: list[NDArray] = []
+            for group, group_poses in self.obstacles:
+                names += group.names
+                classes += group.classes
+                geoms += group.geometries
+                poses += list(np.asarray(group_poses).reshape(-1, 4, 4))
+            if self.other is not None:
+                o, q_o, ap_o = self.other
+                g = self.checker.robot_group(o)
+                names += [f"other arm {n}" for n in g.names]
+                classes += g.classes
+                geoms += g.geometries
+                poses += list(self.checker.robot_poses(o, q_o, ap_o))
+            group = BodyGroup(names, classes, geoms)
+            self._static = (group, np.stack(poses) if poses else np.zeros((0, 4, 4)))
+        return self._static
+
     def collisions(self, q: NDArray[np.float64], first_only: bool = True) -> list[str]:
         """What is in collision at ``q`` (``"limits"``, ``"self"``, or ``"a/b"`` pairs)."""
         self.checks += 1
@@ -55,40 +83,27 @@ class ArmScene:
             return ["limits"]
         if self.checker.self_collisions(r, q, self.aperture_m):
             return ["self"]
-        out: list[str] = []
+        static, static_poses = self.static_bodies()
         poses = self.checker.robot_poses(r, q, self.aperture_m)
         own = self.checker.robot_group(r)
-        for group, group_poses in self.obstacles:
-            hits = self.checker.group_vs_group(own, poses, group, group_poses)
-            out += [f"{h.a}/{h.b}" for h in hits if h.b not in self.robot_may_touch]
-            if out and first_only:
-                return out
-        other_poses = None
-        if self.other is not None:
-            o, q_o, ap_o = self.other
-            other_poses = self.checker.robot_poses(o, q_o, ap_o)
-            hits = self.checker.group_vs_group(
-                own, poses, self.checker.robot_group(o), other_poses, first_only=True
-            )
-            out += [f"{h.a}/other arm {h.b}" for h in hits]
-            if out and first_only:
-                return out
+        quick = first_only and not self.robot_may_touch
+        hits = self.checker.group_vs_group(own, poses, static, static_poses, first_only=quick)
+        out = [f"{h.a}/{h.b}" for h in hits if h.b not in self.robot_may_touch]
+        if out and first_only:
+            return out
         a = self.attached
         if a is not None:
             T_body = (r.fk(q) @ a.T_tcp_body)[None]
-            for group, group_poses in self.obstacles:
-                hits = self.checker.group_vs_group(a.group, T_body, group, group_poses)
-                out += [f"{h.a}/{h.b}" for h in hits if h.b not in a.may_touch]
-                if out and first_only:
-                    return out
-            if self.other is not None:
-                hits = self.checker.group_vs_group(
-                    a.group, T_body, self.checker.robot_group(self.other[0]), other_poses
-                )
-                out += [f"{h.a}/other arm {h.b}" for h in hits]
+            quick = first_only and not a.may_touch
+            hits = self.checker.group_vs_group(
+                a.group, T_body, static, static_poses, first_only=quick
+            )
+            out += [f"{h.a}/{h.b}" for h in hits if h.b not in a.may_touch]
+            if out and first_only:
+                return out
             # the carried body against its own arm and hand (the fingers hold it)
             hits = self.checker.group_vs_group(
-                own, poses, a.group, T_body, exclude_classes_a={"finger"}
+                own, poses, a.group, T_body, exclude_classes_a={"finger"}, first_only=first_only
             )
             out += [f"{h.a}/{h.b}" for h in hits]
         return out

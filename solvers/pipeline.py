@@ -4,6 +4,7 @@ when they match the inputs, computes what is missing, and writes its own files a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -442,7 +443,7 @@ def motion_stage(
             "grasp_tolerance_rad": 0.01,
             "velocity_tolerance": 0.02,
         },
-        "motion": {"config": dict(config.__dict__), "stats": planner.stats},
+        "motion": {"config": dataclasses.asdict(config), "stats": planner.stats},
         "trajectories": [t.to_json() for t in trajectories],
     }
     write_json_atomic(out / "plan.json", data)
@@ -524,7 +525,11 @@ def _counts(name: str, out: Path) -> dict[str, Any]:
             "rrt_calls": st["rrt_calls"],
             "rrt_seconds": round(st["rrt_seconds"], 3),
             "path_length_rrt_rad": round(st["path_length_rrt_rad"], 3),
+            "path_length_shortcut_rad": round(st["path_length_shortcut_rad"], 3),
             "path_length_smoothed_rad": round(st["path_length_smoothed_rad"], 3),
+            "trajopt_calls": st["trajopt_calls"],
+            "trajopt_kept": st["trajopt_kept"],
+            "trajopt_seconds": round(st["trajopt_seconds"], 3),
             "plan_duration_s": round(st["duration_s"], 2),
         }
     return {}
@@ -613,7 +618,7 @@ def run_plan(
             return {**upstream("precedence", "grasps"), "solver": "dp", "caps": [10, 5]}
         if name == "fixture":
             return upstream("sequence", "grasps")
-        return {**upstream("sequence", "grasps", "fixture"), "config": m_cfg.__dict__}
+        return {**upstream("sequence", "grasps", "fixture"), "config": dataclasses.asdict(m_cfg)}
 
     def compute(name: str) -> None:
         if name == "precedence":

@@ -36,6 +36,13 @@ from assemblyopt.solvers.motion import (
     time_parametrize,
     time_parametrize_through,
 )
+from assemblyopt.solvers.trajopt import (
+    LinkSpheres,
+    TrajOptConfig,
+    geometry_points,
+    optimize_path,
+    voxel_spheres,
+)
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
@@ -97,6 +104,8 @@ class MotionConfig:
     dt_s: float = 0.02
     #: IK solutions tried at the pickup pose
     pick_ik_tries: int = 4
+    #: CasADi path optimisation after shortcutting (None: off)
+    trajopt: TrajOptConfig | None = field(default_factory=TrajOptConfig)
 
 
 @dataclass
@@ -257,11 +266,26 @@ class MotionPlanner:
         self._part_geoms = {p: assembly.part(p).collision_geometry for p in assembly.part_ids}
         self._groups: dict[tuple[str, ...], BodyGroup] = {}
         self._rrt_calls = 0
+        self._spheres: dict[Any, tuple[LinkSpheres, Any]] = {}
+        from assemblyopt.assembly import surface_samples
+
+        self._part_points = {
+            p: surface_samples(assembly.part(p).mesh, 2000, seed=3) for p in assembly.part_ids
+        }
+        self._fixture_points = (
+            None
+            if fixture_mesh is None
+            else np.asarray(trimesh.sample.sample_surface(fixture_mesh, 30000, seed=3)[0])
+        )
         self.stats: dict[str, Any] = {
             "rrt_calls": 0,
             "rrt_seconds": 0.0,
             "path_length_rrt_rad": 0.0,
+            "path_length_shortcut_rad": 0.0,
             "path_length_smoothed_rad": 0.0,
+            "trajopt_calls": 0,
+            "trajopt_kept": 0,
+            "trajopt_seconds": 0.0,
             "collision_checks": 0,
         }
 
@@ -327,6 +351,8 @@ class MotionPlanner:
         robot = self.workcell.robot(role)
         v = robot.velocity_limits * speed
         a = robot.velocity_limits * self.config.accel_per_velocity
+        # an optimised path is smooth: pass its waypoints without stopping
+        through = through or bool(stats and stats.get("trajopt", {}).get("kept"))
         if through:
             scene = self.scene(state, role, exact=True)
             dense = [path[0]]
@@ -469,12 +495,15 @@ class MotionPlanner:
                     "waypoints_rrt": len(raw),
                     "waypoints": len(smooth),
                     "length_rrt_rad": round(path_length(raw), 6),
-                    "length_rad": round(path_length(smooth), 6),
+                    "length_shortcut_rad": round(path_length(smooth), 6),
                     "checks": scene.checks,
                 }
+                smooth = self._optimize(state, role, scene, smooth, carried, stats)
+                stats["length_rad"] = round(path_length(smooth), 6)
                 self.stats["rrt_calls"] += 1
                 self.stats["rrt_seconds"] += secs
                 self.stats["path_length_rrt_rad"] += path_length(raw)
+                self.stats["path_length_shortcut_rad"] += stats["length_shortcut_rad"]
                 self.stats["path_length_smoothed_rad"] += path_length(smooth)
                 self.stats["collision_checks"] += scene.checks
                 return smooth, stats
@@ -482,6 +511,85 @@ class MotionPlanner:
             f"step {step}: no collision-free {role} motion ({last}).",
             "Try another --seed, or re-plan grasps with a larger retract_m.",
         )
+
+    def _optimize(
+        self,
+        state: _State,
+        role: str,
+        scene: ArmScene,
+        path: list[NDArray],
+        carried: tuple[str, Mat4] | None,
+        stats: dict[str, Any],
+    ) -> list[NDArray]:
+        """CasADi trajectory optimisation of a shortcut path; kept only if it passes the
+        exact check and is shorter."""
+        c = self.config
+        if c.trajopt is None or len(path) < 3:
+            return path
+        t0 = time.perf_counter()
+        robot = scene.robot
+        key = (role, round(scene.aperture_m, 6), None if carried is None else carried[0])
+        if key not in self._spheres:
+            extra = None
+            if carried is not None:
+                extra = (self._part_points[carried[0]], carried[1])
+            spheres = LinkSpheres.of_robot(robot, scene.aperture_m, extra)
+            self._spheres[key] = (spheres, spheres.function(robot))
+        spheres, fn = self._spheres[key]
+        centres, radii = self._obstacle_spheres(state, role, carried)
+        kept = False
+        # the sphere model is checked at waypoints and midpoints only: if the exact check
+        # finds a collision in between, try once more with twice the margin
+        for margin in (c.trajopt.margin_m, 2 * c.trajopt.margin_m):
+            X, st = optimize_path(
+                robot,
+                spheres,
+                fn,
+                path,
+                centres,
+                radii,
+                self.workcell.table.top_z_m,
+                c.trajopt,
+                margin,
+            )
+            if X is None:
+                break
+            cand = list(X)
+            # smoother at (almost) the same length is worth keeping too
+            if path_length(cand) > 1.05 * path_length(path):
+                break
+            if scene.path_free(cand):
+                path, kept = cand, True
+                break
+        secs = time.perf_counter() - t0
+        stats["trajopt"] = {**st, "kept": kept, "seconds": round(secs, 4)}
+        self.stats["trajopt_calls"] += 1
+        self.stats["trajopt_kept"] += int(kept)
+        self.stats["trajopt_seconds"] += secs
+        return path
+
+    def _obstacle_spheres(
+        self, state: _State, role: str, carried: tuple[str, Mat4] | None
+    ) -> tuple[NDArray, NDArray]:
+        """Sphere model of everything the arm must avoid (the table is a plane)."""
+        vox = self.config.trajopt.voxel_m if self.config.trajopt else 0.02
+        pts = [self._fixture_points] if self._fixture_points is not None else []
+        for p in state.assembled:
+            pts.append(self._part_points[p] @ self.T_world_asm[:3, :3].T + self.T_world_asm[:3, 3])
+        for p in state.on_fixture:
+            if carried is not None and p == carried[0]:
+                continue
+            T = self.pickup[p]
+            pts.append(self._part_points[p] @ T[:3, :3].T + T[:3, 3])
+        other = "hold" if role == "assemble" else "assemble"
+        o = self.workcell.robot(other)
+        P = o.geometry_placements(state.q[other], state.aperture[other])
+        for i, obj in enumerate(o.geometry.geometryObjects):
+            if o.body_classes[i] == "base":
+                continue
+            g = geometry_points(obj.geometry)
+            pts.append(g @ P[i][:3, :3].T + P[i][:3, 3])
+        return voxel_spheres(np.vstack(pts), vox) if pts else (np.zeros((0, 3)), np.zeros(0))
 
     def _ik_free(
         self, scene: ArmScene, T: Mat4, seeds: Sequence[NDArray], tries: int

@@ -1,0 +1,110 @@
+"""End-to-end benchmark: `assemblyopt plan` per assembly and workcell, 2 jobs.
+
+For every assembly (bundled, then the shared Fabrica ones) and workcell, runs the whole
+pipeline from an empty folder in a fresh process (so memory and caches are per run) and
+reports the wall time and success of each stage, the total, and the validator's verdict.
+Writes ``experiments/results/plan.json`` and ``plan.md``; the plans themselves go to
+``experiments/results/plans/<workcell>/<assembly>/``.
+
+    .venv/bin/python experiments/bench_plan.py [--workcell dual_panda dual_ur5 dual_xarm]
+        [--assembly beam car] [--jobs 2] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from common import RESULTS, benchmark_sources, write_results
+
+STAGES = ("precedence", "grasps", "sequence", "fixture", "motion", "validate")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workcell", nargs="+", default=["dual_panda"])
+    parser.add_argument("--assembly", nargs="*", help="names to run (default: all)")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    exe = Path(sys.executable).parent / "assemblyopt"
+    rows = []
+    for cell in args.workcell:
+        for src, units in benchmark_sources():
+            name = src.split(":")[-1] if src.startswith("bundled:") else Path(src).name
+            if args.assembly and name not in args.assembly:
+                continue
+            out = args.out / "plans" / cell / name
+            shutil.rmtree(out, ignore_errors=True)
+            cmd = [str(exe), "plan", src, "--units", units, "--out", str(out)]
+            cmd += ["--workcell", cell, "--jobs", str(args.jobs), "--seed", str(args.seed)]
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            stats_path = out / "stats.json"
+            stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+            stages = stats.get("stages", {})
+            row = {
+                "assembly": name,
+                "workcell": cell,
+                "exit_code": proc.returncode,
+                "wall_s": round(wall, 2),
+                "success": bool(stats.get("success")),
+                "stages": {
+                    s: {
+                        "seconds": stages[s].get("seconds"),
+                        "success": stages[s].get("success"),
+                        "reason": stages[s].get("reason"),
+                        "peak_rss_mb": stages[s].get("peak_rss_mb"),
+                    }
+                    for s in STAGES
+                    if s in stages
+                },
+                "motion": stages.get("motion", {}).get("counts"),
+                "excluded_grasps": stages.get("motion", {}).get("excluded_grasps"),
+                "validate": stages.get("validate", {}).get("counts"),
+                "error": proc.stderr.strip().splitlines()[-1:] if proc.returncode else [],
+            }
+            rows.append(row)
+            print(f"{cell} {name}: {'ok' if row['success'] else 'FAILED'} in {wall:.1f} s")
+    lines = [
+        f"End-to-end `assemblyopt plan`, {args.jobs} jobs, seed {args.seed}; seconds per stage "
+        "(✗ = failed there).",
+        "",
+        "| workcell | assembly | "
+        + " | ".join(STAGES)
+        + " | total (s) | valid | motion (s of robot time) | peak RSS (MB) |",
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|",
+    ]
+    for r in rows:
+        cells = []
+        for s in STAGES:
+            st = r["stages"].get(s)
+            if st is None:
+                cells.append("–")
+            else:
+                mark = "" if st["success"] else " ✗"
+                cells.append(f"{st['seconds']:.1f}{mark}")
+        motion = r["motion"] or {}
+        rss = max((st.get("peak_rss_mb") or 0) for st in r["stages"].values()) if r["stages"] else 0
+        lines.append(
+            f"| {r['workcell']} | {r['assembly']} | "
+            + " | ".join(cells)
+            + f" | {r['wall_s']:.1f} | {'yes' if r['success'] else 'no'} | "
+            f"{motion.get('plan_duration_s', '–')} | {rss:.0f} |"
+        )
+    failures = [r for r in rows if not r["success"]]
+    if failures:
+        lines += ["", "Failures:"]
+        lines += [f"- {r['workcell']} {r['assembly']}: {' '.join(r['error'])}" for r in failures]
+    write_results(args.out, "plan", {"jobs": args.jobs, "seed": args.seed, "runs": rows}, lines)
+
+
+if __name__ == "__main__":
+    main()
