@@ -81,3 +81,36 @@ class Trajectory:
             step=int(data.get("step", -1)),
             stats=dict(data.get("stats", {})),
         )
+
+
+def robots_from_plan(plan: dict[str, Any]) -> dict[str, Any]:
+    """Both arms of a plan, rebuilt from the URDFs and base poses it names (by role).
+
+    Raises a typed error when a URDF is missing or its joints differ from the plan's.
+    """
+    from pathlib import Path
+
+    from assemblyopt.errors import ConfigError
+    from assemblyopt.geometry import pose_from_json
+    from assemblyopt.robots import Robot
+    from assemblyopt.workcell import workcell_spec
+
+    wc = plan["workcell"]
+    spec = workcell_spec(wc["name"] if wc["source"] == "preset" else wc["source"])
+    specs = {a.role: a.robot for a in spec.arms}
+    robots = {}
+    for role, a in wc["arms"].items():
+        rs = specs[role]
+        if str(rs.urdf) != a["urdf"] or not Path(a["urdf"]).is_file():
+            raise ConfigError(
+                f"the {role} arm's URDF {a['urdf']} is not the workcell's or is missing.",
+                "Use a machine with the same example-robot-data install as the planner.",
+            )
+        robot = Robot.build(rs, pose_from_json(a["T_world_base"]))
+        if list(robot.joint_names) != a["joint_names"]:
+            raise ConfigError(
+                f"the {role} arm's joints {list(robot.joint_names)} differ from the plan's.",
+                "Use the robot the plan was made for.",
+            )
+        robots[role] = robot
+    return robots

@@ -182,7 +182,6 @@ def _collide(g_a: Any, T_a: Mat4, g_b: Any, T_b: Mat4) -> bool:
 class _Replay:
     def __init__(self, plan: dict[str, Any], out: Path, report: ValidationReport, limit: int):
         from assemblyopt.assembly import load_assembly
-        from assemblyopt.workcell import workcell_spec
 
         self.plan, self.out, self.report, self.limit = plan, out, report, limit
         v = plan["validation"]
@@ -219,25 +218,11 @@ class _Replay:
                 mesh.apply_scale(float(ob["scale"]))
                 body = _Body(ob["name"], ob["name"], _bvh(mesh), mesh)
             self.static.append((body, pose_from_json(ob["pose"])))
-        # the arms, rebuilt from their descriptions
-        spec = workcell_spec(wc["name"] if wc["source"] == "preset" else wc["source"])
-        specs = {a.role: a.robot for a in spec.arms}
-        from assemblyopt.robots import Robot
+        # the arms, rebuilt from the URDFs the plan names
+        from assemblyopt.plan import robots_from_plan
 
         self.arms: dict[str, _Arm] = {}
-        for role, a in wc["arms"].items():
-            rs = specs[role]
-            if str(rs.urdf) != a["urdf"] or not Path(a["urdf"]).is_file():
-                raise ConfigError(
-                    f"the {role} arm's URDF {a['urdf']} is not the workcell's or is missing.",
-                    "Validate on a machine with the same example-robot-data install.",
-                )
-            robot = Robot.build(rs, pose_from_json(a["T_world_base"]))
-            if list(robot.joint_names) != a["joint_names"]:
-                raise ConfigError(
-                    f"the {role} arm's joints {list(robot.joint_names)} differ from the plan's.",
-                    "Validate with the robot the plan was made for.",
-                )
+        for role, robot in robots_from_plan(plan).items():
             objs = robot.geometry.geometryObjects
             spheres = [_sphere(o.geometry) for o in objs]
             self.arms[role] = _Arm(
@@ -248,7 +233,7 @@ class _Replay:
                 [o.geometry for o in objs],
                 np.array([c for c, _ in spheres]),
                 np.array([r for _, r in spheres]),
-                np.asarray(a["home_q"], float),
+                np.asarray(wc["arms"][role]["home_q"], float),
                 robot.velocity_limits,
             )
         self.steps = plan["sequence"]["steps"]

@@ -452,7 +452,15 @@ def motion_stage(
 
 # --- end to end ------------------------------------------------------------------------
 
-STAGES: tuple[str, ...] = ("precedence", "grasps", "sequence", "fixture", "motion", "validate")
+STAGES: tuple[str, ...] = (
+    "precedence",
+    "grasps",
+    "sequence",
+    "fixture",
+    "motion",
+    "validate",
+    "viewer",
+)
 
 
 def _digest(path: Path) -> str:
@@ -663,7 +671,7 @@ def run_plan(
         write_json_atomic(out / "stats.json", stats)
         write_json_atomic(record_path, records)
 
-    for name in STAGES[:-1]:
+    for name in STAGES[:-2]:
         t0 = time.perf_counter()
         key = _key(inputs(name))
         files = outputs[name]
@@ -721,4 +729,18 @@ def run_plan(
     }
     stats["success"] = report.ok
     save()
+    if report.ok:
+        from assemblyopt.viewer import write_viewer
+
+        t0 = time.perf_counter()
+        say("viewer: writing viewer.html")
+        page = write_viewer(out)
+        stats["stages"]["viewer"] = {
+            "reused": False,
+            "success": True,
+            "seconds": round(time.perf_counter() - t0, 3),
+            "peak_rss_mb": _peak_rss_mb(),
+            "counts": {"viewer_html_mb": round(page.stat().st_size / 1e6, 2)},
+        }
+        save()
     return stats

@@ -39,7 +39,7 @@ def _write(out: Path, plan: dict) -> None:
 
 
 def test_plan_writes_the_documented_files_and_validates(planned: Path) -> None:
-    for name in ("plan.json", "stats.json", "fixture.stl"):
+    for name in ("plan.json", "stats.json", "fixture.stl", "viewer.html"):
         assert (planned / name).is_file(), name
     plan = json.loads((planned / "plan.json").read_text())
     schema = json.loads(files("assemblyopt").joinpath("schemas/plan.schema.json").read_text())
@@ -190,4 +190,60 @@ def test_shared_beam_end_to_end(tmp_path: Path) -> None:
         "fixture",
         "motion",
         "validate",
+        "viewer",
     }
+    assert (tmp_path / "viewer.html").stat().st_size > 1e5
+
+
+def test_validator_and_planner_collision_checks_agree(planned: Path) -> None:
+    """Two code paths (the validator's direct Coal calls with bounding spheres, the
+    planner's grouped checker with AABBs) give the same verdict on random configurations."""
+    import trimesh
+    from assemblyopt.solvers.motion import ArmScene
+
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.coal_utils import bvh_from_mesh
+    from assemblyopt.collision import BodyGroup, CollisionChecker
+    from assemblyopt.validate import ValidationReport, _Replay
+    from assemblyopt.workcell import load_workcell
+
+    plan = json.loads((planned / "plan.json").read_text())
+    report = ValidationReport()
+    replay = _Replay(plan, planned, report, limit=10**9)
+    wc = load_workcell(plan["workcell"]["name"])
+    asm = load_assembly(plan["assembly"]["source"])
+    arm, other = wc.robot("assemble"), wc.robot("hold")
+    mesh = trimesh.load(planned / "fixture.stl", file_type="stl", force="mesh")
+    mesh.apply_scale(0.001)
+    poses = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
+    ids = sorted(poses)
+    scene = ArmScene(
+        arm,
+        CollisionChecker({}),
+        [
+            (BodyGroup.boxes({"table": ("table", wc.table.size_m)}), wc.table.T_world_table[None]),
+            (
+                BodyGroup(["fixture"], ["fixture"], [bvh_from_mesh(mesh.vertices, mesh.faces)]),
+                np.eye(4)[None],
+            ),
+            (
+                BodyGroup(ids, ["part"] * len(ids), [asm.part(p).collision_geometry for p in ids]),
+                np.stack([poses[p] for p in ids]),
+            ),
+        ],
+        other=(other, other.rest_q, 0.04),
+        aperture_m=0.04,
+    )
+    P_o = other.geometry_placements(other.rest_q, 0.04)
+    rng = np.random.default_rng(7)
+    verdicts = []
+    for _ in range(150):
+        q = np.clip(arm.rest_q + rng.normal(0, 0.9, arm.dof), arm.lower_limits, arm.upper_limits)
+        report.violations.clear()
+        replay.check_config(
+            0, 0, "assemble", q, 0.04, P_o, {"assemble": None, "hold": None}, {}, dict(poses), None
+        )
+        planner_hit = bool(scene.collisions(q, first_only=True))
+        verdicts.append((bool(report.violations), planner_hit))
+    assert all(a == b for a, b in verdicts), sum(a != b for a, b in verdicts)
+    assert any(a for a, _ in verdicts) and not all(a for a, _ in verdicts)

@@ -1,0 +1,253 @@
+"""Looking at a plan: a meshcat scene of the workcell, the parts and the whole plan animated.
+
+:func:`plan_scene` builds the scene from a plan folder alone (plan.json, the part meshes,
+the robots' URDFs, fixture.stl) as a list of meshcat commands; :meth:`Scene.static_html`
+packs them with meshcat's viewer script into one self-contained page (``viewer.html``,
+no server needed), and :meth:`Scene.send` replays them into a live meshcat server.
+
+Robots are drawn with the collision meshes of their URDFs (light, and what the planner and
+validator check). Parts are coloured by state over time through the animation: grey on the
+fixture, orange carried, blue held by the holding arm, green assembled.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import meshcat.geometry as mg
+import numpy as np
+import trimesh
+import umsgpack
+from meshcat.animation import Animation
+from meshcat.commands import SetAnimation, SetObject, SetTransform
+from meshcat.path import Path as MPath
+from numpy.typing import NDArray
+
+from assemblyopt.errors import ConfigError
+from assemblyopt.geometry import Mat4, pose_from_json
+
+ROOT = "assemblyopt"
+COLOURS = {
+    "fixture": 0xB0B0B0,
+    "carried": 0xFF8C1A,
+    "held": 0x3C78D8,
+    "assembled": 0x43A047,
+    "table": 0xD9CBB0,
+    "robot": 0xE8E8E8,
+    "fixture_board": 0x8D6E63,
+}
+#: colour per part state as an RGB triple in [0, 1] for animation tracks
+STATE_RGB = {
+    s: [((COLOURS[s] >> 16) & 255) / 255, ((COLOURS[s] >> 8) & 255) / 255, (COLOURS[s] & 255) / 255]
+    for s in ("fixture", "carried", "held", "assembled")
+}
+
+
+def _path(*names: str) -> MPath:
+    return MPath((ROOT, *names))
+
+
+@dataclass
+class Scene:
+    """Recorded meshcat commands (objects, transforms, properties, one animation)."""
+
+    commands: list[Any] = field(default_factory=list)
+    nodes: list[str] = field(default_factory=list)
+    duration_s: float = 0.0
+
+    def add(self, path: MPath, geometry: Any, colour: int, opacity: float = 1.0) -> None:
+        material = mg.MeshLambertMaterial(color=colour, opacity=opacity, transparent=opacity < 1)
+        self.commands.append(SetObject(geometry, material, path))
+        self.nodes.append(path.lower())
+
+    def transform(self, path: MPath, T: Mat4) -> None:
+        self.commands.append(SetTransform(np.asarray(T, float), path))
+
+    def packed(self) -> list[bytes]:
+        # single precision: 0.1 µm at a metre, and half the page size
+        return [umsgpack.packb(c.lower(), force_float_precision="single") for c in self.commands]
+
+    def static_html(self, title: str = "assemblyopt plan") -> str:
+        """A self-contained page: meshcat's viewer script and every command inline."""
+        from meshcat.servers.zmqserver import VIEWER_ROOT
+
+        script = (Path(VIEWER_ROOT) / "main.min.js").read_text()
+        blobs = json.dumps([base64.b64encode(b).decode("ascii") for b in self.packed()])
+        return f"""<!DOCTYPE html>
+<html>
+<head><meta charset="utf-8"><title>{title}</title></head>
+<body>
+<div id="meshcat-pane"></div>
+<script>{script}</script>
+<script>
+var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
+var blobs = {blobs};
+for (var i = 0; i < blobs.length; i++) {{
+  var raw = atob(blobs[i]);
+  var bytes = new Uint8Array(raw.length);
+  for (var k = 0; k < raw.length; k++) bytes[k] = raw.charCodeAt(k);
+  viewer.handle_command_bytearray(bytes);
+}}
+window.assemblyopt = {{viewer: viewer, duration: {self.duration_s:.3f}, commands: blobs.length}};
+</script>
+<style>body {{margin: 0;}} #meshcat-pane {{width: 100vw; height: 100vh; overflow: hidden;}}</style>
+</body>
+</html>
+"""
+
+    def send(self, vis: Any) -> None:
+        """Replay the commands into a live ``meshcat.Visualizer``."""
+        for c in self.commands:
+            vis.window.send(c)
+
+
+def _mesh_geometry(vertices: NDArray, faces: NDArray) -> mg.TriangularMeshGeometry:
+    return mg.TriangularMeshGeometry(np.asarray(vertices, float), np.asarray(faces, np.int32))
+
+
+def _robot_shapes(robot: Any) -> list[tuple[int, Any, Mat4]]:
+    """(geometry index, meshcat geometry, T_geom_shape) for every collision body."""
+    import coal
+
+    out = []
+    for i, obj in enumerate(robot.geometry.geometryObjects):
+        g = obj.geometry
+        if isinstance(g, coal.Box):
+            out.append((i, mg.Box(list(2 * np.asarray(g.halfSide, float))), np.eye(4)))
+        elif hasattr(g, "num_vertices"):
+            V = np.asarray(g.vertices(), float)
+            F = np.array(
+                [[t[0], t[1], t[2]] for t in (g.tri_indices(k) for k in range(g.num_tris))]
+            )
+            out.append((i, _mesh_geometry(V, F), np.eye(4)))
+        elif isinstance(g, coal.Cylinder):
+            T = np.eye(4)
+            T[:3, :3] = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)  # y-up in three.js
+            out.append((i, mg.Cylinder(2 * g.halfLength, g.radius), T))
+        elif isinstance(g, coal.Sphere):
+            out.append((i, mg.Sphere(g.radius), np.eye(4)))
+    return out
+
+
+def plan_scene(out: Path | str, fps: float = 10.0) -> Scene:
+    """The scene and animation of ``out/plan.json`` (built from the plan's files alone)."""
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.plan import robots_from_plan
+
+    out = Path(out)
+    path = out / "plan.json"
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist.", "Run `assemblyopt plan` first.")
+    plan = json.loads(path.read_text())
+    scene = Scene()
+    wc = plan["workcell"]
+    for ob in wc["obstacles"]:
+        if ob["kind"] == "box":
+            scene.add(_path(ob["name"]), mg.Box(ob["size_m"]), COLOURS["table"])
+            scene.transform(_path(ob["name"]), pose_from_json(ob["pose"]))
+        else:
+            mesh = trimesh.load(out / ob["file"], file_type="stl", force="mesh")
+            mesh.apply_scale(float(ob["scale"]))
+            mesh.apply_transform(pose_from_json(ob["pose"]))
+            scene.add(
+                _path(ob["name"]),
+                _mesh_geometry(mesh.vertices, mesh.faces),
+                COLOURS["fixture_board"],
+            )
+    rec = plan["assembly"]
+    asm = load_assembly(rec["source"], units=rec["unit_scale"])
+    for p in rec["parts"]:
+        m = asm.part(p).mesh
+        scene.add(
+            _path("parts", p, "shape"), _mesh_geometry(m.vertices, m.faces), COLOURS["fixture"]
+        )
+    robots = robots_from_plan(plan)
+    shapes = {role: _robot_shapes(r) for role, r in robots.items()}
+    for role, items in shapes.items():
+        for i, geom, T in items:
+            node = _path(role, str(i), "shape")
+            scene.add(node, geom, COLOURS["robot"])
+            scene.transform(node, T)
+    # the animation: sample every trajectory at fps; both arms and every part per frame
+    anim = Animation(default_framerate=fps)
+    goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
+    pose = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
+    state = dict.fromkeys(pose, "fixture")
+    grasp = {
+        s["part"]: np.linalg.inv(pose_from_json(s["assembling_grasp"]["T_part_tcp"]))
+        for s in plan["sequence"]["steps"]
+    }
+    q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
+    ap = dict.fromkeys(q, 0.04)
+    for role in q:  # grippers start as their first motion has them
+        first = next((tr for tr in plan["trajectories"] if tr["arm"] == role), None)
+        if first is not None:
+            ap[role] = float(first["aperture_m"][0])
+    frames: list[tuple[float, dict[str, NDArray], dict[str, float], dict[str, Mat4], dict]] = []
+    for tr in plan["trajectories"]:
+        role, t = tr["arm"], np.asarray(tr["t"], float)
+        Q = np.asarray(tr["q"], float).reshape(len(t), -1)
+        A = np.asarray(tr["aperture_m"], float)
+        carried = tr["part"] if tr["kind"] in ("transfer", "insert") else None
+        if tr["kind"] == "gripper" and tr["part"] is not None and role == "hold":
+            state[tr["part"]] = "held" if A[-1] < A[0] else "assembled"
+        k0 = int(np.ceil(t[0] * fps - 1e-9))
+        for k in range(k0, int(np.floor(t[-1] * fps + 1e-9)) + 1):
+            tk = k / fps
+            i = int(np.clip(np.searchsorted(t, tk), 1, len(t) - 1)) if len(t) > 1 else 0
+            if len(t) > 1:
+                s = float(np.clip((tk - t[i - 1]) / max(t[i] - t[i - 1], 1e-12), 0, 1))
+                q[role] = Q[i - 1] + s * (Q[i] - Q[i - 1])
+                ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
+            if carried is not None:
+                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+                state[carried] = "carried"
+            frames.append((tk, dict(q), dict(ap), dict(pose), dict(state)))
+        if tr["kind"] == "insert" and tr["part"] is not None:
+            pose[tr["part"]] = goal[tr["part"]]
+            state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
+    for k, (_, qk, apk, posek, statek) in enumerate(frames):
+        for role, robot in robots.items():
+            P = robot.geometry_placements(qk[role], apk[role])
+            for i, _, _ in shapes[role]:
+                anim.at_frame(_Anchor(_path(role, str(i))), k).set_transform(P[i])
+        for p, T in posek.items():
+            f = anim.at_frame(_Anchor(_path("parts", p)), k)
+            f.set_transform(T)
+            anim.at_frame(_Anchor(_path("parts", p, "shape")), k).set_property(
+                "material.color", "color", STATE_RGB[statek[p]]
+            )
+    # the first frame's poses also as static transforms (a page opened without playing)
+    if frames:
+        _, q0, ap0, pose0, _ = frames[0]
+        for role, robot in robots.items():
+            P = robot.geometry_placements(q0[role], ap0[role])
+            for i, _, _ in shapes[role]:
+                scene.transform(_path(role, str(i)), P[i])
+        for p, T in pose0.items():
+            scene.transform(_path("parts", p), T)
+    scene.commands.append(SetAnimation(anim, play=False, repetitions=1))
+    scene.duration_s = frames[-1][0] if frames else 0.0
+    return scene
+
+
+@dataclass
+class _Anchor:
+    """What ``Animation.at_frame`` needs of a visualizer: a path."""
+
+    path: MPath
+
+
+def write_viewer(out: Path | str, fps: float = 10.0) -> Path:
+    """Write ``out/viewer.html`` (atomic) and return its path."""
+    from assemblyopt.io import write_text_atomic
+
+    out = Path(out)
+    scene = plan_scene(out, fps)
+    target = out / "viewer.html"
+    write_text_atomic(target, scene.static_html())
+    return target
