@@ -73,9 +73,9 @@ class Scene:
 
     def static_html(self, title: str = "assemblyopt plan") -> str:
         """A self-contained page: meshcat's viewer script and every command inline."""
-        from meshcat.servers.zmqserver import VIEWER_ROOT
+        import meshcat
 
-        script = (Path(VIEWER_ROOT) / "main.min.js").read_text()
+        script = (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text()
         blobs = json.dumps([base64.b64encode(b).decode("ascii") for b in self.packed()])
         return f"""<!DOCTYPE html>
 <html>
