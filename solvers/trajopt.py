@@ -45,6 +45,8 @@ class TrajOptConfig:
     nearest: int = 2
     #: where inside each segment clearance is also imposed (fractions of the segment)
     segment_checks: tuple[float, ...] = (1 / 3, 2 / 3)
+    #: re-solves with the pairs a solution brought into contact
+    outer_rounds: int = 1
 
 
 def geometry_points(geom: coal.CollisionGeometry, spacing_m: float = 0.01) -> NDArray:
@@ -185,9 +187,12 @@ def optimize_path(
 ) -> tuple[NDArray | None, dict[str, Any]]:
     """Optimise ``path``; returns (waypoints or None, stats). Not yet checked exactly.
 
-    Clearance is imposed at every free waypoint and at ``segment_checks`` inside every segment,
-    for each link sphere against its ``nearest`` closest obstacle spheres within
-    ``activation_m``.
+    Clearance is imposed at every free waypoint and at ``segment_checks`` inside every
+    segment, for each link sphere against its ``nearest`` closest obstacle spheres within
+    ``activation_m`` of the initial path. Pairs that the solution brings into contact
+    although they were not constrained are added and the program solved again, warm
+    started (up to ``outer_rounds`` times), so the result keeps every sphere clear at the
+    evaluation points.
     """
     c = config
     margin = c.margin_m if margin_m is None else margin_m
@@ -203,74 +208,100 @@ def optimize_path(
         + [x[k * dof : (k + 1) * dof] for k in range(m)]
         + [ca.DM(X0[-2]), ca.DM(X0[-1])]
     )
-    # evaluation points: the free waypoints and three points inside every segment
-    # that touches one
-    evals = [(rows[k], X0[k]) for k in range(2, n - 2)]
-    for k in range(1, n - 2):
-        for a in config.segment_checks:
-            evals.append(((1 - a) * rows[k] + a * rows[k + 1], (1 - a) * X0[k] + a * X0[k + 1]))
+    # evaluation points (k, a): (1 - a) X[k] + a X[k + 1]
+    evals = [(k, 0.0) for k in range(2, n - 2)]
+    evals += [(k, a) for k in range(1, n - 2) for a in c.segment_checks]
     tree = cKDTree(obstacle_centres) if len(obstacle_centres) else None
-    g, lbg = [], []
-    pairs = 0
-    for q_sym, q_num in evals:
-        W = spheres.world(robot, q_num)
-        C = None
-        if tree is not None:
-            dist, idx = tree.query(W, k=min(c.nearest, len(obstacle_centres)))
-            dist, idx = np.atleast_2d(dist.T).T, np.atleast_2d(idx.T).T
+
+    def at(X: NDArray, e: tuple[int, float]) -> NDArray:
+        k, a = e
+        return (1 - a) * X[k] + a * X[k + 1]
+
+    W0 = [spheres.world(robot, at(X0, e)) for e in evals]
+
+    def gaps(W: NDArray, s_idx: int, o: int) -> float:
+        return float(
+            np.linalg.norm(W[s_idx] - obstacle_centres[o])
+            - spheres.radii[s_idx]
+            - obstacle_radii[o]
+        )
+
+    pairs: set[tuple[int, int, int]] = set()
+    if tree is not None:
+        kq = min(c.nearest, len(obstacle_centres))
+        for ei, W in enumerate(W0):
+            dist, idx = tree.query(W, k=kq)
+            dist, idx = dist.reshape(len(W), -1), idx.reshape(len(W), -1)
             for s_idx in range(len(W)):
                 for d, o in zip(dist[s_idx], idx[s_idx], strict=True):
-                    gap = d - spheres.radii[s_idx] - obstacle_radii[o]
-                    if gap >= c.activation_m:
-                        continue
-                    if C is None:
-                        C = centres_fn(q_sym)
-                    need = spheres.radii[s_idx] + obstacle_radii[o] + min(margin, max(gap, 0.0))
-                    diff = ca.transpose(C[s_idx, :]) - ca.DM(obstacle_centres[o])
-                    g.append(ca.sumsqr(diff))
-                    lbg.append(need**2)
-                    pairs += 1
-        if floor_z is not None:
-            z_need = np.minimum(floor_z + spheres.radii + margin, W[:, 2])
-            if C is None:
-                C = centres_fn(q_sym)
-            g.append(C[:, 2])
-            lbg += list(z_need)
+                    if d - spheres.radii[s_idx] - obstacle_radii[o] < c.activation_m:
+                        pairs.add((ei, s_idx, int(o)))
+    floor_need = None
+    if floor_z is not None:
+        floor_need = [np.minimum(floor_z + spheres.radii + margin, W[:, 2]) for W in W0]
+    lo = np.tile(robot.lower_limits, m)
+    hi = np.tile(robot.upper_limits, m)
     d1 = [rows[k + 1] - rows[k] for k in range(n - 1)]
     d2 = [rows[k + 1] - 2 * rows[k] + rows[k - 1] for k in range(1, n - 1)]
     f = sum(ca.sumsqr(d) for d in d1) + c.smooth_weight * sum(ca.sumsqr(d) for d in d2)
-    G = ca.vertcat(*g) if g else ca.SX.zeros(0)
-    t_build = time.perf_counter()
-    solver = ca.nlpsol(
-        "trajopt",
-        "ipopt",
-        {"x": x, "f": f, "g": G},
-        {
-            "print_time": False,
-            "ipopt": {
-                "print_level": 0,
-                "max_iter": c.max_iterations,
-                "sb": "yes",
-                "tol": 1e-5,
-            },
-        },
-    )
-    lo = np.tile(robot.lower_limits, m)
-    hi = np.tile(robot.upper_limits, m)
-    res = solver(x0=X0[2:-2].reshape(-1), lbx=lo, ubx=hi, lbg=np.asarray(lbg, float), ubg=np.inf)
-    t_solve = time.perf_counter()
-    status = solver.stats()["return_status"]
-    stats: dict[str, Any] = {
-        "pairs": pairs,
-        "waypoints": n,
-        "margin_m": margin,
-        "status": status,
-        "iterations": int(solver.stats().get("iter_count", 0)),
-        "build_seconds": round(t_build - t0, 4),
-        "nlpsol_seconds": round(t_solve - t_build, 4),
-    }
+    C_sym = {ei: None for ei in range(len(evals))}
+
+    def centres(ei: int) -> Any:
+        if C_sym[ei] is None:
+            k, a = evals[ei]
+            C_sym[ei] = centres_fn((1 - a) * rows[k] + a * rows[k + 1])
+        return C_sym[ei]
+
+    x_start = X0[2:-2].reshape(-1)
     X_opt = None
-    if solver.stats()["success"]:
-        X_opt = np.vstack([X0[:2], np.asarray(res["x"]).reshape(m, dof), X0[-2:]])
+    stats: dict[str, Any] = {"waypoints": n, "margin_m": margin, "rounds": 0, "iterations": 0}
+    for _ in range(1 + c.outer_rounds):
+        stats["rounds"] += 1
+        g, lbg = [], []
+        for ei, s_idx, o in sorted(pairs):
+            gap0 = gaps(W0[ei], s_idx, o)
+            need = spheres.radii[s_idx] + obstacle_radii[o] + min(margin, max(gap0, 0.0))
+            diff = ca.transpose(centres(ei)[s_idx, :]) - ca.DM(obstacle_centres[o])
+            g.append(ca.sumsqr(diff))
+            lbg.append(need**2)
+        if floor_need is not None:
+            for ei in range(len(evals)):
+                g.append(centres(ei)[:, 2])
+                lbg += list(floor_need[ei])
+        G = ca.vertcat(*g) if g else ca.SX.zeros(0)
+        solver = ca.nlpsol(
+            "trajopt",
+            "ipopt",
+            {"x": x, "f": f, "g": G},
+            {
+                "print_time": False,
+                "ipopt": {"print_level": 0, "max_iter": c.max_iterations, "sb": "yes", "tol": 1e-5},
+            },
+        )
+        res = solver(x0=x_start, lbx=lo, ubx=hi, lbg=np.asarray(lbg, float), ubg=np.inf)
+        st = solver.stats()
+        stats["status"] = st["return_status"]
+        stats["iterations"] += int(st.get("iter_count", 0))
+        stats["pairs"] = len(pairs)
+        if not st["success"]:
+            X_opt = None
+            break
+        x_start = np.asarray(res["x"]).reshape(-1)
+        X_opt = np.vstack([X0[:2], x_start.reshape(m, dof), X0[-2:]])
+        # pairs the solution brought into contact that were not constrained
+        new = set()
+        if tree is not None:
+            for ei, e in enumerate(evals):
+                W = spheres.world(robot, at(X_opt, e))
+                for s_idx, near in enumerate(
+                    tree.query_ball_point(W, spheres.radii + float(obstacle_radii.max()))
+                ):
+                    for o in near:
+                        key = (ei, s_idx, int(o))
+                        if key not in pairs and gaps(W, s_idx, o) < 0.0:
+                            new.add(key)
+        if not new:
+            break
+        pairs |= new
     stats["seconds"] = round(time.perf_counter() - t0, 4)
     return X_opt, stats
