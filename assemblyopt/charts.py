@@ -92,3 +92,67 @@ def fixture_layout_png(result, title: str = "") -> bytes:
     ax.set_ylabel("y (mm)")
     ax.set_title(title or "pickup fixture (top view; x: grasp centre)", fontsize=9)
     return _png(fig)
+
+
+KIND_COLOURS = {
+    "transit": "#4C72B0",
+    "transfer": "#DD8452",
+    "insert": "#C44E52",
+    "retract": "#8172B2",
+    "regrasp": "#55A868",
+    "gripper": "#937860",
+}
+
+
+def gantt_png(trajectories: list[dict], title: str = "") -> bytes:
+    """Both arms' activities over time: one row per arm, one bar per trajectory, coloured
+    by kind (plan.json ``trajectories``)."""
+    roles = ["assemble", "hold"]
+    end = max((t["t"][-1] for t in trajectories), default=1.0)
+    fig, ax = plt.subplots(figsize=(11, 2.6), dpi=110)
+    for tr in trajectories:
+        y = roles.index(tr["arm"]) if tr["arm"] in roles else len(roles)
+        t0, t1 = tr["t"][0], tr["t"][-1]
+        ax.barh(y, max(t1 - t0, end * 1e-3), left=t0, height=0.6, color=KIND_COLOURS[tr["kind"]])
+        if tr["kind"] == "insert" and tr["part"] is not None:
+            ax.text((t0 + t1) / 2, y + 0.42, tr["part"], ha="center", fontsize=7, color="0.2")
+    ax.set_yticks(range(len(roles)), [f"{r} arm" for r in roles])
+    ax.set_ylim(-0.6, len(roles) - 0.2)
+    ax.invert_yaxis()
+    ax.set_xlim(0, end)
+    ax.set_xlabel("time (s)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in KIND_COLOURS.values()]
+    ax.legend(
+        handles,
+        list(KIND_COLOURS),
+        ncol=6,
+        fontsize=7,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.35),
+        frameon=False,
+    )
+    if title:
+        ax.set_title(title, fontsize=10)
+    return _png(fig)
+
+
+def stage_timing_png(stats: dict, title: str = "") -> bytes:
+    """Wall seconds per pipeline stage (stats.json), reused stages hatched."""
+    from assemblyopt.plan import STAGES
+
+    names = [n for n in STAGES if n in stats["stages"]]
+    secs = [stats["stages"][n].get("seconds", 0.0) or 0.0 for n in names]
+    fig, ax = plt.subplots(figsize=(6.5, 0.5 + 0.38 * len(names)), dpi=110)
+    for y, (n, s) in enumerate(zip(names, secs, strict=True)):
+        st = stats["stages"][n]
+        colour = "#55A868" if st.get("success") else "#C44E52"
+        ax.barh(y, s, color=colour, hatch="//" if st.get("reused") else None, edgecolor="white")
+        ax.text(s, y, f" {s:.1f} s", va="center", fontsize=8)
+    ax.set_yticks(range(len(names)), names)
+    ax.invert_yaxis()
+    ax.set_xlabel("wall time (s)")
+    ax.set_xlim(0, max([*secs, 1.0]) * 1.2)
+    ax.set_title(
+        title or f"stages, total {stats.get('total_seconds', sum(secs)):.1f} s", fontsize=10
+    )
+    return _png(fig)

@@ -306,7 +306,7 @@ def _stage_table(stats: dict[str, Any]) -> Table:
     table = Table(title="stages", title_justify="left")
     for col in ("stage", "result", "time (s)", "peak RSS (MB)", "figures"):
         table.add_column(col)
-    from assemblyopt.solvers.pipeline import STAGES
+    from assemblyopt.plan import STAGES
 
     for name in [n for n in STAGES if n in stats["stages"]]:
         st = stats["stages"][name]

@@ -16,6 +16,17 @@ from numpy.typing import NDArray
 
 PLAN_FORMAT = "assemblyopt.plan/1"
 
+#: the stages of `assemblyopt plan`, in the order they run (and stats.json reports them)
+STAGES: tuple[str, ...] = (
+    "precedence",
+    "grasps",
+    "sequence",
+    "fixture",
+    "motion",
+    "validate",
+    "viewer",
+)
+
 Kind = Literal["transit", "transfer", "insert", "retract", "regrasp", "gripper"]
 KINDS: tuple[str, ...] = ("transit", "transfer", "insert", "retract", "regrasp", "gripper")
 

@@ -172,44 +172,13 @@ def plan_scene(out: Path | str, fps: float = 10.0) -> Scene:
             node = _path(role, str(i), "shape")
             scene.add(node, geom, COLOURS["robot"])
             scene.transform(node, T)
-    # the animation: sample every trajectory at fps; both arms and every part per frame
+    # the animation: both arms and every part at fps over the whole plan
     anim = Animation(default_framerate=fps)
-    goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
-    pose = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
-    state = dict.fromkeys(pose, "fixture")
-    grasp = {
-        s["part"]: np.linalg.inv(pose_from_json(s["assembling_grasp"]["T_part_tcp"]))
-        for s in plan["sequence"]["steps"]
-    }
-    q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
-    ap = dict.fromkeys(q, 0.04)
-    for role in q:  # grippers start as their first motion has them
-        first = next((tr for tr in plan["trajectories"] if tr["arm"] == role), None)
-        if first is not None:
-            ap[role] = float(first["aperture_m"][0])
-    frames: list[tuple[float, dict[str, NDArray], dict[str, float], dict[str, Mat4], dict]] = []
-    for tr in plan["trajectories"]:
-        role, t = tr["arm"], np.asarray(tr["t"], float)
-        Q = np.asarray(tr["q"], float).reshape(len(t), -1)
-        A = np.asarray(tr["aperture_m"], float)
-        carried = tr["part"] if tr["kind"] in ("transfer", "insert") else None
-        if tr["kind"] == "gripper" and tr["part"] is not None and role == "hold":
-            state[tr["part"]] = "held" if A[-1] < A[0] else "assembled"
-        k0 = int(np.ceil(t[0] * fps - 1e-9))
-        for k in range(k0, int(np.floor(t[-1] * fps + 1e-9)) + 1):
-            tk = k / fps
-            i = int(np.clip(np.searchsorted(t, tk), 1, len(t) - 1)) if len(t) > 1 else 0
-            if len(t) > 1:
-                s = float(np.clip((tk - t[i - 1]) / max(t[i] - t[i - 1], 1e-12), 0, 1))
-                q[role] = Q[i - 1] + s * (Q[i] - Q[i - 1])
-                ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
-            if carried is not None:
-                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
-                state[carried] = "carried"
-            frames.append((tk, dict(q), dict(ap), dict(pose), dict(state)))
-        if tr["kind"] == "insert" and tr["part"] is not None:
-            pose[tr["part"]] = goal[tr["part"]]
-            state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
+    end_t = max((tr["t"][-1] for tr in plan["trajectories"]), default=0.0)
+    frames = [
+        (f.t, f.q, f.aperture, f.poses, f.states)
+        for f in timeline(plan, robots, np.arange(0.0, end_t + 1e-9, 1.0 / fps))
+    ]
     for k, (_, qk, apk, posek, statek) in enumerate(frames):
         for role, robot in robots.items():
             P = robot.geometry_placements(qk[role], apk[role])
@@ -233,6 +202,70 @@ def plan_scene(out: Path | str, fps: float = 10.0) -> Scene:
     scene.commands.append(SetAnimation(anim, play=False, repetitions=1))
     scene.duration_s = frames[-1][0] if frames else 0.0
     return scene
+
+
+@dataclass
+class Frame:
+    """The plan at one time: joints and apertures per arm, pose and state per part."""
+
+    t: float
+    q: dict[str, NDArray]
+    aperture: dict[str, float]
+    poses: dict[str, Mat4]
+    #: per part: "fixture", "carried", "held" or "assembled"
+    states: dict[str, str]
+
+
+def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[Frame]:
+    """Frames of the plan at the given (increasing) times, from plan.json alone."""
+    rec = plan["assembly"]
+    wc = plan["workcell"]
+    times = np.asarray(times, float)
+    goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
+    pose = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
+    state = dict.fromkeys(pose, "fixture")
+    grasp = {
+        s["part"]: np.linalg.inv(pose_from_json(s["assembling_grasp"]["T_part_tcp"]))
+        for s in plan["sequence"]["steps"]
+    }
+    q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
+    ap = dict.fromkeys(q, 0.04)
+    for role in q:  # grippers start as their first motion has them
+        first = next((tr for tr in plan["trajectories"] if tr["arm"] == role), None)
+        if first is not None:
+            ap[role] = float(first["aperture_m"][0])
+    frames: list[Frame] = []
+    j = 0  # next time to emit
+    for tr in plan["trajectories"]:
+        role, t = tr["arm"], np.asarray(tr["t"], float)
+        Q = np.asarray(tr["q"], float).reshape(len(t), -1)
+        A = np.asarray(tr["aperture_m"], float)
+        carried = tr["part"] if tr["kind"] in ("transfer", "insert") else None
+        if tr["kind"] == "gripper" and tr["part"] is not None and role == "hold":
+            state[tr["part"]] = "held" if A[-1] < A[0] else "assembled"
+        while j < len(times) and times[j] <= t[-1] + 1e-9:
+            tk = max(float(times[j]), float(t[0]))
+            if len(t) > 1:
+                i = int(np.clip(np.searchsorted(t, tk), 1, len(t) - 1))
+                s = float(np.clip((tk - t[i - 1]) / max(t[i] - t[i - 1], 1e-12), 0, 1))
+                q[role] = Q[i - 1] + s * (Q[i] - Q[i - 1])
+                ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
+            if carried is not None:
+                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+                state[carried] = "carried"
+            frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
+            j += 1
+        q[role], ap[role] = Q[-1].copy(), float(A[-1])
+        if carried is not None:
+            pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+            state[carried] = "carried"
+        if tr["kind"] == "insert" and tr["part"] is not None:
+            pose[tr["part"]] = goal[tr["part"]]
+            state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
+    while j < len(times):  # after the end: the final state
+        frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
+        j += 1
+    return frames
 
 
 @dataclass

@@ -16,6 +16,7 @@ from assemblyopt.solvers.precedence import plan_precedence
 
 from assemblyopt import __version__
 from assemblyopt.assembly import Assembly
+from assemblyopt.plan import STAGES
 from assemblyopt.precedence import PrecedenceGraph
 
 Progress = Callable[[str], None]
@@ -452,15 +453,6 @@ def motion_stage(
 
 # --- end to end ------------------------------------------------------------------------
 
-STAGES: tuple[str, ...] = (
-    "precedence",
-    "grasps",
-    "sequence",
-    "fixture",
-    "motion",
-    "validate",
-    "viewer",
-)
 
 
 def _digest(path: Path) -> str:

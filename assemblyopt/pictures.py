@@ -1,0 +1,213 @@
+"""Step-by-step pictures of a plan, rendered offscreen with matplotlib (no browser, no GPU).
+
+One PNG per sequence step, at the moment its part is fully inserted (both arms, the fixture
+with the parts still on it, the assembly so far, parts coloured by state), and a contact
+sheet of all steps: the qualitative figure of the paper, from the plan's files alone.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import trimesh
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+from numpy.typing import NDArray
+
+from assemblyopt.errors import ConfigError
+from assemblyopt.geometry import pose_from_json
+
+STATE_COLOURS = {
+    "fixture": "#B0B0B0",
+    "carried": "#FF8C1A",
+    "held": "#3C78D8",
+    "assembled": "#43A047",
+}
+
+
+def body_triangles(robot: Any) -> list[tuple[int, NDArray, NDArray]]:
+    """(geometry index, vertices, faces) of every collision body of a robot, in the body
+    frame (boxes as 12 triangles)."""
+    import coal
+
+    out = []
+    for i, obj in enumerate(robot.geometry.geometryObjects):
+        g = obj.geometry
+        if isinstance(g, coal.Box):
+            box = trimesh.creation.box(2 * np.asarray(g.halfSide, float))
+            out.append((i, np.asarray(box.vertices), np.asarray(box.faces)))
+        elif hasattr(g, "num_vertices"):
+            V = np.asarray(g.vertices(), float)
+            F = np.array(
+                [[t[0], t[1], t[2]] for t in (g.tri_indices(k) for k in range(g.num_tris))]
+            )
+            out.append((i, V, F))
+    return out
+
+
+def _simplify(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
+    if len(mesh.faces) <= faces:
+        return mesh
+    try:
+        return mesh.simplify_quadric_decimation(face_count=faces)
+    except Exception:
+        return mesh
+
+
+_LIGHT = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+
+
+class _Canvas:
+    """Collects shaded triangles, then draws them as one collection so that matplotlib's
+    painter's algorithm sorts all faces together (it sorts collections separately)."""
+
+    def __init__(self) -> None:
+        self.tris: list[NDArray] = []
+        self.rgba: list[NDArray] = []
+
+    def add(self, V: NDArray, F: NDArray, colour: str, alpha: float = 1.0) -> None:
+        """Triangles with Lambert shading from a fixed light (matplotlib has no lighting)."""
+        from matplotlib.colors import to_rgb
+
+        tri = V[F]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        shade = 0.45 + 0.55 * np.abs(n @ _LIGHT)
+        rgb = np.clip(np.asarray(to_rgb(colour))[None] * shade[:, None], 0, 1)
+        self.tris.append(tri)
+        self.rgba.append(np.c_[rgb, np.full(len(rgb), alpha)])
+
+    def draw(self, ax: Any) -> None:
+        poly = Poly3DCollection(
+            np.concatenate(self.tris), facecolors=np.concatenate(self.rgba), edgecolor="none"
+        )
+        poly.set_linewidth(0)
+        ax.add_collection3d(poly)
+
+
+def render_frame(
+    plan: dict[str, Any],
+    out: Path,
+    robots: dict[str, Any],
+    frame: Any,
+    title: str,
+    shapes: dict[str, list] | None = None,
+    part_meshes: dict[str, trimesh.Trimesh] | None = None,
+    fixture: trimesh.Trimesh | None = None,
+    size_px: tuple[int, int] = (900, 700),
+) -> bytes:
+    """One picture of the plan at a :class:`assemblyopt.viewer.Frame`, as PNG bytes."""
+    fig = plt.figure(figsize=(size_px[0] / 100, size_px[1] / 100), dpi=100)
+    ax = fig.add_subplot(projection="3d")
+    ax.set_proj_type("persp", focal_length=0.3)
+    shapes = shapes or {r: body_triangles(rb) for r, rb in robots.items()}
+    canvas = _Canvas()
+    for role, robot in robots.items():
+        P = robot.geometry_placements(frame.q[role], frame.aperture[role])
+        shade = "#D0D0D0" if role == "assemble" else "#B8C4D0"
+        for i, V, F in shapes[role]:
+            if robot.body_classes[i] == "base":
+                continue
+            Vw = V @ P[i][:3, :3].T + P[i][:3, 3]
+            canvas.add(Vw, F, shade)
+    if fixture is not None:
+        canvas.add(np.asarray(fixture.vertices), np.asarray(fixture.faces), "#8D6E63")
+    for p, mesh in (part_meshes or {}).items():
+        T = frame.poses[p]
+        Vw = np.asarray(mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+        canvas.add(Vw, np.asarray(mesh.faces), STATE_COLOURS[frame.states[p]])
+    # the working area: assembly, fixture and the arms' reach above the table
+    centre = pose_from_json(plan["workcell"]["T_world_assembly"])[:3, 3]
+    lo = centre + np.array([-0.45, -0.25, 0.0])
+    hi = centre + np.array([0.45, 0.65, 0.6])
+    # the table as a fine grid (one big quad would sort badly against the parts on it)
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 13), np.linspace(lo[1], hi[1], 13))
+    grid = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    idx = np.arange(169).reshape(13, 13)
+    quads = np.c_[
+        idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    ]
+    canvas.add(grid, np.r_[quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], "#E8DCC4")
+    canvas.draw(ax)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(hi - lo))
+    ax.view_init(elev=35, azim=-72)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=11)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def step_pictures(out: Path | str, size_px: tuple[int, int] = (900, 700)) -> list[Path]:
+    """Write ``out/steps/step_NN.png`` per step and ``out/steps/contact_sheet.png``."""
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.io import write_bytes_atomic
+    from assemblyopt.plan import robots_from_plan
+    from assemblyopt.viewer import timeline
+
+    out = Path(out)
+    path = out / "plan.json"
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist.", "Run `assemblyopt plan` first.")
+    plan = json.loads(path.read_text())
+    robots = robots_from_plan(plan)
+    rec = plan["assembly"]
+    asm = load_assembly(rec["source"], units=rec["unit_scale"])
+    parts = {p: _simplify(asm.part(p).mesh, 1500) for p in rec["parts"]}
+    fixture = None
+    for ob in plan["workcell"]["obstacles"]:
+        if ob["kind"] == "mesh":
+            fixture = trimesh.load(out / ob["file"], file_type="stl", force="mesh")
+            fixture.apply_scale(float(ob["scale"]))
+            fixture = _simplify(fixture, 4000)
+    inserts = [t for t in plan["trajectories"] if t["kind"] == "insert"]
+    times = [t["t"][-1] for t in inserts]
+    frames = timeline(plan, robots, times)
+    shapes = {r: body_triangles(rb) for r, rb in robots.items()}
+    folder = out / "steps"
+    written = []
+    images = []
+    for k, (tr, frame) in enumerate(zip(inserts, frames, strict=True)):
+        step = plan["sequence"]["steps"][k]
+        held = f", holding {step['held']}" if step["held"] else ""
+        title = f"step {k + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
+        png = render_frame(plan, out, robots, frame, title, shapes, parts, fixture, size_px)
+        target = folder / f"step_{k + 1:02d}.png"
+        write_bytes_atomic(target, png)
+        written.append(target)
+        images.append(png)
+    if images:
+        write_bytes_atomic(folder / "contact_sheet.png", contact_sheet(images))
+        written.append(folder / "contact_sheet.png")
+    return written
+
+
+def contact_sheet(images: list[bytes], columns: int = 4) -> bytes:
+    """The step pictures in a grid (PNG bytes)."""
+    import matplotlib.image as mpimg
+
+    arrays = [mpimg.imread(io.BytesIO(b), format="png") for b in images]
+    rows = int(np.ceil(len(arrays) / columns))
+    cols = min(columns, len(arrays))
+    h, w = arrays[0].shape[:2]
+    fig = plt.figure(figsize=(cols * w / 200, rows * h / 200), dpi=100)
+    for k, a in enumerate(arrays):
+        ax = fig.add_subplot(rows, cols, k + 1)
+        ax.imshow(a)
+        ax.set_axis_off()
+    fig.subplots_adjust(0, 0, 1, 1, 0.02, 0.02)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
