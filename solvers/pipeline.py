@@ -722,17 +722,30 @@ def run_plan(
     stats["success"] = report.ok
     save()
     if report.ok:
+        from assemblyopt.charts import gantt_png, stage_timing_png
+        from assemblyopt.io import write_bytes_atomic
+        from assemblyopt.pictures import step_pictures
         from assemblyopt.viewer import write_viewer
 
         t0 = time.perf_counter()
-        say("viewer: writing viewer.html")
+        say("viewer: viewer.html, step pictures, charts")
         page = write_viewer(out)
+        pictures = step_pictures(out)
+        plan_data = json.loads((out / "plan.json").read_text())
+        write_bytes_atomic(
+            out / "gantt.png", gantt_png(plan_data["trajectories"], f"{asm.name}: both arms")
+        )
         stats["stages"]["viewer"] = {
             "reused": False,
             "success": True,
             "seconds": round(time.perf_counter() - t0, 3),
             "peak_rss_mb": _peak_rss_mb(),
-            "counts": {"viewer_html_mb": round(page.stat().st_size / 1e6, 2)},
+            "counts": {
+                "viewer_html_mb": round(page.stat().st_size / 1e6, 2),
+                "pictures": len(pictures),
+            },
         }
+        stats["total_seconds"] = round(time.perf_counter() - t_all, 3)
+        write_bytes_atomic(out / "stages.png", stage_timing_png(stats, f"{asm.name}: stages"))
         save()
     return stats
