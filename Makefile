@@ -4,6 +4,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
+BROWSER_STAMP := $(VENV)/.browser-stamp
 DEMO_OUT := out/demo
 
 .PHONY: setup demo test lint lock clean
@@ -19,7 +20,17 @@ $(STAMP): pyproject.toml constraints.txt
 demo: setup
 	$(VENV)/bin/assemblyopt plan bundled:shelf_frame --out $(DEMO_OUT) --jobs 2
 
-test: setup
+# Debian's Chromium for the viewer tests (headless, no network at test time). Where it
+# cannot be installed (no root, no apt) the browser tests are skipped and say why.
+$(BROWSER_STAMP): | $(STAMP)
+	@command -v chromium >/dev/null 2>&1 || { \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo "sudo -n" ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium chromium-driver >/dev/null; \
+	} || echo "note: chromium could not be installed; the browser tests will be skipped"
+	touch $@
+
+test: setup $(BROWSER_STAMP)
 	$(PY) -m pytest -q
 
 lint: setup

@@ -390,6 +390,35 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_ERROR
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from assemblyopt.viewer import plan_scene
+
+    out = Path(args.dir)
+    scene = plan_scene(out, fps=args.fps, paths=args.paths, grasps_of=args.grasps)
+    if args.html:
+        from assemblyopt.io import write_text_atomic
+
+        write_text_atomic(Path(args.html), scene.static_html())
+        console.print(f"wrote {args.html} ({scene.duration_s:.1f} s of plan, open it in a browser)")
+        return EXIT_OK
+    import meshcat
+
+    vis = meshcat.Visualizer(zmq_url=args.zmq_url)  # starts a local server unless given one
+    vis.delete()
+    scene.send(vis)
+    console.print(
+        f"meshcat: {vis.url()}  ({scene.duration_s:.1f} s of plan; play, pause and scrub it in "
+        "the Animations panel; Ctrl-C to stop)"
+    )
+    if args.no_wait:
+        return EXIT_OK
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="assemblyopt", description="Dual-arm robotic assembly planning."
@@ -457,6 +486,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="folder with plan.json and fixture.stl")
     p.add_argument("--max-violations", type=int, default=50)
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("view", help="show a plan in meshcat (local server, or --html FILE)")
+    p.add_argument("dir", help="folder with plan.json (and grasps.json for --grasps)")
+    p.add_argument("--paths", action="store_true", help="draw the disassembly paths")
+    p.add_argument("--grasps", metavar="PART", help="draw the grasp candidates of one part")
+    p.add_argument("--fps", type=float, default=10.0, help="animation frames per second")
+    p.add_argument("--html", metavar="FILE", help="write a static page instead of serving")
+    p.add_argument("--zmq-url", default=None, help="an already running meshcat-server")
+    p.add_argument("--no-wait", action="store_true", help="return once the scene is sent")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("workcells", help="list workcell presets and their robots")
     p.add_argument("name", nargs="?", help="one preset or a workcell file")

@@ -64,6 +64,21 @@ class Scene:
         self.commands.append(SetObject(geometry, material, path))
         self.nodes.append(path.lower())
 
+    def add_line(self, path: MPath, points: NDArray, colour: int) -> None:
+        """A polyline through ``points`` (n, 3)."""
+        geom = mg.PointsGeometry(np.asarray(points, np.float32).T)
+        self.commands.append(
+            SetObject(mg.Line(geom, mg.LineBasicMaterial(color=colour)), path=path)
+        )
+        self.nodes.append(path.lower())
+
+    def add_segments(self, path: MPath, segments: NDArray, colour: int) -> None:
+        """Separate line segments, ``segments`` (n, 2, 3)."""
+        pts = np.asarray(segments, np.float32).reshape(-1, 3).T
+        obj = mg.LineSegments(mg.PointsGeometry(pts), mg.LineBasicMaterial(color=colour))
+        self.commands.append(SetObject(obj, path=path))
+        self.nodes.append(path.lower())
+
     def transform(self, path: MPath, T: Mat4) -> None:
         self.commands.append(SetTransform(np.asarray(T, float), path))
 
@@ -79,7 +94,12 @@ class Scene:
         blobs = json.dumps([base64.b64encode(b).decode("ascii") for b in self.packed()])
         return f"""<!DOCTYPE html>
 <html>
-<head><meta charset="utf-8"><title>{title}</title></head>
+<head><meta charset="utf-8"><title>{title}</title>
+<script>
+window.__errors = [];
+window.addEventListener("error", function (e) {{ window.__errors.push(String(e.message)); }});
+</script>
+</head>
 <body>
 <div id="meshcat-pane"></div>
 <script>{script}</script>
@@ -93,6 +113,14 @@ for (var i = 0; i < blobs.length; i++) {{
   viewer.handle_command_bytearray(bytes);
 }}
 window.assemblyopt = {{viewer: viewer, duration: {self.duration_s:.3f}, commands: blobs.length}};
+// viewer.html#t=12.5 opens the plan paused at 12.5 s (the animation controls still work)
+var m = location.hash.match(/t=([0-9.]+)/);
+if (m) {{
+  viewer.animator.play();
+  viewer.animator.pause();
+  viewer.animator.seek(parseFloat(m[1]));
+}}
+document.title = "{title} | errors " + window.__errors.length;
 </script>
 <style>body {{margin: 0;}} #meshcat-pane {{width: 100vw; height: 100vh; overflow: hidden;}}</style>
 </body>
@@ -133,8 +161,18 @@ def _robot_shapes(robot: Any) -> list[tuple[int, Any, Mat4]]:
     return out
 
 
-def plan_scene(out: Path | str, fps: float = 10.0) -> Scene:
-    """The scene and animation of ``out/plan.json`` (built from the plan's files alone)."""
+def plan_scene(
+    out: Path | str,
+    fps: float = 10.0,
+    paths: bool = False,
+    grasps_of: str | None = None,
+) -> Scene:
+    """The scene and animation of ``out/plan.json`` (built from the plan's files alone).
+
+    ``paths`` adds each part's disassembly path (its centroid, as a line); ``grasps_of``
+    adds the grasp candidates of one part from ``out/grasps.json`` at its assembled pose
+    (approach axis and jaw, green if feasible for assembling, red if not).
+    """
     from assemblyopt.assembly import load_assembly
     from assemblyopt.plan import robots_from_plan
 
@@ -199,9 +237,42 @@ def plan_scene(out: Path | str, fps: float = 10.0) -> Scene:
                 scene.transform(_path(role, str(i)), P[i])
         for p, T in pose0.items():
             scene.transform(_path("parts", p), T)
+    if paths:
+        for p, poses in plan["precedence"]["paths"].items():
+            c = asm.part(p).mass.com_m
+            pts = np.array(
+                [pose_from_json(T)[:3, :3] @ c + pose_from_json(T)[:3, 3] for T in poses]
+            )
+            scene.add_line(_path("precedence", p), pts, 0xD81B60)
+    if grasps_of is not None:
+        _add_grasps(scene, out, plan, grasps_of)
     scene.commands.append(SetAnimation(anim, play=False, repetitions=1))
     scene.duration_s = frames[-1][0] if frames else 0.0
     return scene
+
+
+def _add_grasps(scene: Scene, out: Path, plan: dict[str, Any], part: str) -> None:
+    from assemblyopt.errors import PartNotFound
+
+    path = out / "grasps.json"
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist.", "Run `assemblyopt plan` first.")
+    grasps = json.loads(path.read_text())
+    if part not in grasps["parts"]:
+        raise PartNotFound(part, list(grasps["parts"]), "grasps.json")
+    entry = grasps["parts"][part]
+    feasible = {f["grasp"] for f in entry["assembling"]}
+    T_goal = pose_from_json(plan["assembly"]["parts"][part]["T_world_goal"])
+    ok, bad = [], []
+    for c in entry["candidates"]:
+        T = T_goal @ pose_from_json(c["T_part_tcp"])
+        o, z, y = T[:3, 3], T[:3, 2], T[:3, 1]
+        half = 0.5 * float(c.get("width_m", 0.02))
+        segs = [(o - 0.04 * z, o), (o - half * y, o + half * y)]
+        (ok if c["id"] in feasible else bad).extend(segs)
+    for name, segs, colour in (("feasible", ok, 0x2E7D32), ("rejected", bad, 0xC62828)):
+        if segs:
+            scene.add_segments(_path("grasps", part, name), np.array(segs), colour)
 
 
 @dataclass

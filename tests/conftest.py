@@ -38,3 +38,14 @@ def dual_panda() -> Workcell:
 @pytest.fixture(scope="session", params=["dual_panda", "dual_ur5", "dual_xarm"])
 def any_workcell(request: pytest.FixtureRequest) -> Workcell:
     return load_workcell(request.param)
+
+
+@pytest.fixture(scope="session")
+def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A valid end-to-end plan of bundled:peg_beam (dual_panda), made once per session."""
+    from assemblyopt.solvers.pipeline import run_plan
+
+    out = tmp_path_factory.mktemp("plan_peg_beam")
+    stats = run_plan("bundled:peg_beam", out, jobs=2)
+    assert stats["success"], stats["stages"]["validate"]["violations"]
+    return out

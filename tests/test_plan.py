@@ -20,14 +20,6 @@ from assemblyopt.validate import validate_plan
 from tests.conftest import shared_assembly_dir
 
 
-@pytest.fixture(scope="module")
-def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("plan_peg_beam")
-    stats = run_plan("bundled:peg_beam", out, jobs=2)
-    assert stats["success"], stats["stages"]["validate"]["violations"]
-    return out
-
-
 def _copy(planned: Path, tmp_path: Path) -> tuple[Path, dict]:
     out = tmp_path / "plan"
     shutil.copytree(planned, out)

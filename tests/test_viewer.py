@@ -9,10 +9,9 @@ import re
 import umsgpack
 
 from assemblyopt.viewer import plan_scene
-from tests.test_plan import planned  # noqa: F401  (the module-scoped plan fixture)
 
 
-def test_scene_has_every_part_and_robot_body(planned) -> None:  # noqa: F811
+def test_scene_has_every_part_and_robot_body(planned) -> None:
     from assemblyopt.plan import robots_from_plan
 
     plan = json.loads((planned / "plan.json").read_text())
@@ -26,7 +25,7 @@ def test_scene_has_every_part_and_robot_body(planned) -> None:  # noqa: F811
     assert abs(scene.duration_s - plan["trajectories"][-1]["t"][-1]) < 0.2
 
 
-def test_static_page_is_self_contained_and_animated(planned) -> None:  # noqa: F811
+def test_static_page_is_self_contained_and_animated(planned) -> None:
     page = (planned / "viewer.html").read_text()
     # no external script, style or image is loaded: everything is inline
     assert not re.search(r"<(script|img|iframe)[^>]*\ssrc=", page)
@@ -39,3 +38,30 @@ def test_static_page_is_self_contained_and_animated(planned) -> None:  # noqa: F
     clips = {a["path"] for a in anim["animations"]}
     assert any(p.startswith("/assemblyopt/parts/") for p in clips)
     assert any(p.startswith("/assemblyopt/assemble/") for p in clips)
+
+
+def test_live_meshcat_server_receives_the_whole_scene(planned) -> None:
+    """`assemblyopt view`: the scene sent to a local meshcat server comes back complete."""
+    import meshcat
+
+    scene = plan_scene(planned, paths=True, grasps_of="beam")
+    vis = meshcat.Visualizer()  # a local server on 127.0.0.1
+    try:
+        scene.send(vis)
+        page = vis.static_html()
+    finally:
+        vis.close()
+    # the server returns one drawing command per object, transform and the animation
+    assert page.count("handle_command_bytearray") >= len(scene.nodes)
+    assert any(n.startswith("/assemblyopt/precedence/") for n in scene.nodes)
+    assert any(n.startswith("/assemblyopt/grasps/beam/") for n in scene.nodes)
+
+
+def test_view_cli_writes_a_static_page_and_names_unknown_parts(planned, tmp_path, capsys) -> None:
+    from assemblyopt.cli import main
+
+    page = tmp_path / "v.html"
+    assert main(["view", str(planned), "--paths", "--html", str(page)]) == 0
+    assert page.stat().st_size > 1e5
+    assert main(["view", str(planned), "--grasps", "nope", "--html", str(page)]) == 1
+    assert "Valid parts" in capsys.readouterr().err
