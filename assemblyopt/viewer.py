@@ -210,6 +210,11 @@ def plan_scene(
             node = _path(role, str(i), "shape")
             scene.add(node, geom, COLOURS["robot"])
             scene.transform(node, T)
+        # the TCP (grasp) frame: x red, y green, z (approach) blue, 5 cm
+        for axis, colour in zip("xyz", (0xE53935, 0x43A047, 0x1E88E5), strict=True):
+            tip = np.zeros((2, 3))
+            tip[1, "xyz".index(axis)] = 0.05
+            scene.add_line(_path(f"{role}_tcp", axis), tip, colour)
     # the animation: both arms and every part at fps over the whole plan
     anim = Animation(default_framerate=fps)
     end_t = max((tr["t"][-1] for tr in plan["trajectories"]), default=0.0)
@@ -222,6 +227,7 @@ def plan_scene(
             P = robot.geometry_placements(qk[role], apk[role])
             for i, _, _ in shapes[role]:
                 anim.at_frame(_Anchor(_path(role, str(i))), k).set_transform(P[i])
+            anim.at_frame(_Anchor(_path(f"{role}_tcp")), k).set_transform(robot.fk(qk[role]))
         for p, T in posek.items():
             f = anim.at_frame(_Anchor(_path("parts", p)), k)
             f.set_transform(T)
