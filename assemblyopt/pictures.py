@@ -53,12 +53,15 @@ def body_triangles(robot: Any) -> list[tuple[int, NDArray, NDArray]]:
 
 
 def _simplify(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
+    """At most ``faces`` triangles (libigl edge-collapse decimation), for drawing only."""
     if len(mesh.faces) <= faces:
         return mesh
-    try:
-        return mesh.simplify_quadric_decimation(face_count=faces)
-    except Exception:
-        return mesh
+    import igl
+
+    V, F, _, _ = igl.decimate(
+        np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64), faces
+    )
+    return trimesh.Trimesh(V, F, process=False)
 
 
 _LIGHT = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
@@ -125,8 +128,8 @@ def render_frame(
         canvas.add(Vw, np.asarray(mesh.faces), STATE_COLOURS[frame.states[p]])
     # the working area: assembly, fixture and the arms' reach above the table
     centre = pose_from_json(plan["workcell"]["T_world_assembly"])[:3, 3]
-    lo = centre + np.array([-0.45, -0.25, 0.0])
-    hi = centre + np.array([0.45, 0.65, 0.6])
+    lo = centre + np.array([-0.32, -0.2, 0.0])
+    hi = centre + np.array([0.32, 0.55, 0.45])
     # the table as a fine grid (one big quad would sort badly against the parts on it)
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 13), np.linspace(lo[1], hi[1], 13))
     grid = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
@@ -149,7 +152,7 @@ def render_frame(
     return buf.getvalue()
 
 
-def step_pictures(out: Path | str, size_px: tuple[int, int] = (900, 700)) -> list[Path]:
+def step_pictures(out: Path | str, size_px: tuple[int, int] = (800, 620)) -> list[Path]:
     """Write ``out/steps/step_NN.png`` per step and ``out/steps/contact_sheet.png``."""
     from assemblyopt.assembly import load_assembly
     from assemblyopt.io import write_bytes_atomic
