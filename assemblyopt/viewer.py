@@ -23,7 +23,7 @@ import numpy as np
 import trimesh
 import umsgpack
 from meshcat.animation import Animation
-from meshcat.commands import SetAnimation, SetObject, SetTransform
+from meshcat.commands import SetAnimation, SetObject, SetProperty, SetTransform
 from meshcat.path import Path as MPath
 from numpy.typing import NDArray
 
@@ -231,7 +231,8 @@ def plan_scene(
         for p, T in posek.items():
             f = anim.at_frame(_Anchor(_path("parts", p)), k)
             f.set_transform(T)
-            anim.at_frame(_Anchor(_path("parts", p, "shape")), k).set_property(
+            # meshcat keeps the mesh itself in the child "<object>" of the node it was set at
+            anim.at_frame(_Anchor(_path("parts", p, "shape", "<object>")), k).set_property(
                 "material.color", "color", STATE_RGB[statek[p]]
             )
     # the first frame's poses also as static transforms (a page opened without playing)
@@ -252,9 +253,24 @@ def plan_scene(
             scene.add_line(_path("precedence", p), pts, 0xD81B60)
     if grasps_of is not None:
         _add_grasps(scene, out, plan, grasps_of)
+    # the camera: in front of the assembly (opposite the arms), 1.4 m away, looking at it
+    # ("rotated" is meshcat's y-up frame: [x, y, z] there is [x, -z, y] in the world)
+    centre = pose_from_json(wc["T_world_assembly"])[:3, 3] + np.array([0.0, 0.15, 0.1])
+    scene.commands.append(SetTransform(_translation(centre), MPath(("Cameras", "default"))))
+    scene.commands.append(
+        SetProperty(
+            "position", [0.5, 0.75, 1.05], MPath(("Cameras", "default", "rotated", "<object>"))
+        )
+    )
     scene.commands.append(SetAnimation(anim, play=False, repetitions=1))
     scene.duration_s = frames[-1][0] if frames else 0.0
     return scene
+
+
+def _translation(p: NDArray) -> Mat4:
+    T = np.eye(4)
+    T[:3, 3] = p
+    return T
 
 
 def _add_grasps(scene: Scene, out: Path, plan: dict[str, Any], part: str) -> None:
