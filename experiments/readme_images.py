@@ -29,7 +29,7 @@ def main() -> None:
     (images / "gantt_shelf_frame.png").write_bytes(
         gantt_png(plan["trajectories"], f"{plan['assembly']['name']}: both arms")
     )
-    sheet = [p for p in step_pictures(out) if p.name == "contact_sheet.png"][0]
+    sheet = next(p for p in step_pictures(out) if p.name == "contact_sheet.png")
     shutil.copy(sheet, images / "steps_shelf_frame.png")
     chromium = shutil.which("chromium")
     if chromium is None:
