@@ -50,7 +50,9 @@ def test_live_meshcat_server_receives_the_whole_scene(planned) -> None:
         scene.send(vis)
         page = vis.static_html()
     finally:
-        vis.close()
+        if vis.window.server_proc is not None:
+            vis.window.server_proc.kill()
+            vis.window.server_proc.wait()
     # the server returns one drawing command per object, transform and the animation
     assert page.count("handle_command_bytearray") >= len(scene.nodes)
     assert any(n.startswith("/assemblyopt/precedence/") for n in scene.nodes)
