@@ -252,19 +252,20 @@ class _Replay:
     # --- geometry --------------------------------------------------------------------
 
     def reference_depth(self, part: str, other: _Body, T_other: Mat4) -> float:
-        """Penetration the pair already has in its reference poses (assembled / fixture)."""
+        """Penetration the pair already has as given: two parts, or a part and the table,
+        in their assembled poses (user meshes may overlap a little). Against the fixture it
+        is zero: the fixture is designed around the parts."""
+        if other.kind == "fixture":
+            return 0.0
         key = (part, other.name)
         if key not in self._reference:
             body = self.parts[part]
-            refs = [self.goal[part]]
-            if other.kind != "part":
-                refs.append(self.fixture_pose[part])
+            T = self.goal[part]
             T_o = self.goal[other.name] if other.kind == "part" else T_other
-            self._reference[key] = max(
+            self._reference[key] = (
                 _penetration(body, T, other, T_o)
                 if _collide(body.geometry, T, other.geometry, T_o)
                 else 0.0
-                for T in refs
             )
         return self._reference[key]
 

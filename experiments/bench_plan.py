@@ -22,7 +22,7 @@ from pathlib import Path
 
 from common import RESULTS, benchmark_sources, write_results
 
-STAGES = ("precedence", "grasps", "sequence", "fixture", "motion", "validate")
+from assemblyopt.plan import STAGES
 
 
 def main() -> None:

@@ -427,8 +427,14 @@ def design_fixture(
         hi = lo - 2 * inset + np.array([w / 1000, h / 1000, c.base_m + lift[p] + pl.depth_m])
         pieces.append(_box(lo, hi))
         part_m = _manifold(assembly.part(p).mesh.copy().apply_transform(pl.T_world_part))
-        z_floor = float(Sw[:, 2].min())
-        silhouette = mf.Manifold.extrude(part_m.project(), 1.0).translate([0.0, 0.0, z_floor])
+        # the lowest point of a mesh is a vertex (samples can miss a thin protrusion, which
+        # would then sink into the pad below the cavity)
+        V_w = np.asarray(assembly.part(p).mesh.vertices) @ pl.T_world_part[:3, :3].T
+        z_floor = float((V_w + pl.T_world_part[:3, 3])[:, 2].min())
+        # simplify (10 µm): projections can carry degenerate sliver contours, which act as
+        # holes and leave a thin wall of material standing inside the part
+        shadow = part_m.project().simplify(1e-5)
+        silhouette = mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor])
         cavities.append(silhouette)
         for ap in (pl.aperture_m, pl.aperture_m * 1.1):  # closing on it and releasing it
             cavities += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)

@@ -454,7 +454,6 @@ def motion_stage(
 # --- end to end ------------------------------------------------------------------------
 
 
-
 def _digest(path: Path) -> str:
     import hashlib
 

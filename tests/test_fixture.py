@@ -126,6 +126,25 @@ def test_parts_stand_in_their_pockets_and_the_gripper_is_clear(planned):
                 assert not checker.gripper_vs_bodies(robot, T_tcp, ap, sub, poses), p
 
 
+def test_parts_do_not_sink_into_the_mold(planned):
+    """Each part at its pickup pose is clear of the fixture: trimesh's signed distance
+    (an independent computation) of part samples in the mold and mold samples in the part."""
+    asm, order, _ = _inputs(planned)
+    data = json.loads((planned / "pickup.json").read_text())
+    fixture = trimesh.load(planned / "fixture.stl")
+    fixture.apply_scale(1e-3)
+    mold_pts = trimesh.sample.sample_surface(fixture, 40000, seed=2)[0]
+    for p in order:
+        T = pose_from_json(data["parts"][p]["T_world_part"])
+        mesh = asm.part(p).mesh.copy().apply_transform(T)
+        pts = np.vstack([trimesh.sample.sample_surface(mesh, 3000, seed=2)[0], mesh.vertices])
+        inside_mold = trimesh.proximity.signed_distance(fixture, pts)  # > 0 inside
+        lo, hi = mesh.bounds
+        near = mold_pts[np.all((mold_pts >= lo - 1e-3) & (mold_pts <= hi + 1e-3), axis=1)]
+        inside_part = trimesh.proximity.signed_distance(mesh, near) if len(near) else [0.0]
+        assert max(np.max(inside_mold), np.max(inside_part)) < 2e-4, p
+
+
 def test_too_small_region_raises(planned):
     asm, order, grasps = _inputs(planned)
     spec = load_workcell("dual_panda").spec
