@@ -174,9 +174,14 @@ class _Arm:
     vmax: NDArray
 
 
+_REQUEST = coal.CollisionRequest()
+_RESULT = coal.CollisionResult()
+
+
 def _collide(g_a: Any, T_a: Mat4, g_b: Any, T_b: Mat4) -> bool:
-    req, res = coal.CollisionRequest(), coal.CollisionResult()
-    return coal.collide(g_a, _tf(T_a), g_b, _tf(T_b), req, res) > 0
+    """Exact Coal collision, no margin (one request reused; the validator is sequential)."""
+    _RESULT.clear()
+    return coal.collide(g_a, _tf(T_a), g_b, _tf(T_b), _REQUEST, _RESULT) > 0
 
 
 class _Replay:

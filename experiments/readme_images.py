@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
+from assemblyopt.browser import chromium, screenshot
 from assemblyopt.charts import gantt_png
 from assemblyopt.pictures import step_pictures
 
@@ -31,29 +30,11 @@ def main() -> None:
     )
     sheet = next(p for p in step_pictures(out) if p.name == "contact_sheet.png")
     shutil.copy(sheet, images / "steps_shelf_frame.png")
-    chromium = shutil.which("chromium")
-    if chromium is None:
+    if chromium() is None:
         print("chromium not found: viewer screenshot not updated")
         return
-    with tempfile.TemporaryDirectory() as profile:
-        subprocess.run(
-            [
-                chromium,
-                "--headless=new",
-                "--no-sandbox",
-                "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader",
-                "--host-resolver-rules=MAP * ~NOTFOUND",
-                "--proxy-server=127.0.0.1:9",
-                "--window-size=800,600",
-                "--virtual-time-budget=15000",
-                f"--user-data-dir={profile}",
-                f"--screenshot={images / 'viewer_shelf_frame.png'}",
-                (out / "viewer.html").resolve().as_uri() + "#t=62",
-            ],
-            capture_output=True,
-            check=True,
-        )
+    url = (out / "viewer.html").resolve().as_uri() + "#t=62"
+    screenshot(url, images / "viewer_shelf_frame.png")
     print(f"wrote {images}")
 
 
