@@ -526,6 +526,11 @@ class MotionPlanner:
         c = self.config
         if c.trajopt is None or len(path) < 3:
             return path
+        # little to gain where the path is already nearly the straight joint segment
+        straight = float(np.linalg.norm(path[-1] - path[0]))
+        if path_length(path) <= (1.0 + c.trajopt.min_gain) * straight:
+            stats["trajopt"] = {"skipped": "within min_gain of the straight segment"}
+            return path
         t0 = time.perf_counter()
         robot = scene.robot
         key = (role, round(scene.aperture_m, 6), None if carried is None else carried[0])

@@ -38,7 +38,7 @@ class TrajOptConfig:
     #: sphere-obstacle pairs closer than this near the initial path enter the program
     activation_m: float = 0.08
     smooth_weight: float = 2.0
-    max_iterations: int = 80
+    max_iterations: int = 50
     #: obstacle surfaces are reduced to one sphere per voxel of this size
     voxel_m: float = 0.02
     #: obstacle spheres constrained per link sphere and evaluation point (the closest)
@@ -47,6 +47,8 @@ class TrajOptConfig:
     segment_checks: tuple[float, ...] = (1 / 3, 2 / 3)
     #: re-solves with the pairs a solution brought into contact
     outer_rounds: int = 1
+    #: paths at most this much longer than the straight joint segment are left as they are
+    min_gain: float = 0.05
 
 
 def geometry_points(geom: coal.CollisionGeometry, spacing_m: float = 0.01) -> NDArray:
