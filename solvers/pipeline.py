@@ -467,6 +467,21 @@ def _key(inputs: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _code_digest() -> str:
+    """Digest of the package's own source files: outputs of another build are not reused."""
+    import hashlib
+
+    import assemblyopt
+    from assemblyopt import formulations, solvers
+
+    h = hashlib.sha256()
+    for pkg in (assemblyopt, formulations, solvers):
+        for f in sorted(Path(pkg.__file__).parent.glob("*.py")):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _peak_rss_mb() -> float:
     """Peak resident memory of this process and its finished children, MB (Linux)."""
     import resource
@@ -599,7 +614,12 @@ def run_plan(
     def upstream(*names: str) -> dict[str, str]:
         return {f: _digest(out / f) for n in names for f in outputs[n]}
 
+    code = _code_digest()
+
     def inputs(name: str) -> Any:
+        return {"code": code, **stage_inputs(name)}
+
+    def stage_inputs(name: str) -> Any:
         if name == "precedence":
             return {
                 "assembly": assembly_record(asm),
