@@ -360,7 +360,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         return EXIT_ERROR
     motion = stats["stages"]["motion"]["counts"]
     console.print(
-        f"valid plan: {len(stats['stages']) and motion['trajectories']} trajectories, "
+        f"valid plan: {motion['trajectories']} trajectories, "
         f"{motion['plan_duration_s']:.1f} s of robot motion, planned in "
         f"{stats['total_seconds']:.1f} s; wrote {out / 'plan.json'}, stats.json, fixture.stl, "
         "viewer.html, steps/, gantt.png"

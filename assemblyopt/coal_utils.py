@@ -23,3 +23,11 @@ def bvh_from_mesh(vertices: NDArray, faces: NDArray) -> coal.BVHModelOBBRSS:
     bvh.endModel()
     bvh.computeLocalAABB()
     return bvh
+
+
+def bvh_triangles(bvh: coal.BVHModelBase) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Vertices (n, 3) and triangles (m, 3) of a Coal BVH mesh (the inverse of
+    :func:`bvh_from_mesh`)."""
+    V = np.asarray(bvh.vertices(), float)
+    F = np.array([[t[0], t[1], t[2]] for t in (bvh.tri_indices(k) for k in range(bvh.num_tris))])
+    return V, F.reshape(-1, 3).astype(np.int64)

@@ -21,6 +21,7 @@ import trimesh
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 from numpy.typing import NDArray
 
+from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import pose_from_json
 
@@ -44,11 +45,7 @@ def body_triangles(robot: Any) -> list[tuple[int, NDArray, NDArray]]:
             box = trimesh.creation.box(2 * np.asarray(g.halfSide, float))
             out.append((i, np.asarray(box.vertices), np.asarray(box.faces)))
         elif hasattr(g, "num_vertices"):
-            V = np.asarray(g.vertices(), float)
-            F = np.array(
-                [[t[0], t[1], t[2]] for t in (g.tri_indices(k) for k in range(g.num_tris))]
-            )
-            out.append((i, V, F))
+            out.append((i, *bvh_triangles(g)))
     return out
 
 

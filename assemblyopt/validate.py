@@ -39,6 +39,7 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
+from assemblyopt.coal_utils import bvh_from_mesh, to_coal
 from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import Mat4, pose_from_json, rotation_distance
 
@@ -91,19 +92,6 @@ class ValidationReport:
 
 class _TooMany(Exception):
     pass
-
-
-def _tf(T: Mat4) -> coal.Transform3s:
-    return coal.Transform3s(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
-
-
-def _bvh(mesh: trimesh.Trimesh) -> coal.BVHModelOBBRSS:
-    m = coal.BVHModelOBBRSS()
-    m.beginModel(len(mesh.faces), len(mesh.vertices))
-    m.addVertices(np.ascontiguousarray(mesh.vertices, float))
-    m.addTriangles(np.ascontiguousarray(mesh.faces, np.int32))
-    m.endModel()
-    return m
 
 
 def _sphere(geom: coal.CollisionGeometry) -> tuple[NDArray, float]:
@@ -181,7 +169,7 @@ _RESULT = coal.CollisionResult()
 def _collide(g_a: Any, T_a: Mat4, g_b: Any, T_b: Mat4) -> bool:
     """Exact Coal collision, no margin (one request reused; the validator is sequential)."""
     _RESULT.clear()
-    return coal.collide(g_a, _tf(T_a), g_b, _tf(T_b), _REQUEST, _RESULT) > 0
+    return coal.collide(g_a, to_coal(T_a), g_b, to_coal(T_b), _REQUEST, _RESULT) > 0
 
 
 class _Replay:
@@ -205,7 +193,8 @@ class _Replay:
                 "Validate against the assembly folder the plan was made from.",
             )
         self.parts = {
-            p: _Body(p, "part", _bvh(asm.part(p).mesh), asm.part(p).mesh) for p in rec["parts"]
+            p: _Body(p, "part", asm.part(p).collision_geometry, asm.part(p).mesh)
+            for p in rec["parts"]
         }
         self.goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
         # the environment
@@ -221,7 +210,7 @@ class _Replay:
                     raise ConfigError(f"{path} is missing.", "Re-run `assemblyopt plan`.")
                 mesh = trimesh.load(path, file_type="stl", force="mesh")
                 mesh.apply_scale(float(ob["scale"]))
-                body = _Body(ob["name"], ob["name"], _bvh(mesh), mesh)
+                body = _Body(ob["name"], ob["name"], bvh_from_mesh(mesh.vertices, mesh.faces), mesh)
             self.static.append((body, pose_from_json(ob["pose"])))
         # the arms, rebuilt from the URDFs the plan names
         from assemblyopt.plan import robots_from_plan

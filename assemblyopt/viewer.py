@@ -27,6 +27,7 @@ from meshcat.commands import SetAnimation, SetObject, SetProperty, SetTransform
 from meshcat.path import Path as MPath
 from numpy.typing import NDArray
 
+from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import Mat4, pose_from_json
 
@@ -147,11 +148,7 @@ def _robot_shapes(robot: Any) -> list[tuple[int, Any, Mat4]]:
         if isinstance(g, coal.Box):
             out.append((i, mg.Box(list(2 * np.asarray(g.halfSide, float))), np.eye(4)))
         elif hasattr(g, "num_vertices"):
-            V = np.asarray(g.vertices(), float)
-            F = np.array(
-                [[t[0], t[1], t[2]] for t in (g.tri_indices(k) for k in range(g.num_tris))]
-            )
-            out.append((i, _mesh_geometry(V, F), np.eye(4)))
+            out.append((i, _mesh_geometry(*bvh_triangles(g)), np.eye(4)))
         elif isinstance(g, coal.Cylinder):
             T = np.eye(4)
             T[:3, :3] = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)  # y-up in three.js

@@ -292,6 +292,64 @@ class GraspPlanner:
                 soft_hits |= {h.b for h in hits}
         return q, "", soft_hits
 
+    def _back_off(
+        self,
+        robot: Robot,
+        q0: NDArray,
+        T_world_tcp: Mat4,
+        aperture: float,
+        part: str,
+        T_world_part: Mat4,
+        hard: Sequence[str],
+        soft: Sequence[str],
+        strict: bool,
+    ) -> tuple[NDArray | None, str, set[str]]:
+        """Back ``retract_m`` along the TCP axis from ``q0`` in 5 IK steps with continuity.
+
+        Every step is checked against the gripped part (no buffer) and the ``hard`` parts;
+        ``strict`` adds self-collision and the table. Parts of ``soft`` it touches are
+        returned. Returns (final joint vector or None, "ik" / "collision", soft hits).
+        """
+        c = self.config
+        q = q0
+        own = self._group([part])
+        hard_g, soft_g = self._group(hard), self._group(soft)
+        soft_hits: set[str] = set()
+        for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
+            T = T_world_tcp @ make_pose(translation=(0.0, 0.0, -d))
+            res = self.ik.solve_pose(robot, T, seeds=[q], q_prev=q, max_step=c.max_joint_step_rad)
+            if not res.success:
+                return None, "ik", set()
+            q = res.solution
+            poses = self.checker.robot_poses(robot, q, aperture)
+            if (
+                (
+                    strict
+                    and (
+                        self.checker.self_collisions(robot, q, aperture)
+                        or self.checker.robot_vs_bodies(
+                            robot, q, aperture, self.table, self.T_world_table, robot_poses=poses
+                        )
+                    )
+                )
+                or self.tight.robot_vs_bodies(
+                    robot, q, aperture, own, T_world_part[None], robot_poses=poses
+                )
+                or (
+                    hard
+                    and self.checker.robot_vs_bodies(
+                        robot, q, aperture, hard_g, self._goal_poses(len(hard)), robot_poses=poses
+                    )
+                )
+            ):
+                return None, "collision", set()
+            if soft:
+                hits = self.checker.robot_vs_bodies(
+                    robot, q, aperture, soft_g, self._goal_poses(len(soft)), robot_poses=poses
+                )
+                soft_hits |= {h.b for h in hits}
+        return q, "", soft_hits
+
     # --- Alg. 3 and 4 ----------------------------------------------------------------
 
     def plan_part(self, part: str) -> PartGrasps:
@@ -356,34 +414,12 @@ class GraspPlanner:
             soft |= hits
             qs.append(q)
         # release at the goal, then retract along the approach
-        T_tcp_goal = path[0] @ g.T_part_tcp
-        q_r = qs[0]
-        own = self._group([g.part])
-        for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
-            T = T_tcp_goal @ make_pose(translation=(0.0, 0.0, -d))
-            res = self.ik.solve_pose(
-                robot, T, seeds=[q_r], q_prev=q_r, max_step=c.max_joint_step_rad
-            )
-            if not res.success:
-                out.reject("assemble", "retract: ik")
-                return None
-            q_r = res.solution
-            poses = self.checker.robot_poses(robot, q_r, ap_release)
-            if self.tight.robot_vs_bodies(
-                robot, q_r, ap_release, own, path[0][None], robot_poses=poses
-            ) or (
-                before
-                and self.checker.robot_vs_bodies(
-                    robot,
-                    q_r,
-                    ap_release,
-                    self._group(before),
-                    self._goal_poses(len(before)),
-                    robot_poses=poses,
-                )
-            ):
-                out.reject("assemble", "retract: collision")
-                return None
+        q_r, why, _ = self._back_off(
+            robot, qs[0], path[0] @ g.T_part_tcp, ap_release, g.part, path[0], before, [], False
+        )
+        if q_r is None:
+            out.reject("assemble", f"retract: {why}")
+            return None
         return FeasibleGrasp(
             g, "assemble", ap_grasp, qs[0], tuple(qs), q_r, frozenset(soft), frozenset()
         )
@@ -403,53 +439,13 @@ class GraspPlanner:
             return None
         # the arm must be able to come in: a straight approach along the TCP axis with the
         # jaw open, its end retract_m back (as the assembling arm's retract)
-        q_a = q
-        poses_table = self.T_world_table
-        hard_g = self._group(before)
-        soft_g = self._group(others)
-        own = self._group([g.part])
-        for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
-            T = T_goal @ g.T_part_tcp @ make_pose(translation=(0.0, 0.0, -d))
-            res = self.ik.solve_pose(
-                robot, T, seeds=[q_a], q_prev=q_a, max_step=c.max_joint_step_rad
-            )
-            if not res.success:
-                out.reject("hold", "approach: ik")
-                return None
-            q_a = res.solution
-            poses = self.checker.robot_poses(robot, q_a, ap_release)
-            if (
-                self.checker.self_collisions(robot, q_a, ap_release)
-                or self.checker.robot_vs_bodies(
-                    robot, q_a, ap_release, self.table, poses_table, robot_poses=poses
-                )
-                or self.tight.robot_vs_bodies(
-                    robot, q_a, ap_release, own, T_goal[None], robot_poses=poses
-                )
-                or (
-                    before
-                    and self.checker.robot_vs_bodies(
-                        robot,
-                        q_a,
-                        ap_release,
-                        hard_g,
-                        self._goal_poses(len(before)),
-                        robot_poses=poses,
-                    )
-                )
-            ):
-                out.reject("hold", "approach: collision")
-                return None
-            if others:
-                hits = self.checker.robot_vs_bodies(
-                    robot,
-                    q_a,
-                    ap_release,
-                    soft_g,
-                    self._goal_poses(len(others)),
-                    robot_poses=poses,
-                )
-                soft |= {h.b for h in hits}
+        q_a, why, hits = self._back_off(
+            robot, q, T_goal @ g.T_part_tcp, ap_release, g.part, T_goal, before, others, True
+        )
+        if q_a is None:
+            out.reject("hold", f"approach: {why}")
+            return None
+        soft |= hits
         # which other parts' insertion paths this holding configuration obstructs
         blocks: set[str] = set()
         poses = self.checker.robot_poses(robot, q, ap_grasp)

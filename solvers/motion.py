@@ -256,14 +256,27 @@ def shortcut(
     return path
 
 
-def _trapezoid(t: float, T: float, t_acc: float, t_cruise: float, acc: float, peak: float) -> float:
-    """Position s(t) in [0, 1] of a trapezoidal profile of duration T."""
+def _profile(length: float, v: float, a: float) -> tuple[float, float, float, float]:
+    """Trapezoidal (or triangular) profile over ``length`` with speed ``v`` and acceleration
+    ``a``: (duration, acceleration time, cruise time, peak speed)."""
+    if v * v / a >= length:  # triangular: never reaches v
+        t_acc = float(np.sqrt(length / a))
+        return 2 * t_acc, t_acc, 0.0, a * t_acc
+    t_acc = v / a
+    t_cruise = (length - v * t_acc) / v
+    return 2 * t_acc + t_cruise, t_acc, t_cruise, v
+
+
+def _trapezoid(
+    t: float, T: float, t_acc: float, t_cruise: float, acc: float, peak: float, length: float = 1.0
+) -> float:
+    """Position s(t) in [0, length] of a trapezoidal profile of duration T."""
     if t < t_acc:
         return 0.5 * acc * t * t
     if t < t_acc + t_cruise:
         return 0.5 * acc * t_acc * t_acc + peak * (t - t_acc)
     rem = T - t
-    return 1.0 - 0.5 * acc * rem * rem
+    return length - 0.5 * acc * rem * rem
 
 
 def time_parametrize(
@@ -289,13 +302,7 @@ def time_parametrize(
         with np.errstate(divide="ignore"):
             sv = float(np.min(np.where(d > 0, v_max / d, np.inf)))
             sa = float(np.min(np.where(d > 0, a_max / d, np.inf)))
-        if sv * sv / sa >= 1.0:  # triangular: never reaches sv
-            t_acc = np.sqrt(1.0 / sa)
-            T, t_cruise, peak = 2 * t_acc, 0.0, sa * t_acc
-        else:
-            t_acc = sv / sa
-            t_cruise = (1.0 - sv * t_acc) / sv
-            T, peak = 2 * t_acc + t_cruise, sv
+        T, t_acc, t_cruise, peak = _profile(1.0, sv, sa)
 
         n = max(1, int(np.ceil(T / dt)))
         for k in range(1, n + 1):
@@ -334,16 +341,10 @@ def time_parametrize_through(
     s_way = np.concatenate([[0.0], np.cumsum(seg)])
     S = float(s_way[-1])
     acc = float(np.min(a_max / v_max))  # on ds/dt^2 so every joint stays within a_max
-    if S * acc <= 1.0:  # triangular: never reaches full speed
-        t_acc = np.sqrt(S / acc)
-        T, t_cruise, peak = 2 * t_acc, 0.0, acc * t_acc
-    else:
-        t_acc = 1.0 / acc
-        t_cruise = (S - t_acc) / 1.0
-        T, peak = 2 * t_acc + t_cruise, 1.0
+    T, t_acc, t_cruise, peak = _profile(S, 1.0, acc)
 
     def s_of(t: float) -> float:
-        return S * _trapezoid(t, T, t_acc, t_cruise, acc / S, peak / S)
+        return _trapezoid(t, T, t_acc, t_cruise, acc, peak, S)
 
     def t_of(s: float) -> float:  # inverse of s_of by bisection (monotone)
         lo, hi = 0.0, T

@@ -265,7 +265,6 @@ class MotionPlanner:
         )
         self._part_geoms = {p: assembly.part(p).collision_geometry for p in assembly.part_ids}
         self._groups: dict[tuple[str, ...], BodyGroup] = {}
-        self._rrt_calls = 0
         self._spheres: dict[Any, tuple[LinkSpheres, Any]] = {}
         from assemblyopt.assembly import surface_samples
 
