@@ -13,15 +13,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import RESULTS, benchmark_sources, write_results
+
+from assemblyopt.assembly import load_assembly
 from assemblyopt.solvers.pipeline import (
     fixture_stage,
     grasps_stage,
     precedence_stage,
     sequence_stage,
 )
-from common import RESULTS, benchmark_sources, write_results
-
-from assemblyopt.assembly import load_assembly
 from assemblyopt.workcell import load_workcell
 
 

@@ -14,11 +14,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from assemblyopt.formulations.kinematics import CasadiKinematics
 from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.formulations.kinematics import CasadiKinematics
 from assemblyopt.workcell import load_workcell, preset_names
 
 

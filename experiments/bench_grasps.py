@@ -13,11 +13,11 @@ import argparse
 import time
 from pathlib import Path
 
-from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
-from assemblyopt.solvers.precedence import plan_precedence
 from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
+from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
+from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.workcell import load_workcell
 
 

@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from assemblyopt.formulations.ik import JointLimits
-from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK
 from common import RESULTS, write_results
 
+from assemblyopt.formulations.ik import JointLimits
+from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK
 from assemblyopt.workcell import load_workcell, preset_names
 
 

@@ -14,10 +14,10 @@ import statistics
 import time
 from pathlib import Path
 
-from assemblyopt.solvers.precedence import plan_precedence
 from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
+from assemblyopt.solvers.precedence import plan_precedence
 
 
 def main() -> None:

@@ -12,13 +12,13 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from common import RESULTS, benchmark_sources, write_results
+
+from assemblyopt.assembly import load_assembly
 from assemblyopt.formulations.sequence import SequenceData, sequence_problem
 from assemblyopt.solvers.grasps import plan_grasps
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP
-from common import RESULTS, benchmark_sources, write_results
-
-from assemblyopt.assembly import load_assembly
 from assemblyopt.workcell import load_workcell
 
 

@@ -19,13 +19,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import RESULTS, benchmark_sources, write_results
+
+from assemblyopt.assembly import load_assembly
 from assemblyopt.formulations.precedence import orders_respecting
 from assemblyopt.formulations.stability import StabilityData
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.stability import StabilitySolver
-from common import RESULTS, benchmark_sources, write_results
-
-from assemblyopt.assembly import load_assembly
 
 
 def main() -> None:

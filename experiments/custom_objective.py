@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 
+from assemblyopt import load_assembly, load_workcell
 from assemblyopt.formulations.base import Lexicographic
 from assemblyopt.formulations.sequence import (
     SequenceData,
@@ -20,8 +21,6 @@ from assemblyopt.formulations.sequence import (
 from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.sequence import SequenceDP
-
-from assemblyopt import load_assembly, load_workcell
 
 
 class KeepHolding(StepObjective):

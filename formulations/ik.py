@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
-from assemblyopt.formulations.base import Constraint, Objective, Problem
 from numpy.typing import NDArray
 
+from assemblyopt.formulations.base import Constraint, Objective, Problem
 from assemblyopt.geometry import Mat4
 from assemblyopt.robots import Robot
 

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
-from assemblyopt.formulations.base import Constraint
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import ContactGraph
 from assemblyopt.errors import AssemblyOptError
+from assemblyopt.formulations.base import Constraint
 from assemblyopt.precedence import PrecedenceGraph
 
 

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from assemblyopt.formulations.base import Constraint, Lexicographic, Maximize, Objective, Problem
 from numpy.typing import NDArray
 
 from assemblyopt.errors import AssemblyOptError
+from assemblyopt.formulations.base import Constraint, Lexicographic, Maximize, Objective, Problem
 from assemblyopt.geometry import rotation_distance
 
 

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from assemblyopt.formulations.base import Constraint
-from assemblyopt.formulations.precedence import AssemblySequence
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly, surface_samples
+from assemblyopt.formulations.base import Constraint
+from assemblyopt.formulations.precedence import AssemblySequence
 
 GRAVITY_M_S2 = 9.81
 TABLE = "<table>"

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from assemblyopt.solvers.ik import CasadiIK
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly, face_samples
@@ -34,6 +33,7 @@ from assemblyopt.geometry import Mat4, make_pose
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
+from assemblyopt.solvers.ik import CasadiIK
 from assemblyopt.workcell import Workcell
 
 

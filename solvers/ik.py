@@ -25,6 +25,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 import pinocchio as pin
+from numpy.typing import NDArray
+
 from assemblyopt.formulations.base import Problem, Result, Status
 from assemblyopt.formulations.ik import (
     FramePoseTask,
@@ -35,11 +37,9 @@ from assemblyopt.formulations.ik import (
     pose_error,
 )
 from assemblyopt.formulations.kinematics import CasadiKinematics
-from assemblyopt.solvers.base import Solver
-from numpy.typing import NDArray
-
 from assemblyopt.geometry import Mat4
 from assemblyopt.robots import Robot
+from assemblyopt.solvers.base import Solver
 
 
 @dataclass

@@ -11,13 +11,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from assemblyopt.solvers.disassembly import DisassemblyConfig
-from assemblyopt.solvers.precedence import plan_precedence
 
 from assemblyopt import __version__
 from assemblyopt.assembly import Assembly
 from assemblyopt.plan import STAGES
 from assemblyopt.precedence import PrecedenceGraph
+from assemblyopt.solvers.disassembly import DisassemblyConfig
+from assemblyopt.solvers.precedence import plan_precedence
 
 Progress = Callable[[str], None]
 
@@ -124,9 +124,8 @@ def grasps_stage(
     progress: Progress | None = None,
 ) -> tuple[Any, dict[str, Any]]:
     """Grasp generation and filtering; writes grasps.json."""
-    from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
-
     from assemblyopt.io import write_json_atomic
+    from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
 
     config = config or GraspConfig()
     result = plan_grasps(asm, workcell, graph, config, jobs=jobs, progress=progress)
@@ -156,13 +155,12 @@ def sequence_stage(
     motion stage names them when it cannot execute them). Returns (problem, result, data
     written).
     """
-    from assemblyopt.formulations.sequence import SequenceData, sequence_problem
-    from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP, infeasible_error
-
     from assemblyopt.assembly import load_assembly
     from assemblyopt.errors import ConfigError
+    from assemblyopt.formulations.sequence import SequenceData, sequence_problem
     from assemblyopt.geometry import pose_from_json
     from assemblyopt.io import write_json_atomic
+    from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP, infeasible_error
 
     stages = read_stages(out, ("precedence", "grasps"))
     grasps = stages["grasps"]
@@ -252,12 +250,11 @@ def fixture_stage(
 ) -> tuple[Any, dict[str, Any]]:
     """Read sequence.json (and grasps.json for the workcell); write fixture.stl (mm),
     pickup.json and fixture.png."""
-    from assemblyopt.solvers.fixture import FixtureConfig, design_fixture
-
     from assemblyopt.assembly import load_assembly
     from assemblyopt.charts import fixture_layout_png
     from assemblyopt.geometry import pose_from_json, pose_to_json
     from assemblyopt.io import write_bytes_atomic, write_json_atomic
+    from assemblyopt.solvers.fixture import FixtureConfig, design_fixture
     from assemblyopt.workcell import load_workcell
 
     stages = read_stages(out, ("sequence", "grasps"))
@@ -379,12 +376,12 @@ def motion_stage(
     motion (plan.json is then not written).
     """
     import trimesh
-    from assemblyopt.solvers.plan import MotionConfig, MotionPlanner, steps_from_stages
 
     from assemblyopt.assembly import load_assembly
     from assemblyopt.geometry import pose_from_json, pose_to_json
     from assemblyopt.io import write_json_atomic
     from assemblyopt.plan import PLAN_FORMAT
+    from assemblyopt.solvers.plan import MotionConfig, MotionPlanner, steps_from_stages
     from assemblyopt.workcell import load_workcell
 
     config = config or MotionConfig()
@@ -566,13 +563,12 @@ def run_plan(
     """
     import time
 
-    from assemblyopt.solvers.disassembly import DisassemblyConfig
-    from assemblyopt.solvers.grasps import GraspConfig
-    from assemblyopt.solvers.plan import MotionConfig
-
     from assemblyopt.assembly import load_assembly
     from assemblyopt.errors import AssemblyOptError
     from assemblyopt.io import write_json_atomic
+    from assemblyopt.solvers.disassembly import DisassemblyConfig
+    from assemblyopt.solvers.grasps import GraspConfig
+    from assemblyopt.solvers.plan import MotionConfig
     from assemblyopt.validate import validate_plan
     from assemblyopt.workcell import load_workcell
 

@@ -26,6 +26,14 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from numpy.typing import NDArray
+
+from assemblyopt.assembly import Assembly
+from assemblyopt.coal_utils import bvh_from_mesh
+from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.errors import AssemblyOptError
+from assemblyopt.geometry import Mat4, make_pose, pose_from_json
+from assemblyopt.plan import Trajectory
 from assemblyopt.solvers.ik import CasadiIK, solve_along
 from assemblyopt.solvers.motion import (
     ArmScene,
@@ -43,14 +51,6 @@ from assemblyopt.solvers.trajopt import (
     optimize_path,
     voxel_spheres,
 )
-from numpy.typing import NDArray
-
-from assemblyopt.assembly import Assembly
-from assemblyopt.coal_utils import bvh_from_mesh
-from assemblyopt.collision import BodyGroup, CollisionChecker
-from assemblyopt.errors import AssemblyOptError
-from assemblyopt.geometry import Mat4, make_pose, pose_from_json
-from assemblyopt.plan import Trajectory
 from assemblyopt.workcell import Workcell
 
 Progress = Callable[[str], None]

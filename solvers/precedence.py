@@ -22,17 +22,17 @@ from typing import Any
 
 import networkx as nx
 import numpy as np
+
+from assemblyopt.assembly import Assembly
+from assemblyopt.collision import densify_path
+from assemblyopt.errors import DisassemblyError
+from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.solvers.disassembly import (
     GROUND,
     DisassemblyConfig,
     DisassemblyPlanner,
     PartResult,
 )
-
-from assemblyopt.assembly import Assembly
-from assemblyopt.collision import densify_path
-from assemblyopt.errors import DisassemblyError
-from assemblyopt.precedence import PrecedenceGraph
 
 _PLANNER: DisassemblyPlanner | None = None  # set in the parent before forking workers
 

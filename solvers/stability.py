@@ -20,8 +20,9 @@ from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
-from assemblyopt.formulations.stability import TABLE, StabilityData, StabilityVerdict
 from numpy.typing import NDArray
+
+from assemblyopt.formulations.stability import TABLE, StabilityData, StabilityVerdict
 
 
 def _basis(n: NDArray) -> tuple[NDArray, NDArray]:

@@ -20,10 +20,10 @@ import casadi as ca
 import coal
 import numpy as np
 import pinocchio as pin
-from assemblyopt.formulations.kinematics import CasadiKinematics
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from assemblyopt.formulations.kinematics import CasadiKinematics
 from assemblyopt.geometry import Mat4
 from assemblyopt.robots import Robot
 

@@ -5,13 +5,6 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from assemblyopt.solvers.fixture import (
-    FixtureError,
-    design_fixture,
-    maxrects,
-    pack_cpsat,
-    pack_maxrects,
-)
 from matplotlib.path import Path as PolyPath
 from scipy.spatial import ConvexHull
 
@@ -19,6 +12,13 @@ from assemblyopt.cli import main
 from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.geometry import pose_from_json
+from assemblyopt.solvers.fixture import (
+    FixtureError,
+    design_fixture,
+    maxrects,
+    pack_cpsat,
+    pack_maxrects,
+)
 from assemblyopt.workcell import FixtureRegion, WorkcellSpec, load_workcell
 
 

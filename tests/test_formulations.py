@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from assemblyopt.formulations.base import (
     Constraint,
     Lexicographic,

@@ -6,14 +6,14 @@ from importlib.resources import files
 import jsonschema
 import numpy as np
 import pytest
-from assemblyopt.formulations.ik import pose_error
-from assemblyopt.solvers.grasps import GraspConfig, GraspPlanner, plan_grasps, sample_grasps
-from assemblyopt.solvers.precedence import plan_precedence
 
 from assemblyopt.cli import main
 from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.formulations.ik import pose_error
 from assemblyopt.geometry import make_pose
 from assemblyopt.grasp import Grasp
+from assemblyopt.solvers.grasps import GraspConfig, GraspPlanner, plan_grasps, sample_grasps
+from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.workcell import WorkcellSpec, load_workcell
 from tests.conftest import shared_assembly_dir
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from assemblyopt.formulations.base import Objective, Problem, Status
 from assemblyopt.formulations.ik import FramePoseTask, JointLimits, ik_problem, pose_error
 from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK, solve_along

@@ -4,6 +4,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 import pytest
+
 from assemblyopt.formulations.kinematics import CasadiKinematics, UnsupportedJoint
 
 REFS = {

@@ -3,6 +3,9 @@
 import itertools
 
 import numpy as np
+
+from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.geometry import make_pose
 from assemblyopt.solvers.motion import (
     ArmScene,
     path_length,
@@ -10,9 +13,6 @@ from assemblyopt.solvers.motion import (
     shortcut,
     time_parametrize,
 )
-
-from assemblyopt.collision import BodyGroup, CollisionChecker
-from assemblyopt.geometry import make_pose
 
 
 def _scene(dual_panda, with_block=True):

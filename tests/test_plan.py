@@ -12,10 +12,10 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
-from assemblyopt.solvers.pipeline import run_plan
 
 from assemblyopt.cli import main
 from assemblyopt.geometry import pose_from_json, pose_to_json
+from assemblyopt.solvers.pipeline import run_plan
 from assemblyopt.validate import validate_plan
 from tests.conftest import shared_assembly_dir
 
@@ -191,11 +191,11 @@ def test_validator_and_planner_collision_checks_agree(planned: Path) -> None:
     """Two code paths (the validator's direct Coal calls with bounding spheres, the
     planner's grouped checker with AABBs) give the same verdict on random configurations."""
     import trimesh
-    from assemblyopt.solvers.motion import ArmScene
 
     from assemblyopt.assembly import load_assembly
     from assemblyopt.coal_utils import bvh_from_mesh
     from assemblyopt.collision import BodyGroup, CollisionChecker
+    from assemblyopt.solvers.motion import ArmScene
     from assemblyopt.validate import ValidationReport, _Replay
     from assemblyopt.workcell import load_workcell
 

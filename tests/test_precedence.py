@@ -7,21 +7,21 @@ import jsonschema
 import numpy as np
 import pytest
 import trimesh
-from assemblyopt.formulations.precedence import (
-    AssemblySequence,
-    InvalidCandidate,
-    PrecedenceConstraint,
-    orders_respecting,
-)
-from assemblyopt.solvers.disassembly import DisassemblyConfig, DisassemblyPlanner
-from assemblyopt.solvers.precedence import plan_precedence
 
 from assemblyopt.assembly import Assembly, load_assembly
 from assemblyopt.bundled import box_mm, cyl_x_mm, cyl_z_mm, mm_to_trimesh
 from assemblyopt.cli import main
 from assemblyopt.collision import densify_path
 from assemblyopt.errors import DisassemblyError
+from assemblyopt.formulations.precedence import (
+    AssemblySequence,
+    InvalidCandidate,
+    PrecedenceConstraint,
+    orders_respecting,
+)
 from assemblyopt.precedence import PrecedenceGraph
+from assemblyopt.solvers.disassembly import DisassemblyConfig, DisassemblyPlanner
+from assemblyopt.solvers.precedence import plan_precedence
 from tests.conftest import shared_assembly_dir
 
 

@@ -4,6 +4,8 @@ import itertools
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from assemblyopt.formulations.base import Lexicographic, Maximize, Status
 from assemblyopt.formulations.sequence import (
     GraspOption,
@@ -13,7 +15,6 @@ from assemblyopt.formulations.sequence import (
     sequence_problem,
 )
 from assemblyopt.solvers.sequence import BruteForceSequencer, CpSatSequencer, SequenceDP
-from scipy.spatial.transform import Rotation
 
 
 def random_instance(seed: int, n_parts: int = 4) -> SequenceData:

@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 import trimesh
+
+from assemblyopt.assembly import Assembly
 from assemblyopt.formulations.precedence import AssemblySequence
 from assemblyopt.formulations.stability import (
     StabilityConstraint,
@@ -10,10 +12,8 @@ from assemblyopt.formulations.stability import (
     farthest_point_indices,
     support_points,
 )
-from assemblyopt.solvers.stability import StabilitySolver
-
-from assemblyopt.assembly import Assembly
 from assemblyopt.geometry import make_pose, rot_y
+from assemblyopt.solvers.stability import StabilitySolver
 
 
 def _box(lo, hi):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+
 from assemblyopt.solvers.motion import path_length, rrt_connect, shortcut
 from assemblyopt.solvers.trajopt import (
     LinkSpheres,
@@ -13,7 +14,6 @@ from assemblyopt.solvers.trajopt import (
     optimize_path,
     voxel_spheres,
 )
-
 from tests.test_motion import _scene
 
 
