@@ -153,7 +153,7 @@ def torque_score(
     d = np.asarray(direction, float)
     pts = [
         contact.points_m
-        for other in graph.assembled_before(part)
+        for other in sorted(graph.assembled_before(part))  # a fixed order: same sums
         if (contact := assembly.contacts.between(part, other)) is not None
     ]
     tau = np.zeros(3)

@@ -52,6 +52,7 @@ class FixtureConfig:
     table_clearance_m: float = 0.005
     approach_m: float = 0.10
     yaw_steps: int = 12
+    #: CP-SAT's budget in its deterministic time units (about seconds on a fast core)
     cpsat_time_s: float = 5.0
     max_rounds: int = 8
     hole_radius_m: float = 0.003
@@ -215,8 +216,10 @@ def pack_cpsat(
             m.add_hint(vx, x)
             m.add_hint(vy, y)
     solver = cp_model.CpSolver()
-    solver.parameters.max_time_in_seconds = time_s
-    solver.parameters.num_workers = 2
+    # deterministic: one worker and a limit in CP-SAT's deterministic time (work units,
+    # not wall seconds), so the layout does not depend on the machine's load
+    solver.parameters.max_deterministic_time = time_s
+    solver.parameters.num_workers = 1
     status = solver.solve(m)
     if status not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
         return None
