@@ -1,8 +1,14 @@
 """assemblyopt: dual-arm robotic assembly planning as an explicit mathematical program.
 
-The domain layer: parts and assemblies, workcells, robots and grippers, collision queries,
-I/O. It imports no solver; :mod:`assemblyopt.formulations` and :mod:`assemblyopt.solvers`
-build on it.
+The package's own modules are the domain: parts and assemblies, workcells, robots and
+grippers, grasps, plans, collision queries, I/O, and the independent validator. They
+import nothing above them: no formulation, solver, pipeline or report.
+
+Layers above, each importing only those below it (README, "Where things are"):
+:mod:`assemblyopt.formulations` (the problem as objects, from ``formulations/``),
+:mod:`assemblyopt.solvers` (algorithms, from ``solvers/``), then the wings
+:mod:`assemblyopt.report` (viewer, pictures, charts) and :mod:`assemblyopt.pipeline`
+(stages, cache, ``run_plan``), and :mod:`assemblyopt.cli` on top.
 """
 
 from importlib.metadata import PackageNotFoundError, version

@@ -43,6 +43,11 @@ def _units(text: str) -> str | float:
         return text
 
 
+def _given(**options: Any) -> dict[str, Any]:
+    """The options given on the command line (the config objects hold the defaults)."""
+    return {k: v for k, v in options.items() if v is not None}
+
+
 def cmd_inspect(args: argparse.Namespace) -> int:
     from assemblyopt.assembly import load_assembly
     from assemblyopt.io import write_json_atomic
@@ -144,19 +149,19 @@ def cmd_bundled(args: argparse.Namespace) -> int:
 
 def cmd_precedence(args: argparse.Namespace) -> int:
     from assemblyopt.assembly import load_assembly
+    from assemblyopt.pipeline.stages import precedence_stage
     from assemblyopt.solvers.disassembly import DisassemblyConfig
-    from assemblyopt.solvers.pipeline import precedence_stage
 
     out = Path(args.out)
     asm = load_assembly(args.assembly, units=_units(args.units))
-    config = DisassemblyConfig(time_limit_s=args.time_limit, seed=args.seed)
+    config = DisassemblyConfig(**_given(time_limit_s=args.time_limit, seed=args.seed))
     console.print(f"[bold]{asm.name}[/bold]: {len(asm)} parts, planning with {args.jobs} job(s)")
     graph, data = precedence_stage(
         asm,
         out,
         config,
         jobs=args.jobs,
-        friction=args.friction,
+        **_given(friction=args.friction),
         progress=lambda m: console.print("  " + m),
     )
     stability = data.get("stability")
@@ -197,8 +202,8 @@ def cmd_precedence(args: argparse.Namespace) -> int:
 
 def cmd_grasps(args: argparse.Namespace) -> int:
     from assemblyopt.assembly import load_assembly
+    from assemblyopt.pipeline.stages import grasps_stage, load_or_plan_precedence
     from assemblyopt.solvers.grasps import GraspConfig
-    from assemblyopt.solvers.pipeline import grasps_stage, load_or_plan_precedence
     from assemblyopt.workcell import load_workcell
 
     out = Path(args.out)
@@ -211,7 +216,9 @@ def cmd_grasps(args: argparse.Namespace) -> int:
         f"{'read from ' + str(out / 'precedence.json') if reused else 'planned'}; grasps with "
         f"{args.jobs} job(s)"
     )
-    config = GraspConfig(max_grasps=args.grasps, surface_points=args.points, seed=args.seed)
+    config = GraspConfig(
+        **_given(max_grasps=args.grasps, surface_points=args.points, seed=args.seed)
+    )
     result, _ = grasps_stage(asm, workcell, graph, out, config, jobs=args.jobs, progress=say)
     table = Table(title="grasps per part", title_justify="left")
     for col in (
@@ -245,12 +252,19 @@ def cmd_grasps(args: argparse.Namespace) -> int:
 
 
 def cmd_sequence(args: argparse.Namespace) -> int:
-    from assemblyopt.solvers.pipeline import sequence_stage
+    from assemblyopt.pipeline import SequenceConfig
+    from assemblyopt.pipeline.stages import sequence_stage
 
     out = Path(args.dir)
-    _, _, data = sequence_stage(
-        out, args.solver, args.assembling_grasps, args.holding_grasps, args.stability
+    config = SequenceConfig(
+        **_given(
+            solver=args.solver,
+            max_assembling=args.assembling_grasps,
+            max_holding=args.holding_grasps,
+            stability_friction=args.stability,
+        )
     )
+    _, _, data = sequence_stage(out, config)
     table = Table(title="sequence (insertion order)", title_justify="left")
     levels = data["objective"]["levels"]
     for col in ("step", "part", "grasp", "held", "hold grasp", *levels):
@@ -277,7 +291,7 @@ def cmd_sequence(args: argparse.Namespace) -> int:
 
 
 def cmd_fixture(args: argparse.Namespace) -> int:
-    from assemblyopt.solvers.pipeline import fixture_stage
+    from assemblyopt.pipeline.stages import fixture_stage
 
     out = Path(args.dir)
     result, data = fixture_stage(out, args.workcell)
@@ -306,9 +320,7 @@ def _stage_table(stats: dict[str, Any]) -> Table:
     table = Table(title="stages", title_justify="left")
     for col in ("stage", "result", "time (s)", "peak RSS (MB)", "figures"):
         table.add_column(col)
-    from assemblyopt.plan import STAGES
-
-    for name in [n for n in STAGES if n in stats["stages"]]:
+    for name in stats["stages"]:  # in the order they ran
         st = stats["stages"][name]
         counts = st.get("counts", {})
         figures = ", ".join(
@@ -324,7 +336,7 @@ def _stage_table(stats: dict[str, Any]) -> Table:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from assemblyopt.solvers.pipeline import run_plan
+    from assemblyopt.pipeline import run_plan
 
     out = Path(args.out)
     console.print(
@@ -391,7 +403,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from assemblyopt.viewer import plan_scene
+    from assemblyopt.report.viewer import plan_scene
 
     out = Path(args.dir)
     scene = plan_scene(out, fps=args.fps, paths=args.paths, grasps_of=args.grasps)
@@ -435,13 +447,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_assembly_args(p)
     p.add_argument("--out", required=True, help="folder for precedence.json and precedence.png")
     p.add_argument("--jobs", type=int, default=1, help="processes for the parts of a tier")
-    p.add_argument("--time-limit", type=float, default=20.0, help="seconds per part (default 20)")
+    p.add_argument("--time-limit", type=float, help="seconds per part (default 20)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--friction",
         type=float,
-        default=0.5,
-        help="friction coefficient for the gravity-stability report (0: skip it)",
+        help="friction coefficient for the gravity-stability report (default 0.5; 0: skip it)",
     )
     p.set_defaults(func=cmd_precedence)
 
@@ -449,21 +460,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_assembly_args(p)
     p.add_argument("--out", required=True, help="folder: reads precedence.json, writes grasps.json")
     p.add_argument("--workcell", default="dual_panda", help="preset name or workcell file")
-    p.add_argument("--grasps", type=int, default=100, help="candidates kept per part")
-    p.add_argument("--points", type=int, default=200, help="surface points sampled per part")
+    p.add_argument("--grasps", type=int, help="candidates kept per part (default 100)")
+    p.add_argument("--points", type=int, help="surface points sampled per part (default 200)")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_grasps)
 
     p = sub.add_parser("sequence", help="optimal assembly-hold sequence and grasps (Alg. 6)")
     p.add_argument("dir", help="folder with precedence.json and grasps.json")
-    p.add_argument("--solver", default="dp", choices=["dp", "cpsat"])
-    p.add_argument("--assembling-grasps", type=int, default=10, help="kept per part (lowest f3)")
-    p.add_argument("--holding-grasps", type=int, default=5, help="kept per part (most contacts)")
+    p.add_argument("--solver", choices=["dp", "cpsat"], help="default dp")
+    p.add_argument("--assembling-grasps", type=int, help="kept per part (lowest f3; default 10)")
+    p.add_argument("--holding-grasps", type=int, help="kept per part (most contacts; default 5)")
     p.add_argument(
         "--stability",
         type=float,
-        default=0.0,
         metavar="MU",
         help="require every partial assembly to stand under gravity with friction MU (DP only)",
     )

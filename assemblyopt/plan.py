@@ -8,24 +8,22 @@ plan from the files alone (:mod:`assemblyopt.validate`).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import trimesh
 from numpy.typing import NDArray
 
-PLAN_FORMAT = "assemblyopt.plan/1"
+from assemblyopt.assembly import Assembly, load_assembly
+from assemblyopt.errors import ConfigError
+from assemblyopt.geometry import Mat4, pose_from_json
+from assemblyopt.robots import Robot
+from assemblyopt.workcell import workcell_spec
 
-#: the stages of `assemblyopt plan`, in the order they run (and stats.json reports them)
-STAGES: tuple[str, ...] = (
-    "precedence",
-    "grasps",
-    "sequence",
-    "fixture",
-    "motion",
-    "validate",
-    "viewer",
-)
+PLAN_FORMAT = "assemblyopt.plan/1"
 
 Kind = Literal["transit", "transfer", "insert", "retract", "regrasp", "gripper"]
 KINDS: tuple[str, ...] = ("transit", "transfer", "insert", "retract", "regrasp", "gripper")
@@ -99,13 +97,6 @@ def robots_from_plan(plan: dict[str, Any]) -> dict[str, Any]:
 
     Raises a typed error when a URDF is missing or its joints differ from the plan's.
     """
-    from pathlib import Path
-
-    from assemblyopt.errors import ConfigError
-    from assemblyopt.geometry import pose_from_json
-    from assemblyopt.robots import Robot
-    from assemblyopt.workcell import workcell_spec
-
     wc = plan["workcell"]
     spec = workcell_spec(wc["name"] if wc["source"] == "preset" else wc["source"])
     specs = {a.role: a.robot for a in spec.arms}
@@ -125,3 +116,102 @@ def robots_from_plan(plan: dict[str, Any]) -> dict[str, Any]:
             )
         robots[role] = robot
     return robots
+
+
+@dataclass
+class PlanFolder:
+    """A plan folder as the report wing reads it: plan.json, both robots rebuilt from it,
+    the assembly and the fixture mesh (metres, world frame; None if the plan has none).
+
+    The validator keeps its own loading (it must stay independent of this one).
+    """
+
+    out: Path
+    plan: dict[str, Any]
+    robots: dict[str, Robot]
+    assembly: Assembly
+    fixture: trimesh.Trimesh | None
+
+    @classmethod
+    def load(cls, out: Path | str, assembly: Assembly | None = None) -> PlanFolder:
+        """Read ``out/plan.json`` and what it names; ``assembly``: the plan's assembly,
+        already in memory (otherwise loaded from the plan's record)."""
+        out = Path(out)
+        path = out / "plan.json"
+        if not path.is_file():
+            raise ConfigError(f"{path} does not exist.", "Run `assemblyopt plan` first.")
+        plan = json.loads(path.read_text())
+        rec = plan["assembly"]
+        if assembly is None:
+            assembly = load_assembly(rec["source"], units=rec["unit_scale"])
+        fixture = None
+        for ob in plan["workcell"]["obstacles"]:
+            if ob["kind"] == "mesh":
+                fixture = trimesh.load(out / ob["file"], file_type="stl", force="mesh")
+                fixture.apply_scale(float(ob["scale"]))
+                fixture.apply_transform(pose_from_json(ob["pose"]))
+        return cls(out, plan, robots_from_plan(plan), assembly, fixture)
+
+
+@dataclass
+class Frame:
+    """The plan at one time: joints and apertures per arm, pose and state per part."""
+
+    t: float
+    q: dict[str, NDArray]
+    aperture: dict[str, float]
+    poses: dict[str, Mat4]
+    #: per part: "fixture", "carried", "held" or "assembled"
+    states: dict[str, str]
+
+
+def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[Frame]:
+    """Frames of the plan at the given (increasing) times, from plan.json alone."""
+    rec = plan["assembly"]
+    wc = plan["workcell"]
+    times = np.asarray(times, float)
+    goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
+    pose = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
+    state = dict.fromkeys(pose, "fixture")
+    grasp = {
+        s["part"]: np.linalg.inv(pose_from_json(s["assembling_grasp"]["T_part_tcp"]))
+        for s in plan["sequence"]["steps"]
+    }
+    q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
+    ap = dict.fromkeys(q, 0.04)
+    for role in q:  # grippers start as their first motion has them
+        first = next((tr for tr in plan["trajectories"] if tr["arm"] == role), None)
+        if first is not None:
+            ap[role] = float(first["aperture_m"][0])
+    frames: list[Frame] = []
+    j = 0  # next time to emit
+    for tr in plan["trajectories"]:
+        role, t = tr["arm"], np.asarray(tr["t"], float)
+        Q = np.asarray(tr["q"], float).reshape(len(t), -1)
+        A = np.asarray(tr["aperture_m"], float)
+        carried = tr["part"] if tr["kind"] in ("transfer", "insert") else None
+        if tr["kind"] == "gripper" and tr["part"] is not None and role == "hold":
+            state[tr["part"]] = "held" if A[-1] < A[0] else "assembled"
+        while j < len(times) and times[j] <= t[-1] + 1e-9:
+            tk = max(float(times[j]), float(t[0]))
+            if len(t) > 1:
+                i = int(np.clip(np.searchsorted(t, tk), 1, len(t) - 1))
+                s = float(np.clip((tk - t[i - 1]) / max(t[i] - t[i - 1], 1e-12), 0, 1))
+                q[role] = Q[i - 1] + s * (Q[i] - Q[i - 1])
+                ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
+            if carried is not None:
+                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+                state[carried] = "carried"
+            frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
+            j += 1
+        q[role], ap[role] = Q[-1].copy(), float(A[-1])
+        if carried is not None:
+            pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+            state[carried] = "carried"
+        if tr["kind"] == "insert" and tr["part"] is not None:
+            pose[tr["part"]] = goal[tr["part"]]
+            state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
+    while j < len(times):  # after the end: the final state
+        frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
+        j += 1
+    return frames

@@ -16,7 +16,7 @@ from pathlib import Path
 from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.assembly import load_assembly
-from assemblyopt.solvers.pipeline import (
+from assemblyopt.pipeline.stages import (
     fixture_stage,
     grasps_stage,
     precedence_stage,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from common import RESULTS, benchmark_sources, write_results
 
-from assemblyopt.plan import STAGES
+from assemblyopt.pipeline import STAGES
 
 
 def main() -> None:

@@ -13,9 +13,9 @@ import shutil
 import sys
 from pathlib import Path
 
-from assemblyopt.browser import chromium, screenshot
-from assemblyopt.charts import gantt_png
-from assemblyopt.pictures import step_pictures
+from assemblyopt.report.browser import chromium, screenshot
+from assemblyopt.report.charts import gantt_png
+from assemblyopt.report.pictures import step_pictures
 
 ROOT = Path(__file__).resolve().parents[1]
 

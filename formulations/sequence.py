@@ -23,6 +23,11 @@ from assemblyopt.errors import AssemblyOptError
 from assemblyopt.formulations.base import Constraint, Lexicographic, Maximize, Objective, Problem
 from assemblyopt.geometry import rotation_distance
 
+#: assembling grasps (lowest torque score) and holding grasps (most pad contacts) per part
+#: that the sequence search keeps by default
+MAX_ASSEMBLING_GRASPS = 10
+MAX_HOLDING_GRASPS = 5
+
 
 class InfeasibleSequence(AssemblyOptError):
     """No sequence satisfies the constraints; names the step and part that fails."""
@@ -76,8 +81,8 @@ class SequenceData:
         graph: Any,
         grasps: Mapping[str, Any],
         T_world_assembly: NDArray | None = None,
-        max_assembling: int = 10,
-        max_holding: int = 5,
+        max_assembling: int = MAX_ASSEMBLING_GRASPS,
+        max_holding: int = MAX_HOLDING_GRASPS,
     ) -> SequenceData:
         """From an Assembly, its PrecedenceGraph and the grasp stage's ``grasps.json`` data.
 

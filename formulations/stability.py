@@ -25,6 +25,8 @@ from assemblyopt.formulations.base import Constraint
 from assemblyopt.formulations.precedence import AssemblySequence
 
 GRAVITY_M_S2 = 9.81
+#: Coulomb friction coefficient between parts (and with the table) unless one is given
+DEFAULT_FRICTION = 0.5
 TABLE = "<table>"
 
 

@@ -57,6 +57,8 @@ class FixtureConfig:
     max_rounds: int = 8
     hole_radius_m: float = 0.003
     countersink_radius_m: float = 0.006
+    #: the plan's seed (the pocket depths' surface samples draw from seed + 5)
+    seed: int = 0
 
 
 @dataclass
@@ -418,7 +420,7 @@ def design_fixture(
     cavities = []
     for p in order:
         pl = placements[p]
-        S = surface_samples(assembly.part(p).mesh, 3000, seed=5)
+        S = surface_samples(assembly.part(p).mesh, 3000, seed=c.seed + 5)
         Sw = S @ pl.T_world_part[:3, :3].T + pl.T_world_part[:3, 3]
         com = pl.T_world_part[:3, :3] @ assembly.part(p).mass.com_m + pl.T_world_part[:3, 3]
         pl.depth_m = stable_depth(Sw, com, c.min_depth_m)

@@ -442,6 +442,10 @@ class CpSatSequencer(Solver):
         return res
 
 
+#: the sequence solvers by the name the CLI and the pipeline's SequenceConfig use
+SOLVERS: dict[str, type[Solver]] = {"dp": SequenceDP, "cpsat": CpSatSequencer}
+
+
 def infeasible_error(result: Result) -> InfeasibleSequence:
     """The typed error for an infeasible sequence result."""
     return InfeasibleSequence(
@@ -451,4 +455,4 @@ def infeasible_error(result: Result) -> InfeasibleSequence:
     )
 
 
-__all__ = ["BruteForceSequencer", "CpSatSequencer", "SequenceDP", "infeasible_error"]
+__all__ = ["SOLVERS", "BruteForceSequencer", "CpSatSequencer", "SequenceDP", "infeasible_error"]

@@ -22,7 +22,12 @@ import cvxpy as cp
 import numpy as np
 from numpy.typing import NDArray
 
-from assemblyopt.formulations.stability import TABLE, StabilityData, StabilityVerdict
+from assemblyopt.formulations.stability import (
+    DEFAULT_FRICTION,
+    TABLE,
+    StabilityData,
+    StabilityVerdict,
+)
 
 
 def _basis(n: NDArray) -> tuple[NDArray, NDArray]:
@@ -61,7 +66,7 @@ class StabilitySolver:
     def __init__(
         self,
         data: StabilityData,
-        friction: float = 0.5,
+        friction: float = DEFAULT_FRICTION,
         grip_force_n: float | None = None,
         grip_torque_nm: float | None = None,
         gravity_m_s2: Sequence[float] = (0.0, 0.0, -9.81),

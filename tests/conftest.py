@@ -43,7 +43,7 @@ def any_workcell(request: pytest.FixtureRequest) -> Workcell:
 @pytest.fixture(scope="session")
 def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A valid end-to-end plan of bundled:peg_beam (dual_panda), made once per session."""
-    from assemblyopt.solvers.pipeline import run_plan
+    from assemblyopt.pipeline import run_plan
 
     out = tmp_path_factory.mktemp("plan_peg_beam")
     stats = run_plan("bundled:peg_beam", out, jobs=2)

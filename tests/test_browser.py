@@ -11,7 +11,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from assemblyopt.browser import chromium, dump_dom, screenshot
+from assemblyopt.report.browser import chromium, dump_dom, screenshot
 
 pytestmark = pytest.mark.skipif(chromium() is None, reason="chromium is not installed")
 

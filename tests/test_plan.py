@@ -15,7 +15,7 @@ import pytest
 
 from assemblyopt.cli import main
 from assemblyopt.geometry import pose_from_json, pose_to_json
-from assemblyopt.solvers.pipeline import run_plan
+from assemblyopt.pipeline import run_plan
 from assemblyopt.validate import validate_plan
 from tests.conftest import shared_assembly_dir
 

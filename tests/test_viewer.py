@@ -8,7 +8,7 @@ import re
 
 import umsgpack
 
-from assemblyopt.viewer import plan_scene
+from assemblyopt.report.viewer import plan_scene
 
 
 def test_scene_has_every_part_and_robot_body(planned) -> None:

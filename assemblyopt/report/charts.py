@@ -137,10 +137,9 @@ def gantt_png(trajectories: list[dict], title: str = "") -> bytes:
 
 
 def stage_timing_png(stats: dict, title: str = "") -> bytes:
-    """Wall seconds per pipeline stage (stats.json), reused stages hatched."""
-    from assemblyopt.plan import STAGES
-
-    names = [n for n in STAGES if n in stats["stages"]]
+    """Wall seconds per pipeline stage (stats.json, in the order they ran), reused stages
+    hatched."""
+    names = list(stats["stages"])
     secs = [stats["stages"][n].get("seconds", 0.0) or 0.0 for n in names]
     fig, ax = plt.subplots(figsize=(6.5, 0.5 + 0.38 * len(names)), dpi=110)
     for y, (n, s) in enumerate(zip(names, secs, strict=True)):

@@ -8,7 +8,6 @@ sheet of all steps: the qualitative figure of the paper, from the plan's files a
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +20,11 @@ import trimesh
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 from numpy.typing import NDArray
 
+from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_triangles
-from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import pose_from_json
+from assemblyopt.io import write_bytes_atomic
+from assemblyopt.plan import PlanFolder, timeline
 
 STATE_COLOURS = {
     "fixture": "#B0B0B0",
@@ -103,7 +104,7 @@ def render_frame(
     fixture: trimesh.Trimesh | None = None,
     size_px: tuple[int, int] = (900, 700),
 ) -> bytes:
-    """One picture of the plan at a :class:`assemblyopt.viewer.Frame`, as PNG bytes."""
+    """One picture of the plan at a :class:`assemblyopt.plan.Frame`, as PNG bytes."""
     fig = plt.figure(figsize=(size_px[0] / 100, size_px[1] / 100), dpi=100)
     ax = fig.add_subplot(projection="3d")
     ax.set_proj_type("persp", focal_length=0.3)
@@ -149,33 +150,20 @@ def render_frame(
     return buf.getvalue()
 
 
-def step_pictures(out: Path | str, size_px: tuple[int, int] = (800, 620)) -> list[Path]:
-    """Write ``out/steps/step_NN.png`` per step and ``out/steps/contact_sheet.png``."""
-    from assemblyopt.assembly import load_assembly
-    from assemblyopt.io import write_bytes_atomic
-    from assemblyopt.plan import robots_from_plan
-    from assemblyopt.viewer import timeline
-
-    out = Path(out)
-    path = out / "plan.json"
-    if not path.is_file():
-        raise ConfigError(f"{path} does not exist.", "Run `assemblyopt plan` first.")
-    plan = json.loads(path.read_text())
-    robots = robots_from_plan(plan)
-    rec = plan["assembly"]
-    asm = load_assembly(rec["source"], units=rec["unit_scale"])
-    parts = {p: _simplify(asm.part(p).mesh, 1500) for p in rec["parts"]}
-    fixture = None
-    for ob in plan["workcell"]["obstacles"]:
-        if ob["kind"] == "mesh":
-            fixture = trimesh.load(out / ob["file"], file_type="stl", force="mesh")
-            fixture.apply_scale(float(ob["scale"]))
-            fixture = _simplify(fixture, 4000)
+def step_pictures(
+    out: Path | str, size_px: tuple[int, int] = (800, 620), assembly: Assembly | None = None
+) -> list[Path]:
+    """Write ``out/steps/step_NN.png`` per step and ``out/steps/contact_sheet.png``
+    (``assembly``: the plan's assembly if it is already in memory)."""
+    folder = PlanFolder.load(out, assembly)
+    out, plan, robots = folder.out, folder.plan, folder.robots
+    parts = {p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan["assembly"]["parts"]}
+    fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)
     inserts = [t for t in plan["trajectories"] if t["kind"] == "insert"]
     times = [t["t"][-1] for t in inserts]
     frames = timeline(plan, robots, times)
     shapes = {r: body_triangles(rb) for r, rb in robots.items()}
-    folder = out / "steps"
+    steps_dir = out / "steps"
     written = []
     images = []
     for k, (tr, frame) in enumerate(zip(inserts, frames, strict=True)):
@@ -183,13 +171,13 @@ def step_pictures(out: Path | str, size_px: tuple[int, int] = (800, 620)) -> lis
         held = f", holding {step['held']}" if step["held"] else ""
         title = f"step {k + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
         png = render_frame(plan, out, robots, frame, title, shapes, parts, fixture, size_px)
-        target = folder / f"step_{k + 1:02d}.png"
+        target = steps_dir / f"step_{k + 1:02d}.png"
         write_bytes_atomic(target, png)
         written.append(target)
         images.append(png)
     if images:
-        write_bytes_atomic(folder / "contact_sheet.png", contact_sheet(images))
-        written.append(folder / "contact_sheet.png")
+        write_bytes_atomic(steps_dir / "contact_sheet.png", contact_sheet(images))
+        written.append(steps_dir / "contact_sheet.png")
     return written
 
 

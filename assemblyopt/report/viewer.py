@@ -20,16 +20,18 @@ from typing import Any
 
 import meshcat.geometry as mg
 import numpy as np
-import trimesh
 import umsgpack
 from meshcat.animation import Animation
 from meshcat.commands import SetAnimation, SetObject, SetProperty, SetTransform
 from meshcat.path import Path as MPath
 from numpy.typing import NDArray
 
+from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_triangles
-from assemblyopt.errors import ConfigError
+from assemblyopt.errors import ConfigError, PartNotFound
 from assemblyopt.geometry import Mat4, pose_from_json
+from assemblyopt.io import write_text_atomic
+from assemblyopt.plan import PlanFolder, timeline
 
 ROOT = "assemblyopt"
 COLOURS = {
@@ -163,44 +165,33 @@ def plan_scene(
     fps: float = 10.0,
     paths: bool = False,
     grasps_of: str | None = None,
+    assembly: Assembly | None = None,
 ) -> Scene:
-    """The scene and animation of ``out/plan.json`` (built from the plan's files alone).
+    """The scene and animation of ``out/plan.json`` (built from the plan's files alone;
+    ``assembly``: the plan's assembly if it is already in memory).
 
     ``paths`` adds each part's disassembly path (its centroid, as a line); ``grasps_of``
     adds the grasp candidates of one part from ``out/grasps.json`` at its assembled pose
     (approach axis and jaw, green if feasible for assembling, red if not).
     """
-    from assemblyopt.assembly import load_assembly
-    from assemblyopt.plan import robots_from_plan
-
-    out = Path(out)
-    path = out / "plan.json"
-    if not path.is_file():
-        raise ConfigError(f"{path} does not exist.", "Run `assemblyopt plan` first.")
-    plan = json.loads(path.read_text())
+    folder = PlanFolder.load(out, assembly)
+    out, plan, asm, robots = folder.out, folder.plan, folder.assembly, folder.robots
     scene = Scene()
     wc = plan["workcell"]
     for ob in wc["obstacles"]:
         if ob["kind"] == "box":
             scene.add(_path(ob["name"]), mg.Box(ob["size_m"]), COLOURS["table"])
             scene.transform(_path(ob["name"]), pose_from_json(ob["pose"]))
-        else:
-            mesh = trimesh.load(out / ob["file"], file_type="stl", force="mesh")
-            mesh.apply_scale(float(ob["scale"]))
-            mesh.apply_transform(pose_from_json(ob["pose"]))
-            scene.add(
-                _path(ob["name"]),
-                _mesh_geometry(mesh.vertices, mesh.faces),
-                COLOURS["fixture_board"],
-            )
-    rec = plan["assembly"]
-    asm = load_assembly(rec["source"], units=rec["unit_scale"])
-    for p in rec["parts"]:
+    if folder.fixture is not None:
+        mesh = folder.fixture
+        scene.add(
+            _path("fixture"), _mesh_geometry(mesh.vertices, mesh.faces), COLOURS["fixture_board"]
+        )
+    for p in plan["assembly"]["parts"]:
         m = asm.part(p).mesh
         scene.add(
             _path("parts", p, "shape"), _mesh_geometry(m.vertices, m.faces), COLOURS["fixture"]
         )
-    robots = robots_from_plan(plan)
     shapes = {role: _robot_shapes(r) for role, r in robots.items()}
     for role, items in shapes.items():
         for i, geom, T in items:
@@ -271,8 +262,6 @@ def _translation(p: NDArray) -> Mat4:
 
 
 def _add_grasps(scene: Scene, out: Path, plan: dict[str, Any], part: str) -> None:
-    from assemblyopt.errors import PartNotFound
-
     path = out / "grasps.json"
     if not path.is_file():
         raise ConfigError(f"{path} does not exist.", "Run `assemblyopt plan` first.")
@@ -295,82 +284,16 @@ def _add_grasps(scene: Scene, out: Path, plan: dict[str, Any], part: str) -> Non
 
 
 @dataclass
-class Frame:
-    """The plan at one time: joints and apertures per arm, pose and state per part."""
-
-    t: float
-    q: dict[str, NDArray]
-    aperture: dict[str, float]
-    poses: dict[str, Mat4]
-    #: per part: "fixture", "carried", "held" or "assembled"
-    states: dict[str, str]
-
-
-def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[Frame]:
-    """Frames of the plan at the given (increasing) times, from plan.json alone."""
-    rec = plan["assembly"]
-    wc = plan["workcell"]
-    times = np.asarray(times, float)
-    goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
-    pose = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
-    state = dict.fromkeys(pose, "fixture")
-    grasp = {
-        s["part"]: np.linalg.inv(pose_from_json(s["assembling_grasp"]["T_part_tcp"]))
-        for s in plan["sequence"]["steps"]
-    }
-    q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
-    ap = dict.fromkeys(q, 0.04)
-    for role in q:  # grippers start as their first motion has them
-        first = next((tr for tr in plan["trajectories"] if tr["arm"] == role), None)
-        if first is not None:
-            ap[role] = float(first["aperture_m"][0])
-    frames: list[Frame] = []
-    j = 0  # next time to emit
-    for tr in plan["trajectories"]:
-        role, t = tr["arm"], np.asarray(tr["t"], float)
-        Q = np.asarray(tr["q"], float).reshape(len(t), -1)
-        A = np.asarray(tr["aperture_m"], float)
-        carried = tr["part"] if tr["kind"] in ("transfer", "insert") else None
-        if tr["kind"] == "gripper" and tr["part"] is not None and role == "hold":
-            state[tr["part"]] = "held" if A[-1] < A[0] else "assembled"
-        while j < len(times) and times[j] <= t[-1] + 1e-9:
-            tk = max(float(times[j]), float(t[0]))
-            if len(t) > 1:
-                i = int(np.clip(np.searchsorted(t, tk), 1, len(t) - 1))
-                s = float(np.clip((tk - t[i - 1]) / max(t[i] - t[i - 1], 1e-12), 0, 1))
-                q[role] = Q[i - 1] + s * (Q[i] - Q[i - 1])
-                ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
-            if carried is not None:
-                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
-                state[carried] = "carried"
-            frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
-            j += 1
-        q[role], ap[role] = Q[-1].copy(), float(A[-1])
-        if carried is not None:
-            pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
-            state[carried] = "carried"
-        if tr["kind"] == "insert" and tr["part"] is not None:
-            pose[tr["part"]] = goal[tr["part"]]
-            state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
-    while j < len(times):  # after the end: the final state
-        frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
-        j += 1
-    return frames
-
-
-@dataclass
 class _Anchor:
     """What ``Animation.at_frame`` needs of a visualizer: a path."""
 
     path: MPath
 
 
-def write_viewer(out: Path | str, fps: float = 10.0) -> Path:
+def write_viewer(out: Path | str, fps: float = 10.0, assembly: Assembly | None = None) -> Path:
     """Write ``out/viewer.html`` (atomic) and return its path."""
-    from assemblyopt.io import write_text_atomic
-
     out = Path(out)
-    scene = plan_scene(out, fps)
+    scene = plan_scene(out, fps, assembly=assembly)
     target = out / "viewer.html"
     write_text_atomic(target, scene.static_html())
     return target

@@ -1,0 +1,378 @@
+"""``run_plan``: every stage into one folder, reusing what is unchanged, then the validator
+and the report.
+
+A stage is an object with its files (``outputs``), the stages whose files it reads
+(``upstream``), what else its reuse key covers (``inputs``), how it is made (``compute``)
+and the figures stats.json reports for it (``counts``). :data:`STAGES` lists them in the
+order they run.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import time
+from pathlib import Path
+from typing import Any, ClassVar
+
+from assemblyopt import __version__
+from assemblyopt.assembly import Assembly, load_assembly
+from assemblyopt.errors import AssemblyOptError
+from assemblyopt.io import write_bytes_atomic, write_json_atomic
+from assemblyopt.pipeline.cache import StageCache, code_digest, file_digest, inputs_key
+from assemblyopt.pipeline.records import assembly_record
+from assemblyopt.pipeline.stages import (
+    PlanConfig,
+    Progress,
+    fixture_stage,
+    grasps_stage,
+    motion_stage,
+    precedence_stage,
+    sequence_stage,
+)
+from assemblyopt.precedence import PrecedenceGraph
+from assemblyopt.report.charts import gantt_png, stage_timing_png
+from assemblyopt.report.pictures import step_pictures
+from assemblyopt.report.viewer import write_viewer
+from assemblyopt.solvers.arm_motions import MotionError
+from assemblyopt.validate import validate_plan
+from assemblyopt.workcell import Workcell, load_workcell
+
+
+class PlanRun:
+    """One ``plan`` run: the folder, what is in memory, the settings, what was excluded."""
+
+    def __init__(
+        self,
+        out: Path,
+        assembly: Assembly,
+        workcell: Workcell,
+        workcell_name: str,
+        config: PlanConfig,
+        jobs: int,
+        progress: Progress,
+    ) -> None:
+        self.out = out
+        self.assembly = assembly
+        self.workcell = workcell
+        self.workcell_name = workcell_name
+        self.config = config
+        self.jobs = jobs
+        self.say = progress
+        self.cache = StageCache(out)
+        self.code = code_digest()
+        #: grasps the motion stage could not execute, as (role, part, grasp id)
+        self.excluded: list[tuple[str, str, int]] = []
+
+    def _json(self, name: str) -> dict[str, Any]:
+        return json.loads((self.out / name).read_text())
+
+
+class Stage:
+    """A stage of the pipeline (see the module docstring)."""
+
+    name: ClassVar[str]
+    outputs: ClassVar[tuple[str, ...]]
+    upstream: ClassVar[tuple[str, ...]] = ()
+
+    def inputs(self, run: PlanRun) -> dict[str, Any]:
+        return {}
+
+    def key(self, run: PlanRun) -> str:
+        files = {f: file_digest(run.out / f) for n in self.upstream for f in OUTPUTS[n]}
+        return inputs_key({"code": run.code, **files, **self.inputs(run)})
+
+    def compute(self, run: PlanRun) -> None:
+        raise NotImplementedError
+
+    def counts(self, run: PlanRun) -> dict[str, Any]:
+        return {}
+
+
+class PrecedenceStage(Stage):
+    name = "precedence"
+    outputs = ("precedence.json",)
+
+    def inputs(self, run: PlanRun) -> dict[str, Any]:
+        asm = run.assembly
+        meshes = {
+            p: file_digest(asm.part(p).source) if asm.part(p).source else __version__
+            for p in asm.part_ids
+        }
+        return {
+            "assembly": assembly_record(asm),
+            "meshes": meshes,
+            "config": run.config.disassembly,
+            "friction": run.config.report_friction,
+        }
+
+    def compute(self, run: PlanRun) -> None:
+        c = run.config
+        precedence_stage(run.assembly, run.out, c.disassembly, run.jobs, c.report_friction, run.say)
+
+    def counts(self, run: PlanRun) -> dict[str, Any]:
+        d = run._json("precedence.json")
+        methods = [p["method"] for p in d["paths"].values()]
+        return {
+            "tiers": len(d["tiers"]),
+            "edges": len(d["edges"]),
+            "edges_before_reduction": len(d["raw_edges"]),
+            "compliant_paths": sum(m == "compliant" for m in methods),
+        }
+
+
+class GraspsStage(Stage):
+    name = "grasps"
+    outputs = ("grasps.json",)
+    upstream = ("precedence",)
+
+    def inputs(self, run: PlanRun) -> dict[str, Any]:
+        return {"workcell": run.workcell.summary(), "config": run.config.grasps}
+
+    def compute(self, run: PlanRun) -> None:
+        graph = PrecedenceGraph.from_json(run._json("precedence.json"))
+        grasps_stage(
+            run.assembly, run.workcell, graph, run.out, run.config.grasps, run.jobs, run.say
+        )
+
+    def counts(self, run: PlanRun) -> dict[str, Any]:
+        d = run._json("grasps.json")
+        parts = {
+            p: {
+                "candidates": len(v["candidates"]),
+                "assembling": len(v["assembling"]),
+                "holding": len(v["holding"]),
+            }
+            for p, v in d["parts"].items()
+        }
+        return {"per_part": parts, "grasp_pairs": d.get("stats", {}).get("pairs")}
+
+
+class SequenceStage(Stage):
+    name = "sequence"
+    outputs = ("sequence.json",)
+    upstream = ("precedence", "grasps")
+
+    def inputs(self, run: PlanRun) -> dict[str, Any]:
+        return {"config": run.config.sequence}
+
+    def compute(self, run: PlanRun) -> None:
+        sequence_stage(run.out, run.config.sequence, run.excluded, run.assembly)
+
+    def counts(self, run: PlanRun) -> dict[str, Any]:
+        d = run._json("sequence.json")
+        solver = d["solver"]
+        return {
+            "steps": len(d["steps"]),
+            "solver": solver["id"],
+            "dp_states": solver.get("states"),
+            "dp_edges": solver.get("edges"),
+            "objective_totals": d["objective"]["totals"],
+        }
+
+
+class FixtureStage(Stage):
+    name = "fixture"
+    outputs = ("pickup.json", "fixture.stl")
+    upstream = ("sequence", "grasps")
+
+    def inputs(self, run: PlanRun) -> dict[str, Any]:
+        return {"config": run.config.fixture}
+
+    def compute(self, run: PlanRun) -> None:
+        fixture_stage(run.out, run.workcell_name, run.config.fixture, run.assembly, run.workcell)
+
+    def counts(self, run: PlanRun) -> dict[str, Any]:
+        d = run._json("pickup.json")
+        return {
+            "board_mm": d["board_mm"],
+            "area_mm2": d["cpsat_area_mm2"],
+            "maxrects_area_mm2": d["maxrects_area_mm2"],
+            "material_cm3": round(d["material_volume_m3"] * 1e6, 1),
+        }
+
+
+class MotionStage(Stage):
+    """Motion; when a grasp cannot be executed, the sequence and the fixture are planned
+    again without it (at most ``max_feedback_rounds`` times)."""
+
+    name = "motion"
+    outputs = ("plan.json",)
+    upstream = ("sequence", "grasps", "fixture")
+
+    def inputs(self, run: PlanRun) -> dict[str, Any]:
+        return {"config": run.config.motion}
+
+    def compute(self, run: PlanRun) -> None:
+        c = run.config
+        for round_ in range(c.max_feedback_rounds + 1):
+            try:
+                motion_stage(run.out, c.motion, run.say, run.assembly, run.workcell)
+                return
+            except MotionError as exc:
+                new = [g for g in exc.culprits if g not in run.excluded]
+                if not new or round_ == c.max_feedback_rounds:
+                    raise
+                run.excluded.extend(new)
+                run.say(
+                    f"motion: {exc.problem} Re-planning the sequence without "
+                    + ", ".join(f"{r} grasp {g} of {p}" for r, p, g in new)
+                )
+                for stage in (SequenceStage(), FixtureStage()):
+                    stage.compute(run)
+                    run.cache.refresh_files(stage.name, stage.outputs)
+
+    def counts(self, run: PlanRun) -> dict[str, Any]:
+        d = run._json("plan.json")
+        st = d["motion"]["stats"]
+        return {
+            "trajectories": len(d["trajectories"]),
+            "rrt_calls": st["rrt_calls"],
+            "rrt_seconds": round(st["rrt_seconds"], 3),
+            "path_length_rrt_rad": round(st["path_length_rrt_rad"], 3),
+            "path_length_shortcut_rad": round(st["path_length_shortcut_rad"], 3),
+            "path_length_smoothed_rad": round(st["path_length_smoothed_rad"], 3),
+            "trajopt_calls": st["trajopt_calls"],
+            "trajopt_kept": st["trajopt_kept"],
+            "trajopt_seconds": round(st["trajopt_seconds"], 3),
+            "plan_duration_s": round(st["duration_s"], 2),
+        }
+
+
+#: the cached stages, in the order they run
+PIPELINE: tuple[Stage, ...] = (
+    PrecedenceStage(),
+    GraspsStage(),
+    SequenceStage(),
+    FixtureStage(),
+    MotionStage(),
+)
+OUTPUTS: dict[str, tuple[str, ...]] = {s.name: s.outputs for s in PIPELINE}
+#: every stage of `assemblyopt plan` as stats.json reports them, in the order they run
+STAGES: tuple[str, ...] = (*OUTPUTS, "validate", "viewer")
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process and its finished children, MB (Linux)."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return round(max(own, kids) / 1024.0, 1)
+
+
+def _elapsed(t0: float) -> dict[str, Any]:
+    return {"seconds": round(time.perf_counter() - t0, 3), "peak_rss_mb": peak_rss_mb()}
+
+
+def run_plan(
+    source: str,
+    out: Path,
+    units: str | float = "m",
+    workcell_name: str = "dual_panda",
+    seed: int = 0,
+    jobs: int = 1,
+    progress: Progress | None = None,
+    config: PlanConfig | None = None,
+) -> dict[str, Any]:
+    """Every stage into ``out``, reusing stage outputs whose inputs have not changed.
+
+    ``config`` (default: :meth:`PlanConfig.seeded` with ``seed``) holds every stage's
+    settings. Writes stats.json (after every stage, so a failure leaves its reason) and
+    returns it. Raises the failing stage's typed error; the plan is a success only if it
+    validates.
+    """
+    t_all = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    asm = load_assembly(source, units=units)
+    workcell = load_workcell(workcell_name)
+    config = config or PlanConfig.seeded(seed)
+    run = PlanRun(out, asm, workcell, workcell_name, config, jobs, progress or (lambda _m: None))
+    stats: dict[str, Any] = {
+        "format": "assemblyopt.stats/1",
+        "created_by": __version__,
+        "assembly": asm.name,
+        "source": asm.source,
+        "workcell": workcell.name,
+        "seed": config.motion.seed,
+        "jobs": jobs,
+        "stages": {},
+        "success": False,
+    }
+
+    def save() -> None:
+        stats["total_seconds"] = round(time.perf_counter() - t_all, 3)
+        write_json_atomic(out / "stats.json", stats)
+        run.cache.save()
+
+    for stage in PIPELINE:
+        _run_stage(run, stage, stats, save)
+    _validate(run, stats)
+    save()
+    if stats["success"]:
+        _report(run, stats)
+        save()
+    return stats
+
+
+def _run_stage(run: PlanRun, stage: Stage, stats: dict[str, Any], save: Any) -> None:
+    """One cached stage: reuse its files if its key and files match, else compute them."""
+    t0 = time.perf_counter()
+    key = stage.key(run)
+    reused = run.cache.fresh(stage.name, key, stage.outputs)
+    entry: dict[str, Any] = {"reused": reused}
+    stats["stages"][stage.name] = entry
+    if reused:
+        run.say(f"{stage.name}: inputs unchanged, reusing {', '.join(stage.outputs)}")
+    else:
+        run.say(f"{stage.name}: running")
+        run.cache.forget(stage.name)
+        try:
+            stage.compute(run)
+        except AssemblyOptError as exc:
+            entry.update(success=False, reason=str(exc), **_elapsed(t0))
+            save()
+            raise
+        # (the key again: the motion stage may have re-planned its upstream stages)
+        run.cache.record(stage.name, stage.key(run), stage.outputs)
+    entry.update(success=True, **_elapsed(t0), counts=stage.counts(run))
+    if isinstance(stage, MotionStage) and not reused:
+        entry["excluded_grasps"] = [list(e) for e in run.excluded]
+    save()
+
+
+def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
+    """The independent validator on plan.json (it reloads everything from the files)."""
+    t0 = time.perf_counter()
+    run.say("validate: re-checking plan.json from the files")
+    report = validate_plan(run.out)
+    stats["stages"]["validate"] = {
+        "reused": False,
+        "success": report.ok,
+        "reason": None if report.ok else f"{len(report.violations)} violation(s)",
+        **_elapsed(t0),
+        "counts": {
+            k: v for k, v in report.to_json().items() if k not in ("ok", "seconds", "violations")
+        },
+        "violations": [str(v) for v in report.violations],
+    }
+    stats["success"] = report.ok
+
+
+def _report(run: PlanRun, stats: dict[str, Any]) -> None:
+    """viewer.html, the step pictures and the charts of a valid plan."""
+    t0 = time.perf_counter()
+    out, asm = run.out, run.assembly
+    run.say("viewer: viewer.html, step pictures, charts")
+    page = write_viewer(out, assembly=asm)
+    pictures = step_pictures(out, assembly=asm)
+    trajectories = run._json("plan.json")["trajectories"]
+    write_bytes_atomic(out / "gantt.png", gantt_png(trajectories, f"{asm.name}: both arms"))
+    stats["stages"]["viewer"] = {
+        "reused": False,
+        "success": True,
+        **_elapsed(t0),
+        "counts": {
+            "viewer_html_mb": round(page.stat().st_size / 1e6, 2),
+            "pictures": len(pictures),
+        },
+    }
+    write_bytes_atomic(out / "stages.png", stage_timing_png(stats, f"{asm.name}: stages"))

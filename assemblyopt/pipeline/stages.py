@@ -1,0 +1,407 @@
+"""The stages of a plan, each a function from the output folder (and what is already in
+memory) to its files, written atomically.
+
+Every stage function takes the assembly and workcell when the caller has them in memory
+(one ``plan`` run loads them once) and otherwise reads them from the records of the
+earlier stages' files (a stage command resumed from disk).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import trimesh
+
+from assemblyopt import __version__
+from assemblyopt.assembly import Assembly, load_assembly
+from assemblyopt.errors import ConfigError
+from assemblyopt.formulations.sequence import (
+    MAX_ASSEMBLING_GRASPS,
+    MAX_HOLDING_GRASPS,
+    SequenceData,
+    sequence_problem,
+)
+from assemblyopt.formulations.stability import DEFAULT_FRICTION, StabilityData
+from assemblyopt.geometry import pose_from_json, pose_to_json
+from assemblyopt.io import write_bytes_atomic, write_json_atomic
+from assemblyopt.pipeline.records import (
+    assembling_grasps,
+    assembly_record,
+    read_stages,
+    workcell_name_of,
+    workcell_record,
+)
+from assemblyopt.plan import PLAN_FORMAT
+from assemblyopt.precedence import PrecedenceGraph
+from assemblyopt.report.charts import fixture_layout_png, precedence_graph_png
+from assemblyopt.solvers.arm_motions import MotionConfig
+from assemblyopt.solvers.disassembly import DisassemblyConfig
+from assemblyopt.solvers.fixture import FixtureConfig, FixtureResult, design_fixture
+from assemblyopt.solvers.grasps import GraspConfig, GraspResult, plan_grasps
+from assemblyopt.solvers.plan import MotionPlanner, steps_from_stages
+from assemblyopt.solvers.precedence import plan_precedence
+from assemblyopt.solvers.sequence import SOLVERS, infeasible_error
+from assemblyopt.solvers.stability import StabilitySolver
+from assemblyopt.workcell import Workcell, load_workcell
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """The sequence stage: which solver, how many grasps per part it may choose from, and
+    the friction of the gravity-stability constraint (0: no such constraint)."""
+
+    solver: str = "dp"
+    max_assembling: int = MAX_ASSEMBLING_GRASPS
+    max_holding: int = MAX_HOLDING_GRASPS
+    stability_friction: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Every stage's settings; :meth:`seeded` routes one seed to every stage."""
+
+    disassembly: DisassemblyConfig = field(default_factory=DisassemblyConfig)
+    #: friction of the precedence stage's holding report (0: no report)
+    report_friction: float = DEFAULT_FRICTION
+    grasps: GraspConfig = field(default_factory=GraspConfig)
+    sequence: SequenceConfig = field(default_factory=SequenceConfig)
+    fixture: FixtureConfig = field(default_factory=FixtureConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    #: re-plans of the sequence and fixture when a grasp cannot be executed
+    max_feedback_rounds: int = 4
+
+    @classmethod
+    def seeded(cls, seed: int) -> PlanConfig:
+        return cls(
+            disassembly=DisassemblyConfig(seed=seed),
+            grasps=GraspConfig(seed=seed),
+            fixture=FixtureConfig(seed=seed),
+            motion=MotionConfig(seed=seed),
+        )
+
+
+def _stage_assembly(record: dict[str, Any], assembly: Assembly | None) -> Assembly:
+    return assembly or load_assembly(record["source"], units=record["unit_scale"])
+
+
+# --- precedence --------------------------------------------------------------------------
+
+
+def precedence_stage(
+    asm: Assembly,
+    out: Path,
+    config: DisassemblyConfig | None = None,
+    jobs: int = 1,
+    friction: float = DEFAULT_FRICTION,
+    progress: Progress | None = None,
+) -> tuple[PrecedenceGraph, dict[str, Any]]:
+    """Plan precedence (and the holding report) and write precedence.json / .png."""
+    config = config or DisassemblyConfig()
+    graph = plan_precedence(asm, config, jobs=jobs, progress=progress)
+    data: dict[str, Any] = {
+        "created_by": __version__,
+        "assembly": assembly_record(asm),
+        "config": dict(config.__dict__),
+        **graph.to_json(contacts=asm.contacts.to_json()),
+    }
+    if friction > 0:
+        order = [p for tier in reversed(graph.tiers) for p in tier]
+        solver = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
+        data["stability"] = {
+            "friction": friction,
+            "order": order,
+            "steps": solver.holding_needs(order),
+        }
+    write_json_atomic(out / "precedence.json", data)
+    write_bytes_atomic(
+        out / "precedence.png", precedence_graph_png(graph, f"{asm.name}: precedence")
+    )
+    return graph, data
+
+
+def load_or_plan_precedence(
+    asm: Assembly, out: Path, jobs: int = 1, progress: Progress | None = None
+) -> tuple[PrecedenceGraph, bool]:
+    """precedence.json from ``out`` if it was made for this assembly, else plan it.
+
+    Returns (graph, reused).
+    """
+    import json
+
+    path = out / "precedence.json"
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+            record = data.get("assembly", {})
+            if record.get("source") == asm.source and record.get("unit_scale") == asm.unit_scale:
+                return PrecedenceGraph.from_json(data), True
+        except (json.JSONDecodeError, KeyError, ValueError):
+            pass
+        if progress:
+            progress(f"{path} is for another assembly or unreadable; planning precedence again")
+    graph, _ = precedence_stage(asm, out, jobs=jobs, progress=progress)
+    return graph, False
+
+
+# --- grasps ------------------------------------------------------------------------------
+
+
+def grasps_stage(
+    asm: Assembly,
+    workcell: Workcell,
+    graph: PrecedenceGraph,
+    out: Path,
+    config: GraspConfig | None = None,
+    jobs: int = 1,
+    progress: Progress | None = None,
+) -> tuple[GraspResult, dict[str, Any]]:
+    """Grasp generation and filtering; writes grasps.json."""
+    config = config or GraspConfig()
+    result = plan_grasps(asm, workcell, graph, config, jobs=jobs, progress=progress)
+    data = {
+        "format": "assemblyopt.grasps/1",
+        "created_by": __version__,
+        "assembly": assembly_record(asm),
+        "workcell": workcell.summary(),
+        "config": dict(config.__dict__),
+        **result.to_json(),
+    }
+    write_json_atomic(out / "grasps.json", data)
+    return result, data
+
+
+# --- sequence ----------------------------------------------------------------------------
+
+
+def sequence_stage(
+    out: Path,
+    config: SequenceConfig | None = None,
+    exclude: Sequence[tuple[str, str, int]] = (),
+    assembly: Assembly | None = None,
+) -> tuple[Any, Any, dict[str, Any]]:
+    """Read precedence.json and grasps.json from ``out``; solve; write sequence.json.
+
+    ``exclude`` lists grasps, as (role, part, grasp id), to leave out of the search (the
+    motion stage names them when it cannot execute them). Returns (problem, result, data
+    written).
+    """
+    config = config or SequenceConfig()
+    if config.solver not in SOLVERS:
+        raise ConfigError(f"unknown solver {config.solver!r}.", f"Use one of {', '.join(SOLVERS)}.")
+    stages = read_stages(out, ("precedence", "grasps"))
+    grasps = stages["grasps"]
+    for role, part, gid in exclude:
+        key = "assembling" if role == "assemble" else "holding"
+        entry = grasps["parts"][part]
+        entry[key] = [f for f in entry[key] if f["grasp"] != gid]
+    graph = PrecedenceGraph.from_json(stages["precedence"])
+    asm = _stage_assembly(grasps["assembly"], assembly)
+    base = grasps["workcell"].get("T_world_assembly")
+    T_world_asm = None if base is None else pose_from_json(base)
+    data = SequenceData.from_stages(
+        asm, graph, grasps, T_world_asm, config.max_assembling, config.max_holding
+    )
+    oracle = None
+    if config.stability_friction > 0:
+        oracle = StabilitySolver(
+            StabilityData.from_assembly(asm), friction=config.stability_friction
+        )
+    problem = sequence_problem(data, stability=oracle)
+    result = SOLVERS[config.solver]().solve(problem)
+    if result.status.value == "unsupported":
+        raise ConfigError(
+            f"solver {config.solver!r} cannot take this program: {result.message}.",
+            "Use --solver dp.",
+        )
+    if not result.success:
+        raise infeasible_error(result)
+    written = {
+        "format": "assemblyopt.sequence/1",
+        "created_by": __version__,
+        "assembly": grasps["assembly"],
+        "objective": {
+            "combination": "lexicographic",
+            "levels": [o.name for o in problem.objective.objectives],
+            "totals": [float(v) for v in result.cost],
+            "terms": dict(result.values),
+        },
+        "steps": _sequence_steps(problem, result.solution, grasps),
+        "solver": {"id": result.solver, "status": result.status.value, **result.stats},
+        "caps": {"assembling_grasps": config.max_assembling, "holding_grasps": config.max_holding},
+        "stability_friction": config.stability_friction if config.stability_friction > 0 else None,
+        "excluded_grasps": [list(e) for e in exclude],
+    }
+    write_json_atomic(out / "sequence.json", written)
+    return problem, result, written
+
+
+def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dict[str, Any]]:
+    """sequence.json's steps: grasps with their poses and apertures, per-step objectives."""
+    lex = problem.objective
+    cands = {p: {c["id"]: c for c in v["candidates"]} for p, v in grasps["parts"].items()}
+    feasible = {
+        role: {p: {f["grasp"]: f for f in v[role]} for p, v in grasps["parts"].items()}
+        for role in ("assembling", "holding")
+    }
+
+    def grasp(part: str, gid: int, role: str) -> dict[str, Any]:
+        return {
+            "id": gid,
+            "T_part_tcp": cands[part][gid]["T_part_tcp"],
+            "aperture_m": feasible[role][part][gid]["aperture_m"],
+        }
+
+    steps = []
+    assembled: frozenset[str] = frozenset()
+    prev = None
+    for s in plan.steps:
+        vector = [
+            sum(w * t.step_cost(assembled, prev, s) for w, t in level.terms())
+            for level in lex.objectives
+        ]
+        steps.append(
+            {
+                "part": s.part,
+                "assembling_grasp": grasp(s.part, s.grasp, "assembling"),
+                "held": s.held,
+                "holding_grasp": None if s.held is None else grasp(s.held, s.hold_grasp, "holding"),
+                "objective": vector,
+            }
+        )
+        assembled, prev = assembled | {s.part}, s
+    return steps
+
+
+# --- fixture -----------------------------------------------------------------------------
+
+
+def fixture_stage(
+    out: Path,
+    workcell_name: str | None = None,
+    config: FixtureConfig | None = None,
+    assembly: Assembly | None = None,
+    workcell: Workcell | None = None,
+) -> tuple[FixtureResult, dict[str, Any]]:
+    """Read sequence.json (and grasps.json for the workcell); write fixture.stl (mm),
+    pickup.json and fixture.png."""
+    stages = read_stages(out, ("sequence", "grasps"))
+    seq, grasps_data = stages["sequence"], stages["grasps"]
+    record = seq["assembly"]
+    asm = _stage_assembly(record, assembly)
+    name = workcell_name or workcell_name_of(grasps_data["workcell"])
+    workcell = workcell or load_workcell(name)
+    order = [s["part"] for s in seq["steps"]]
+    result = design_fixture(asm, workcell, order, assembling_grasps(seq), config)
+    mesh_mm = result.mesh.copy()
+    mesh_mm.apply_scale(1000.0)
+    write_bytes_atomic(out / "fixture.stl", mesh_mm.export(file_type="stl"))
+    data = {
+        "format": "assemblyopt.pickup/1",
+        "created_by": __version__,
+        "assembly": record,
+        "workcell": name,
+        "fixture_stl": "fixture.stl",
+        "stl_units": "mm",
+        "board_mm": list(result.board_mm),
+        "T_world_board": pose_to_json(result.T_world_board),
+        "maxrects_area_mm2": result.maxrects_area_mm2,
+        "cpsat_area_mm2": result.cpsat_area_mm2,
+        "material_volume_m3": float(result.mesh.volume),
+        "parts": {
+            p: {
+                "T_world_part": pose_to_json(pl.T_world_part),
+                "T_world_tcp": pose_to_json(pl.T_world_tcp),
+                "aperture_m": pl.aperture_m,
+                "rect_mm": list(pl.rect_mm),
+                "pocket_depth_m": pl.depth_m,
+            }
+            for p, pl in result.placements.items()
+        },
+        "order": order,
+        "stats": {k: v for k, v in result.stats.items()},
+    }
+    write_json_atomic(out / "pickup.json", data)
+    write_bytes_atomic(
+        out / "fixture.png", fixture_layout_png(result, f"{asm.name}: pickup fixture")
+    )
+    return result, data
+
+
+# --- motion ------------------------------------------------------------------------------
+
+
+def motion_stage(
+    out: Path,
+    config: MotionConfig | None = None,
+    progress: Progress | None = None,
+    assembly: Assembly | None = None,
+    workcell: Workcell | None = None,
+) -> tuple[list[Any], dict[str, Any]]:
+    """Read every earlier stage from ``out``, plan the motions, write plan.json.
+
+    Returns (trajectories, motion stats). Raises :class:`MotionError` when a step has no
+    motion (plan.json is then not written).
+    """
+    config = config or MotionConfig()
+    stages = read_stages(out, ("precedence", "grasps", "sequence", "pickup"))
+    seq, grasps, pickup = stages["sequence"], stages["grasps"], stages["pickup"]
+    asm = _stage_assembly(seq["assembly"], assembly)
+    workcell = workcell or load_workcell(workcell_name_of(grasps["workcell"]))
+    mesh = trimesh.load(out / pickup["fixture_stl"], file_type="stl", force="mesh")
+    mesh.apply_scale(0.001)
+    steps = steps_from_stages(seq, grasps)
+    poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
+    planner = MotionPlanner(asm, workcell, steps, poses, mesh, config, progress)
+    trajectories = planner.plan()
+    graph = PrecedenceGraph.from_json(stages["precedence"])
+    T_asm = workcell.T_world_assembly
+    data = {
+        "format": PLAN_FORMAT,
+        "seed": config.seed,
+        "created_by": __version__,
+        "assembly": {
+            **assembly_record(asm),
+            "parts": {
+                p: {
+                    "mesh": str(asm.part(p).source) if asm.part(p).source else f"{asm.source}#{p}",
+                    "T_world_goal": pose_to_json(T_asm),
+                    "mass": asm.part(p).mass.to_json(),
+                }
+                for p in asm.part_ids
+            },
+        },
+        "workcell": workcell_record(workcell),
+        "precedence": {
+            "tiers": [list(t) for t in graph.tiers],
+            "edges": [list(e) for e in graph.edges],
+            "edge_meaning": "[u, v]: v is removed before u (u is assembled before v)",
+            "paths": {
+                p: [pose_to_json(T_asm @ T) for T in graph.paths[p].poses] for p in graph.parts
+            },
+        },
+        "sequence": {"steps": seq["steps"]},
+        "objective": seq["objective"],
+        "fixture": {
+            "stl": pickup["fixture_stl"],
+            "units": pickup["stl_units"],
+            "parts": {p: {"T_world_part": v["T_world_part"]} for p, v in pickup["parts"].items()},
+        },
+        "validation": {
+            "max_joint_step_rad": config.max_joint_step_rad,
+            "max_tcp_step_m": config.max_tcp_step_m,
+            "contact_tolerance_m": 0.0005,
+            "grasp_tolerance_m": 0.001,
+            "grasp_tolerance_rad": 0.01,
+            "velocity_tolerance": 0.02,
+        },
+        "motion": {"config": dataclasses.asdict(config), "stats": planner.stats},
+        "trajectories": [t.to_json() for t in trajectories],
+    }
+    write_json_atomic(out / "plan.json", data)
+    return trajectories, planner.stats
