@@ -62,7 +62,7 @@ def main() -> None:
                 f"median {r['median_ms']:.2f} ms"
             )
     lines = [
-        "# IK on reachable random targets (tolerance 0.1 mm, 1 mrad; up to 9 seeds)",
+        "# IK on reachable random targets (tolerance 0.1 mm, 1 mrad; up to 9 initial guesses)",
         "",
         "| robot | solver | targets | success | median (ms) | p95 (ms) |",
         "|---|---|---|---|---|---|",

@@ -9,7 +9,10 @@ Modelled on cvxpy and Drake's MathematicalProgram:
   :class:`Lexicographic` orders several by priority;
 - a :class:`Problem` is immutable: ``problem + constraint``, ``problem + objective`` and
   :meth:`Problem.with_objective` return new problems;
-- solvers (in ``assemblyopt.solvers``) return a :class:`Result`.
+- solvers (in ``assemblyopt.solvers``) return a :class:`Result`;
+- every term declares what it can be lowered to (:meth:`Term.capabilities`, a small
+  vocabulary, :class:`Capability`, like Drake's program attributes); a solver takes the
+  terms whose capabilities it supports and explains, by name, why it refuses the others.
 
 A *candidate* is whatever the terms of a problem agree on (a sequence, a plan, a joint
 vector); the base classes do not look inside it.
@@ -19,24 +22,84 @@ from __future__ import annotations
 
 import enum
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 Candidate = Any
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+class Capability(enum.Enum):
+    """What a term can be lowered to, beyond its numeric :meth:`Term.evaluate`."""
+
+    #: a sum (objective) or check (constraint) over sequence steps, through
+    #: ``step_cost`` / ``step_residual`` of (parts assembled, previous step, step): DP
+    STEPWISE = "stepwise"
+    #: linear over the boolean variables of the sequence's CP-SAT model (``cpsat_terms`` for
+    #: objectives, ``add_to_cpsat`` for constraints)
+    CPSAT = "cpsat"
+    #: a frame's target pose for IK (``pose_target()``)
+    FRAME_POSE = "frame_pose"
+    #: a quadratic pull to a reference configuration (``posture()``)
+    POSTURE = "posture"
+    #: bounds on each joint value (``joint_bounds()``)
+    JOINT_BOX = "joint_box"
+
+
+def placeholder(method: F) -> F:
+    """Mark a base class's lowering method as not implemented (no capability)."""
+    method.__placeholder__ = True  # type: ignore[attr-defined]
+    return method
+
+
+def _owner(cls: type, name: str) -> type | None:
+    return next((k for k in cls.__mro__ if name in k.__dict__), None)
 
 
 class Term(ABC):
-    """Anything of a problem with a name that can be evaluated on a candidate."""
+    """Anything of a problem with a name that can be evaluated on a candidate.
+
+    ``LOWERINGS`` maps each capability a class may offer to the method that lowers the term
+    to it; ``MEANING`` names the methods that define what the term is. A lowering counts
+    only where it is implemented at least as deep in the class tree as the meaning, so a
+    subclass that changes ``step_cost`` does not inherit a lowering of its parent's cost.
+    """
 
     name: str
+    LOWERINGS: ClassVar[Mapping[Capability, str]] = {}
+    MEANING: ClassVar[tuple[str, ...]] = ("evaluate",)
 
     @abstractmethod
     def evaluate(self, candidate: Candidate) -> Any:
         """Numeric value of the term at ``candidate``."""
+
+    def capabilities(self) -> frozenset[Capability]:
+        """The capabilities this term's class implements (see the class docstring)."""
+        cls = type(self)
+        out = set()
+        for cap, method in self.LOWERINGS.items():
+            owner = _owner(cls, method)
+            if owner is None or getattr(owner.__dict__[method], "__placeholder__", False):
+                continue
+            meaning = [o for m in self.MEANING if (o := _owner(cls, m)) is not None]
+            if all(issubclass(owner, o) for o in meaning):
+                out.add(cap)
+        return frozenset(out)
+
+    def missing_lowering(self, capability: Capability) -> str:
+        """Why the term lacks ``capability``, in one phrase."""
+        method = self.LOWERINGS.get(capability)
+        if method is None:
+            return f"has no {capability.value} lowering"
+        owner = _owner(type(self), method)
+        if owner is not None and not getattr(owner.__dict__[method], "__placeholder__", False):
+            changed = [m for m in self.MEANING if _owner(type(self), m) is not owner]
+            return f"overrides {', '.join(changed)} but not {method} ({capability.value})"
+        return f"does not implement {method} ({capability.value})"
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r})"
@@ -53,9 +116,15 @@ class Constraint(Term):
     """
 
     sense: Literal["<=", "=="] = "<="
+    LOWERINGS: ClassVar[Mapping[Capability, str]] = {Capability.JOINT_BOX: "joint_bounds"}
 
     def __init__(self, name: str | None = None) -> None:
         self.name = name or type(self).__name__
+
+    @placeholder
+    def joint_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(lower, upper) per joint, if the constraint is a box on the joint values."""
+        raise NotImplementedError
 
     @abstractmethod
     def evaluate(self, candidate: Candidate) -> NDArray[np.float64]:
@@ -94,8 +163,23 @@ class Objective(Term):
     Compose with ``+`` (sum), scalar ``*`` (weight), unary ``-`` and :func:`Maximize`.
     """
 
+    LOWERINGS: ClassVar[Mapping[Capability, str]] = {
+        Capability.FRAME_POSE: "pose_target",
+        Capability.POSTURE: "posture",
+    }
+
     def __init__(self, name: str | None = None) -> None:
         self.name = name or type(self).__name__
+
+    @placeholder
+    def pose_target(self) -> Any:
+        """The frame, target pose and weights, if the objective is an IK pose task."""
+        raise NotImplementedError
+
+    @placeholder
+    def posture(self) -> tuple[NDArray[np.float64], float]:
+        """(reference configuration, weight), if the objective is a posture task."""
+        raise NotImplementedError
 
     @abstractmethod
     def evaluate(self, candidate: Candidate) -> float:

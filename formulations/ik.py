@@ -2,10 +2,15 @@
 
 A candidate is an arm joint vector ``q`` (the robot's ``arm_model`` order). Each term
 evaluates any ``q`` numerically with Pinocchio, so a solution from any backend can be
-checked the same way; the solvers in :mod:`assemblyopt.solvers.ik` lower these terms.
+checked the same way. The solvers in :mod:`assemblyopt.solvers.ik` take terms by
+capability: a frame's target pose (``pose_target()``), a posture (``posture()``) and joint
+bounds (``joint_bounds()``), so a user's term that offers one of them works in every
+backend.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -22,6 +27,21 @@ def pose_error(T_actual: Mat4, T_target: Mat4) -> tuple[float, float]:
     R = T_target[:3, :3].T @ T_actual[:3, :3]
     angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
     return dp, angle
+
+
+@dataclass(frozen=True)
+class PoseTarget:
+    """What an IK backend needs of a pose task: the frame, its target and the weights."""
+
+    robot: Robot
+    frame: str
+    T_target: Mat4
+    position_weight: float
+    orientation_weight: float
+
+    def errors(self, q: NDArray[np.float64]) -> tuple[float, float]:
+        """(position error m, orientation error rad) of the frame at ``q``."""
+        return pose_error(self.robot.fk(q, self.frame), self.T_target)
 
 
 class FramePoseTask(Objective):
@@ -45,7 +65,12 @@ class FramePoseTask(Objective):
         self.orientation_weight = orientation_weight
 
     def errors(self, q: NDArray[np.float64]) -> tuple[float, float]:
-        return pose_error(self.robot.fk(q, self.frame), self.T_target)
+        return self.pose_target().errors(q)
+
+    def pose_target(self) -> PoseTarget:
+        return PoseTarget(
+            self.robot, self.frame, self.T_target, self.position_weight, self.orientation_weight
+        )
 
     def evaluate(self, candidate: NDArray[np.float64]) -> float:
         T = self.robot.fk(candidate, self.frame)
@@ -68,6 +93,10 @@ class PostureTask(Objective):
         d = np.asarray(candidate, float) - self.q_ref
         return float(0.5 * self.weight * d @ d)
 
+    def posture(self) -> tuple[NDArray[np.float64], float]:
+        """(reference configuration, weight)."""
+        return self.q_ref, self.weight
+
 
 class JointLimits(Constraint):
     """``lower + margin <= q <= upper - margin`` (radians or metres per joint)."""
@@ -83,6 +112,9 @@ class JointLimits(Constraint):
     def evaluate(self, candidate: NDArray[np.float64]) -> NDArray[np.float64]:
         q = np.asarray(candidate, float)
         return np.concatenate([self.lower - q, q - self.upper])
+
+    def joint_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return self.lower, self.upper
 
     def labels(self, candidate: NDArray[np.float64]) -> list[str]:
         names = self.robot.joint_names
@@ -101,6 +133,9 @@ class JointStep(Constraint):
 
     def evaluate(self, candidate: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.abs(np.asarray(candidate, float) - self.q_prev) - self.max_step
+
+    def joint_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return self.q_prev - self.max_step, self.q_prev + self.max_step
 
 
 def ik_problem(

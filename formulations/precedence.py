@@ -1,77 +1,69 @@
 """C_prec: the precedence constraint of an assembly sequence (Eq. 3a).
 
-A candidate is an :class:`AssemblySequence`: the parts in insertion order and, optionally,
-the part the holding arm holds at each step. The constraint's residual has one entry per
-precedence edge and one per step:
+A candidate is a :class:`~assemblyopt.formulations.steps.SequencePlan` (for the order and
+holds alone: ``SequencePlan.of(order, held)``). Evaluated on a whole plan, the residual has
+one entry per precedence edge and, when the contacts are given, one per step:
 
 - edge ``[u, v]`` (u assembled before v): ``pos(u) - pos(v) + 1 <= 0``;
 - step ``i``: the number of pieces of the partial assembly (parts 1..i, connected through
   their contacts) that are anchored neither on the table (a part resting on it) nor by
   the holding arm (the held part) — must be 0.
 
+Step by step (the DP's view) the residual of a step is the number of its part's
+predecessors not yet assembled, plus its unanchored pieces. Both views agree on which plans
+are feasible. Without contacts (no anchoring) the constraint has a CP-SAT lowering.
 Stability under gravity is a separate constraint that composes with this one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import networkx as nx
 import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import ContactGraph
-from assemblyopt.errors import AssemblyOptError
-from assemblyopt.formulations.base import Constraint
+from assemblyopt.formulations.base import Capability
+from assemblyopt.formulations.steps import InvalidCandidate, SequencePlan, Step, StepConstraint
 from assemblyopt.precedence import PrecedenceGraph
 
-
-class InvalidCandidate(AssemblyOptError):
-    """A candidate that does not describe the assembly (missing or unknown parts)."""
+__all__ = ["InvalidCandidate", "PrecedenceConstraint", "orders_respecting"]
 
 
-@dataclass(frozen=True)
-class AssemblySequence:
-    """Insertion order of the parts, and what the holding arm holds at each step."""
+class PrecedenceConstraint(StepConstraint):
+    """Precedence respected and, with ``contacts``, every partial assembly anchored.
 
-    order: tuple[str, ...]
-    #: per step, the held part (None: nothing held); None means never holding
-    held: tuple[str | None, ...] | None = None
-
-    def __post_init__(self) -> None:
-        if self.held is not None and len(self.held) != len(self.order):
-            raise InvalidCandidate(
-                f"held has {len(self.held)} entries for {len(self.order)} steps.",
-                "Give one held part (or None) per step.",
-            )
-
-    def held_at(self, step: int) -> str | None:
-        return None if self.held is None else self.held[step]
-
-
-class PrecedenceConstraint(Constraint):
-    """Precedence edges respected and every partial assembly anchored (C_prec)."""
+    ``precedence``: a :class:`PrecedenceGraph`, or per part the parts that must be
+    assembled before it.
+    """
 
     def __init__(
         self,
-        graph: PrecedenceGraph,
-        contacts: ContactGraph,
-        resting_on_ground: Iterable[str],
-        connectivity: bool = True,
+        precedence: PrecedenceGraph | Mapping[str, Iterable[str]],
+        contacts: ContactGraph | None = None,
+        resting_on_ground: Iterable[str] = (),
         name: str = "C_prec",
     ) -> None:
         super().__init__(name)
-        self.graph = graph
-        self.contacts = contacts
+        if isinstance(precedence, PrecedenceGraph):
+            self.before = {p: frozenset(precedence.assembled_before(p)) for p in precedence.parts}
+            self.edges = [tuple(e) for e in precedence.edges]
+        else:
+            self.before = {p: frozenset(b) for p, b in precedence.items()}
+            self.edges = [(u, p) for p in sorted(self.before) for u in sorted(self.before[p])]
         self.ground = set(resting_on_ground)
-        self.connectivity = connectivity
-        self._contact_graph = contacts.to_networkx()
-        self._edges = list(graph.edges)
+        self.connectivity = contacts is not None
+        self._contact_graph = None if contacts is None else contacts.to_networkx()
 
-    def _positions(self, seq: AssemblySequence) -> dict[str, int]:
-        parts = set(self.graph.parts)
-        order = list(seq.order)
+    def capabilities(self) -> frozenset[Capability]:
+        caps = super().capabilities()
+        return caps - {Capability.CPSAT} if self.connectivity else caps
+
+    def _positions(self, plan: SequencePlan) -> dict[str, int]:
+        parts = set(self.before)
+        order = list(plan.order)
         unknown = sorted(set(order) - parts)
         missing = sorted(parts - set(order))
         dupes = sorted({p for p in order if order.count(p) > 1})
@@ -83,35 +75,40 @@ class PrecedenceConstraint(Constraint):
             )
         return {p: i for i, p in enumerate(order)}
 
-    def unanchored_pieces(self, seq: AssemblySequence, step: int) -> list[set[str]]:
-        """Pieces of the partial assembly after ``step`` with no table or arm anchor."""
-        present = list(seq.order[: step + 1])
-        held = seq.held_at(step)
-        sub = self._contact_graph.subgraph(present)
+    def unanchored_pieces(self, present: Iterable[str], held: str | None) -> list[set[str]]:
+        """Pieces of the parts ``present`` with no table or arm anchor."""
+        if self._contact_graph is None:
+            return []
+        sub = self._contact_graph.subgraph(list(present))
         return [
             set(c)
             for c in nx.connected_components(sub)
             if not (c & self.ground) and (held is None or held not in c)
         ]
 
-    def evaluate(self, candidate: AssemblySequence) -> NDArray[np.float64]:
-        pos = self._positions(candidate)
-        edge_res = [pos[u] - pos[v] + 1.0 for u, v in self._edges]
-        step_res = (
-            [float(len(self.unanchored_pieces(candidate, i))) for i in range(len(candidate.order))]
-            if self.connectivity
-            else []
-        )
-        return np.array(edge_res + step_res, dtype=float)
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        missing = len(self.before[step.part] - assembled)
+        return float(missing + len(self.unanchored_pieces(assembled | {step.part}, step.held)))
 
-    def labels(self, candidate: AssemblySequence) -> list[str]:
-        edges = [f"{u} before {v}" for u, v in self._edges]
-        steps = (
-            [f"step {i} ({p}) anchored" for i, p in enumerate(candidate.order)]
-            if self.connectivity
-            else []
-        )
-        return edges + steps
+    def add_to_cpsat(self, v: Any) -> None:
+        for p in v.parts:
+            for u in self.before[p]:
+                v.model.add(v.position(u) < v.position(p))
+
+    def evaluate(self, candidate: SequencePlan) -> NDArray[np.float64]:
+        pos = self._positions(candidate)
+        edge_res = [pos[u] - pos[v] + 1.0 for u, v in self.edges]
+        present: list[str] = []
+        step_res = []
+        for s in candidate.steps:
+            present.append(s.part)
+            step_res.append(float(len(self.unanchored_pieces(present, s.held))))
+        return np.array(edge_res + (step_res if self.connectivity else []), dtype=float)
+
+    def labels(self, candidate: SequencePlan) -> list[str]:
+        edges = [f"{u} before {v}" for u, v in self.edges]
+        steps = [f"step {i} ({p}) anchored" for i, p in enumerate(candidate.order)]
+        return edges + (steps if self.connectivity else [])
 
 
 def orders_respecting(graph: PrecedenceGraph) -> Sequence[tuple[str, ...]]:

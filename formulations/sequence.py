@@ -5,9 +5,11 @@ grasp, and at each step the part the holding arm holds (or none) with its grasp.
 (:class:`SequenceData`) comes from the precedence and grasp stages, or is built directly
 (small random instances in tests).
 
-Every objective is a sum of per-step terms (:class:`StepObjective`), so the dynamic
-programme in :mod:`assemblyopt.solvers.sequence` takes any user term of that kind; the
-CP-SAT solver needs a linear lowering and says so by name when a term has none.
+Every term is step-wise (:mod:`assemblyopt.formulations.steps`), so the dynamic programme
+in :mod:`assemblyopt.solvers.sequence` takes any user term of that kind. The built-in terms
+also lower themselves to the CP-SAT model (``add_to_cpsat``, ``cpsat_terms``); a user's
+subclass inherits that lowering unless it changes the term's meaning, and CP-SAT names any
+term it cannot take.
 """
 
 from __future__ import annotations
@@ -20,7 +22,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.errors import AssemblyOptError
-from assemblyopt.formulations.base import Constraint, Lexicographic, Maximize, Objective, Problem
+from assemblyopt.formulations.base import Constraint, Lexicographic, Maximize, Problem
+from assemblyopt.formulations.precedence import PrecedenceConstraint
+from assemblyopt.formulations.stability import StabilityConstraint, StabilityOracle
+from assemblyopt.formulations.steps import SequencePlan, Step, StepConstraint, StepObjective
 from assemblyopt.geometry import rotation_distance
 
 #: assembling grasps (lowest torque score) and holding grasps (most pad contacts) per part
@@ -172,70 +177,16 @@ def torque_score(
     return float(np.linalg.norm(tau) / len(G))
 
 
-# --- candidates ------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Step:
-    part: str
-    grasp: int
-    held: str | None = None
-    hold_grasp: int | None = None
-
-    @property
-    def hold(self) -> tuple[str, int] | None:
-        return None if self.held is None else (self.held, int(self.hold_grasp))  # type: ignore[arg-type]
-
-
-@dataclass(frozen=True)
-class SequencePlan:
-    steps: tuple[Step, ...]
-
-    @property
-    def order(self) -> tuple[str, ...]:
-        return tuple(s.part for s in self.steps)
-
-    def to_json(self) -> list[dict[str, Any]]:
-        return [
-            {"part": s.part, "grasp": s.grasp, "held": s.held, "hold_grasp": s.hold_grasp}
-            for s in self.steps
-        ]
-
-
 # --- constraints -----------------------------------------------------------------------
-
-
-class StepConstraint(Constraint):
-    """A constraint checked step by step: :meth:`step_residual` ≤ 0 for each step."""
-
-    def __init__(self, data: SequenceData, name: str | None = None) -> None:
-        super().__init__(name)
-        self.data = data
-
-    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
-        raise NotImplementedError
-
-    def evaluate(self, candidate: SequencePlan) -> NDArray[np.float64]:
-        out, assembled, prev = [], frozenset(), None
-        for s in candidate.steps:
-            out.append(self.step_residual(assembled, prev, s))
-            assembled, prev = assembled | {s.part}, s
-        return np.array(out, dtype=float)
-
-    def labels(self, candidate: SequencePlan) -> list[str]:
-        return [f"step {i} ({s.part})" for i, s in enumerate(candidate.steps)]
-
-
-class OrderRespectsPrecedence(StepConstraint):
-    """Every part's preceding parts are assembled before it (residual: how many are not)."""
-
-    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
-        return float(len(self.data.before[step.part] - assembled))
 
 
 class ValidGrasps(StepConstraint):
     """The assembling grasp is feasible with the parts present (conditional set), the held
     part is assembled and its grasp feasible, and the two grasps form a valid pair."""
+
+    def __init__(self, data: SequenceData, name: str | None = None) -> None:
+        super().__init__(name)
+        self.data = data
 
     def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
         d = self.data
@@ -257,45 +208,27 @@ class ValidGrasps(StepConstraint):
             bad += 1.0
         return bad
 
-
-class StandsUnderGravity(StepConstraint):
-    """After each insertion the partial assembly stands, with the step's held part fixed
-    (C_stab inside C_prec). ``oracle`` is anything with ``check(present, held)``, e.g.
-    :class:`assemblyopt.solvers.stability.StabilitySolver`."""
-
-    def __init__(self, data: SequenceData, oracle: Any, name: str | None = None) -> None:
-        super().__init__(data, name)
-        self.oracle = oracle
-
-    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
-        verdict = self.oracle.check(assembled | {step.part}, step.held)
-        return 0.0 if verdict.stable else 1.0
+    def add_to_cpsat(self, v: Any) -> None:
+        d, m = self.data, v.model
+        for p in v.parts:  # conditional collisions of the assembling grasps
+            for g in d.assembling.get(p, ()):
+                for r in sorted(g.collides_with):
+                    m.add_bool_or([v.uses(p, g.id).Not(), v.before(r, p).Not()])
+        for (k, q, gid), hold in v.holds.items():
+            g = d.holding_option(q, gid)
+            assert g is not None
+            m.add(v.position(q) <= k - 1).only_enforce_if(hold)
+            for r in sorted(g.collides_with):
+                m.add(v.position(r) >= k + 1).only_enforce_if(hold)
+            for p in v.parts:
+                if p == q:
+                    continue
+                pairs = sorted(d.pairs.get((p, q), frozenset()))
+                valid = [] if p in g.blocks else [v.uses(p, ga) for ga, gh in pairs if gh == gid]
+                m.add_bool_or([hold.Not(), v.at(p, k).Not(), *valid])
 
 
 # --- objectives ------------------------------------------------------------------------
-
-
-class StepObjective(Objective):
-    """An objective that is a sum over steps of :meth:`step_cost` (to minimise).
-
-    ``step_cost(assembled, prev, step)`` may use the parts assembled before the step, the
-    step itself and, of the previous step, only its hold (``prev.held``,
-    ``prev.hold_grasp``): that is the state of the dynamic programme.
-    """
-
-    def __init__(self, data: SequenceData, name: str | None = None) -> None:
-        super().__init__(name)
-        self.data = data
-
-    def step_cost(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
-        raise NotImplementedError
-
-    def evaluate(self, candidate: SequencePlan) -> float:
-        total, assembled, prev = 0.0, frozenset(), None
-        for s in candidate.steps:
-            total += self.step_cost(assembled, prev, s)
-            assembled, prev = assembled | {s.part}, s
-        return float(total)
 
 
 class SupportiveHolds(StepObjective):
@@ -303,6 +236,14 @@ class SupportiveHolds(StepObjective):
 
     def step_cost(self, assembled, prev, step) -> float:
         return float(step.held is not None and step.held in self.data.before[step.part])
+
+    def cpsat_terms(self, v: Any) -> list[tuple[float, Any]]:
+        return [
+            (1.0, v.conjunction([v.at(p, k), v.held(k, q)], f"supports[{k},{p},{q}]"))
+            for k in v.steps
+            for p in v.parts
+            for q in sorted(self.data.before[p])
+        ]
 
 
 class HoldSwitches(StepObjective):
@@ -314,12 +255,26 @@ class HoldSwitches(StepObjective):
             return 0.0
         return float(prev.hold != step.hold)
 
+    def cpsat_terms(self, v: Any) -> list[tuple[float, Any]]:
+        out = []
+        for k in v.steps[1:]:
+            switch = v.model.new_bool_var(f"switch[{k}]")
+            for (kk, q, gid), hold in v.holds.items():
+                if kk == k:  # any hold that is not the same at k-1 and k
+                    v.model.add(switch >= hold - v.holds[(k - 1, q, gid)])
+                    v.model.add(switch >= v.holds[(k - 1, q, gid)] - hold)
+            out.append((1.0, switch))
+        return out
+
 
 class AssemblingTorque(StepObjective):
     """f3: the torque score (Eq. 4) of each step's assembling grasp."""
 
     def step_cost(self, assembled, prev, step) -> float:
         return self.data.assembling_option(step.part, step.grasp).torque
+
+    def cpsat_terms(self, v: Any) -> list[tuple[float, Any]]:
+        return [(g.torque, v.uses(p, g.id)) for p in v.parts for g in self.data.assembling[p]]
 
 
 class HoldContactRotation(StepObjective):
@@ -332,6 +287,23 @@ class HoldContactRotation(StepObjective):
         a = self.data.assembling_option(step.part, step.grasp)
         h = self.data.holding_option(step.held, int(step.hold_grasp))  # type: ignore[arg-type]
         return h.contacts * rotation_distance(h.R_world_tcp, a.R_world_tcp)
+
+    def cpsat_terms(self, v: Any) -> list[tuple[float, Any]]:
+        out = []
+        for (k, q, gid), hold in v.holds.items():
+            gh = self.data.holding_option(q, gid)
+            assert gh is not None
+            for p in v.parts:
+                if p == q:
+                    continue
+                for ga in self.data.assembling.get(p, ()):
+                    c = gh.contacts * rotation_distance(gh.R_world_tcp, ga.R_world_tcp)
+                    if c == 0.0:
+                        continue
+                    lits = [hold, v.at(p, k), v.uses(p, ga.id)]
+                    name = f"hold_rotation[{k},{q},{gid},{p},{ga.id}]"
+                    out.append((c, v.conjunction(lits, name)))
+        return out
 
 
 def default_objective(data: SequenceData) -> Lexicographic:
@@ -347,15 +319,17 @@ def default_objective(data: SequenceData) -> Lexicographic:
     )
 
 
-def sequence_problem(data: SequenceData, objective: Any = None, stability: Any = None) -> Problem:
+def sequence_problem(
+    data: SequenceData, objective: Any = None, stability: StabilityOracle | None = None
+) -> Problem:
     """The sequence-grasp program with its standard constraints; with a ``stability``
     oracle, every partial assembly must also stand under gravity."""
     constraints: list[Constraint] = [
-        OrderRespectsPrecedence(data, "precedence"),
+        PrecedenceConstraint(data.before, name="precedence"),
         ValidGrasps(data, "grasps"),
     ]
     if stability is not None:
-        constraints.append(StandsUnderGravity(data, stability, "stability"))
+        constraints.append(StabilityConstraint(stability, "stability"))
     return Problem(default_objective(data) if objective is None else objective, tuple(constraints))
 
 
@@ -371,7 +345,6 @@ __all__: Sequence[str] = [
     "HoldContactRotation",
     "HoldSwitches",
     "InfeasibleSequence",
-    "OrderRespectsPrecedence",
     "SequenceData",
     "SequencePlan",
     "Step",

@@ -21,8 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly, surface_samples
-from assemblyopt.formulations.base import Constraint
-from assemblyopt.formulations.precedence import AssemblySequence
+from assemblyopt.formulations.steps import SequencePlan, Step, StepConstraint
 
 GRAVITY_M_S2 = 9.81
 #: Coulomb friction coefficient between parts (and with the table) unless one is given
@@ -132,7 +131,7 @@ class StabilityOracle(Protocol):
     def check(self, present: frozenset[str], held: str | None) -> StabilityVerdict: ...
 
 
-class StabilityConstraint(Constraint):
+class StabilityConstraint(StepConstraint):
     """Every partial assembly of a sequence stands under gravity (part of C_prec).
 
     Residual per step: 1 if the parts assembled so far, with the step's held part fixed,
@@ -143,13 +142,9 @@ class StabilityConstraint(Constraint):
         super().__init__(name)
         self.oracle = oracle
 
-    def evaluate(self, candidate: AssemblySequence) -> NDArray[np.float64]:
-        out = []
-        for i in range(len(candidate.order)):
-            present = frozenset(candidate.order[: i + 1])
-            verdict = self.oracle.check(present, candidate.held_at(i))
-            out.append(0.0 if verdict.stable else 1.0)
-        return np.array(out)
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        verdict = self.oracle.check(assembled | {step.part}, step.held)
+        return 0.0 if verdict.stable else 1.0
 
-    def labels(self, candidate: AssemblySequence) -> list[str]:
+    def labels(self, candidate: SequencePlan) -> list[str]:
         return [f"step {i} ({p}) stands" for i, p in enumerate(candidate.order)]

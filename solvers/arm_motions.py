@@ -151,7 +151,7 @@ class ArmMotions:
         self.config = c = config or MotionConfig()
         self.buffered = CollisionChecker(workcell.buffers_m)
         self.exact = CollisionChecker({})
-        self.ik = CasadiIK(random_seeds=6, seed=c.seed)
+        self.ik = CasadiIK(random_starts=6, seed=c.seed)
         self.T_world_asm = workcell.T_world_assembly
         self.table = BodyGroup.boxes({"table": ("table", workcell.table.size_m)})
         self.T_world_table = workcell.table.T_world_table[None]
@@ -501,16 +501,16 @@ class ArmMotions:
         return voxel_spheres(np.vstack(pts), vox) if pts else (np.zeros((0, 3)), np.zeros(0))
 
     def ik_free(
-        self, scene: ArmScene, T: Mat4, seeds: Sequence[NDArray], tries: int
+        self, scene: ArmScene, T: Mat4, guesses: Sequence[NDArray], tries: int
     ) -> tuple[list[NDArray], list[str]]:
-        """Distinct collision-free IK solutions at ``T`` (seeded first, then random), and
-        what the colliding solutions hit."""
+        """Distinct collision-free IK solutions at ``T`` (from the given initial guesses
+        first, then random ones), and what the colliding solutions hit."""
         out: list[NDArray] = []
         hits: list[str] = []
         rng = np.random.default_rng(self.config.seed)
         for k in range(tries):
-            start = list(seeds) if k == 0 else [scene.robot.random_q(rng)]
-            res = self.ik.solve_pose(scene.robot, T, seeds=start)
+            start = list(guesses) if k == 0 else [scene.robot.random_q(rng)]
+            res = self.ik.solve_pose(scene.robot, T, initial_guesses=start)
             if not res.success:
                 continue
             q = res.solution

@@ -197,7 +197,7 @@ class GraspPlanner:
         self.config = config or GraspConfig()
         self.checker = CollisionChecker(workcell.buffers_m)
         self.tight = CollisionChecker({})  # against the grasped part: contact is intended
-        self.ik = CasadiIK(random_seeds=4, seed=self.config.seed)
+        self.ik = CasadiIK(random_starts=4, seed=self.config.seed)
         ids = assembly.part_ids
         self.parts = BodyGroup(
             ids, ["part"] * len(ids), [assembly.part(p).collision_geometry for p in ids]
@@ -242,7 +242,7 @@ class GraspPlanner:
         hard: Sequence[str],
         soft: Sequence[str],
         apertures: Sequence[float],
-        seeds: Sequence[NDArray] | None,
+        initial_guesses: Sequence[NDArray] | None,
         q_prev: NDArray | None = None,
     ) -> tuple[NDArray | None, str, set[str]]:
         """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits)."""
@@ -258,10 +258,14 @@ class GraspPlanner:
             ):
                 return None, "gripper hits a preceding part", set()
         if q_prev is None:
-            res = self.ik.solve_pose(robot, T_tcp, seeds=seeds)
+            res = self.ik.solve_pose(robot, T_tcp, initial_guesses=initial_guesses)
         else:
             res = self.ik.solve_pose(
-                robot, T_tcp, seeds=[q_prev], q_prev=q_prev, max_step=self.config.max_joint_step_rad
+                robot,
+                T_tcp,
+                initial_guesses=[q_prev],
+                q_prev=q_prev,
+                max_step=self.config.max_joint_step_rad,
             )
         if not res.success:
             return None, "ik", set()
@@ -317,7 +321,9 @@ class GraspPlanner:
         soft_hits: set[str] = set()
         for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
             T = T_world_tcp @ make_pose(translation=(0.0, 0.0, -d))
-            res = self.ik.solve_pose(robot, T, seeds=[q], q_prev=q, max_step=c.max_joint_step_rad)
+            res = self.ik.solve_pose(
+                robot, T, initial_guesses=[q], q_prev=q, max_step=c.max_joint_step_rad
+            )
             if not res.success:
                 return None, "ik", set()
             q = res.solution

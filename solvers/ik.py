@@ -10,7 +10,8 @@
   ``log6``), the usual baseline.
 - :class:`PlacoIK`: placo's QP-based differential IK behind the same interface.
 
-All take several seeds (the given ones, the rest pose, then seeded random ones) and
+All start from several initial guesses (the given ones, the rest pose, then random ones
+drawn from ``seed``) and
 return a :class:`Result` whose solution is the joint vector.
 """
 
@@ -27,15 +28,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from assemblyopt.formulations.base import Problem, Result, Status
-from assemblyopt.formulations.ik import (
-    FramePoseTask,
-    JointLimits,
-    JointStep,
-    PostureTask,
-    ik_problem,
-    pose_error,
-)
+from assemblyopt.formulations.base import Capability, Problem, Result, Status, Term
+from assemblyopt.formulations.ik import PoseTarget, ik_problem, pose_error
 from assemblyopt.formulations.kinematics import CasadiKinematics
 from assemblyopt.geometry import Mat4
 from assemblyopt.robots import Robot
@@ -44,49 +38,43 @@ from assemblyopt.solvers.base import Solver
 
 @dataclass
 class _IKSpec:
-    robot: Robot
-    task: FramePoseTask
+    task: PoseTarget
     q_ref: NDArray[np.float64]
     posture_weight: float
     lower: NDArray[np.float64]
     upper: NDArray[np.float64]
 
+    @property
+    def robot(self) -> Robot:
+        return self.task.robot
 
-def _parse(problem: Problem) -> tuple[_IKSpec | None, list[str]]:
-    """Extract the supported terms; list the others as reasons."""
-    reasons: list[str] = []
-    tasks, postures = [], []
-    for term in problem.objective_leaves():
-        if isinstance(term, FramePoseTask):
-            tasks.append(term)
-        elif isinstance(term, PostureTask):
-            postures.append(term)
-        else:
-            reasons.append(f"objective {term.name!r} ({type(term).__name__}) has no IK lowering")
-    if len(tasks) != 1:
-        reasons.append(f"IK needs exactly one FramePoseTask, got {len(tasks)}")
-        return None, reasons
-    task = tasks[0]
+
+def _offering(terms: Sequence[Term], capability: Capability) -> list[Any]:
+    return [t for t in terms if capability in t.capabilities()]
+
+
+def _parse(problem: Problem) -> _IKSpec:
+    """The program as one pose target, a posture and joint bounds (every term offers one
+    of them: :meth:`_IKBase.unsupported` checked it)."""
+    leaves = problem.objective_leaves()
+    task = _offering(leaves, Capability.FRAME_POSE)[0].pose_target()
+    postures = [t.posture() for t in _offering(leaves, Capability.POSTURE)]
     robot = task.robot
     lower, upper = robot.lower_limits, robot.upper_limits
     for c in problem.constraints:
-        if isinstance(c, JointLimits):
-            lower, upper = np.maximum(lower, c.lower), np.minimum(upper, c.upper)
-        elif isinstance(c, JointStep):
-            lower = np.maximum(lower, c.q_prev - c.max_step)
-            upper = np.minimum(upper, c.q_prev + c.max_step)
-        else:
-            reasons.append(f"constraint {c.name!r} ({type(c).__name__}) has no IK lowering")
+        lo, hi = c.joint_bounds()  # type: ignore[attr-defined]
+        lower, upper = np.maximum(lower, lo), np.minimum(upper, hi)
     # a previous solution just outside the limit margin: keep the interval non-empty
     lower = np.minimum(lower, upper)
-    q_ref = postures[0].q_ref if postures else robot.rest_q
-    w = postures[0].weight if postures else 0.0
-    return _IKSpec(robot, task, q_ref, w, lower, upper), reasons
+    q_ref, w = postures[0] if postures else (robot.rest_q, 0.0)
+    return _IKSpec(task, q_ref, w, lower, upper)
 
 
-def _seeds(spec: _IKSpec, seeds: Sequence[NDArray] | None, n_random: int, rng_seed: int) -> list:
+def _initial_guesses(
+    spec: _IKSpec, given: Sequence[NDArray] | None, n_random: int, rng_seed: int
+) -> list[NDArray]:
     rng = np.random.default_rng(rng_seed)
-    out = [np.asarray(s, float) for s in (seeds or [])]
+    out = [np.asarray(s, float) for s in (given or [])]
     out.append(np.clip(spec.robot.rest_q, spec.lower, spec.upper))
     hi = np.maximum(np.minimum(spec.upper, np.pi), spec.lower)
     lo = np.minimum(np.maximum(spec.lower, -np.pi), hi)
@@ -97,29 +85,37 @@ def _seeds(spec: _IKSpec, seeds: Sequence[NDArray] | None, n_random: int, rng_se
 class _IKBase(Solver):
     """Shared seed loop and result building."""
 
+    constraint_capabilities = frozenset({Capability.JOINT_BOX})
+    objective_capabilities = frozenset({Capability.FRAME_POSE, Capability.POSTURE})
+
     def __init__(
         self,
         position_tol_m: float = 1e-4,
         orientation_tol_rad: float = 1e-3,
-        random_seeds: int = 8,
+        random_starts: int = 8,
         seed: int = 0,
     ) -> None:
         self.position_tol_m = position_tol_m
         self.orientation_tol_rad = orientation_tol_rad
-        self.random_seeds = random_seeds
+        self.random_starts = random_starts
         self.seed = seed
 
-    def unsupported(self, problem: Problem) -> list[str]:
-        return _parse(problem)[1]
+    def unsupported_structure(self, problem: Problem) -> list[str]:
+        n = len(_offering(problem.objective_leaves(), Capability.FRAME_POSE))
+        if n != 1:
+            return [f"IK needs exactly one FramePoseTask (a frame_pose term), got {n}"]
+        return []
 
-    def _solve(self, problem: Problem, seeds: Sequence[NDArray] | None = None, **_: Any) -> Result:
-        spec, _ = _parse(problem)
-        assert spec is not None
+    def _solve(
+        self, problem: Problem, initial_guesses: Sequence[NDArray] | None = None, **_: Any
+    ) -> Result:
+        spec = _parse(problem)
         t0 = time.perf_counter()
         iterations = 0
         best: tuple[float, NDArray] | None = None
         tried = 0
-        for k, q0 in enumerate(_seeds(spec, seeds, self.random_seeds, self.seed)):
+        guesses = _initial_guesses(spec, initial_guesses, self.random_starts, self.seed)
+        for k, q0 in enumerate(guesses):
             tried += 1
             q, its = self._from_seed(spec, q0)
             iterations += its
@@ -132,7 +128,7 @@ class _IKBase(Solver):
         assert best is not None
         return self._result(Status.INFEASIBLE, best[1], spec, t0, iterations, tried, None)
 
-    def _result(self, status, q, spec, t0, iterations, tried, seed_index) -> Result:
+    def _result(self, status, q, spec, t0, iterations, tried, start_index) -> Result:
         dp, dr = spec.task.errors(q)
         return Result(
             status=status,
@@ -143,8 +139,8 @@ class _IKBase(Solver):
             stats={
                 "seconds": time.perf_counter() - t0,
                 "iterations": iterations,
-                "seeds_tried": tried,
-                "seed_index": seed_index,
+                "starts_tried": tried,
+                "start_index": start_index,
                 "closest_q": q.tolist(),
             },
             message=""
@@ -159,13 +155,13 @@ class _IKBase(Solver):
         self,
         robot: Robot,
         T_target: Mat4,
-        seeds: Sequence[NDArray] | None = None,
+        initial_guesses: Sequence[NDArray] | None = None,
         q_prev: NDArray | None = None,
         max_step: float | None = None,
     ) -> Result:
         """Convenience: build :func:`ik_problem` for the TCP and solve it."""
         problem = ik_problem(robot, T_target, q_prev=q_prev, max_step=max_step)
-        return self.solve(problem, seeds=seeds)
+        return self.solve(problem, initial_guesses=initial_guesses)
 
 
 class CasadiIK(_IKBase):
@@ -415,7 +411,9 @@ def solve_along(
         if q_prev is None:
             res = ik.solve_pose(robot, T)
         else:
-            res = ik.solve_pose(robot, T, seeds=[q_prev], q_prev=q_prev, max_step=max_step_rad)
+            res = ik.solve_pose(
+                robot, T, initial_guesses=[q_prev], q_prev=q_prev, max_step=max_step_rad
+            )
         if not res.success:
             return None, i
         q_prev = res.solution

@@ -231,8 +231,8 @@ class MotionPlanner:
         probe = copy.copy(state)
         probe.aperture = {**state.aperture, "assemble": s.release_m}
         pick_scene = self.arms.scene(probe, "assemble", exact=True)
-        seeds = [s.q_path[-1], state.q["assemble"], robot.rest_q]
-        picks, hits = self.arms.ik_free(pick_scene, T_pick, seeds, c.pick_ik_tries)
+        guesses = [s.q_path[-1], state.q["assemble"], robot.rest_q]
+        picks, hits = self.arms.ik_free(pick_scene, T_pick, guesses, c.pick_ik_tries)
         T_pre = T_pick @ make_pose(translation=(0, 0, -c.approach_m))
         failure = "no collision-free IK at the pickup pose" + (
             f": {', '.join(sorted(set(hits)))}" if hits else ""

@@ -7,17 +7,19 @@
   memoised. The optimum of a lexicographic sum decomposes stage-wise because vector
   addition preserves the lexicographic order.
 - :class:`BruteForceSequencer`: enumerates every plan (tiny instances, for tests).
-- :class:`CpSatSequencer`: the same program in OR-Tools CP-SAT (see its docstring).
+- :class:`CpSatSequencer`: the same program in OR-Tools CP-SAT, each term lowering itself
+  to the model's variables (:class:`SequenceVariables`; see the docstrings).
 """
 
 from __future__ import annotations
 
 import itertools
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from dataclasses import replace
 from typing import Any
 
-from assemblyopt.formulations.base import Lexicographic, Problem, Result, Status
+from assemblyopt.formulations.base import Capability, Lexicographic, Problem, Result, Status
 from assemblyopt.formulations.sequence import (
     InfeasibleSequence,
     SequenceData,
@@ -27,6 +29,7 @@ from assemblyopt.formulations.sequence import (
     StepObjective,
     level_terms,
 )
+from assemblyopt.geometry import rotation_distance  # noqa: F401  (kept for user lowerings)
 from assemblyopt.solvers.base import Solver
 
 Cost = tuple[float, ...]
@@ -40,20 +43,14 @@ def _data_of(problem: Problem) -> SequenceData:
     raise ValueError("the problem has no term carrying SequenceData")
 
 
-def _step_unsupported(problem: Problem) -> list[str]:
-    reasons = [
-        f"constraint {c.name!r} ({type(c).__name__}) is not a StepConstraint"
-        for c in problem.constraints
-        if not isinstance(c, StepConstraint)
-    ]
-    reasons += [
-        f"objective {t.name!r} ({type(t).__name__}) is not a StepObjective"
-        for t in problem.objective_leaves()
-        if not isinstance(t, StepObjective)
-    ]
-    if problem.objective is None:
-        reasons.append("the problem has no objective")
-    return reasons
+class _StepwiseSolver(Solver):
+    """A solver that reads every term step by step (DP, brute force)."""
+
+    constraint_capabilities = frozenset({Capability.STEPWISE})
+    objective_capabilities = frozenset({Capability.STEPWISE})
+
+    def unsupported_structure(self, problem: Problem) -> list[str]:
+        return [] if problem.objective is not None else ["the problem has no objective"]
 
 
 class _StepModel:
@@ -63,7 +60,7 @@ class _StepModel:
         self.problem = problem
         self.data = _data_of(problem)
         self.levels = level_terms(problem.objective)
-        self.constraints = [c for c in problem.constraints if isinstance(c, StepConstraint)]
+        self.constraints: list[StepConstraint] = list(problem.constraints)  # type: ignore[arg-type]
         self.tol = tol
         self.lex = problem.objective if isinstance(problem.objective, Lexicographic) else None
 
@@ -113,16 +110,13 @@ def _result(
     return Result(Status.OPTIMAL, solver.id, plan, ev.objective, ev.objective_terms, stats, msg)
 
 
-class SequenceDP(Solver):
+class SequenceDP(_StepwiseSolver):
     """Exact dynamic programming over (assembled parts, current hold)."""
 
     id = "dp"
 
     def __init__(self, max_states: int = 2_000_000) -> None:
         self.max_states = max_states
-
-    def unsupported(self, problem: Problem) -> list[str]:
-        return _step_unsupported(problem)
 
     def _solve(self, problem: Problem, **_: Any) -> Result:
         t0 = time.perf_counter()
@@ -189,13 +183,10 @@ class SequenceDP(Solver):
         return _result(self, problem, SequencePlan(tuple(steps)), stats)
 
 
-class BruteForceSequencer(Solver):
+class BruteForceSequencer(_StepwiseSolver):
     """Every plan, enumerated (orders × grasps × holds): only for tiny instances."""
 
     id = "brute-force"
-
-    def unsupported(self, problem: Problem) -> list[str]:
-        return _step_unsupported(problem)
 
     def _solve(self, problem: Problem, **_: Any) -> Result:
         t0 = time.perf_counter()
@@ -227,219 +218,182 @@ class BruteForceSequencer(Solver):
         return _result(self, problem, None if best is None else best[1], stats)
 
 
+class SequenceVariables:
+    """The decision variables of the sequence program in a CP-SAT model, and the
+    vocabulary terms lower themselves with (``add_to_cpsat``, ``cpsat_terms``).
+
+    Booleans ``at(p, k)`` (part p at step k), ``uses(p, g)`` (its assembling grasp),
+    ``holds[(k, q, g)]`` (the hold at step k); each part has one step and one assembling
+    grasp, each step one part and at most one hold.
+    """
+
+    def __init__(self, data: SequenceData) -> None:
+        from ortools.sat.python import cp_model
+
+        self.data = data
+        self.model = m = cp_model.CpModel()
+        self.parts = list(data.parts)
+        self.steps = range(len(self.parts))
+        self._at = {(p, k): m.new_bool_var(f"at[{p},{k}]") for p in self.parts for k in self.steps}
+        self._uses = {
+            (p, g.id): m.new_bool_var(f"uses[{p},{g.id}]")
+            for p in self.parts
+            for g in data.assembling.get(p, ())
+        }
+        self.holds = {
+            (k, q, g.id): m.new_bool_var(f"holds[{k},{q},{g.id}]")
+            for k in self.steps
+            for q in self.parts
+            for g in data.holding.get(q, ())
+        }
+        self._position = {p: sum(k * self._at[(p, k)] for k in self.steps) for p in self.parts}
+        self._held = {
+            (k, q): sum(v for (kk, qq, _), v in self.holds.items() if kk == k and qq == q)
+            for k in self.steps
+            for q in self.parts
+        }
+        self._before: dict[tuple[str, str], Any] = {}
+        for p in self.parts:
+            m.add_exactly_one(self._at[(p, k)] for k in self.steps)
+            m.add_exactly_one(self._uses[(p, g.id)] for g in data.assembling.get(p, ()))
+        for k in self.steps:
+            m.add_exactly_one(self._at[(p, k)] for p in self.parts)
+            m.add_at_most_one(v for (kk, _, _), v in self.holds.items() if kk == k)
+
+    def at(self, part: str, step: int) -> Any:
+        return self._at[(part, step)]
+
+    def uses(self, part: str, grasp: int) -> Any:
+        return self._uses[(part, grasp)]
+
+    def position(self, part: str) -> Any:
+        """The step of ``part`` (a linear expression)."""
+        return self._position[part]
+
+    def held(self, step: int, part: str) -> Any:
+        """1 if ``part`` is held at ``step`` (a linear expression of the hold booleans)."""
+        return self._held[(step, part)]
+
+    def before(self, r: str, p: str) -> Any:
+        """A boolean that is true iff ``r`` is inserted before ``p``."""
+        if (r, p) not in self._before:
+            o = self.model.new_bool_var(f"before[{r},{p}]")
+            self.model.add(self._position[r] < self._position[p]).only_enforce_if(o)
+            self.model.add(self._position[r] > self._position[p]).only_enforce_if(~o)
+            self._before[(r, p)] = o
+        return self._before[(r, p)]
+
+    def conjunction(self, factors: Sequence[Any], name: str) -> Any:
+        """A boolean equal to the product of 0/1 ``factors`` (literals or sums of them)."""
+        y = self.model.new_bool_var(name)
+        for f in factors:
+            self.model.add(y <= f)
+        self.model.add(y >= sum(factors) - (len(factors) - 1))
+        return y
+
+    def decision_literals(self) -> list[Any]:
+        return [*self._at.values(), *self._uses.values(), *self.holds.values()]
+
+    def plan(self, solver: Any) -> SequencePlan:
+        """The plan of a solved model."""
+        steps = []
+        for k in self.steps:
+            p = next(p for p in self.parts if solver.value(self._at[(p, k)]))
+            g = next(g.id for g in self.data.assembling[p] if solver.value(self._uses[(p, g.id)]))
+            hold = next(
+                ((q, gid) for (kk, q, gid), v in self.holds.items() if kk == k and solver.value(v)),
+                None,
+            )
+            steps.append(Step(p, g, *(hold or (None, None))))
+        return SequencePlan(tuple(steps))
+
+
 class CpSatSequencer(Solver):
     """The sequence program in OR-Tools CP-SAT, lexicographic levels solved in order.
 
-    Booleans ``x[p,k]`` (part p at step k), ``a[p,g]`` (assembling grasp), ``h[k,q,g]``
-    (hold at step k); precedence on the positions; conditional collisions, blocking and
-    grasp pairs as implications; f1, f2 and f4 through product booleans. Each level is
-    minimised with the earlier levels fixed at their optimum. Each level's costs are scaled
-    to integers, its largest coefficient to ``scale`` (integral costs stay exact). Only the
-    built-in terms have a linear lowering; any other term is refused by name.
+    The decision variables are :class:`SequenceVariables`; every constraint adds itself
+    (``add_to_cpsat``) and every objective gives its linear form (``cpsat_terms``), so a
+    user's subclass of a built-in term works here too; a term without a lowering is refused
+    by name. Each level is minimised with the earlier levels fixed at their optimum; its
+    costs are scaled to integers, its largest coefficient to ``scale`` (integral costs
+    stay exact). Deterministic: ``workers`` search workers (default 1) and a budget in
+    CP-SAT's deterministic time, not wall seconds.
     """
 
     id = "cpsat"
-    LOWERED = ("SupportiveHolds", "HoldSwitches", "AssemblingTorque", "HoldContactRotation")
+    constraint_capabilities = frozenset({Capability.CPSAT})
+    objective_capabilities = frozenset({Capability.CPSAT})
+    alternative = "use SequenceDP"
 
-    def __init__(self, time_limit_s: float = 30.0, workers: int = 2, scale: float = 1e7) -> None:
-        self.time_limit_s = time_limit_s
+    def __init__(
+        self, deterministic_time: float = 30.0, workers: int = 1, scale: float = 1e7
+    ) -> None:
+        self.deterministic_time = deterministic_time
         self.workers = workers
         self.scale = scale
 
-    def unsupported(self, problem: Problem) -> list[str]:
-        from assemblyopt.formulations.sequence import OrderRespectsPrecedence, ValidGrasps
-
-        reasons = [
-            f"constraint {c.name!r} ({type(c).__name__}) has no CP-SAT lowering"
-            for c in problem.constraints
-            if not isinstance(c, OrderRespectsPrecedence | ValidGrasps)
-        ]
-        reasons += [
-            f"objective {t.name!r} ({type(t).__name__}) has no linear lowering for CP-SAT; "
-            "use SequenceDP"
-            for t in problem.objective_leaves()
-            if type(t).__name__ not in self.LOWERED
-        ]
-        if problem.objective is None:
-            reasons.append("the problem has no objective")
-        return reasons
+    def unsupported_structure(self, problem: Problem) -> list[str]:
+        return [] if problem.objective is not None else ["the problem has no objective"]
 
     def _solve(self, problem: Problem, **_: Any) -> Result:
         from ortools.sat.python import cp_model
 
         t0 = time.perf_counter()
-        d = _data_of(problem)
-        parts = list(d.parts)
-        n = len(parts)
-        m = cp_model.CpModel()
-        K = range(n)
-        x = {(p, k): m.NewBoolVar(f"x[{p},{k}]") for p in parts for k in K}
-        a = {
-            (p, g.id): m.NewBoolVar(f"a[{p},{g.id}]")
-            for p in parts
-            for g in d.assembling.get(p, ())
-        }
-        h = {
-            (k, q, g.id): m.NewBoolVar(f"h[{k},{q},{g.id}]")
-            for k in K
-            for q in parts
-            for g in d.holding.get(q, ())
-        }
-        pos = {p: sum(k * x[(p, k)] for k in K) for p in parts}
-        for p in parts:
-            m.AddExactlyOne(x[(p, k)] for k in K)
-            options = [a[(p, g.id)] for g in d.assembling.get(p, ())]
-            if not options:
-                return _result(
-                    self, problem, None, {"seconds": 0.0}, f"no assembling grasp for {p}"
-                )
-            m.AddExactlyOne(options)
-            for u in d.before[p]:
-                m.Add(pos[u] < pos[p])
-        for k in K:
-            m.AddExactlyOne(x[(p, k)] for p in parts)
-            m.AddAtMostOne(v for (kk, _, _), v in h.items() if kk == k)
-        order: dict[tuple[str, str], Any] = {}
-
-        def before_lit(r: str, p: str):
-            if (r, p) not in order:
-                o = m.NewBoolVar(f"o[{r}<{p}]")
-                m.Add(pos[r] < pos[p]).OnlyEnforceIf(o)
-                m.Add(pos[r] > pos[p]).OnlyEnforceIf(o.Not())
-                order[(r, p)] = o
-            return order[(r, p)]
-
-        for p in parts:
-            for g in d.assembling.get(p, ()):
-                for r in g.collides_with:
-                    m.AddBoolOr([a[(p, g.id)].Not(), before_lit(r, p).Not()])
-        for (k, q, gid), v in h.items():
-            g = d.holding_option(q, gid)
-            assert g is not None
-            m.Add(pos[q] <= k - 1).OnlyEnforceIf(v)
-            for r in g.collides_with:
-                m.Add(pos[r] >= k + 1).OnlyEnforceIf(v)
-            for p in parts:
-                if p == q:
-                    continue
-                if p in g.blocks:
-                    m.AddBoolOr([v.Not(), x[(p, k)].Not()])
-                    continue
-                valid = [
-                    a[(p, ga)]
-                    for ga, gh in d.pairs.get((p, q), frozenset())
-                    if gh == gid and (p, ga) in a
-                ]
-                if valid:
-                    m.AddBoolOr([v.Not(), x[(p, k)].Not(), *valid])
-                else:
-                    m.AddBoolOr([v.Not(), x[(p, k)].Not()])
-        held_q = {
-            (k, q): sum(v for (kk, qq, _), v in h.items() if kk == k and qq == q)
-            for k in K
-            for q in parts
-        }
-        cache: dict[str, list[tuple[float, Any]]] = {}
-
-        def lowered(term: StepObjective) -> list[tuple[float, Any]]:
-            """The term as (float coefficient, boolean) pairs."""
-            name = type(term).__name__
-            if name in cache:
-                return cache[name]
-            pairs: list[tuple[float, Any]] = []
-            if name == "AssemblingTorque":
-                pairs = [(g.torque, a[(p, g.id)]) for p in parts for g in d.assembling[p]]
-            elif name == "SupportiveHolds":
-                for k in K:
-                    for p in parts:
-                        for q in d.before[p]:
-                            y = m.NewBoolVar("")
-                            m.Add(y <= x[(p, k)])
-                            m.Add(y <= held_q[(k, q)])
-                            m.Add(y >= x[(p, k)] + held_q[(k, q)] - 1)
-                            pairs.append((1.0, y))
-            elif name == "HoldSwitches":
-                for k in range(1, n):
-                    sw = m.NewBoolVar(f"switch[{k}]")
-                    for (kk, q, gid), v in h.items():
-                        if kk == k:  # any hold that is not the same at k-1 and k
-                            m.Add(sw >= v - h[(k - 1, q, gid)])
-                            m.Add(sw >= h[(k - 1, q, gid)] - v)
-                    pairs.append((1.0, sw))
-            else:  # HoldContactRotation
-                from assemblyopt.geometry import rotation_distance
-
-                for (k, q, gid), v in h.items():
-                    gh = d.holding_option(q, gid)
-                    assert gh is not None
-                    for p in parts:
-                        if p == q:
-                            continue
-                        for ga in d.assembling.get(p, ()):
-                            c = gh.contacts * rotation_distance(gh.R_world_tcp, ga.R_world_tcp)
-                            if c == 0.0:
-                                continue
-                            z = m.NewBoolVar("")
-                            m.Add(z <= v)
-                            m.Add(z <= x[(p, k)])
-                            m.Add(z <= a[(p, ga.id)])
-                            m.Add(z >= v + x[(p, k)] + a[(p, ga.id)] - 2)
-                            pairs.append((c, z))
-            cache[name] = pairs
-            return pairs
-
-        levels = level_terms(problem.objective)
+        data = _data_of(problem)
+        empty = [p for p in data.parts if not data.assembling.get(p)]
+        if empty:
+            msg = f"no assembling grasp for {empty[0]}"
+            return _result(self, problem, None, {"seconds": 0.0}, msg)
+        v = SequenceVariables(data)
+        for c in problem.constraints:
+            c.add_to_cpsat(v)  # type: ignore[attr-defined]
         solver = cp_model.CpSolver()
         solver.parameters.num_workers = self.workers
-        solver.parameters.max_time_in_seconds = self.time_limit_s
-        status_names = []
-        optimal = True
-        for level in levels:
-            weighted = [(w * c, v) for w, t in level for c, v in lowered(t)]
-            # integer coefficients: the largest maps to `scale`, integral costs stay exact
-            biggest = max((abs(c) for c, _ in weighted), default=0.0)
-            integral = all(float(c).is_integer() for c, _ in weighted)
-            factor = 1.0 if integral or biggest == 0.0 else self.scale / biggest
-            obj = sum(round(factor * c) * v for c, v in weighted)
-            m.Minimize(obj)
-            status = solver.Solve(m)
-            status_names.append(solver.StatusName(status))
+        solver.parameters.max_deterministic_time = self.deterministic_time
+        statuses, optimal = [], True
+        for level in level_terms(problem.objective):
+            status = self._minimise_level(v, solver, level)
+            statuses.append(solver.status_name(status))
             if status not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
-                stats = {"seconds": time.perf_counter() - t0, "levels": status_names}
-                return _result(self, problem, None, stats, f"CP-SAT: {solver.StatusName(status)}")
+                stats = {"seconds": time.perf_counter() - t0, "levels": statuses}
+                return _result(self, problem, None, stats, f"CP-SAT: {statuses[-1]}")
             optimal &= status == cp_model.OPTIMAL
-            value = round(solver.ObjectiveValue())
-            m.Add(obj <= value)  # keep this level's optimum while optimising the next
-            hint_vars = list(x.values()) + list(a.values()) + list(h.values())
-            m.ClearHints()
-            for var in hint_vars:
-                m.AddHint(var, solver.Value(var))
-        steps = []
-        for k in K:
-            p = next(p for p in parts if solver.Value(x[(p, k)]))
-            g = next(g.id for g in d.assembling[p] if solver.Value(a[(p, g.id)]))
-            hold = next(
-                ((q, gid) for (kk, q, gid), v in h.items() if kk == k and solver.Value(v)), None
-            )
-            steps.append(Step(p, g, *(hold or (None, None))))
         stats = {
             "seconds": time.perf_counter() - t0,
-            "levels": status_names,
-            "variables": len(m.Proto().variables),
-            "constraints": len(m.Proto().constraints),
+            "levels": statuses,
+            "variables": len(v.model.proto.variables),
+            "constraints": len(v.model.proto.constraints),
         }
-        res = _result(self, problem, SequencePlan(tuple(steps)), stats)
+        res = _result(self, problem, v.plan(solver), stats)
         if not optimal:
-            res = Result(
-                Status.FEASIBLE,
-                res.solver,
-                res.solution,
-                res.cost,
-                res.values,
-                res.stats,
-                "time limit",
-            )
+            res = replace(res, status=Status.FEASIBLE, message="deterministic time limit")
         return res
+
+    def _minimise_level(
+        self, v: SequenceVariables, solver: Any, level: list[tuple[float, StepObjective]]
+    ) -> Any:
+        """Minimise one lexicographic level, then keep its optimum as a constraint and the
+        solution as the hint of the next level."""
+        weighted = [(w * c, lit) for w, t in level for c, lit in t.cpsat_terms(v)]
+        # integer coefficients: the largest maps to `scale`, integral costs stay exact
+        biggest = max((abs(c) for c, _ in weighted), default=0.0)
+        integral = all(float(c).is_integer() for c, _ in weighted)
+        factor = 1.0 if integral or biggest == 0.0 else self.scale / biggest
+        objective = sum(round(factor * c) * lit for c, lit in weighted)
+        v.model.minimize(objective)
+        status = solver.solve(v.model)
+        if status in _ok_statuses():
+            v.model.add(objective <= round(solver.objective_value))
+            v.model.clear_hints()
+            for lit in v.decision_literals():
+                v.model.add_hint(lit, solver.value(lit))
+        return status
+
+
+def _ok_statuses() -> tuple[Any, ...]:
+    from ortools.sat.python import cp_model
+
+    return (cp_model.OPTIMAL, cp_model.FEASIBLE)
 
 
 #: the sequence solvers by the name the CLI and the pipeline's SequenceConfig use
@@ -455,4 +409,11 @@ def infeasible_error(result: Result) -> InfeasibleSequence:
     )
 
 
-__all__ = ["SOLVERS", "BruteForceSequencer", "CpSatSequencer", "SequenceDP", "infeasible_error"]
+__all__ = [
+    "SOLVERS",
+    "BruteForceSequencer",
+    "CpSatSequencer",
+    "SequenceDP",
+    "SequenceVariables",
+    "infeasible_error",
+]

@@ -139,7 +139,7 @@ def test_cli_grasps_writes_schema_valid_json(tmp_path, capsys):
     seq = json.loads((tmp_path / "sequence.json").read_text())
     assert seq["stability_friction"] == 0.5
     assert main(["sequence", str(tmp_path), "--stability", "0.5", "--solver", "cpsat"]) == 1
-    assert "StandsUnderGravity" in capsys.readouterr().err
+    assert "StabilityConstraint" in capsys.readouterr().err
     assert main(["sequence", str(tmp_path)]) == 0
     seq = json.loads((tmp_path / "sequence.json").read_text())
     order = [s["part"] for s in seq["steps"]]

@@ -39,8 +39,8 @@ def test_ipopt_and_lm_agree_from_the_same_seed():
             q_true = robot.rest_q + rng.normal(0, 0.3, robot.dof)
             T = robot.fk(q_true)
             seed = q_true + rng.normal(0, 0.05, robot.dof)
-            a = CasadiIK(random_seeds=0).solve_pose(robot, T, seeds=[seed])
-            b = IpoptIK(random_seeds=0).solve_pose(robot, T, seeds=[seed])
+            a = CasadiIK(random_starts=0).solve_pose(robot, T, initial_guesses=[seed])
+            b = IpoptIK(random_starts=0).solve_pose(robot, T, initial_guesses=[seed])
             assert a.success and b.success
             assert pose_error(robot.fk(a.solution), robot.fk(b.solution))[0] < 2e-4
             if robot.dof == 6:
@@ -56,7 +56,7 @@ def test_dls_baseline_and_unreachable_target(dual_panda):
     assert DampedLeastSquaresIK().solve_pose(robot, T).success
     far = T.copy()
     far[:3, 3] += [3.0, 0.0, 0.0]  # 3 m away: out of reach
-    res = CasadiIK(random_seeds=2).solve_pose(robot, far)
+    res = CasadiIK(random_starts=2).solve_pose(robot, far)
     assert res.status is Status.INFEASIBLE and res.solution is None
     assert res.values["position_error_m"] > 1.0
 
@@ -88,6 +88,39 @@ def test_unsupported_term_is_named(dual_panda):
     res = CasadiIK().solve(problem)
     assert res.status is Status.UNSUPPORTED and "elbow_up" in res.message
     assert "FramePoseTask" in CasadiIK().solve(Problem(Elbow("only"))).message
+
+
+def test_user_terms_with_an_ik_capability_work_in_every_backend(dual_panda):
+    """A term lowers itself: a user's bound on one joint (joint_bounds) is honoured by
+    every IK backend, and a subclass of JointLimits that changes evaluate is refused."""
+    from assemblyopt.formulations.base import Constraint
+
+    robot = dual_panda.robot("assemble")
+
+    class ElbowAbove(Constraint):  # q[3] >= -1.0
+        def evaluate(self, q):
+            return np.array([-1.0 - q[3]])
+
+        def joint_bounds(self):
+            lo = np.full(robot.dof, -np.inf)
+            lo[3] = -1.0
+            return lo, np.full(robot.dof, np.inf)
+
+    q_goal = robot.rest_q.copy()
+    q_goal[3] = -0.6
+    T = robot.fk(q_goal)
+    problem = ik_problem(robot, T) + ElbowAbove("elbow_above")
+    for ik in (CasadiIK(), IpoptIK(), DampedLeastSquaresIK(), PlacoIK()):
+        res = ik.solve(problem, initial_guesses=[robot.rest_q])
+        assert res.success, ik.id
+        assert problem.evaluate(res.solution).violations["elbow_above"] <= 1e-9
+
+    class Stricter(JointLimits):
+        def evaluate(self, q):
+            return super().evaluate(q) + 0.1
+
+    refused = CasadiIK().solve(ik_problem(robot, T) + Stricter(robot, name="stricter"))
+    assert refused.status is Status.UNSUPPORTED and "stricter" in refused.message
 
 
 def test_lm_residual_jacobian_matches_finite_differences():
@@ -123,9 +156,9 @@ def test_placo_backend_agrees_with_casadi(name):
         q_true = robot.rest_q + rng.normal(0, 0.3, robot.dof)
         T = robot.fk(q_true)
         seed = q_true + rng.normal(0, 0.03, robot.dof)
-        a = CasadiIK(random_seeds=0).solve_pose(robot, T, seeds=[seed])
-        b = PlacoIK(random_seeds=2).solve_pose(robot, T, seeds=[seed])
+        a = CasadiIK(random_starts=0).solve_pose(robot, T, initial_guesses=[seed])
+        b = PlacoIK(random_starts=2).solve_pose(robot, T, initial_guesses=[seed])
         assert a.success and b.success
         assert pose_error(robot.fk(b.solution), T)[0] <= 1e-4
-        if robot.dof == 6 and b.stats["seed_index"] == 0:
+        if robot.dof == 6 and b.stats["start_index"] == 0:
             assert np.max(np.abs(a.solution - b.solution)) < 1e-3

@@ -14,11 +14,11 @@ from assemblyopt.cli import main
 from assemblyopt.collision import densify_path
 from assemblyopt.errors import DisassemblyError
 from assemblyopt.formulations.precedence import (
-    AssemblySequence,
     InvalidCandidate,
     PrecedenceConstraint,
     orders_respecting,
 )
+from assemblyopt.formulations.steps import SequencePlan
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.solvers.disassembly import DisassemblyConfig, DisassemblyPlanner
 from assemblyopt.solvers.precedence import plan_precedence
@@ -177,18 +177,18 @@ def test_c_prec_checks_edges_and_anchoring(shelf_frame):
     c = PrecedenceConstraint(graph, shelf_frame.contacts, shelf_frame.resting_on_ground())
     orders = orders_respecting(graph)
     assert orders and all(graph.is_valid_order(o) for o in orders)
-    good = AssemblySequence(orders[0])
+    good = SequencePlan.of(orders[0])
     assert c.is_satisfied(good)
     # pins before the shelf break the edges, and a pin alone is anchored by nothing
-    bad = AssemblySequence(("pin_left", *[p for p in orders[0] if p != "pin_left"]))
+    bad = SequencePlan.of(("pin_left", *[p for p in orders[0] if p != "pin_left"]))
     lines = c.explain(bad)
     assert any("shelf before pin_left" in line for line in lines)
     assert any("step 0 (pin_left) anchored" in line for line in lines)
     # held by the holding arm, the lone pin is anchored
-    held = AssemblySequence(bad.order, held=("pin_left",) + (None,) * (len(bad.order) - 1))
+    held = SequencePlan.of(bad.order, held=("pin_left",) + (None,) * (len(bad.order) - 1))
     assert not any("step 0" in line for line in c.explain(held))
     with pytest.raises(InvalidCandidate, match="missing"):
-        c.evaluate(AssemblySequence(("base",)))
+        c.evaluate(SequencePlan.of(("base",)))
 
 
 @pytest.mark.shared

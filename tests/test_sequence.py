@@ -176,3 +176,47 @@ def test_stability_constraint_plugs_into_the_dp():
             assert np.allclose(dp.cost, bf.cost)
     refused = CpSatSequencer().solve(sequence_problem(data, stability=NeedsHolding()))
     assert refused.status is Status.UNSUPPORTED and "stability" in refused.message
+
+
+def test_subclass_of_a_built_in_term_keeps_its_cpsat_lowering_unless_it_changes_the_cost():
+    """Terms lower themselves: a renamed subclass works in CP-SAT as its parent does; one
+    that redefines step_cost is refused by name (its parent's lowering would be wrong)."""
+    from assemblyopt.formulations.base import Capability
+    from assemblyopt.formulations.sequence import AssemblingTorque, HoldSwitches
+
+    class MyTorque(AssemblingTorque):
+        """The user's own f3 (same cost, another class)."""
+
+    class SquaredTorque(AssemblingTorque):
+        def step_cost(self, assembled, prev, step):
+            return super().step_cost(assembled, prev, step) ** 2
+
+    assert Capability.CPSAT in MyTorque(None).capabilities()
+    assert SquaredTorque(None).capabilities() == {Capability.STEPWISE}
+    for seed in range(4):
+        data = random_instance(seed)
+        lex = Lexicographic([MyTorque(data, "mine"), HoldSwitches(data, "f2")])
+        dp = SequenceDP().solve(sequence_problem(data, lex))
+        cp = CpSatSequencer().solve(sequence_problem(data, lex))
+        assert cp.success == dp.success
+        if dp.success:
+            assert np.allclose(cp.cost, dp.cost, atol=1e-5)
+    refused = CpSatSequencer().solve(sequence_problem(data, SquaredTorque(data, "sq")))
+    assert refused.status is Status.UNSUPPORTED
+    assert (
+        "'sq'" in refused.message and "overrides step_cost but not cpsat_terms" in refused.message
+    )
+
+
+def test_precedence_step_residuals_agree_with_the_edge_residuals():
+    """The DP's step view and the whole-plan edge view of C_prec accept the same orders."""
+    from assemblyopt.formulations.precedence import PrecedenceConstraint
+    from assemblyopt.formulations.steps import SequencePlan, walk
+
+    for seed in range(6):
+        data = random_instance(seed, n_parts=4)
+        c = PrecedenceConstraint(data.before)
+        for order in itertools.permutations(data.parts):
+            plan = SequencePlan.of(order)
+            by_steps = all(c.step_residual(*state) <= 0 for state in walk(plan))
+            assert by_steps == c.is_satisfied(plan)

@@ -5,13 +5,13 @@ import pytest
 import trimesh
 
 from assemblyopt.assembly import Assembly
-from assemblyopt.formulations.precedence import AssemblySequence
 from assemblyopt.formulations.stability import (
     StabilityConstraint,
     StabilityData,
     farthest_point_indices,
     support_points,
 )
+from assemblyopt.formulations.steps import SequencePlan
 from assemblyopt.geometry import make_pose, rot_y
 from assemblyopt.solvers.stability import StabilitySolver
 
@@ -118,11 +118,11 @@ def test_cached_and_reused_problems(shelf_frame):
 def test_c_prec_stability_term(shelf_frame):
     solver = StabilitySolver(StabilityData.from_assembly(shelf_frame))
     c = StabilityConstraint(solver)
-    good = AssemblySequence(
+    good = SequencePlan.of(
         ("base", "upright_left", "upright_right", "shelf", "pin_left", "pin_right", "top")
     )
     assert c.is_satisfied(good)
-    bad = AssemblySequence(("top", *[p for p in good.order if p != "top"]))
+    bad = SequencePlan.of(("top", *[p for p in good.order if p != "top"]))
     assert c.explain(bad)[0].startswith("C_stab[step 0 (top) stands]")
 
 
