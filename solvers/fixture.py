@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from scipy.spatial import ConvexHull, Delaunay
 
 from assemblyopt.assembly import Assembly, surface_samples
+from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.geometry import Mat4, make_pose, rot_z
@@ -311,6 +312,20 @@ def finger_sweeps(
 # --- the whole design --------------------------------------------------------------------
 
 
+@dataclass
+class _Layout:
+    """The board and the pickup pose of every part on it."""
+
+    placements: dict[str, Placement]
+    board_mm: tuple[int, int]
+    T_world_board: Mat4
+    maxrects_area_mm2: int
+    #: rounds of packing, rectangle growth (m) and lift (m) per part
+    rounds: int
+    grown_m: dict[str, float]
+    lift_m: dict[str, float]
+
+
 def design_fixture(
     assembly: Assembly,
     workcell: Workcell,
@@ -321,19 +336,49 @@ def design_fixture(
     """Fixture for parts picked in ``order`` with ``grasps[part] = (T_part_tcp, aperture)``."""
     c = config or FixtureConfig()
     t0 = time.perf_counter()
-    robot = workcell.robot("assemble")
-    region = workcell.fixture_region
-    max_w = int((region.x_range_m[1] - region.x_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
-    max_h = int((region.y_range_m[1] - region.y_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
+    layout = plan_layout(assembly, workcell, order, grasps, c)
+    mesh = mold(assembly, workcell.robot("assemble"), order, layout, c)
+    return FixtureResult(
+        placements=layout.placements,
+        board_mm=layout.board_mm,
+        T_world_board=layout.T_world_board,
+        maxrects_area_mm2=layout.maxrects_area_mm2,
+        cpsat_area_mm2=layout.board_mm[0] * layout.board_mm[1],
+        mesh=mesh,
+        stats={
+            "seconds": time.perf_counter() - t0,
+            "rounds": layout.rounds,
+            "grown_m": layout.grown_m,
+            "lift_m": layout.lift_m,
+            "gripper_clear_of_fixture": gripper_clearance(workcell, layout.placements, mesh),
+        },
+    )
+
+
+def _footprints(
+    assembly: Assembly, order: list[str], grasps: dict[str, tuple[Mat4, float]], yaw_steps: int
+) -> tuple[dict[str, Mat4], dict[str, tuple[NDArray, NDArray]]]:
+    """Per part its pickup rotation and the (min, max) corners of its rotated vertices."""
     rot: dict[str, Mat4] = {}
     foot: dict[str, tuple[NDArray, NDArray]] = {}
     for p in order:
-        R, _ = pickup_rotation(assembly, p, grasps[p][0], c.yaw_steps)
+        R, _ = pickup_rotation(assembly, p, grasps[p][0], yaw_steps)
         rot[p] = R
         V = np.asarray(assembly.part(p).mesh.vertices) @ R[:3, :3].T
         foot[p] = (V.min(0), V.max(0))
-    # raise parts whose pickup grasp reaches below their lowest point, so that the fingers
-    # clear the table (the mold below them is cut away by the finger sweeps)
+    return rot, foot
+
+
+def _lifts(
+    robot: Robot,
+    order: list[str],
+    grasps: dict[str, tuple[Mat4, float]],
+    rot: dict[str, Mat4],
+    foot: dict[str, tuple[NDArray, NDArray]],
+    c: FixtureConfig,
+) -> dict[str, float]:
+    """How far each part is raised so that its pickup fingers clear the table (the mold
+    below them is cut away by the finger sweeps)."""
     lift: dict[str, float] = {}
     for p in order:
         T_part = make_pose(rot[p][:3, :3], (0.0, 0.0, -float(foot[p][0][2])))
@@ -342,14 +387,30 @@ def design_fixture(
             gripper_lowest_z(robot, T_tcp, ap) for ap in (grasps[p][1], grasps[p][1] * 1.1)
         )
         lift[p] = max(0.0, c.table_clearance_m - c.base_m - z_grip)
+    return lift
+
+
+def plan_layout(
+    assembly: Assembly,
+    workcell: Workcell,
+    order: list[str],
+    grasps: dict[str, tuple[Mat4, float]],
+    c: FixtureConfig,
+) -> _Layout:
+    """Pack the footprints (MaxRects, then CP-SAT) and grow the rectangles of parts whose
+    pickup gripper hits a part still on the board, until none does."""
+    robot = workcell.robot("assemble")
+    region = workcell.fixture_region
+    max_w = int((region.x_range_m[1] - region.x_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
+    max_h = int((region.y_range_m[1] - region.y_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
+    rot, foot = _footprints(assembly, order, grasps, c.yaw_steps)
+    lift = _lifts(robot, order, grasps, rot, foot, c)
     grow = dict.fromkeys(order, 0.0)
     checker = CollisionChecker({"finger": c.finger_buffer_m, "hand": 0.005, "part": 0.0})
     group = BodyGroup(
         order, ["part"] * len(order), [assembly.part(p).collision_geometry for p in order]
     )
-    rounds = 0
-    for _ in range(c.max_rounds):
-        rounds += 1
+    for rounds in range(1, c.max_rounds + 1):
         sizes = [
             (
                 int(np.ceil((foot[p][1][0] - foot[p][0][0] + c.gap_m + grow[p]) * 1000)),
@@ -364,8 +425,7 @@ def design_fixture(
                 f"{max_w} × {max_h} mm.",
                 "Enlarge the workcell's fixture_region or reduce gap_m.",
             )
-        cp = pack_cpsat(sizes, max_w, max_h, mr, c.cpsat_time_s) or mr
-        W, H, pos = cp
+        W, H, pos = pack_cpsat(sizes, max_w, max_h, mr, c.cpsat_time_s) or mr
         T_board = make_pose(
             translation=(
                 (region.x_range_m[0] + region.x_range_m[1]) / 2 - W / 2000,
@@ -374,7 +434,6 @@ def design_fixture(
             )
         )
         placements: dict[str, Placement] = {}
-        poses = []
         for p, (x, y), (w, h) in zip(order, pos, sizes, strict=True):
             lo, hi = foot[p]
             centre = np.array([(x + w / 2) / 1000, (y + h / 2) / 1000, 0.0])
@@ -386,40 +445,59 @@ def design_fixture(
             T_world_part = make_pose(rot[p][:3, :3], t)
             T_world_tcp = T_world_part @ grasps[p][0]
             placements[p] = Placement(p, T_world_part, T_world_tcp, grasps[p][1], (x, y, w, h), 0.0)
-            poses.append(T_world_part)
-        poses_arr = np.stack(poses)
-        # the pickup gripper, along its vertical approach, against parts still on the board
-        grown = False
-        for i, p in enumerate(order):
-            later = order[i + 1 :]
-            if not later:
-                continue
-            sub = BodyGroup(
-                later, ["part"] * len(later), [group.geometries[group.index(q)] for q in later]
-            )
-            sub_poses = poses_arr[[order.index(q) for q in later]]
-            pl = placements[p]
-            for dz in (0.0, 0.02, 0.05, c.approach_m):
-                T = make_pose(translation=(0, 0, dz)) @ pl.T_world_tcp
-                for ap in (pl.aperture_m, pl.aperture_m * 1.05):
-                    if checker.gripper_vs_bodies(robot, T, ap, sub, sub_poses):
-                        grow[p] += c.grow_m
-                        grown = True
-                        break
-                if grown:
-                    break
-        if not grown:
-            break
-    else:
-        raise FixtureError(
-            f"the pickup gripper still hits neighbouring parts after {c.max_rounds} rounds.",
-            "Enlarge gap_m or the fixture region.",
+        hit = _pickups_hitting_neighbours(robot, order, placements, group, checker, c)
+        for p in hit:
+            grow[p] += c.grow_m
+        if not hit:
+            return _Layout(placements, (W, H), T_board, mr[0] * mr[1], rounds, grow, lift)
+    raise FixtureError(
+        f"the pickup gripper still hits neighbouring parts after {c.max_rounds} rounds.",
+        "Enlarge gap_m or the fixture region.",
+    )
+
+
+def _pickups_hitting_neighbours(
+    robot: Robot,
+    order: list[str],
+    placements: dict[str, Placement],
+    group: BodyGroup,
+    checker: CollisionChecker,
+    c: FixtureConfig,
+) -> list[str]:
+    """The parts whose pickup gripper hits a part still on the board: checked along the
+    vertical approach up to the first such part, then at the pickup pose only (the next
+    round, with the first one's rectangle grown, checks everything again)."""
+    poses = np.stack([placements[p].T_world_part for p in order])
+    hit: list[str] = []
+    for i, p in enumerate(order):
+        later = order[i + 1 :]
+        if not later:
+            continue
+        sub = BodyGroup(
+            later, ["part"] * len(later), [group.geometries[group.index(q)] for q in later]
         )
-    # depths and the mold
+        sub_poses = poses[[order.index(q) for q in later]]
+        pl = placements[p]
+        for dz in (0.0,) if hit else (0.0, 0.02, 0.05, c.approach_m):
+            T = make_pose(translation=(0, 0, dz)) @ pl.T_world_tcp
+            apertures = (pl.aperture_m, pl.aperture_m * 1.05)
+            if any(checker.gripper_vs_bodies(robot, T, ap, sub, sub_poses) for ap in apertures):
+                hit.append(p)
+                break
+    return hit
+
+
+def mold(
+    assembly: Assembly, robot: Robot, order: list[str], layout: _Layout, c: FixtureConfig
+) -> trimesh.Trimesh:
+    """The mold (metres, world frame): base plate, a pad per part cut to its stable pocket
+    depth (set on the placements), finger cavities and four countersunk holes."""
+    T_board = layout.T_world_board
+    W, H = layout.board_mm
     pieces = []
     cavities = []
     for p in order:
-        pl = placements[p]
+        pl = layout.placements[p]
         S = surface_samples(assembly.part(p).mesh, 3000, seed=c.seed + 5)
         Sw = S @ pl.T_world_part[:3, :3].T + pl.T_world_part[:3, 3]
         com = pl.T_world_part[:3, :3] @ assembly.part(p).mass.com_m + pl.T_world_part[:3, 3]
@@ -429,23 +507,44 @@ def design_fixture(
         # (which would make the union non-manifold there)
         inset = np.array([5e-5, 5e-5, 0.0])
         lo = T_board[:3, 3] + np.array([x / 1000, y / 1000, 0.0]) + inset
-        hi = lo - 2 * inset + np.array([w / 1000, h / 1000, c.base_m + lift[p] + pl.depth_m])
+        hi = (
+            lo
+            - 2 * inset
+            + np.array([w / 1000, h / 1000, c.base_m + layout.lift_m[p] + pl.depth_m])
+        )
         pieces.append(_box(lo, hi))
-        part_m = _manifold(assembly.part(p).mesh.copy().apply_transform(pl.T_world_part))
-        # the lowest point of a mesh is a vertex (samples can miss a thin protrusion, which
-        # would then sink into the pad below the cavity)
-        V_w = np.asarray(assembly.part(p).mesh.vertices) @ pl.T_world_part[:3, :3].T
-        z_floor = float((V_w + pl.T_world_part[:3, 3])[:, 2].min())
-        # simplify (10 µm): projections can carry degenerate sliver contours, which act as
-        # holes and leave a thin wall of material standing inside the part
-        shadow = part_m.project().simplify(1e-5)
-        silhouette = mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor])
-        cavities.append(silhouette)
-        for ap in (pl.aperture_m, pl.aperture_m * 1.1):  # closing on it and releasing it
-            cavities += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)
+        cavities += _pocket_cavities(assembly, robot, pl, c)
     base = _box(T_board[:3, 3], T_board[:3, 3] + np.array([W / 1000, H / 1000, c.base_m]))
     solid = mf.Manifold.batch_boolean([base, *pieces], mf.OpType.Add)
-    # four countersunk holes for M6 screws, half a pitch in from each corner
+    holes = _mounting_holes(T_board, W, H, c)
+    solid = mf.Manifold.batch_boolean([solid, *cavities, *holes], mf.OpType.Subtract)
+    out = solid.to_mesh()
+    return trimesh.Trimesh(
+        np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts), process=True
+    )
+
+
+def _pocket_cavities(
+    assembly: Assembly, robot: Robot, pl: Placement, c: FixtureConfig
+) -> list[mf.Manifold]:
+    """The part's silhouette from its lowest point up, and the room of its pickup fingers
+    (closing on it and releasing it)."""
+    part_m = _manifold(assembly.part(pl.part).mesh.copy().apply_transform(pl.T_world_part))
+    # the lowest point of a mesh is a vertex (samples can miss a thin protrusion, which
+    # would then sink into the pad below the cavity)
+    V_w = np.asarray(assembly.part(pl.part).mesh.vertices) @ pl.T_world_part[:3, :3].T
+    z_floor = float((V_w + pl.T_world_part[:3, 3])[:, 2].min())
+    # simplify (10 µm): projections can carry degenerate sliver contours, which act as
+    # holes and leave a thin wall of material standing inside the part
+    shadow = part_m.project().simplify(1e-5)
+    out = [mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor])]
+    for ap in (pl.aperture_m, pl.aperture_m * 1.1):
+        out += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)
+    return out
+
+
+def _mounting_holes(T_board: Mat4, W: int, H: int, c: FixtureConfig) -> list[mf.Manifold]:
+    """Four countersunk holes for M6 screws, half a pitch in from each corner."""
     holes = []
     sink_h = c.countersink_radius_m - c.hole_radius_m  # 45° countersink
     for cx in (PITCH_MM / 2, W - PITCH_MM / 2):
@@ -458,20 +557,21 @@ def design_fixture(
                 sink_h + 1e-4, c.hole_radius_m, c.countersink_radius_m + 1e-4, circular_segments=32
             )
             holes.append(cone.translate([at[0], at[1], T_board[2, 3] + c.base_m - sink_h]))
-    solid = mf.Manifold.batch_boolean([solid, *cavities, *holes], mf.OpType.Subtract)
-    out = solid.to_mesh()
-    mesh = trimesh.Trimesh(
-        np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts), process=True
-    )
-    # verify: the gripper at each pickup (grasp and release widths) clears the mold
-    from assemblyopt.coal_utils import bvh_from_mesh
+    return holes
 
-    mold = BodyGroup(["fixture"], ["fixture"], [bvh_from_mesh(mesh.vertices, mesh.faces)])
+
+def gripper_clearance(
+    workcell: Workcell, placements: dict[str, Placement], mesh: trimesh.Trimesh
+) -> dict[str, bool]:
+    """Per part: the gripper at its pickup (grasp and release widths) clears the mold and
+    the table."""
+    robot = workcell.robot("assemble")
+    fixture = BodyGroup(["fixture"], ["fixture"], [bvh_from_mesh(mesh.vertices, mesh.faces)])
     exact = CollisionChecker({})
     table = BodyGroup.boxes({"table": ("table", workcell.table.size_m)})
-    clear = {
+    return {
         p: not any(
-            exact.gripper_vs_bodies(robot, pl.T_world_tcp, ap, mold, np.eye(4)[None])
+            exact.gripper_vs_bodies(robot, pl.T_world_tcp, ap, fixture, np.eye(4)[None])
             or exact.gripper_vs_bodies(
                 robot, pl.T_world_tcp, ap, table, workcell.table.T_world_table[None]
             )
@@ -479,18 +579,3 @@ def design_fixture(
         )
         for p, pl in placements.items()
     }
-    return FixtureResult(
-        placements=placements,
-        board_mm=(W, H),
-        T_world_board=T_board,
-        maxrects_area_mm2=mr[0] * mr[1],
-        cpsat_area_mm2=W * H,
-        mesh=mesh,
-        stats={
-            "seconds": time.perf_counter() - t0,
-            "rounds": rounds,
-            "grown_m": grow,
-            "lift_m": lift,
-            "gripper_clear_of_fixture": clear,
-        },
-    )

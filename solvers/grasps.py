@@ -1,8 +1,7 @@
 """Dual-arm grasp generation and filtering (Alg. 2–5).
 
-Candidates: antipodal point pairs found by casting a ray from surface samples along the
-inward normal, several rolls about the finger axis, widths within the gripper's range,
-finger room checked with the gripper alone. Then, per part and arm role:
+Candidates come from :mod:`assemblyopt.solvers.grasp_sampling`. Then, per part and arm
+role:
 
 - single pose (Alg. 2): gripper-only collision first (cheap), IK, then the whole arm; the
   grasped part, the parts that must already be assembled and the table are hard obstacles,
@@ -27,158 +26,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from assemblyopt.assembly import Assembly, face_samples
+from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker, densify_path
 from assemblyopt.geometry import Mat4, make_pose
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
+from assemblyopt.solvers.grasp_sampling import GraspConfig, sample_grasps
 from assemblyopt.solvers.ik import CasadiIK
 from assemblyopt.workcell import Workcell
-
-
-@dataclass(frozen=True)
-class GraspConfig:
-    """Parameters of grasp generation and filtering (metres, radians)."""
-
-    surface_points: int = 200
-    antipodal_threshold: float = 0.95
-    rolls: int = 10
-    max_grasps: int = 100
-    #: jaw opening for the checks while holding: width × (1 + grasp_margin)
-    grasp_margin: float = 0.05
-    #: jaw opening at release and retract: width × (1 + release_margin)
-    release_margin: float = 0.10
-    path_step_m: float = 5e-3
-    path_step_rad: float = 0.05
-    retract_m: float = 0.05
-    max_joint_step_rad: float = 0.35
-    #: grasps per part and role used for pairs (best first)
-    pair_grasps: int = 25
-    seed: int = 0
-
-
-def sample_grasps(
-    assembly: Assembly,
-    part: str,
-    robot: Robot,
-    config: GraspConfig,
-    keep: Callable[[Grasp, float], bool] | None = None,
-    stats: dict[str, int] | None = None,
-) -> list[Grasp]:
-    """Antipodal candidates of one part for ``robot``'s gripper, ranked and capped.
-
-    ``keep(grasp, aperture)`` is an optional cheap filter (e.g. the gripper alone against
-    the table and the parts that must already be assembled). The survivors are taken
-    round-robin over contact pairs (best antipodality first) so that the cap keeps many
-    distinct pairs, and within a pair the rolls in a spread order.
-    """
-    P = assembly.part(part)
-    mesh = P.mesh
-    lo_ap, hi_ap = robot.spec.gripper.aperture_range_m
-    pts, normals = face_samples(mesh, config.surface_points, config.seed)
-    origins = pts - 1e-6 * normals
-    hits, ray_idx, tri = mesh.ray.intersects_location(origins, -normals, multiple_hits=True)
-    # where each inward ray leaves the solid: the 1st, 3rd, 5th surface crossing (the
-    # 1st is the far side of a wall; later ones reach across holes, e.g. a tube's diameter)
-    along: dict[int, list[tuple[float, NDArray, int]]] = {}
-    for h, r, t in zip(hits, ray_idx, tri, strict=True):
-        d = float(np.linalg.norm(h - pts[r]))
-        if d >= 1e-4:
-            along.setdefault(int(r), []).append((d, h, int(t)))
-    exits: list[tuple[int, NDArray, int]] = []
-    for r in sorted(along):
-        crossings = sorted(along[r], key=lambda x: x[0])
-        exits += [(r, h, t) for _, h, t in crossings[0:6:2]]
-    pad_w, pad_l = robot.spec.gripper.finger_pad_m
-    dense, _ = face_samples(mesh, 6000, config.seed + 1)
-    checker = CollisionChecker({})  # the grasped part itself: no buffer, fingers may touch
-    part_group = BodyGroup([part], ["part"], [P.collision_geometry])
-    identity = np.eye(4)[None]
-    counts = stats if stats is not None else {}
-    pairs = []
-    for r, q, t in exits:
-        p, n_p = pts[r], normals[r]
-        quality = -float(n_p @ mesh.face_normals[t])
-        width = float(np.linalg.norm(q - p))
-        if quality < config.antipodal_threshold:
-            counts["not antipodal"] = counts.get("not antipodal", 0) + 1
-            continue
-        if width * (1 + config.release_margin) > hi_ap or width < max(lo_ap, 2e-3):
-            counts["width out of range"] = counts.get("width out of range", 0) + 1
-            continue
-        dist_com = float(np.linalg.norm(0.5 * (p + q) - P.mass.com_m))
-        pairs.append((-round(quality, 2), round(dist_com, 4), r, width, p, q, quality))
-    pairs.sort(key=lambda x: x[:3])
-    # roll order 0, 3, 6, 9, 2, ...: successive picks spread around the finger axis
-    rolls = sorted(range(config.rolls), key=lambda k: ((k * 3) % config.rolls, k))
-    # depth: contacts at the pad centre, or near the fingertips (shallow, for small
-    # features such as a peg's head above the parts around it)
-    depths = (0.0, max(0.0, pad_l / 2 - 2e-3))
-
-    def options(width: float, p: NDArray, q: NDArray, quality: float):
-        """The pair's surviving grasps, lazily, in roll/depth order."""
-        y = (q - p) / width
-        centre = 0.5 * (p + q)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        u = np.cross(y, helper)
-        u /= np.linalg.norm(u)
-        w = np.cross(y, u)
-        ap_release = width * (1 + config.release_margin)
-        for depth in depths:
-            for k in rolls:
-                a = 2 * np.pi * k / config.rolls
-                z = np.cos(a) * u + np.sin(a) * w
-                R = np.column_stack([np.cross(y, z), y, z])
-                T = make_pose(R, centre - depth * z)
-                # finger room: the gripper alone, open at the release width, clears the
-                # part (at the grasp width only the pads touch it; the hand is the same)
-                if checker.gripper_vs_bodies(robot, T, ap_release, part_group, identity):
-                    counts["no finger room"] = counts.get("no finger room", 0) + 1
-                    continue
-                grasp = Grasp(-1, part, T, width, np.vstack([p, q]), np.zeros((0, 3)), quality)
-                if keep is not None and not keep(grasp, ap_release):
-                    counts["gripper collides at the goal"] = (
-                        counts.get("gripper collides at the goal", 0) + 1
-                    )
-                    continue
-                yield grasp
-
-    # round-robin over the pairs (best first): the r-th survivor of every pair, then the
-    # (r+1)-th, ... until the cap; candidates beyond the cap are never evaluated
-    live = [options(width, p, q, quality) for _, _, _, width, p, q, quality in pairs]
-    chosen: list[Grasp] = []
-    while live and len(chosen) < config.max_grasps:
-        still = []
-        for gen in live:
-            if len(chosen) >= config.max_grasps:
-                break
-            g = next(gen, None)
-            if g is not None:
-                chosen.append(g)
-                still.append(gen)
-        live = still
-    out: list[Grasp] = []
-    for gid, g in enumerate(chosen):
-        local = (dense - g.T_part_tcp[:3, 3]) @ g.T_part_tcp[:3, :3]
-        on_pads = (
-            (np.abs(local[:, 0]) <= pad_w / 2)
-            & (np.abs(local[:, 2]) <= pad_l / 2)
-            & (np.abs(local[:, 1]) >= g.width_m / 2 - 1e-3)
-        )
-        out.append(
-            Grasp(
-                gid,
-                part,
-                g.T_part_tcp,
-                g.width_m,
-                g.contacts_m,
-                dense[on_pads][:64],
-                g.antipodality,
-            )
-        )
-    counts["kept"] = len(out)
-    return out
 
 
 class GraspPlanner:
@@ -234,6 +90,19 @@ class GraspPlanner:
     def _goal_poses(self, n: int) -> NDArray:
         return np.repeat(self.T_world_asm[None], n, axis=0)
 
+    def _soft_hits(
+        self, robot: Robot, q: NDArray, aperture: float, soft: Sequence[str], poses: Any
+    ) -> set[str]:
+        """The parts of ``soft`` (at their assembled poses) the arm touches at ``q``: they
+        go into the grasp's conditional collision set."""
+        if not soft:
+            return set()
+        group = self._group(soft)
+        hits = self.checker.robot_vs_bodies(
+            robot, q, aperture, group, self._goal_poses(len(soft)), robot_poses=poses
+        )
+        return {h.b for h in hits}
+
     def check_pose(
         self,
         robot: Robot,
@@ -248,7 +117,7 @@ class GraspPlanner:
         """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits)."""
         T_tcp = T_world_part @ grasp.T_part_tcp
         own = self._group([grasp.part])
-        hard_g, soft_g = self._group(hard), self._group(soft)
+        hard_g = self._group(hard)
         # cheap gripper-only checks first
         for ap in apertures:
             if self.checker.gripper_vs_bodies(robot, T_tcp, ap, self.table, self.T_world_table):
@@ -289,11 +158,7 @@ class GraspPlanner:
                 robot, q, ap, own, T_world_part[None], exclude_classes=exclude, robot_poses=poses
             ):
                 return None, "arm hits the grasped part", set()
-            if soft:
-                hits = self.checker.robot_vs_bodies(
-                    robot, q, ap, soft_g, self._goal_poses(len(soft)), robot_poses=poses
-                )
-                soft_hits |= {h.b for h in hits}
+            soft_hits |= self._soft_hits(robot, q, ap, soft, poses)
         return q, "", soft_hits
 
     def _back_off(
@@ -317,7 +182,7 @@ class GraspPlanner:
         c = self.config
         q = q0
         own = self._group([part])
-        hard_g, soft_g = self._group(hard), self._group(soft)
+        hard_g = self._group(hard)
         soft_hits: set[str] = set()
         for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
             T = T_world_tcp @ make_pose(translation=(0.0, 0.0, -d))
@@ -349,11 +214,7 @@ class GraspPlanner:
                 )
             ):
                 return None, "collision", set()
-            if soft:
-                hits = self.checker.robot_vs_bodies(
-                    robot, q, aperture, soft_g, self._goal_poses(len(soft)), robot_poses=poses
-                )
-                soft_hits |= {h.b for h in hits}
+            soft_hits |= self._soft_hits(robot, q, aperture, soft, poses)
         return q, "", soft_hits
 
     # --- Alg. 3 and 4 ----------------------------------------------------------------

@@ -176,6 +176,50 @@ def resample(path: list[NDArray], n: int) -> NDArray:
     return np.stack([np.interp(t, s, P[:, j]) for j in range(P.shape[1])], axis=1)
 
 
+def _active_pairs(
+    tree: cKDTree | None,
+    W0: list[NDArray],
+    radii: NDArray,
+    obstacle_radii: NDArray,
+    c: TrajOptConfig,
+) -> set[tuple[int, int, int]]:
+    """(evaluation point, link sphere, obstacle sphere) within ``activation_m`` on the
+    initial path, among each link sphere's ``nearest`` obstacle spheres."""
+    pairs: set[tuple[int, int, int]] = set()
+    if tree is None:
+        return pairs
+    kq = min(c.nearest, tree.n)
+    for ei, W in enumerate(W0):
+        dist, idx = tree.query(W, k=kq)
+        dist, idx = dist.reshape(len(W), -1), idx.reshape(len(W), -1)
+        for s_idx in range(len(W)):
+            for d, o in zip(dist[s_idx], idx[s_idx], strict=True):
+                if d - radii[s_idx] - obstacle_radii[o] < c.activation_m:
+                    pairs.add((ei, s_idx, int(o)))
+    return pairs
+
+
+def _new_contacts(
+    tree: cKDTree | None,
+    W_opt: list[NDArray],
+    pairs: set[tuple[int, int, int]],
+    gaps: Any,
+    radii: NDArray,
+    obstacle_radii: NDArray,
+) -> set[tuple[int, int, int]]:
+    """Pairs in contact at the solution's evaluation points that are not constrained."""
+    new: set[tuple[int, int, int]] = set()
+    if tree is None:
+        return new
+    for ei, W in enumerate(W_opt):
+        for s_idx, near in enumerate(tree.query_ball_point(W, radii + float(obstacle_radii.max()))):
+            for o in near:
+                key = (ei, s_idx, int(o))
+                if key not in pairs and gaps(W, s_idx, o) < 0.0:
+                    new.add(key)
+    return new
+
+
 def optimize_path(
     robot: Robot,
     spheres: LinkSpheres,
@@ -228,16 +272,7 @@ def optimize_path(
             - obstacle_radii[o]
         )
 
-    pairs: set[tuple[int, int, int]] = set()
-    if tree is not None:
-        kq = min(c.nearest, len(obstacle_centres))
-        for ei, W in enumerate(W0):
-            dist, idx = tree.query(W, k=kq)
-            dist, idx = dist.reshape(len(W), -1), idx.reshape(len(W), -1)
-            for s_idx in range(len(W)):
-                for d, o in zip(dist[s_idx], idx[s_idx], strict=True):
-                    if d - spheres.radii[s_idx] - obstacle_radii[o] < c.activation_m:
-                        pairs.add((ei, s_idx, int(o)))
+    pairs = _active_pairs(tree, W0, spheres.radii, obstacle_radii, c)
     floor_need = None
     if floor_z is not None:
         floor_need = [np.minimum(floor_z + spheres.radii + margin, W[:, 2]) for W in W0]
@@ -291,17 +326,8 @@ def optimize_path(
         x_start = np.asarray(res["x"]).reshape(-1)
         X_opt = np.vstack([X0[:2], x_start.reshape(m, dof), X0[-2:]])
         # pairs the solution brought into contact that were not constrained
-        new = set()
-        if tree is not None:
-            for ei, e in enumerate(evals):
-                W = spheres.world(robot, at(X_opt, e))
-                for s_idx, near in enumerate(
-                    tree.query_ball_point(W, spheres.radii + float(obstacle_radii.max()))
-                ):
-                    for o in near:
-                        key = (ei, s_idx, int(o))
-                        if key not in pairs and gaps(W, s_idx, o) < 0.0:
-                            new.add(key)
+        W_opt = [spheres.world(robot, at(X_opt, e)) for e in evals] if tree is not None else []
+        new = _new_contacts(tree, W_opt, pairs, gaps, spheres.radii, obstacle_radii)
         if not new:
             break
         pairs |= new
