@@ -18,14 +18,8 @@ try:
 except PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
 
-from assemblyopt.assembly import (
-    Assembly,
-    Contact,
-    ContactGraph,
-    MassProperties,
-    Part,
-    load_assembly,
-)
+from assemblyopt.assembly import Assembly, MassProperties, Part, load_assembly
+from assemblyopt.contacts import Contact, ContactGraph
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.workcell import Workcell, load_workcell
 

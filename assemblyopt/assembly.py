@@ -11,23 +11,21 @@ along a disassembly path is a rigid motion applied to those vertices.
 
 from __future__ import annotations
 
-import itertools
 import json
-import re
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import coal
-import networkx as nx
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
 from assemblyopt.coal_utils import bvh_from_mesh
+from assemblyopt.contacts import ContactGraph, compute_contacts, natural_key
 from assemblyopt.errors import (
     AssemblyNotFound,
     ConfigError,
@@ -51,11 +49,6 @@ PLAUSIBLE_EXTENT_M = (0.005, 2.0)
 
 class AssemblyWarning(UserWarning):
     """A problem with an assembly that the loader worked around (repair, odd scale)."""
-
-
-def natural_key(text: str) -> list[Any]:
-    """Sort key so that part '2' comes before part '10'."""
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text)]
 
 
 def unit_scale(units: str | float) -> float:
@@ -135,197 +128,6 @@ class Part:
     def sdf(self) -> MeshSDF:
         """Exact signed distance to the mesh (part frame), built once."""
         return MeshSDF(self.mesh)
-
-
-# --- contacts --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Contact:
-    """Where two parts touch (within ``contact_eps``) in the assembled pose.
-
-    ``normals[k]`` is the unit normal at ``points_m[k]`` pointing from part ``a`` into part
-    ``b`` (the direction in which ``a`` pushes ``b``). ``distance_m`` is the gap (≥ 0) or,
-    when negative, the estimated penetration depth.
-    """
-
-    a: str
-    b: str
-    distance_m: float
-    points_m: NDArray[np.float64]
-    normals: NDArray[np.float64]
-
-    @property
-    def penetration_m(self) -> float:
-        return max(0.0, -self.distance_m)
-
-    def oriented(self, a: str) -> Contact:
-        """The same contact seen from part ``a`` (normals flipped if needed)."""
-        if a == self.a:
-            return self
-        if a != self.b:
-            raise PartNotFound(a, (self.a, self.b), "this contact")
-        return Contact(self.b, self.a, self.distance_m, self.points_m, -self.normals)
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "parts": [self.a, self.b],
-            "distance_m": self.distance_m,
-            "points_m": np.round(self.points_m, 9).tolist(),
-            "normals": np.round(self.normals, 9).tolist(),
-        }
-
-
-@dataclass(frozen=True)
-class ContactGraph:
-    """Which parts touch. Keys are (a, b) in natural order of the ids."""
-
-    part_ids: tuple[str, ...]
-    contacts: Mapping[tuple[str, str], Contact]
-
-    def pairs(self) -> list[tuple[str, str]]:
-        return sorted(self.contacts, key=lambda p: (natural_key(p[0]), natural_key(p[1])))
-
-    def between(self, a: str, b: str) -> Contact | None:
-        """The contact between two parts, oriented from ``a`` to ``b``, or None."""
-        c = self.contacts.get((a, b)) or self.contacts.get((b, a))
-        return None if c is None else c.oriented(a)
-
-    def neighbours(self, part_id: str) -> list[str]:
-        if part_id not in self.part_ids:
-            raise PartNotFound(part_id, self.part_ids)
-        out = [b if a == part_id else a for a, b in self.contacts if part_id in (a, b)]
-        return sorted(out, key=natural_key)
-
-    def to_networkx(self) -> nx.Graph:
-        g = nx.Graph()
-        g.add_nodes_from(self.part_ids)
-        g.add_edges_from(self.contacts)
-        return g
-
-    def is_connected(self, subset: Iterable[str]) -> bool:
-        """True if the parts in ``subset`` form one connected piece (empty and single: True)."""
-        nodes = list(subset)
-        if len(nodes) <= 1:
-            return True
-        return nx.is_connected(self.to_networkx().subgraph(nodes))
-
-    def to_json(self) -> list[dict[str, Any]]:
-        return [self.contacts[p].to_json() for p in self.pairs()]
-
-
-def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
-    """``count`` area-weighted surface samples plus up to ``count`` of the vertices (corners
-    and edges matter for penetration), evenly strided when the mesh has more."""
-    return np.vstack([_strided_vertices(mesh, count), face_samples(mesh, count, seed)[0]])
-
-
-def _strided_vertices(mesh: trimesh.Trimesh, count: int) -> NDArray[np.float64]:
-    verts = np.asarray(mesh.vertices)
-    if len(verts) > count:
-        verts = verts[np.linspace(0, len(verts) - 1, count).round().astype(int)]
-    return verts
-
-
-def face_samples(
-    mesh: trimesh.Trimesh, count: int, seed: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``count`` area-weighted surface samples and the outward normal of each one's face."""
-    pts, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
-    return np.asarray(pts), np.asarray(mesh.face_normals[face], float)
-
-
-def _downsample(
-    points: NDArray, normals: NDArray, voxel_m: float, cap: int
-) -> tuple[NDArray, NDArray]:
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    _, idx = np.unique(keys, axis=0, return_index=True)
-    idx = np.sort(idx)
-    if len(idx) > cap:
-        idx = idx[np.linspace(0, len(idx) - 1, cap).round().astype(int)]
-    n = normals[idx]
-    return points[idx], n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
-def compute_contacts(
-    parts: Mapping[str, Part],
-    contact_eps_m: float,
-    samples_per_part: int = 4000,
-    max_points_per_contact: int = 256,
-    seed: int = 0,
-) -> ContactGraph:
-    """Contact graph of parts at their assembled poses.
-
-    Pairs with overlapping AABBs are tested with Coal's distance; pairs within
-    ``contact_eps_m`` get contact points from dense surface samples of both parts that lie
-    within ``contact_eps_m`` of (or inside) the other part (exact signed distance), reduced
-    on a voxel grid. A contact point's normal is that of the face it was sampled on (not
-    the other part's edge pseudonormal, which would tilt normals at patch borders); the
-    penetration depth also uses the vertices.
-    """
-    ids = list(parts)
-    on_faces = {
-        pid: face_samples(parts[pid].mesh, samples_per_part, seed + k) for k, pid in enumerate(ids)
-    }
-    # the same points as surface_samples(), without sampling the faces a second time
-    samples = {
-        pid: np.vstack([_strided_vertices(parts[pid].mesh, samples_per_part), on_faces[pid][0]])
-        for pid in ids
-    }
-    identity = coal.Transform3s()
-    contacts: dict[tuple[str, str], Contact] = {}
-    voxel = max(2.0 * contact_eps_m, 0.002)
-    for a, b in itertools.combinations(ids, 2):
-        A, B = parts[a], parts[b]
-        if np.any(A.bounds_m[0] > B.bounds_m[1] + contact_eps_m) or np.any(
-            B.bounds_m[0] > A.bounds_m[1] + contact_eps_m
-        ):
-            continue
-        dreq, dres = coal.DistanceRequest(), coal.DistanceResult()
-        gap = float(
-            coal.distance(
-                A.collision_geometry, identity, B.collision_geometry, identity, dreq, dres
-            )
-        )
-        if gap > contact_eps_m:
-            continue
-        pts_list, nrm_list = [], []
-        depth = 0.0
-        for src, dst, sign in ((A, B, 1.0), (B, A, -1.0)):
-            lo, hi = dst.bounds_m[0] - contact_eps_m, dst.bounds_m[1] + contact_eps_m
-            P = samples[src.id]
-            P = P[np.all((lo <= P) & (hi >= P), axis=1)]
-            if len(P):
-                depth = max(depth, -float(dst.sdf(P).min()))
-            Q, Nq = on_faces[src.id]
-            keep = np.all((lo <= Q) & (hi >= Q), axis=1)
-            Q, Nq = Q[keep], Nq[keep]
-            if len(Q) == 0:
-                continue
-            sd, _, n_dst, on_face = dst.sdf.query_features(Q)
-            # facing surfaces only: a sample beside a coplanar face of the other part (or
-            # on a side face next to its edge) is no contact
-            opposed = np.einsum("ij,ij->i", Nq, n_dst) < -0.5
-            near = (sd <= contact_eps_m) & opposed
-            # the normal of the face in contact: dst's where the closest point is inside one
-            # of its faces (an edge of src touching it), else src's own (src's face touching
-            # an edge of dst). From a to b: src's +n or dst's -n for src = a.
-            n = np.where(on_face[:, None], -n_dst, Nq)
-            pts_list.append(Q[near])
-            nrm_list.append(sign * n[near])
-        if pts_list and sum(len(p) for p in pts_list):
-            pts, nrm = _downsample(
-                np.vstack(pts_list), np.vstack(nrm_list), voxel, max_points_per_contact
-            )
-        else:  # sampling missed a tiny contact: use Coal's nearest points
-            p1, p2 = np.asarray(dres.getNearestPoint1()), np.asarray(dres.getNearestPoint2())
-            pts = ((p1 + p2) / 2.0)[None]
-            n = np.asarray(dres.normal, float)
-            nrm = (n / (np.linalg.norm(n) or 1.0))[None]
-            depth = 0.0
-        distance = -depth if depth > 0.0 else max(gap, 0.0)
-        contacts[(a, b)] = Contact(a, b, distance, pts, nrm)
-    return ContactGraph(tuple(ids), contacts)
 
 
 # --- assemblies ------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import RESULTS, benchmark_sources, write_results
+from common import RESULTS, benchmark_sources, markdown_table, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.pipeline.stages import (
@@ -58,19 +58,23 @@ def main() -> None:
         )
         r = rows[-1]
         print(f"{asm.name}: {r['board_mm']} mm, {r['wall_s']:.1f} s")
-    lines = [
-        f"# Pickup fixture ({args.workcell})",
-        "",
-        "| assembly | parts | board (mm) | MaxRects area (cm²) | CP-SAT area (cm²) "
-        "| material (cm³) | watertight | rounds | wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['assembly']} | {r['parts']} | {r['board_mm'][0]} × {r['board_mm'][1]} | "
-            f"{r['maxrects_area_mm2'] / 100:.0f} | {r['cpsat_area_mm2'] / 100:.0f} | "
-            f"{r['material_cm3']:.0f} | {r['watertight']} | {r['rounds']} | {r['wall_s']:.1f} |"
+    columns = ("assembly", "parts", "board (mm)", "MaxRects area (cm²)", "CP-SAT area (cm²)")
+    columns += ("material (cm³)", "watertight", "rounds", "wall (s)")
+    cells = [
+        (
+            r["assembly"],
+            r["parts"],
+            f"{r['board_mm'][0]} × {r['board_mm'][1]}",
+            f"{r['maxrects_area_mm2'] / 100:.0f}",
+            f"{r['cpsat_area_mm2'] / 100:.0f}",
+            f"{r['material_cm3']:.0f}",
+            r["watertight"],
+            r["rounds"],
+            f"{r['wall_s']:.1f}",
         )
+        for r in rows
+    ]
+    lines = markdown_table(f"Pickup fixture ({args.workcell})", columns, cells)
     write_results(args.out, "fixture", {"rows": rows}, lines)
 
 

@@ -13,7 +13,7 @@ import argparse
 import time
 from pathlib import Path
 
-from common import RESULTS, benchmark_sources, write_results
+from common import RESULTS, benchmark_sources, markdown_table, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.solvers.grasps import GraspConfig, plan_grasps
@@ -65,23 +65,27 @@ def main() -> None:
                     "jobs": args.jobs,
                 }
             )
-            r = rows[-1]
             print(f"{name} {asm.name}: {wall:.1f} s, missing {list(missing)}")
-    lines = [
-        f"# Grasps ({args.points} surface points, ≤ {args.grasps} grasps per part, "
-        f"{args.jobs} jobs)",
-        "",
-        "| workcell | assembly | parts | candidates | assembling min / total | holding min / total "
-        "| pairs | parts without grasps | wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        a, h = r["assembling"].values(), r["holding"].values()
-        lines.append(
-            f"| {r['workcell']} | {r['assembly']} | {r['parts']} | {r['candidates']} | "
-            f"{min(a)} / {sum(a)} | {min(h)} / {sum(h)} | {r['pairs']} | "
-            f"{', '.join(r['parts_without_grasps']) or '-'} | {r['wall_s']:.1f} |"
+    columns = ("workcell", "assembly", "parts", "candidates", "assembling min / total")
+    columns += ("holding min / total", "pairs", "parts without grasps", "wall (s)")
+    cells = [
+        (
+            r["workcell"],
+            r["assembly"],
+            r["parts"],
+            r["candidates"],
+            f"{min(r['assembling'].values())} / {sum(r['assembling'].values())}",
+            f"{min(r['holding'].values())} / {sum(r['holding'].values())}",
+            r["pairs"],
+            ", ".join(r["parts_without_grasps"]) or "-",
+            f"{r['wall_s']:.1f}",
         )
+        for r in rows
+    ]
+    title = (
+        f"Grasps ({args.points} surface points, ≤ {args.grasps} grasps per part, {args.jobs} jobs)"
+    )
+    lines = markdown_table(title, columns, cells)
     write_results(args.out, "grasps", {"rows": rows, "config": dict(config.__dict__)}, lines)
 
 

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, write_results
+from common import RESULTS, markdown_table, write_results
 
 from assemblyopt.formulations.ik import JointLimits
 from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK
@@ -61,17 +61,22 @@ def main() -> None:
                 f"{name} {solver.id}: {100 * r['success_rate']:.1f} %, "
                 f"median {r['median_ms']:.2f} ms"
             )
-    lines = [
-        "# IK on reachable random targets (tolerance 0.1 mm, 1 mrad; up to 9 initial guesses)",
-        "",
-        "| robot | solver | targets | success | median (ms) | p95 (ms) |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['robot']} | {r['solver']} | {r['targets']} | {100 * r['success_rate']:.1f} % | "
-            f"{r['median_ms']:.2f} | {r['p95_ms']:.2f} |"
+    cells = [
+        (
+            r["robot"],
+            r["solver"],
+            r["targets"],
+            f"{100 * r['success_rate']:.1f} %",
+            f"{r['median_ms']:.2f}",
+            f"{r['p95_ms']:.2f}",
         )
+        for r in rows
+    ]
+    lines = markdown_table(
+        "IK on reachable random targets (tolerance 0.1 mm, 1 mrad; up to 9 initial guesses)",
+        ("robot", "solver", "targets", "success", "median (ms)", "p95 (ms)"),
+        cells,
+    )
     write_results(args.out, "ik", {"rows": rows}, lines)
 
 

@@ -14,7 +14,7 @@ import statistics
 import time
 from pathlib import Path
 
-from common import RESULTS, benchmark_sources, write_results
+from common import RESULTS, benchmark_sources, markdown_table, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.solvers.precedence import plan_precedence
@@ -53,19 +53,21 @@ def main() -> None:
             }
         )
         print(f"{asm.name}: {statistics.median(times):.2f} s, tiers {rows[-1]['tiers']}")
-    lines = [
-        f"# Precedence planning ({args.jobs} jobs, median of {args.repeats} runs)",
-        "",
-        "| assembly | parts | tiers | edges (raw) | median path (mm) | compliant | wall (s) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        tiers = " / ".join(",".join(t) for t in r["tiers"])
-        lines.append(
-            f"| {r['assembly']} | {r['parts']} | {tiers} | {len(r['edges'])} ({r['raw_edges']}) | "
-            f"{r['path_length_mm_median']:.1f} | {len(r['compliant_parts'])} | "
-            f"{r['wall_s_median']:.2f} |"
+    columns = ("assembly", "parts", "tiers", "edges (raw)", "median path (mm)", "compliant")
+    cells = [
+        (
+            r["assembly"],
+            r["parts"],
+            " / ".join(",".join(t) for t in r["tiers"]),
+            f"{len(r['edges'])} ({r['raw_edges']})",
+            f"{r['path_length_mm_median']:.1f}",
+            len(r["compliant_parts"]),
+            f"{r['wall_s_median']:.2f}",
         )
+        for r in rows
+    ]
+    title = f"Precedence planning ({args.jobs} jobs, median of {args.repeats} runs)"
+    lines = markdown_table(title, (*columns, "wall (s)"), cells)
     write_results(args.out, "precedence", {"rows": rows}, lines)
 
 

@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, benchmark_sources, write_results
+from common import RESULTS, benchmark_sources, markdown_table, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.formulations.sequence import SequenceData, sequence_problem
@@ -66,21 +66,25 @@ def main() -> None:
         )
         r = rows[-1]
         print(f"{asm.name}: dp {r['dp_s']:.2f} s, cpsat {r['cpsat_s']:.2f} s, same {same}")
-    lines = [
-        f"# Sequence: DP vs CP-SAT ({args.assembling} assembling / {args.holding} holding grasps "
-        "per part)",
-        "",
-        "| assembly | parts | DP (s) | DP states / edges | CP-SAT (s) | CP-SAT vars | same optimum "
-        "| f1, f2, f3, f4 (costs) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        cost = ", ".join(f"{v:.4g}" for v in (r["dp_cost"] or []))
-        lines.append(
-            f"| {r['assembly']} | {r['parts']} | {r['dp_s']:.2f} | {r['dp_states']} / "
-            f"{r['dp_edges']} | {r['cpsat_s']:.2f} | {r['cpsat_variables']} | "
-            f"{'yes' if r['same_objective'] else 'NO'} | {cost} |"
+    columns = ("assembly", "parts", "DP (s)", "DP states / edges", "CP-SAT (s)", "CP-SAT vars")
+    cells = [
+        (
+            r["assembly"],
+            r["parts"],
+            f"{r['dp_s']:.2f}",
+            f"{r['dp_states']} / {r['dp_edges']}",
+            f"{r['cpsat_s']:.2f}",
+            r["cpsat_variables"],
+            "yes" if r["same_objective"] else "NO",
+            ", ".join(f"{v:.4g}" for v in (r["dp_cost"] or [])),
         )
+        for r in rows
+    ]
+    title = (
+        f"Sequence: DP vs CP-SAT ({args.assembling} assembling / {args.holding} holding "
+        "grasps per part)"
+    )
+    lines = markdown_table(title, (*columns, "same optimum", "f1, f2, f3, f4 (costs)"), cells)
     write_results(args.out, "sequence", {"rows": rows}, lines)
 
 

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, benchmark_sources, write_results
+from common import RESULTS, benchmark_sources, markdown_table, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.formulations.precedence import orders_respecting
@@ -77,20 +77,20 @@ def main() -> None:
             f"{asm.name}: {r['shapes']} shapes, "
             f"median first solve {r['first_solve_ms_median']:.1f} ms"
         )
-    lines = [
-        "# Gravity stability (cvxpy + Clarabel), per solve",
-        "",
-        "| assembly | contact points | partial assemblies × held | unstable "
-        "| first solve median / p95 (ms) | re-solve median / p95 (ms) |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['assembly']} | {r['contact_points']} | {r['shapes']} | "
-            f"{100 * r['unstable_share']:.0f} % | "
-            f"{r['first_solve_ms_median']:.1f} / {r['first_solve_ms_p95']:.1f} | "
-            f"{r['resolve_ms_median']:.1f} / {r['resolve_ms_p95']:.1f} |"
+    columns = ("assembly", "contact points", "partial assemblies × held", "unstable")
+    columns += ("first solve median / p95 (ms)", "re-solve median / p95 (ms)")
+    cells = [
+        (
+            r["assembly"],
+            r["contact_points"],
+            r["shapes"],
+            f"{100 * r['unstable_share']:.0f} %",
+            f"{r['first_solve_ms_median']:.1f} / {r['first_solve_ms_p95']:.1f}",
+            f"{r['resolve_ms_median']:.1f} / {r['resolve_ms_p95']:.1f}",
         )
+        for r in rows
+    ]
+    lines = markdown_table("Gravity stability (cvxpy + Clarabel), per solve", columns, cells)
     write_results(args.out, "stability", {"rows": rows}, lines)
 
 

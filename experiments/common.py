@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,13 @@ def benchmark_sources() -> list[tuple[str, str]]:
     if SHARED.is_dir():
         out += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
     return out
+
+
+def markdown_table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> list[str]:
+    """A titled Markdown table: one row per item of ``rows`` (cells formatted already)."""
+    lines = [f"# {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return lines
 
 
 def write_results(out: Path, name: str, data: Any, lines: list[str]) -> str:

@@ -24,7 +24,7 @@ import networkx as nx
 import numpy as np
 from numpy.typing import NDArray
 
-from assemblyopt.assembly import ContactGraph
+from assemblyopt.contacts import ContactGraph
 from assemblyopt.formulations.base import Capability
 from assemblyopt.formulations.steps import InvalidCandidate, SequencePlan, Step, StepConstraint
 from assemblyopt.precedence import PrecedenceGraph

@@ -20,7 +20,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from assemblyopt.assembly import Assembly, surface_samples
+from assemblyopt.assembly import Assembly
+from assemblyopt.contacts import surface_samples
 from assemblyopt.formulations.steps import SequencePlan, Step, StepConstraint
 
 GRAVITY_M_S2 = 9.81

@@ -165,7 +165,7 @@ class ArmMotions:
         self._part_geoms = {p: assembly.part(p).collision_geometry for p in assembly.part_ids}
         self._groups: dict[tuple[str, ...], BodyGroup] = {}
         self._spheres: dict[Any, tuple[LinkSpheres, Any]] = {}
-        from assemblyopt.assembly import surface_samples
+        from assemblyopt.contacts import surface_samples
 
         self._part_points = {
             p: surface_samples(assembly.part(p).mesh, 2000, seed=c.seed + 3)

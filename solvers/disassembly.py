@@ -22,8 +22,9 @@ import coal
 import numpy as np
 from numpy.typing import NDArray
 
-from assemblyopt.assembly import Assembly, surface_samples
+from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import to_coal
+from assemblyopt.contacts import surface_samples
 from assemblyopt.geometry import Mat4, make_pose
 from assemblyopt.precedence import DisassemblyPath
 from assemblyopt.sdf import MeshSDF

@@ -25,9 +25,10 @@ import trimesh
 from numpy.typing import NDArray
 from scipy.spatial import ConvexHull, Delaunay
 
-from assemblyopt.assembly import Assembly, surface_samples
+from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.contacts import surface_samples
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.geometry import Mat4, make_pose, rot_z
 from assemblyopt.robots import Robot

@@ -13,8 +13,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from assemblyopt.assembly import Assembly, face_samples
+from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker
+from assemblyopt.contacts import face_samples
 from assemblyopt.geometry import make_pose
 from assemblyopt.grasp import Grasp
 from assemblyopt.robots import Robot

@@ -12,6 +12,7 @@ from assemblyopt.cli import main
 from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.geometry import pose_from_json
+from assemblyopt.pipeline.records import assembling_grasps
 from assemblyopt.solvers.fixture import (
     FixtureError,
     design_fixture,
@@ -40,14 +41,7 @@ def _inputs(out):
     seq = json.loads((out / "sequence.json").read_text())
     asm = load_assembly(seq["assembly"]["source"])
     order = [s["part"] for s in seq["steps"]]
-    grasps = {
-        s["part"]: (
-            pose_from_json(s["assembling_grasp"]["T_part_tcp"]),
-            s["assembling_grasp"]["aperture_m"],
-        )
-        for s in seq["steps"]
-    }
-    return asm, order, grasps
+    return asm, order, assembling_grasps(seq)
 
 
 def test_layout_is_disjoint_inside_the_board_and_cpsat_not_worse(planned):

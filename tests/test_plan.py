@@ -73,6 +73,37 @@ def test_second_run_reuses_every_stage(planned: Path, tmp_path: Path) -> None:
     assert (out / "plan.json").read_bytes() == before
 
 
+def test_one_run_loads_the_assembly_twice_the_planner_and_the_validator(
+    planned: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """The stages and the report share the run's assembly; only the validator, which must
+    stay independent, loads its own. Sequence, fixture and motion are planned again here
+    (their cache records are dropped), and plan.json comes out the same."""
+    import assemblyopt.assembly as assembly_module
+
+    out, _ = _copy(planned, tmp_path)
+    before = json.loads((out / "plan.json").read_text())
+    records = json.loads((out / "stages.json").read_text())
+    for name in ("sequence", "fixture", "motion"):
+        records.pop(name)
+    (out / "stages.json").write_text(json.dumps(records))
+    loads = []
+    compute = assembly_module.compute_contacts
+    monkeypatch.setattr(
+        assembly_module, "compute_contacts", lambda *a, **k: loads.append(1) or compute(*a, **k)
+    )
+    stats = run_plan("bundled:peg_beam", out, jobs=1)
+    assert stats["success"]
+    assert not stats["stages"]["motion"]["reused"] and stats["stages"]["grasps"]["reused"]
+    assert len(loads) == 2
+    after = json.loads((out / "plan.json").read_text())
+    for key in ("t", "q", "aperture_m", "kind", "arm", "part"):
+        assert [tr[key] for tr in after["trajectories"]] == [
+            tr[key] for tr in before["trajectories"]
+        ]
+    assert after["sequence"] == before["sequence"] and after["fixture"] == before["fixture"]
+
+
 def test_validator_rejects_an_obstacle_moved_into_a_motion(planned: Path, tmp_path: Path) -> None:
     out, plan = _copy(planned, tmp_path)
     # a 6 cm cube where the assembling arm's TCP passes midway through its first transit
