@@ -20,6 +20,7 @@ from rich.table import Table
 from assemblyopt import __version__
 from assemblyopt.assembly import AssemblyWarning
 from assemblyopt.errors import AssemblyOptError
+from assemblyopt.workcell import DEFAULT_WORKCELL
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 
@@ -459,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("grasps", help="assembling and holding grasps, dual-arm pairs (Alg. 2-5)")
     _add_assembly_args(p)
     p.add_argument("--out", required=True, help="folder: reads precedence.json, writes grasps.json")
-    p.add_argument("--workcell", default="dual_panda", help="preset name or workcell file")
+    p.add_argument("--workcell", default=DEFAULT_WORKCELL, help="preset name or workcell file")
     p.add_argument("--grasps", type=int, help="candidates kept per part (default 100)")
     p.add_argument("--points", type=int, help="surface points sampled per part (default 200)")
     p.add_argument("--jobs", type=int, default=1)
@@ -487,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plan", help="every stage end to end, then validate (writes plan.json)")
     _add_assembly_args(p)
     p.add_argument("--out", required=True, help="output folder (stage outputs are reused)")
-    p.add_argument("--workcell", default="dual_panda", help="preset name or workcell file")
+    p.add_argument("--workcell", default=DEFAULT_WORKCELL, help="preset name or workcell file")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=1, help="processes for precedence and grasps")
     p.set_defaults(func=cmd_plan)

@@ -15,7 +15,12 @@ import numpy as np
 from common import RESULTS, benchmark_sources, markdown_table, write_results
 
 from assemblyopt.assembly import load_assembly
-from assemblyopt.formulations.sequence import SequenceData, sequence_problem
+from assemblyopt.formulations.sequence import (
+    MAX_ASSEMBLING_GRASPS,
+    MAX_HOLDING_GRASPS,
+    SequenceData,
+    sequence_problem,
+)
 from assemblyopt.solvers.grasps import plan_grasps
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.sequence import CpSatSequencer, SequenceDP
@@ -25,9 +30,14 @@ from assemblyopt.workcell import load_workcell
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--assembling", type=int, default=10, help="assembling grasps kept per part"
+        "--assembling",
+        type=int,
+        default=MAX_ASSEMBLING_GRASPS,
+        help="assembling grasps kept per part",
     )
-    parser.add_argument("--holding", type=int, default=5, help="holding grasps kept per part")
+    parser.add_argument(
+        "--holding", type=int, default=MAX_HOLDING_GRASPS, help="holding grasps kept per part"
+    )
     parser.add_argument("--workcell", default="dual_panda")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()

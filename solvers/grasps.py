@@ -87,6 +87,11 @@ class GraspPlanner:
             )
         return group
 
+    def apertures(self, g: Grasp) -> tuple[float, float]:
+        """The jaw opening while holding ``g`` and at its release (m)."""
+        c = self.config
+        return g.width_m * (1 + c.grasp_margin), g.width_m * (1 + c.release_margin)
+
     def _goal_poses(self, n: int) -> NDArray:
         return np.repeat(self.T_world_asm[None], n, axis=0)
 
@@ -260,9 +265,7 @@ class GraspPlanner:
     def assembling(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
     ) -> FeasibleGrasp | None:
-        c = self.config
-        ap_grasp = g.width_m * (1 + c.grasp_margin)
-        ap_release = g.width_m * (1 + c.release_margin)
+        ap_grasp, ap_release = self.apertures(g)
         path = self.dense_path(g.part)
         q, why, soft = self.check_pose(
             robot, g, path[0], before, others, [ap_grasp, ap_release], None
@@ -294,9 +297,7 @@ class GraspPlanner:
     def holding(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
     ) -> FeasibleGrasp | None:
-        c = self.config
-        ap_grasp = g.width_m * (1 + c.grasp_margin)
-        ap_release = g.width_m * (1 + c.release_margin)
+        ap_grasp, ap_release = self.apertures(g)
         T_goal = self.T_world_asm
         q, why, soft = self.check_pose(
             robot, g, T_goal, before, others, [ap_grasp, ap_release], None

@@ -36,7 +36,7 @@ from assemblyopt.report.pictures import step_pictures
 from assemblyopt.report.viewer import write_viewer
 from assemblyopt.solvers.arm_motions import MotionError
 from assemblyopt.validate import validate_plan
-from assemblyopt.workcell import Workcell, load_workcell
+from assemblyopt.workcell import DEFAULT_WORKCELL, Workcell, load_workcell
 
 
 class PlanRun:
@@ -267,7 +267,7 @@ def run_plan(
     source: str,
     out: Path,
     units: str | float = "m",
-    workcell_name: str = "dual_panda",
+    workcell_name: str = DEFAULT_WORKCELL,
     seed: int = 0,
     jobs: int = 1,
     progress: Progress | None = None,
