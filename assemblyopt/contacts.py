@@ -151,8 +151,9 @@ def compute_contacts(
     ``contact_eps_m`` get contact points from dense surface samples of both parts that lie
     within ``contact_eps_m`` of (or inside) the other part (exact signed distance), reduced
     on a voxel grid. A contact point's normal is that of the face it was sampled on (not
-    the other part's edge pseudonormal, which would tilt normals at patch borders); the
-    penetration depth also uses the vertices.
+    the other part's edge pseudonormal, which would tilt normals at patch borders). The
+    penetration depth is measured independently of those contact points: the deepest
+    vertex or surface sample of either part inside the other (signed distance).
     """
     ids = list(parts)
     on_faces = {
@@ -208,12 +209,15 @@ def compute_contacts(
             pts, nrm = _downsample(
                 np.vstack(pts_list), np.vstack(nrm_list), voxel, max_points_per_contact
             )
-        else:  # sampling missed a tiny contact: use Coal's nearest points
+        else:
+            # no facing samples: a tiny contact the sampling missed, or an overlap whose
+            # surfaces do not face each other (coplanar sides, a plate sunk into a block).
+            # Coal's nearest points stand for the contact; the depth measured above from
+            # the samples and vertices inside the other part is kept either way
             p1, p2 = np.asarray(dres.getNearestPoint1()), np.asarray(dres.getNearestPoint2())
             pts = ((p1 + p2) / 2.0)[None]
             n = np.asarray(dres.normal, float)
             nrm = (n / (np.linalg.norm(n) or 1.0))[None]
-            depth = 0.0
         distance = -depth if depth > 0.0 else max(gap, 0.0)
         contacts[(a, b)] = Contact(a, b, distance, pts, nrm)
     return ContactGraph(tuple(ids), contacts)

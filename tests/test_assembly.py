@@ -184,6 +184,44 @@ def test_overlapping_parts_name_the_pair_and_depth(tmp_path):
     assert asm.contacts.between("left", "right").penetration_m == pytest.approx(0.005, abs=5e-4)
 
 
+@pytest.mark.parametrize(
+    ("meshes", "depth_m"),
+    [
+        # same-size boxes half into each other: their side faces are coplanar, no surfaces face
+        ({"a": ((0.02, 0.02, 0.02), (0, 0, 0.01)), "b": ((0.02, 0.02, 0.02), (0, 0, 0.02))}, 0.01),
+        # a thin plate sunk 15 mm into a block: none of its faces faces the block's
+        (
+            {
+                "block": ((0.04, 0.04, 0.02), (0, 0, 0.01)),
+                "plate": ((0.03, 0.002, 0.03), (0, 0, 0.02)),
+            },
+            0.01,
+        ),
+    ],
+)
+def test_deep_overlaps_without_facing_surfaces_are_reported(tmp_path, meshes, depth_m):
+    """The overlap depth is measured by signed distance, not from the contact samples (which
+    need facing surfaces and find none here)."""
+    folder = _write(tmp_path / "deep", {k: _box(*v) for k, v in meshes.items()})
+    with pytest.raises(PartsInterpenetrate) as info:
+        load_assembly(folder)
+    assert info.value.pair == tuple(sorted(meshes))
+    assert info.value.depth_m == pytest.approx(depth_m, abs=1e-3)
+
+
+def test_shallow_cad_overlap_still_loads(tmp_path):
+    """0.1 mm, as CAD exports often have: within the default 1 mm, reported as penetration."""
+    folder = _write(
+        tmp_path / "shallow",
+        {
+            "a": _box((0.02, 0.02, 0.02), (0, 0, 0.01)),
+            "b": _box((0.02, 0.02, 0.02), (0, 0, 0.0299)),
+        },
+    )
+    asm = load_assembly(folder)
+    assert asm.contacts.between("a", "b").penetration_m == pytest.approx(1e-4, abs=2e-5)
+
+
 def test_open_mesh_is_repaired_with_a_warning(tmp_path):
     box = _box((0.02, 0.02, 0.02), (0, 0, 0.01))
     box.update_faces(np.arange(len(box.faces)) != 0)  # drop one triangle
