@@ -155,7 +155,7 @@ def cmd_precedence(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     asm = load_assembly(args.assembly, units=_units(args.units))
-    config = DisassemblyConfig(**_given(time_limit_s=args.time_limit, seed=args.seed))
+    config = DisassemblyConfig(**_given(max_pushes=args.max_pushes, seed=args.seed))
     console.print(f"[bold]{asm.name}[/bold]: {len(asm)} parts, planning with {args.jobs} job(s)")
     graph, data = precedence_stage(
         asm,
@@ -448,7 +448,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_assembly_args(p)
     p.add_argument("--out", required=True, help="folder for precedence.json and precedence.png")
     p.add_argument("--jobs", type=int, default=1, help="processes for the parts of a tier")
-    p.add_argument("--time-limit", type=float, help="seconds per part (default 20)")
+    p.add_argument(
+        "--max-pushes",
+        type=int,
+        help="work budget per part, in straight and compliant pushes (default 500)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--friction",

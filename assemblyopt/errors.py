@@ -144,6 +144,6 @@ class DisassemblyError(AssemblyOptError):
         )
         super().__init__(
             f"{len(stuck)} part(s) cannot be disassembled: {text}.",
-            "Check for interlocked or overlapping parts, or raise the time limit and allow "
-            "compliant (multi-segment) paths.",
+            "Check for interlocked or overlapping parts, or raise the work budget "
+            "(--max-pushes) and allow compliant (multi-segment) paths.",
         )

@@ -42,7 +42,9 @@ class DisassemblyConfig:
     samples_per_part: int = 3000
     #: how far a push may go before giving up; default: the assembly's diagonal + clearance
     max_travel_m: float | None = None
-    time_limit_s: float = 20.0
+    #: work budget per part and obstacle set, in pushes (straight and compliant): a
+    #: deterministic bound, unlike wall seconds, so results do not depend on the machine
+    max_pushes: int = 500
     compliant: bool = True
     compliant_max_segments: int = 3
     compliant_min_segment_m: float = 1e-3
@@ -95,6 +97,8 @@ class DisassemblyPlanner:
         self._d0: dict[tuple[str, str], float] = {}
         diag = float(np.linalg.norm(assembly.extent_m))
         self.max_travel_m = c.max_travel_m or diag + 2 * c.clearance_m
+        #: pushes made by the current :meth:`plan` call (the budget is ``max_pushes``)
+        self._pushes = 0
 
     # --- penetration ---------------------------------------------------------------
 
@@ -283,6 +287,7 @@ class DisassemblyPlanner:
     ) -> tuple[float, bool, Violation | None]:
         """Move from translation ``start`` along ``direction``: (travel, free, violation)."""
         c = self.config
+        self._pushes += 1
         step = c.step_m
         n_max = int(np.ceil(limit_m / step))
         check_every = max(1, round(2e-3 / step))  # freedom check every 2 mm
@@ -325,6 +330,7 @@ class DisassemblyPlanner:
         """
         c = self.config
         t0 = time.perf_counter()
+        self._pushes = 0
         obs = sorted(set(obstacles) - {part}) + ([GROUND] if c.ground else [])
         present = set(obs)
         dirs = self.candidate_directions(part, obs)
@@ -337,7 +343,7 @@ class DisassemblyPlanner:
             if prior and prior[0] in present:
                 result.blockers[label] = list(prior)
                 continue
-            if time.perf_counter() - t0 > c.time_limit_s:
+            if self._pushes >= c.max_pushes:
                 break
             limit = self.max_travel_m if best is None else min(self.max_travel_m, best[0])
             travel, free, v = self.push(part, np.zeros(3), d, obs, limit)
@@ -365,7 +371,7 @@ class DisassemblyPlanner:
                     travel, free, v = self.push(part, np.zeros(3), d, obs, self.max_travel_m)
                     if v is not None:
                         blocked.append((d, v, travel))
-            path = self._compliant(part, obs, dirs, blocked, t0)
+            path = self._compliant(part, obs, dirs, blocked)
         result.seconds = time.perf_counter() - t0
         if path is not None:
             result.path = DisassemblyPath(
@@ -379,7 +385,6 @@ class DisassemblyPlanner:
         obs: Sequence[str],
         dirs: list[NDArray],
         blocked: list[tuple[NDArray, Violation, float]],
-        t0: float,
     ) -> DisassemblyPath | None:
         """Breadth-first search over piecewise-linear pushes that slide along contacts.
 
@@ -405,7 +410,7 @@ class DisassemblyPlanner:
 
         expand(np.zeros(3), [np.zeros(3)], [], blocked)
         while queue:
-            if time.perf_counter() - t0 > c.time_limit_s:
+            if self._pushes >= c.max_pushes:
                 return None
             pos, verts, segs = queue.popleft()
             d = segs[-1]

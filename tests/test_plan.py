@@ -6,6 +6,8 @@ from __future__ import annotations
 import itertools
 import json
 import shutil
+import subprocess
+import sys
 from importlib.resources import files
 from pathlib import Path
 
@@ -102,6 +104,21 @@ def test_one_run_loads_the_assembly_twice_the_planner_and_the_validator(
             tr[key] for tr in before["trajectories"]
         ]
     assert after["sequence"] == before["sequence"] and after["fixture"] == before["fixture"]
+
+
+def test_same_plan_under_load_and_with_one_job(planned: Path, tmp_path: Path) -> None:
+    """Same inputs and seed give byte-identical plan.json, with a CPU-bound process running
+    beside the planner and with one job instead of the fixture's two (no wall-clock limit
+    decides anything, and plan.json holds no timings)."""
+    burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        stats = run_plan("bundled:peg_beam", tmp_path / "loaded", jobs=1)
+    finally:
+        burner.kill()
+        burner.wait()
+    assert stats["success"]
+    assert (tmp_path / "loaded" / "plan.json").read_bytes() == (planned / "plan.json").read_bytes()
+    assert stats["stages"]["motion"]["counts"]["rrt_seconds"] >= 0.0  # timings: stats.json
 
 
 def test_validator_rejects_an_obstacle_moved_into_a_motion(planned: Path, tmp_path: Path) -> None:

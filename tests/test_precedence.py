@@ -106,8 +106,7 @@ def test_key_in_an_l_slot_needs_the_compliant_search():
     )
     key = box_mm((8, -5.5, 10), (20, 5.5, 21.5))
     asm = _assembly("lslot", {"base": base, "key": key})
-    config = DisassemblyConfig(time_limit_s=30.0)
-    planner = DisassemblyPlanner(asm, config)
+    planner = DisassemblyPlanner(asm, DisassemblyConfig())
     assert not planner.plan("key", ["base"], compliant=False).success
     result = planner.plan("key", ["base"])
     assert result.success and result.compliant_used and result.path.method == "compliant"
@@ -122,7 +121,7 @@ def test_trapped_part_gives_an_error_naming_it():
     ball = box_mm((-8, -8, 12), (8, 8, 28))
     asm = _assembly("trapped", {"shell": shell, "cube": ball})
     with pytest.raises(DisassemblyError) as info:
-        plan_precedence(asm, DisassemblyConfig(time_limit_s=2.0, compliant_max_segments=2))
+        plan_precedence(asm, DisassemblyConfig(max_pushes=100, compliant_max_segments=2))
     assert info.value.stuck == {"cube": ["shell"], "shell": ["cube"]}
     assert "'cube' blocked by 'shell'" in str(info.value)
 

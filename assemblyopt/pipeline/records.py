@@ -49,6 +49,21 @@ def assembly_record(asm: Assembly) -> dict[str, Any]:
     }
 
 
+def without_wall_clock(value: Any) -> Any:
+    """``value`` without the wall seconds measured while planning (keys ``seconds`` and
+    ``*_seconds``, at any depth): plan.json holds only what the inputs and seed decide, so
+    the same run gives the same bytes; stats.json keeps the timings."""
+    if isinstance(value, dict):
+        return {
+            k: without_wall_clock(v)
+            for k, v in value.items()
+            if not (k == "seconds" or k.endswith("_seconds"))
+        }
+    if isinstance(value, list):
+        return [without_wall_clock(v) for v in value]
+    return value
+
+
 def workcell_name_of(record: dict[str, Any]) -> str:
     """The preset name or workcell file a stage file's ``workcell`` record was made with."""
     return record["name"] if record["source"] == "preset" else record["source"]

@@ -63,6 +63,8 @@ class PlanRun:
         self.code = code_digest()
         #: grasps the motion stage could not execute, as (role, part, grasp id)
         self.excluded: list[tuple[str, str, int]] = []
+        #: the motion planner's figures with wall seconds, when it ran in this run
+        self.motion_stats: dict[str, Any] | None = None
 
     def _json(self, name: str) -> dict[str, Any]:
         return json.loads((self.out / name).read_text())
@@ -207,7 +209,9 @@ class MotionStage(Stage):
         c = run.config
         for round_ in range(c.max_feedback_rounds + 1):
             try:
-                motion_stage(run.out, c.motion, run.say, run.assembly, run.workcell)
+                _, run.motion_stats = motion_stage(
+                    run.out, c.motion, run.say, run.assembly, run.workcell
+                )
                 return
             except MotionError as exc:
                 new = [g for g in exc.culprits if g not in run.excluded]
@@ -225,18 +229,20 @@ class MotionStage(Stage):
     def counts(self, run: PlanRun) -> dict[str, Any]:
         d = run._json("plan.json")
         st = d["motion"]["stats"]
-        return {
+        counts = {
             "trajectories": len(d["trajectories"]),
             "rrt_calls": st["rrt_calls"],
-            "rrt_seconds": round(st["rrt_seconds"], 3),
             "path_length_rrt_rad": round(st["path_length_rrt_rad"], 3),
             "path_length_shortcut_rad": round(st["path_length_shortcut_rad"], 3),
             "path_length_smoothed_rad": round(st["path_length_smoothed_rad"], 3),
             "trajopt_calls": st["trajopt_calls"],
             "trajopt_kept": st["trajopt_kept"],
-            "trajopt_seconds": round(st["trajopt_seconds"], 3),
             "plan_duration_s": round(st["duration_s"], 2),
         }
+        if run.motion_stats is not None:  # planned in this run (plan.json has no seconds)
+            counts["rrt_seconds"] = round(run.motion_stats["rrt_seconds"], 3)
+            counts["trajopt_seconds"] = round(run.motion_stats["trajopt_seconds"], 3)
+        return counts
 
 
 #: the cached stages, in the order they run

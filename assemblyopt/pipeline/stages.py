@@ -32,6 +32,7 @@ from assemblyopt.pipeline.records import (
     assembling_grasps,
     assembly_record,
     read_stages,
+    without_wall_clock,
     workcell_name_of,
     workcell_record,
 )
@@ -345,8 +346,9 @@ def motion_stage(
 ) -> tuple[list[Any], dict[str, Any]]:
     """Read every earlier stage from ``out``, plan the motions, write plan.json.
 
-    Returns (trajectories, motion stats). Raises :class:`MotionError` when a step has no
-    motion (plan.json is then not written).
+    Returns (trajectories, motion stats with their wall seconds, which plan.json leaves
+    out). Raises :class:`MotionError` when a step has no motion (plan.json is then not
+    written).
     """
     config = config or MotionConfig()
     stages = read_stages(out, ("precedence", "grasps", "sequence", "pickup"))
@@ -400,8 +402,11 @@ def motion_stage(
             "grasp_tolerance_rad": 0.01,
             "velocity_tolerance": 0.02,
         },
-        "motion": {"config": dataclasses.asdict(config), "stats": planner.stats},
-        "trajectories": [t.to_json() for t in trajectories],
+        "motion": {
+            "config": dataclasses.asdict(config),
+            "stats": without_wall_clock(planner.stats),
+        },
+        "trajectories": [without_wall_clock(t.to_json()) for t in trajectories],
     }
     write_json_atomic(out / "plan.json", data)
     return trajectories, planner.stats
