@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from assemblyopt.assembly import Assembly, load_assembly
 from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import Mat4, pose_from_json
-from assemblyopt.robots import Robot
+from assemblyopt.robots import Robot, resolve_urdf
 from assemblyopt.workcell import workcell_spec
 
 PLAN_FORMAT = "assemblyopt.plan/1"
@@ -95,6 +95,9 @@ class Trajectory:
 def robots_from_plan(plan: dict[str, Any]) -> dict[str, Any]:
     """Both arms of a plan, rebuilt from the URDFs and base poses it names (by role).
 
+    A preset robot's URDF is found by its ``urdf_ref`` (package-relative), so a plan copied
+    to another machine or kept after its venv moved still loads.
+
     Raises a typed error when a URDF is missing or its joints differ from the plan's.
     """
     wc = plan["workcell"]
@@ -103,9 +106,12 @@ def robots_from_plan(plan: dict[str, Any]) -> dict[str, Any]:
     robots = {}
     for role, a in wc["arms"].items():
         rs = specs[role]
-        if str(rs.urdf) != a["urdf"] or not Path(a["urdf"]).is_file():
+        # a preset robot's URDF by its place in example-robot-data (the planning machine's
+        # absolute path need not exist here); other URDFs by their path
+        urdf = resolve_urdf(a["urdf_ref"]) if a.get("urdf_ref") else Path(a["urdf"])
+        if not urdf.is_file() or Path(rs.urdf).resolve() != urdf.resolve():
             raise ConfigError(
-                f"the {role} arm's URDF {a['urdf']} is not the workcell's or is missing.",
+                f"the {role} arm's URDF {urdf} is not the workcell's or is missing.",
                 "Use a machine with the same example-robot-data install as the planner.",
             )
         robot = Robot.build(rs, pose_from_json(a["T_world_base"]))

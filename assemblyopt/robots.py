@@ -43,6 +43,30 @@ def robot_data_share_dir() -> Path:
     )
 
 
+#: the package whose share folder holds the preset robots' URDFs
+ROBOT_DATA_PACKAGE = "example-robot-data"
+
+
+def portable_urdf(urdf: Path | str) -> dict[str, str] | None:
+    """A URDF inside example-robot-data as ``{"package", "path"}`` relative to the package's
+    share folder (the same on every machine), or None for a URDF elsewhere."""
+    try:
+        rel = Path(urdf).resolve().relative_to(robot_data_share_dir().resolve())
+    except (ValueError, WorkcellError):
+        return None
+    return {"package": ROBOT_DATA_PACKAGE, "path": rel.as_posix()}
+
+
+def resolve_urdf(ref: dict[str, str]) -> Path:
+    """The URDF a :func:`portable_urdf` reference names, on this machine."""
+    if ref.get("package") != ROBOT_DATA_PACKAGE:
+        raise WorkcellError(
+            f"unknown robot package {ref.get('package')!r} in the plan.",
+            f"Plans refer to URDFs of {ROBOT_DATA_PACKAGE!r} or by absolute path.",
+        )
+    return robot_data_share_dir() / ref["path"]
+
+
 def robot_data_dir() -> Path:
     """Folder holding example-robot-data's ``*_description`` folders."""
     return robot_data_share_dir() / "example-robot-data" / "robots"

@@ -121,6 +121,24 @@ def test_same_plan_under_load_and_with_one_job(planned: Path, tmp_path: Path) ->
     assert stats["stages"]["motion"]["counts"]["rrt_seconds"] >= 0.0  # timings: stats.json
 
 
+def test_a_plan_whose_absolute_robot_paths_are_gone_still_validates_and_views(
+    planned: Path, tmp_path: Path
+) -> None:
+    """plan.json copied to another machine (or kept after the venv moved): the preset
+    robots are found by their package-relative URDF reference."""
+    from assemblyopt.report.viewer import plan_scene
+
+    out, plan = _copy(planned, tmp_path)
+    for arm in plan["workcell"]["arms"].values():
+        assert arm["urdf_ref"]["package"] == "example-robot-data"
+        arm["urdf"] = "/nonexistent/venv/share/" + arm["urdf_ref"]["path"]
+        arm["package_root"] = "/nonexistent/venv/share"
+    _write(out, plan)
+    report = validate_plan(out)
+    assert report.ok, report.violations[:3]
+    assert plan_scene(out).duration_s > 0
+
+
 def test_validator_rejects_an_obstacle_moved_into_a_motion(planned: Path, tmp_path: Path) -> None:
     out, plan = _copy(planned, tmp_path)
     # a 6 cm cube where the assembling arm's TCP passes midway through its first transit

@@ -15,7 +15,7 @@ import numpy as np
 from assemblyopt.assembly import Assembly
 from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import Mat4, pose_from_json, pose_to_json
-from assemblyopt.robots import robot_data_share_dir
+from assemblyopt.robots import portable_urdf, robot_data_share_dir
 from assemblyopt.workcell import Workcell
 
 
@@ -88,6 +88,7 @@ def workcell_record(workcell: Workcell) -> dict[str, Any]:
         arms[role] = {
             "robot": r.name,
             "urdf": str(r.spec.urdf),
+            "urdf_ref": portable_urdf(r.spec.urdf),
             "package_root": str(
                 r.spec.package_dirs[0] if r.spec.package_dirs else robot_data_share_dir()
             ),
