@@ -137,8 +137,19 @@ class RobotSpec:
     package_dirs: tuple[Path, ...] = ()
     #: extra link pairs never checked against each other (beyond SRDF and adjacency)
     disabled_link_pairs: tuple[tuple[str, str], ...] = ()
+    #: the maker's joint acceleration limits (rad/s², per arm joint); None where none are
+    #: published: :attr:`Robot.acceleration_limits` then assumes 2 × the velocity limits
+    acceleration_limits: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.acceleration_limits is not None and len(self.acceleration_limits) != len(
+            self.arm_joints
+        ):
+            raise WorkcellError(
+                f"robot {self.name!r}: {len(self.acceleration_limits)} acceleration limits "
+                f"for {len(self.arm_joints)} arm joints.",
+                "Give one acceleration limit (rad/s²) per arm joint, or none.",
+            )
         if len(self.rest_q) != len(self.arm_joints):
             raise WorkcellError(
                 f"robot {self.name!r}: rest_q has {len(self.rest_q)} values for "
@@ -187,6 +198,8 @@ def preset_robot_specs() -> dict[str, RobotSpec]:
             arm_joints=tuple(f"panda_joint{i}" for i in range(1, 8)),
             rest_q=(0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4),
             gripper=panda_gripper,
+            # Franka Emika's published joint limits (FCI documentation, "Limits for Panda")
+            acceleration_limits=(15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0),
         ),
         "ur5": RobotSpec(
             name="ur5",
@@ -457,6 +470,17 @@ class Robot:
     @property
     def velocity_limits(self) -> NDArray[np.float64]:
         return np.asarray(self.arm_model.velocityLimit, float).copy()
+
+    #: joint acceleration assumed per unit of velocity limit (1/s) where the maker
+    #: publishes no acceleration limits
+    ASSUMED_ACCEL_PER_VELOCITY: float = 2.0
+
+    @property
+    def acceleration_limits(self) -> NDArray[np.float64]:
+        """Joint acceleration limits (rad/s²): the maker's, or 2 × the velocity limits."""
+        if self.spec.acceleration_limits is not None:
+            return np.asarray(self.spec.acceleration_limits, float)
+        return self.ASSUMED_ACCEL_PER_VELOCITY * self.velocity_limits
 
     @property
     def rest_q(self) -> NDArray[np.float64]:

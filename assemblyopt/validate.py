@@ -14,8 +14,10 @@ replays the trajectories in order and checks, as ../shared/PLAN_FORMAT.md asks:
 - every grasp: the TCP by forward kinematics within ``grasp_tolerance_m`` /
   ``grasp_tolerance_rad`` of the part pose × the planned grasp when the gripper closes, and
   every part released within the same tolerance of its assembled pose;
-- joint position limits at every row, velocity limits between rows, continuous
-  trajectories (each starts where its arm stopped), increasing time;
+- joint position limits at every row, velocity limits between rows, acceleration limits
+  (the robot's published ones, else twice the velocity limits) by second differences of
+  the rows within ``acceleration_tolerance``, continuous trajectories (each starts where
+  its arm stopped), increasing time;
 - the sequence: parts assembled in the order of the steps, that order respecting the
   precedence edges, the step's held part gripped by the holding arm during its insertion,
   and both arms home at the end.
@@ -70,6 +72,8 @@ class ValidationReport:
     #: carried-part contacts measured by signed distance, and the deepest one (m)
     contacts: int = 0
     max_contact_depth_m: float = 0.0
+    #: largest joint acceleration found, as a fraction of its limit
+    max_acceleration_ratio: float = 0.0
     seconds: float = 0.0
     truncated: bool = False
 
@@ -85,6 +89,7 @@ class ValidationReport:
             "configurations_checked": self.configurations,
             "contacts_measured": self.contacts,
             "max_contact_depth_m": self.max_contact_depth_m,
+            "max_acceleration_ratio": self.max_acceleration_ratio,
             "seconds": self.seconds,
             "truncated": self.truncated,
         }
@@ -160,6 +165,7 @@ class _Arm:
     radii: NDArray
     home: NDArray
     vmax: NDArray
+    amax: NDArray
 
 
 _REQUEST = coal.CollisionRequest()
@@ -184,6 +190,8 @@ class _Replay:
         self.grasp_m = float(v["grasp_tolerance_m"])
         self.grasp_rad = float(v["grasp_tolerance_rad"])
         self.v_tol = float(v["velocity_tolerance"])
+        # plans written before the acceleration check: none is asked of them
+        self.a_tol = float(v.get("acceleration_tolerance", np.inf))
         rec = plan["assembly"]
         asm = load_assembly(rec["source"], units=rec["unit_scale"])
         if sorted(asm.part_ids) != sorted(rec["parts"]):
@@ -229,12 +237,34 @@ class _Replay:
                 np.array([r for _, r in spheres]),
                 np.asarray(wc["arms"][role]["home_q"], float),
                 robot.velocity_limits,
+                robot.acceleration_limits,
             )
         self.steps = plan["sequence"]["steps"]
         self.fixture_pose = {
             p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()
         }
         self._reference: dict[tuple[str, str], float] = {}
+
+    def _check_acceleration(self, role: str, arm: _Arm, t: NDArray, q: NDArray, k: int) -> None:
+        """Second differences of the rows: every joint within its acceleration limit."""
+        dt = np.maximum(np.diff(t), 1e-12)
+        vel = np.diff(q, axis=0) / dt[:, None]
+        acc = np.abs(np.diff(vel, axis=0)) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
+        ratio = acc / arm.amax
+        self.report.max_acceleration_ratio = max(
+            self.report.max_acceleration_ratio, float(ratio.max())
+        )
+        over = np.nonzero(np.any(ratio > 1 + self.a_tol, axis=1))[0]
+        if len(over):
+            row = int(over[0])
+            joint = int(np.argmax(ratio[row]))
+            self.fail(
+                "acceleration",
+                f"{role} arm joint {arm.robot.joint_names[joint]} at {acc[row, joint]:.2f} rad/s², "
+                f"limit {arm.amax[joint]:.2f}",
+                k,
+                row + 1,
+            )
 
     # --- reporting -------------------------------------------------------------------
 
@@ -443,6 +473,8 @@ class _Replay:
                     self.fail(
                         "velocity", f"{role} arm exceeds its velocity limits", k, int(over[0])
                     )
+            if len(t) > 2 and np.isfinite(self.a_tol):
+                self._check_acceleration(role, arm, t, q, k)
             if sorted(tr["assembled"]) != sorted(assembled):
                 self.fail(
                     "state",

@@ -297,6 +297,11 @@ def _robot_from_mapping(data: Mapping[str, Any], root: Path, what: str) -> Robot
         arm_joints=tuple(str(j) for j in data["arm_joints"]),
         rest_q=tuple(float(v) for v in data["rest_q"]),
         gripper=gripper,
+        acceleration_limits=(
+            tuple(float(v) for v in data["acceleration_limits"])
+            if data.get("acceleration_limits") is not None
+            else None
+        ),
     )
 
 

@@ -186,6 +186,8 @@ class ArmMotions:
             "trajopt_kept": 0,
             "trajopt_seconds": 0.0,
             "collision_checks": 0,
+            #: through motions whose toppra rows collided (or failed): stopped at waypoints
+            "timing_fallbacks": 0,
         }
 
     # --- scenes ----------------------------------------------------------------------
@@ -245,20 +247,35 @@ class ArmMotions:
         speed: float,
         through: bool,
         step: int,
+        scene: ArmScene,
         stats: dict[str, Any] | None = None,
     ) -> None:
+        """Time-parametrise ``path`` (checked in ``scene``) and append it to the state.
+
+        Through motions (Cartesian legs, optimised paths) pass their waypoints without
+        stopping (toppra, within the velocity and acceleration limits); their rows are
+        checked in ``scene`` again, and if they collide (the spline leaves the checked
+        polyline a little) or toppra fails, the motion stops at every waypoint instead.
+        """
         robot = self.workcell.robot(role)
         v = robot.velocity_limits * speed
-        a = robot.velocity_limits * self.config.accel_per_velocity
+        a = np.minimum(
+            robot.velocity_limits * self.config.accel_per_velocity, robot.acceleration_limits
+        )
         # an optimised path is smooth: pass its waypoints without stopping
         through = through or bool(stats and stats.get("trajopt", {}).get("kept"))
+        timing = "stop at waypoints"
         if through:
-            scene = self.scene(state, role, exact=True)
             dense = [path[0]]
             for k in range(len(path) - 1):
                 dense += scene.interpolate(path[k], path[k + 1])[1:]
-            t, q = time_parametrize_through(dense, v, a, self.config.dt_s)
-        else:
+            rows = time_parametrize_through(dense, v, a, self.config.dt_s)
+            if rows is not None and not scene.path_collisions(list(rows[1])):
+                t, q = rows
+                timing = "through (toppra)"
+            else:
+                self.stats["timing_fallbacks"] += 1
+        if timing == "stop at waypoints":
             t, q = time_parametrize(path, v, a, self.config.dt_s)
         traj = Trajectory(
             role,
@@ -269,7 +286,7 @@ class ArmMotions:
             q,
             np.full(len(t), state.aperture[role]),
             step,
-            stats or {},
+            {**(stats or {}), "timing": timing},
         )
         state.trajectories.append(traj)
         state.t = float(traj.t[-1])
@@ -370,8 +387,9 @@ class ArmMotions:
         q_goal: NDArray,
         carried: tuple[str, Mat4] | None,
         step: int,
-    ) -> tuple[list[NDArray], dict[str, Any]]:
-        """RRT-Connect + shortcut between two configurations (buffered, else exact)."""
+    ) -> tuple[list[NDArray], dict[str, Any], ArmScene]:
+        """RRT-Connect + shortcut between two configurations (buffered, else exact):
+        (waypoints, figures, the scene they were checked in)."""
         c = self.config
         q_start = state.q[role]
         last = ""
@@ -410,7 +428,7 @@ class ArmMotions:
                 self.stats["path_length_shortcut_rad"] += stats["length_shortcut_rad"]
                 self.stats["path_length_smoothed_rad"] += path_length(smooth)
                 self.stats["collision_checks"] += scene.checks
-                return smooth, stats
+                return smooth, stats, scene
         raise MotionError(
             f"step {step}: no collision-free {role} motion ({last}).",
             "Try another --seed, or re-plan grasps with a larger retract_m.",
@@ -527,5 +545,7 @@ class ArmMotions:
         robot = self.workcell.robot(role)
         if np.abs(state.q[role] - robot.rest_q).max() < 1e-9:
             return
-        path, stats = self.free(state, role, robot.rest_q, None, step)
-        self.emit(state, role, "transit", None, path, self.config.free_speed, False, step, stats)
+        path, stats, scene = self.free(state, role, robot.rest_q, None, step)
+        self.emit(
+            state, role, "transit", None, path, self.config.free_speed, False, step, scene, stats
+        )

@@ -318,49 +318,47 @@ def time_parametrize_through(
     v_max: NDArray[np.float64],
     a_max: NDArray[np.float64],
     dt: float = 0.01,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """One trapezoidal profile along a dense piecewise-linear path, not stopping between.
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Time-optimal motion along a dense path without stopping between its waypoints, at
+    rest at both ends, every joint within ``v_max`` and ``a_max`` (toppra: a cubic spline
+    through the waypoints, velocity and acceleration constraints, constant acceleration
+    between grid points). Returns (t (n,), q (n, dof)) sampled every ``dt`` (both ends
+    exact), or None if toppra finds no parametrisation.
 
-    For Cartesian paths (approach, insertion, retract) whose waypoints are a few millimetres
-    apart and nearly collinear. The path parameter advances so that every joint stays within
-    ``v_max`` on every segment, and its acceleration within ``a_max`` (exact on straight
-    stretches; the small corners between waypoints are passed without stopping). Rows are
-    the samples every ``dt`` plus every waypoint, so interpolating the rows linearly gives
-    back exactly the path that was checked.
+    The spline leaves the piecewise-linear path by a little between waypoints: the caller
+    checks the rows (:meth:`ArmScene.path_collisions`) and falls back to
+    :func:`time_parametrize`, which follows the path exactly, if they collide.
     """
+    import toppra
+    import toppra.algorithm
+    import toppra.constraint
+
     P = np.asarray(path, float)
     if len(P) < 2:
         return np.zeros(1), P[:1].copy()
-    dq = np.abs(np.diff(P, axis=0))
-    # unit-speed duration of each segment: the slowest joint at its velocity limit
-    seg = np.max(dq / v_max, axis=1)
-    keep = np.concatenate([[True], seg > 1e-12])
-    P, seg = P[keep], seg[seg > 1e-12]
+    # path parameter: the slowest joint's time at its velocity limit (increasing)
+    seg = np.max(np.abs(np.diff(P, axis=0)) / v_max, axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    P, seg = P[keep], seg[seg > 1e-9]
     if len(seg) == 0:
         return np.zeros(1), P[:1].copy()
-    s_way = np.concatenate([[0.0], np.cumsum(seg)])
-    S = float(s_way[-1])
-    acc = float(np.min(a_max / v_max))  # on ds/dt^2 so every joint stays within a_max
-    T, t_acc, t_cruise, peak = _profile(S, 1.0, acc)
-
-    def s_of(t: float) -> float:
-        return _trapezoid(t, T, t_acc, t_cruise, acc, peak, S)
-
-    def t_of(s: float) -> float:  # inverse of s_of by bisection (monotone)
-        lo, hi = 0.0, T
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if s_of(mid) < s else (lo, mid)
-        return 0.5 * (lo + hi)
-
-    n = max(1, int(np.ceil(T / dt)))
-    t_rows = np.union1d(np.linspace(0.0, T, n + 1), [t_of(s) for s in s_way[1:-1]])
-    s_rows = np.clip(np.array([s_of(t) for t in t_rows]), 0.0, S)
-    s_rows[0], s_rows[-1] = 0.0, S
-    q_rows = np.stack([np.interp(s_rows, s_way, P[:, j]) for j in range(P.shape[1])], axis=1)
-    # waypoints exactly (their rows were placed at their times up to bisection accuracy)
-    idx = np.searchsorted(t_rows, [t_of(s) for s in s_way[1:-1]])
-    for k, i in enumerate(idx, start=1):
-        if i < len(q_rows):
-            q_rows[i] = P[k]
-    return t_rows, q_rows
+    ss = np.concatenate([[0.0], np.cumsum(seg)])
+    spline = toppra.SplineInterpolator(ss, P)
+    constraints = [
+        toppra.constraint.JointVelocityConstraint(np.stack([-v_max, v_max], axis=1)),
+        toppra.constraint.JointAccelerationConstraint(np.stack([-a_max, a_max], axis=1)),
+    ]
+    algorithm = toppra.algorithm.TOPPRA(
+        constraints,
+        spline,
+        parametrizer="ParametrizeConstAccel",
+        gridpt_min_nb_points=max(100, 2 * len(P)),
+    )
+    trajectory = algorithm.compute_trajectory(0.0, 0.0)
+    if trajectory is None:
+        return None
+    T = float(trajectory.duration)
+    t = np.linspace(0.0, T, max(1, int(np.ceil(T / dt))) + 1)
+    q = np.asarray(trajectory(t), float)
+    q[0], q[-1] = P[0], P[-1]
+    return t, q

@@ -164,12 +164,21 @@ class MotionPlanner:
         if path is None:
             raise MotionError(f"step {step}: holding arm cannot retract ({why}).", "")
         self.arms.emit(
-            state, "hold", "retract", None, path, self.config.cartesian_speed, True, step
+            state, "hold", "retract", None, path, self.config.cartesian_speed, True, step, scene
         )
         if go_home:
-            path, stats = self.arms.free(state, "hold", robot.rest_q, None, step)
+            path, stats, free = self.arms.free(state, "hold", robot.rest_q, None, step)
             self.arms.emit(
-                state, "hold", "transit", None, path, self.config.free_speed, False, step, stats
+                state,
+                "hold",
+                "transit",
+                None,
+                path,
+                self.config.free_speed,
+                False,
+                step,
+                free,
+                stats,
             )
 
     @_blames("hold")
@@ -192,9 +201,13 @@ class MotionPlanner:
         back, why = self.arms.backoff(scene, s.hold_q, c.retract_m)
         if back is None:
             raise MotionError(f"step {s.index}: no approach to the hold of {s.held!r} ({why}).", "")
-        path, stats = self.arms.free(state, "hold", back[-1], None, s.index)
-        self.arms.emit(state, "hold", "regrasp", None, path, c.free_speed, False, s.index, stats)
-        self.arms.emit(state, "hold", "regrasp", None, back[::-1], c.cartesian_speed, True, s.index)
+        path, stats, free = self.arms.free(state, "hold", back[-1], None, s.index)
+        self.arms.emit(
+            state, "hold", "regrasp", None, path, c.free_speed, False, s.index, free, stats
+        )
+        self.arms.emit(
+            state, "hold", "regrasp", None, back[::-1], c.cartesian_speed, True, s.index, scene
+        )
         self.arms.gripper(state, "hold", s.hold_aperture_m, s.held, s.index)  # type: ignore[arg-type]
         state.hold = (s.held, s.hold_T_part_tcp, s.hold_release_m, s.hold_grasp_id)  # type: ignore[assignment]
 
@@ -260,16 +273,26 @@ class MotionPlanner:
             raise MotionError(
                 f"step {s.index}: cannot pick {p!r} from the fixture ({failure}).", ""
             )
-        path, stats = self.arms.free(state, "assemble", up[-1], None, s.index)
+        path, stats, free = self.arms.free(state, "assemble", up[-1], None, s.index)
         self.arms.emit(
-            state, "assemble", "transit", None, path, c.free_speed, False, s.index, stats
+            state, "assemble", "transit", None, path, c.free_speed, False, s.index, free, stats
         )
         self.arms.emit(
-            state, "assemble", "transit", None, up[::-1], c.cartesian_speed, True, s.index
+            state,
+            "assemble",
+            "transit",
+            None,
+            up[::-1],
+            c.cartesian_speed,
+            True,
+            s.index,
+            pick_scene,
         )
         self.arms.gripper(state, "assemble", s.aperture_m, p, s.index)
         state.on_fixture = [x for x in state.on_fixture if x != p]
-        self.arms.emit(state, "assemble", "transfer", p, lift, c.cartesian_speed, True, s.index)
+        self.arms.emit(
+            state, "assemble", "transfer", p, lift, c.cartesian_speed, True, s.index, lift_scene
+        )
 
     @_blames("assemble")
     def _transfer(self, state: MotionState, s: StepInput) -> None:
@@ -277,8 +300,12 @@ class MotionPlanner:
         c = self.config
         p = s.part
         T_tcp_part = np.linalg.inv(s.T_part_tcp)
-        path, stats = self.arms.free(state, "assemble", s.q_path[-1], (p, T_tcp_part), s.index)
-        self.arms.emit(state, "assemble", "transfer", p, path, c.free_speed, False, s.index, stats)
+        path, stats, free = self.arms.free(
+            state, "assemble", s.q_path[-1], (p, T_tcp_part), s.index
+        )
+        self.arms.emit(
+            state, "assemble", "transfer", p, path, c.free_speed, False, s.index, free, stats
+        )
 
     @_blames("assemble")
     def _insert(self, state: MotionState, s: StepInput) -> None:
@@ -296,7 +323,9 @@ class MotionPlanner:
                 f"step {s.index}: inserting {p!r} collides ({hits[0]}).",
                 "Re-plan grasps (the holding arm may block the insertion).",
             )
-        self.arms.emit(state, "assemble", "insert", p, insert, c.insert_speed, True, s.index)
+        self.arms.emit(
+            state, "assemble", "insert", p, insert, c.insert_speed, True, s.index, ins_scene
+        )
         state.assembled = [*state.assembled, p]
 
     @_blames("assemble")
@@ -308,7 +337,9 @@ class MotionPlanner:
         back, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
         if back is None:
             raise MotionError(f"step {s.index}: cannot retract from {s.part!r} ({why}).", "")
-        self.arms.emit(state, "assemble", "retract", None, back, c.cartesian_speed, True, s.index)
+        self.arms.emit(
+            state, "assemble", "retract", None, back, c.cartesian_speed, True, s.index, scene
+        )
 
     def _between(self, state: MotionState, s: StepInput, nxt: StepInput) -> None:
         """Leave step ``s`` and pick the part of step ``nxt``, switching the hold on the way.

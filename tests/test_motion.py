@@ -12,6 +12,7 @@ from assemblyopt.solvers.motion import (
     rrt_connect,
     shortcut,
     time_parametrize,
+    time_parametrize_through,
 )
 
 
@@ -80,3 +81,39 @@ def test_time_parametrisation_respects_limits(dual_panda):
     assert np.all(np.abs(vel) <= v * 1.001 + 1e-9)
     acc = np.diff(vel, axis=0) / np.diff(t)[1:, None]
     assert np.percentile(np.abs(acc) / a, 99) <= 1.05  # finite differences at the kinks aside
+
+
+def _second_differences(t, q):
+    dt = np.diff(t)
+    vel = np.diff(q, axis=0) / dt[:, None]
+    return vel, np.diff(vel, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
+
+
+def test_through_parametrisation_stays_within_velocity_and_acceleration_limits(dual_panda):
+    """toppra along a dense curve and along a polyline with a sharp corner: uniform rows,
+    at rest at both ends, every joint within its limits by finite differences (as the
+    validator measures), ends exact; the rows stay near the polyline."""
+    robot = dual_panda.robot("assemble")
+    v = 0.5 * robot.velocity_limits
+    a = np.minimum(2.0 * robot.velocity_limits, robot.acceleration_limits)
+    s = np.linspace(0.0, 1.0, 120)[:, None]
+    curve = robot.rest_q + 0.4 * np.sin(3.0 * s + np.arange(robot.dof))
+    corner = [robot.rest_q, robot.rest_q + 0.3, robot.rest_q + 0.3 - 0.3 * np.eye(robot.dof)[0]]
+    corner_dense = np.vstack(
+        [np.linspace(p, q, 30, endpoint=False) for p, q in itertools.pairwise(corner)]
+        + [corner[-1][None]]
+    )
+    for path in (curve, corner_dense):
+        rows = time_parametrize_through(list(path), v, a, dt=0.02)
+        assert rows is not None
+        t, q = rows
+        assert np.allclose(np.diff(t), np.diff(t)[0]) and np.all(np.diff(t) > 0)
+        assert np.allclose(q[0], path[0]) and np.allclose(q[-1], path[-1])
+        vel, acc = _second_differences(t, q)
+        assert np.all(np.abs(vel) <= v * 1.02)
+        assert np.all(np.abs(acc) <= a * 1.05)
+        assert np.abs(vel[0]).max() <= a.max() * 0.02 * 1.05  # starts from rest
+        # every row lies near the densified polyline (the spline's deviation is small)
+        lin = np.vstack([np.linspace(p, q, 10) for p, q in itertools.pairwise(path)])
+        gap = np.min(np.linalg.norm(q[:, None, :] - lin[None], axis=2), axis=1)
+        assert gap.max() < 0.01

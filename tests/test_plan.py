@@ -32,6 +32,12 @@ def _write(out: Path, plan: dict) -> None:
     (out / "plan.json").write_text(json.dumps(plan))
 
 
+def test_plan_keeps_every_joint_within_its_acceleration_limit(planned: Path) -> None:
+    """The validator's second differences against the robots' published limits."""
+    report = validate_plan(planned)
+    assert report.ok and 0.0 < report.max_acceleration_ratio <= 1.0
+
+
 def test_plan_writes_the_documented_files_and_validates(planned: Path) -> None:
     for name in ("plan.json", "stats.json", "fixture.stl", "viewer.html"):
         assert (planned / name).is_file(), name
@@ -189,7 +195,7 @@ def test_validator_rejects_a_part_moved_into_the_transfer(planned: Path, tmp_pat
     ), [str(v) for v in report.violations[:5]]
 
 
-@pytest.mark.parametrize("fault", ["limits", "jump", "speed", "grasp", "order"])
+@pytest.mark.parametrize("fault", ["limits", "jump", "speed", "acceleration", "grasp", "order"])
 def test_validator_rejects_planted_faults(planned: Path, tmp_path: Path, fault: str) -> None:
     out, plan = _copy(planned, tmp_path)
     trs = plan["trajectories"]
@@ -197,6 +203,7 @@ def test_validator_rejects_planted_faults(planned: Path, tmp_path: Path, fault: 
         "limits": "joint limits",
         "jump": "continuity",
         "speed": "velocity",
+        "acceleration": "acceleration",
         "grasp": "grasp",
         "order": "precedence",
     }[fault]
@@ -210,6 +217,9 @@ def test_validator_rejects_planted_faults(planned: Path, tmp_path: Path, fault: 
         tr = next(t for t in trs if t["kind"] == "transit" and len(t["t"]) > 10)
         t0 = tr["t"][0]
         tr["t"] = [t0 + (x - t0) * 0.2 for x in tr["t"]]
+    elif fault == "acceleration":  # a 4 mrad kink in a slow transfer: 20 rad/s², 0.2 rad/s
+        tr = next(t for t in trs if t["kind"] == "transfer" and len(t["t"]) > 10)
+        tr["q"][len(tr["q"]) // 2][0] += 0.004
     elif fault == "grasp":
         g = plan["sequence"]["steps"][0]["assembling_grasp"]["T_part_tcp"]
         g["xyz"][0] += 0.004

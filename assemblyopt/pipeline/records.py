@@ -104,6 +104,7 @@ def workcell_record(workcell: Workcell) -> dict[str, Any]:
             "lower_limits": r.lower_limits.tolist(),
             "upper_limits": r.upper_limits.tolist(),
             "velocity_limits": r.velocity_limits.tolist(),
+            "acceleration_limits": r.acceleration_limits.tolist(),
         }
     table = workcell.table
     return {

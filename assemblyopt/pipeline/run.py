@@ -237,6 +237,7 @@ class MotionStage(Stage):
             "path_length_smoothed_rad": round(st["path_length_smoothed_rad"], 3),
             "trajopt_calls": st["trajopt_calls"],
             "trajopt_kept": st["trajopt_kept"],
+            "timing_fallbacks": st.get("timing_fallbacks"),
             "plan_duration_s": round(st["duration_s"], 2),
         }
         if run.motion_stats is not None:  # planned in this run (plan.json has no seconds)

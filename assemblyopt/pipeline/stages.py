@@ -401,6 +401,7 @@ def motion_stage(
             "grasp_tolerance_m": 0.001,
             "grasp_tolerance_rad": 0.01,
             "velocity_tolerance": 0.02,
+            "acceleration_tolerance": 0.05,
         },
         "motion": {
             "config": dataclasses.asdict(config),
