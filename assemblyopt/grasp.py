@@ -117,12 +117,24 @@ class PartGrasps:
             why = ", ".join(
                 f"{n} × {r}"
                 for r, n in sorted(counts.items(), key=lambda x: -x[1])
-                if r not in ("kept", "resampled_points")
+                if r
+                not in (
+                    "kept",
+                    "round",
+                    "surface_points",
+                    "rolls",
+                    "depths",
+                    "budget_stopped_round",
+                )
             )
             return f"no candidate survived sampling ({why or 'no surface pairs'})"
         counts = self.rejected.get(role, {})
         parts = ", ".join(f"{n} × {r}" for r, n in sorted(counts.items(), key=lambda x: -x[1]))
         return f"all {len(self.candidates)} candidates rejected: {parts}"
+
+
+#: keys of a part's sampling record that are settings, not rejection counts
+_SAMPLING_SETTINGS = ("kept", "round", "surface_points", "rolls", "depths", "budget_stopped_round")
 
 
 def grasp_table(items: Sequence[FeasibleGrasp]) -> dict[int, FeasibleGrasp]:

@@ -50,6 +50,7 @@ def main() -> None:
             stats_path = out / "stats.json"
             stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
             stages = stats.get("stages", {})
+            per_part = (stages.get("grasps", {}).get("counts") or {}).get("per_part") or {}
             row = {
                 "assembly": name,
                 "workcell": cell,
@@ -67,6 +68,7 @@ def main() -> None:
                     if s in stages
                 },
                 "motion": stages.get("motion", {}).get("counts"),
+                "candidates_min": min((v["candidates"] for v in per_part.values()), default=None),
                 "excluded_grasps": stages.get("motion", {}).get("excluded_grasps"),
                 "validate": stages.get("validate", {}).get("counts"),
                 "error": proc.stderr.strip().splitlines()[-1:] if proc.returncode else [],
@@ -79,8 +81,9 @@ def main() -> None:
         "",
         "| workcell | assembly | "
         + " | ".join(STAGES)
-        + " | total (s) | valid | motion (s of robot time) | peak RSS (MB) |",
-        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|",
+        + " | total (s) | valid | motion (s of robot time) | max accel / limit "
+        "| fewest candidates | timing fallbacks | peak RSS (MB) |",
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|",
     ]
     for r in rows:
         cells = []
@@ -92,12 +95,15 @@ def main() -> None:
                 mark = "" if st["success"] else " ✗"
                 cells.append(f"{st['seconds']:.1f}{mark}")
         motion = r["motion"] or {}
+        ratio = (r["validate"] or {}).get("max_acceleration_ratio")
+        accel = "–" if ratio is None else f"{ratio:.2f}"
         rss = max((st.get("peak_rss_mb") or 0) for st in r["stages"].values()) if r["stages"] else 0
         lines.append(
             f"| {r['workcell']} | {r['assembly']} | "
             + " | ".join(cells)
             + f" | {r['wall_s']:.1f} | {'yes' if r['success'] else 'no'} | "
-            f"{motion.get('plan_duration_s', '–')} | {rss:.0f} |"
+            f"{motion.get('plan_duration_s', '–')} | {accel} | {r['candidates_min']} | "
+            f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} |"
         )
     failures = [r for r in rows if not r["success"]]
     if failures:

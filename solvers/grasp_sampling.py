@@ -1,13 +1,15 @@
 """Grasp candidates of a part (Alg. 2, sampling): antipodal point pairs found by casting a
 ray from surface samples along the inward normal, several rolls about the finger axis and
-two depths along the finger, widths within the gripper's range, finger room checked with
-the gripper alone; ranked, taken round-robin over the pairs, capped.
+contact depths along the finger, widths within the gripper's range, finger room checked with
+the gripper alone; ranked, taken round-robin over the pairs, capped. Where few survive,
+:func:`sample_until` samples again along :data:`SAMPLING_LADDER` (more surface points, rolls
+and depths).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -28,7 +30,14 @@ class GraspConfig:
     surface_points: int = 200
     antipodal_threshold: float = 0.95
     rolls: int = 10
+    #: contact depths along the finger pad, from its centre to 2 mm from the fingertip
+    depths: int = 2
     max_grasps: int = 100
+    #: fewer survivors than this (or than max_grasps): sample again, denser (SAMPLING_LADDER)
+    min_candidates: int = 50
+    #: grasp options (contact pair × roll × depth) evaluated per part over all rounds: a
+    #: denser round whose expected work would exceed it is not started (deterministic)
+    sampling_budget: int = 25000
     #: jaw opening for the checks while holding: width × (1 + grasp_margin)
     grasp_margin: float = 0.05
     #: jaw opening at release and retract: width × (1 + release_margin)
@@ -40,6 +49,59 @@ class GraspConfig:
     #: grasps per part and role used for pairs (best first)
     pair_grasps: int = 25
     seed: int = 0
+
+
+#: (surface points ×, rolls ×, depths) of each denser round of :func:`sample_until`
+SAMPLING_LADDER: tuple[tuple[int, int, int], ...] = ((1, 1, 2), (1, 2, 3), (2, 3, 4))
+
+
+def sample_until(
+    assembly: Assembly,
+    part: str,
+    robot: Robot,
+    config: GraspConfig,
+    keep: Callable[[Grasp, float], bool] | None = None,
+) -> tuple[list[Grasp], dict[str, int]]:
+    """:func:`sample_grasps`, denser round after round of :data:`SAMPLING_LADDER` until at
+    least ``min(min_candidates, max_grasps)`` survive; the round with the most survivors
+    is kept. Returns (candidates, the rejection counts of that round and its settings)."""
+    want = min(config.min_candidates, config.max_grasps)
+    best: tuple[list[Grasp], dict[str, int]] | None = None
+    spent, last = 0, None
+    for level, (points, rolls, depths) in enumerate(SAMPLING_LADDER):
+        cfg = replace(
+            config,
+            surface_points=points * config.surface_points,
+            rolls=rolls * config.rolls,
+            depths=max(depths, config.depths),
+        )
+        if last is not None:  # the work of this round, scaled from the last one's
+            prev_cfg, prev_work = last
+            scale = (cfg.surface_points * cfg.rolls * cfg.depths) / (
+                prev_cfg.surface_points * prev_cfg.rolls * prev_cfg.depths
+            )
+            if spent + scale * prev_work > config.sampling_budget:
+                best[1]["budget_stopped_round"] = level  # type: ignore[index]
+                break
+        counts: dict[str, int] = {}
+        found = sample_grasps(assembly, part, robot, cfg, keep, counts)
+        work = _options_evaluated(counts)
+        spent += work
+        last = (cfg, work)
+        counts.update(
+            round=level, surface_points=cfg.surface_points, rolls=cfg.rolls, depths=cfg.depths
+        )
+        if best is None or len(found) > len(best[0]):
+            best = (found, counts)
+        if len(found) >= want:
+            break
+    assert best is not None
+    return best
+
+
+def _options_evaluated(counts: dict[str, int]) -> int:
+    """Grasp options a sampling round checked (rejected after the pair filters, or kept)."""
+    return sum(v for k, v in counts.items() if k not in ("not antipodal", "width out of range"))
 
 
 def sample_grasps(
@@ -71,7 +133,7 @@ def sample_grasps(
     rolls = sorted(range(config.rolls), key=lambda k: ((k * 3) % config.rolls, k))
     # depth: contacts at the pad centre, or near the fingertips (shallow, for small
     # features such as a peg's head above the parts around it)
-    depths = (0.0, max(0.0, pad_l / 2 - 2e-3))
+    depths = np.linspace(0.0, max(0.0, pad_l / 2 - 2e-3), max(1, config.depths))
 
     def options(width: float, p: NDArray, q: NDArray, quality: float):
         """The pair's surviving grasps, lazily, in roll/depth order."""

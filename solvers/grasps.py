@@ -32,7 +32,7 @@ from assemblyopt.geometry import Mat4, make_pose
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
-from assemblyopt.solvers.grasp_sampling import GraspConfig, sample_grasps
+from assemblyopt.solvers.grasp_sampling import GraspConfig, sample_grasps, sample_until
 from assemblyopt.solvers.ik import CasadiIK
 from assemblyopt.workcell import Workcell
 
@@ -241,14 +241,7 @@ class GraspPlanner:
                 before and self.checker.gripper_vs_bodies(arm_a, T, aperture, hard_g, hard_poses)
             )
 
-        sampling: dict[str, int] = {}
-        candidates = sample_grasps(self.assembly, part, arm_a, c, keep, sampling)
-        if len(candidates) < min(10, c.max_grasps):
-            # few survivors (small or enclosed part): sample 4x denser once
-            dense = GraspConfig(**{**c.__dict__, "surface_points": 4 * c.surface_points})
-            sampling = {}
-            candidates = sample_grasps(self.assembly, part, arm_a, dense, keep, sampling)
-            sampling["resampled_points"] = dense.surface_points
+        candidates, sampling = sample_until(self.assembly, part, arm_a, c, keep)
         out = PartGrasps(part, candidates)
         out.rejected["sampling"] = sampling
         others = [p for p in self.assembly.part_ids if p != part and p not in before]

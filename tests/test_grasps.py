@@ -108,6 +108,36 @@ def test_pairs_have_no_arm_collision_and_respect_blocking(peg_setup):
             )
 
 
+def test_parts_with_few_survivors_are_sampled_denser(peg_beam, dual_panda):
+    """A peg standing in the beam keeps few candidates at the first density (the gripper
+    hits the beam and posts at the goal for most): the denser rounds find more, the same
+    ones every time, within the work budget."""
+    from assemblyopt.solvers.grasp_sampling import sample_until
+
+    graph = plan_precedence(peg_beam)
+    planner = GraspPlanner(peg_beam, dual_panda, graph)
+    before = sorted(graph.assembled_before("peg_left"))
+    arm = dual_panda.robot("assemble")
+    group, poses = planner._group(before), planner._goal_poses(len(before))
+
+    def keep(g, aperture):
+        T = planner.T_world_asm @ g.T_part_tcp
+        table = planner.checker.gripper_vs_bodies(
+            arm, T, aperture, planner.table, planner.T_world_table
+        )
+        return not table and not planner.checker.gripper_vs_bodies(arm, T, aperture, group, poses)
+
+    first = sample_grasps(peg_beam, "peg_left", arm, GraspConfig(), keep, {})
+    denser, record = sample_until(peg_beam, "peg_left", arm, GraspConfig(), keep)
+    assert len(first) < 50 and len(denser) > len(first)
+    assert record["round"] >= 1 and record["rolls"] > GraspConfig().rolls
+    again, _ = sample_until(peg_beam, "peg_left", arm, GraspConfig(), keep)
+    assert [g.T_part_tcp.tobytes() for g in again] == [g.T_part_tcp.tobytes() for g in denser]
+    # a part that has enough at the first density is not sampled again
+    _, beam = sample_until(peg_beam, "beam", arm, GraspConfig(), None)
+    assert beam["round"] == 0
+
+
 def test_unreachable_part_has_no_grasps(peg_beam):
     spec = load_workcell("dual_panda").spec
     far = WorkcellSpec(
