@@ -16,7 +16,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import manifold3d as mf
@@ -80,7 +80,8 @@ class FixtureResult:
     T_world_board: Mat4
     maxrects_area_mm2: int
     cpsat_area_mm2: int
-    mesh: trimesh.Trimesh
+    #: the mold, metres, world frame (None for a layout not yet molded)
+    mesh: trimesh.Trimesh | None
     stats: dict[str, Any] = field(default_factory=dict)
 
 
@@ -313,20 +314,6 @@ def finger_sweeps(
 # --- the whole design --------------------------------------------------------------------
 
 
-@dataclass
-class _Layout:
-    """The board and the pickup pose of every part on it."""
-
-    placements: dict[str, Placement]
-    board_mm: tuple[int, int]
-    T_world_board: Mat4
-    maxrects_area_mm2: int
-    #: rounds of packing, rectangle growth (m) and lift (m) per part
-    rounds: int
-    grown_m: dict[str, float]
-    lift_m: dict[str, float]
-
-
 def design_fixture(
     assembly: Assembly,
     workcell: Workcell,
@@ -339,21 +326,9 @@ def design_fixture(
     t0 = time.perf_counter()
     layout = plan_layout(assembly, workcell, order, grasps, c)
     mesh = mold(assembly, workcell.robot("assemble"), order, layout, c)
-    return FixtureResult(
-        placements=layout.placements,
-        board_mm=layout.board_mm,
-        T_world_board=layout.T_world_board,
-        maxrects_area_mm2=layout.maxrects_area_mm2,
-        cpsat_area_mm2=layout.board_mm[0] * layout.board_mm[1],
-        mesh=mesh,
-        stats={
-            "seconds": time.perf_counter() - t0,
-            "rounds": layout.rounds,
-            "grown_m": layout.grown_m,
-            "lift_m": layout.lift_m,
-            "gripper_clear_of_fixture": gripper_clearance(workcell, layout.placements, mesh),
-        },
-    )
+    clear = gripper_clearance(workcell, layout.placements, mesh)
+    stats = {"seconds": time.perf_counter() - t0, **layout.stats}
+    return replace(layout, mesh=mesh, stats={**stats, "gripper_clear_of_fixture": clear})
 
 
 def _footprints(
@@ -397,9 +372,10 @@ def plan_layout(
     order: list[str],
     grasps: dict[str, tuple[Mat4, float]],
     c: FixtureConfig,
-) -> _Layout:
+) -> FixtureResult:
     """Pack the footprints (MaxRects, then CP-SAT) and grow the rectangles of parts whose
-    pickup gripper hits a part still on the board, until none does."""
+    pickup gripper hits a part still on the board, until none does. The result has no mesh
+    yet (:func:`mold` makes it); its stats hold the rounds, growth and lift per part."""
     robot = workcell.robot("assemble")
     region = workcell.fixture_region
     max_w = int((region.x_range_m[1] - region.x_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
@@ -450,7 +426,8 @@ def plan_layout(
         for p in hit:
             grow[p] += c.grow_m
         if not hit:
-            return _Layout(placements, (W, H), T_board, mr[0] * mr[1], rounds, grow, lift)
+            stats = {"rounds": rounds, "grown_m": grow, "lift_m": lift}
+            return FixtureResult(placements, (W, H), T_board, mr[0] * mr[1], W * H, None, stats)
     raise FixtureError(
         f"the pickup gripper still hits neighbouring parts after {c.max_rounds} rounds.",
         "Enlarge gap_m or the fixture region.",
@@ -489,7 +466,7 @@ def _pickups_hitting_neighbours(
 
 
 def mold(
-    assembly: Assembly, robot: Robot, order: list[str], layout: _Layout, c: FixtureConfig
+    assembly: Assembly, robot: Robot, order: list[str], layout: FixtureResult, c: FixtureConfig
 ) -> trimesh.Trimesh:
     """The mold (metres, world frame): base plate, a pad per part cut to its stable pocket
     depth (set on the placements), finger cavities and four countersunk holes."""
@@ -511,7 +488,7 @@ def mold(
         hi = (
             lo
             - 2 * inset
-            + np.array([w / 1000, h / 1000, c.base_m + layout.lift_m[p] + pl.depth_m])
+            + np.array([w / 1000, h / 1000, c.base_m + layout.stats["lift_m"][p] + pl.depth_m])
         )
         pieces.append(_box(lo, hi))
         cavities += _pocket_cavities(assembly, robot, pl, c)
