@@ -37,7 +37,7 @@ class GraspConfig:
     min_candidates: int = 50
     #: grasp options (contact pair × roll × depth) evaluated per part over all rounds: a
     #: denser round whose expected work would exceed it is not started (deterministic)
-    sampling_budget: int = 25000
+    sampling_budget: int = 30000
     #: jaw opening for the checks while holding: width × (1 + grasp_margin)
     grasp_margin: float = 0.05
     #: jaw opening at release and retract: width × (1 + release_margin)
@@ -52,7 +52,7 @@ class GraspConfig:
 
 
 #: (surface points ×, rolls ×, depths) of each denser round of :func:`sample_until`
-SAMPLING_LADDER: tuple[tuple[int, int, int], ...] = ((1, 1, 2), (1, 2, 3), (2, 3, 4))
+SAMPLING_LADDER: tuple[tuple[int, int, int], ...] = ((1, 1, 2), (4, 1, 2), (4, 2, 3))
 
 
 def sample_until(
@@ -63,10 +63,13 @@ def sample_until(
     keep: Callable[[Grasp, float], bool] | None = None,
 ) -> tuple[list[Grasp], dict[str, int]]:
     """:func:`sample_grasps`, denser round after round of :data:`SAMPLING_LADDER` until at
-    least ``min(min_candidates, max_grasps)`` survive; the round with the most survivors
-    is kept. Returns (candidates, the rejection counts of that round and its settings)."""
+    least ``min(min_candidates, max_grasps)`` candidates are found. Every round's new
+    candidates are added after the earlier ones (the first round's come first, so a denser
+    round never loses one), up to ``max_grasps``. Returns (candidates, the rejection counts
+    of the last round and its settings)."""
     want = min(config.min_candidates, config.max_grasps)
-    best: tuple[list[Grasp], dict[str, int]] | None = None
+    found: list[Grasp] = []
+    counts: dict[str, int] = {}
     spent, last = 0, None
     for level, (points, rolls, depths) in enumerate(SAMPLING_LADDER):
         cfg = replace(
@@ -81,22 +84,24 @@ def sample_until(
                 prev_cfg.surface_points * prev_cfg.rolls * prev_cfg.depths
             )
             if spent + scale * prev_work > config.sampling_budget:
-                best[1]["budget_stopped_round"] = level  # type: ignore[index]
+                counts["budget_stopped_round"] = level
                 break
-        counts: dict[str, int] = {}
-        found = sample_grasps(assembly, part, robot, cfg, keep, counts)
-        work = _options_evaluated(counts)
-        spent += work
-        last = (cfg, work)
+        counts = {}
+        new = sample_grasps(assembly, part, robot, cfg, keep, counts)
+        spent += _options_evaluated(counts)
+        last = (cfg, _options_evaluated(counts))
         counts.update(
             round=level, surface_points=cfg.surface_points, rolls=cfg.rolls, depths=cfg.depths
         )
-        if best is None or len(found) > len(best[0]):
-            best = (found, counts)
+        for g in new:
+            if len(found) < config.max_grasps and not any(
+                np.allclose(g.T_part_tcp, f.T_part_tcp, atol=1e-6) for f in found
+            ):
+                found.append(replace(g, id=len(found)))
         if len(found) >= want:
             break
-    assert best is not None
-    return best
+    counts["kept"] = len(found)
+    return found, counts
 
 
 def _options_evaluated(counts: dict[str, int]) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -330,8 +331,6 @@ def time_parametrize_through(
     :func:`time_parametrize`, which follows the path exactly, if they collide.
     """
     import toppra
-    import toppra.algorithm
-    import toppra.constraint
 
     P = np.asarray(path, float)
     if len(P) < 2:
@@ -344,21 +343,55 @@ def time_parametrize_through(
         return np.zeros(1), P[:1].copy()
     ss = np.concatenate([[0.0], np.cumsum(seg)])
     spline = toppra.SplineInterpolator(ss, P)
+    # toppra meets the limits at its grid points; between them (and between the rows) the
+    # spline's curvature can push a joint a little over: measure the rows as the validator
+    # does and parametrise again with limits scaled down by the excess (a few rounds)
+    v, a = np.asarray(v_max, float), np.asarray(a_max, float)
+    for _ in range(4):
+        rows = _toppra_rows(spline, v, a, dt, len(P))
+        if rows is None:
+            return None
+        t, q = rows
+        q[0], q[-1] = P[0], P[-1]
+        v_ratio, a_ratio = _rate_ratios(t, q, v_max, a_max)
+        if v_ratio <= 1.0 and a_ratio <= 1.0:
+            return t, q
+        v = v / max(v_ratio, 1.0) * 0.99
+        a = a / max(a_ratio, 1.0) * 0.97
+    return None
+
+
+def _toppra_rows(
+    spline: Any, v: NDArray[np.float64], a: NDArray[np.float64], dt: float, n: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    import toppra.algorithm
+    import toppra.constraint
+
     constraints = [
-        toppra.constraint.JointVelocityConstraint(np.stack([-v_max, v_max], axis=1)),
-        toppra.constraint.JointAccelerationConstraint(np.stack([-a_max, a_max], axis=1)),
+        toppra.constraint.JointVelocityConstraint(np.stack([-v, v], axis=1)),
+        toppra.constraint.JointAccelerationConstraint(np.stack([-a, a], axis=1)),
     ]
     algorithm = toppra.algorithm.TOPPRA(
         constraints,
         spline,
         parametrizer="ParametrizeConstAccel",
-        gridpt_min_nb_points=max(100, 2 * len(P)),
+        gridpt_min_nb_points=max(100, 2 * n),
     )
     trajectory = algorithm.compute_trajectory(0.0, 0.0)
     if trajectory is None:
         return None
     T = float(trajectory.duration)
     t = np.linspace(0.0, T, max(1, int(np.ceil(T / dt))) + 1)
-    q = np.asarray(trajectory(t), float)
-    q[0], q[-1] = P[0], P[-1]
-    return t, q
+    return t, np.asarray(trajectory(t), float)
+
+
+def _rate_ratios(
+    t: NDArray[np.float64], q: NDArray[np.float64], v_max: NDArray, a_max: NDArray
+) -> tuple[float, float]:
+    """Largest joint velocity and acceleration of rows (finite differences) over limits."""
+    if len(t) < 3:
+        return 0.0, 0.0
+    dt = np.diff(t)
+    vel = np.diff(q, axis=0) / dt[:, None]
+    acc = np.diff(vel, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
+    return float((np.abs(vel) / v_max).max()), float((np.abs(acc) / a_max).max())

@@ -130,7 +130,7 @@ def test_parts_with_few_survivors_are_sampled_denser(peg_beam, dual_panda):
     first = sample_grasps(peg_beam, "peg_left", arm, GraspConfig(), keep, {})
     denser, record = sample_until(peg_beam, "peg_left", arm, GraspConfig(), keep)
     assert len(first) < 50 and len(denser) > len(first)
-    assert record["round"] >= 1 and record["rolls"] > GraspConfig().rolls
+    assert record["round"] >= 1 and record["surface_points"] > GraspConfig().surface_points
     again, _ = sample_until(peg_beam, "peg_left", arm, GraspConfig(), keep)
     assert [g.T_part_tcp.tobytes() for g in again] == [g.T_part_tcp.tobytes() for g in denser]
     # a part that has enough at the first density is not sampled again
