@@ -158,6 +158,11 @@ class PlanFolder:
                 fixture.apply_transform(pose_from_json(ob["pose"]))
         return cls(out, plan, robots_from_plan(plan), assembly, fixture)
 
+    @classmethod
+    def of(cls, plan: PlanFolder | Path | str) -> PlanFolder:
+        """``plan`` itself if it is already read, else :meth:`load` of that folder."""
+        return plan if isinstance(plan, PlanFolder) else cls.load(plan)
+
 
 @dataclass
 class Frame:

@@ -14,7 +14,7 @@ lowering implement ``add_to_cpsat`` / ``cpsat_terms`` against the solver's varia
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -69,7 +69,7 @@ class SequencePlan:
         ]
 
 
-def walk(plan: SequencePlan):
+def walk(plan: SequencePlan) -> Iterator[tuple[frozenset[str], Step | None, Step]]:
     """(parts assembled before, previous step, step) for every step of ``plan``."""
     assembled: frozenset[str] = frozenset()
     prev = None

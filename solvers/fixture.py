@@ -327,8 +327,8 @@ def design_fixture(
     layout = plan_layout(assembly, workcell, order, grasps, c)
     mesh = mold(assembly, workcell.robot("assemble"), order, layout, c)
     clear = gripper_clearance(workcell, layout.placements, mesh)
-    stats = {"seconds": time.perf_counter() - t0, **layout.stats}
-    return replace(layout, mesh=mesh, stats={**stats, "gripper_clear_of_fixture": clear})
+    stats = {"seconds": time.perf_counter() - t0, **layout.stats, "gripper_clear_of_fixture": clear}
+    return replace(layout, mesh=mesh, stats=stats)
 
 
 def _footprints(

@@ -69,6 +69,7 @@ def sample_until(
     of the last round and its settings)."""
     want = min(config.min_candidates, config.max_grasps)
     found: list[Grasp] = []
+    seen: set[bytes] = set()  # the TCP poses found so far (rounded to 1 µm)
     counts: dict[str, int] = {}
     spent, last = 0, None
     for level, (points, rolls, depths) in enumerate(SAMPLING_LADDER):
@@ -88,15 +89,16 @@ def sample_until(
                 break
         counts = {}
         new = sample_grasps(assembly, part, robot, cfg, keep, counts)
-        spent += _options_evaluated(counts)
-        last = (cfg, _options_evaluated(counts))
+        work = _options_evaluated(counts)
+        spent += work
+        last = (cfg, work)
         counts.update(
             round=level, surface_points=cfg.surface_points, rolls=cfg.rolls, depths=cfg.depths
         )
         for g in new:
-            if len(found) < config.max_grasps and not any(
-                np.allclose(g.T_part_tcp, f.T_part_tcp, atol=1e-6) for f in found
-            ):
+            key = np.round(g.T_part_tcp, 6).tobytes()
+            if len(found) < config.max_grasps and key not in seen:
+                seen.add(key)
                 found.append(replace(g, id=len(found)))
         if len(found) >= want:
             break

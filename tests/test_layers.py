@@ -74,6 +74,18 @@ def package_files() -> list[Path]:
     )
 
 
+def upward_imports(path: Path, source: str, layers: dict[str, dict[str, object]]) -> list[str]:
+    """Imports of ``source`` (the text of ``path``) that the layer table does not allow."""
+    here = layer_of_file(path, layers)
+    allowed = layers[here]["may"]
+    wrong = []
+    for line, module in imported_modules(ast.parse(source)):
+        there = layer_of_module(module, layers)
+        if "everything" not in allowed and there not in allowed:  # type: ignore[operator]
+            wrong.append(f"{path.relative_to(ROOT)}:{line} ({here}) imports {module} ({there})")
+    return wrong
+
+
 def test_readme_lists_every_layer_with_what_it_may_import():
     layers = readme_layers()
     assert {"domain", "formulations", "solvers", "report", "pipeline", "cli"} <= set(layers)
@@ -83,23 +95,22 @@ def test_readme_lists_every_layer_with_what_it_may_import():
 
 def test_no_import_runs_up_a_layer():
     layers = readme_layers()
-    wrong = []
-    for path in package_files():
-        here = layer_of_file(path, layers)
-        allowed = layers[here]["may"]
-        for line, module in imported_modules(ast.parse(path.read_text())):
-            there = layer_of_module(module, layers)
-            if "everything" not in allowed and there not in allowed:  # type: ignore[operator]
-                wrong.append(f"{path.relative_to(ROOT)}:{line} ({here}) imports {module} ({there})")
+    wrong = [w for p in package_files() for w in upward_imports(p, p.read_text(), layers)]
     assert not wrong, "imports that run up a layer:\n" + "\n".join(wrong)
 
 
-def test_the_layer_check_catches_an_upward_import(tmp_path):
-    """The checker itself: a domain module importing a solver is reported."""
+def test_the_layer_check_catches_an_upward_import():
+    """The checker itself, on planted sources: a domain module importing a solver inside a
+    function, and the report importing the pipeline, are reported; the pipeline importing
+    the report is not."""
     layers = readme_layers()
-    tree = ast.parse("def f():\n    from assemblyopt.solvers.plan import MotionPlanner\n")
-    ((_, module),) = imported_modules(tree)
-    assert layer_of_module(module, layers) == "solvers"
-    assert "solvers" not in layers["domain"]["may"]  # type: ignore[operator]
-    assert layer_of_file(ROOT / "assemblyopt" / "validate.py", layers) == "domain"
-    assert layer_of_file(ROOT / "assemblyopt" / "report" / "viewer.py", layers) == "report"
+    validate = ROOT / "assemblyopt" / "validate.py"
+    planted = "import numpy\n\ndef f():\n    from assemblyopt.solvers.plan import MotionPlanner\n"
+    assert upward_imports(validate, planted, layers) == [
+        "assemblyopt/validate.py:4 (domain) imports assemblyopt.solvers.plan.MotionPlanner "
+        "(solvers)"
+    ]
+    viewer = ROOT / "assemblyopt" / "report" / "viewer.py"
+    assert upward_imports(viewer, "from assemblyopt.pipeline import run_plan\n", layers)
+    run = ROOT / "assemblyopt" / "pipeline" / "run.py"
+    assert not upward_imports(run, "from assemblyopt.report.viewer import write_viewer\n", layers)

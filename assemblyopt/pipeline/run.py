@@ -30,6 +30,7 @@ from assemblyopt.pipeline.stages import (
     precedence_stage,
     sequence_stage,
 )
+from assemblyopt.plan import PlanFolder
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.report.charts import gantt_png, stage_timing_png
 from assemblyopt.report.pictures import step_pictures
@@ -369,9 +370,10 @@ def _report(run: PlanRun, stats: dict[str, Any]) -> None:
     t0 = time.perf_counter()
     out, asm = run.out, run.assembly
     run.say("viewer: viewer.html, step pictures, charts")
-    page = write_viewer(out, assembly=asm)
-    pictures = step_pictures(out, assembly=asm)
-    trajectories = run._json("plan.json")["trajectories"]
+    folder = PlanFolder.load(out, asm)  # read once for the page, the pictures and the chart
+    page = write_viewer(folder)
+    pictures = step_pictures(folder)
+    trajectories = folder.plan["trajectories"]
     write_bytes_atomic(out / "gantt.png", gantt_png(trajectories, f"{asm.name}: both arms"))
     stats["stages"]["viewer"] = {
         "reused": False,

@@ -9,6 +9,7 @@ earlier stages' files (a stage command resumed from disk).
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,8 +134,6 @@ def load_or_plan_precedence(
 
     Returns (graph, reused).
     """
-    import json
-
     path = out / "precedence.json"
     if path.is_file():
         try:

@@ -20,7 +20,6 @@ import trimesh
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 from numpy.typing import NDArray
 
-from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.geometry import pose_from_json
 from assemblyopt.io import write_bytes_atomic
@@ -151,11 +150,11 @@ def render_frame(
 
 
 def step_pictures(
-    out: Path | str, size_px: tuple[int, int] = (800, 620), assembly: Assembly | None = None
+    plan: PlanFolder | Path | str, size_px: tuple[int, int] = (800, 620)
 ) -> list[Path]:
-    """Write ``out/steps/step_NN.png`` per step and ``out/steps/contact_sheet.png``
-    (``assembly``: the plan's assembly if it is already in memory)."""
-    folder = PlanFolder.load(out, assembly)
+    """Write ``steps/step_NN.png`` per step and ``steps/contact_sheet.png`` into the plan
+    folder (a path, or a :class:`PlanFolder` already read)."""
+    folder = PlanFolder.of(plan)
     out, plan, robots = folder.out, folder.plan, folder.robots
     parts = {p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan["assembly"]["parts"]}
     fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)

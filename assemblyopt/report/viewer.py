@@ -26,7 +26,6 @@ from meshcat.commands import SetAnimation, SetObject, SetProperty, SetTransform
 from meshcat.path import Path as MPath
 from numpy.typing import NDArray
 
-from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.errors import ConfigError, PartNotFound
 from assemblyopt.geometry import Mat4, pose_from_json
@@ -161,20 +160,19 @@ def _robot_shapes(robot: Any) -> list[tuple[int, Any, Mat4]]:
 
 
 def plan_scene(
-    out: Path | str,
+    plan: PlanFolder | Path | str,
     fps: float = 10.0,
     paths: bool = False,
     grasps_of: str | None = None,
-    assembly: Assembly | None = None,
 ) -> Scene:
-    """The scene and animation of ``out/plan.json`` (built from the plan's files alone;
-    ``assembly``: the plan's assembly if it is already in memory).
+    """The scene and animation of a plan folder (built from the plan's files alone), or of
+    one already read (:class:`PlanFolder`).
 
     ``paths`` adds each part's disassembly path (its centroid, as a line); ``grasps_of``
     adds the grasp candidates of one part from ``out/grasps.json`` at its assembled pose
     (approach axis and jaw, green if feasible for assembling, red if not).
     """
-    folder = PlanFolder.load(out, assembly)
+    folder = PlanFolder.of(plan)
     out, plan, asm, robots = folder.out, folder.plan, folder.assembly, folder.robots
     scene = Scene()
     wc = plan["workcell"]
@@ -290,10 +288,10 @@ class _Anchor:
     path: MPath
 
 
-def write_viewer(out: Path | str, fps: float = 10.0, assembly: Assembly | None = None) -> Path:
-    """Write ``out/viewer.html`` (atomic) and return its path."""
-    out = Path(out)
-    scene = plan_scene(out, fps, assembly=assembly)
-    target = out / "viewer.html"
+def write_viewer(plan: PlanFolder | Path | str, fps: float = 10.0) -> Path:
+    """Write ``viewer.html`` into the plan folder (atomic) and return its path."""
+    folder = PlanFolder.of(plan)
+    scene = plan_scene(folder, fps)
+    target = folder.out / "viewer.html"
     write_text_atomic(target, scene.static_html())
     return target
