@@ -52,14 +52,14 @@ def main() -> None:
                 "cpsat_area_mm2": data["cpsat_area_mm2"],
                 "material_cm3": data["material_volume_m3"] * 1e6,
                 "watertight": bool(result.mesh.is_watertight),
-                "rounds": data["stats"]["rounds"],
+                "layout_solver": data["stats"]["layout_solver"],
                 "wall_s": wall,
             }
         )
         r = rows[-1]
         print(f"{asm.name}: {r['board_mm']} mm, {r['wall_s']:.1f} s")
     columns = ("assembly", "parts", "board (mm)", "MaxRects area (cm²)", "CP-SAT area (cm²)")
-    columns += ("material (cm³)", "watertight", "rounds", "wall (s)")
+    columns += ("material (cm³)", "watertight", "layout by", "wall (s)")
     cells = [
         (
             r["assembly"],
@@ -69,7 +69,7 @@ def main() -> None:
             f"{r['cpsat_area_mm2'] / 100:.0f}",
             f"{r['material_cm3']:.0f}",
             r["watertight"],
-            r["rounds"],
+            r["layout_solver"],
             f"{r['wall_s']:.1f}",
         )
         for r in rows

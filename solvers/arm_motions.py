@@ -51,8 +51,10 @@ Progress = Callable[[str], None]
 class MotionError(AssemblyOptError):
     """No collision-free motion was found for a step of the plan.
 
-    ``culprits`` names the grasps, as (role, part, grasp id), whose removal from the
-    sequence search would most likely avoid the failure (the pipeline re-plans without them).
+    ``culprits`` names what most likely caused the failure, as (role, part, grasp id):
+    role "assemble" or "hold" for a grasp the sequence search should leave out, "pickup"
+    for where the part sits on the fixture with that assembling grasp (the pipeline tries
+    other pickup poses first, then leaves the grasp out).
     """
 
     def __init__(

@@ -1,13 +1,14 @@
 """Grasp-oriented pickup fixture (App. C.4): pickup poses, packing, mold, STL.
 
-1. Pickup pose of each part: the planned assembling grasp with the gripper approaching
-   straight down (the part-gripper transform is kept, so no regrasp), yawed about the
-   vertical to the smallest footprint; the part's lowest point on the fixture's base.
-2. Layout: footprint rectangles (xy extent + gap) packed by MaxRects (best short side
-   fit), then by CP-SAT (``add_no_overlap_2d`` on a 1 mm grid, board sides on the 25 mm
-   optical-board pitch, minimal area, warm-started from MaxRects). Where the pickup
-   gripper would hit a part still on the board, that part's rectangle grows and the
-   layout is solved again.
+1. Pickup poses of each part: the planned assembling grasp with the gripper approaching
+   straight down (the part-gripper transform is kept, so no regrasp), at ``yaw_steps``
+   yaws about the vertical; the part's lowest point on the fixture's base.
+2. Layout: per part and yaw, its footprint rectangle (xy extent + gap) and the rectangle
+   its pickup gripper sweeps below the top of each other part (or of its pad, for parts
+   picked before it). CP-SAT chooses a yaw and a place per part on a 1 mm grid: footprints
+   disjoint (``add_no_overlap_2d``), each gripper room clear of the footprints it would
+   hit, board sides on the 25 mm optical-board pitch, minimal area, warm-started from
+   MaxRects on the union rectangles. An exact check confirms the pickups are clear.
 3. Mold (manifold3d): a base plate, a pad per part with the part's silhouette cut to the
    minimal depth at which its centre of mass projects inside the hull of its supports,
    finger cavities swept along the vertical approach, four countersunk mounting holes.
@@ -16,6 +17,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -46,17 +48,18 @@ class FixtureConfig:
     """Dimensions in metres unless the name says mm."""
 
     gap_m: float = 0.02
-    grow_m: float = 0.02
     base_m: float = 0.005
     min_depth_m: float = 0.003
     finger_buffer_m: float = 0.0025
     #: the pickup gripper's lowest point stays this far above the table top
     table_clearance_m: float = 0.005
     approach_m: float = 0.10
+    #: pickup yaws tried per part, evenly over a half turn
     yaw_steps: int = 12
-    #: CP-SAT's budget in its deterministic time units (about seconds on a fast core)
-    cpsat_time_s: float = 5.0
-    max_rounds: int = 8
+    #: of those, the yaws whose footprint and gripper room take least space, per part
+    pickup_options: int = 4
+    #: CP-SAT's budget in its deterministic time units (here about 6 s of wall time each)
+    cpsat_time_s: float = 1.0
     hole_radius_m: float = 0.003
     countersink_radius_m: float = 0.006
     #: the plan's seed (the pocket depths' surface samples draw from seed + 5)
@@ -71,6 +74,8 @@ class Placement:
     aperture_m: float
     rect_mm: tuple[int, int, int, int]  # x, y, w, h on the board (mm)
     depth_m: float
+    #: the pickup yaw, in steps of half a turn / yaw_steps
+    yaw_index: int = 0
 
 
 @dataclass
@@ -78,40 +83,98 @@ class FixtureResult:
     placements: dict[str, Placement]
     board_mm: tuple[int, int]
     T_world_board: Mat4
-    maxrects_area_mm2: int
-    cpsat_area_mm2: int
+    #: None where that packer found no layout
+    maxrects_area_mm2: int | None
+    cpsat_area_mm2: int | None
     #: the mold, metres, world frame (None for a layout not yet molded)
     mesh: trimesh.Trimesh | None
     stats: dict[str, Any] = field(default_factory=dict)
 
 
-# --- pickup orientation ------------------------------------------------------------------
+# --- pickup poses ------------------------------------------------------------------------
+
+#: a rectangle on the board, mm, as (x0, y0, x1, y1)
+Rect = tuple[int, int, int, int]
 
 
-def pickup_rotation(
-    assembly: Assembly, part: str, T_part_tcp: Mat4, yaw_steps: int
-) -> tuple[Mat4, float]:
-    """Part rotation in the world for a top-down pickup with this grasp, and its yaw (rad).
+@dataclass(frozen=True)
+class PickupOption:
+    """One way a part can sit on the board with its planned grasp: the gripper approaches
+    straight down, yawed about the vertical by ``yaw_index`` steps of the half turn.
 
-    The TCP points down (z = -z_world); the yaw about the vertical minimises the
-    footprint's bounding-box area.
+    ``T_local_part`` places the part with the TCP on the vertical through the origin and
+    the part's lowest point at z = 0; ``foot_mm`` is its footprint there (with half the
+    gap on each side).
     """
+
+    part: str
+    yaw_index: int
+    yaw_rad: float
+    T_local_part: Mat4
+    T_local_tcp: Mat4
+    foot_mm: Rect
+
+
+def pickup_options(
+    assembly: Assembly, part: str, T_part_tcp: Mat4, yaw_steps: int, gap_m: float
+) -> list[PickupOption]:
+    """Every pickup yaw of a part for a top-down pickup with this grasp (TCP z down)."""
     R0 = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # TCP z down
-    V = np.asarray(assembly.part(part).mesh.convex_hull.vertices)
-    best: tuple[float, float, Mat4] | None = None
+    V = np.asarray(assembly.part(part).mesh.vertices)
+    out = []
     for k in range(yaw_steps):
-        yaw = np.pi * k / yaw_steps
-        T_world_tcp = make_pose(rot_z(yaw) @ R0)
-        T_world_part = T_world_tcp @ np.linalg.inv(T_part_tcp)
-        P = V @ T_world_part[:3, :3].T
-        ext = P.max(0) - P.min(0)
-        area = float(ext[0] * ext[1])
-        if best is None or area < best[0] - 1e-12:
-            best = (area, yaw, T_world_part)
-    assert best is not None
-    R = np.eye(4)
-    R[:3, :3] = best[2][:3, :3]
-    return R, best[1]
+        yaw = float(np.pi * k / yaw_steps)
+        T_tcp = make_pose(rot_z(yaw) @ R0)
+        T_part = T_tcp @ np.linalg.inv(T_part_tcp)
+        P = V @ T_part[:3, :3].T + T_part[:3, 3]
+        shift = np.array([0.0, 0.0, -P[:, 2].min()])
+        T_part = make_pose(translation=shift) @ T_part
+        lo, hi = P.min(0) + shift, P.max(0) + shift
+        half = gap_m / 2
+        foot = (
+            int(np.floor((lo[0] - half) * 1000)),
+            int(np.floor((lo[1] - half) * 1000)),
+            int(np.ceil((hi[0] + half) * 1000)),
+            int(np.ceil((hi[1] + half) * 1000)),
+        )
+        out.append(PickupOption(part, k, yaw, T_part, make_pose(translation=shift) @ T_tcp, foot))
+    return out
+
+
+def gripper_shadow_mm(
+    robot: Robot,
+    T_local_tcp: Mat4,
+    apertures: tuple[float, ...],
+    below_z_m: float,
+    buffers: dict[str, float],
+) -> Rect | None:
+    """Bounding rectangle (mm) of the part of the hand and fingers below ``below_z_m`` at a
+    pickup, their boxes inflated by ``buffers`` per class; None if nothing is that low.
+
+    The approach comes straight down, so this covers every height of the approach: what a
+    neighbour no taller than ``below_z_m`` must stay out of.
+    """
+    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+    pts: list[NDArray] = []
+    for ap in apertures:
+        for i, geom, T in robot.gripper_geometry_in_tcp(ap):
+            geom.computeLocalAABB()
+            pad = buffers[robot.body_classes[i]]
+            lo = np.asarray(geom.aabb_local.min_) - pad
+            hi = np.asarray(geom.aabb_local.max_) + pad
+            C = np.array([[(lo, hi)[(n >> d) & 1][d] for d in range(3)] for n in range(8)])
+            W = T_local_tcp @ T
+            C = C @ W[:3, :3].T + W[:3, 3]
+            pts += [c for c in C if c[2] <= below_z_m]
+            for a, b in edges:
+                za, zb = C[a, 2], C[b, 2]
+                if (za - below_z_m) * (zb - below_z_m) < 0:
+                    pts.append(C[a] + (below_z_m - za) / (zb - za) * (C[b] - C[a]))
+    if not pts:
+        return None
+    P = np.asarray(pts)[:, :2] * 1000
+    lo2, hi2 = np.floor(P.min(0)), np.ceil(P.max(0))
+    return (int(lo2[0]), int(lo2[1]), int(hi2[0]), int(hi2[1]))
 
 
 # --- packing -----------------------------------------------------------------------------
@@ -185,41 +248,124 @@ def pack_maxrects(
     return best
 
 
-def pack_cpsat(
-    sizes: list[tuple[int, int]],
+@dataclass
+class Layout:
+    """Where each item sits (the origin of its rectangles, mm) and which option it takes."""
+
+    board_mm: tuple[int, int]
+    origins_mm: list[tuple[int, int]]
+    choices: list[int]
+
+    @property
+    def area_mm2(self) -> int:
+        return self.board_mm[0] * self.board_mm[1]
+
+
+def _union(rects: list[Rect | None]) -> Rect:
+    rs = [r for r in rects if r is not None]
+    return (
+        min(r[0] for r in rs),
+        min(r[1] for r in rs),
+        max(r[2] for r in rs),
+        max(r[3] for r in rs),
+    )
+
+
+def layout_maxrects(
+    foot: list[list[Rect]],
+    shadows: dict[tuple[int, int], list[Rect | None]],
     max_w: int,
     max_h: int,
-    hint: tuple[int, int, list] | None,
+) -> Layout | None:
+    """A layout that is clear by construction: each item's option of smallest bounding
+    rectangle around its footprint and all its shadows, those rectangles packed by
+    MaxRects (smallest board area)."""
+    choices, boxes = [], []
+    for i, options in enumerate(foot):
+        best = None
+        for k, f in enumerate(options):
+            box = _union([f, *(s[k] for (a, _), s in shadows.items() if a == i)])
+            area = (box[2] - box[0]) * (box[3] - box[1])
+            if best is None or area < best[0]:
+                best = (area, k, box)
+        assert best is not None
+        choices.append(best[1])
+        boxes.append(best[2])
+    sizes = [(b[2] - b[0], b[3] - b[1]) for b in boxes]
+    packed = pack_maxrects(sizes, max_w, max_h)
+    if packed is None:
+        return None
+    W, H, pos = packed
+    origins = [(x - b[0], y - b[1]) for (x, y), b in zip(pos, boxes, strict=True)]
+    return Layout((W, H), origins, choices)
+
+
+def layout_cpsat(
+    foot: list[list[Rect]],
+    shadows: dict[tuple[int, int], list[Rect | None]],
+    max_w: int,
+    max_h: int,
+    hint: Layout | None,
     time_s: float,
-) -> tuple[int, int, list[tuple[int, int]]] | None:
-    """Minimal board area with ``add_no_overlap_2d`` (1 mm grid, sides on the pitch)."""
+) -> Layout | None:
+    """Smallest board (sides on the 25 mm pitch) holding every item, by CP-SAT.
+
+    Item ``i`` takes one of its options ``k``; its footprint ``foot[i][k]`` (mm, relative
+    to the item's origin) lies on the board and clear of every other footprint
+    (``add_no_overlap_2d``), and its shadow ``shadows[i, j][k]`` (the room its pickup
+    gripper needs where item ``j`` stands) clear of item ``j``'s footprint. One worker
+    and a budget in CP-SAT's deterministic time: the result does not depend on the load.
+    """
     from ortools.sat.python import cp_model
 
     m = cp_model.CpModel()
     a = m.new_int_var(1, max_w // PITCH_MM, "a")
     b = m.new_int_var(1, max_h // PITCH_MM, "b")
     W, H = PITCH_MM * a, PITCH_MM * b
-    xs, ys, xi, yi = [], [], [], []
-    for i, (w, h) in enumerate(sizes):
-        x = m.new_int_var(0, max_w - w, f"x{i}")
-        y = m.new_int_var(0, max_h - h, f"y{i}")
-        m.add(x + w <= W)
-        m.add(y + h <= H)
-        xs.append(x)
-        ys.append(y)
-        xi.append(m.new_fixed_size_interval_var(x, w, f"ix{i}"))
-        yi.append(m.new_fixed_size_interval_var(y, h, f"iy{i}"))
-    m.add_no_overlap_2d(xi, yi)
+    X, Y, use = [], [], []
+    fx: list[list[Any]] = []
+    fy: list[list[Any]] = []
+    span = max(max_w, max_h)
+    for i, options in enumerate(foot):
+        x = m.new_int_var(-span, 2 * span, f"x{i}")
+        y = m.new_int_var(-span, 2 * span, f"y{i}")
+        bs = [m.new_bool_var(f"use{i}_{k}") for k in range(len(options))]
+        m.add_exactly_one(bs)
+        ix, iy = [], []
+        for k, (x0, y0, x1, y1) in enumerate(options):
+            m.add(x + x0 >= 0).only_enforce_if(bs[k])
+            m.add(y + y0 >= 0).only_enforce_if(bs[k])
+            m.add(x + x1 <= W).only_enforce_if(bs[k])
+            m.add(y + y1 <= H).only_enforce_if(bs[k])
+            ix.append(m.new_optional_fixed_size_interval_var(x + x0, x1 - x0, bs[k], f"fx{i}_{k}"))
+            iy.append(m.new_optional_fixed_size_interval_var(y + y0, y1 - y0, bs[k], f"fy{i}_{k}"))
+        X.append(x)
+        Y.append(y)
+        use.append(bs)
+        fx.append(ix)
+        fy.append(iy)
+    m.add_no_overlap_2d([v for r in fx for v in r], [v for r in fy for v in r])
+    for (i, j), rects in sorted(shadows.items()):
+        sx, sy = [], []
+        for k, r in enumerate(rects):
+            if r is None:
+                continue
+            x0, y0, x1, y1 = r
+            sx.append(m.new_optional_fixed_size_interval_var(X[i] + x0, x1 - x0, use[i][k], ""))
+            sy.append(m.new_optional_fixed_size_interval_var(Y[i] + y0, y1 - y0, use[i][k], ""))
+        if sx:
+            m.add_no_overlap_2d(sx + fx[j], sy + fy[j])
     area = m.new_int_var(1, (max_w // PITCH_MM) * (max_h // PITCH_MM), "area")
     m.add_multiplication_equality(area, [a, b])
     m.minimize(area)
     if hint is not None:
-        hw, hh, pos = hint
-        m.add_hint(a, hw // PITCH_MM)
-        m.add_hint(b, hh // PITCH_MM)
-        for (x, y), vx, vy in zip(pos, xs, ys, strict=True):
-            m.add_hint(vx, x)
-            m.add_hint(vy, y)
+        m.add_hint(a, hint.board_mm[0] // PITCH_MM)
+        m.add_hint(b, hint.board_mm[1] // PITCH_MM)
+        for i, ((hx, hy), k) in enumerate(zip(hint.origins_mm, hint.choices, strict=True)):
+            m.add_hint(X[i], hx)
+            m.add_hint(Y[i], hy)
+            for kk, v in enumerate(use[i]):
+                m.add_hint(v, int(kk == k))
     solver = cp_model.CpSolver()
     # deterministic: one worker and a limit in CP-SAT's deterministic time (work units,
     # not wall seconds), so the layout does not depend on the machine's load
@@ -228,10 +374,10 @@ def pack_cpsat(
     status = solver.solve(m)
     if status not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
         return None
-    return (
-        PITCH_MM * solver.value(a),
-        PITCH_MM * solver.value(b),
-        [(solver.value(x), solver.value(y)) for x, y in zip(xs, ys, strict=True)],
+    return Layout(
+        (PITCH_MM * solver.value(a), PITCH_MM * solver.value(b)),
+        [(solver.value(x), solver.value(y)) for x, y in zip(X, Y, strict=True)],
+        [next(k for k, v in enumerate(bs) if solver.value(v)) for bs in use],
     )
 
 
@@ -320,50 +466,43 @@ def design_fixture(
     order: list[str],
     grasps: dict[str, tuple[Mat4, float]],
     config: FixtureConfig | None = None,
+    excluded_pickups: Collection[tuple[str, int]] = (),
 ) -> FixtureResult:
-    """Fixture for parts picked in ``order`` with ``grasps[part] = (T_part_tcp, aperture)``."""
+    """Fixture for parts picked in ``order`` with ``grasps[part] = (T_part_tcp, aperture)``;
+    ``excluded_pickups`` lists (part, yaw index) pickup poses not to use."""
     c = config or FixtureConfig()
     t0 = time.perf_counter()
-    layout = plan_layout(assembly, workcell, order, grasps, c)
+    layout = plan_layout(assembly, workcell, order, grasps, c, excluded_pickups)
     mesh = mold(assembly, workcell.robot("assemble"), order, layout, c)
     clear = gripper_clearance(workcell, layout.placements, mesh)
     stats = {"seconds": time.perf_counter() - t0, **layout.stats, "gripper_clear_of_fixture": clear}
     return replace(layout, mesh=mesh, stats=stats)
 
 
-def _footprints(
-    assembly: Assembly, order: list[str], grasps: dict[str, tuple[Mat4, float]], yaw_steps: int
-) -> tuple[dict[str, Mat4], dict[str, tuple[NDArray, NDArray]]]:
-    """Per part its pickup rotation and the (min, max) corners of its rotated vertices."""
-    rot: dict[str, Mat4] = {}
-    foot: dict[str, tuple[NDArray, NDArray]] = {}
-    for p in order:
-        R, _ = pickup_rotation(assembly, p, grasps[p][0], yaw_steps)
-        rot[p] = R
-        V = np.asarray(assembly.part(p).mesh.vertices) @ R[:3, :3].T
-        foot[p] = (V.min(0), V.max(0))
-    return rot, foot
+def _region_mm(workcell: Workcell) -> tuple[int, int]:
+    region = workcell.fixture_region
+    max_w = int((region.x_range_m[1] - region.x_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
+    max_h = int((region.y_range_m[1] - region.y_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
+    return max_w, max_h
 
 
-def _lifts(
-    robot: Robot,
-    order: list[str],
-    grasps: dict[str, tuple[Mat4, float]],
-    rot: dict[str, Mat4],
-    foot: dict[str, tuple[NDArray, NDArray]],
-    c: FixtureConfig,
-) -> dict[str, float]:
-    """How far each part is raised so that its pickup fingers clear the table (the mold
-    below them is cut away by the finger sweeps)."""
-    lift: dict[str, float] = {}
-    for p in order:
-        T_part = make_pose(rot[p][:3, :3], (0.0, 0.0, -float(foot[p][0][2])))
-        T_tcp = T_part @ grasps[p][0]
-        z_grip = min(
-            gripper_lowest_z(robot, T_tcp, ap) for ap in (grasps[p][1], grasps[p][1] * 1.1)
-        )
-        lift[p] = max(0.0, c.table_clearance_m - c.base_m - z_grip)
-    return lift
+def _part_levels(
+    assembly: Assembly, robot: Robot, opt: PickupOption, aperture_m: float, c: FixtureConfig
+) -> tuple[float, float, float]:
+    """(lift, pocket depth, height) of a part, metres: how far it is raised so that its
+    pickup fingers clear the table (the mold below them is cut away by the finger sweeps),
+    the smallest pocket depth in which it stands, and its height. A turn about the
+    vertical changes none of them, so any of its pickup options gives them."""
+    z_grip = min(
+        gripper_lowest_z(robot, opt.T_local_tcp, ap) for ap in (aperture_m, aperture_m * 1.1)
+    )
+    lift = max(0.0, c.table_clearance_m - c.base_m - z_grip)
+    part = assembly.part(opt.part)
+    S = surface_samples(part.mesh, 3000, seed=c.seed + 5)
+    R, t = opt.T_local_part[:3, :3], opt.T_local_part[:3, 3]
+    depth = stable_depth(S @ R.T + t, R @ part.mass.com_m + t, c.min_depth_m)
+    height = float((np.asarray(part.mesh.vertices) @ R.T + t)[:, 2].max())
+    return lift, depth, height
 
 
 def plan_layout(
@@ -372,65 +511,146 @@ def plan_layout(
     order: list[str],
     grasps: dict[str, tuple[Mat4, float]],
     c: FixtureConfig,
+    excluded_pickups: Collection[tuple[str, int]] = (),
 ) -> FixtureResult:
-    """Pack the footprints (MaxRects, then CP-SAT) and grow the rectangles of parts whose
-    pickup gripper hits a part still on the board, until none does. The result has no mesh
-    yet (:func:`mold` makes it); its stats hold the rounds, growth and lift per part."""
+    """Each part's pickup yaw and place on the smallest board, with the room its pickup
+    gripper needs clear of the parts still on the board and of the pads of those already
+    picked (whose finger cavities would cut them): MaxRects on those rooms for a start,
+    then CP-SAT over the yaws and places. The result has no mesh yet (:func:`mold` makes
+    it); its stats hold each part's yaw, lift and options."""
     robot = workcell.robot("assemble")
-    region = workcell.fixture_region
-    max_w = int((region.x_range_m[1] - region.x_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
-    max_h = int((region.y_range_m[1] - region.y_range_m[0]) * 1000) // PITCH_MM * PITCH_MM
-    rot, foot = _footprints(assembly, order, grasps, c.yaw_steps)
-    lift = _lifts(robot, order, grasps, rot, foot, c)
-    grow = dict.fromkeys(order, 0.0)
-    checker = CollisionChecker({"finger": c.finger_buffer_m, "hand": 0.005, "part": 0.0})
-    group = BodyGroup(
-        order, ["part"] * len(order), [assembly.part(p).collision_geometry for p in order]
-    )
-    for rounds in range(1, c.max_rounds + 1):
-        sizes = [
-            (
-                int(np.ceil((foot[p][1][0] - foot[p][0][0] + c.gap_m + grow[p]) * 1000)),
-                int(np.ceil((foot[p][1][1] - foot[p][0][1] + c.gap_m + grow[p]) * 1000)),
-            )
-            for p in order
+    max_w, max_h = _region_mm(workcell)
+    excluded = set(excluded_pickups)
+    opts: dict[str, list[PickupOption]] = {}
+    for p in order:
+        opts[p] = [
+            o
+            for o in pickup_options(assembly, p, grasps[p][0], c.yaw_steps, c.gap_m)
+            if (p, o.yaw_index) not in excluded
         ]
-        mr = pack_maxrects(sizes, max_w, max_h)
-        if mr is None:
+        if not opts[p]:
             raise FixtureError(
-                f"the {len(order)} footprints (plus gaps) do not fit the fixture region "
-                f"{max_w} × {max_h} mm.",
-                "Enlarge the workcell's fixture_region or reduce gap_m.",
+                f"every pickup pose of part {p!r} with its planned grasp is excluded.",
+                "Re-plan the sequence with another assembling grasp for it.",
             )
-        W, H, pos = pack_cpsat(sizes, max_w, max_h, mr, c.cpsat_time_s) or mr
-        T_board = make_pose(
-            translation=(
-                (region.x_range_m[0] + region.x_range_m[1]) / 2 - W / 2000,
-                region.y_range_m[0],
-                workcell.table.top_z_m,
-            )
+    levels = {p: _part_levels(assembly, robot, opts[p][0], grasps[p][1], c) for p in order}
+    buffers = {"finger": c.finger_buffer_m, "hand": max(c.finger_buffer_m, 0.005)}
+    rooms: dict[tuple[str, int], dict[int, Rect | None]] = {}
+    for i, p in enumerate(order):
+        apertures = (grasps[p][1], grasps[p][1] * 1.1)
+        for o in opts[p]:
+            rooms[p, o.yaw_index] = {}
+            for j, q in enumerate(order):
+                if j == i:
+                    continue
+                lift_q, depth_q, height_q = levels[q]
+                # still on the board: the part itself; picked already: its pad
+                top = lift_q + (height_q if j > i else depth_q)
+                below = top - levels[p][0] + 1e-3
+                rooms[p, o.yaw_index][j] = gripper_shadow_mm(
+                    robot, o.T_local_tcp, apertures, below, buffers
+                )
+
+    def room_area(o: PickupOption) -> int:
+        r = _union([o.foot_mm, *rooms[o.part, o.yaw_index].values()])
+        return (r[2] - r[0]) * (r[3] - r[1])
+
+    # the pickup yaws that need the least room, for a small model
+    for p in order:
+        opts[p] = sorted(opts[p], key=lambda o: (room_area(o), o.yaw_index))[: c.pickup_options]
+    foot = [[o.foot_mm for o in opts[p]] for p in order]
+    shadows = {
+        (i, j): [rooms[p, o.yaw_index][j] for o in opts[p]]
+        for i, p in enumerate(order)
+        for j in range(len(order))
+        if j != i
+    }
+    mr = layout_maxrects(foot, shadows, max_w, max_h)
+    cp = layout_cpsat(foot, shadows, max_w, max_h, mr, c.cpsat_time_s)
+    best = cp if cp is not None and (mr is None or cp.area_mm2 <= mr.area_mm2) else mr
+    if best is None:
+        raise _does_not_fit(order, foot, shadows, max_w, max_h)
+    region = workcell.fixture_region
+    W, H = best.board_mm
+    T_board = make_pose(
+        translation=(
+            (region.x_range_m[0] + region.x_range_m[1]) / 2 - W / 2000,
+            region.y_range_m[0],
+            workcell.table.top_z_m,
         )
-        placements: dict[str, Placement] = {}
-        for p, (x, y), (w, h) in zip(order, pos, sizes, strict=True):
-            lo, hi = foot[p]
-            centre = np.array([(x + w / 2) / 1000, (y + h / 2) / 1000, 0.0])
-            t = (
-                T_board[:3, 3]
-                + centre
-                - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] - c.base_m - lift[p]])
-            )
-            T_world_part = make_pose(rot[p][:3, :3], t)
-            T_world_tcp = T_world_part @ grasps[p][0]
-            placements[p] = Placement(p, T_world_part, T_world_tcp, grasps[p][1], (x, y, w, h), 0.0)
-        hit = _pickups_hitting_neighbours(robot, order, placements, group, checker, c)
-        for p in hit:
-            grow[p] += c.grow_m
-        if not hit:
-            stats = {"rounds": rounds, "grown_m": grow, "lift_m": lift}
-            return FixtureResult(placements, (W, H), T_board, mr[0] * mr[1], W * H, None, stats)
-    raise FixtureError(
-        f"the pickup gripper still hits neighbouring parts after {c.max_rounds} rounds.",
-        "Enlarge gap_m or the fixture region.",
+    )
+    placements: dict[str, Placement] = {}
+    for p, (X, Y), k in zip(order, best.origins_mm, best.choices, strict=True):
+        o = opts[p][k]
+        lift, depth, _ = levels[p]
+        T = make_pose(translation=T_board[:3, 3] + np.array([X / 1000, Y / 1000, c.base_m + lift]))
+        x0, y0, x1, y1 = o.foot_mm
+        placements[p] = Placement(
+            p,
+            T @ o.T_local_part,
+            T @ o.T_local_tcp,
+            grasps[p][1],
+            (X + x0, Y + y0, x1 - x0, y1 - y0),
+            depth,
+            o.yaw_index,
+        )
+    hit = _pickups_hitting_neighbours(robot, order, placements, assembly, c)
+    if hit:  # the rectangles bound the geometry, so this is a defect, not an input problem
+        raise FixtureError(
+            f"internal: the pickup gripper of {hit} hits a neighbouring part in a layout "
+            "whose rectangles are clear.",
+            "Report this with the assembly; meanwhile raise gap_m.",
+        )
+    stats = {
+        "pickup_yaw_deg": {
+            p: round(float(np.degrees(opts[p][k].yaw_rad)), 3)
+            for p, k in zip(order, best.choices, strict=True)
+        },
+        "pickup_options": {p: len(opts[p]) for p in order},
+        "layout_solver": "cpsat" if best is cp else "maxrects",
+        "lift_m": {p: levels[p][0] for p in order},
+    }
+    return FixtureResult(
+        placements,
+        (W, H),
+        T_board,
+        None if mr is None else mr.area_mm2,
+        None if cp is None else cp.area_mm2,
+        None,
+        stats,
+    )
+
+
+def _does_not_fit(
+    order: list[str],
+    foot: list[list[Rect]],
+    shadows: dict[tuple[int, int], list[Rect | None]],
+    max_w: int,
+    max_h: int,
+) -> FixtureError:
+    """Why the parts do not fit the region, by how much, and the ways out."""
+    need = sum(min((r[2] - r[0]) * (r[3] - r[1]) for r in options) for options in foot)
+    have = max_w * max_h
+    deep = layout_maxrects(foot, shadows, max_w, 100 * max(max_w, max_h, PITCH_MM))
+    wide = layout_maxrects(foot, shadows, 100 * max(max_w, max_h, PITCH_MM), max_h)
+    sizes = [f"{L.board_mm[0]} × {L.board_mm[1]} mm" for L in (deep, wide) if L is not None]
+    if need > have:
+        why = (
+            f"the {len(order)} parts need at least {need / 100:.0f} cm² of board (their "
+            f"footprints with gap_m) and the fixture region holds {have / 100:.0f} cm² "
+            f"({max_w} × {max_h} mm)"
+        )
+    else:
+        why = (
+            f"the {len(order)} parts' footprints ({need / 100:.0f} cm²) fit the fixture "
+            f"region's {have / 100:.0f} cm² ({max_w} × {max_h} mm) by area, but not with the "
+            "room their pickup gripper needs beside the parts still on the board"
+        )
+    return FixtureError(
+        f"{why}.",
+        "Enlarge the workcell's fixture_region within both arms' reach"
+        + (f" (a layout that keeps every pickup clear needs {' or '.join(sizes)})" if sizes else "")
+        + ", reduce gap_m, or split the parts over a second board.",
     )
 
 
@@ -438,27 +658,26 @@ def _pickups_hitting_neighbours(
     robot: Robot,
     order: list[str],
     placements: dict[str, Placement],
-    group: BodyGroup,
-    checker: CollisionChecker,
+    assembly: Assembly,
     c: FixtureConfig,
 ) -> list[str]:
-    """The parts whose pickup gripper hits a part still on the board: checked along the
-    vertical approach up to the first such part, then at the pickup pose only (the next
-    round, with the first one's rectangle grown, checks everything again)."""
-    poses = np.stack([placements[p].T_world_part for p in order])
+    """The parts whose pickup gripper hits a part still on the board, along the vertical
+    approach (exact check, the fixture's buffers)."""
+    checker = CollisionChecker({"finger": c.finger_buffer_m, "hand": 0.005, "part": 0.0})
+    poses = {p: placements[p].T_world_part for p in order}
     hit: list[str] = []
     for i, p in enumerate(order):
         later = order[i + 1 :]
         if not later:
             continue
         sub = BodyGroup(
-            later, ["part"] * len(later), [group.geometries[group.index(q)] for q in later]
+            later, ["part"] * len(later), [assembly.part(q).collision_geometry for q in later]
         )
-        sub_poses = poses[[order.index(q) for q in later]]
+        sub_poses = np.stack([poses[q] for q in later])
         pl = placements[p]
-        for dz in (0.0,) if hit else (0.0, 0.02, 0.05, c.approach_m):
+        for dz in (0.0, 0.02, 0.05, c.approach_m):
             T = make_pose(translation=(0, 0, dz)) @ pl.T_world_tcp
-            apertures = (pl.aperture_m, pl.aperture_m * 1.05)
+            apertures = (pl.aperture_m, pl.aperture_m * 1.1)
             if any(checker.gripper_vs_bodies(robot, T, ap, sub, sub_poses) for ap in apertures):
                 hit.append(p)
                 break
@@ -469,17 +688,13 @@ def mold(
     assembly: Assembly, robot: Robot, order: list[str], layout: FixtureResult, c: FixtureConfig
 ) -> trimesh.Trimesh:
     """The mold (metres, world frame): base plate, a pad per part cut to its stable pocket
-    depth (set on the placements), finger cavities and four countersunk holes."""
+    depth (of its placement), finger cavities and four countersunk holes."""
     T_board = layout.T_world_board
     W, H = layout.board_mm
     pieces = []
     cavities = []
     for p in order:
         pl = layout.placements[p]
-        S = surface_samples(assembly.part(p).mesh, 3000, seed=c.seed + 5)
-        Sw = S @ pl.T_world_part[:3, :3].T + pl.T_world_part[:3, 3]
-        com = pl.T_world_part[:3, :3] @ assembly.part(p).mass.com_m + pl.T_world_part[:3, 3]
-        pl.depth_m = stable_depth(Sw, com, c.min_depth_m)
         x, y, w, h = pl.rect_mm
         # pads 0.05 mm inside their rectangles: neighbours never share an edge or a corner
         # (which would make the union non-manifold there)

@@ -271,7 +271,9 @@ class MotionPlanner:
             break
         else:
             raise MotionError(
-                f"step {s.index}: cannot pick {p!r} from the fixture ({failure}).", ""
+                f"step {s.index}: cannot pick {p!r} from the fixture ({failure}).",
+                "",
+                [("pickup", p, s.grasp_id)],
             )
         path, stats, free = self.arms.free(state, "assemble", up[-1], None, s.index)
         self.arms.emit(

@@ -16,8 +16,9 @@ from assemblyopt.pipeline.records import assembling_grasps
 from assemblyopt.solvers.fixture import (
     FixtureError,
     design_fixture,
+    layout_cpsat,
+    layout_maxrects,
     maxrects,
-    pack_cpsat,
     pack_maxrects,
 )
 from assemblyopt.workcell import FixtureRegion, WorkcellSpec, load_workcell
@@ -149,21 +150,145 @@ def test_too_small_region_raises(planned):
         spec.T_world_assembly,
         FixtureRegion((-0.05, 0.05), (0.1, 0.2)),
     ).build()
-    with pytest.raises(FixtureError, match="do not fit"):
+    with pytest.raises(FixtureError, match=r"need at least \d+ cm² .* holds 100 cm²") as err:
         design_fixture(asm, tiny, order, grasps)
+    assert "needs" in err.value.fix and "second board" in err.value.fix
 
 
 def test_packers_on_random_rectangles():
     rng = np.random.default_rng(0)
     sizes = [(int(w), int(h)) for w, h in rng.integers(20, 90, size=(8, 2))]
     mr = pack_maxrects(sizes, 400, 400)
-    cp = pack_cpsat(sizes, 400, 400, mr, 5.0)
+    foot = [[(0, 0, w, h)] for w, h in sizes]
+    cp = layout_cpsat(foot, {}, 400, 400, layout_maxrects(foot, {}, 400, 400), 5.0)
     assert mr is not None and cp is not None
-    assert cp[0] * cp[1] <= mr[0] * mr[1]
-    for W, H, pos in (mr, cp):
+    assert cp.area_mm2 <= mr[0] * mr[1]
+    for W, H, pos in (mr, (*cp.board_mm, cp.origins_mm)):
         boxes = [(x, y, w, h) for (x, y), (w, h) in zip(pos, sizes, strict=True)]
         for i, (x, y, w, h) in enumerate(boxes):
             assert x + w <= W and y + h <= H
             for x2, y2, w2, h2 in boxes[i + 1 :]:
                 assert x + w <= x2 or x2 + w2 <= x or y + h <= y2 or y2 + h2 <= y
     assert maxrects([(50, 50)], 40) is None
+
+
+def _disjoint(a, b):
+    return a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1]
+
+
+def test_layout_chooses_options_and_keeps_shadows_clear():
+    """Brute force on a small instance: every option combination packed by CP-SAT alone
+    must not beat the joint model, and the joint model's shadows stay clear."""
+    import itertools
+
+    foot = [[(0, 0, 60, 20), (0, 0, 20, 60)], [(0, 0, 40, 40)], [(0, 0, 30, 10), (0, 0, 10, 30)]]
+    # item 0's gripper sweeps a 20 mm strip beyond its +x end where item 1 stands
+    shadows = {(0, 1): [(60, 0, 80, 20), (0, 60, 20, 80)]}
+    joint = layout_cpsat(foot, shadows, 200, 200, None, 10.0)
+    assert joint is not None
+    best = None
+    for combo in itertools.product(*[range(len(f)) for f in foot]):
+        one = [[f[k]] for f, k in zip(foot, combo, strict=True)]
+        sh = {key: [v[combo[key[0]]]] for key, v in shadows.items()}
+        got = layout_cpsat(one, sh, 200, 200, None, 10.0)
+        if got is not None and (best is None or got.area_mm2 < best):
+            best = got.area_mm2
+    assert joint.area_mm2 == best
+
+    def placed(r, i):
+        x, y = joint.origins_mm[i]
+        return (r[0] + x, r[1] + y, r[2] + x, r[3] + y)
+
+    rects = [placed(f[k], i) for i, (f, k) in enumerate(zip(foot, joint.choices, strict=True))]
+    for i, j in itertools.combinations(range(3), 2):
+        assert _disjoint(rects[i], rects[j])
+    assert _disjoint(placed(shadows[0, 1][joint.choices[0]], 0), rects[1])
+
+
+def _ten_small_parts(folder):
+    """Plates, motor, bearing, shaft, spacer, pulley, cap and two clips, apart from each
+    other (only the fixture is under test), with a top-down grasp across each."""
+    from assemblyopt import load_assembly
+    from assemblyopt.bundled import box_mm, cyl_x_mm, cyl_z_mm, mm_to_trimesh
+
+    solids = {
+        "plate_a": box_mm((0, 0, 0), (70, 50, 8)),
+        "plate_b": box_mm((100, 0, 0), (170, 50, 8)),
+        "motor": cyl_z_mm(230, 25, 0, 40, 21),
+        "bearing": cyl_z_mm(300, 25, 0, 7, 11) - cyl_z_mm(300, 25, -1, 8, 4),
+        "shaft": cyl_x_mm(0, 60, 100, 4, 4),
+        "spacer": cyl_z_mm(100, 100, 0, 5, 6) - cyl_z_mm(100, 100, -1, 6, 4),
+        "pulley": cyl_z_mm(150, 100, 0, 15, 15),
+        "cap": cyl_z_mm(200, 100, 0, 10, 12.5),
+        "clip_a": box_mm((250, 90, 0), (270, 98, 12)),
+        "clip_b": box_mm((300, 90, 0), (320, 98, 12)),
+    }
+    for name, solid in solids.items():
+        mm_to_trimesh(solid).export(folder / f"{name}.stl")
+    asm = load_assembly(str(folder))
+    grasps = {}
+    for p in asm.part_ids:
+        lo, hi = asm.part(p).mesh.bounds
+        narrow = int(np.argmin((hi - lo)[:2]))
+        y = np.eye(3)[narrow]
+        z = np.array([0.0, 0.0, -1.0])
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+        centre = (lo + hi) / 2
+        T[:3, 3] = [centre[0], centre[1], hi[2] - min(0.01, (hi[2] - lo[2]) / 2)]
+        grasps[p] = (T, float((hi - lo)[narrow]))
+    return asm, grasps
+
+
+def test_ten_small_parts_fit_with_every_pickup_clear(tmp_path):
+    """Many parts on one board: the layout chooses yaws and places so that every pickup
+    gripper (grasp and release widths, along the approach) clears the parts still on the
+    board (exact check) and the fixture, and every part stands in its pocket."""
+    asm, grasps = _ten_small_parts(tmp_path)
+    wc = load_workcell("dual_panda")
+    order = sorted(asm.part_ids, key=lambda p: -asm.part(p).mesh.volume)
+    result = design_fixture(asm, wc, order, grasps)
+    W, H = result.board_mm
+    region = wc.fixture_region
+    assert (region.x_range_m[1] - region.x_range_m[0]) * 1000 >= W
+    assert (region.y_range_m[1] - region.y_range_m[0]) * 1000 >= H
+    assert all(result.stats["gripper_clear_of_fixture"].values())
+    robot = wc.robot("assemble")
+    checker = CollisionChecker({"finger": 0.0, "hand": 0.0})
+    for i, p in enumerate(order):
+        pl = result.placements[p]
+        assert np.allclose(pl.T_world_tcp, pl.T_world_part @ grasps[p][0], atol=1e-9)
+        later = order[i + 1 :]
+        if not later:
+            continue
+        sub = BodyGroup(
+            later, ["part"] * len(later), [asm.part(q).collision_geometry for q in later]
+        )
+        poses = np.stack([result.placements[q].T_world_part for q in later])
+        for dz in (0.0, 0.03, 0.1):
+            T = pl.T_world_tcp.copy()
+            T[2, 3] += dz
+            for ap in (pl.aperture_m, pl.aperture_m * 1.1):
+                assert not checker.gripper_vs_bodies(robot, T, ap, sub, poses), (p, dz)
+    assert result.mesh.is_watertight
+    # fewer options (one yaw each) cannot give a smaller board
+    from dataclasses import replace as dc_replace
+
+    from assemblyopt.solvers.fixture import FixtureConfig
+
+    one_yaw = design_fixture(asm, wc, order, grasps, dc_replace(FixtureConfig(), yaw_steps=1))
+    assert result.board_mm[0] * result.board_mm[1] <= one_yaw.board_mm[0] * one_yaw.board_mm[1]
+
+
+def test_excluded_pickup_poses_are_not_used(planned):
+    asm, order, grasps = _inputs(planned)
+    wc = load_workcell("dual_panda")
+    first = design_fixture(asm, wc, order, grasps)
+    p = order[0]
+    yaw = first.stats["pickup_yaw_deg"][p]
+    k = round(yaw / 15.0)
+    again = design_fixture(asm, wc, order, grasps, excluded_pickups=[(p, k)])
+    assert again.stats["pickup_yaw_deg"][p] != yaw
+    every = [(p, i) for i in range(12)]
+    with pytest.raises(FixtureError, match="every pickup pose"):
+        design_fixture(asm, wc, order, grasps, excluded_pickups=every)

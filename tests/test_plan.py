@@ -112,6 +112,75 @@ def test_one_run_loads_the_assembly_twice_the_planner_and_the_validator(
     assert after["sequence"] == before["sequence"] and after["fixture"] == before["fixture"]
 
 
+def test_a_failed_pick_moves_the_part_on_the_fixture_not_the_plan(
+    planned: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """The feedback loop: a pick that fails where the part sits gets another pickup yaw
+    (the fixture alone is planned again, the sequence is kept), the attempt is reported in
+    stats.json and the plan validates."""
+    import assemblyopt.solvers.plan as plan_module
+    from assemblyopt.solvers.arm_motions import MotionError
+
+    out, before = _copy(planned, tmp_path)
+    pickup_before = json.loads((out / "pickup.json").read_text())
+    records = json.loads((out / "stages.json").read_text())
+    records.pop("motion")
+    (out / "stages.json").write_text(json.dumps(records))
+    pick = plan_module.MotionPlanner._pick
+    failed: list[tuple[str, int]] = []
+
+    def pick_failing_once(self, state, s):  # type: ignore[no-untyped-def]
+        if not failed:
+            failed.append((s.part, s.grasp_id))
+            raise MotionError(
+                f"step {s.index}: cannot pick {s.part!r} (planted).",
+                "",
+                [("pickup", s.part, s.grasp_id)],
+            )
+        return pick(self, state, s)
+
+    monkeypatch.setattr(plan_module.MotionPlanner, "_pick", pick_failing_once)
+    stats = run_plan("bundled:peg_beam", out, jobs=1)
+    assert stats["success"], stats["stages"]["validate"]["violations"]
+    part, gid = failed[0]
+    feedback = stats["stages"]["motion"]["feedback"]
+    assert feedback["attempts"] == 1 and feedback["tried"][0]["replanned"] == ["fixture"]
+    assert "pickup yaw" in feedback["tried"][0]["change"]
+    old_yaw = pickup_before["parts"][part]["yaw_index"]
+    pickup = json.loads((out / "pickup.json").read_text())
+    assert pickup["excluded_pickups"] == [[part, gid, old_yaw]]
+    assert pickup["parts"][part]["yaw_index"] != old_yaw
+    after = json.loads((out / "plan.json").read_text())
+    assert after["sequence"] == before["sequence"]
+
+
+def test_feedback_tries_other_pickups_before_giving_up_the_grasp(planned: Path) -> None:
+    from assemblyopt import load_assembly
+    from assemblyopt.pipeline.run import MotionStage, PlanRun
+    from assemblyopt.pipeline.stages import PlanConfig
+    from assemblyopt.solvers.arm_motions import MotionError
+    from assemblyopt.workcell import load_workcell
+
+    config = PlanConfig.seeded(0)
+    run = PlanRun(
+        planned,
+        load_assembly("bundled:peg_beam"),
+        load_workcell("dual_panda"),
+        "dual_panda",
+        config,
+        1,
+        lambda _m: None,
+    )
+    part = json.loads((planned / "sequence.json").read_text())["steps"][0]["part"]
+    exc = MotionError("planted.", "", [("pickup", part, 7)])
+    changes = [MotionStage._remedy(run, exc) for _ in range(config.max_pickup_changes + 2)]
+    kinds = [[s.name for s in c[1]] if c else None for c in changes]
+    assert kinds[: config.max_pickup_changes] == [["fixture"]] * config.max_pickup_changes
+    assert kinds[config.max_pickup_changes] == ["sequence", "fixture"]
+    assert run.excluded == [("assemble", part, 7)]
+    assert kinds[-1] is None  # nothing left to change for this failure
+
+
 def test_same_plan_under_load_and_with_one_job(planned: Path, tmp_path: Path) -> None:
     """Same inputs and seed give byte-identical plan.json, with a CPU-bound process running
     beside the planner and with one job instead of the fixture's two (no wall-clock limit

@@ -64,6 +64,10 @@ class PlanRun:
         self.code = code_digest()
         #: grasps the motion stage could not execute, as (role, part, grasp id)
         self.excluded: list[tuple[str, str, int]] = []
+        #: pickup poses it could not pick from, as (part, assembling grasp id, yaw index)
+        self.excluded_pickups: list[tuple[str, int, int]] = []
+        #: what the motion stage's feedback changed, one entry per attempt
+        self.feedback: list[dict[str, Any]] = []
         #: the motion planner's figures with wall seconds, when it ran in this run
         self.motion_stats: dict[str, Any] | None = None
 
@@ -183,7 +187,14 @@ class FixtureStage(Stage):
         return {"config": run.config.fixture}
 
     def compute(self, run: PlanRun) -> None:
-        fixture_stage(run.out, run.workcell_name, run.config.fixture, run.assembly, run.workcell)
+        fixture_stage(
+            run.out,
+            run.workcell_name,
+            run.config.fixture,
+            run.assembly,
+            run.workcell,
+            run.excluded_pickups,
+        )
 
     def counts(self, run: PlanRun) -> dict[str, Any]:
         d = run._json("pickup.json")
@@ -196,8 +207,11 @@ class FixtureStage(Stage):
 
 
 class MotionStage(Stage):
-    """Motion; when a grasp cannot be executed, the sequence and the fixture are planned
-    again without it (at most ``max_feedback_rounds`` times)."""
+    """Motion, with feedback: when a motion fails, what it names is changed and the
+    stages it depends on are planned again, at most ``max_feedback_attempts`` times. A
+    part that cannot be picked where it sits gets another pickup yaw (and so another place
+    on the board) first, up to ``max_pickup_changes`` per grasp; then, as for any other
+    failure, the grasp named (assembling or holding) is left out of the sequence search."""
 
     name = "motion"
     outputs = ("plan.json",)
@@ -208,24 +222,47 @@ class MotionStage(Stage):
 
     def compute(self, run: PlanRun) -> None:
         c = run.config
-        for round_ in range(c.max_feedback_rounds + 1):
+        while True:
             try:
                 _, run.motion_stats = motion_stage(
                     run.out, c.motion, run.say, run.assembly, run.workcell
                 )
                 return
             except MotionError as exc:
-                new = [g for g in exc.culprits if g not in run.excluded]
-                if not new or round_ == c.max_feedback_rounds:
+                if len(run.feedback) >= c.max_feedback_attempts:
                     raise
-                run.excluded.extend(new)
-                run.say(
-                    f"motion: {exc.problem} Re-planning the sequence without "
-                    + ", ".join(f"{r} grasp {g} of {p}" for r, p, g in new)
+                remedy = self._remedy(run, exc)
+                if remedy is None:
+                    raise
+                change, stages = remedy
+                replanned = [s.name for s in stages]
+                run.feedback.append(
+                    {"failure": exc.problem, "change": change, "replanned": replanned}
                 )
-                for stage in (SequenceStage(), FixtureStage()):
+                run.say(f"motion: {exc.problem} Re-planning {', '.join(replanned)} {change}.")
+                for stage in stages:
                     stage.compute(run)
                     run.cache.refresh_files(stage.name, stage.outputs)
+
+    @staticmethod
+    def _remedy(run: PlanRun, exc: MotionError) -> tuple[str, tuple[Stage, ...]] | None:
+        """The next change for a failure (recorded in ``run``), and the stages to re-plan."""
+        pickup = run._json("pickup.json")
+        for role, part, gid in exc.culprits:
+            if role == "pickup":
+                entry = pickup["parts"][part]
+                k = int(entry["yaw_index"])
+                tried = [e for e in run.excluded_pickups if e[:2] == (part, gid)]
+                if len(tried) < run.config.max_pickup_changes:
+                    run.excluded_pickups.append((part, gid, k))
+                    yaw = 180.0 * k / run.config.fixture.yaw_steps
+                    return f"with a pickup yaw for {part} other than {yaw:g}°", (FixtureStage(),)
+                role = "assemble"
+            grasp = (role, part, gid)
+            if grasp not in run.excluded:
+                run.excluded.append(grasp)
+                return f"without {role} grasp {gid} of {part}", (SequenceStage(), FixtureStage())
+        return None
 
     def counts(self, run: PlanRun) -> dict[str, Any]:
         d = run._json("plan.json")
@@ -344,6 +381,12 @@ def _run_stage(run: PlanRun, stage: Stage, stats: dict[str, Any], save: Any) -> 
     entry.update(success=True, **_elapsed(t0), counts=stage.counts(run))
     if isinstance(stage, MotionStage) and not reused:
         entry["excluded_grasps"] = [list(e) for e in run.excluded]
+        entry["excluded_pickups"] = [list(e) for e in run.excluded_pickups]
+        entry["feedback"] = {
+            "attempts": len(run.feedback),
+            "budget": run.config.max_feedback_attempts,
+            "tried": run.feedback,
+        }
     save()
 
 

@@ -75,8 +75,10 @@ class PlanConfig:
     sequence: SequenceConfig = field(default_factory=SequenceConfig)
     fixture: FixtureConfig = field(default_factory=FixtureConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
-    #: re-plans of the sequence and fixture when a grasp cannot be executed
-    max_feedback_rounds: int = 4
+    #: re-plans (of the fixture, or of the sequence and the fixture) when a motion fails
+    max_feedback_attempts: int = 10
+    #: other pickup yaws tried for a part and grasp before that grasp is given up
+    max_pickup_changes: int = 2
 
     @classmethod
     def seeded(cls, seed: int) -> PlanConfig:
@@ -287,9 +289,15 @@ def fixture_stage(
     config: FixtureConfig | None = None,
     assembly: Assembly | None = None,
     workcell: Workcell | None = None,
+    exclude: Sequence[tuple[str, int, int]] = (),
 ) -> tuple[FixtureResult, dict[str, Any]]:
     """Read sequence.json (and grasps.json for the workcell); write fixture.stl (mm),
-    pickup.json and fixture.png."""
+    pickup.json and fixture.png.
+
+    ``exclude`` lists pickup poses, as (part, assembling grasp id, yaw index), not to use
+    (the motion stage names them when it cannot pick a part there); those of grasps the
+    sequence no longer uses do not matter.
+    """
     stages = read_stages(out, ("sequence", "grasps"))
     seq, grasps_data = stages["sequence"], stages["grasps"]
     record = seq["assembly"]
@@ -297,7 +305,9 @@ def fixture_stage(
     name = workcell_name or workcell_name_of(grasps_data["workcell"])
     workcell = workcell or load_workcell(name)
     order = [s["part"] for s in seq["steps"]]
-    result = design_fixture(asm, workcell, order, assembling_grasps(seq), config)
+    grasp_ids = {s["part"]: int(s["assembling_grasp"]["id"]) for s in seq["steps"]}
+    excluded = sorted((p, k) for p, g, k in exclude if grasp_ids.get(p) == g)
+    result = design_fixture(asm, workcell, order, assembling_grasps(seq), config, excluded)
     mesh_mm = result.mesh.copy()
     mesh_mm.apply_scale(1000.0)
     write_bytes_atomic(out / "fixture.stl", mesh_mm.export(file_type="stl"))
@@ -320,10 +330,13 @@ def fixture_stage(
                 "aperture_m": pl.aperture_m,
                 "rect_mm": list(pl.rect_mm),
                 "pocket_depth_m": pl.depth_m,
+                "grasp": grasp_ids[p],
+                "yaw_index": pl.yaw_index,
             }
             for p, pl in result.placements.items()
         },
         "order": order,
+        "excluded_pickups": [list(e) for e in sorted(exclude) if grasp_ids.get(e[0]) == e[1]],
         "stats": {k: v for k, v in result.stats.items()},
     }
     write_json_atomic(out / "pickup.json", data)
