@@ -70,6 +70,7 @@ def main() -> None:
                 "motion": stages.get("motion", {}).get("counts"),
                 "candidates_min": min((v["candidates"] for v in per_part.values()), default=None),
                 "excluded_grasps": stages.get("motion", {}).get("excluded_grasps"),
+                "feedback": stages.get("motion", {}).get("feedback"),
                 "validate": stages.get("validate", {}).get("counts"),
                 "error": proc.stderr.strip().splitlines()[-1:] if proc.returncode else [],
             }
@@ -82,8 +83,8 @@ def main() -> None:
         "| workcell | assembly | "
         + " | ".join(STAGES)
         + " | total (s) | valid | motion (s of robot time) | max accel / limit "
-        "| fewest candidates | timing fallbacks | peak RSS (MB) |",
-        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|",
+        "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) |",
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         cells = []
@@ -103,6 +104,7 @@ def main() -> None:
             + " | ".join(cells)
             + f" | {r['wall_s']:.1f} | {'yes' if r['success'] else 'no'} | "
             f"{motion.get('plan_duration_s', '–')} | {accel} | {r['candidates_min']} | "
+            f"{(r['feedback'] or {}).get('attempts', '–')} | "
             f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} |"
         )
     failures = [r for r in rows if not r["success"]]

@@ -81,10 +81,10 @@ def _blames(role: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
                 if not exc.culprits:
                     if role == "hold":
                         exc.culprits = s.hold_culprits
-                    elif "other arm" in str(exc) and state.hold is not None:
-                        exc.culprits = [("hold", state.hold[0], state.hold[3])]
                     else:
-                        exc.culprits = [s.assembling_culprit]
+                        exc.culprits = self._other_arm_culprits(state, str(exc)) or [
+                            s.assembling_culprit
+                        ]
                 raise
 
         return wrapper
@@ -273,7 +273,7 @@ class MotionPlanner:
             raise MotionError(
                 f"step {s.index}: cannot pick {p!r} from the fixture ({failure}).",
                 "",
-                [("pickup", p, s.grasp_id)],
+                [("pickup", p, s.grasp_id), *self._other_arm_culprits(state, failure)],
             )
         path, stats, free = self.arms.free(state, "assemble", up[-1], None, s.index)
         self.arms.emit(
@@ -295,6 +295,13 @@ class MotionPlanner:
         self.arms.emit(
             state, "assemble", "transfer", p, lift, c.cartesian_speed, True, s.index, lift_scene
         )
+
+    @staticmethod
+    def _other_arm_culprits(state: MotionState, failure: str) -> list[tuple[str, str, int]]:
+        """The hold, when the failure is a collision with the holding arm."""
+        if "other arm" in failure and state.hold is not None:
+            return [("hold", state.hold[0], state.hold[3])]
+        return []
 
     @_blames("assemble")
     def _transfer(self, state: MotionState, s: StepInput) -> None:

@@ -250,18 +250,21 @@ class MotionStage(Stage):
         pickup = run._json("pickup.json")
         for role, part, gid in exc.culprits:
             if role == "pickup":
-                entry = pickup["parts"][part]
-                k = int(entry["yaw_index"])
                 tried = [e for e in run.excluded_pickups if e[:2] == (part, gid)]
                 if len(tried) < run.config.max_pickup_changes:
+                    k = int(pickup["parts"][part]["yaw_index"])
                     run.excluded_pickups.append((part, gid, k))
                     yaw = 180.0 * k / run.config.fixture.yaw_steps
                     return f"with a pickup yaw for {part} other than {yaw:g}°", (FixtureStage(),)
-                role = "assemble"
-            grasp = (role, part, gid)
-            if grasp not in run.excluded:
-                run.excluded.append(grasp)
+                continue
+            if (role, part, gid) not in run.excluded:
+                run.excluded.append((role, part, gid))
                 return f"without {role} grasp {gid} of {part}", (SequenceStage(), FixtureStage())
+        # the pickups of these grasps are exhausted: leave the grasps out
+        for role, part, gid in exc.culprits:
+            if role == "pickup" and ("assemble", part, gid) not in run.excluded:
+                run.excluded.append(("assemble", part, gid))
+                return f"without assemble grasp {gid} of {part}", (SequenceStage(), FixtureStage())
         return None
 
     def counts(self, run: PlanRun) -> dict[str, Any]:
@@ -374,20 +377,29 @@ def _run_stage(run: PlanRun, stage: Stage, stats: dict[str, Any], save: Any) -> 
             stage.compute(run)
         except AssemblyOptError as exc:
             entry.update(success=False, reason=str(exc), **_elapsed(t0))
+            if isinstance(stage, MotionStage):
+                entry.update(_feedback_record(run))
             save()
             raise
         # (the key again: the motion stage may have re-planned its upstream stages)
         run.cache.record(stage.name, stage.key(run), stage.outputs)
     entry.update(success=True, **_elapsed(t0), counts=stage.counts(run))
     if isinstance(stage, MotionStage) and not reused:
-        entry["excluded_grasps"] = [list(e) for e in run.excluded]
-        entry["excluded_pickups"] = [list(e) for e in run.excluded_pickups]
-        entry["feedback"] = {
+        entry.update(_feedback_record(run))
+    save()
+
+
+def _feedback_record(run: PlanRun) -> dict[str, Any]:
+    """What the motion stage's feedback excluded and tried, for stats.json."""
+    return {
+        "excluded_grasps": [list(e) for e in run.excluded],
+        "excluded_pickups": [list(e) for e in run.excluded_pickups],
+        "feedback": {
             "attempts": len(run.feedback),
             "budget": run.config.max_feedback_attempts,
             "tried": run.feedback,
-        }
-    save()
+        },
+    }
 
 
 def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
