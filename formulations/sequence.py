@@ -92,8 +92,10 @@ class SequenceData:
         """From an Assembly, its PrecedenceGraph and the grasp stage's ``grasps.json`` data.
 
         Keeps the ``max_assembling`` assembling grasps of lowest torque score and the
-        ``max_holding`` holding grasps with the most pad contacts per part (the search is
-        exact over what is kept).
+        ``max_holding`` holding grasps with the most pad contacts per part, and for every
+        (inserted, held) part pair whose grasp pairs those miss, the two grasps of its best
+        pair (by the sum of their ranks): every part pair that can be held for stays
+        possible. The search is exact over what is kept.
         """
         from assemblyopt.grasp import Grasp
 
@@ -115,9 +117,7 @@ class SequenceData:
                         contacts=len(g.pad_points_m),
                     )
                 )
-            assembling[p] = tuple(
-                sorted(opts, key=lambda g: (round(g.torque, 9), g.id))[:max_assembling]
-            )
+            assembling[p] = tuple(sorted(opts, key=lambda g: (round(g.torque, 9), g.id)))
             hopts = []
             for f in entry["holding"]:
                 g = cands[f["grasp"]]
@@ -130,9 +130,24 @@ class SequenceData:
                         contacts=len(g.pad_points_m),
                     )
                 )
-            holding[p] = tuple(sorted(hopts, key=lambda g: (-g.contacts, g.id))[:max_holding])
-        kept_a = {p: {g.id for g in v} for p, v in assembling.items()}
-        kept_h = {p: {g.id for g in v} for p, v in holding.items()}
+            holding[p] = tuple(sorted(hopts, key=lambda g: (-g.contacts, g.id)))
+        kept_a = {p: {g.id for g in v[:max_assembling]} for p, v in assembling.items()}
+        kept_h = {p: {g.id for g in v[:max_holding]} for p, v in holding.items()}
+        rank_a = {p: {g.id: i for i, g in enumerate(v)} for p, v in assembling.items()}
+        rank_h = {p: {g.id: i for i, g in enumerate(v)} for p, v in holding.items()}
+        for e in sorted(grasps["pairs"], key=lambda e: (e["assemble"], e["hold"])):
+            a, h = e["assemble"], e["hold"]
+            usable = [
+                (rank_a[a][ga] + rank_h[h][gh], ga, gh)
+                for ga, gh in e["grasps"]
+                if ga in rank_a[a] and gh in rank_h[h]
+            ]
+            if usable and not any(ga in kept_a[a] and gh in kept_h[h] for _, ga, gh in usable):
+                _, ga, gh = min(usable)
+                kept_a[a].add(ga)
+                kept_h[h].add(gh)
+        assembling = {p: tuple(g for g in v if g.id in kept_a[p]) for p, v in assembling.items()}
+        holding = {p: tuple(g for g in v if g.id in kept_h[p]) for p, v in holding.items()}
         pairs = {
             (e["assemble"], e["hold"]): frozenset(
                 (ga, gh)

@@ -47,7 +47,7 @@ class GraspConfig:
     retract_m: float = 0.05
     max_joint_step_rad: float = 0.35
     #: grasps per part and role used for pairs (best first)
-    pair_grasps: int = 25
+    pair_grasps: int = 100
     seed: int = 0
 
 

@@ -220,3 +220,31 @@ def test_precedence_step_residuals_agree_with_the_edge_residuals():
             plan = SequencePlan.of(order)
             by_steps = all(c.step_residual(*state) <= 0 for state in walk(plan))
             assert by_steps == c.is_satisfied(plan)
+
+
+@pytest.mark.parametrize("caps", [(1, 1), (3, 2)])
+def test_grasp_caps_keep_every_part_pair_that_can_be_held_for(planned, caps):
+    """The grasps passed to the search keep, beside the best few per part, a grasp pair for
+    every (inserted, held) part pair that has one in grasps.json."""
+    import json
+
+    from assemblyopt import load_assembly
+    from assemblyopt.precedence import PrecedenceGraph
+
+    grasps = json.loads((planned / "grasps.json").read_text())
+    graph = PrecedenceGraph.from_json(json.loads((planned / "precedence.json").read_text()))
+    asm = load_assembly("bundled:peg_beam")
+    full = SequenceData.from_stages(asm, graph, grasps, None, 1000, 1000)
+    data = SequenceData.from_stages(asm, graph, grasps, None, *caps)
+    for p in asm.part_ids:
+        assert [g.id for g in data.assembling[p][: caps[0]]] == [
+            g.id for g in full.assembling[p][: caps[0]]
+        ]
+        assert {g.id for g in data.assembling[p]} <= {g.id for g in full.assembling[p]}
+    held_for = {k for k, v in full.pairs.items() if v}
+    assert held_for and held_for == {k for k, v in data.pairs.items() if v}
+    for (a, h), allowed in data.pairs.items():
+        assert allowed <= full.pairs[a, h]
+        ids_a = {g.id for g in data.assembling[a]}
+        ids_h = {g.id for g in data.holding[h]}
+        assert all(ga in ids_a and gh in ids_h for ga, gh in allowed)
