@@ -46,8 +46,10 @@ class GraspConfig:
     path_step_rad: float = 0.05
     retract_m: float = 0.05
     max_joint_step_rad: float = 0.35
-    #: grasps per part and role used for pairs (best first)
-    pair_grasps: int = 100
+    #: grasps per part and role whose every combination is checked for pairs (first first)
+    pair_grasps: int = 25
+    #: a part pair with no free combination among those: pairs sought among the rest
+    pair_extra: int = 5
     seed: int = 0
 
 

@@ -325,34 +325,53 @@ class GraspPlanner:
     # --- Alg. 5 ----------------------------------------------------------------------
 
     def pairs(self, a: PartGrasps, h: PartGrasps) -> list[tuple[int, int]]:
-        """(assembling grasp id of a, holding grasp id of h) whose arms do not collide."""
+        """(assembling grasp id of a, holding grasp id of h) whose arms do not collide.
+
+        Every combination of the first ``pair_grasps`` grasps of each role; when none of
+        those is free, the others in order of the sum of their positions, until
+        ``pair_extra`` free ones are found (or none is left): a part pair that can be held
+        for at all gets its grasp pairs without checking every combination.
+        """
         if a.part == h.part or a.part in self.graph.assembled_before(h.part):
             return []
         c = self.config
         arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")
-        ga_list = a.assembling[: c.pair_grasps]
-        gh_list = [f for f in h.holding if a.part not in f.blocks_insertion_of][: c.pair_grasps]
-        out = []
+        ga_list = a.assembling
+        gh_list = [f for f in h.holding if a.part not in f.blocks_insertion_of]
         group_a, group_h = self.checker.robot_group(arm_a), self.checker.robot_group(arm_h)
-        a_poses = {
-            fa.grasp.id: [
-                self.checker.robot_poses(arm_a, q, fa.aperture_m)
-                for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
-            ]
-            for fa in ga_list
-        }
-        h_poses = {
-            fh.grasp.id: self.checker.robot_poses(arm_h, fh.q_goal, fh.aperture_m) for fh in gh_list
-        }
-        for fa in ga_list:
-            for fh in gh_list:
-                hp = h_poses[fh.grasp.id]
-                if not any(
-                    self.checker.group_vs_group(group_a, ap, group_h, hp, first_only=True)
-                    for ap in a_poses[fa.grasp.id]
-                ):
-                    out.append((fa.grasp.id, fh.grasp.id))
-        return out
+        a_poses: dict[int, list[NDArray]] = {}
+        h_poses: dict[int, NDArray] = {}
+
+        def free(i: int, j: int) -> bool:
+            fa, fh = ga_list[i], gh_list[j]
+            if i not in a_poses:
+                a_poses[i] = [
+                    self.checker.robot_poses(arm_a, q, fa.aperture_m)
+                    for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
+                ]
+            if j not in h_poses:
+                h_poses[j] = self.checker.robot_poses(arm_h, fh.q_goal, fh.aperture_m)
+            return not any(
+                self.checker.group_vs_group(group_a, ap, group_h, h_poses[j], first_only=True)
+                for ap in a_poses[i]
+            )
+
+        n = c.pair_grasps
+        block = [(i, j) for i in range(min(n, len(ga_list))) for j in range(min(n, len(gh_list)))]
+        out = [(i, j) for i, j in block if free(i, j)]
+        if not out:
+            rest = sorted(
+                (i + j, i, j)
+                for i in range(len(ga_list))
+                for j in range(len(gh_list))
+                if i >= n or j >= n
+            )
+            for _, i, j in rest:
+                if free(i, j):
+                    out.append((i, j))
+                    if len(out) >= c.pair_extra:
+                        break
+        return [(ga_list[i].grasp.id, gh_list[j].grasp.id) for i, j in out]
 
 
 # --- running it --------------------------------------------------------------------------
