@@ -74,6 +74,7 @@ def main() -> None:
                 "validate": stages.get("validate", {}).get("counts"),
                 "error": proc.stderr.strip().splitlines()[-1:] if proc.returncode else [],
             }
+            row.update(_sequence_figures(out))
             rows.append(row)
             print(f"{cell} {name}: {'ok' if row['success'] else 'FAILED'} in {wall:.1f} s")
     lines = [
@@ -83,8 +84,9 @@ def main() -> None:
         "| workcell | assembly | "
         + " | ".join(STAGES)
         + " | total (s) | valid | motion (s of robot time) | max accel / limit "
-        "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) |",
-        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|",
+        "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) "
+        "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair |",
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 6,
     ]
     for r in rows:
         cells = []
@@ -105,13 +107,41 @@ def main() -> None:
             + f" | {r['wall_s']:.1f} | {'yes' if r['success'] else 'no'} | "
             f"{motion.get('plan_duration_s', '–')} | {accel} | {r['candidates_min']} | "
             f"{(r['feedback'] or {}).get('attempts', '–')} | "
-            f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} |"
+            f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} | "
+            + " | ".join(_fmt(v) for v in r.get("objective") or ["–"] * 4)
+            + f" | {r.get('steps_held', '–')} | {r.get('pair_coverage', '–')} |"
         )
     failures = [r for r in rows if not r["success"]]
     if failures:
         lines += ["", "Failures:"]
         lines += [f"- {r['workcell']} {r['assembly']}: {' '.join(r['error'])}" for r in failures]
     write_results(args.out, "plan", {"jobs": args.jobs, "seed": args.seed, "runs": rows}, lines)
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return str(int(v)) if v.is_integer() else f"{v:.4g}"
+    return str(v)
+
+
+def _sequence_figures(out: Path) -> dict:
+    """f1-f4 (their values, f1 and f4 to be maximised), steps held and part-pair coverage: the
+    ordered (inserted, held) part pairs with at least one grasp pair in grasps.json, of
+    all ordered part pairs."""
+    figures: dict = {}
+    seq_path, grasps_path = out / "sequence.json", out / "grasps.json"
+    if seq_path.is_file():
+        seq = json.loads(seq_path.read_text())
+        terms = seq["objective"]["terms"]
+        figures["objective"] = [terms[k] for k in sorted(terms)]  # f1 ... f4
+        held = sum(s["held"] is not None for s in seq["steps"])
+        figures["steps_held"] = f"{held} of {len(seq['steps'])}"
+    if grasps_path.is_file():
+        grasps = json.loads(grasps_path.read_text())
+        n = len(grasps["parts"])
+        covered = sum(bool(e["grasps"]) for e in grasps["pairs"])
+        figures["pair_coverage"] = f"{covered} of {n * (n - 1)}"
+    return figures
 
 
 if __name__ == "__main__":

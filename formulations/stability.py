@@ -126,6 +126,27 @@ class StabilityVerdict:
     status: str
 
 
+@dataclass(frozen=True)
+class DisturbanceMargin:
+    """How hard a state can be pushed and still stand: the largest disturbance force,
+    as a fraction of the weight of the parts free to move (applied to each in proportion
+    to its mass), that it resists in the worst direction found."""
+
+    stands: bool
+    #: None when nothing is free to move (every part present is held)
+    fraction: float | None
+    #: the worst direction found (unit vector, assembly frame)
+    direction: tuple[float, float, float] | None
+    solves: int
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "stands": self.stands,
+            "disturbance_fraction": self.fraction,
+            "worst_direction": None if self.direction is None else list(self.direction),
+        }
+
+
 class StabilityOracle(Protocol):
     """Anything that can tell whether a partial assembly stands (a solver provides it)."""
 

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from assemblyopt.formulations.stability import (
     DEFAULT_FRICTION,
     TABLE,
+    DisturbanceMargin,
     StabilityData,
     StabilityVerdict,
 )
@@ -48,6 +49,33 @@ class _Program:
     gravity: cp.Parameter | None
     n_contacts: int
     n_free: int
+    #: disturbance programs: its direction (a parameter) and size (maximised)
+    direction: cp.Parameter | None = None
+    alpha: cp.Variable | None = None
+
+
+def _cube_directions() -> NDArray[np.float64]:
+    """The 26 unit directions to the faces, edges and corners of a cube."""
+    d = np.array(
+        [
+            (x, y, z)
+            for x in (-1, 0, 1)
+            for y in (-1, 0, 1)
+            for z in (-1, 0, 1)
+            if (x, y, z) != (0, 0, 0)
+        ],
+        float,
+    )
+    return d / np.linalg.norm(d, axis=1)[:, None]
+
+
+def _around(d: NDArray, angle: float) -> list[NDArray]:
+    """Eight unit directions ``angle`` (rad) away from ``d``, evenly around it."""
+    u, v = _basis(d)
+    return [
+        np.cos(angle) * d + np.sin(angle) * (np.cos(a) * u + np.sin(a) * v)
+        for a in np.arange(8) * np.pi / 4
+    ]
 
 
 class StabilitySolver:
@@ -79,6 +107,9 @@ class StabilitySolver:
         )
         self.gravity = np.asarray(gravity_m_s2, float)
         self.max_friction = max_friction
+        #: the largest disturbance searched, as a fraction of the weight
+        self.max_disturbance = 10.0
+        self._disturbance_programs: dict[tuple[frozenset[str], str | None], _Program] = {}
         self._programs: dict[tuple[frozenset[str], str | None], _Program] = {}
         self._verdicts: dict[tuple[frozenset[str], str | None, bool], StabilityVerdict] = {}
         self.solves = 0
@@ -86,7 +117,9 @@ class StabilitySolver:
 
     # --- building --------------------------------------------------------------------
 
-    def _build(self, present: frozenset[str], held: str | None) -> _Program:
+    def _build(
+        self, present: frozenset[str], held: str | None, disturbance: bool = False
+    ) -> _Program:
         d = self.data
         fixed_held = held is not None and self.grip is None
         balanced = [p for p in d.parts if p in present and not (fixed_held and p == held)]
@@ -130,6 +163,13 @@ class StabilitySolver:
             E[r0 : r0 + 6] = np.eye(6)
             lhs = lhs + E @ w
             cons += [cp.norm(w[:3]) <= self.grip[0], cp.norm(w[3:]) <= self.grip[1]]
+        if disturbance:  # a body force alpha |g| m_i along ``direction`` on every free part
+            direction = cp.Parameter(3, name="direction")
+            alpha = cp.Variable(nonneg=True, name="alpha")
+            g = float(np.linalg.norm(self.gravity))
+            cons += [lhs == rhs + g * (M @ direction) * alpha, alpha <= self.max_disturbance]
+            problem = cp.Problem(cp.Maximize(alpha), cons)
+            return _Program(problem, mu, gravity, K, len(balanced), direction, alpha)
         cons.append(lhs == rhs)
         objective = cp.Minimize(cp.sum(lam)) if K else cp.Minimize(0)
         return _Program(cp.Problem(objective, cons), mu, gravity, K, len(balanced))
@@ -207,6 +247,56 @@ class StabilitySolver:
             spent += dt
             lo, hi = (lo, mid) if ok else (mid, hi)
         return hi, spent
+
+    def _largest_push(self, prog: _Program, direction: NDArray) -> float:
+        """The largest disturbance (fraction of the weight) along ``direction`` that the
+        state resists; -1 when it does not stand at all."""
+        assert prog.problem is not None and prog.direction is not None
+        assert prog.mu is not None and prog.gravity is not None and prog.alpha is not None
+        prog.mu.value = self.friction
+        prog.gravity.value = self.gravity
+        prog.direction.value = np.asarray(direction, float)
+        try:
+            prog.problem.solve(solver=cp.CLARABEL)
+            status = prog.problem.status
+        except cp.SolverError:
+            status = "solver_error"
+        self.solves += 1
+        if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or prog.alpha.value is None:
+            return -1.0
+        return float(prog.alpha.value)
+
+    def disturbance_margin(
+        self, present: frozenset[str] | set[str], held: str | None = None
+    ) -> DisturbanceMargin:
+        """The largest disturbance force (fraction of the free parts' weight) the state
+        resists in every direction: the smallest over the 26 cube directions, then refined
+        around the worst one (8 directions at 20°, 10° and 5° from it). The true worst
+        direction may lie between samples: the fraction is an upper bound within a few
+        percent (1 % on a block sliding on a table)."""
+        present = frozenset(present)
+        key = (present, held)
+        if key not in self._disturbance_programs:
+            self._disturbance_programs[key] = self._build(present, held, disturbance=True)
+        prog = self._disturbance_programs[key]
+        if prog.problem is None:
+            return DisturbanceMargin(True, None, None, 0)
+        solves0 = self.solves
+        best = min((self._largest_push(prog, d), tuple(d)) for d in _cube_directions())
+        if best[0] < 0:
+            return DisturbanceMargin(False, None, None, self.solves - solves0)
+        for angle in np.radians([20.0, 10.0, 5.0]):
+            around = [
+                (self._largest_push(prog, d), tuple(d)) for d in _around(np.array(best[1]), angle)
+            ]
+            best = min([best, *around])
+        fraction, direction = best
+        return DisturbanceMargin(
+            True,
+            round(max(fraction, 0.0), 6),
+            tuple(round(float(v), 6) for v in direction),  # type: ignore[arg-type]
+            self.solves - solves0,
+        )
 
     def holding_needs(self, order: Sequence[str]) -> list[dict[str, object]]:
         """For each step of an insertion order: does it stand alone, and which single held

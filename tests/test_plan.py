@@ -57,6 +57,25 @@ def test_plan_writes_the_documented_files_and_validates(planned: Path) -> None:
     assert stats["success"] and all(s["success"] for s in stats["stages"].values())
 
 
+def test_plan_reports_every_states_stability_and_margin(planned: Path) -> None:
+    plan = json.loads((planned / "plan.json").read_text())
+    report = plan["stability"]
+    assert len(report["steps"]) == len(plan["sequence"]["steps"])
+    assert all(e["with_hold"]["stands"] for e in report["steps"])
+    fractions = [
+        e[w]["disturbance_fraction"]
+        for e in report["steps"]
+        for w in ("with_hold", "without_hold")
+        if e[w]["disturbance_fraction"] is not None
+    ]
+    assert report["smallest_margin"] == min(fractions) > 0
+    # the posts stand alone on the table: they slide first, at mu / sqrt(1 + mu^2)
+    mu = report["friction"]
+    assert report["steps"][0]["without_hold"]["disturbance_fraction"] == pytest.approx(
+        mu / np.sqrt(1 + mu**2), rel=0.01
+    )
+
+
 def test_insertion_is_slower_than_free_motion(planned: Path) -> None:
     plan = json.loads((planned / "plan.json").read_text())
     v_lim = np.asarray(plan["workcell"]["arms"]["assemble"]["velocity_limits"])

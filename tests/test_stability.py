@@ -134,3 +134,37 @@ def test_support_points_spread_over_a_patch():
     corners = {(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)}
     assert {tuple(q[:2]) for q in Q} == corners and np.allclose(n, [0, 0, 1])
     assert len(farthest_point_indices(P, 200)) == len(P)
+
+
+def _sliding_margin(mu, theta=0.0):
+    """A block on a plane tilted by theta, pushed in the worst direction (in the plane
+    of the slope's normal and its fall line): (mu cos(theta) - sin(theta)) / sqrt(1 + mu^2)."""
+    return (mu * np.cos(theta) - np.sin(theta)) / np.sqrt(1 + mu**2)
+
+
+def test_disturbance_margin_of_a_block_sliding_on_the_table():
+    solver, _ = _solver({"block": _box((-10, -10, 0), (10, 10, 20))}, friction=0.5)
+    m = solver.disturbance_margin({"block"})
+    assert m.stands and m.fraction == pytest.approx(_sliding_margin(0.5), rel=0.01)
+    assert m.direction[2] > 0  # lifting while pushing sideways is the worst
+
+
+def test_disturbance_margin_of_a_tall_block_that_tips():
+    """Tipping before sliding: w / sqrt(w^2 + h^2) with half-width w = 10 mm and the centre
+    of mass h = 50 mm high."""
+    solver, _ = _solver({"block": _box((-10, -10, 0), (10, 10, 100))}, friction=0.5)
+    m = solver.disturbance_margin({"block"})
+    assert m.fraction == pytest.approx(10 / np.hypot(10, 50), rel=0.03)
+    assert m.fraction < _sliding_margin(0.5)
+
+
+def test_disturbance_margin_on_a_held_slope():
+    """The block on a 10° ramp the other arm holds (fixed): it slides first."""
+    solver, _ = _solver(_slope(10.0), friction=0.5)
+    m = solver.disturbance_margin({"ramp", "block"}, held="ramp")
+    assert m.fraction == pytest.approx(_sliding_margin(0.5, np.radians(10.0)), rel=0.02)
+    # a steeper ramp than friction allows: it does not stand, there is no margin
+    steep, _ = _solver(_slope(35.0), friction=0.5)
+    assert not steep.disturbance_margin({"ramp", "block"}, held="ramp").stands
+    # nothing free to move
+    assert solver.disturbance_margin({"block"}, held="block").fraction is None

@@ -349,6 +349,41 @@ def fixture_stage(
 # --- motion ------------------------------------------------------------------------------
 
 
+def stability_report(
+    asm: Assembly, steps: Sequence[dict[str, Any]], friction: float = DEFAULT_FRICTION
+) -> dict[str, Any]:
+    """Per step, the state after the insertion with its hold and without any (as during a
+    hold switch after the assembling arm let go): does it stand under gravity, and its
+    disturbance margin (:meth:`StabilitySolver.disturbance_margin`)."""
+    solver = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
+    out = []
+    for k, s in enumerate(steps):
+        present = frozenset(t["part"] for t in steps[: k + 1])
+        held = s["held"]
+        out.append(
+            {
+                "step": k,
+                "part": s["part"],
+                "held": held,
+                "with_hold": solver.disturbance_margin(present, held).to_json(),
+                "without_hold": solver.disturbance_margin(present, None).to_json(),
+            }
+        )
+    fractions = [
+        e[w]["disturbance_fraction"]
+        for e in out
+        for w in ("with_hold", "without_hold")
+        if e[w]["stands"] and e[w]["disturbance_fraction"] is not None
+    ]
+    return {
+        "friction": friction,
+        "meaning": "disturbance_fraction: the largest force, as a fraction of the weight of "
+        "the parts free to move, resisted in the worst direction found",
+        "smallest_margin": min(fractions, default=None),
+        "steps": out,
+    }
+
+
 def motion_stage(
     out: Path,
     config: MotionConfig | None = None,
@@ -400,6 +435,7 @@ def motion_stage(
             },
         },
         "sequence": {"steps": seq["steps"]},
+        "stability": stability_report(asm, seq["steps"]),
         "objective": seq["objective"],
         "fixture": {
             "stl": pickup["fixture_stl"],
