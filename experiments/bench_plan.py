@@ -85,8 +85,9 @@ def main() -> None:
         + " | ".join(STAGES)
         + " | total (s) | valid | motion (s of robot time) | max accel / limit "
         "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) "
-        "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair |",
-        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 6,
+        "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair "
+        "| smallest stability margin |",
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 7,
     ]
     for r in rows:
         cells = []
@@ -109,7 +110,8 @@ def main() -> None:
             f"{(r['feedback'] or {}).get('attempts', '–')} | "
             f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} | "
             + " | ".join(_fmt(v) for v in r.get("objective") or ["–"] * 4)
-            + f" | {r.get('steps_held', '–')} | {r.get('pair_coverage', '–')} |"
+            + f" | {r.get('steps_held', '–')} | {r.get('pair_coverage', '–')} | "
+            f"{_fmt(r.get('smallest_margin', '–'))} |"
         )
     failures = [r for r in rows if not r["success"]]
     if failures:
@@ -136,6 +138,10 @@ def _sequence_figures(out: Path) -> dict:
         figures["objective"] = [terms[k] for k in sorted(terms)]  # f1 ... f4
         held = sum(s["held"] is not None for s in seq["steps"])
         figures["steps_held"] = f"{held} of {len(seq['steps'])}"
+    plan_path = out / "plan.json"
+    if plan_path.is_file():
+        margin = json.loads(plan_path.read_text()).get("stability", {}).get("smallest_margin")
+        figures["smallest_margin"] = margin
     if grasps_path.is_file():
         grasps = json.loads(grasps_path.read_text())
         n = len(grasps["parts"])
