@@ -94,8 +94,9 @@ class SequenceData:
         Keeps the ``max_assembling`` assembling grasps of lowest torque score and the
         ``max_holding`` holding grasps with the most pad contacts per part, and for every
         (inserted, held) part pair whose grasp pairs those miss, the two grasps of its best
-        pair (by the sum of their ranks): every part pair that can be held for stays
-        possible. The search is exact over what is kept.
+        pair (one with a hold already kept if there is one, then by the sum of their
+        ranks): every part pair that can be held for stays possible. The search is exact
+        over what is kept.
         """
         from assemblyopt.grasp import Grasp
 
@@ -137,13 +138,14 @@ class SequenceData:
         rank_h = {p: {g.id: i for i, g in enumerate(v)} for p, v in holding.items()}
         for e in sorted(grasps["pairs"], key=lambda e: (e["assemble"], e["hold"])):
             a, h = e["assemble"], e["hold"]
+            # a hold already kept first (the same hold can serve several steps), then ranks
             usable = [
-                (rank_a[a][ga] + rank_h[h][gh], ga, gh)
+                (gh not in kept_h[h], rank_a[a][ga] + rank_h[h][gh], ga, gh)
                 for ga, gh in e["grasps"]
                 if ga in rank_a[a] and gh in rank_h[h]
             ]
-            if usable and not any(ga in kept_a[a] and gh in kept_h[h] for _, ga, gh in usable):
-                _, ga, gh = min(usable)
+            if usable and not any(ga in kept_a[a] and gh in kept_h[h] for *_, ga, gh in usable):
+                *_, ga, gh = min(usable)
                 kept_a[a].add(ga)
                 kept_h[h].add(gh)
         assembling = {p: tuple(g for g in v if g.id in kept_a[p]) for p, v in assembling.items()}

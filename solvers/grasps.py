@@ -327,17 +327,23 @@ class GraspPlanner:
     def pairs(self, a: PartGrasps, h: PartGrasps) -> list[tuple[int, int]]:
         """(assembling grasp id of a, holding grasp id of h) whose arms do not collide.
 
-        Every combination of the first ``pair_grasps`` grasps of each role; when none of
-        those is free, the others in order of the sum of their positions, until
-        ``pair_extra`` free ones are found (or none is left): a part pair that can be held
-        for at all gets its grasp pairs without checking every combination.
+        Every combination of the first ``pair_grasps`` grasps of each role (holds that
+        obstruct fewest insertions first); when none of those is free, the others in
+        order of the sum of their positions, until ``pair_extra`` free ones are found (or
+        none is left): a part pair that can be held for at all gets its grasp pairs
+        without checking every combination.
         """
         if a.part == h.part or a.part in self.graph.assembled_before(h.part):
             return []
         c = self.config
         arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")
         ga_list = a.assembling
-        gh_list = [f for f in h.holding if a.part not in f.blocks_insertion_of]
+        # holds that obstruct fewest insertions first: the same hold can then serve many
+        # inserted parts, and the sequence need not switch it (f2)
+        gh_list = sorted(
+            (f for f in h.holding if a.part not in f.blocks_insertion_of),
+            key=lambda f: len(f.blocks_insertion_of),
+        )
         group_a, group_h = self.checker.robot_group(arm_a), self.checker.robot_group(arm_h)
         a_poses: dict[int, list[NDArray]] = {}
         h_poses: dict[int, NDArray] = {}

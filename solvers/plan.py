@@ -393,6 +393,7 @@ class MotionPlanner:
         }
         saved = snapshot(state)
         errors = []
+        named: list[tuple[str, str, int]] = []  # what the variants' failures name
         for name, run in variants.items():
             try:
                 run()
@@ -402,12 +403,16 @@ class MotionPlanner:
                 return
             except MotionError as exc:
                 errors.append(f"{name}: {exc.args[0] if exc.args else exc}")
+                named += [c for c in exc.culprits if c not in named]
                 restore(state, saved)
                 saved = snapshot(state)
+        # another place on the fixture is the cheapest change, then the new hold
+        pickups = [c for c in named if c[0] == "pickup"]
+        rest = [c for c in named if c[0] != "pickup" and c not in nxt.hold_culprits]
         raise MotionError(
             f"step {nxt.index}: no order of the hold switch works ({'; '.join(errors)}).",
             "Try another --seed, or re-plan the sequence with other holding grasps.",
-            nxt.hold_culprits or [nxt.assembling_culprit],
+            pickups + nxt.hold_culprits + rest or [nxt.assembling_culprit],
         )
 
     def _needs_switch(self, state: MotionState, s: StepInput) -> bool:
