@@ -279,6 +279,14 @@ class ArmMotions:
                 self.stats["timing_fallbacks"] += 1
         if timing == "stop at waypoints":
             t, q = time_parametrize(path, v, a, self.config.dt_s)
+            if through:  # the fallback's rows, as the validator will check them
+                hits = scene.path_collisions(list(q))
+                if hits:
+                    raise MotionError(
+                        f"step {step}: the {kind} motion of the {role} arm collides between "
+                        f"its checked configurations ({hits[0]}).",
+                        "",
+                    )
         traj = Trajectory(
             role,
             kind,  # type: ignore[arg-type]
