@@ -117,15 +117,7 @@ class PartGrasps:
             why = ", ".join(
                 f"{n} × {r}"
                 for r, n in sorted(counts.items(), key=lambda x: -x[1])
-                if r
-                not in (
-                    "kept",
-                    "round",
-                    "surface_points",
-                    "rolls",
-                    "depths",
-                    "budget_stopped_round",
-                )
+                if r not in _SAMPLING_SETTINGS
             )
             return f"no candidate survived sampling ({why or 'no surface pairs'})"
         counts = self.rejected.get(role, {})
