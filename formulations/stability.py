@@ -137,7 +137,6 @@ class DisturbanceMargin:
     fraction: float | None
     #: the worst direction found (unit vector, assembly frame)
     direction: tuple[float, float, float] | None
-    solves: int
 
     def to_json(self) -> dict[str, object]:
         return {

@@ -279,7 +279,11 @@ class ArmMotions:
                 self.stats["timing_fallbacks"] += 1
         if timing == "stop at waypoints":
             t, q = time_parametrize(path, v, a, self.config.dt_s)
-            if through:  # the fallback's rows, as the validator will check them
+            # the fallback's rows, as the validator will check them. They lie on the checked
+            # polyline, but sampled elsewhere along it, a thin contact between the planner's
+            # samples shows (dual_ur5 car). Motions planned to stop at their waypoints have
+            # the same exposure and are not re-checked here (the validator catches them).
+            if through:
                 hits = scene.path_collisions(list(q))
                 if hits:
                     raise MotionError(

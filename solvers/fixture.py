@@ -37,6 +37,8 @@ from assemblyopt.robots import Robot
 from assemblyopt.workcell import Workcell
 
 PITCH_MM = 25
+#: clearance of the pickup gripper's hand from the parts on the board, metres
+HAND_BUFFER_M = 0.005
 
 
 class FixtureError(AssemblyOptError):
@@ -76,6 +78,8 @@ class Placement:
     depth_m: float
     #: the pickup yaw, in steps of half a turn / yaw_steps
     yaw_index: int = 0
+    #: how far the part is raised above the base so that its pickup fingers clear the table
+    lift_m: float = 0.0
 
 
 @dataclass
@@ -141,35 +145,54 @@ def pickup_options(
     return out
 
 
-def gripper_shadow_mm(
-    robot: Robot,
-    T_local_tcp: Mat4,
-    apertures: tuple[float, ...],
-    below_z_m: float,
-    buffers: dict[str, float],
-) -> Rect | None:
-    """Bounding rectangle (mm) of the part of the hand and fingers below ``below_z_m`` at a
-    pickup, their boxes inflated by ``buffers`` per class; None if nothing is that low.
+#: the 12 edges of a box whose corners are numbered 4 x + 2 y + z (x, y, z in {0, 1})
+_BOX_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+
+
+def _box_corners(geom: Any, T: Mat4, pad: float = 0.0) -> NDArray:
+    """The 8 corners (numbered 4 x + 2 y + z) of a geometry's local bounding box, inflated
+    by ``pad`` and placed by ``T``."""
+    geom.computeLocalAABB()
+    lo = np.asarray(geom.aabb_local.min_) - pad
+    hi = np.asarray(geom.aabb_local.max_) + pad
+    C = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
+    return C @ T[:3, :3].T + T[:3, 3]
+
+
+def pickup_buffers(c: FixtureConfig) -> dict[str, float]:
+    """Clearances of the pickup gripper's finger and hand boxes from the parts, metres:
+    the layout's rooms and the exact check after it use the same."""
+    return {"finger": c.finger_buffer_m, "hand": HAND_BUFFER_M}
+
+
+def gripper_boxes(
+    robot: Robot, T_tcp: Mat4, apertures: tuple[float, ...], buffers: dict[str, float]
+) -> list[NDArray]:
+    """Corners of the hand and finger boxes at a pickup (each aperture), inflated by
+    ``buffers`` per class."""
+    return [
+        _box_corners(geom, T_tcp @ T, buffers[robot.body_classes[i]])
+        for ap in apertures
+        for i, geom, T in robot.gripper_geometry_in_tcp(ap)
+    ]
+
+
+def shadow_below_mm(boxes: list[NDArray], below_z_m: float) -> Rect | None:
+    """Bounding rectangle (mm) of the parts of the boxes below ``below_z_m``; None if
+    nothing is that low.
 
     The approach comes straight down, so this covers every height of the approach: what a
     neighbour no taller than ``below_z_m`` must stay out of.
     """
-    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
     pts: list[NDArray] = []
-    for ap in apertures:
-        for i, geom, T in robot.gripper_geometry_in_tcp(ap):
-            geom.computeLocalAABB()
-            pad = buffers[robot.body_classes[i]]
-            lo = np.asarray(geom.aabb_local.min_) - pad
-            hi = np.asarray(geom.aabb_local.max_) + pad
-            C = np.array([[(lo, hi)[(n >> d) & 1][d] for d in range(3)] for n in range(8)])
-            W = T_local_tcp @ T
-            C = C @ W[:3, :3].T + W[:3, 3]
-            pts += [c for c in C if c[2] <= below_z_m]
-            for a, b in edges:
-                za, zb = C[a, 2], C[b, 2]
-                if (za - below_z_m) * (zb - below_z_m) < 0:
-                    pts.append(C[a] + (below_z_m - za) / (zb - za) * (C[b] - C[a]))
+    for C in boxes:
+        pts += [c for c in C if c[2] <= below_z_m]
+        for a, b in _BOX_EDGES:
+            za, zb = C[a, 2], C[b, 2]
+            if (za - below_z_m) * (zb - below_z_m) < 0:
+                pts.append(C[a] + (below_z_m - za) / (zb - za) * (C[b] - C[a]))
     if not pts:
         return None
     P = np.asarray(pts)[:, :2] * 1000
@@ -386,16 +409,10 @@ def layout_cpsat(
 
 def gripper_lowest_z(robot: Robot, T_world_tcp: Mat4, aperture_m: float) -> float:
     """Lowest world z of the hand and fingers (corners of their local boxes) at a TCP pose."""
-    z = np.inf
-    for _, geom, T_tcp_geom in robot.gripper_geometry_in_tcp(aperture_m):
-        geom.computeLocalAABB()
-        lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
-        corners = np.array(
-            [[x, y, zz] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for zz in (lo[2], hi[2])]
-        )
-        T = T_world_tcp @ T_tcp_geom
-        z = min(z, float((corners @ T[:3, :3].T + T[:3, 3])[:, 2].min()))
-    return z
+    return min(
+        float(_box_corners(geom, T_world_tcp @ T_tcp_geom)[:, 2].min())
+        for _, geom, T_tcp_geom in robot.gripper_geometry_in_tcp(aperture_m)
+    )
 
 
 def stable_depth(
@@ -444,14 +461,7 @@ def finger_sweeps(
     vertical approach: the room the pickup motion needs."""
     out = []
     for _, geom, T in robot.gripper_geometry_in_tcp(aperture):
-        geom.computeLocalAABB()
-        lo = np.asarray(geom.aabb_local.min_) - buffer
-        hi = np.asarray(geom.aabb_local.max_) + buffer
-        corners = np.array(
-            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
-        )
-        W = T_world_tcp @ T
-        pts = corners @ W[:3, :3].T + W[:3, 3]
+        pts = _box_corners(geom, T_world_tcp @ T, buffer)
         pts = np.vstack([pts, pts + np.array([0.0, 0.0, up])])
         out.append(mf.Manifold.hull_points([tuple(map(float, p)) for p in pts]))
     return out
@@ -534,11 +544,12 @@ def plan_layout(
                 "Re-plan the sequence with another assembling grasp for it.",
             )
     levels = {p: _part_levels(assembly, robot, opts[p][0], grasps[p][1], c) for p in order}
-    buffers = {"finger": c.finger_buffer_m, "hand": max(c.finger_buffer_m, 0.005)}
+    buffers = pickup_buffers(c)
     rooms: dict[tuple[str, int], dict[int, Rect | None]] = {}
     for i, p in enumerate(order):
         apertures = (grasps[p][1], grasps[p][1] * 1.1)
         for o in opts[p]:
+            boxes = gripper_boxes(robot, o.T_local_tcp, apertures, buffers)
             rooms[p, o.yaw_index] = {}
             for j, q in enumerate(order):
                 if j == i:
@@ -546,10 +557,7 @@ def plan_layout(
                 lift_q, depth_q, height_q = levels[q]
                 # still on the board: the part itself; picked already: its pad
                 top = lift_q + (height_q if j > i else depth_q)
-                below = top - levels[p][0] + 1e-3
-                rooms[p, o.yaw_index][j] = gripper_shadow_mm(
-                    robot, o.T_local_tcp, apertures, below, buffers
-                )
+                rooms[p, o.yaw_index][j] = shadow_below_mm(boxes, top - levels[p][0] + 1e-3)
 
     def room_area(o: PickupOption) -> int:
         r = _union([o.foot_mm, *rooms[o.part, o.yaw_index].values()])
@@ -593,6 +601,7 @@ def plan_layout(
             (X + x0, Y + y0, x1 - x0, y1 - y0),
             depth,
             o.yaw_index,
+            lift,
         )
     hit = _pickups_hitting_neighbours(robot, order, placements, assembly, c)
     if hit:  # the rectangles bound the geometry, so this is a defect, not an input problem
@@ -663,7 +672,7 @@ def _pickups_hitting_neighbours(
 ) -> list[str]:
     """The parts whose pickup gripper hits a part still on the board, along the vertical
     approach (exact check, the fixture's buffers)."""
-    checker = CollisionChecker({"finger": c.finger_buffer_m, "hand": 0.005, "part": 0.0})
+    checker = CollisionChecker({**pickup_buffers(c), "part": 0.0})
     poses = {p: placements[p].T_world_part for p in order}
     hit: list[str] = []
     for i, p in enumerate(order):
@@ -700,11 +709,7 @@ def mold(
         # (which would make the union non-manifold there)
         inset = np.array([5e-5, 5e-5, 0.0])
         lo = T_board[:3, 3] + np.array([x / 1000, y / 1000, 0.0]) + inset
-        hi = (
-            lo
-            - 2 * inset
-            + np.array([w / 1000, h / 1000, c.base_m + layout.stats["lift_m"][p] + pl.depth_m])
-        )
+        hi = lo - 2 * inset + np.array([w / 1000, h / 1000, c.base_m + pl.lift_m + pl.depth_m])
         pieces.append(_box(lo, hi))
         cavities += _pocket_cavities(assembly, robot, pl, c)
     base = _box(T_board[:3, 3], T_board[:3, 3] + np.array([W / 1000, H / 1000, c.base_m]))

@@ -109,9 +109,10 @@ class StabilitySolver:
         self.max_friction = max_friction
         #: the largest disturbance searched, as a fraction of the weight
         self.max_disturbance = 10.0
-        self._disturbance_programs: dict[tuple[frozenset[str], str | None], _Program] = {}
-        self._programs: dict[tuple[frozenset[str], str | None], _Program] = {}
+        #: by (present, held, with a disturbance)
+        self._programs: dict[tuple[frozenset[str], str | None, bool], _Program] = {}
         self._verdicts: dict[tuple[frozenset[str], str | None, bool], StabilityVerdict] = {}
+        self._margins: dict[tuple[frozenset[str], str | None], DisturbanceMargin] = {}
         self.solves = 0
         self.solve_seconds: list[float] = []
 
@@ -174,16 +175,17 @@ class StabilitySolver:
         objective = cp.Minimize(cp.sum(lam)) if K else cp.Minimize(0)
         return _Program(cp.Problem(objective, cons), mu, gravity, K, len(balanced))
 
-    def _program(self, present: frozenset[str], held: str | None) -> _Program:
-        key = (present, held)
+    def _program(
+        self, present: frozenset[str], held: str | None, disturbance: bool = False
+    ) -> _Program:
+        key = (present, held, disturbance)
         if key not in self._programs:
-            self._programs[key] = self._build(present, held)
+            self._programs[key] = self._build(present, held, disturbance)
         return self._programs[key]
 
-    def _feasible(self, prog: _Program, mu: float) -> tuple[bool, str, float]:
-        if prog.problem is None:
-            return True, "trivial", 0.0
-        assert prog.mu is not None and prog.gravity is not None
+    def _solve(self, prog: _Program, mu: float) -> tuple[bool, str, float]:
+        """Solve a built program at friction ``mu``: (solved, status, seconds)."""
+        assert prog.problem is not None and prog.mu is not None and prog.gravity is not None
         prog.mu.value = mu
         prog.gravity.value = self.gravity
         t0 = time.perf_counter()
@@ -196,6 +198,11 @@ class StabilitySolver:
         self.solves += 1
         self.solve_seconds.append(dt)
         return status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE), str(status), dt
+
+    def _feasible(self, prog: _Program, mu: float) -> tuple[bool, str, float]:
+        if prog.problem is None:
+            return True, "trivial", 0.0
+        return self._solve(prog, mu)
 
     # --- queries ---------------------------------------------------------------------
 
@@ -251,18 +258,10 @@ class StabilitySolver:
     def _largest_push(self, prog: _Program, direction: NDArray) -> float:
         """The largest disturbance (fraction of the weight) along ``direction`` that the
         state resists; -1 when it does not stand at all."""
-        assert prog.problem is not None and prog.direction is not None
-        assert prog.mu is not None and prog.gravity is not None and prog.alpha is not None
-        prog.mu.value = self.friction
-        prog.gravity.value = self.gravity
+        assert prog.direction is not None and prog.alpha is not None
         prog.direction.value = np.asarray(direction, float)
-        try:
-            prog.problem.solve(solver=cp.CLARABEL)
-            status = prog.problem.status
-        except cp.SolverError:
-            status = "solver_error"
-        self.solves += 1
-        if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or prog.alpha.value is None:
+        solved, _, _ = self._solve(prog, self.friction)
+        if not solved or prog.alpha.value is None:
             return -1.0
         return float(prog.alpha.value)
 
@@ -274,17 +273,17 @@ class StabilitySolver:
         around the worst one (8 directions at 20°, 10° and 5° from it). The true worst
         direction may lie between samples: the fraction is an upper bound within a few
         percent (1 % on a block sliding on a table)."""
-        present = frozenset(present)
-        key = (present, held)
-        if key not in self._disturbance_programs:
-            self._disturbance_programs[key] = self._build(present, held, disturbance=True)
-        prog = self._disturbance_programs[key]
+        key = (frozenset(present), held)
+        if key not in self._margins:
+            self._margins[key] = self._disturbance_margin(self._program(*key, disturbance=True))
+        return self._margins[key]
+
+    def _disturbance_margin(self, prog: _Program) -> DisturbanceMargin:
         if prog.problem is None:
-            return DisturbanceMargin(True, None, None, 0)
-        solves0 = self.solves
+            return DisturbanceMargin(True, None, None)
         best = min((self._largest_push(prog, d), tuple(d)) for d in _cube_directions())
         if best[0] < 0:
-            return DisturbanceMargin(False, None, None, self.solves - solves0)
+            return DisturbanceMargin(False, None, None)
         for angle in np.radians([20.0, 10.0, 5.0]):
             around = [
                 (self._largest_push(prog, d), tuple(d)) for d in _around(np.array(best[1]), angle)
@@ -295,7 +294,6 @@ class StabilitySolver:
             True,
             round(max(fraction, 0.0), 6),
             tuple(round(float(v), 6) for v in direction),  # type: ignore[arg-type]
-            self.solves - solves0,
         )
 
     def holding_needs(self, order: Sequence[str]) -> list[dict[str, object]]:

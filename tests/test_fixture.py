@@ -286,7 +286,7 @@ def test_excluded_pickup_poses_are_not_used(planned):
     first = design_fixture(asm, wc, order, grasps)
     p = order[0]
     yaw = first.stats["pickup_yaw_deg"][p]
-    k = round(yaw / 15.0)
+    k = first.placements[p].yaw_index
     again = design_fixture(asm, wc, order, grasps, excluded_pickups=[(p, k)])
     assert again.stats["pickup_yaw_deg"][p] != yaw
     every = [(p, i) for i in range(12)]

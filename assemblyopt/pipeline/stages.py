@@ -306,8 +306,10 @@ def fixture_stage(
     workcell = workcell or load_workcell(name)
     order = [s["part"] for s in seq["steps"]]
     grasp_ids = {s["part"]: int(s["assembling_grasp"]["id"]) for s in seq["steps"]}
-    excluded = sorted((p, k) for p, g, k in exclude if grasp_ids.get(p) == g)
-    result = design_fixture(asm, workcell, order, assembling_grasps(seq), config, excluded)
+    excluded = sorted(e for e in exclude if grasp_ids.get(e[0]) == e[1])  # this grasp's
+    result = design_fixture(
+        asm, workcell, order, assembling_grasps(seq), config, [(p, k) for p, _, k in excluded]
+    )
     mesh_mm = result.mesh.copy()
     mesh_mm.apply_scale(1000.0)
     write_bytes_atomic(out / "fixture.stl", mesh_mm.export(file_type="stl"))
@@ -336,7 +338,7 @@ def fixture_stage(
             for p, pl in result.placements.items()
         },
         "order": order,
-        "excluded_pickups": [list(e) for e in sorted(exclude) if grasp_ids.get(e[0]) == e[1]],
+        "excluded_pickups": [list(e) for e in excluded],
         "stats": {k: v for k, v in result.stats.items()},
     }
     write_json_atomic(out / "pickup.json", data)
@@ -373,7 +375,7 @@ def stability_report(
         e[w]["disturbance_fraction"]
         for e in out
         for w in ("with_hold", "without_hold")
-        if e[w]["stands"] and e[w]["disturbance_fraction"] is not None
+        if e[w]["disturbance_fraction"] is not None  # (None where it does not stand)
     ]
     return {
         "friction": friction,
