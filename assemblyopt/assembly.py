@@ -25,7 +25,7 @@ import trimesh
 from numpy.typing import NDArray
 
 from assemblyopt.coal_utils import bvh_from_mesh
-from assemblyopt.contacts import ContactGraph, compute_contacts, natural_key
+from assemblyopt.contacts import Contact, ContactGraph, compute_contacts, natural_key
 from assemblyopt.errors import (
     AssemblyNotFound,
     ConfigError,
@@ -35,6 +35,7 @@ from assemblyopt.errors import (
     PartNotFound,
     PartsInterpenetrate,
 )
+from assemblyopt.geometry import Mat4, make_pose, pose_from_json, pose_to_json, rotation_aligning
 from assemblyopt.sdf import MeshSDF
 
 UNIT_SCALES: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -91,6 +92,17 @@ class MassProperties:
             inertia_kg_m2=np.asarray(props["inertia"], float) * density_kg_m3,
         )
 
+    def transformed(self, T: Mat4) -> MassProperties:
+        """The same body moved by the rigid motion ``T``."""
+        R = T[:3, :3]
+        return MassProperties(
+            self.mass_kg,
+            self.volume_m3,
+            self.density_kg_m3,
+            R @ self.com_m + T[:3, 3],
+            R @ self.inertia_kg_m2 @ R.T,
+        )
+
     def to_json(self) -> dict[str, Any]:
         return {
             "mass_kg": self.mass_kg,
@@ -134,6 +146,47 @@ class Part:
 
 
 @dataclass(frozen=True, eq=False)
+class Orientation:
+    """How the assembly rests on the table while it is built.
+
+    ``T_planned_source`` maps the mesh files' frame (scaled to metres) to the frame the
+    plan is made in: a rotation, then a shift that keeps the lowest point and the centre
+    of the footprint where they were. Index 0 is the assembly as given.
+    """
+
+    index: int = 0
+    T_planned_source: Mat4 = field(default_factory=lambda: np.eye(4))
+    #: e.g. "as given", "turned 180° about x"
+    label: str = "as given"
+    #: tan of the tipping angle: how far the centre of mass is inside the support face
+    #: (to its nearest edge) over its height above it; None where not computed
+    stability: float | None = None
+
+    @property
+    def is_given(self) -> bool:
+        return bool(np.allclose(self.T_planned_source, np.eye(4)))
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "index": self.index,
+            "label": self.label,
+            "T_planned_source": pose_to_json(self.T_planned_source),
+            "stability": self.stability,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any] | None) -> Orientation:
+        if not data:
+            return cls()
+        return cls(
+            int(data["index"]),
+            pose_from_json(data["T_planned_source"]),
+            str(data["label"]),
+            data.get("stability"),
+        )
+
+
+@dataclass(frozen=True, eq=False)
 class Assembly:
     """Parts in their assembled pose, in metres, with their contact graph."""
 
@@ -144,6 +197,7 @@ class Assembly:
     source: str
     unit_scale: float = 1.0
     warnings: tuple[str, ...] = field(default=())
+    orientation: Orientation = field(default_factory=Orientation)
 
     @property
     def part_ids(self) -> list[str]:
@@ -178,6 +232,102 @@ class Assembly:
     @property
     def total_mass_kg(self) -> float:
         return sum(p.mass.mass_kg for p in self.parts.values())
+
+    @property
+    def com_m(self) -> NDArray[np.float64]:
+        """Centre of mass of all parts together."""
+        masses = np.array([p.mass.mass_kg for p in self.parts.values()])
+        coms = np.array([p.mass.com_m for p in self.parts.values()])
+        return (masses @ coms) / masses.sum()
+
+    def reoriented(self, orientation: Orientation) -> Assembly:
+        """This assembly (as given) turned to rest as ``orientation`` says: meshes, mass
+        properties and contacts moved by its ``T_planned_source``."""
+        if not self.orientation.is_given:
+            raise ConfigError(
+                f"assembly {self.name!r} is already reoriented ({self.orientation.label}).",
+                "Reorient the assembly as loaded.",
+            )
+        T = orientation.T_planned_source
+        R = T[:3, :3]
+        parts = {}
+        for pid, p in self.parts.items():
+            mesh = p.mesh.copy()
+            mesh.apply_transform(T)
+            parts[pid] = Part(pid, mesh, p.mass.transformed(T), p.source)
+        contacts = {
+            k: Contact(c.a, c.b, c.distance_m, c.points_m @ R.T + T[:3, 3], c.normals @ R.T)
+            for k, c in self.contacts.contacts.items()
+        }
+        return Assembly(
+            name=self.name,
+            parts=parts,
+            contacts=ContactGraph(self.contacts.part_ids, contacts),
+            contact_eps_m=self.contact_eps_m,
+            source=self.source,
+            unit_scale=self.unit_scale,
+            warnings=self.warnings,
+            orientation=orientation,
+        )
+
+    def resting_orientations(
+        self, max_count: int = 4, min_stability: float = 0.1
+    ) -> list[Orientation]:
+        """The orientations it can rest in on a table: the given one first, then up to
+        ``max_count - 1`` others, most stable first.
+
+        Each other one puts a face of the convex hull of all parts on the table, one whose
+        polygon has the centre of mass above it with ``min_stability`` (the tangent of
+        the tipping angle, margin to the nearest edge over the height) to spare; faces
+        within 1° of each other count once.
+        """
+        from scipy.spatial import ConvexHull
+
+        points = np.vstack([p.mesh.vertices for p in self.parts.values()])
+        hull = trimesh.convex.convex_hull(points)
+        com = self.com_m
+        lo, hi = self.bounds_m
+        anchor = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+        faces = [list(f) for f in hull.facets]
+        in_facet = {int(i) for f in hull.facets for i in f}
+        faces += [[i] for i in range(len(hull.faces)) if i not in in_facet]
+        found: list[tuple[float, NDArray, NDArray]] = []  # (stability, normal, rotation)
+        for group in faces:
+            n = hull.face_normals[group[0]]
+            verts = hull.vertices[np.unique(hull.faces[group])]
+            R = rotation_aligning(n, [0.0, 0.0, -1.0])
+            flat = verts @ R.T
+            c = R @ com
+            height = c[2] - flat[:, 2].min()
+            if height <= 0 or len(flat) < 3:
+                continue
+            try:
+                outline = ConvexHull(flat[:, :2])
+            except Exception:  # a degenerate (collinear) face
+                continue
+            margin = -float(np.max(outline.equations[:, :2] @ c[:2] + outline.equations[:, 2]))
+            if margin > 0:
+                found.append((float(margin / height), n, R))
+        found.sort(key=lambda e: (-round(e[0], 9), tuple(np.round(e[1], 9))))
+        given = next((s for s, n, _ in found if n[2] < -np.cos(np.radians(1.0))), None)
+        out = [Orientation(0, np.eye(4), "as given", given)]
+        kept = [np.array([0.0, 0.0, -1.0])]
+        for stab, n, R in found:
+            if len(out) >= max_count or stab < min_stability:
+                break
+            if any(float(n @ k) > np.cos(np.radians(1.0)) for k in kept):
+                continue
+            kept.append(n)
+            moved = points @ R.T
+            shift = anchor - np.array(
+                [
+                    (moved[:, 0].min() + moved[:, 0].max()) / 2,
+                    (moved[:, 1].min() + moved[:, 1].max()) / 2,
+                    moved[:, 2].min(),
+                ]
+            )
+            out.append(Orientation(len(out), make_pose(R, shift), _turn_label(R), stab))
+        return out
 
     @classmethod
     def from_meshes(
@@ -269,6 +419,23 @@ class Assembly:
             ],
             "warnings": list(self.warnings),
         }
+
+
+def _turn_label(R: NDArray[np.float64]) -> str:
+    """A rotation in words: "turned 180° about x", or its angle about an axis."""
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    w, V = np.linalg.eig(R)
+    axis = np.real(V[:, int(np.argmin(np.abs(w - 1.0)))])
+    axis = axis / np.linalg.norm(axis)
+    if abs(angle - 180.0) > 1e-6:  # the sign of the axis follows the rotation's sense
+        skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        axis = skew / np.linalg.norm(skew)
+    names = {0: "x", 1: "y", 2: "z"}
+    k = int(np.argmax(np.abs(axis)))
+    if abs(abs(axis[k]) - 1.0) < 1e-3:
+        sign = "-" if axis[k] < 0 and abs(angle - 180.0) > 1e-6 else ""
+        return f"turned {angle:.0f}° about {sign}{names[k]}"
+    return f"turned {angle:.0f}° about ({axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f})"
 
 
 def _ensure_volume(

@@ -8,6 +8,12 @@ They are the demo and the fast test fixtures. Load one with
 - ``shelf_frame`` (7 parts): a base plate, two uprights with tenons and grooves, a shelf
   that slides in horizontally along the grooves, a top plate, and two pins pushed in
   sideways (±x) through the uprights into the shelf. Needs non-vertical insertions.
+- ``plate_posts`` (4 parts): a 12 × 12 × 1 cm base plate no parallel gripper can place
+  (pre-placed by hand), two collared posts down into it, a bar down onto the posts.
+- ``small_table`` (5 parts): a 12 × 12 × 1 cm top on four legs; it plans only upside down
+  (the planner chooses the resting orientation), with the top pre-placed.
+- ``splayed_stool`` (4 parts): a round seat on three legs splayed 15°, tapered tenons in
+  tapered blind bores; the legs come out only along their own tilted axes.
 
 Dimensions are in millimetres in the code and returned in metres; the radial clearance
 of every pin and peg is a parameter.
@@ -112,11 +118,118 @@ def shelf_frame(
     return {k: mm_to_trimesh(v) for k, v in parts.items()}
 
 
+def plate_posts(clearance_mm: float = 0.2, plate_mm: float = 120.0) -> dict[str, trimesh.Trimesh]:
+    """A 120 × 120 × 10 mm base plate, two posts pushed down into its bores and a bar
+    pushed down onto the posts' tips, resting on their collars.
+
+    The plate is wider than a parallel gripper's opening both ways and too thin to grip
+    across its thickness where it lies: it is set on the table by hand (pre-placed).
+    """
+    c, half = clearance_mm, plate_mm / 2
+    xs = (-30.0, 30.0)
+    plate = box_mm((-half, -half, 0), (half, half, 10))
+    parts: dict[str, mf.Manifold] = {}
+    for side, x in zip(("left", "right"), xs, strict=True):
+        plate = plate - cyl_z_mm(x, 0, 3, 11, 6.0 + c)
+        parts[f"post_{side}"] = (
+            cyl_z_mm(x, 0, 3, 70, 6.0) + cyl_z_mm(x, 0, 50, 58, 9.0)  # shaft and collar
+        )
+    bar = box_mm((-45, -10, 58), (45, 10, 68))
+    for x in xs:
+        bar = bar - cyl_z_mm(x, 0, 57, 69, 6.0 + c)
+    parts["plate"], parts["bar"] = plate, bar
+    return {k: mm_to_trimesh(v) for k, v in parts.items()}
+
+
+def small_table(clearance_mm: float = 0.2, top_mm: float = 120.0) -> dict[str, trimesh.Trimesh]:
+    """A 120 × 120 × 10 mm table top on four legs that go up into blind bores under it.
+
+    Standing as given, the legs go first and no gripper can carry the top onto them; built
+    upside down, the top lies on the table (set there by hand) and the legs go down into
+    it: the planner must choose that orientation.
+    """
+    c, half = clearance_mm, top_mm / 2
+    top = box_mm((-half, -half, 60), (half, half, 70))
+    parts: dict[str, mf.Manifold] = {}
+    for k, (x, y) in enumerate(((-40, -40), (40, -40), (40, 40), (-40, 40))):
+        top = top - cyl_z_mm(x, y, 59, 66, 6.0 + c)
+        parts[f"leg_{k + 1}"] = cyl_z_mm(x, y, 0, 66, 6.0)
+    parts["top"] = top
+    return {k: mm_to_trimesh(v) for k, v in parts.items()}
+
+
+def _along_mm(solid: mf.Manifold, origin: np.ndarray, axis: np.ndarray) -> mf.Manifold:
+    """``solid`` (built along +z from the origin) turned so +z runs along ``axis`` and
+    moved to ``origin``."""
+    z = axis / np.linalg.norm(axis)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.column_stack([x, y, z, origin])
+    return solid.transform(m.tolist())
+
+
+def splayed_stool(
+    clearance_mm: float = 0.2, splay_deg: float = 15.0, legs: int = 3
+) -> dict[str, trimesh.Trimesh]:
+    """A round seat on three splayed legs, each tilted ``splay_deg`` outward, with a
+    tapered (conical) tenon up into a tapered blind bore: a leg comes out only along its
+    own tilted axis, which no coordinate axis or planar contact patch gives.
+
+    Standing, nothing comes apart (the seat is locked by the splay, each leg's way out is
+    into the floor); upside down the legs pull out.
+    """
+    c, z_seat, r_at = clearance_mm, 100.0, 50.0
+    seat = cyl_z_mm(0, 0, z_seat, z_seat + 18.0, 80.0)
+    tilt = np.radians(splay_deg)
+    parts: dict[str, mf.Manifold] = {}
+    floor = box_mm((-200, -200, 0), (200, 200, z_seat + 18.0))  # feet cut flat
+    for k in range(legs):
+        phi = np.radians(90.0 + 360.0 * k / legs)
+        up = np.array([-np.sin(tilt) * np.cos(phi), -np.sin(tilt) * np.sin(phi), np.cos(tilt)])
+        at = np.array([r_at * np.cos(phi), r_at * np.sin(phi), z_seat])  # axis x seat bottom
+        # the body stops 1 mm below the seat at its highest rim point
+        s_body = -(1.0 + 12.0 * np.sin(tilt)) / np.cos(tilt)
+        taper = 2.0 / (14.0 - s_body)  # radius lost per mm along the tenon (8 -> 6 mm)
+        body = _along_mm(
+            mf.Manifold.cylinder(s_body + 130.0, 12.0, circular_segments=SEGMENTS),
+            at + (-130.0) * up,
+            up,
+        )
+        tenon = _along_mm(
+            mf.Manifold.cylinder(14.0 - s_body + 0.5, 8.0, 6.0 - 0.5 * taper, SEGMENTS),
+            at + s_body * up,
+            up,
+        )
+        parts[f"leg_{k + 1}"] = (body + tenon) ^ floor
+        # the bore: the tenon's cone widened by the clearance, 1 mm deeper than the tenon
+        bore = _along_mm(
+            mf.Manifold.cylinder(20.0, 8.0 + c + 5.0 * taper, 6.0 + c - taper, SEGMENTS),
+            at + (-5.0) * up,
+            up,
+        )
+        seat = seat - bore
+    parts["seat"] = seat
+    return {k: mm_to_trimesh(v) for k, v in parts.items()}
+
+
 BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "peg_beam": ("5 parts: posts, beam, two pegs; vertical insertions", peg_beam),
     "shelf_frame": (
         "7 parts: base, uprights, sliding shelf, top, side pins; horizontal insertions",
         shelf_frame,
+    ),
+    "plate_posts": (
+        "4 parts: a 12 × 12 × 1 cm base plate set by hand, two posts, a bar; vertical",
+        plate_posts,
+    ),
+    "small_table": (
+        "5 parts: a 12 × 12 × 1 cm top on four legs; plans upside down, top set by hand",
+        small_table,
+    ),
+    "splayed_stool": (
+        "4 parts: a round seat, three legs splayed 15° with tapered tenons; oblique",
+        splayed_stool,
     ),
 }
 

@@ -344,6 +344,19 @@ def cmd_plan(args: argparse.Namespace) -> int:
         f"[bold]assemblyopt plan[/bold] {args.assembly} → {out} "
         f"({args.workcell}, seed {args.seed}, {args.jobs} job(s))"
     )
+    import dataclasses
+
+    from assemblyopt.pipeline.stages import PlanConfig
+
+    config = PlanConfig.seeded(args.seed)
+    if args.fixed_base is not None:
+        sequence = dataclasses.replace(config.sequence, fixed_base=args.fixed_base)
+        config = dataclasses.replace(config, sequence=sequence)
+    if args.orientations is not None:
+        if args.orientations < 1:
+            err_console.print("error: --orientations must be at least 1.")
+            return EXIT_USAGE
+        config = dataclasses.replace(config, orientations=args.orientations)
     try:
         stats = run_plan(
             args.assembly,
@@ -353,6 +366,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
             seed=args.seed,
             jobs=args.jobs,
             progress=lambda m: console.print("  " + m),
+            config=config,
         )
     except AssemblyOptError:
         stats_path = out / "stats.json"
@@ -372,6 +386,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
         )
         return EXIT_ERROR
     motion = stats["stages"]["motion"]["counts"]
+    if stats["orientations_tried"]:
+        console.print(
+            f"the assembly is built {stats['orientation']['label']} (orientation "
+            f"{stats['orientation']['index']}): as given it failed in the "
+            f"{stats['orientations_tried'][0]['stage']} stage"
+        )
     console.print(
         f"valid plan: {motion['trajectories']} trajectories, "
         f"{motion['plan_duration_s']:.1f} s of robot motion, planned in "
@@ -495,6 +515,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workcell", default=DEFAULT_WORKCELL, help="preset name or workcell file")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=1, help="processes for precedence and grasps")
+    p.add_argument(
+        "--fixed-base",
+        metavar="PART",
+        help="set this part on the table by hand before the robots start (default: only a "
+        "part that must go first and that no grasp can place)",
+    )
+    p.add_argument(
+        "--orientations",
+        type=int,
+        help="resting orientations of the assembly tried in turn until one plans "
+        "(default 4; 1: only as given)",
+    )
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("validate", help="re-check OUT/plan.json from its files alone")

@@ -105,6 +105,54 @@ class ContactGraph:
         return [self.contacts[p].to_json() for p in self.pairs()]
 
 
+def revolution_axis(
+    normals: NDArray[np.float64],
+    tol_rad: float = np.radians(1.0),
+    min_inliers: float = 0.3,
+    trials: int = 200,
+    seed: int = 0,
+) -> NDArray[np.float64] | None:
+    """The axis of a cylindrical or conical surface among contact normals, or None.
+
+    The normals of a surface of revolution make one angle with its axis (90° on a
+    cylinder, 90° minus the half-angle on a cone): their tips lie on a circle, in a plane
+    normal to the axis. RANSAC over triples of normals (seeded: deterministic) finds the
+    plane that the most tips lie within ``tol_rad`` of (mesh facets give exact normals);
+    the axis is refitted to those inliers (the least-variance direction of their centred
+    tips), twice. Other faces in the same
+    contact (a bore's bottom, a shoulder) are outliers. Accepted only if the inliers are
+    at least ``min_inliers`` of the normals (and 6) and fan out around the axis (not one
+    flat patch). The sign of the axis is arbitrary.
+    """
+    N = np.asarray(normals, float)
+    if len(N) < 6:
+        return None
+    rng = np.random.default_rng(seed)
+    best: NDArray[np.bool_] | None = None
+    sin_tol = np.sin(tol_rad)
+    for _ in range(trials):
+        i, j, k = rng.choice(len(N), 3, replace=False)
+        a = np.cross(N[j] - N[i], N[k] - N[i])
+        if np.linalg.norm(a) < 1e-3:  # tips (nearly) on a line: one patch or two
+            continue
+        a /= np.linalg.norm(a)
+        inliers = np.abs(N @ a - float(N[i] @ a)) < sin_tol
+        if best is None or inliers.sum() > best.sum():
+            best = inliers
+    if best is None or best.sum() < max(6, min_inliers * len(N)):
+        return None
+    for _ in range(2):  # refit to the inliers, then take the inliers of the refit
+        tips = N[best] - N[best].mean(axis=0)
+        _, sv, Vt = np.linalg.svd(tips, full_matrices=False)
+        if sv[1] < 0.3 * sv[0] or sv[2] > 0.1 * sv[0]:  # an arc too short, or no plane
+            return None
+        a = Vt[-1]
+        best = np.abs(N @ a - float(np.median(N[best] @ a))) < sin_tol
+        if best.sum() < max(6, min_inliers * len(N)):
+            return None
+    return a
+
+
 def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
     """``count`` area-weighted surface samples plus up to ``count`` of the vertices (corners
     and edges matter for penetration), evenly strided when the mesh has more."""

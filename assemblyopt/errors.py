@@ -135,10 +135,13 @@ class DisassemblyError(AssemblyOptError):
 
     Attributes:
         stuck: part id -> the parts that block it (in its candidate directions).
+        on_ground: the stuck parts that some direction would free but for the table (the
+            ground) alone.
     """
 
-    def __init__(self, stuck: dict[str, list[str]]) -> None:
+    def __init__(self, stuck: dict[str, list[str]], on_ground: Iterable[str] = ()) -> None:
         self.stuck = stuck
+        self.on_ground = frozenset(on_ground)
         text = "; ".join(
             f"{p!r} blocked by {', '.join(map(repr, b)) or 'the ground'}" for p, b in stuck.items()
         )

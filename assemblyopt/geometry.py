@@ -46,6 +46,21 @@ def rpy_matrix(roll: float, pitch: float, yaw: float) -> Mat3:
     return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
 
 
+def rotation_aligning(a: ArrayLike, b: ArrayLike) -> Mat3:
+    """The smallest rotation taking unit direction ``a`` onto ``b``; for opposite
+    directions (where Rodrigues' formula divides by zero) a half turn about an axis
+    normal to ``a`` (the coordinate axis least aligned with it)."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(np.dot(a, b))
+    if c < -1.0 + 1e-12:
+        axis = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + K + K @ K / (1.0 + c)
+
+
 def invert_pose(T: Mat4) -> Mat4:
     """Inverse of a rigid transform (no general matrix inverse)."""
     R = T[:3, :3]

@@ -184,9 +184,12 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
     goal = {p: pose_from_json(v["T_world_goal"]) for p, v in rec["parts"].items()}
     pose = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
     state = dict.fromkeys(pose, "fixture")
+    for p in plan["sequence"].get("pre_placed", []):  # in place from the start
+        pose[p], state[p] = goal[p], "assembled"
     grasp = {
         s["part"]: np.linalg.inv(pose_from_json(s["assembling_grasp"]["T_part_tcp"]))
         for s in plan["sequence"]["steps"]
+        if s["assembling_grasp"] is not None
     }
     q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
     ap = dict.fromkeys(q, 0.04)

@@ -20,7 +20,9 @@ replays the trajectories in order and checks, as ../shared/PLAN_FORMAT.md asks:
   its arm stopped), increasing time;
 - the sequence: parts assembled in the order of the steps, that order respecting the
   precedence edges, the step's held part gripped by the holding arm during its insertion,
-  and both arms home at the end.
+  and both arms home at the end; parts pre-placed by hand (``sequence.pre_placed``) are
+  the first steps, have no place on the fixture, rest on the table top at their assembled
+  pose and are there from the start.
 
 It shares no planning code: collision queries go to Coal directly, kinematics to Pinocchio
 through the robot models rebuilt from the URDFs named in the plan.
@@ -43,7 +45,7 @@ from numpy.typing import NDArray
 
 from assemblyopt.coal_utils import bvh_from_mesh, to_coal
 from assemblyopt.errors import ConfigError
-from assemblyopt.geometry import Mat4, pose_from_json, rotation_distance
+from assemblyopt.geometry import Mat4, pose_from_json, rotation_distance, transform_points
 
 __all__ = ["ValidationReport", "Violation", "validate_plan"]
 
@@ -429,7 +431,7 @@ class _Replay:
         grips: dict[str, str | None] = dict.fromkeys(self.arms)
         T_tcp_part: dict[str, Mat4] = {}
         part_pose = dict(self.fixture_pose)
-        assembled: list[str] = []
+        assembled: list[str] = self.check_pre_placed(part_pose)
         t_prev = -np.inf
         step_of = {s["part"]: i for i, s in enumerate(self.steps)}
         for k, tr in enumerate(plan["trajectories"]):
@@ -538,6 +540,39 @@ class _Replay:
             if grips[role] is not None:
                 self.fail("home", f"the {role} arm still grips {grips[role]}")
 
+    def check_pre_placed(self, part_pose: dict[str, Mat4]) -> list[str]:
+        """The parts in place before the robots start: the first steps, flagged so and
+        listed, not on the fixture, resting on the table top at their assembled pose.
+        Returns them (the replay starts with them assembled)."""
+        listed = list(self.plan["sequence"].get("pre_placed", []))
+        flagged = [s["part"] for s in self.steps if s.get("pre_placed")]
+        if flagged != listed or [s["part"] for s in self.steps[: len(listed)]] != listed:
+            self.fail(
+                "sequence",
+                f"pre-placed parts {listed} are not the first steps flagged so ({flagged})",
+            )
+        table = next((ob for ob in self.plan["workcell"]["obstacles"] if ob["kind"] == "box"), None)
+        for p in listed:
+            if p in part_pose:
+                self.fail("sequence", f"pre-placed part {p} also has a place on the fixture")
+            if p not in self.parts:
+                self.fail("sequence", f"pre-placed part {p} is not a part of the assembly")
+                continue
+            if table is not None:
+                top = pose_from_json(table["pose"])[2, 3] + table["size_m"][2] / 2
+                low = float(transform_points(self.goal[p], self.parts[p].mesh.vertices)[:, 2].min())
+                if abs(low - top) > self.tol + 1e-3:
+                    self.fail(
+                        "sequence",
+                        f"pre-placed part {p} is {(low - top) * 1e3:.2f} mm from the table top",
+                    )
+            part_pose[p] = self.goal[p]
+        for p in self.parts:
+            if p not in part_pose:  # (replayed from its goal pose, to go on checking)
+                self.fail("fixture", f"{p} has no place on the fixture and is not pre-placed")
+                part_pose[p] = self.goal[p]
+        return [p for p in listed if p in self.parts]
+
     def arrive(self, k: int, part: str, part_pose: dict[str, Mat4], assembled: list[str]) -> None:
         """The part reached (inserted or released at) its assembled pose."""
         err = _pose_error(part_pose[part], self.goal[part])
@@ -554,7 +589,7 @@ class _Replay:
         """The TCP at gripper closing against the part pose × the planned grasp."""
         candidates = []
         for s in self.steps:
-            if role == "assemble" and s["part"] == part:
+            if role == "assemble" and s["part"] == part and s["assembling_grasp"] is not None:
                 candidates.append(s["assembling_grasp"])
             if role == "hold" and s["held"] == part and s["holding_grasp"] is not None:
                 candidates.append(s["holding_grasp"])

@@ -1,6 +1,6 @@
 """End-to-end benchmark: `assemblyopt plan` per assembly and workcell, 2 jobs.
 
-For every assembly (bundled, then the shared Fabrica ones) and workcell, runs the whole
+For every assembly (bundled, then the shared Fabrica and extra ones) and workcell, runs the whole
 pipeline from an empty folder in a fresh process (so memory and caches are per run) and
 reports the wall time and success of each stage, the total, and the validator's verdict.
 Writes ``experiments/results/plan.json`` and ``plan.md``; the plans themselves go to
@@ -74,6 +74,8 @@ def main() -> None:
                 "validate": stages.get("validate", {}).get("counts"),
                 "error": proc.stderr.strip().splitlines()[-1:] if proc.returncode else [],
             }
+            orientation = stats.get("orientation") or {}
+            row["orientation"] = orientation.get("label", "–")
             row.update(_sequence_figures(out))
             rows.append(row)
             print(f"{cell} {name}: {'ok' if row['success'] else 'FAILED'} in {wall:.1f} s")
@@ -86,8 +88,8 @@ def main() -> None:
         + " | total (s) | valid | motion (s of robot time) | max accel / limit "
         "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) "
         "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair "
-        "| smallest stability margin |",
-        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 7,
+        "| smallest stability margin | built | pre-placed |",
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 9,
     ]
     for r in rows:
         cells = []
@@ -111,7 +113,8 @@ def main() -> None:
             f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} | "
             + " | ".join(_fmt(v) for v in r.get("objective") or ["–"] * 4)
             + f" | {r.get('steps_held', '–')} | {r.get('pair_coverage', '–')} | "
-            f"{_fmt(r.get('smallest_margin', '–'))} |"
+            f"{_fmt(r.get('smallest_margin', '–'))} | {r['orientation']} | "
+            f"{', '.join(r.get('pre_placed') or []) or '–'} |"
         )
     failures = [r for r in rows if not r["success"]]
     if failures:
@@ -136,6 +139,7 @@ def _sequence_figures(out: Path) -> dict:
         seq = json.loads(seq_path.read_text())
         terms = seq["objective"]["terms"]
         figures["objective"] = [terms[k] for k in sorted(terms)]  # f1 ... f4
+        figures["pre_placed"] = (seq.get("pre_placed") or {}).get("parts", [])
         held = sum(s["held"] is not None for s in seq["steps"])
         figures["steps_held"] = f"{held} of {len(seq['steps'])}"
     plan_path = out / "plan.json"

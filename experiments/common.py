@@ -15,10 +15,12 @@ SHARED = ROOT.parents[1] / "shared" / "assemblies" / "fabrica"
 
 
 def benchmark_sources() -> list[tuple[str, str]]:
-    """(source, units): the bundled assemblies, then the shared Fabrica ones if present."""
+    """(source, units): the bundled assemblies, then the shared Fabrica ones and the other
+    shared ones (``extra/``) if present."""
     out = [(f"bundled:{name}", "m") for name in bundled_names()]
-    if SHARED.is_dir():
-        out += [(str(p), "cm") for p in sorted(SHARED.iterdir()) if p.is_dir()]
+    for folder in (SHARED, SHARED.parent / "extra"):
+        if folder.is_dir():
+            out += [(str(p), "cm") for p in sorted(folder.iterdir()) if p.is_dir()]
     return out
 
 

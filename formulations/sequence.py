@@ -32,6 +32,8 @@ from assemblyopt.geometry import rotation_distance
 #: that the sequence search keeps by default
 MAX_ASSEMBLING_GRASPS = 10
 MAX_HOLDING_GRASPS = 5
+#: the "assembling grasp" of a part that is set in place before the robots start
+PRE_PLACED = -1
 
 
 class InfeasibleSequence(AssemblyOptError):
@@ -72,6 +74,18 @@ class SequenceData:
             self, "_a", {p: {g.id: g for g in v} for p, v in self.assembling.items()}
         )
         object.__setattr__(self, "_h", {p: {g.id: g for g in v} for p, v in self.holding.items()})
+
+    def with_pre_placed(self, parts: Sequence[str]) -> SequenceData:
+        """The same data with ``parts`` set in place before the robots start: each has one
+        assembling option, :data:`PRE_PLACED` (no grasp, no torque, hits nothing)."""
+        placed = GraspOption(id=PRE_PLACED)
+        return SequenceData(
+            parts=self.parts,
+            before=self.before,
+            assembling={p: (placed,) if p in parts else v for p, v in self.assembling.items()},
+            holding=self.holding,
+            pairs={k: v for k, v in self.pairs.items() if k[0] not in parts},
+        )
 
     def assembling_option(self, part: str, gid: int) -> GraspOption | None:
         return self._a.get(part, {}).get(gid)  # type: ignore[attr-defined]
@@ -245,6 +259,23 @@ class ValidGrasps(StepConstraint):
                 m.add_bool_or([hold.Not(), v.at(p, k).Not(), *valid])
 
 
+class PrePlacedFirst(StepConstraint):
+    """The pre-placed parts are the first steps: the robots start with them in place."""
+
+    def __init__(self, parts: Sequence[str], name: str | None = None) -> None:
+        super().__init__(name)
+        self.parts = frozenset(parts)
+
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        if step.part in self.parts:
+            return float(len(assembled - self.parts))
+        return float(len(self.parts - assembled))
+
+    def add_to_cpsat(self, v: Any) -> None:
+        for p in sorted(self.parts):
+            v.model.add(v.position(p) < len(self.parts))
+
+
 # --- objectives ------------------------------------------------------------------------
 
 
@@ -337,14 +368,20 @@ def default_objective(data: SequenceData) -> Lexicographic:
 
 
 def sequence_problem(
-    data: SequenceData, objective: Any = None, stability: StabilityOracle | None = None
+    data: SequenceData,
+    objective: Any = None,
+    stability: StabilityOracle | None = None,
+    pre_placed: Sequence[str] = (),
 ) -> Problem:
     """The sequence-grasp program with its standard constraints; with a ``stability``
-    oracle, every partial assembly must also stand under gravity."""
+    oracle, every partial assembly must also stand under gravity; ``pre_placed`` parts
+    (whose only assembling option in ``data`` is :data:`PRE_PLACED`) come first."""
     constraints: list[Constraint] = [
         PrecedenceConstraint(data.before, name="precedence"),
         ValidGrasps(data, "grasps"),
     ]
+    if pre_placed:
+        constraints.append(PrePlacedFirst(pre_placed, "pre_placed"))
     if stability is not None:
         constraints.append(StabilityConstraint(stability, "stability"))
     return Problem(default_objective(data) if objective is None else objective, tuple(constraints))
@@ -357,11 +394,13 @@ def level_terms(objective: Any) -> list[list[tuple[float, StepObjective]]]:
 
 
 __all__: Sequence[str] = [
+    "PRE_PLACED",
     "AssemblingTorque",
     "GraspOption",
     "HoldContactRotation",
     "HoldSwitches",
     "InfeasibleSequence",
+    "PrePlacedFirst",
     "SequenceData",
     "SequencePlan",
     "Step",

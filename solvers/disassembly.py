@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import to_coal
-from assemblyopt.contacts import surface_samples
+from assemblyopt.contacts import revolution_axis, surface_samples
 from assemblyopt.geometry import Mat4, make_pose
 from assemblyopt.precedence import DisassemblyPath
 from assemblyopt.sdf import MeshSDF
@@ -243,8 +243,11 @@ class DisassemblyPlanner:
         """±x, ±y, ±z, then mating directions of the part's contacts with ``obstacles``.
 
         Per contact: the mean normal of each large planar patch (normals within 10° of one
-        another, ≥ 10 % of the points), and ±axis where the normals all lie in a plane
-        (cylindrical pins and holes slide along their axis).
+        another, ≥ 10 % of the points), ±axis where the normals all lie in a plane
+        (prismatic slides, pins in through holes), and ±axis of a cylindrical or conical
+        surface among the contact's faces (:func:`revolution_axis`: a tilted or tapered
+        tenon in a blind bore). Over all contacts: ±the direction along which every
+        contact face allows sliding, if there is one.
         """
         dirs: list[NDArray] = [
             np.array(v, float)
@@ -256,6 +259,7 @@ class DisassemblyPlanner:
             if all(float(d @ e) < 0.995 for e in dirs):
                 dirs.append(d)
 
+        normals: list[NDArray] = []
         for ob in sorted(set(obstacles) - {GROUND}):
             contact = self.assembly.contacts.between(part, ob)
             if contact is None or len(contact.normals) == 0:
@@ -272,9 +276,19 @@ class DisassemblyPlanner:
             if len(N) >= 6:
                 _, sv, Vt = np.linalg.svd(N, full_matrices=False)
                 if sv[1] > 0.3 * sv[0] and sv[2] < 0.1 * sv[0]:  # normals fan out in a plane
-                    axis = Vt[-1]
-                    add(axis)
-                    add(-axis)
+                    add(Vt[-1])  # (a prism's or a pin's faces all slide along it)
+                    add(-Vt[-1])
+            axis = revolution_axis(N, seed=self.config.seed)  # cylinders and cones
+            if axis is not None:
+                add(axis)
+                add(-axis)
+            normals.append(N)
+        if len(normals) > 1:  # the direction along which every contact face slides
+            N = np.vstack(normals)
+            _, sv, Vt = np.linalg.svd(N, full_matrices=False)
+            if sv[1] > 0.3 * sv[0] and sv[2] < 0.1 * sv[0]:
+                add(Vt[-1])
+                add(-Vt[-1])
         return dirs
 
     def push(

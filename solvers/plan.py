@@ -98,6 +98,8 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
     release_factor = (1 + cfg.get("release_margin", 0.1)) / (1 + cfg.get("grasp_margin", 0.05))
     out = []
     for i, s in enumerate(sequence["steps"]):
+        if s.get("pre_placed"):  # in place before the robots start
+            continue
         p = s["part"]
         ag = s["assembling_grasp"]
         feas = {f["grasp"]: f for f in grasps["parts"][p]["assembling"]}
@@ -144,9 +146,12 @@ class MotionPlanner:
         fixture_mesh: trimesh.Trimesh | None,
         config: MotionConfig | None = None,
         progress: Progress | None = None,
+        pre_placed: Sequence[str] = (),
     ) -> None:
+        """``steps``: the robots' steps; ``pre_placed``: parts in place from the start."""
         self.workcell = workcell
         self.steps = list(steps)
+        self.pre_placed = list(pre_placed)
         self.pickup = pickup_poses
         self.config = config or MotionConfig()
         self.progress = progress
@@ -437,7 +442,7 @@ class MotionPlanner:
                 "assemble": first.release_m if first else 0.04,
                 "hold": (first.hold_release_m or 0.04) if first else 0.04,
             },
-            assembled=[],
+            assembled=list(self.pre_placed),
             on_fixture=[s.part for s in self.steps],
         )
         if first is not None:
@@ -455,7 +460,7 @@ class MotionPlanner:
                 self._between(state, s, self.steps[k + 1])
             else:
                 self._leave(state, s)
-        end = len(self.steps)
+        end = self.steps[-1].index + 1 if self.steps else len(self.pre_placed)
         if state.hold is not None:
             self._release_hold(state, end, go_home=True)
         self.arms.home(state, "assemble", -1)

@@ -110,7 +110,12 @@ def plan_precedence(
                     )
                     for p in remaining
                 }
-                raise DisassemblyError(stuck)
+                on_ground = [
+                    p
+                    for p in remaining
+                    if any(set(bs) == {GROUND} for bs in round_results[p].blockers.values())
+                ]
+                raise DisassemblyError(stuck, on_ground)
             for p in tier:
                 results[p] = round_results[p]
             tiers.append(tier)

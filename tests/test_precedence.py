@@ -221,3 +221,68 @@ def test_cli_precedence_bundled(tmp_path):
     graph = PrecedenceGraph.from_json(json.loads((tmp_path / "precedence.json").read_text()))
     assert graph.tiers[0] == ("peg_left", "peg_right")
     assert load_assembly("bundled:peg_beam").part_ids == sorted(graph.parts)
+
+
+# --- oblique insertions: axes from the contact geometry ---------------------------------
+
+
+def _cone_normals(axis: np.ndarray, half_angle_deg: float, n: int, seed: int) -> np.ndarray:
+    """Outward normals of a cone about ``axis`` (half-angle 0: a cylinder)."""
+    rng = np.random.default_rng(seed)
+    axis = axis / np.linalg.norm(axis)
+    u = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    t = rng.uniform(0, 2 * np.pi, n)
+    a = np.radians(half_angle_deg)
+    return np.cos(a) * (np.outer(np.cos(t), u) + np.outer(np.sin(t), v)) + np.sin(a) * axis
+
+
+@pytest.mark.parametrize("half_angle", [0.0, 6.0, 20.0])
+def test_revolution_axis_finds_cylinders_and_cones_among_other_faces(half_angle: float) -> None:
+    from assemblyopt.contacts import revolution_axis
+
+    rng = np.random.default_rng(1)
+    for trial in range(5):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        ring = _cone_normals(axis, half_angle, 120, trial)
+        ring += rng.normal(scale=0.005, size=ring.shape)  # sampled normals are not exact
+        bottom = np.tile(-axis, (40, 1))  # a blind bore's bottom
+        side = np.tile(np.cross(axis, rng.normal(size=3)), (30, 1))  # a flat face
+        N = np.vstack([ring, bottom, side / np.linalg.norm(side, axis=1, keepdims=True)])
+        found = revolution_axis(N[rng.permutation(len(N))])
+        assert found is not None
+        assert np.degrees(np.arccos(min(1.0, abs(float(found @ axis))))) < 1.0
+    # one flat face, or two opposite ones (a plate in a slot): no axis
+    assert revolution_axis(np.tile([0, 0, 1.0], (30, 1))) is None
+    assert revolution_axis(np.repeat(np.array([[1.0, 0, 0], [-1.0, 0, 0]]), 20, axis=0)) is None
+    assert revolution_axis(_cone_normals(np.array([0, 0, 1.0]), 0, 5, 0)) is None  # too few
+
+
+def test_splayed_legs_come_out_along_their_tilted_axes_upside_down() -> None:
+    stool = load_assembly("bundled:splayed_stool")
+    # standing, the seat is locked by the splay and each leg's way out is into the floor
+    with pytest.raises(DisassemblyError) as info:
+        plan_precedence(stool, DisassemblyConfig(max_pushes=60, compliant_max_segments=1))
+    assert info.value.on_ground == {"leg_1", "leg_2", "leg_3"}
+    turned = stool.reoriented(stool.resting_orientations()[1])
+    graph = plan_precedence(turned)
+    assert list(graph.tiers[-1]) == ["seat"]
+    R = turned.orientation.T_planned_source[:3, :3]
+    for k in range(3):
+        path = graph.paths[f"leg_{k + 1}"]
+        assert path.method == "straight"
+        d = np.asarray(path.directions[0])
+        # the leg's own axis (splayed 15° from the seat's normal), as built, then turned
+        phi = np.radians(90.0 + 120.0 * k)
+        up = np.array(
+            [
+                -np.sin(np.radians(15)) * np.cos(phi),
+                -np.sin(np.radians(15)) * np.sin(phi),
+                np.cos(np.radians(15)),
+            ]
+        )
+        out = R @ -up  # out of the seat is down along the leg, as built
+        assert np.degrees(np.arccos(min(1.0, float(d @ out)))) < 1.0
+        assert abs(float(d @ [0, 0, 1.0])) < np.cos(np.radians(10))  # not vertical

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from assemblyopt.assembly import Assembly
+from assemblyopt.assembly import Assembly, Orientation, load_assembly
 from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import Mat4, pose_from_json, pose_to_json
 from assemblyopt.robots import portable_urdf, robot_data_share_dir
@@ -46,7 +46,15 @@ def assembly_record(asm: Assembly) -> dict[str, Any]:
         "unit_scale": asm.unit_scale,
         "contact_eps_m": asm.contact_eps_m,
         "resting_on_ground": asm.resting_on_ground(),
+        "orientation": asm.orientation.to_json(),
     }
+
+
+def assembly_of(record: dict[str, Any]) -> Assembly:
+    """The assembly a stage file's record names, loaded and turned to its orientation."""
+    asm = load_assembly(record["source"], units=record["unit_scale"])
+    orientation = Orientation.from_json(record.get("orientation"))
+    return asm if orientation.is_given else asm.reoriented(orientation)
 
 
 def without_wall_clock(value: Any) -> Any:
@@ -70,13 +78,15 @@ def workcell_name_of(record: dict[str, Any]) -> str:
 
 
 def assembling_grasps(sequence: dict[str, Any]) -> dict[str, tuple[Mat4, float]]:
-    """Per part of sequence.json, its assembling grasp as (T_part_tcp, aperture m)."""
+    """Per part of sequence.json the robots place, its assembling grasp as (T_part_tcp,
+    aperture m)."""
     return {
         s["part"]: (
             pose_from_json(s["assembling_grasp"]["T_part_tcp"]),
             s["assembling_grasp"]["aperture_m"],
         )
         for s in sequence["steps"]
+        if s["assembling_grasp"] is not None
     }
 
 

@@ -17,7 +17,8 @@ from typing import Any, ClassVar
 
 from assemblyopt import __version__
 from assemblyopt.assembly import Assembly, load_assembly
-from assemblyopt.errors import AssemblyOptError
+from assemblyopt.errors import AssemblyOptError, DisassemblyError
+from assemblyopt.formulations.sequence import InfeasibleSequence
 from assemblyopt.io import write_bytes_atomic, write_json_atomic
 from assemblyopt.pipeline.cache import StageCache, code_digest, file_digest, inputs_key
 from assemblyopt.pipeline.records import assembly_record
@@ -36,6 +37,7 @@ from assemblyopt.report.charts import gantt_png, stage_timing_png
 from assemblyopt.report.pictures import step_pictures
 from assemblyopt.report.viewer import write_viewer
 from assemblyopt.solvers.arm_motions import MotionError
+from assemblyopt.solvers.fixture import FixtureError
 from assemblyopt.validate import validate_plan
 from assemblyopt.workcell import DEFAULT_WORKCELL, Workcell, load_workcell
 
@@ -164,13 +166,20 @@ class SequenceStage(Stage):
         return {"config": run.config.sequence}
 
     def compute(self, run: PlanRun) -> None:
-        sequence_stage(run.out, run.config.sequence, run.excluded, run.assembly)
+        _, _, written = sequence_stage(run.out, run.config.sequence, run.excluded, run.assembly)
+        placed = written["pre_placed"]
+        if placed["parts"] and not run.excluded:  # (said once, not on every re-plan)
+            run.say(
+                f"sequence: {', '.join(placed['parts'])} set on the table by hand before the "
+                f"robots start ({placed['reason']})"
+            )
 
     def counts(self, run: PlanRun) -> dict[str, Any]:
         d = run._json("sequence.json")
         solver = d["solver"]
         return {
             "steps": len(d["steps"]),
+            "pre_placed": d["pre_placed"]["parts"],
             "solver": solver["id"],
             "dp_states": solver.get("states"),
             "dp_edges": solver.get("edges"),
@@ -330,35 +339,77 @@ def run_plan(
     """
     t_all = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    asm = load_assembly(source, units=units)
+    given = load_assembly(source, units=units)
     workcell = load_workcell(workcell_name)
     config = config or PlanConfig.seeded(seed)
-    run = PlanRun(out, asm, workcell, workcell_name, config, jobs, progress or (lambda _m: None))
-    stats: dict[str, Any] = {
-        "format": "assemblyopt.stats/1",
-        "created_by": __version__,
-        "assembly": asm.name,
-        "source": asm.source,
-        "workcell": workcell.name,
-        "seed": config.motion.seed,
-        "jobs": jobs,
-        "stages": {},
-        "success": False,
-    }
+    say = progress or (lambda _m: None)
+    orientations = given.resting_orientations(max(1, config.orientations))
+    tried: list[dict[str, Any]] = []
+    first_error: AssemblyOptError | None = None
+    for k, orientation in enumerate(orientations):
+        asm = given if orientation.is_given else given.reoriented(orientation)
+        if tried:
+            say(f"planning the assembly {orientation.label} (orientation {k})")
+        run = PlanRun(out, asm, workcell, workcell_name, config, jobs, say)
+        stats: dict[str, Any] = {
+            "format": "assemblyopt.stats/1",
+            "created_by": __version__,
+            "assembly": asm.name,
+            "source": asm.source,
+            "workcell": workcell.name,
+            "seed": config.motion.seed,
+            "jobs": jobs,
+            "orientation": orientation.to_json(),
+            "orientations_tried": tried,
+            "stages": {},
+            "success": False,
+        }
 
-    def save() -> None:
-        stats["total_seconds"] = round(time.perf_counter() - t_all, 3)
-        write_json_atomic(out / "stats.json", stats)
-        run.cache.save()
+        def save(stats: dict[str, Any] = stats, run: PlanRun = run) -> None:
+            stats["total_seconds"] = round(time.perf_counter() - t_all, 3)
+            write_json_atomic(out / "stats.json", stats)
+            run.cache.save()
 
-    for stage in PIPELINE:
-        _run_stage(run, stage, stats, save)
-    _validate(run, stats)
-    save()
-    if stats["success"]:
-        _report(run, stats)
+        try:
+            for stage in PIPELINE:
+                _run_stage(run, stage, stats, save)
+        except ORIENTATION_DEPENDENT as exc:
+            first_error = first_error or exc
+            stage = next(n for n, e in stats["stages"].items() if not e.get("success", True))
+            tried.append(
+                {"orientation": orientation.to_json(), "stage": stage, "reason": exc.problem}
+            )
+            if k + 1 == len(orientations) or not _other_orientation_may_help(exc):
+                if len(tried) > 1:
+                    others = "; ".join(
+                        f"{t['orientation']['label']}: {t['reason']}" for t in tried[1:]
+                    )
+                    first_error.args = (f"{first_error} (also tried {others})",)
+                raise first_error from None
+            say(f"{stage}: {exc.problem} Trying another resting orientation.")
+            continue
+        if tried:
+            say(f"planned with the assembly {orientation.label}")
+        _validate(run, stats)
         save()
-    return stats
+        if stats["success"]:
+            _report(run, given, stats)
+            save()
+        return stats
+    raise AssertionError("unreachable: the orientations list is never empty")
+
+
+#: failures another resting orientation of the assembly can remove (on the table, other
+#: parts go first, others rest on the table, the arms reach other sides)
+ORIENTATION_DEPENDENT = (DisassemblyError, InfeasibleSequence, FixtureError, MotionError)
+
+
+def _other_orientation_may_help(exc: AssemblyOptError) -> bool:
+    """A part that cannot be taken apart stays so in any orientation unless the table
+    (the ground) is among what blocks it."""
+    if isinstance(exc, DisassemblyError):
+        return bool(exc.on_ground)
+    return True
 
 
 def _run_stage(run: PlanRun, stage: Stage, stats: dict[str, Any], save: Any) -> None:
@@ -420,10 +471,11 @@ def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
     stats["success"] = report.ok
 
 
-def _report(run: PlanRun, stats: dict[str, Any]) -> None:
-    """viewer.html, the step pictures and the charts of a valid plan."""
+def _report(run: PlanRun, given: Assembly, stats: dict[str, Any]) -> None:
+    """viewer.html, the step pictures and the charts of a valid plan (plan.json's part
+    frames are the mesh files': ``given`` is the assembly as loaded)."""
     t0 = time.perf_counter()
-    out, asm = run.out, run.assembly
+    out, asm = run.out, given
     run.say("viewer: viewer.html, step pictures, charts")
     folder = PlanFolder.load(out, asm)  # read once for the page, the pictures and the chart
     page = write_viewer(folder)

@@ -15,14 +15,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import trimesh
 
 from assemblyopt import __version__
-from assemblyopt.assembly import Assembly, load_assembly
+from assemblyopt.assembly import Assembly
 from assemblyopt.errors import ConfigError
 from assemblyopt.formulations.sequence import (
     MAX_ASSEMBLING_GRASPS,
     MAX_HOLDING_GRASPS,
+    PRE_PLACED,
+    InfeasibleSequence,
     SequenceData,
     sequence_problem,
 )
@@ -31,6 +34,7 @@ from assemblyopt.geometry import pose_from_json, pose_to_json
 from assemblyopt.io import write_bytes_atomic, write_json_atomic
 from assemblyopt.pipeline.records import (
     assembling_grasps,
+    assembly_of,
     assembly_record,
     read_stages,
     without_wall_clock,
@@ -62,6 +66,11 @@ class SequenceConfig:
     max_assembling: int = MAX_ASSEMBLING_GRASPS
     max_holding: int = MAX_HOLDING_GRASPS
     stability_friction: float = 0.0
+    #: a part set in place on the table before the robots start (None: see ``auto_base``)
+    fixed_base: str | None = None
+    #: without ``fixed_base``, pre-place the parts that must be first and that no grasp
+    #: can place (resting on the table, nothing assembled before them, no assembling grasp)
+    auto_base: bool = True
 
 
 @dataclass(frozen=True)
@@ -79,6 +88,8 @@ class PlanConfig:
     max_feedback_attempts: int = 10
     #: other pickup yaws tried for a part and grasp before that grasp is given up
     max_pickup_changes: int = 2
+    #: resting orientations of the assembly tried in turn until one plans (1: as given)
+    orientations: int = 4
 
     @classmethod
     def seeded(cls, seed: int) -> PlanConfig:
@@ -91,7 +102,7 @@ class PlanConfig:
 
 
 def _stage_assembly(record: dict[str, Any], assembly: Assembly | None) -> Assembly:
-    return assembly or load_assembly(record["source"], units=record["unit_scale"])
+    return assembly or assembly_of(record)
 
 
 # --- precedence --------------------------------------------------------------------------
@@ -209,12 +220,15 @@ def sequence_stage(
     data = SequenceData.from_stages(
         asm, graph, grasps, T_world_asm, config.max_assembling, config.max_holding
     )
+    pre_placed, why = pre_placed_parts(asm, data, config)
+    if pre_placed:
+        data = data.with_pre_placed(pre_placed)
     oracle = None
     if config.stability_friction > 0:
         oracle = StabilitySolver(
             StabilityData.from_assembly(asm), friction=config.stability_friction
         )
-    problem = sequence_problem(data, stability=oracle)
+    problem = sequence_problem(data, stability=oracle, pre_placed=pre_placed)
     result = SOLVERS[config.solver]().solve(problem)
     if result.status.value == "unsupported":
         raise ConfigError(
@@ -238,9 +252,47 @@ def sequence_stage(
         "caps": {"assembling_grasps": config.max_assembling, "holding_grasps": config.max_holding},
         "stability_friction": config.stability_friction if config.stability_friction > 0 else None,
         "excluded_grasps": [list(e) for e in exclude],
+        "pre_placed": {"parts": pre_placed, "reason": why},
     }
     write_json_atomic(out / "sequence.json", written)
     return problem, result, written
+
+
+def pre_placed_parts(
+    asm: Assembly, data: SequenceData, config: SequenceConfig
+) -> tuple[list[str], str | None]:
+    """The parts set in place before the robots start, and why (None: no such part).
+
+    ``config.fixed_base`` if given (it must rest on the table with nothing assembled
+    before it); otherwise, with ``config.auto_base``, every part that rests on the table,
+    needs nothing before it and has no assembling grasp at all (so no robot can place it).
+    """
+    on_table = set(asm.resting_on_ground())
+    if config.fixed_base is not None:
+        base = asm.part(config.fixed_base).id  # PartNotFound lists the valid ids
+        if base not in on_table:
+            # (in another resting orientation than the given one, that orientation fails)
+            kind = ConfigError if asm.orientation.is_given else InfeasibleSequence
+            raise kind(
+                f"the fixed base {base!r} does not rest on the table with the assembly "
+                f"{asm.orientation.label}; the parts on the table are {sorted(on_table)}.",
+                "Pick one of those parts, or let the planner choose (no --fixed-base).",
+            )
+        if data.before[base]:
+            raise ConfigError(
+                f"the fixed base {base!r} cannot go first: {sorted(data.before[base])} must "
+                "be assembled before it.",
+                "Pick a part that the others are assembled onto.",
+            )
+        return [base], "given (--fixed-base)"
+    if not config.auto_base:
+        return [], None
+    auto = [
+        p for p in data.parts if p in on_table and not data.before[p] and not data.assembling[p]
+    ]
+    if not auto:
+        return [], None
+    return auto, "no assembling grasp can place it, and it must go first"
 
 
 def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dict[str, Any]]:
@@ -252,7 +304,9 @@ def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dic
         for role in ("assembling", "holding")
     }
 
-    def grasp(part: str, gid: int, role: str) -> dict[str, Any]:
+    def grasp(part: str, gid: int, role: str) -> dict[str, Any] | None:
+        if gid == PRE_PLACED:
+            return None
         return {
             "id": gid,
             "T_part_tcp": cands[part][gid]["T_part_tcp"],
@@ -270,6 +324,7 @@ def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dic
         steps.append(
             {
                 "part": s.part,
+                "pre_placed": s.grasp == PRE_PLACED,
                 "assembling_grasp": grasp(s.part, s.grasp, "assembling"),
                 "held": s.held,
                 "holding_grasp": None if s.held is None else grasp(s.held, s.hold_grasp, "holding"),
@@ -304,8 +359,10 @@ def fixture_stage(
     asm = _stage_assembly(record, assembly)
     name = workcell_name or workcell_name_of(grasps_data["workcell"])
     workcell = workcell or load_workcell(name)
-    order = [s["part"] for s in seq["steps"]]
-    grasp_ids = {s["part"]: int(s["assembling_grasp"]["id"]) for s in seq["steps"]}
+    order = [s["part"] for s in seq["steps"] if not s.get("pre_placed")]
+    grasp_ids = {
+        s["part"]: int(s["assembling_grasp"]["id"]) for s in seq["steps"] if not s.get("pre_placed")
+    }
     excluded = sorted(e for e in exclude if grasp_ids.get(e[0]) == e[1])  # this grasp's
     result = design_fixture(
         asm, workcell, order, assembling_grasps(seq), config, [(p, k) for p, _, k in excluded]
@@ -408,10 +465,22 @@ def motion_stage(
     mesh.apply_scale(0.001)
     steps = steps_from_stages(seq, grasps)
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
-    planner = MotionPlanner(asm, workcell, steps, poses, mesh, config, progress)
+    placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
+    planner = MotionPlanner(asm, workcell, steps, poses, mesh, config, progress, placed)
     trajectories = planner.plan()
     graph = PrecedenceGraph.from_json(stages["precedence"])
     T_asm = workcell.T_world_assembly
+    # plan.json's part frames are the mesh files' (scaled to metres): a part pose planned
+    # for the turned assembly is followed by the turn, a pose in the part frame preceded
+    # by its inverse
+    T_ps = asm.orientation.T_planned_source
+    T_sp = np.linalg.inv(T_ps)
+
+    def in_part(grasp: dict[str, Any] | None) -> dict[str, Any] | None:
+        if grasp is None or asm.orientation.is_given:
+            return grasp
+        return {**grasp, "T_part_tcp": pose_to_json(T_sp @ pose_from_json(grasp["T_part_tcp"]))}
+
     data = {
         "format": PLAN_FORMAT,
         "seed": config.seed,
@@ -421,8 +490,8 @@ def motion_stage(
             "parts": {
                 p: {
                     "mesh": str(asm.part(p).source) if asm.part(p).source else f"{asm.source}#{p}",
-                    "T_world_goal": pose_to_json(T_asm),
-                    "mass": asm.part(p).mass.to_json(),
+                    "T_world_goal": pose_to_json(T_asm @ T_ps),
+                    "mass": asm.part(p).mass.transformed(T_sp).to_json(),
                 }
                 for p in asm.part_ids
             },
@@ -433,16 +502,34 @@ def motion_stage(
             "edges": [list(e) for e in graph.edges],
             "edge_meaning": "[u, v]: v is removed before u (u is assembled before v)",
             "paths": {
-                p: [pose_to_json(T_asm @ T) for T in graph.paths[p].poses] for p in graph.parts
+                p: [pose_to_json(T_asm @ T @ T_ps) for T in graph.paths[p].poses]
+                for p in graph.parts
             },
         },
-        "sequence": {"steps": seq["steps"]},
+        "sequence": {
+            "steps": [
+                {
+                    **s,
+                    "assembling_grasp": in_part(s["assembling_grasp"]),
+                    "holding_grasp": in_part(s["holding_grasp"]),
+                }
+                for s in seq["steps"]
+            ],
+            "pre_placed": placed,
+        },
         "stability": stability_report(asm, seq["steps"]),
         "objective": seq["objective"],
         "fixture": {
             "stl": pickup["fixture_stl"],
             "units": pickup["stl_units"],
-            "parts": {p: {"T_world_part": v["T_world_part"]} for p, v in pickup["parts"].items()},
+            "parts": {
+                p: {
+                    "T_world_part": v["T_world_part"]
+                    if asm.orientation.is_given
+                    else pose_to_json(pose_from_json(v["T_world_part"]) @ T_ps)
+                }
+                for p, v in pickup["parts"].items()
+            },
         },
         "validation": {
             "max_joint_step_rad": config.max_joint_step_rad,

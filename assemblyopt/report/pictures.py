@@ -165,12 +165,15 @@ def step_pictures(
     steps_dir = out / "steps"
     written = []
     images = []
+    steps = plan["sequence"]["steps"]
+    placed = len(plan["sequence"].get("pre_placed", []))  # the first steps, by hand
     for k, (tr, frame) in enumerate(zip(inserts, frames, strict=True)):
-        step = plan["sequence"]["steps"][k]
+        n = placed + k  # the step's index in the sequence
+        step = steps[n]
         held = f", holding {step['held']}" if step["held"] else ""
-        title = f"step {k + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
+        title = f"step {n + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
         png = render_frame(plan, out, robots, frame, title, shapes, parts, fixture, size_px)
-        target = steps_dir / f"step_{k + 1:02d}.png"
+        target = steps_dir / f"step_{n + 1:02d}.png"
         write_bytes_atomic(target, png)
         written.append(target)
         images.append(png)

@@ -26,6 +26,7 @@ from meshcat.commands import SetAnimation, SetObject, SetProperty, SetTransform
 from meshcat.path import Path as MPath
 from numpy.typing import NDArray
 
+from assemblyopt.assembly import Orientation
 from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.errors import ConfigError, PartNotFound
 from assemblyopt.geometry import Mat4, pose_from_json
@@ -268,7 +269,9 @@ def _add_grasps(scene: Scene, out: Path, plan: dict[str, Any], part: str) -> Non
         raise PartNotFound(part, list(grasps["parts"]), "grasps.json")
     entry = grasps["parts"][part]
     feasible = {f["grasp"] for f in entry["assembling"]}
-    T_goal = pose_from_json(plan["assembly"]["parts"][part]["T_world_goal"])
+    # grasps.json's part frame is the planned (possibly turned) assembly's
+    turn = Orientation.from_json(plan["assembly"].get("orientation")).T_planned_source
+    T_goal = pose_from_json(plan["assembly"]["parts"][part]["T_world_goal"]) @ np.linalg.inv(turn)
     ok, bad = [], []
     for c in entry["candidates"]:
         T = T_goal @ pose_from_json(c["T_part_tcp"])
