@@ -170,7 +170,7 @@ class DisassemblyPlanner:
         def to_part(pts: NDArray) -> NDArray:  # (n,3) world -> (K,n,3) moving part frame
             if translation_only:
                 return pts[None] - t[:, None]
-            return np.einsum("kji,kni->knj", R, pts[None] - t[:, None])
+            return np.einsum("kij,kni->knj", R, pts[None] - t[:, None])
 
         out: list[Violation] = []
         for ob in obstacles:
