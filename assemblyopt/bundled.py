@@ -14,6 +14,8 @@ They are the demo and the fast test fixtures. Load one with
   (the planner chooses the resting orientation), with the top pre-placed.
 - ``splayed_stool`` (4 parts): a round seat on three legs splayed 15°, tapered tenons in
   tapered blind bores; the legs come out only along their own tilted axes.
+- ``bolt_block`` (2 parts): a block with a threaded hole and a bolt (right-hand, 6 mm
+  pitch, 3.3 turns): it comes out only by a screw motion.
 
 Dimensions are in millimetres in the code and returned in metres; the radial clearance
 of every pin and peg is a parameter.
@@ -213,6 +215,32 @@ def splayed_stool(
     return {k: mm_to_trimesh(v) for k, v in parts.items()}
 
 
+def _thread_mm(z0: float, z1: float, core_r: float, ridge_r: float, pitch: float) -> mf.Manifold:
+    """A right-handed single-start thread from z0 to z1: a core circle and a ridge circle
+    on its rim, extruded with the twist of the pitch (a twisted extrusion is exactly
+    invariant under the screw motion), its phase set by the height so that pieces cut at
+    any heights mate."""
+    profile = mf.CrossSection.circle(core_r, SEGMENTS) + mf.CrossSection.circle(
+        ridge_r, 24
+    ).translate([core_r, 0.0])
+    turns = (z1 - z0) / pitch
+    solid = mf.Manifold.extrude(
+        profile.rotate(360.0 * z0 / pitch), z1 - z0, max(8, int(40 * turns)), 360.0 * turns
+    )
+    return solid.translate([0.0, 0.0, z0])
+
+
+def bolt_block(clearance_mm: float = 0.3, pitch_mm: float = 6.0) -> dict[str, trimesh.Trimesh]:
+    """A 40 × 40 × 20 mm block with a threaded hole and a bolt screwed into it (right-hand
+    thread, 6 mm pitch, about 3.3 turns of engagement, a round head resting on the block):
+    no straight push frees the bolt, a screw motion does."""
+    c = clearance_mm
+    hole = _thread_mm(-1.0, 21.0, 5.0 + c, 2.2 + c, pitch_mm)
+    block = box_mm((-20, -20, 0), (20, 20, 20)) - hole
+    bolt = _thread_mm(0.5, 20.0, 5.0, 2.2, pitch_mm) + cyl_z_mm(0, 0, 20.0, 28.0, 10.0)
+    return {"block": mm_to_trimesh(block), "bolt": mm_to_trimesh(bolt)}
+
+
 BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "peg_beam": ("5 parts: posts, beam, two pegs; vertical insertions", peg_beam),
     "shelf_frame": (
@@ -230,6 +258,10 @@ BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "splayed_stool": (
         "4 parts: a round seat, three legs splayed 15° with tapered tenons; oblique",
         splayed_stool,
+    ),
+    "bolt_block": (
+        "2 parts: a block with a threaded hole, a bolt (6 mm pitch, 3.3 turns); screwed",
+        bolt_block,
     ),
 }
 

@@ -153,6 +153,67 @@ def revolution_axis(
     return a
 
 
+def screw_axis(
+    points_m: NDArray[np.float64], normals: NDArray[np.float64], refit: bool = True
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """The line of a screw motion that slides along contact faces: (unit direction, a
+    point on it), or None if the best such motion is (nearly) a pure translation.
+
+    A rigid velocity field v(x) = c + ω × x slides along a surface where n · v(x) = 0,
+    i.e. ω · (x × n) + c · n = 0 at every contact point x with normal n (the surface is
+    "kinematic", Pottmann & Randrup 1998). The unit 6-vector (ω, c) that best satisfies
+    all of them is the smallest eigenvector of Σ q qᵀ, q = (x × n, n); its axis is the
+    direction of ω through the point ω × c / |ω|². Threads, cylinders and cones all admit
+    a screw about their axis, so the axis is found even where the pitch is not. With
+    ``refit``, the fit is repeated without the faces across that axis (a head on its
+    seat, a shoulder), which allow turning but not advancing.
+    """
+    P = np.asarray(points_m, float)
+    N = np.asarray(normals, float)
+    if len(P) < 12:
+        return None
+    centre = P.mean(axis=0)
+    Q = np.hstack([np.cross(P - centre, N), N])
+    _, V = np.linalg.eigh(Q.T @ Q)
+    omega, c = V[:3, 0], V[3:, 0]
+    size = float(np.linalg.norm(omega))
+    if size < 0.5:  # mostly translation: a prism, not a screw
+        return None
+    axis = omega / size
+    shoulder = np.abs(N @ axis) > 0.95  # faces across the axis allow turning, not screwing
+    if refit and shoulder.any() and (~shoulder).sum() >= 12:
+        return screw_axis(P[~shoulder], N[~shoulder], refit=False) or (
+            axis,
+            centre + np.cross(omega, c) / size**2,
+        )
+    return axis, centre + np.cross(omega, c) / size**2
+
+
+def pitch_estimate(
+    points_m: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    axis: NDArray[np.float64],
+    point: NDArray[np.float64],
+    min_points: int = 12,
+) -> float | None:
+    """Signed pitch (metres of travel per turn along ``axis``, positive: right-handed) of
+    the screw about the given line that the thread flanks among the contacts allow.
+
+    On a helicoid, a screw of advance h per radian is tangent: n · (u × (x − p)) +
+    h (n · u) = 0 at each point. Each flank point (normal neither along the axis, as on
+    a shoulder, nor across it, as on a cylinder: 0.2 < |n · u| < 0.95) gives one h; the
+    median is returned, or None with fewer than ``min_points`` flank points.
+    """
+    u = np.asarray(axis, float) / np.linalg.norm(axis)
+    P, N = np.asarray(points_m, float), np.asarray(normals, float)
+    nu = N @ u
+    flank = (np.abs(nu) > 0.2) & (np.abs(nu) < 0.95)
+    if flank.sum() < min_points:
+        return None
+    h = -np.einsum("ij,ij->i", N[flank], np.cross(u, P[flank] - point)) / nu[flank]
+    return float(np.median(h) * 2.0 * np.pi)
+
+
 def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> NDArray[np.float64]:
     """``count`` area-weighted surface samples plus up to ``count`` of the vertices (corners
     and edges matter for penetration), evenly strided when the mesh has more."""

@@ -61,6 +61,23 @@ def rotation_aligning(a: ArrayLike, b: ArrayLike) -> Mat3:
     return np.eye(3) + K + K @ K / (1.0 + c)
 
 
+def screw_poses(
+    point: ArrayLike, direction: ArrayLike, pitch_m: float, angles_rad: ArrayLike
+) -> NDArray[np.float64]:
+    """(K, 4, 4) rigid motions turning by each angle about the line through ``point``
+    along ``direction`` (right-hand rule) while advancing ``pitch_m`` per turn along it
+    (positive: a right-handed screw)."""
+    u = np.asarray(direction, float) / np.linalg.norm(direction)
+    p = np.asarray(point, float)
+    th = np.asarray(angles_rad, float)
+    K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    R = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
+    out = np.repeat(np.eye(4)[None], len(th), axis=0)
+    out[:, :3, :3] = R
+    out[:, :3, 3] = p - R @ p + np.outer(th * pitch_m / (2.0 * np.pi), u)
+    return out
+
+
 def invert_pose(T: Mat4) -> Mat4:
     """Inverse of a rigid transform (no general matrix inverse)."""
     R = T[:3, :3]

@@ -23,17 +23,52 @@ PRECEDENCE_FORMAT = "assemblyopt.precedence/1"
 
 
 @dataclass(frozen=True)
+class Screw:
+    """A helical motion: turning about a line while advancing along it (a screw's way
+    out; reversed, its way in)."""
+
+    #: a point on the axis and its unit direction (the way out), assembly frame
+    point_m: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    #: travel per turn along ``direction``, metres; positive: a right-handed thread
+    pitch_m: float
+    #: turns from assembled to free
+    turns: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "point_m": list(self.point_m),
+            "direction": list(self.direction),
+            "pitch_m": self.pitch_m,
+            "turns": self.turns,
+            "handedness": "right" if self.pitch_m > 0 else "left",
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Screw:
+        return cls(
+            tuple(map(float, data["point_m"])),  # type: ignore[arg-type]
+            tuple(map(float, data["direction"])),  # type: ignore[arg-type]
+            float(data["pitch_m"]),
+            float(data["turns"]),
+        )
+
+
+@dataclass(frozen=True)
 class DisassemblyPath:
     """How one part leaves the assembly: poses from assembled (identity) to free."""
 
     part: str
     poses: tuple[Mat4, ...]
-    method: Literal["straight", "compliant"]
-    #: unit directions of the path's linear segments (assembly frame)
+    method: Literal["straight", "compliant", "helical"]
+    #: unit directions of the path's linear segments (assembly frame); for a helical
+    #: path, its axis (the way out)
     directions: tuple[tuple[float, float, float], ...]
     #: parts present when the path was planned
     obstacles: tuple[str, ...]
     seconds: float = 0.0
+    #: the helical motion of a helical path (its poses sample it every few degrees)
+    screw: Screw | None = None
 
     @property
     def length_m(self) -> float:
@@ -53,6 +88,7 @@ class DisassemblyPath:
             "obstacles": list(self.obstacles),
             "length_m": self.length_m,
             "seconds": self.seconds,
+            "screw": None if self.screw is None else self.screw.to_json(),
             "poses": [pose_to_json(T) for T in self.poses],
         }
 
@@ -65,6 +101,7 @@ class DisassemblyPath:
             directions=tuple(tuple(map(float, d)) for d in data["directions"]),  # type: ignore[misc]
             obstacles=tuple(data["obstacles"]),
             seconds=float(data.get("seconds", 0.0)),
+            screw=Screw.from_json(data["screw"]) if data.get("screw") else None,
         )
 
 

@@ -12,6 +12,7 @@ A part is free once it is ``clearance_m`` from every remaining part (Coal distan
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from collections import deque
@@ -24,9 +25,9 @@ from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import to_coal
-from assemblyopt.contacts import revolution_axis, surface_samples
-from assemblyopt.geometry import Mat4, make_pose
-from assemblyopt.precedence import DisassemblyPath
+from assemblyopt.contacts import pitch_estimate, revolution_axis, screw_axis, surface_samples
+from assemblyopt.geometry import Mat4, make_pose, screw_poses
+from assemblyopt.precedence import DisassemblyPath, Screw
 from assemblyopt.sdf import MeshSDF
 
 GROUND = "<ground>"
@@ -48,6 +49,15 @@ class DisassemblyConfig:
     compliant: bool = True
     compliant_max_segments: int = 3
     compliant_min_segment_m: float = 1e-3
+    #: screw (helical) motions for a part no straight push frees, before the compliant
+    #: search: about axes fitted to its contacts, pitch from the thread flanks, then from
+    #: a geometric grid of pitches (metres per turn) between these, ``pitch_ratio`` apart
+    helical: bool = True
+    pitch_range_m: tuple[float, float] = (5e-4, 3e-2)
+    pitch_ratio: float = 1.1
+    #: grid pitches tried: within this log-ratio of the flanks' estimate (ln 2: ×/÷ 2)
+    pitch_window: float = 0.6931
+    max_turns: float = 8.0
     ground: bool = True
     seed: int = 0
 
@@ -118,12 +128,20 @@ class DisassemblyPlanner:
         return self._d0[key]
 
     def first_violation(
-        self, part: str, poses: NDArray[np.float64], obstacles: Iterable[str], chunk: int = 24
+        self,
+        part: str,
+        poses: NDArray[np.float64],
+        obstacles: Iterable[str],
+        chunk: int = 24,
+        stride: int = 1,
     ) -> Violation | None:
-        """Earliest pose (index into ``poses``) penetrating an obstacle beyond tolerance."""
+        """Earliest pose (index into ``poses``) penetrating an obstacle beyond tolerance;
+        ``stride`` > 1 uses every stride-th surface sample only (a coarse search)."""
         obstacles = list(obstacles)
         for start in range(0, len(poses), chunk):
-            found = self._violations_in(part, poses[start : start + chunk], obstacles, first=True)
+            found = self._violations_in(
+                part, poses[start : start + chunk], obstacles, first=True, stride=stride
+            )
             if found:
                 v = min(found, key=lambda x: (x.index, x.obstacle))
                 return Violation(start + v.index, v.obstacle, v.depth_m, v.normal)
@@ -146,11 +164,16 @@ class DisassemblyPlanner:
         return hit
 
     def _violations_in(
-        self, part: str, poses: NDArray[np.float64], obstacles: Sequence[str], first: bool
+        self,
+        part: str,
+        poses: NDArray[np.float64],
+        obstacles: Sequence[str],
+        first: bool,
+        stride: int = 1,
     ) -> list[Violation]:
         c = self.config
         P = self.assembly.part(part)
-        S = self._samples[part]
+        S = self._samples[part][::stride]
         R = poses[:, :3, :3]
         t = poses[:, :3, 3]
         translation_only = bool(np.allclose(R, np.eye(3), atol=1e-12))
@@ -186,7 +209,7 @@ class DisassemblyPlanner:
             Sp = S[np.all((span_lo < S) & (span_hi > S), axis=1)] if translation_only else S
             best = _first_deep(Ob.sdf, to_world(Sp), lo, hi, thr) if len(Sp) else None
             # samples of the obstacle inside the moving part (in the part's moved frame)
-            So = self._samples[ob]
+            So = self._samples[ob][::stride]
             So = So[np.all((So > sweep_lo - thr) & (So < sweep_hi + thr), axis=1)]
             if len(So):
                 lo_p, hi_p = P.bounds_m[0] - thr, P.bounds_m[1] + thr
@@ -378,7 +401,9 @@ class DisassemblyPlanner:
                 (tuple(float(x) for x in d),),
                 tuple(o for o in obs if o != GROUND),
             )
-        elif c.compliant if compliant is None else compliant:
+        if path is None and c.helical:
+            path = self._helical(part, obs, result)
+        if path is None and (c.compliant if compliant is None else compliant):
             result.compliant_used = True
             if not blocked:  # all directions known blocked: re-run them for the contact normals
                 for d in dirs:
@@ -388,10 +413,156 @@ class DisassemblyPlanner:
             path = self._compliant(part, obs, dirs, blocked)
         result.seconds = time.perf_counter() - t0
         if path is not None:
-            result.path = DisassemblyPath(
-                path.part, path.poses, path.method, path.directions, path.obstacles, result.seconds
-            )
+            result.path = dataclasses.replace(path, seconds=result.seconds)
         return result
+
+    # --- screws --------------------------------------------------------------------
+
+    def _helical(self, part: str, obs: Sequence[str], result: PartResult) -> DisassemblyPath | None:
+        """A screw motion that frees ``part`` from the other parts, or None.
+
+        Axes: :func:`screw_axis` of each contact whose thread flanks give a pitch
+        (:func:`pitch_estimate`; a plain pin, bore or cone gives none). Pitches: the grid
+        within ``pitch_window`` of that estimate, nearest first, the estimate's hand
+        first, each swept over one turn (coarse: 2 mm per pose at the part's largest
+        radius, a quarter of the samples) to see whether the thread lets it through. The
+        window of such pitches around the first found is narrowed by bisection and its
+        (geometric) middle taken, then swept until free with every sample at 1 mm per pose
+        (0.5 mm where the part is half as far from the axis). A screw the table alone
+        blocks is recorded as a blocker (``<ground>``), not taken.
+        """
+        c = self.config
+        parts_only = [o for o in obs if o != GROUND]
+        lines: list[tuple[NDArray, NDArray, float | None]] = []
+        for ob in parts_only:
+            contact = self.assembly.contacts.between(part, ob)
+            if contact is None:
+                continue
+            fit = screw_axis(contact.points_m, contact.normals)
+            if fit is None:
+                continue
+            u, p = fit
+            if any(
+                abs(float(u @ v)) > np.cos(np.radians(1.0))
+                and np.linalg.norm(np.cross(p - q, v)) < 1e-3
+                for v, q, _ in lines
+            ):
+                continue
+            lines.append((u, p, pitch_estimate(contact.points_m, contact.normals, u, p)))
+        S = self._samples[part]
+        lo, hi = c.pitch_range_m
+        grid = lo * c.pitch_ratio ** np.arange(int(np.log(hi / lo) / np.log(c.pitch_ratio)) + 1)
+        for u, p, guess in lines:
+            if guess is None or abs(guess) < lo:  # no thread: a plain pin, bore or cone
+                continue
+            radius = float(np.linalg.norm(np.cross(S - p, u), axis=1).max()) + 1e-3
+            hands = (1.0, -1.0) if guess > 0 else (-1.0, 1.0)
+            near = [
+                i for i in range(len(grid)) if abs(np.log(grid[i] / abs(guess))) < c.pitch_window
+            ]
+            order = sorted(near, key=lambda i: abs(np.log(grid[i] / abs(guess))))
+            for d in (u, -u):
+                for hand in hands:
+                    got = self._screw_pitch(part, p, d, hand, grid, order, obs, radius)
+                    if got is None:
+                        continue
+                    pitch, turned, table = got
+                    if table:  # free of the parts, but for the table
+                        result.blockers[f"screw {_label(d)}"] = [GROUND]
+                        continue
+                    angles = np.linspace(0.0, turned, int(np.ceil(turned / np.radians(3.0))) + 1)
+                    poses = screw_poses(p, d, pitch, angles)
+                    return DisassemblyPath(
+                        part,
+                        tuple(poses),
+                        "helical",
+                        (tuple(float(x) for x in d),),
+                        tuple(parts_only),
+                        screw=Screw(
+                            tuple(float(x) for x in p),  # type: ignore[arg-type]
+                            tuple(float(x) for x in d),  # type: ignore[arg-type]
+                            pitch,
+                            float(turned / (2.0 * np.pi)),
+                        ),
+                    )
+        return None
+
+    def _screw_pitch(
+        self,
+        part: str,
+        point: NDArray,
+        d: NDArray,
+        hand: float,
+        grid: NDArray,
+        order: Sequence[int],
+        obstacles: Sequence[str],
+        radius_m: float,
+    ) -> tuple[float, float, bool] | None:
+        """The pitch of one hand (sign) that frees the part from the other parts along
+        ``d``, the angle it turns to be free, and whether the table (in ``obstacles`` as
+        ``<ground>``) is in the way; None if no pitch does (see :meth:`_helical`)."""
+        coarse, fine = 4.0 * self.config.step_m / radius_m, 2.0 * self.config.step_m / radius_m
+        parts = [o for o in obstacles if o != GROUND]
+
+        def frees(pitch: float) -> bool:  # no thread interference over the first turn
+            _, free, v = self._screw(part, point, d, hand * pitch, parts, coarse, 4, 1.0)
+            return free or v is None
+
+        found = next((i for i in order if frees(float(grid[i]))), None)
+        if found is None:
+            return None
+        low, high = found, found  # the run of freeing grid pitches
+        while low > 0 and frees(float(grid[low - 1])):
+            low -= 1
+        while high + 1 < len(grid) and frees(float(grid[high + 1])):
+            high += 1
+        edges = []
+        for ok, bad in (
+            (float(grid[low]), float(grid[low - 1]) if low else None),
+            (float(grid[high]), float(grid[high + 1]) if high + 1 < len(grid) else None),
+        ):
+            for _ in range(3 if bad is not None else 0):  # bisect the window's edge
+                mid = float(np.sqrt(ok * bad))  # type: ignore[operator]
+                ok, bad = (mid, bad) if frees(mid) else (ok, mid)
+            edges.append(ok)
+        for pitch in (hand * float(np.sqrt(edges[0] * edges[1])), hand * float(grid[found])):
+            turned, free, v = self._screw(part, point, d, pitch, obstacles, fine)
+            if free or (v is not None and v.obstacle == GROUND):
+                return pitch, turned, not free
+        return None
+
+    def _screw(
+        self,
+        part: str,
+        point: NDArray,
+        direction: NDArray,
+        pitch_m: float,
+        obstacles: Sequence[str],
+        step_rad: float,
+        stride: int = 1,
+        turns: float | None = None,
+    ) -> tuple[float, bool, Violation | None]:
+        """Turn ``part`` along the screw until an obstacle blocks it, it is free, or it
+        has turned ``turns`` (default ``max_turns``): (angle reached, rad; free; what
+        blocked it). ``stride``: see :meth:`first_violation`."""
+        c = self.config
+        self._pushes += 1
+        n_max = int(np.ceil((turns or c.max_turns) * 2.0 * np.pi / step_rad))
+        check_every = max(1, round(0.3 / step_rad))  # freedom check every 0.3 rad
+        k, chunk = 0, 2
+        while k < n_max:
+            chunk = min(2 * chunk, 32)
+            ks = np.arange(k + 1, min(n_max, k + chunk) + 1)
+            poses = screw_poses(point, direction, pitch_m, ks * step_rad)
+            v = self.first_violation(part, poses, obstacles, chunk=len(ks), stride=stride)
+            last_ok = len(ks) if v is None else v.index
+            for idx in range(last_ok):
+                if ks[idx] % check_every == 0 and self.is_free(part, poses[idx], obstacles):
+                    return float(ks[idx] * step_rad), True, None
+            if v is not None:
+                return float((ks[v.index] - 1) * step_rad), False, v
+            k = int(ks[-1])
+        return float(n_max * step_rad), False, None
 
     def _compliant(
         self,

@@ -286,3 +286,68 @@ def test_splayed_legs_come_out_along_their_tilted_axes_upside_down() -> None:
         out = R @ -up  # out of the seat is down along the leg, as built
         assert np.degrees(np.arccos(min(1.0, float(d @ out)))) < 1.0
         assert abs(float(d @ [0, 0, 1.0])) < np.cos(np.radians(10))  # not vertical
+
+
+# --- screws -----------------------------------------------------------------------------
+
+
+def _helicoid(axis: np.ndarray, point: np.ndarray, pitch: float, n: int, seed: int):
+    """Points and normals of a 30° thread flank about the line (a conical helicoid):
+    x(r, θ) = point + r (cos θ e1 + sin θ e2) + (pitch θ / 2π + r tan 30°) axis, r in
+    [4, 8] mm."""
+    rng = np.random.default_rng(seed)
+    u = axis / np.linalg.norm(axis)
+    e1 = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    r, th = rng.uniform(0.004, 0.008, n), rng.uniform(0, 6 * np.pi, n)
+    radial = np.outer(np.cos(th), e1) + np.outer(np.sin(th), e2)
+    flank = np.tan(np.radians(30.0))
+    X = point + r[:, None] * radial + np.outer(pitch * th / (2 * np.pi) + flank * r, u)
+    dx_dr = radial + flank * u
+    dx_dth = (
+        r[:, None] * (np.outer(-np.sin(th), e1) + np.outer(np.cos(th), e2))
+        + pitch / (2 * np.pi) * u
+    )
+    N = np.cross(dx_dr, dx_dth)
+    return X, N / np.linalg.norm(N, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("pitch", [0.006, -0.0035])
+def test_screw_axis_and_pitch_of_a_thread_flank(pitch: float) -> None:
+    from assemblyopt.contacts import pitch_estimate, screw_axis
+    from assemblyopt.geometry import screw_poses
+
+    axis, point = np.array([0.2, -0.1, 1.0]), np.array([0.01, 0.02, 0.03])
+    X, N = _helicoid(axis, point, pitch, 200, 0)
+    # a shoulder across the axis and a cylinder about it share the contact
+    u0 = axis / np.linalg.norm(axis)
+    Xs = point + np.random.default_rng(1).normal(scale=0.005, size=(60, 3))
+    Xs -= np.outer((Xs - point) @ u0, u0)
+    X, N = np.vstack([X, Xs]), np.vstack([N, np.tile(u0, (60, 1))])
+    u, p = screw_axis(X, N)
+    assert abs(float(u @ u0)) > np.cos(np.radians(0.1))
+    assert np.linalg.norm(np.cross(p - point, u0)) < 1e-6  # on the line
+    est = pitch_estimate(X, N, u, p)
+    assert est == pytest.approx(pitch, rel=1e-6)  # (the hand does not depend on u's sign)
+    # the screw poses move a flank point along the flank (finite differences)
+    T = screw_poses(point, u0, pitch, [0.0, 1e-6])
+    moved = X[0] @ T[1][:3, :3].T + T[1][:3, 3]
+    assert abs(float((moved - X[0]) @ N[0])) < 1e-12
+
+
+def test_a_bolt_comes_out_by_a_screw_motion_with_its_pitch(tmp_path) -> None:
+    bolt = load_assembly("bundled:bolt_block")
+    graph = plan_precedence(bolt)
+    path = graph.paths["bolt"]
+    assert path.method == "helical"
+    s = path.screw
+    assert s is not None and s.pitch_m == pytest.approx(0.006, rel=0.02)  # right-handed
+    assert np.degrees(np.arccos(float(np.dot(s.direction, [0, 0, 1.0])))) < 0.5
+    assert 3.3 < s.turns < 4.5  # 19.5 mm of thread and 5 mm of clearance
+    # the stored poses are the screw (3° apart) and end free
+    assert len(path.poses) > s.turns * 120
+    T = path.poses[-1]
+    assert T[2, 3] == pytest.approx(s.turns * s.pitch_m, rel=1e-3)
+    again = PrecedenceGraph.from_json(json.loads(json.dumps(graph.to_json())))
+    assert again.paths["bolt"].screw == s
