@@ -15,7 +15,7 @@ They are the demo and the fast test fixtures. Load one with
 - ``splayed_stool`` (4 parts): a round seat on three legs splayed 15°, tapered tenons in
   tapered blind bores; the legs come out only along their own tilted axes.
 - ``bolt_block`` (2 parts): a block with a threaded hole and a bolt (right-hand, 6 mm
-  pitch, 3.3 turns): it comes out only by a screw motion.
+  pitch, 1.9 turns): it comes out only by a screw motion.
 
 Dimensions are in millimetres in the code and returned in metres; the radial clearance
 of every pin and peg is a parameter.
@@ -231,13 +231,13 @@ def _thread_mm(z0: float, z1: float, core_r: float, ridge_r: float, pitch: float
 
 
 def bolt_block(clearance_mm: float = 0.3, pitch_mm: float = 6.0) -> dict[str, trimesh.Trimesh]:
-    """A 40 × 40 × 20 mm block with a threaded hole and a bolt screwed into it (right-hand
-    thread, 6 mm pitch, about 3.3 turns of engagement, a round head resting on the block):
+    """A 40 × 40 × 12 mm block with a threaded hole and a bolt screwed into it (right-hand
+    thread, 6 mm pitch, about 1.9 turns of engagement, a round head resting on the block):
     no straight push frees the bolt, a screw motion does."""
     c = clearance_mm
-    hole = _thread_mm(-1.0, 21.0, 5.0 + c, 2.2 + c, pitch_mm)
-    block = box_mm((-20, -20, 0), (20, 20, 20)) - hole
-    bolt = _thread_mm(0.5, 20.0, 5.0, 2.2, pitch_mm) + cyl_z_mm(0, 0, 20.0, 28.0, 10.0)
+    hole = _thread_mm(-1.0, 13.0, 5.0 + c, 2.2 + c, pitch_mm)
+    block = box_mm((-20, -20, 0), (20, 20, 12)) - hole
+    bolt = _thread_mm(0.5, 12.0, 5.0, 2.2, pitch_mm) + cyl_z_mm(0, 0, 12.0, 20.0, 10.0)
     return {"block": mm_to_trimesh(block), "bolt": mm_to_trimesh(bolt)}
 
 
@@ -260,7 +260,7 @@ BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
         splayed_stool,
     ),
     "bolt_block": (
-        "2 parts: a block with a threaded hole, a bolt (6 mm pitch, 3.3 turns); screwed",
+        "2 parts: a block with a threaded hole, a bolt (6 mm pitch, 1.9 turns); screwed",
         bolt_block,
     ),
 }

@@ -77,6 +77,9 @@ class FeasibleGrasp:
     collides_with: frozenset[str] = field(default_factory=frozenset)
     #: holding: parts whose insertion path the holding arm obstructs
     blocks_insertion_of: frozenset[str] = field(default_factory=frozenset)
+    #: screwing: indices i of ``q_path`` after which the wrist regrasps (q_path[i] and
+    #: q_path[i + 1] hold the part at one pose, the wrist turned by whole symmetry turns)
+    regrasp_after: tuple[int, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -88,6 +91,7 @@ class FeasibleGrasp:
             "q_retract": None if self.q_retract is None else np.round(self.q_retract, 9).tolist(),
             "collides_with": sorted(self.collides_with),
             "blocks_insertion_of": sorted(self.blocks_insertion_of),
+            "regrasp_after": list(self.regrasp_after),
         }
 
 

@@ -172,7 +172,7 @@ class Frame:
     q: dict[str, NDArray]
     aperture: dict[str, float]
     poses: dict[str, Mat4]
-    #: per part: "fixture", "carried", "held" or "assembled"
+    #: per part: "fixture", "carried", "placed" (let go of partway in), "held" or "assembled"
     states: dict[str, str]
 
 
@@ -191,6 +191,7 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
         for s in plan["sequence"]["steps"]
         if s["assembling_grasp"] is not None
     }
+    screwed = {s["part"] for s in plan["sequence"]["steps"] if s.get("screw")}
     q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
     ap = dict.fromkeys(q, 0.04)
     for role in q:  # grippers start as their first motion has them
@@ -206,6 +207,11 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
         carried = tr["part"] if tr["kind"] in ("transfer", "insert") else None
         if tr["kind"] == "gripper" and tr["part"] is not None and role == "hold":
             state[tr["part"]] = "held" if A[-1] < A[0] else "assembled"
+        if tr["kind"] == "gripper" and tr["part"] in screwed and role == "assemble":
+            if A[-1] < A[0]:  # regripped (after a wrist turn): the grasp it closes on
+                grasp[tr["part"]] = np.linalg.inv(robots[role].fk(Q[-1])) @ pose[tr["part"]]
+            else:
+                state[tr["part"]] = "placed"
         while j < len(times) and times[j] <= t[-1] + 1e-9:
             tk = max(float(times[j]), float(t[0]))
             if len(t) > 1:
@@ -223,6 +229,9 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
             pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
             state[carried] = "carried"
         if tr["kind"] == "insert" and tr["part"] is not None:
+            at = pose[tr["part"]]
+            if tr["part"] in screwed and np.linalg.norm(at[:3, 3] - goal[tr["part"]][:3, 3]) > 1e-3:
+                continue  # screwed partway: it stays where the wrist turned it to
             pose[tr["part"]] = goal[tr["part"]]
             state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
     while j < len(times):  # after the end: the final state

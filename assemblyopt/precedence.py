@@ -34,6 +34,8 @@ class Screw:
     pitch_m: float
     #: turns from assembled to free
     turns: float
+    #: the part it screws into (whose thread the axis was fitted to)
+    mate: str = ""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -42,6 +44,7 @@ class Screw:
             "pitch_m": self.pitch_m,
             "turns": self.turns,
             "handedness": "right" if self.pitch_m > 0 else "left",
+            "mate": self.mate,
         }
 
     @classmethod
@@ -51,6 +54,7 @@ class Screw:
             tuple(map(float, data["direction"])),  # type: ignore[arg-type]
             float(data["pitch_m"]),
             float(data["turns"]),
+            str(data.get("mate", "")),
         )
 
 

@@ -22,7 +22,9 @@ replays the trajectories in order and checks, as ../shared/PLAN_FORMAT.md asks:
   precedence edges, the step's held part gripped by the holding arm during its insertion,
   and both arms home at the end; parts pre-placed by hand (``sequence.pre_placed``) are
   the first steps, have no place on the fixture, rest on the table top at their assembled
-  pose and are there from the start.
+  pose and are there from the start; a screwed part (its step states the screw) may be
+  let go of on its way in only where its screw puts it, and regripped only at the grasps
+  its step lists.
 
 It shares no planning code: collision queries go to Coal directly, kinematics to Pinocchio
 through the robot models rebuilt from the URDFs named in the plan.
@@ -507,7 +509,12 @@ class _Replay:
             q_cur[role], ap_cur[role] = q[-1].copy(), float(ap[-1])
             if grips[role] is not None and moving:
                 part_pose[grips[role]] = arm.robot.fk(q[-1]) @ T_tcp_part[role]
-            if kind == "insert" and part is not None and part == grips[role]:
+            if (
+                kind == "insert"
+                and part is not None
+                and part == grips[role]
+                and not self.on_its_screw(k, part, part_pose)
+            ):
                 self.arrive(k, part, part_pose, assembled)
             if kind == "gripper" and part is not None:
                 closing = ap[-1] < ap[0]
@@ -519,7 +526,7 @@ class _Replay:
                     if grips[role] != part:
                         self.fail("state", f"{role} arm releases {part} it does not grip", k)
                     grips[role] = None
-                    if part not in assembled:
+                    if part not in assembled and not self.on_its_screw(k, part, part_pose):
                         self.arrive(k, part, part_pose, assembled)
         # the end
         order = [s["part"] for s in self.steps]
@@ -573,6 +580,38 @@ class _Replay:
                 part_pose[p] = self.goal[p]
         return [p for p in listed if p in self.parts]
 
+    def on_its_screw(self, k: int, part: str, part_pose: dict[str, Mat4]) -> bool:
+        """True if ``part`` is screwed in (its step states a screw), not yet at its goal
+        and where the stated screw puts it, within the grasp tolerance (it rests in its
+        thread between wrist regrasps); a screwed part off its screw is a violation."""
+        step = next((s for s in self.steps if s["part"] == part), None)
+        screw = None if step is None else step.get("screw")
+        if screw is None:
+            return False
+        P, G = part_pose[part], self.goal[part]
+        err = _pose_error(P, G)
+        if err[0] <= self.grasp_m and err[1] <= self.grasp_rad:
+            return False  # at the goal: it arrives
+        a = np.asarray(screw["axis_point_world_m"], float)
+        u = np.asarray(screw["axis_direction_world"], float)
+        pitch = float(screw["pitch_m"])
+        D = P @ np.linalg.inv(G)  # the motion from the goal, world
+        theta = 2.0 * np.pi * float((D[:3, 3] - a + D[:3, :3] @ a) @ u) / pitch
+        c, s_ = np.cos(theta), np.sin(theta)
+        K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+        R = np.eye(3) + s_ * K + (1 - c) * (K @ K)
+        S = np.eye(4)
+        S[:3, :3] = R
+        S[:3, 3] = a - R @ a + pitch * theta / (2.0 * np.pi) * u
+        off = _pose_error(P, S @ G)
+        if off[0] > self.grasp_m or off[1] > self.grasp_rad:
+            self.fail(
+                "grasp",
+                f"{part} is let go {off[0] * 1e3:.2f} mm / {off[1]:.4f} rad off its screw",
+                k,
+            )
+        return True
+
     def arrive(self, k: int, part: str, part_pose: dict[str, Mat4], assembled: list[str]) -> None:
         """The part reached (inserted or released at) its assembled pose."""
         err = _pose_error(part_pose[part], self.goal[part])
@@ -591,6 +630,8 @@ class _Replay:
         for s in self.steps:
             if role == "assemble" and s["part"] == part and s["assembling_grasp"] is not None:
                 candidates.append(s["assembling_grasp"])
+                regrasps = (s.get("screw") or {}).get("regrasps", [])
+                candidates += [{"T_part_tcp": T} for T in regrasps]
             if role == "hold" and s["held"] == part and s["holding_grasp"] is not None:
                 candidates.append(s["holding_grasp"])
         if not candidates:

@@ -276,6 +276,27 @@ class PrePlacedFirst(StepConstraint):
             v.model.add(v.position(p) < len(self.parts))
 
 
+class HoldAgainstTorque(StepConstraint):
+    """A part being screwed in has the part it screws into held by the holding arm
+    (against the screwing torque), except where that part is ``exempt`` (pre-placed: fixed
+    on the table by hand)."""
+
+    def __init__(
+        self, mates: Mapping[str, str], exempt: Sequence[str] = (), name: str | None = None
+    ) -> None:
+        super().__init__(name)
+        self.mates = {p: m for p, m in mates.items() if m not in set(exempt)}
+
+    def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
+        mate = self.mates.get(step.part)
+        return 0.0 if mate is None else float(step.held != mate)
+
+    def add_to_cpsat(self, v: Any) -> None:
+        for p, mate in sorted(self.mates.items()):
+            for k in v.steps:
+                v.model.add(v.held(k, mate) == 1).only_enforce_if(v.at(p, k))
+
+
 # --- objectives ------------------------------------------------------------------------
 
 
@@ -372,16 +393,20 @@ def sequence_problem(
     objective: Any = None,
     stability: StabilityOracle | None = None,
     pre_placed: Sequence[str] = (),
+    screwed: Mapping[str, str] | None = None,
 ) -> Problem:
     """The sequence-grasp program with its standard constraints; with a ``stability``
     oracle, every partial assembly must also stand under gravity; ``pre_placed`` parts
-    (whose only assembling option in ``data`` is :data:`PRE_PLACED`) come first."""
+    (whose only assembling option in ``data`` is :data:`PRE_PLACED`) come first;
+    ``screwed`` (part -> the part it screws into) are screwed in with their mate held."""
     constraints: list[Constraint] = [
         PrecedenceConstraint(data.before, name="precedence"),
         ValidGrasps(data, "grasps"),
     ]
     if pre_placed:
         constraints.append(PrePlacedFirst(pre_placed, "pre_placed"))
+    if screwed:
+        constraints.append(HoldAgainstTorque(screwed, pre_placed, "hold_against_torque"))
     if stability is not None:
         constraints.append(StabilityConstraint(stability, "stability"))
     return Problem(default_objective(data) if objective is None else objective, tuple(constraints))
@@ -397,6 +422,7 @@ __all__: Sequence[str] = [
     "PRE_PLACED",
     "AssemblingTorque",
     "GraspOption",
+    "HoldAgainstTorque",
     "HoldContactRotation",
     "HoldSwitches",
     "InfeasibleSequence",

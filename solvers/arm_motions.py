@@ -92,6 +92,8 @@ class MotionConfig:
     free_speed: float = 0.5
     cartesian_speed: float = 0.15
     insert_speed: float = 0.05
+    #: screwing a part in: the wrist turns at this fraction of its velocity limit
+    screw_speed: float = 0.3
     #: acceleration limit per unit of velocity limit (1/s): a_max = this × v_max
     accel_per_velocity: float = 2.0
     gripper_s: float = 0.5
@@ -116,6 +118,8 @@ class MotionState:
     trajectories: list[Trajectory] = field(default_factory=list)
     #: the next part is already at the start of its insertion
     transferred: bool = False
+    #: parts let go of on their way in (a screw between wrist turns), with their poses
+    placed: dict[str, Mat4] = field(default_factory=dict)
 
 
 def snapshot(state: MotionState) -> MotionState:
@@ -128,6 +132,7 @@ def snapshot(state: MotionState) -> MotionState:
         state.t,
         list(state.trajectories),
         state.transferred,
+        dict(state.placed),
     )
 
 
@@ -222,6 +227,9 @@ class ArmMotions:
         waiting = sorted(p for p in state.on_fixture if carried is None or p != carried[0])
         if waiting:
             obstacles.append((self._parts(waiting), np.stack([self.pickup[p] for p in waiting])))
+        placed = sorted(p for p in state.placed if carried is None or p != carried[0])
+        if placed:
+            obstacles.append((self._parts(placed), np.stack([state.placed[p] for p in placed])))
         attached = None
         if carried is not None:
             attached = Attached(self._parts([carried[0]]), carried[1], may_touch)

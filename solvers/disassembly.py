@@ -433,7 +433,7 @@ class DisassemblyPlanner:
         """
         c = self.config
         parts_only = [o for o in obs if o != GROUND]
-        lines: list[tuple[NDArray, NDArray, float | None]] = []
+        lines: list[tuple[NDArray, NDArray, float | None, str]] = []
         for ob in parts_only:
             contact = self.assembly.contacts.between(part, ob)
             if contact is None:
@@ -445,14 +445,14 @@ class DisassemblyPlanner:
             if any(
                 abs(float(u @ v)) > np.cos(np.radians(1.0))
                 and np.linalg.norm(np.cross(p - q, v)) < 1e-3
-                for v, q, _ in lines
+                for v, q, _, _ in lines
             ):
                 continue
-            lines.append((u, p, pitch_estimate(contact.points_m, contact.normals, u, p)))
+            lines.append((u, p, pitch_estimate(contact.points_m, contact.normals, u, p), ob))
         S = self._samples[part]
         lo, hi = c.pitch_range_m
         grid = lo * c.pitch_ratio ** np.arange(int(np.log(hi / lo) / np.log(c.pitch_ratio)) + 1)
-        for u, p, guess in lines:
+        for u, p, guess, mate in lines:
             if guess is None or abs(guess) < lo:  # no thread: a plain pin, bore or cone
                 continue
             radius = float(np.linalg.norm(np.cross(S - p, u), axis=1).max()) + 1e-3
@@ -483,6 +483,7 @@ class DisassemblyPlanner:
                             tuple(float(x) for x in d),  # type: ignore[arg-type]
                             pitch,
                             float(turned / (2.0 * np.pi)),
+                            mate,
                         ),
                     )
         return None

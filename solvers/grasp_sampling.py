@@ -63,6 +63,7 @@ def sample_until(
     robot: Robot,
     config: GraspConfig,
     keep: Callable[[Grasp, float], bool] | None = None,
+    axis: tuple[NDArray, NDArray] | None = None,
 ) -> tuple[list[Grasp], dict[str, int]]:
     """:func:`sample_grasps`, denser round after round of :data:`SAMPLING_LADDER` until at
     least ``min(min_candidates, max_grasps)`` candidates are found. Every round's new
@@ -90,7 +91,7 @@ def sample_until(
                 counts["budget_stopped_round"] = level
                 break
         counts = {}
-        new = sample_grasps(assembly, part, robot, cfg, keep, counts)
+        new = sample_grasps(assembly, part, robot, cfg, keep, counts, axis)
         work = _options_evaluated(counts)
         spent += work
         last = (cfg, work)
@@ -120,6 +121,7 @@ def sample_grasps(
     config: GraspConfig,
     keep: Callable[[Grasp, float], bool] | None = None,
     stats: dict[str, int] | None = None,
+    axis: tuple[NDArray, NDArray] | None = None,
 ) -> list[Grasp]:
     """Antipodal candidates of one part for ``robot``'s gripper, ranked and capped.
 
@@ -127,6 +129,11 @@ def sample_grasps(
     the table and the parts that must already be assembled). The survivors are taken
     round-robin over contact pairs (best antipodality first) so that the cap keeps many
     distinct pairs, and within a pair the rolls in a spread order.
+
+    With ``axis`` (a point and the direction the part leaves along, e.g. a screw's), the
+    grasps that can turn it come first: for every pair across the axis, the jaw closing
+    normal to it, the TCP moved onto the axis within the pads' plane and the approach
+    along it (towards the part).
     """
     P = assembly.part(part)
     mesh = P.mesh
@@ -172,10 +179,41 @@ def sample_grasps(
                     continue
                 yield grasp
 
+    def on_axis(width: float, p: NDArray, q: NDArray, quality: float):
+        """The pair's grasp that turns the part about ``axis``, if it has one."""
+        point, d = axis  # type: ignore[misc]
+        y = (q - p) / width
+        if abs(float(y @ d)) > np.sin(np.radians(2.0)):
+            return
+        z = -np.asarray(d, float)
+        x = np.cross(y, z)
+        centre = 0.5 * (p + q)
+        # slide the pads along their faces (normal to y) until the TCP is on the axis
+        off = centre - point - float((centre - point) @ d) * d
+        shift = off - float(off @ y) * y
+        if float(np.linalg.norm(off - shift)) > 5e-4 or float(np.linalg.norm(shift)) > 5e-3:
+            return  # the pair is not across the axis, or too far off it
+        for depth in depths:
+            T = make_pose(np.column_stack([x, y, z]), centre - shift - depth * z)
+            if checker.gripper_vs_bodies(
+                robot, T, width * (1 + config.release_margin), part_group, identity
+            ):
+                continue
+            grasp = Grasp(-1, part, T, width, np.vstack([p, q]) - shift, np.zeros((0, 3)), quality)
+            if keep is None or keep(grasp, width * (1 + config.release_margin)):
+                yield grasp
+
     # round-robin over the pairs (best first): the r-th survivor of every pair, then the
     # (r+1)-th, ... until the cap; candidates beyond the cap are never evaluated
     live = [options(width, p, q, quality) for _, _, _, width, p, q, quality in pairs]
     chosen = _round_robin(live, config.max_grasps)
+    if axis is not None:
+        turning = _round_robin(
+            [on_axis(width, p, q, quality) for _, _, _, width, p, q, quality in pairs],
+            config.max_grasps // 2,
+        )
+        counts["on the axis"] = len(turning)
+        chosen = (turning + chosen)[: config.max_grasps]
     out = [_with_pad_points(g, gid, dense, pad_w, pad_l) for gid, g in enumerate(chosen)]
     counts["kept"] = len(out)
     return out

@@ -28,7 +28,8 @@ from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker, densify_path
-from assemblyopt.geometry import Mat4, make_pose
+from assemblyopt.contacts import surface_samples
+from assemblyopt.geometry import Mat4, make_pose, screw_poses
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
@@ -62,6 +63,7 @@ class GraspPlanner:
         self.T_world_table = workcell.table.T_world_table[None]
         self.T_world_asm = workcell.T_world_assembly
         self._dense_paths: dict[str, list[Mat4]] = {}
+        self._surface: dict[str, NDArray] = {}  # dense surface samples (symmetry checks)
         self._groups: dict[tuple[str, ...], BodyGroup] = {}
 
     # --- helpers ---------------------------------------------------------------------
@@ -121,7 +123,6 @@ class GraspPlanner:
     ) -> tuple[NDArray | None, str, set[str]]:
         """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits)."""
         T_tcp = T_world_part @ grasp.T_part_tcp
-        own = self._group([grasp.part])
         hard_g = self._group(hard)
         # cheap gripper-only checks first
         for ap in apertures:
@@ -144,27 +145,46 @@ class GraspPlanner:
         if not res.success:
             return None, "ik", set()
         q = res.solution
+        why, soft_hits = self.check_config(
+            robot, q, grasp.part, T_world_part, hard, soft, apertures
+        )
+        return (None, why, set()) if why else (q, "", soft_hits)
+
+    def check_config(
+        self,
+        robot: Robot,
+        q: NDArray,
+        part: str,
+        T_world_part: Mat4,
+        hard: Sequence[str],
+        soft: Sequence[str],
+        apertures: Sequence[float],
+    ) -> tuple[str, set[str]]:
+        """The collision checks of Alg. 2 at a joint vector: (rejection reason or "", soft
+        hits). The first aperture grips the part (the fingers may touch it)."""
+        own = self._group([part])
+        hard_g = self._group(hard)
         soft_hits: set[str] = set()
         for k, ap in enumerate(apertures):
             poses = self.checker.robot_poses(robot, q, ap)
             if self.checker.self_collisions(robot, q, ap):
-                return None, "self collision", set()
+                return "self collision", set()
             if self.checker.robot_vs_bodies(
                 robot, q, ap, self.table, self.T_world_table, robot_poses=poses
             ):
-                return None, "arm hits table", set()
+                return "arm hits table", set()
             if hard and self.checker.robot_vs_bodies(
                 robot, q, ap, hard_g, self._goal_poses(len(hard)), robot_poses=poses
             ):
-                return None, "arm hits a preceding part", set()
+                return "arm hits a preceding part", set()
             # the grasped part: the fingers hold it at the grasp width, clear it at release
             exclude = {"finger"} if k == 0 else set()
             if self.tight.robot_vs_bodies(
                 robot, q, ap, own, T_world_part[None], exclude_classes=exclude, robot_poses=poses
             ):
-                return None, "arm hits the grasped part", set()
+                return "arm hits the grasped part", set()
             soft_hits |= self._soft_hits(robot, q, ap, soft, poses)
-        return q, "", soft_hits
+        return "", soft_hits
 
     def _back_off(
         self,
@@ -241,7 +261,9 @@ class GraspPlanner:
                 before and self.checker.gripper_vs_bodies(arm_a, T, aperture, hard_g, hard_poses)
             )
 
-        candidates, sampling = sample_until(self.assembly, part, arm_a, c, keep)
+        screw = self.graph.paths[part].screw
+        axis = None if screw is None else (np.asarray(screw.point_m), np.asarray(screw.direction))
+        candidates, sampling = sample_until(self.assembly, part, arm_a, c, keep, axis)
         out = PartGrasps(part, candidates)
         out.rejected["sampling"] = sampling
         others = [p for p in self.assembly.part_ids if p != part and p not in before]
@@ -258,6 +280,8 @@ class GraspPlanner:
     def assembling(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
     ) -> FeasibleGrasp | None:
+        if self.graph.paths[g.part].screw is not None:
+            return self.screwing(robot, g, before, others, out)
         ap_grasp, ap_release = self.apertures(g)
         path = self.dense_path(g.part)
         q, why, soft = self.check_pose(
@@ -285,6 +309,158 @@ class GraspPlanner:
             return None
         return FeasibleGrasp(
             g, "assemble", ap_grasp, qs[0], tuple(qs), q_r, frozenset(soft), frozenset()
+        )
+
+    def screwing(
+        self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
+    ) -> FeasibleGrasp | None:
+        """Alg. 3 for a part that screws in: the arm turns it along the reversed screw,
+        regrasping when its last joint runs out of range.
+
+        The grasp must approach along the screw axis with the TCP on it (within 3° and
+        0.5 mm), where the last joint turns the TCP about its own axis, and the part must
+        look the same near the fingers after a turn about the axis (its symmetry,
+        :func:`symmetry_turn`): a regrasp opens the jaw, turns the wrist back by whole
+        symmetry turns and closes again. Joints: IK at the free end with this grasp, IK
+        along the (translating) axis with that TCP orientation, the last joint turned
+        with the part; every joint vector is checked as on any path. ``q_path`` holds
+        them goal first, a regrasp as two joint vectors at one part pose
+        (``regrasp_after``); at the goal the grasp is the one the last regrasp left
+        (``T_part_tcp_goal``).
+        """
+        c = self.config
+        screw = self.graph.paths[g.part].screw
+        assert screw is not None
+        T_asm = self.T_world_asm
+        u = T_asm[:3, :3] @ np.asarray(screw.direction)  # the way out, world
+        point = T_asm[:3, :3] @ np.asarray(screw.point_m) + T_asm[:3, 3]
+        T_goal_tcp = T_asm @ g.T_part_tcp
+        if float(T_goal_tcp[:3, 2] @ -u) < np.cos(np.radians(3.0)):
+            out.reject("assemble", "screw: approach not along the axis")
+            return None
+        if np.linalg.norm(np.cross(T_goal_tcp[:3, 3] - point, u)) > 5e-4:
+            out.reject("assemble", "screw: TCP off the axis")
+            return None
+        if g.part not in self._surface:
+            self._surface[g.part] = surface_samples(self.assembly.part(g.part).mesh, 20000, 0)
+        unit = symmetry_turn(
+            self.assembly.part(g.part).sdf,
+            self._surface[g.part],
+            np.asarray(screw.point_m),
+            np.asarray(screw.direction),
+            g.pad_points_m,
+        )
+        if unit is None:
+            out.reject("assemble", "screw: no turn of the part looks the same to the fingers")
+            return None
+        ap_grasp, ap_release = self.apertures(g)
+        theta_end = 2.0 * np.pi * screw.turns
+        travel = abs(screw.pitch_m) * screw.turns
+        n = int(np.ceil(max(theta_end / c.path_step_rad, travel / c.path_step_m))) + 1
+        thetas = np.linspace(0.0, theta_end, n)
+        poses = T_asm @ screw_poses(screw.point_m, screw.direction, screw.pitch_m, thetas)
+        q_free, why, soft = self.check_pose(robot, g, poses[-1], before, others, [ap_grasp], None)
+        if q_free is None:
+            out.reject("assemble", f"screw free end: {why}")
+            return None
+        sign = wrist_turn_sign(robot, q_free)
+        if sign is None:
+            out.reject("assemble", "screw: the last joint does not turn the TCP about its axis")
+            return None
+        # joints along the axis with the free end's TCP orientation (free end first)
+        T_free = poses[-1] @ g.T_part_tcp
+        k = max(2, int(np.ceil(travel / c.path_step_m)) + 1)
+        line = [q_free]
+        for f in np.linspace(0.0, 1.0, k)[1:]:
+            T = T_free.copy()
+            T[:3, 3] -= f * travel * u
+            res = self.ik.solve_pose(
+                robot, T, initial_guesses=[line[-1]], q_prev=line[-1], max_step=c.max_joint_step_rad
+            )
+            if not res.success:
+                out.reject("assemble", "screw: ik along the axis")
+                return None
+            line.append(res.solution)
+        L = np.array(line)
+        margin = 0.05
+        lo, hi = robot.lower_limits[-1] + margin, robot.upper_limits[-1] - margin
+        offset = 0.0
+        inserted: list[NDArray] = []  # joint vectors, insertion order (free end first)
+        pose_of: list[Mat4] = []  # the part's pose at each
+        regrasp_at: list[int] = []
+        for i in range(n - 1, -1, -1):
+            base = np.array(
+                [
+                    np.interp(1 - thetas[i] / theta_end, np.linspace(0, 1, k), L[:, j])
+                    for j in range(L.shape[1])
+                ]
+            )
+            raw = base[-1] + sign * (theta_end - thetas[i])
+            if not lo <= raw + offset <= hi:  # regrasp at the previous pose
+                if not inserted:
+                    out.reject("assemble", "screw: the wrist starts at its limit")
+                    return None
+                prev = inserted[-1][-1] - offset  # (the previous raw value)
+                if raw + offset > hi:
+                    m = int(np.floor((prev + offset - lo) / unit))
+                    offset -= m * unit
+                else:
+                    m = int(np.floor((hi - prev - offset) / unit))
+                    offset += m * unit
+                if m < 1 or not lo <= raw + offset <= hi:
+                    out.reject("assemble", "screw: a symmetry turn exceeds the wrist's range")
+                    return None
+                again = inserted[-1].copy()
+                again[-1] = prev + offset
+                regrasp_at.append(len(inserted) - 1)
+                inserted.append(again)
+                pose_of.append(pose_of[-1])
+            q = base.copy()
+            q[-1] = raw + offset
+            inserted.append(q)
+            pose_of.append(poses[i])
+        # every joint vector against the scene, the part where the screw has it, and the
+        # grasp it implies (the TCP turning with the part)
+        for q, P in zip(inserted, pose_of, strict=True):
+            T_tcp = robot.fk(q)
+            R_err = (P @ g.T_part_tcp)[:3, :3].T @ T_tcp[:3, :3]
+            if (
+                np.linalg.norm((P @ g.T_part_tcp)[:3, 3] - T_tcp[:3, 3]) > 1e-3
+                or abs(R_err[2, 2] - 1.0) > 1e-4
+            ):
+                out.reject("assemble", "screw: the wrist does not follow the screw")
+                return None
+            why, hits = self.check_config(robot, q, g.part, P, before, others, [ap_grasp])
+            if why:
+                out.reject("assemble", f"screw path: {why}")
+                return None
+            soft |= hits
+        q_goal = inserted[-1]
+        why, hits = self.check_config(
+            robot, q_goal, g.part, poses[0], before, others, [ap_grasp, ap_release]
+        )
+        if why:
+            out.reject("assemble", f"screw goal: {why}")
+            return None
+        soft |= hits
+        q_r, why, _ = self._back_off(
+            robot, q_goal, robot.fk(q_goal), ap_release, g.part, poses[0], before, [], False
+        )
+        if q_r is None:
+            out.reject("assemble", f"retract: {why}")
+            return None
+        q_path = tuple(inserted[::-1])  # goal first
+        regrasp_after = tuple(sorted(len(inserted) - 2 - r for r in regrasp_at))
+        return FeasibleGrasp(
+            g,
+            "assemble",
+            ap_grasp,
+            q_goal,
+            q_path,
+            q_r,
+            frozenset(soft),
+            frozenset(),
+            regrasp_after=regrasp_after,
         )
 
     def holding(
@@ -481,3 +657,48 @@ def plan_grasps(
 
 
 __all__ = ["GraspConfig", "GraspPlanner", "GraspResult", "plan_grasps", "sample_grasps"]
+
+
+def wrist_turn_sign(robot: Robot, q: NDArray) -> float | None:
+    """+1 (or -1) if turning the last joint by δ turns the TCP by +δ (or -δ) about its own
+    approach axis through its origin; None if that joint's axis is elsewhere."""
+    d = 0.3
+    T0 = robot.fk(q)
+    dq = np.zeros(len(q))
+    dq[-1] = d
+    T1 = robot.fk(q + dq)
+    for sign in (1.0, -1.0):
+        c, s_ = np.cos(sign * d), np.sin(sign * d)
+        Rz = make_pose(np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]))
+        if np.allclose(T1, T0 @ Rz, atol=1e-6):
+            return sign
+    return None
+
+
+def symmetry_turn(
+    sdf: Any,
+    surface_m: NDArray,
+    point: NDArray,
+    direction: NDArray,
+    pads_m: NDArray,
+    reach_m: float = 0.003,
+    tol_m: float = 3e-4,
+    orders: Sequence[int] = (48, 24, 12, 8, 6, 4, 3, 2),
+) -> float | None:
+    """The smallest turn (rad) about the line through ``point`` along ``direction`` that
+    maps the part's surface under the finger pads (the samples ``surface_m`` within
+    ``reach_m`` of the pad points ``pads_m``) onto itself: every turned point within
+    ``tol_m`` of the surface (``sdf``, the part's signed distance). 2π/n for the largest
+    such n of ``orders``, or None. All in the part frame."""
+    from scipy.spatial import cKDTree
+
+    if len(pads_m) < 4:
+        return None
+    d, _ = cKDTree(pads_m).query(surface_m)
+    near = np.vstack([pads_m, surface_m[d < reach_m]])
+    for n in orders:
+        T = screw_poses(point, direction, 0.0, [2.0 * np.pi / n])[0]
+        moved = near @ T[:3, :3].T + T[:3, 3]
+        if float(np.abs(sdf(moved)).max()) <= tol_m:
+            return 2.0 * np.pi / n
+    return None

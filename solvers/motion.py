@@ -76,6 +76,24 @@ class ArmScene:
             self._static = (group, np.stack(poses) if poses else np.zeros((0, 4, 4)))
         return self._static
 
+    def _static_except(self, names: frozenset[str]) -> tuple[BodyGroup, NDArray[np.float64]]:
+        """:meth:`static_bodies` without the bodies ``names`` (built once per set)."""
+        static, poses = self.static_bodies()
+        if not names:
+            return static, poses
+        cache = self.__dict__.setdefault("_without", {})
+        if names not in cache:
+            keep = [i for i, n in enumerate(static.names) if n not in names]
+            cache[names] = (
+                BodyGroup(
+                    [static.names[i] for i in keep],
+                    [static.classes[i] for i in keep],
+                    [static.geometries[i] for i in keep],
+                ),
+                poses[keep] if len(keep) else np.zeros((0, 4, 4)),
+            )
+        return cache[names]
+
     def collisions(self, q: NDArray[np.float64], first_only: bool = True) -> list[str]:
         """What is in collision at ``q`` (``"limits"``, ``"self"``, or ``"a/b"`` pairs)."""
         self.checks += 1
@@ -95,11 +113,12 @@ class ArmScene:
         a = self.attached
         if a is not None:
             T_body = (r.fk(q) @ a.T_tcp_body)[None]
-            quick = first_only and not a.may_touch
+            # (the bodies it may touch are left out, not enumerated and filtered)
+            others, other_poses = self._static_except(a.may_touch)
             hits = self.checker.group_vs_group(
-                a.group, T_body, static, static_poses, first_only=quick
+                a.group, T_body, others, other_poses, first_only=first_only
             )
-            out += [f"{h.a}/{h.b}" for h in hits if h.b not in a.may_touch]
+            out += [f"{h.a}/{h.b}" for h in hits]
             if out and first_only:
                 return out
             # the carried body against its own arm and hand (the fingers hold it)

@@ -57,6 +57,8 @@ class StepInput:
     hold_release_m: float | None
     hold_q: NDArray[np.float64] | None
     hold_grasp_id: int | None = None
+    #: screwing: indices of q_path after which the wrist regrasps (see FeasibleGrasp)
+    regrasp_after: tuple[int, ...] = ()
 
     @property
     def assembling_culprit(self) -> tuple[str, str, int]:
@@ -129,6 +131,7 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
                 hold_release_m=None if hg is None else float(hg["aperture_m"]) * release_factor,
                 hold_q=hold_q,
                 hold_grasp_id=None if hg is None else int(hg["id"]),
+                regrasp_after=tuple(feas[ag["id"]].get("regrasp_after", ())),
             )
         )
     return out
@@ -157,6 +160,8 @@ class MotionPlanner:
         self.progress = progress
         self.arms = ArmMotions(assembly, workcell, pickup_poses, fixture_mesh, self.config)
         self.stats = self.arms.stats
+        #: per screwed step, the grasps its wrist regrasps take (T_part_tcp, in order)
+        self.regrasps: dict[int, list[Mat4]] = {}
 
     def _release_hold(self, state: MotionState, step: int, go_home: bool) -> None:
         assert state.hold is not None
@@ -324,6 +329,9 @@ class MotionPlanner:
     @_blames("assemble")
     def _insert(self, state: MotionState, s: StepInput) -> None:
         """Insert the part along the reversed disassembly path."""
+        if s.regrasp_after:
+            self._screw_in(state, s)
+            return
         c = self.config
         p = s.part
         T_tcp_part = np.linalg.inv(s.T_part_tcp)
@@ -341,6 +349,80 @@ class MotionPlanner:
             state, "assemble", "insert", p, insert, c.insert_speed, True, s.index, ins_scene
         )
         state.assembled = [*state.assembled, p]
+
+    def _screw_in(self, state: MotionState, s: StepInput) -> None:
+        """Screw the part in along the reversed screw, in the segments its wrist's range
+        allows. Between two: let go (the part stays in the thread), back off along the
+        TCP axis, turn the wrist back, come down onto the same part at the turned grasp,
+        close."""
+        c = self.config
+        p = s.part
+        robot = self.workcell.robot("assemble")
+        touch = frozenset(state.assembled) | {"table"}
+        inward = s.q_path[::-1]  # free end first
+        cuts = sorted(len(s.q_path) - 2 - i for i in s.regrasp_after)
+        bounds = [0, *[j + 1 for j in cuts], len(inward)]
+        T_part_tcp = s.T_part_tcp
+        taken: list[Mat4] = []
+        for k in range(len(bounds) - 1):
+            segment = inward[bounds[k] : bounds[k + 1]]
+            if k > 0:
+                T_world_part = robot.fk(state.q["assemble"]) @ np.linalg.inv(T_part_tcp)
+                state.placed[p] = T_world_part
+                self.arms.gripper(state, "assemble", s.release_m, p, s.index)
+                scene = self.arms.scene(state, "assemble", True)
+                up, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
+                down, why_down = self.arms.backoff(scene, segment[0], c.retract_m)
+                if up is None or down is None:
+                    raise MotionError(
+                        f"step {s.index}: no wrist regrasp while screwing {p!r} in "
+                        f"({why or why_down}).",
+                        "",
+                    )
+                self.arms.emit(
+                    state, "assemble", "regrasp", None, up, c.cartesian_speed, True, s.index, scene
+                )
+                path, stats, free = self.arms.free(state, "assemble", down[-1], None, s.index)
+                self.arms.emit(
+                    state,
+                    "assemble",
+                    "regrasp",
+                    None,
+                    path,
+                    c.free_speed,
+                    False,
+                    s.index,
+                    free,
+                    stats,
+                )
+                self.arms.emit(
+                    state,
+                    "assemble",
+                    "regrasp",
+                    None,
+                    down[::-1],
+                    c.cartesian_speed,
+                    True,
+                    s.index,
+                    scene,
+                )
+                self.arms.gripper(state, "assemble", s.aperture_m, p, s.index)
+                T_part_tcp = np.linalg.inv(T_world_part) @ robot.fk(state.q["assemble"])
+                del state.placed[p]
+                taken.append(T_part_tcp)
+            T_tcp_part = np.linalg.inv(T_part_tcp)
+            ins_scene = self.arms.scene(state, "assemble", True, (p, T_tcp_part), touch)
+            hits = ins_scene.path_collisions(segment)
+            if hits:
+                raise MotionError(
+                    f"step {s.index}: screwing {p!r} in collides ({hits[0]}).",
+                    "Re-plan grasps (the holding arm may block the insertion).",
+                )
+            self.arms.emit(
+                state, "assemble", "insert", p, segment, c.screw_speed, True, s.index, ins_scene
+            )
+        state.assembled = [*state.assembled, p]
+        self.regrasps[s.index] = taken
 
     @_blames("assemble")
     def _leave(self, state: MotionState, s: StepInput) -> None:

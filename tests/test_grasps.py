@@ -212,3 +212,55 @@ def test_shared_beam_every_part_has_grasps(tmp_path):
         assert sorted(s["part"] for s in seq["steps"]) == sorted(data["parts"])
         totals[solver] = seq["objective"]["totals"]
     assert np.allclose(totals["dp"], totals["cpsat"], rtol=1e-6, atol=1e-9)
+
+
+# --- screwing ---------------------------------------------------------------------------
+
+
+def test_the_last_joint_turns_the_tcp_about_its_approach_axis(any_workcell) -> None:
+    from assemblyopt.solvers.grasps import wrist_turn_sign
+
+    robot = any_workcell.robot("assemble")
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = robot.lower_limits + rng.uniform(0.2, 0.8, len(robot.lower_limits)) * (
+            robot.upper_limits - robot.lower_limits
+        )
+        sign = wrist_turn_sign(robot, q)
+        assert sign in (1.0, -1.0)
+        # independent: finite turn of the last joint against the TCP frame
+        dq = np.zeros(len(q))
+        dq[-1] = 0.7
+        T0, T1 = robot.fk(q), robot.fk(q + dq)
+        assert np.allclose(T1[:3, 3], T0[:3, 3], atol=1e-9)
+        assert np.allclose(T1[:3, 2], T0[:3, 2], atol=1e-9)
+        angle = np.arctan2(T0[:3, 1] @ T1[:3, 0], T0[:3, 0] @ T1[:3, 0])
+        assert angle == pytest.approx(sign * 0.7, abs=1e-9)
+
+
+def test_symmetry_turn_of_a_square_and_a_round_shaft() -> None:
+    import trimesh
+
+    from assemblyopt.contacts import surface_samples
+    from assemblyopt.sdf import MeshSDF
+    from assemblyopt.solvers.grasps import symmetry_turn
+
+    axis_point, axis = np.zeros(3), np.array([0, 0, 1.0])
+    square = trimesh.creation.box((0.03, 0.03, 0.08))
+    pads = np.array([[0.015, y, z] for y in (-0.005, 0.005) for z in (-0.01, 0.01)])
+    pads = np.vstack([pads, pads * [-1, 1, 1]])
+    turn = symmetry_turn(MeshSDF(square), surface_samples(square, 20000, 0), axis_point, axis, pads)
+    assert turn == pytest.approx(np.pi / 2)
+    rod = trimesh.creation.cylinder(0.012, 0.08, sections=48)
+    pads_r = np.array(
+        [[0.012 * np.cos(a), 0.012 * np.sin(a), z] for a in (0, np.pi) for z in (-0.01, 0.01)]
+    )
+    turn = symmetry_turn(MeshSDF(rod), surface_samples(rod, 20000, 0), axis_point, axis, pads_r)
+    assert turn == pytest.approx(2 * np.pi / 48)
+    # off the axis nothing maps onto itself
+    assert (
+        symmetry_turn(
+            MeshSDF(square), surface_samples(square, 20000, 0), np.array([0.004, 0, 0]), axis, pads
+        )
+        is None
+    )

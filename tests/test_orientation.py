@@ -332,3 +332,41 @@ def test_the_validator_checks_what_is_pre_placed(small_table_plan: Path, tmp_pat
     found = broken("unlisted", unlist)
     assert any("not the first steps flagged" in v for v in found)
     assert any("top has no place on the fixture and is not pre-placed" in v for v in found)
+
+
+def test_a_screwed_part_has_its_mate_held_unless_the_mate_is_pre_placed() -> None:
+    from assemblyopt.formulations.sequence import HoldAgainstTorque
+    from assemblyopt.geometry import rot_x
+
+    g = GraspOption
+    data = SequenceData(
+        parts=("block", "bolt", "washer"),
+        before={
+            "block": frozenset(),
+            "washer": frozenset({"block"}),
+            "bolt": frozenset({"block", "washer"}),
+        },
+        assembling={
+            "block": (g(1),),
+            "washer": (g(1),),
+            "bolt": (g(1, torque=0.1), g(2, torque=0.2)),
+        },
+        holding={
+            "block": (g(4, contacts=2),),
+            "washer": (g(6, contacts=9, R_world_tcp=rot_x(np.pi / 2)),),
+        },
+        pairs={("bolt", "block"): frozenset({(2, 4)}), ("bolt", "washer"): frozenset({(1, 6)})},
+    )
+    problem = sequence_problem(data, screwed={"bolt": "block"})
+    results = [S().solve(problem) for S in (SequenceDP, BruteForceSequencer, CpSatSequencer)]
+    assert all(r.success for r in results)
+    assert len({tuple(round(float(c), 9) for c in r.cost) for r in results}) == 1
+    for r in results:
+        step = next(s for s in r.solution.steps if s.part == "bolt")
+        assert (step.held, step.grasp) == ("block", 2)  # not the washer, better otherwise
+    free = SequenceDP().solve(sequence_problem(data))
+    assert next(s for s in free.solution.steps if s.part == "bolt").held == "washer"
+    c = HoldAgainstTorque({"bolt": "block"})
+    assert c.step_residual(frozenset({"block"}), None, Step("bolt", 1, "washer", 6)) == 1.0
+    # a pre-placed mate is fixed on the table: no hold asked
+    assert HoldAgainstTorque({"bolt": "block"}, ["block"]).mates == {}

@@ -344,7 +344,7 @@ def test_a_bolt_comes_out_by_a_screw_motion_with_its_pitch(tmp_path) -> None:
     s = path.screw
     assert s is not None and s.pitch_m == pytest.approx(0.006, rel=0.02)  # right-handed
     assert np.degrees(np.arccos(float(np.dot(s.direction, [0, 0, 1.0])))) < 0.5
-    assert 3.3 < s.turns < 4.5  # 19.5 mm of thread and 5 mm of clearance
+    assert 2.4 < s.turns < 3.1  # 11.5 mm of thread and 5 mm of clearance: 2.75 turns
     # the stored poses are the screw (3° apart) and end free
     assert len(path.poses) > s.turns * 120
     T = path.poses[-1]

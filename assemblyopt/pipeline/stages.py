@@ -228,7 +228,29 @@ def sequence_stage(
         oracle = StabilitySolver(
             StabilityData.from_assembly(asm), friction=config.stability_friction
         )
-    problem = sequence_problem(data, stability=oracle, pre_placed=pre_placed)
+    screwed = {
+        p: graph.paths[p].screw.mate  # type: ignore[union-attr]
+        for p in data.parts
+        if graph.paths[p].screw is not None and graph.paths[p].screw.mate  # type: ignore[union-attr]
+    }
+    # what holds a screw's mate against the torque: the holding arm, or (no grasp can)
+    # its being set in place by hand, or the table it lies on
+    on_table = set(asm.resting_on_ground())
+    torque_by = {
+        p: "pre-placed"
+        if m in pre_placed
+        else "holding arm"
+        if data.pairs.get((p, m)) or m not in on_table
+        else "the table it lies on (no hold of it pairs with a screwing grasp)"
+        for p, m in screwed.items()
+    }
+    exempt = [m for p, m in screwed.items() if torque_by[p] != "holding arm"]
+    problem = sequence_problem(
+        data,
+        stability=oracle,
+        pre_placed=pre_placed,
+        screwed={p: m for p, m in screwed.items() if m not in exempt},
+    )
     result = SOLVERS[config.solver]().solve(problem)
     if result.status.value == "unsupported":
         raise ConfigError(
@@ -253,6 +275,7 @@ def sequence_stage(
         "stability_friction": config.stability_friction if config.stability_friction > 0 else None,
         "excluded_grasps": [list(e) for e in exclude],
         "pre_placed": {"parts": pre_placed, "reason": why},
+        "screwed": {p: {"into": m, "torque_held_by": torque_by[p]} for p, m in screwed.items()},
     }
     write_json_atomic(out / "sequence.json", written)
     return problem, result, written
@@ -481,6 +504,25 @@ def motion_stage(
             return grasp
         return {**grasp, "T_part_tcp": pose_to_json(T_sp @ pose_from_json(grasp["T_part_tcp"]))}
 
+    def screw_record(k: int, part: str) -> dict[str, Any]:
+        """A screwed step's screw (world axis), turns and the grasps of its regrasps."""
+        screw = graph.paths[part].screw
+        if screw is None or k not in planner.regrasps:
+            return {}
+        return {
+            "screw": {
+                "axis_point_world_m": (T_asm[:3, :3] @ screw.point_m + T_asm[:3, 3]).tolist(),
+                "axis_direction_world": (T_asm[:3, :3] @ screw.direction).tolist(),
+                "pitch_m": screw.pitch_m,
+                "handedness": "right" if screw.pitch_m > 0 else "left",
+                "turns": screw.turns,
+                "regrasps": [
+                    pose_to_json(T if asm.orientation.is_given else T_sp @ T)
+                    for T in planner.regrasps[k]
+                ],
+            }
+        }
+
     data = {
         "format": PLAN_FORMAT,
         "seed": config.seed,
@@ -512,8 +554,9 @@ def motion_stage(
                     **s,
                     "assembling_grasp": in_part(s["assembling_grasp"]),
                     "holding_grasp": in_part(s["holding_grasp"]),
+                    **screw_record(k, s["part"]),
                 }
-                for s in seq["steps"]
+                for k, s in enumerate(seq["steps"])
             ],
             "pre_placed": placed,
         },

@@ -28,6 +28,7 @@ from assemblyopt.plan import PlanFolder, timeline
 STATE_COLOURS = {
     "fixture": "#B0B0B0",
     "carried": "#FF8C1A",
+    "placed": "#F6B26B",
     "held": "#3C78D8",
     "assembled": "#43A047",
 }

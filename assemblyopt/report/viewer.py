@@ -37,6 +37,7 @@ ROOT = "assemblyopt"
 COLOURS = {
     "fixture": 0xB0B0B0,
     "carried": 0xFF8C1A,
+    "placed": 0xF6B26B,
     "held": 0x3C78D8,
     "assembled": 0x43A047,
     "table": 0xD9CBB0,
@@ -46,7 +47,7 @@ COLOURS = {
 #: colour per part state as an RGB triple in [0, 1] for animation tracks
 STATE_RGB = {
     s: [((COLOURS[s] >> 16) & 255) / 255, ((COLOURS[s] >> 8) & 255) / 255, (COLOURS[s] & 255) / 255]
-    for s in ("fixture", "carried", "held", "assembled")
+    for s in ("fixture", "carried", "placed", "held", "assembled")
 }
 
 
