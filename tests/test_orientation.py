@@ -370,3 +370,77 @@ def test_a_screwed_part_has_its_mate_held_unless_the_mate_is_pre_placed() -> Non
     assert c.step_residual(frozenset({"block"}), None, Step("bolt", 1, "washer", 6)) == 1.0
     # a pre-placed mate is fixed on the table: no hold asked
     assert HoldAgainstTorque({"bolt": "block"}, ["block"]).mates == {}
+
+
+# --- screwing in --------------------------------------------------------------------------
+
+
+def test_a_bolt_is_screwed_in_with_wrist_regrasps(tmp_path: Path) -> None:
+    """Every stage but the validator (its full run on this plan, ~4 min, lives in
+    experiments/bench_plan.py): the joints the plan gives turn the bolt along its stated
+    screw, it is let go only on that screw, and regripped at the grasps the step lists."""
+    from assemblyopt.geometry import pose_from_json, screw_poses
+    from assemblyopt.pipeline.stages import (
+        fixture_stage,
+        grasps_stage,
+        motion_stage,
+        precedence_stage,
+        sequence_stage,
+    )
+    from assemblyopt.plan import robots_from_plan
+    from assemblyopt.workcell import load_workcell
+
+    asm = load_assembly("bundled:bolt_block")
+    wc = load_workcell("dual_panda")
+    graph, _ = precedence_stage(asm, tmp_path, jobs=2)
+    _, grasps = grasps_stage(asm, wc, graph, tmp_path, jobs=2)
+    turning = grasps["parts"]["bolt"]["assembling"]
+    assert turning and all(f["regrasp_after"] for f in turning)
+    robot = wc.robot("assemble")
+    for f in turning[:5]:  # joint limits hold; a regrasp keeps the TCP, turns the wrist
+        Q = np.array(f["q_path"])
+        assert np.all(Q - robot.lower_limits >= -1e-9)
+        assert np.all(robot.upper_limits - Q >= -1e-9)
+        for i in f["regrasp_after"]:
+            a, b = robot.fk(Q[i]), robot.fk(Q[i + 1])
+            assert np.allclose(a[:3, 3], b[:3, 3], atol=1e-6)
+            assert np.allclose(a[:3, 2], b[:3, 2], atol=1e-6)
+            assert abs(Q[i + 1][-1] - Q[i][-1]) > np.pi / 8
+    _, _, seq = sequence_stage(tmp_path, assembly=asm)
+    assert seq["screwed"]["bolt"]["into"] == "block"
+    fixture_stage(tmp_path, "dual_panda", assembly=asm, workcell=wc)
+    motion_stage(tmp_path, assembly=asm, workcell=wc)
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    step = next(s for s in plan["sequence"]["steps"] if s["part"] == "bolt")
+    screw = step["screw"]
+    assert screw["handedness"] == "right" and screw["pitch_m"] == pytest.approx(0.006, rel=0.02)
+    used = next(f for f in turning if f["grasp"] == step["assembling_grasp"]["id"])
+    assert len(screw["regrasps"]) == len(used["regrasp_after"])
+    robots = robots_from_plan(plan)
+    goal = pose_from_json(plan["assembly"]["parts"]["bolt"]["T_world_goal"])
+    grasp = pose_from_json(step["assembling_grasp"]["T_part_tcp"])
+    listed = [pose_from_json(T) for T in screw["regrasps"]]
+    a, u = np.array(screw["axis_point_world_m"]), np.array(screw["axis_direction_world"])
+    lets_go, regrips = 0, 0
+    P = goal
+    for tr in plan["trajectories"]:
+        if tr["arm"] != "assemble" or tr["part"] != "bolt" or tr["kind"] != "gripper":
+            continue
+        T_tcp = robots["assemble"].fk(np.array(tr["q"][-1]))
+        opening = tr["aperture_m"][-1] > tr["aperture_m"][0]
+        if opening:
+            P = T_tcp @ np.linalg.inv(grasp)  # where the bolt is let go, by the grasp held
+        if opening and np.linalg.norm(P[:3, 3] - goal[:3, 3]) > 1e-3:
+            # independently: the screw through a and u with the pitch puts it there
+            D = P @ np.linalg.inv(goal)
+            theta = 2 * np.pi * float((D[:3, 3] - a + D[:3, :3] @ a) @ u) / screw["pitch_m"]
+            world = screw_poses(a, u, screw["pitch_m"], [theta])[0] @ goal
+            assert np.linalg.norm(world[:3, 3] - P[:3, 3]) < 1e-3
+            assert np.allclose(world[:3, :3], P[:3, :3], atol=1e-2)
+            lets_go += 1
+        elif not opening and lets_go > regrips:
+            grasp = listed[regrips]  # regripped where it was let go, at the next listed grasp
+            assert np.allclose(T_tcp[:3, 3], (P @ grasp)[:3, 3], atol=1e-3)
+            assert np.allclose(T_tcp[:3, :3], (P @ grasp)[:3, :3], atol=1e-2)
+            regrips += 1
+    assert lets_go == regrips == len(listed) >= 1

@@ -159,7 +159,12 @@ def step_pictures(
     out, plan, robots = folder.out, folder.plan, folder.robots
     parts = {p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan["assembly"]["parts"]}
     fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)
-    inserts = [t for t in plan["trajectories"] if t["kind"] == "insert"]
+    # the end of each step's insertion (a screwed part's comes in several segments)
+    last: dict[int, dict] = {}
+    for t in plan["trajectories"]:
+        if t["kind"] == "insert":
+            last[int(t["step"])] = t
+    inserts = [last[k] for k in sorted(last)]
     times = [t["t"][-1] for t in inserts]
     frames = timeline(plan, robots, times)
     shapes = {r: body_triangles(rb) for r, rb in robots.items()}
@@ -167,9 +172,8 @@ def step_pictures(
     written = []
     images = []
     steps = plan["sequence"]["steps"]
-    placed = len(plan["sequence"].get("pre_placed", []))  # the first steps, by hand
-    for k, (tr, frame) in enumerate(zip(inserts, frames, strict=True)):
-        n = placed + k  # the step's index in the sequence
+    for tr, frame in zip(inserts, frames, strict=True):
+        n = int(tr["step"])  # the step's index in the sequence
         step = steps[n]
         held = f", holding {step['held']}" if step["held"] else ""
         title = f"step {n + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
