@@ -131,9 +131,9 @@ def sample_grasps(
     distinct pairs, and within a pair the rolls in a spread order.
 
     With ``axis`` (a point and the direction the part leaves along, e.g. a screw's), the
-    grasps that can turn it come first: for every pair across the axis, the jaw closing
-    normal to it, the TCP moved onto the axis within the pads' plane and the approach
-    along it (towards the part).
+    grasps that can turn it come first: for every pair across the axis (its centre within
+    3 mm of it across the jaw), the jaw closing normal to it, the TCP moved onto the axis
+    within the pads' plane and the approach along it (towards the part).
     """
     P = assembly.part(part)
     mesh = P.mesh
@@ -191,7 +191,7 @@ def sample_grasps(
         # slide the pads along their faces (normal to y) until the TCP is on the axis
         off = centre - point - float((centre - point) @ d) * d
         shift = off - float(off @ y) * y
-        if float(np.linalg.norm(off - shift)) > 5e-4 or float(np.linalg.norm(shift)) > 5e-3:
+        if float(np.linalg.norm(off - shift)) > 3e-3 or float(np.linalg.norm(shift)) > 5e-3:
             return  # the pair is not across the axis, or too far off it
         for depth in depths:
             T = make_pose(np.column_stack([x, y, z]), centre - shift - depth * z)

@@ -317,13 +317,14 @@ class GraspPlanner:
         """Alg. 3 for a part that screws in: the arm turns it along the reversed screw,
         regrasping when its last joint runs out of range.
 
-        The grasp must approach along the screw axis with the TCP on it (within 3° and
-        0.5 mm), where the last joint turns the TCP about its own axis, and the part must
-        look the same near the fingers after a turn about the axis (its symmetry,
-        :func:`symmetry_turn`): a regrasp opens the jaw, turns the wrist back by whole
-        symmetry turns and closes again. Joints: IK at the free end with this grasp, IK
-        along the (translating) axis with that TCP orientation, the last joint turned
-        with the part; every joint vector is checked as on any path. ``q_path`` holds
+        The grasp must approach along the screw axis (within 3°) with the TCP near it
+        (:data:`SCREW_TCP_OFFSET_M`), where the last joint turns the TCP about its own
+        axis, and the part must look the same under the pads after a turn about the TCP's
+        axis (its symmetry, :func:`symmetry_turn`): a regrasp opens the jaw, turns the
+        wrist back by whole symmetry turns and closes again. Joints: IK at the free end
+        with this grasp, IK every 30° along the screw for the TCP's position with that
+        orientation, the last joint turned with the part; every joint vector is checked
+        against the screw pose (1 mm) and as on any path. ``q_path`` holds
         them goal first, a regrasp as two joint vectors at one part pose
         (``regrasp_after``); at the goal the grasp is the one the last regrasp left
         (``T_part_tcp_goal``).
@@ -338,16 +339,17 @@ class GraspPlanner:
         if float(T_goal_tcp[:3, 2] @ -u) < np.cos(np.radians(3.0)):
             out.reject("assemble", "screw: approach not along the axis")
             return None
-        if np.linalg.norm(np.cross(T_goal_tcp[:3, 3] - point, u)) > 5e-4:
+        if np.linalg.norm(np.cross(T_goal_tcp[:3, 3] - point, u)) > SCREW_TCP_OFFSET_M:
             out.reject("assemble", "screw: TCP off the axis")
             return None
         if g.part not in self._surface:
             self._surface[g.part] = surface_samples(self.assembly.part(g.part).mesh, 20000, 0)
+        # the wrist turns back about the TCP's own axis: the part must look the same there
         unit = symmetry_turn(
             self.assembly.part(g.part).sdf,
             self._surface[g.part],
-            np.asarray(screw.point_m),
-            np.asarray(screw.direction),
+            g.T_part_tcp[:3, 3],
+            g.T_part_tcp[:3, 2],
             g.pad_points_m,
         )
         if unit is None:
@@ -367,13 +369,15 @@ class GraspPlanner:
         if sign is None:
             out.reject("assemble", "screw: the last joint does not turn the TCP about its axis")
             return None
-        # joints along the axis with the free end's TCP orientation (free end first)
-        T_free = poses[-1] @ g.T_part_tcp
-        k = max(2, int(np.ceil(travel / c.path_step_m)) + 1)
+        # joints for the TCP's positions along the screw (it circles the axis if it is off
+        # it) with the free end's orientation, every 30° and 5 mm (free end first); the
+        # last joint then turns the TCP about its own axis by the rest
+        k = max(2, int(np.ceil(max(theta_end / 0.5, travel / c.path_step_m))) + 1)
+        at = np.linspace(theta_end, 0.0, k)
+        tcp = T_asm @ screw_poses(screw.point_m, screw.direction, screw.pitch_m, at)
         line = [q_free]
-        for f in np.linspace(0.0, 1.0, k)[1:]:
-            T = T_free.copy()
-            T[:3, 3] -= f * travel * u
+        for th, T_part in zip(at[1:], tcp[1:], strict=True):
+            T = T_part @ g.T_part_tcp @ _rot_z(th - theta_end)
             res = self.ik.solve_pose(
                 robot, T, initial_guesses=[line[-1]], q_prev=line[-1], max_step=c.max_joint_step_rad
             )
@@ -389,12 +393,7 @@ class GraspPlanner:
         pose_of: list[Mat4] = []  # the part's pose at each
         regrasp_at: list[int] = []
         for i in range(n - 1, -1, -1):
-            base = np.array(
-                [
-                    np.interp(1 - thetas[i] / theta_end, np.linspace(0, 1, k), L[:, j])
-                    for j in range(L.shape[1])
-                ]
-            )
+            base = np.array([np.interp(thetas[i], at[::-1], L[::-1, j]) for j in range(L.shape[1])])
             raw = base[-1] + sign * (theta_end - thetas[i])
             if not lo <= raw + offset <= hi:  # regrasp at the previous pose
                 if not inserted:
@@ -659,6 +658,15 @@ def plan_grasps(
 __all__ = ["GraspConfig", "GraspPlanner", "GraspResult", "plan_grasps", "sample_grasps"]
 
 
+#: how far a screwing grasp's TCP may be off the screw axis (the arm circles it there)
+SCREW_TCP_OFFSET_M = 3e-3
+
+
+def _rot_z(angle: float) -> Mat4:
+    c, s = np.cos(angle), np.sin(angle)
+    return make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
+
+
 def wrist_turn_sign(robot: Robot, q: NDArray) -> float | None:
     """+1 (or -1) if turning the last joint by δ turns the TCP by +δ (or -δ) about its own
     approach axis through its origin; None if that joint's axis is elsewhere."""
@@ -668,9 +676,7 @@ def wrist_turn_sign(robot: Robot, q: NDArray) -> float | None:
     dq[-1] = d
     T1 = robot.fk(q + dq)
     for sign in (1.0, -1.0):
-        c, s_ = np.cos(sign * d), np.sin(sign * d)
-        Rz = make_pose(np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]))
-        if np.allclose(T1, T0 @ Rz, atol=1e-6):
+        if np.allclose(T1, T0 @ _rot_z(sign * d), atol=1e-6):
             return sign
     return None
 
@@ -682,7 +688,7 @@ def symmetry_turn(
     direction: NDArray,
     pads_m: NDArray,
     reach_m: float = 0.003,
-    tol_m: float = 3e-4,
+    tol_m: float = 1e-3,
     orders: Sequence[int] = (48, 24, 12, 8, 6, 4, 3, 2),
 ) -> float | None:
     """The smallest turn (rad) about the line through ``point`` along ``direction`` that

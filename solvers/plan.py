@@ -332,33 +332,37 @@ class MotionPlanner:
         if s.regrasp_after:
             self._screw_in(state, s)
             return
-        c = self.config
-        p = s.part
-        T_tcp_part = np.linalg.inv(s.T_part_tcp)
-        # insert along the reversed disassembly path; touching the assembly is expected
+        self._carry_in(state, s, s.T_part_tcp, s.q_path[::-1], self.config.insert_speed)
+        state.assembled = [*state.assembled, s.part]
+
+    def _carry_in(
+        self,
+        state: MotionState,
+        s: StepInput,
+        T_part_tcp: Mat4,
+        path: Sequence[NDArray],
+        speed: float,
+    ) -> None:
+        """One insert motion of the part held at ``T_part_tcp`` along ``path`` (touching
+        the assembly is expected)."""
         touch = frozenset(state.assembled) | {"table"}
-        ins_scene = self.arms.scene(state, "assemble", True, (p, T_tcp_part), touch)
-        insert = s.q_path[::-1]
-        hits = ins_scene.path_collisions(insert)
+        scene = self.arms.scene(state, "assemble", True, (s.part, np.linalg.inv(T_part_tcp)), touch)
+        hits = scene.path_collisions(path)
         if hits:
             raise MotionError(
-                f"step {s.index}: inserting {p!r} collides ({hits[0]}).",
+                f"step {s.index}: inserting {s.part!r} collides ({hits[0]}).",
                 "Re-plan grasps (the holding arm may block the insertion).",
             )
-        self.arms.emit(
-            state, "assemble", "insert", p, insert, c.insert_speed, True, s.index, ins_scene
-        )
-        state.assembled = [*state.assembled, p]
+        self.arms.emit(state, "assemble", "insert", s.part, path, speed, True, s.index, scene)
 
     def _screw_in(self, state: MotionState, s: StepInput) -> None:
         """Screw the part in along the reversed screw, in the segments its wrist's range
-        allows. Between two: let go (the part stays in the thread), back off along the
-        TCP axis, turn the wrist back, come down onto the same part at the turned grasp,
-        close."""
+        allows. Between two: let go (the part stays in the thread; the jaw opens 2 cm
+        wider than at release), back off along the TCP axis, turn the wrist back, come
+        down onto the same part at the turned grasp, close."""
         c = self.config
         p = s.part
         robot = self.workcell.robot("assemble")
-        touch = frozenset(state.assembled) | {"table"}
         inward = s.q_path[::-1]  # free end first
         cuts = sorted(len(s.q_path) - 2 - i for i in s.regrasp_after)
         bounds = [0, *[j + 1 for j in cuts], len(inward)]
@@ -369,7 +373,9 @@ class MotionPlanner:
             if k > 0:
                 T_world_part = robot.fk(state.q["assemble"]) @ np.linalg.inv(T_part_tcp)
                 state.placed[p] = T_world_part
-                self.arms.gripper(state, "assemble", s.release_m, p, s.index)
+                # open wide: the fingers turn back about the TCP, not about the part
+                wide = min(robot.spec.gripper.aperture_range_m[1], s.release_m + 0.02)
+                self.arms.gripper(state, "assemble", wide, p, s.index)
                 scene = self.arms.scene(state, "assemble", True)
                 up, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
                 down, why_down = self.arms.backoff(scene, segment[0], c.retract_m)
@@ -410,17 +416,7 @@ class MotionPlanner:
                 T_part_tcp = np.linalg.inv(T_world_part) @ robot.fk(state.q["assemble"])
                 del state.placed[p]
                 taken.append(T_part_tcp)
-            T_tcp_part = np.linalg.inv(T_part_tcp)
-            ins_scene = self.arms.scene(state, "assemble", True, (p, T_tcp_part), touch)
-            hits = ins_scene.path_collisions(segment)
-            if hits:
-                raise MotionError(
-                    f"step {s.index}: screwing {p!r} in collides ({hits[0]}).",
-                    "Re-plan grasps (the holding arm may block the insertion).",
-                )
-            self.arms.emit(
-                state, "assemble", "insert", p, segment, c.screw_speed, True, s.index, ins_scene
-            )
+            self._carry_in(state, s, T_part_tcp, segment, c.screw_speed)
         state.assembled = [*state.assembled, p]
         self.regrasps[s.index] = taken
 
