@@ -47,7 +47,13 @@ from numpy.typing import NDArray
 
 from assemblyopt.coal_utils import bvh_from_mesh, to_coal
 from assemblyopt.errors import ConfigError
-from assemblyopt.geometry import Mat4, pose_from_json, rotation_distance, transform_points
+from assemblyopt.geometry import (
+    Mat4,
+    pose_from_json,
+    rotation_distance,
+    screw_poses,
+    transform_points,
+)
 
 __all__ = ["ValidationReport", "Violation", "validate_plan"]
 
@@ -597,13 +603,7 @@ class _Replay:
         pitch = float(screw["pitch_m"])
         D = P @ np.linalg.inv(G)  # the motion from the goal, world
         theta = 2.0 * np.pi * float((D[:3, 3] - a + D[:3, :3] @ a) @ u) / pitch
-        c, s_ = np.cos(theta), np.sin(theta)
-        K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-        R = np.eye(3) + s_ * K + (1 - c) * (K @ K)
-        S = np.eye(4)
-        S[:3, :3] = R
-        S[:3, 3] = a - R @ a + pitch * theta / (2.0 * np.pi) * u
-        off = _pose_error(P, S @ G)
+        off = _pose_error(P, screw_poses(a, u, pitch, [theta])[0] @ G)
         if off[0] > self.grasp_m or off[1] > self.grasp_rad:
             self.fail(
                 "grasp",

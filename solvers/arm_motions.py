@@ -314,6 +314,22 @@ class ArmMotions:
         state.t = float(traj.t[-1])
         state.q[role] = np.asarray(path[-1], float).copy()
 
+    def come_down(
+        self,
+        state: MotionState,
+        role: str,
+        kind: str,
+        approach: Sequence[NDArray],
+        step: int,
+        scene: ArmScene,
+    ) -> None:
+        """Free motion to the top of ``approach`` (a Cartesian path up from the target,
+        checked in ``scene``), then down it to the target."""
+        c = self.config
+        path, stats, free = self.free(state, role, approach[-1], None, step)
+        self.emit(state, role, kind, None, path, c.free_speed, False, step, free, stats)
+        self.emit(state, role, kind, None, approach[::-1], c.cartesian_speed, True, step, scene)
+
     def gripper(
         self, state: MotionState, role: str, aperture: float, part: str | None, step: int
     ) -> None:

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker, densify_path
 from assemblyopt.contacts import surface_samples
-from assemblyopt.geometry import Mat4, make_pose, screw_poses
+from assemblyopt.geometry import Mat4, make_pose, rot_z, screw_poses
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
@@ -377,7 +377,7 @@ class GraspPlanner:
         tcp = T_asm @ screw_poses(screw.point_m, screw.direction, screw.pitch_m, at)
         line = [q_free]
         for th, T_part in zip(at[1:], tcp[1:], strict=True):
-            T = T_part @ g.T_part_tcp @ _rot_z(th - theta_end)
+            T = T_part @ g.T_part_tcp @ make_pose(rot_z(th - theta_end))
             res = self.ik.solve_pose(
                 robot, T, initial_guesses=[line[-1]], q_prev=line[-1], max_step=c.max_joint_step_rad
             )
@@ -662,11 +662,6 @@ __all__ = ["GraspConfig", "GraspPlanner", "GraspResult", "plan_grasps", "sample_
 SCREW_TCP_OFFSET_M = 3e-3
 
 
-def _rot_z(angle: float) -> Mat4:
-    c, s = np.cos(angle), np.sin(angle)
-    return make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
-
-
 def wrist_turn_sign(robot: Robot, q: NDArray) -> float | None:
     """+1 (or -1) if turning the last joint by δ turns the TCP by +δ (or -δ) about its own
     approach axis through its origin; None if that joint's axis is elsewhere."""
@@ -676,7 +671,7 @@ def wrist_turn_sign(robot: Robot, q: NDArray) -> float | None:
     dq[-1] = d
     T1 = robot.fk(q + dq)
     for sign in (1.0, -1.0):
-        if np.allclose(T1, T0 @ _rot_z(sign * d), atol=1e-6):
+        if np.allclose(T1, T0 @ make_pose(rot_z(sign * d)), atol=1e-6):
             return sign
     return None
 

@@ -51,6 +51,10 @@ class ArmScene:
     _static: tuple[BodyGroup, NDArray[np.float64]] | None = field(
         default=None, init=False, repr=False
     )
+    #: static bodies without some names (see _static_except), by the names left out
+    _without: dict[frozenset[str], tuple[BodyGroup, NDArray[np.float64]]] = field(
+        default_factory=dict, init=False, repr=False
+    )
 
     def static_bodies(self) -> tuple[BodyGroup, NDArray[np.float64]]:
         """Every obstacle and the other arm (its bodies named ``other arm ...``) as one
@@ -81,7 +85,7 @@ class ArmScene:
         static, poses = self.static_bodies()
         if not names:
             return static, poses
-        cache = self.__dict__.setdefault("_without", {})
+        cache = self._without
         if names not in cache:
             keep = [i for i, n in enumerate(static.names) if n not in names]
             cache[names] = (

@@ -285,21 +285,7 @@ class MotionPlanner:
                 "",
                 [("pickup", p, s.grasp_id), *self._other_arm_culprits(state, failure)],
             )
-        path, stats, free = self.arms.free(state, "assemble", up[-1], None, s.index)
-        self.arms.emit(
-            state, "assemble", "transit", None, path, c.free_speed, False, s.index, free, stats
-        )
-        self.arms.emit(
-            state,
-            "assemble",
-            "transit",
-            None,
-            up[::-1],
-            c.cartesian_speed,
-            True,
-            s.index,
-            pick_scene,
-        )
+        self.arms.come_down(state, "assemble", "transit", up, s.index, pick_scene)
         self.arms.gripper(state, "assemble", s.aperture_m, p, s.index)
         state.on_fixture = [x for x in state.on_fixture if x != p]
         self.arms.emit(
@@ -388,30 +374,7 @@ class MotionPlanner:
                 self.arms.emit(
                     state, "assemble", "regrasp", None, up, c.cartesian_speed, True, s.index, scene
                 )
-                path, stats, free = self.arms.free(state, "assemble", down[-1], None, s.index)
-                self.arms.emit(
-                    state,
-                    "assemble",
-                    "regrasp",
-                    None,
-                    path,
-                    c.free_speed,
-                    False,
-                    s.index,
-                    free,
-                    stats,
-                )
-                self.arms.emit(
-                    state,
-                    "assemble",
-                    "regrasp",
-                    None,
-                    down[::-1],
-                    c.cartesian_speed,
-                    True,
-                    s.index,
-                    scene,
-                )
+                self.arms.come_down(state, "assemble", "regrasp", down, s.index, scene)
                 self.arms.gripper(state, "assemble", s.aperture_m, p, s.index)
                 T_part_tcp = np.linalg.inv(T_world_part) @ robot.fk(state.q["assemble"])
                 del state.placed[p]
