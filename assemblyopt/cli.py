@@ -423,6 +423,48 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_ERROR
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from assemblyopt.sim.run import Randomisation, SimConfig, write_simulation
+
+    rand = Randomisation(placement_m=args.noise / 1e3, yaw_deg=args.yaw)
+    config = SimConfig(
+        trials=args.trials,
+        seed=args.seed,
+        controller=args.controller,
+        randomisation=rand,
+        jobs=args.jobs,
+    )
+    out = Path(args.dir)
+    last = [0.0]
+
+    def progress(what: str, t: float) -> None:
+        now = time.perf_counter()
+        if now - last[0] > 2.0 or t == 0.0:
+            console.print(f"  {what}" + (f": t = {t:.1f} s" if t else ""), soft_wrap=True)
+            last[0] = now
+
+    result = write_simulation(out, config, progress)
+    summary = result.sim["summary"]
+    table = Table(title=f"simulation of {out} ({summary['trials']} trial(s), {args.controller})")
+    for col in ("step", "part", "success rate", "trial 0"):
+        table.add_column(col)
+    first = {s["step"]: s for s in result.sim["trials"][0]["steps"]}
+    for s in summary["steps"]:
+        f = first[s["step"]]
+        note = "ok" if f["success"] else f["failure"]
+        table.add_row(str(s["step"]), s["part"], f"{s['success_rate']:.0%}", note)
+    console.print(table)
+    agree = summary["stability_agreement"]
+    console.print(
+        f"plan success {summary['plan_success_rate']:.0%}; stability model vs simulation: "
+        f"{agree['agreement_rate']:.0%} agree ({agree['not_tested']} states never left "
+        f"unheld); real-time factor {result.stats['real_time_factor_median']:.2f}; wrote "
+        f"{out / 'sim.json'}, sim_stats.json, sim.html",
+        soft_wrap=True,
+    )
+    return EXIT_OK if summary["plan_success_rate"] > 0 else EXIT_ERROR
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from assemblyopt.report.viewer import plan_scene
 
@@ -533,6 +575,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="folder with plan.json and fixture.stl")
     p.add_argument("--max-violations", type=int, default=50)
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("simulate", help="execute OUT/plan.json in MuJoCo: per-step success")
+    p.add_argument("dir", help="folder with plan.json and fixture.stl")
+    p.add_argument("--trials", type=int, default=1, help="randomised trials (default 1)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--noise", type=float, default=0.0, help="part placement noise on the fixture, ±mm"
+    )
+    p.add_argument(
+        "--yaw", type=float, default=2.0, help="placement yaw noise, ±degrees (with --noise)"
+    )
+    p.add_argument("--controller", default="open-loop", help="registered controller name")
+    p.add_argument("--jobs", type=int, default=1, help="processes for trials after the first")
+    p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("view", help="show a plan in meshcat (local server, or --html FILE)")
     p.add_argument("dir", help="folder with plan.json (and grasps.json for --grasps)")

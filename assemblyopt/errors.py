@@ -116,6 +116,10 @@ class UnknownBundledAssembly(UnknownName):
     kind = "bundled assembly"
 
 
+class UnknownController(UnknownName):
+    kind = "controller"
+
+
 # --- workcells -------------------------------------------------------------------------
 
 

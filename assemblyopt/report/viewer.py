@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.errors import ConfigError, PartNotFound
 from assemblyopt.geometry import Mat4, pose_from_json
 from assemblyopt.io import write_text_atomic
-from assemblyopt.plan import PlanFolder, timeline
+from assemblyopt.plan import Frame, PlanFolder, timeline
 
 ROOT = "assemblyopt"
 COLOURS = {
@@ -166,9 +167,11 @@ def plan_scene(
     fps: float = 10.0,
     paths: bool = False,
     grasps_of: str | None = None,
+    frames: Sequence[Frame] | None = None,
 ) -> Scene:
     """The scene and animation of a plan folder (built from the plan's files alone), or of
-    one already read (:class:`PlanFolder`).
+    one already read (:class:`PlanFolder`). ``frames`` replaces the plan's own timeline
+    (e.g. a simulation's recorded poses, at ``fps``).
 
     ``paths`` adds each part's disassembly path (its centroid, as a line); ``grasps_of``
     adds the grasp candidates of one part from ``out/grasps.json`` at its assembled pose
@@ -206,10 +209,9 @@ def plan_scene(
     # the animation: both arms and every part at fps over the whole plan
     anim = Animation(default_framerate=fps)
     end_t = max((tr["t"][-1] for tr in plan["trajectories"]), default=0.0)
-    frames = [
-        (f.t, f.q, f.aperture, f.poses, f.states)
-        for f in timeline(plan, robots, np.arange(0.0, end_t + 1e-9, 1.0 / fps))
-    ]
+    if frames is None:
+        frames = timeline(plan, robots, np.arange(0.0, end_t + 1e-9, 1.0 / fps))
+    frames = [(f.t, f.q, f.aperture, f.poses, f.states) for f in frames]
     for k, (_, qk, apk, posek, statek) in enumerate(frames):
         for role, robot in robots.items():
             P = robot.geometry_placements(qk[role], apk[role])
@@ -292,10 +294,16 @@ class _Anchor:
     path: MPath
 
 
-def write_viewer(plan: PlanFolder | Path | str, fps: float = 10.0) -> Path:
-    """Write ``viewer.html`` into the plan folder (atomic) and return its path."""
+def write_viewer(
+    plan: PlanFolder | Path | str,
+    fps: float = 10.0,
+    frames: Sequence[Frame] | None = None,
+    name: str = "viewer.html",
+) -> Path:
+    """Write ``name`` (default ``viewer.html``) into the plan folder (atomic) and return
+    its path; ``frames``: another timeline to show (a simulation's)."""
     folder = PlanFolder.of(plan)
-    scene = plan_scene(folder, fps)
-    target = folder.out / "viewer.html"
+    scene = plan_scene(folder, fps, frames=frames)
+    target = folder.out / name
     write_text_atomic(target, scene.static_html())
     return target

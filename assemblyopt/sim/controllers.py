@@ -1,0 +1,68 @@
+"""Controllers that turn the plan into actuator commands at the physics rate.
+
+A controller is a class with ``name`` and ``apply(k, data)``: it writes ``data.ctrl`` for
+physics step ``k``. Register new ones (a learned insertion policy, a task-space
+impedance law) in :data:`CONTROLLERS`; ``assemblyopt simulate --controller NAME`` picks
+one by name.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import mujoco
+import numpy as np
+
+from assemblyopt.errors import UnknownController
+from assemblyopt.sim.reference import PlanReference
+from assemblyopt.sim.scene import SimScene
+
+
+class Controller(Protocol):
+    name: str
+
+    def apply(self, k: int, data: mujoco.MjData) -> None: ...
+
+
+class OpenLoopTracking:
+    """Joint servo tracking of the planned (t, q), insertions included, with velocity
+    and acceleration feed-forward (the method's "open-loop tracking" baseline). A servo
+    target of q + (kv/kp)·q̇ makes the actuator force kp·(q_ref − q) + kv·(q̇_ref − q̇);
+    the inertial torque M(q)·q̈_ref is applied on top (gravity is compensated).
+
+    The fingers follow the planned aperture, and squeeze with the rated force while
+    gripping (a target far enough inside the planned width that the force limit binds).
+    """
+
+    name = "open-loop"
+
+    def __init__(self, scene: SimScene, reference: PlanReference):
+        self.scene = scene
+        self.ref = reference
+        k = scene.config.finger_stiffness_n_m
+        self._squeeze = {r: 1.5 * a.finger_max_force_n / k for r, a in scene.arms.items()}
+        self._lead = {role: arm.kv / arm.kp for role, arm in scene.arms.items()}
+        self._qdd = np.zeros(scene.model.nv)
+        self._tau = np.zeros(scene.model.nv)
+
+    def apply(self, k: int, data: mujoco.MjData) -> None:
+        self._qdd[:] = 0.0
+        for role, arm in self.scene.arms.items():
+            r = self.ref.arms[role]
+            data.ctrl[arm.actuators] = r.q[k] + self._lead[role] * r.qd[k]
+            self._qdd[arm.qvel] = r.qdd[k]
+            half = r.aperture[k] / 2.0
+            data.ctrl[arm.finger_actuators] = half - self._squeeze[role] if r.squeeze[k] else half
+        mujoco.mj_mulM(self.scene.model, data, self._tau, self._qdd)
+        for arm in self.scene.arms.values():
+            data.qfrc_applied[arm.qvel] = self._tau[arm.qvel]
+
+
+CONTROLLERS: dict[str, type] = {OpenLoopTracking.name: OpenLoopTracking}
+
+
+def make_controller(name: str, scene: SimScene, reference: PlanReference) -> Controller:
+    """The registered controller ``name`` for a scene and plan."""
+    if name not in CONTROLLERS:
+        raise UnknownController(name, CONTROLLERS)
+    return CONTROLLERS[name](scene, reference)

@@ -1,0 +1,151 @@
+"""Convex decomposition of part meshes for the physics scene (CoACD), cached by digest.
+
+MuJoCo collides meshes as their convex hulls, so a part with a hole must be split into
+convex pieces for the hole to exist in simulation. :func:`convex_pieces` runs ``coacd``
+once per (mesh, settings) and keeps the pieces in the user cache folder
+(``$ASSEMBLYOPT_CACHE``, else ``$XDG_CACHE_HOME/assemblyopt``, else
+``~/.cache/assemblyopt``), under ``coacd/<digest>.npz``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import time
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+from assemblyopt.io import write_bytes_atomic
+
+
+def cache_dir() -> Path:
+    """The user cache folder of assemblyopt (created on first write)."""
+    env = os.environ.get("ASSEMBLYOPT_CACHE")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "assemblyopt"
+
+
+@dataclass(frozen=True)
+class DecompositionConfig:
+    """CoACD settings (see the coacd README). ``threshold`` is the largest concavity a
+    piece may keep, relative to the bounding-box diagonal of what is decomposed."""
+
+    threshold: float = 0.02
+    #: the part is first cut into cells of at most this edge (m), each decomposed on its
+    #: own: CoACD's threshold is relative to the size of what it decomposes, so a long
+    #: part would otherwise keep concavities (filled holes) of its length × threshold
+    cell_m: float = 0.05
+    max_hulls: int = -1
+    preprocess_resolution: int = 50
+    max_hull_vertices: int = 64
+    #: CoACD's manifold preprocessing remeshes on a voxel grid: off for watertight parts
+    #: (the domain guarantees it), so that holes are not first blurred by the voxels
+    preprocess: str = "off"
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ConvexPieces:
+    """A mesh as convex pieces (vertices (n, 3) m, faces (m, 3)), in the mesh's frame."""
+
+    pieces: tuple[tuple[NDArray[np.float64], NDArray[np.int32]], ...]
+    digest: str
+    #: seconds CoACD took when the pieces were made (0 if the pieces predate timing)
+    seconds: float
+    cached: bool
+
+    def __len__(self) -> int:
+        return len(self.pieces)
+
+    def meshes(self) -> list[trimesh.Trimesh]:
+        return [trimesh.Trimesh(V, F, process=False) for V, F in self.pieces]
+
+
+def _cells(mesh: trimesh.Trimesh, cell_m: float) -> list[tuple[NDArray, NDArray]]:
+    """The mesh cut into the cells of a grid over its bounds (edges ≤ ``cell_m``),
+    each cell's piece as a closed mesh (manifold3d booleans)."""
+    import manifold3d as mf
+
+    V = np.asarray(mesh.vertices, np.float64)
+    F = np.asarray(mesh.faces, np.uint32)
+    solid = mf.Manifold(mf.Mesh(vert_properties=V.astype(np.float32), tri_verts=F))
+    if solid.status() != mf.Error.NoError or solid.is_empty():
+        return [(V, F.astype(np.int32))]  # not a manifold to cut: decompose it whole
+    lo, hi = mesh.bounds
+    n = np.maximum(np.ceil((hi - lo) / cell_m - 1e-9).astype(int), 1)
+    edges = [np.linspace(lo[k] - 1e-4, hi[k] + 1e-4, n[k] + 1) for k in range(3)]
+    out = []
+    for i in range(n[0]):
+        for j in range(n[1]):
+            for k in range(n[2]):
+                a = np.array([edges[0][i], edges[1][j], edges[2][k]])
+                b = np.array([edges[0][i + 1], edges[1][j + 1], edges[2][k + 1]])
+                box = mf.Manifold.cube((b - a).tolist()).translate(a.tolist())
+                piece = (solid ^ box).to_mesh()
+                if len(piece.tri_verts) == 0:
+                    continue
+                out.append(
+                    (np.asarray(piece.vert_properties[:, :3], float), np.asarray(piece.tri_verts))
+                )
+    return out
+
+
+def mesh_digest(mesh: trimesh.Trimesh, config: DecompositionConfig) -> str:
+    """Digest of the mesh's geometry (to 0.1 µm), the settings and the coacd version."""
+    h = hashlib.sha256()
+    h.update(np.round(np.asarray(mesh.vertices, float), 7).tobytes())
+    h.update(np.asarray(mesh.faces, np.int64).tobytes())
+    h.update(repr(config).encode())
+    h.update(version("coacd").encode())
+    return h.hexdigest()[:32]
+
+
+def convex_pieces(mesh: trimesh.Trimesh, config: DecompositionConfig | None = None) -> ConvexPieces:
+    """The convex pieces of ``mesh`` (metres), from the cache or made by CoACD now."""
+    config = config or DecompositionConfig()
+    digest = mesh_digest(mesh, config)
+    path = cache_dir() / "coacd" / f"{digest}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            n = int(z["count"])
+            pieces = tuple((z[f"v{i}"], z[f"f{i}"]) for i in range(n))
+            return ConvexPieces(pieces, digest, float(z["seconds"]), cached=True)
+    import coacd
+
+    coacd.set_log_level("error")
+    start = time.perf_counter()
+    raw = []
+    for V, F in _cells(mesh, config.cell_m):
+        raw += coacd.run_coacd(
+            coacd.Mesh(V, F),
+            threshold=config.threshold,
+            max_convex_hull=config.max_hulls,
+            resolution=2000,
+            preprocess_mode=config.preprocess,
+            preprocess_resolution=config.preprocess_resolution,
+            max_ch_vertex=config.max_hull_vertices,
+            seed=config.seed,
+        )
+    seconds = time.perf_counter() - start
+    pieces = []
+    for V, F in raw:
+        hull = trimesh.Trimesh(np.asarray(V, float), np.asarray(F, np.int64)).convex_hull
+        if hull.volume <= 0.0 or len(hull.vertices) < 4:
+            continue  # a flat sliver: no volume to collide with
+        pieces.append((np.asarray(hull.vertices, float), np.asarray(hull.faces, np.int32)))
+    # a stable order whatever order CoACD returns them in: by centroid
+    pieces.sort(key=lambda p: tuple(np.round(p[0].mean(axis=0), 6)))
+    buf = io.BytesIO()
+    arrays = {f"v{i}": V for i, (V, _) in enumerate(pieces)}
+    arrays |= {f"f{i}": F for i, (_, F) in enumerate(pieces)}
+    np.savez_compressed(buf, count=len(pieces), seconds=seconds, **arrays)
+    write_bytes_atomic(path, buf.getvalue())
+    return ConvexPieces(tuple(pieces), digest, seconds, cached=False)

@@ -1,0 +1,530 @@
+"""The physics scene of a plan: both arms, the parts, the fixture and the table in MuJoCo.
+
+Robots are built body by body from the Pinocchio model of the plan's own URDFs (the same
+model the planner and validator use): joint placements, axes, limits, inertias and the
+collision geometry, so MuJoCo's kinematics equal Pinocchio's by construction (a test
+checks the TCP to 1e-6 m). MuJoCo's own URDF compiler is not used because the preset
+URDFs name ``package://`` meshes in formats it does not read, and a generic gripper
+(UR, xArm) exists only in the project's Pinocchio model.
+
+Arms follow position servos (stiffness and damping per joint, torques within the URDF's
+effort limits) with gravity compensated; each finger is a force-limited servo (the
+gripper's rated grip force) and the two fingers are coupled like the real mimic joint.
+Parts are free bodies made of convex pieces (:mod:`assemblyopt.sim.decompose`) with the
+domain's mass properties; the fixture is a height field of its top surface (a pickup
+mould is carved from above, so its surface is one height per point, and a height field
+keeps every cavity exactly, where a convex decomposition would fill the shallow ones).
+
+Contacts: parts touch everything; the table and fixture touch parts and hands; an arm
+touches parts and the other arm; an arm does not touch itself (the plan is
+self-collision free and the validator checks it) nor the table it stands on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import trimesh
+from numpy.typing import NDArray
+from scipy.ndimage import grey_erosion
+from scipy.spatial.transform import Rotation
+
+from assemblyopt.assembly import Assembly, MassProperties
+from assemblyopt.coal_utils import bvh_triangles
+from assemblyopt.geometry import Mat4
+from assemblyopt.robots import Robot
+from assemblyopt.sim.decompose import ConvexPieces
+
+# contact groups: a pair collides iff (ct1 & ca2) | (ct2 & ca1)
+_ENV, _PART = 1, 2
+_ARM = {"assemble": 4, "hold": 8}
+_HAND = {"assemble": 16, "hold": 32}
+
+
+def _affinity(bit: int) -> int:
+    other = {"assemble": "hold", "hold": "assemble"}
+    if bit == _ENV:
+        return _PART | _HAND["assemble"] | _HAND["hold"]
+    if bit == _PART:
+        return 63
+    for role, b in _ARM.items():
+        if bit == b:
+            return _PART | _ARM[other[role]] | _HAND[other[role]]
+    for role, b in _HAND.items():
+        if bit == b:
+            return _ENV | _PART | _ARM[other[role]] | _HAND[other[role]]
+    raise ValueError(bit)
+
+
+def wxyz(R: NDArray) -> NDArray:
+    """Quaternion (w, x, y, z) of a rotation matrix."""
+    x, y, z, w = Rotation.from_matrix(np.asarray(R, float)).as_quat()
+    return np.array([w, x, y, z])
+
+
+def pose_of(pos: NDArray, quat_wxyz: NDArray) -> Mat4:
+    """4×4 pose from a position and a (w, x, y, z) quaternion."""
+    T = np.eye(4)
+    w, x, y, z = quat_wxyz
+    T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    T[:3, 3] = pos
+    return T
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Simulation settings (SI units). Friction coefficients as in the method's
+    simulation (arm 1.0, parts 0.5, table 0.3); servo gains follow the effort limits."""
+
+    timestep_s: float = 0.002
+    friction_finger: float = 1.0
+    friction_part: float = 0.5
+    friction_table: float = 0.3
+    #: joint stiffness = effort limit / this error (N·m/rad): full torque at 10 mrad
+    servo_full_torque_error_rad: float = 0.01
+    #: joint damping ratio: kv = 2ζ√(kp·M_jj), M at the robot's rest configuration
+    servo_damping_ratio: float = 1.0
+    joint_armature: float = 0.1
+    joint_damping: float = 1.0
+    finger_stiffness_n_m: float = 2000.0
+    finger_damping_n_s_m: float = 100.0
+    finger_armature_kg: float = 0.5
+    #: height-field cell size of the fixture (m)
+    fixture_cell_m: float = 0.001
+    #: contact solver softness (time constant s, damping ratio): stiffer than MuJoCo's
+    #: default 0.02 s so that a 70 N grip sinks well under a millimetre
+    contact_solref: tuple[float, float] = (0.005, 1.0)
+    #: constraint impedance (dmin, dmax, width m, midpoint, power): close to 1, contacts
+    #: and friction are hard (a frictional grip creeps less)
+    contact_solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
+    #: elliptic friction cones and impratio > 1 keep a frictional grip from creeping
+    impratio: float = 10.0
+    solver_iterations: int = 100
+    #: MuJoCo's no-slip pass after the main solver: keeps a grip from creeping
+    noslip_iterations: int = 0
+
+
+@dataclass
+class ArmHandles:
+    """Indices of one arm in the compiled model."""
+
+    role: str
+    qpos: NDArray[np.int64]
+    qvel: NDArray[np.int64]
+    actuators: NDArray[np.int64]
+    finger_qpos: NDArray[np.int64]
+    finger_actuators: NDArray[np.int64]
+    tcp_site: int
+    #: geom ids of the fingers (their contacts with a part are the grip)
+    finger_geoms: frozenset[int]
+    hand_geoms: frozenset[int]
+    kp: NDArray[np.float64]
+    kv: NDArray[np.float64]
+    finger_max_force_n: float
+
+
+@dataclass
+class PartHandles:
+    body: int
+    qpos: int  # first of the 7 free-joint coordinates
+    qvel: int
+    geoms: frozenset[int]
+
+
+@dataclass
+class SimScene:
+    """A compiled MuJoCo model of a plan and where everything is in it."""
+
+    model: mujoco.MjModel
+    arms: dict[str, ArmHandles]
+    parts: dict[str, PartHandles]
+    pieces: dict[str, int]
+    fixture_geom: int | None
+    config: PhysicsConfig
+    extras: dict = field(default_factory=dict)
+
+    def new_data(self) -> mujoco.MjData:
+        return mujoco.MjData(self.model)
+
+    def part_pose(self, data: mujoco.MjData, part: str) -> Mat4:
+        h = self.parts[part]
+        return pose_of(data.qpos[h.qpos : h.qpos + 3], data.qpos[h.qpos + 3 : h.qpos + 7])
+
+    def set_part_pose(self, data: mujoco.MjData, part: str, T: Mat4) -> None:
+        h = self.parts[part]
+        data.qpos[h.qpos : h.qpos + 3] = T[:3, 3]
+        data.qpos[h.qpos + 3 : h.qpos + 7] = wxyz(T[:3, :3])
+        data.qvel[h.qvel : h.qvel + 6] = 0.0
+
+    def tcp_pose(self, data: mujoco.MjData, role: str) -> Mat4:
+        s = self.arms[role].tcp_site
+        T = np.eye(4)
+        T[:3, :3] = data.site_xmat[s].reshape(3, 3)
+        T[:3, 3] = data.site_xpos[s]
+        return T
+
+    def aperture(self, data: mujoco.MjData, role: str) -> float:
+        return float(data.qpos[self.arms[role].finger_qpos].sum())
+
+
+def _body_inertia(body: mujoco.MjsBody, mass: float, com: NDArray, inertia: NDArray) -> None:
+    body.explicitinertial = True
+    body.mass = max(float(mass), 1e-3)
+    body.ipos = np.asarray(com, float)
+    J = np.asarray(inertia, float)
+    floor = 1e-7
+    body.fullinertia = [
+        max(J[0, 0], floor),
+        max(J[1, 1], floor),
+        max(J[2, 2], floor),
+        J[0, 1],
+        J[0, 2],
+        J[1, 2],
+    ]
+
+
+def _add_mesh_geom(
+    spec: mujoco.MjSpec,
+    body: mujoco.MjsBody,
+    name: str,
+    V: NDArray,
+    F: NDArray,
+    T: Mat4 | None = None,
+) -> mujoco.MjsGeom:
+    mesh = spec.add_mesh()
+    mesh.name = name
+    mesh.uservert = np.asarray(V, float).ravel().tolist()
+    mesh.userface = np.asarray(F, np.int32).ravel().tolist()
+    mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    geom = body.add_geom()
+    geom.name = name
+    geom.type = mujoco.mjtGeom.mjGEOM_MESH
+    geom.meshname = name
+    if T is not None:
+        geom.pos = T[:3, 3]
+        geom.quat = wxyz(T[:3, :3])
+    return geom
+
+
+def _set_group(geom: mujoco.MjsGeom, bit: int, friction: float, condim: int = 3) -> None:
+    geom.contype = bit
+    geom.conaffinity = _affinity(bit)
+    geom.friction = [friction, 0.005, 0.0001]
+    geom.condim = condim
+    geom.mass = 0.0
+    geom.density = 0.0
+
+
+def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig) -> dict:
+    model = robot.model
+    g = robot.spec.gripper
+    arm_joints = set(robot.spec.arm_joints)
+    bodies: dict[int, mujoco.MjsBody] = {0: spec.worldbody}
+    joint_names: dict[int, str] = {}
+    for j in range(1, model.njoints):
+        M = model.jointPlacements[j]
+        body = bodies[model.parents[j]].add_body()
+        body.name = f"{role}/{model.names[j]}"
+        body.pos = M.translation
+        body.quat = wxyz(M.rotation)
+        Y = model.inertias[j]
+        _body_inertia(body, Y.mass, Y.lever, Y.inertia)
+        body.gravcomp = 1.0
+        jm = model.joints[j]
+        jd = jm.createData()
+        jm.calc(jd, pin.neutral(model)[model.idx_qs[j] : model.idx_qs[j] + jm.nq])
+        S = np.asarray(jd.S).reshape(6, -1)[:, 0]
+        joint = body.add_joint()
+        joint.name = f"{role}/{model.names[j]}"
+        if np.linalg.norm(S[3:]) > 1e-9:
+            joint.type = mujoco.mjtJoint.mjJNT_HINGE
+            joint.axis = S[3:] / np.linalg.norm(S[3:])
+        else:
+            joint.type = mujoco.mjtJoint.mjJNT_SLIDE
+            joint.axis = S[:3] / np.linalg.norm(S[:3])
+        iq = model.idx_qs[j]
+        lo, hi = float(model.lowerPositionLimit[iq]), float(model.upperPositionLimit[iq])
+        if jm.nq == 1 and np.isfinite(lo) and np.isfinite(hi) and hi - lo < 1e3:
+            joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+            joint.range = [lo, hi]
+        finger = model.names[j] in g.finger_joints
+        joint.armature = cfg.finger_armature_kg if finger else cfg.joint_armature
+        joint.damping = [0.0 if finger else cfg.joint_damping, 0.0, 0.0]
+        bodies[j] = body
+        joint_names[j] = joint.name
+        if model.names[j] not in arm_joints and not finger:
+            raise ValueError(f"joint {model.names[j]} is neither an arm nor a finger joint")
+
+    arm_bit, hand_bit = _ARM[role], _HAND[role]
+    finger_geom_names, hand_geom_names = [], []
+    for k, obj in enumerate(robot.geometry.geometryObjects):
+        body = bodies[obj.parentJoint]
+        name = f"{role}/geom{k}_{obj.name}"
+        T = obj.placement.homogeneous
+        geo = obj.geometry
+        kind = type(geo).__name__
+        if kind == "Box":
+            geom = body.add_geom()
+            geom.name = name
+            geom.type = mujoco.mjtGeom.mjGEOM_BOX
+            geom.size = np.asarray(geo.halfSide, float)
+            geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+        elif kind == "Sphere":
+            geom = body.add_geom()
+            geom.name = name
+            geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
+            geom.size = [geo.radius, 0, 0]
+            geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+        elif kind in ("Cylinder", "Capsule"):
+            geom = body.add_geom()
+            geom.name = name
+            geom.type = (
+                mujoco.mjtGeom.mjGEOM_CYLINDER
+                if kind == "Cylinder"
+                else mujoco.mjtGeom.mjGEOM_CAPSULE
+            )
+            geom.size = [geo.radius, geo.halfLength, 0]
+            geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+        else:
+            V, F = bvh_triangles(geo)
+            geom = _add_mesh_geom(spec, body, name, V, F, T)
+        cls_ = robot.body_classes[k]
+        if cls_ == "finger":
+            _set_group(geom, hand_bit, cfg.friction_finger, condim=4)
+            finger_geom_names.append(name)
+        elif cls_ == "hand":
+            _set_group(geom, hand_bit, cfg.friction_finger)
+            hand_geom_names.append(name)
+        else:
+            _set_group(geom, arm_bit, cfg.friction_finger)
+
+    # the TCP as a site
+    fid = model.getFrameId(g.tcp_frame)
+    frame = model.frames[fid]
+    site = bodies[frame.parentJoint].add_site()
+    site.name = f"{role}/tcp"
+    site.pos = frame.placement.translation
+    site.quat = wxyz(frame.placement.rotation)
+
+    # servos: arm joints (position, velocity feed-forward through the target), fingers
+    kp: list[float] = []
+    for name in robot.spec.arm_joints:
+        j = model.getJointId(name)
+        effort = float(model.effortLimit[model.idx_vs[j]])
+        k = effort / cfg.servo_full_torque_error_rad
+        act = spec.add_actuator()
+        act.name = f"{role}/servo/{name}"
+        act.target = joint_names[j]
+        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+        act.gainprm = [k] + [0.0] * 9
+        act.biasprm = [0.0, -k, 0.0] + [0.0] * 7  # damping set once compiled
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [-effort, effort]
+        kp.append(k)
+    for name in g.finger_joints:
+        j = model.getJointId(name)
+        act = spec.add_actuator()
+        act.name = f"{role}/finger/{name}"
+        act.target = joint_names[j]
+        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+        act.gainprm = [cfg.finger_stiffness_n_m] + [0.0] * 9
+        act.biasprm = [0.0, -cfg.finger_stiffness_n_m, -cfg.finger_damping_n_s_m] + [0.0] * 7
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [-g.max_force_n, g.max_force_n]
+    # the fingers move together, as the real hand's mimic joint makes them
+    first = joint_names[model.getJointId(g.finger_joints[0])]
+    for name in g.finger_joints[1:]:
+        eq = spec.add_equality()
+        eq.type = mujoco.mjtEq.mjEQ_JOINT
+        eq.name1 = joint_names[model.getJointId(name)]
+        eq.name2 = first
+        eq.data = [0.0, 1.0, 0, 0, 0] + [0.0] * (len(eq.data) - 5)
+        eq.solref = [2 * cfg.timestep_s, 1.0]  # as stiff as the time step allows
+    return {
+        "joints": [joint_names[model.getJointId(n)] for n in robot.spec.arm_joints],
+        "fingers": [joint_names[model.getJointId(n)] for n in g.finger_joints],
+        "finger_geoms": finger_geom_names,
+        "hand_geoms": hand_geom_names,
+        "kp": np.array(kp),
+        "max_force": g.max_force_n,
+    }
+
+
+def fixture_heightfield(
+    mesh: trimesh.Trimesh, cell_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """Top-surface heights of a fixture mesh on a grid (rows along y), with a border of
+    zero height; returns (heights (nrow, ncol) m above z_min, centre xy, z_min)."""
+    lo, hi = mesh.bounds
+    nx = int(np.ceil((hi[0] - lo[0]) / cell_m)) + 3
+    ny = int(np.ceil((hi[1] - lo[1]) / cell_m)) + 3
+    cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
+    xs = cx + (np.arange(nx) - (nx - 1) / 2) * cell_m
+    ys = cy + (np.arange(ny) - (ny - 1) / 2) * cell_m
+    X, Y = np.meshgrid(xs, ys)
+    origins = np.c_[X.ravel(), Y.ravel(), np.full(X.size, hi[2] + 0.01)]
+    dirs = np.tile([0.0, 0.0, -1.0], (len(origins), 1))
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+    loc, idx, _ = caster.intersects_location(origins, dirs, multiple_hits=False)
+    H = np.zeros(X.size)
+    H[idx] = loc[:, 2] - lo[2]
+    # each cell at the lowest of its neighbours: a height field interpolates across a
+    # cell, which would slant a vertical cavity wall inwards; eroded, a cavity is at most
+    # one cell wider than the mould's and never narrower
+    H = grey_erosion(H.reshape(ny, nx), size=(3, 3))
+    H[0, :] = H[-1, :] = H[:, 0] = H[:, -1] = 0.0
+    return np.clip(H, 0.0, None), np.array([cx, cy]), float(lo[2])
+
+
+def build_scene(
+    robots: dict[str, Robot],
+    assembly: Assembly,
+    pieces: dict[str, ConvexPieces],
+    table_boxes: list[tuple[Mat4, NDArray]],
+    fixture: trimesh.Trimesh | None,
+    config: PhysicsConfig | None = None,
+    masses: dict[str, MassProperties] | None = None,
+    friction_scale: float = 1.0,
+) -> SimScene:
+    """Compile the scene. ``pieces``: per part its convex pieces (part frame);
+    ``table_boxes``: (centre pose, full size m); ``masses`` overrides the domain's mass
+    properties per part; ``friction_scale`` multiplies every friction coefficient."""
+    cfg = config or PhysicsConfig()
+    spec = mujoco.MjSpec()
+    spec.modelname = f"assemblyopt_{assembly.name}"
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    spec.compiler.autolimits = True
+    spec.compiler.degree = False  # joint ranges in radians
+    opt = spec.option
+    opt.timestep = cfg.timestep_s
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.impratio = cfg.impratio
+    opt.iterations = cfg.solver_iterations
+    opt.noslip_iterations = cfg.noslip_iterations
+    opt.enableflags |= mujoco.mjtEnableBit.mjENBL_OVERRIDE
+    opt.o_solref = list(cfg.contact_solref)
+    opt.o_solimp = list(cfg.contact_solimp)
+    opt.o_margin = 0.0
+    spec.nconmax = 2000
+    spec.njmax = 6000
+
+    for k, (T, size) in enumerate(table_boxes):
+        geom = spec.worldbody.add_geom()
+        geom.name = f"table{k}"
+        geom.type = mujoco.mjtGeom.mjGEOM_BOX
+        geom.size = np.asarray(size, float) / 2
+        geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+        _set_group(geom, _ENV, cfg.friction_table * friction_scale)
+    fixture_name = None
+    if fixture is not None:
+        H, centre, z0 = fixture_heightfield(fixture, cfg.fixture_cell_m)
+        ny, nx = H.shape
+        hf = spec.add_hfield()
+        hf.name = "fixture"
+        hf.nrow, hf.ncol = ny, nx
+        top = max(float(H.max()), 1e-4)
+        hf.size = [(nx - 1) * cfg.fixture_cell_m / 2, (ny - 1) * cfg.fixture_cell_m / 2, top, 0.005]
+        hf.userdata = (H / top).ravel().tolist()
+        geom = spec.worldbody.add_geom()
+        geom.name = fixture_name = "fixture"
+        geom.type = mujoco.mjtGeom.mjGEOM_HFIELD
+        geom.hfieldname = "fixture"
+        geom.pos = [centre[0], centre[1], z0]
+        _set_group(geom, _ENV, cfg.friction_table * friction_scale)
+
+    handles = {role: _add_robot(spec, role, r, cfg) for role, r in robots.items()}
+    if friction_scale != 1.0:
+        for geom in spec.geoms:
+            if geom.name.startswith(tuple(robots)):
+                geom.friction = [geom.friction[0] * friction_scale, *geom.friction[1:]]
+
+    part_geoms: dict[str, list[str]] = {}
+    for pid in assembly.part_ids:
+        mass = (masses or {}).get(pid, assembly.part(pid).mass)
+        body = spec.worldbody.add_body()
+        body.name = f"part/{pid}"
+        _body_inertia(body, mass.mass_kg, mass.com_m, mass.inertia_kg_m2)
+        fj = body.add_freejoint()
+        fj.name = f"part/{pid}"
+        names = []
+        for k, (V, F) in enumerate(pieces[pid].pieces):
+            name = f"part/{pid}/{k}"
+            geom = _add_mesh_geom(spec, body, name, V, F)
+            _set_group(geom, _PART, cfg.friction_part * friction_scale)
+            names.append(name)
+        part_geoms[pid] = names
+
+    model = spec.compile()
+    # servo damping: critical for each joint's own inertia at the rest configuration
+    data = mujoco.MjData(model)
+    kv_of: dict[str, NDArray] = {}
+    for role, h in handles.items():
+        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["joints"]]
+        data.qpos[[model.jnt_qposadr[j] for j in jids]] = robots[role].rest_q
+    mujoco.mj_forward(model, data)
+    M = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, M)
+    for role, h in handles.items():
+        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["joints"]]
+        dofs = [model.jnt_dofadr[j] for j in jids]
+        kv = 2.0 * cfg.servo_damping_ratio * np.sqrt(h["kp"] * np.diag(M)[dofs])
+        for n, d in zip(robots[role].spec.arm_joints, kv, strict=True):
+            a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{role}/servo/{n}")
+            model.actuator_biasprm[a, 2] = -d
+        kv_of[role] = kv
+
+    def gid(name: str) -> int:
+        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+    arms = {}
+    for role, h in handles.items():
+        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["joints"]]
+        fids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["fingers"]]
+        act = [
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{role}/servo/{n}")
+            for n in robots[role].spec.arm_joints
+        ]
+        fact = [
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{role}/finger/{n}")
+            for n in robots[role].spec.gripper.finger_joints
+        ]
+        arms[role] = ArmHandles(
+            role=role,
+            qpos=np.array([model.jnt_qposadr[j] for j in jids]),
+            qvel=np.array([model.jnt_dofadr[j] for j in jids]),
+            actuators=np.array(act),
+            finger_qpos=np.array([model.jnt_qposadr[j] for j in fids]),
+            finger_actuators=np.array(fact),
+            tcp_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{role}/tcp"),
+            finger_geoms=frozenset(gid(n) for n in h["finger_geoms"]),
+            hand_geoms=frozenset(gid(n) for n in h["hand_geoms"]),
+            kp=h["kp"],
+            kv=kv_of[role],
+            finger_max_force_n=float(h["max_force"]),
+        )
+    parts = {}
+    for pid, names in part_geoms.items():
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"part/{pid}")
+        j = model.body_jntadr[b]
+        parts[pid] = PartHandles(
+            body=b,
+            qpos=int(model.jnt_qposadr[j]),
+            qvel=int(model.jnt_dofadr[j]),
+            geoms=frozenset(gid(n) for n in names),
+        )
+    return SimScene(
+        model=model,
+        arms=arms,
+        parts=parts,
+        pieces={p: len(c) for p, c in pieces.items()},
+        fixture_geom=None if fixture_name is None else gid(fixture_name),
+        config=cfg,
+    )
