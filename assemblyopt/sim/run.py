@@ -18,6 +18,7 @@ a separate record (``sim_stats.json``) so that ``sim.json`` is byte-identical ac
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -30,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from assemblyopt.assembly import MassProperties
+from assemblyopt.assembly import Assembly, MassProperties
 from assemblyopt.errors import ConfigError, UnknownController
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
 from assemblyopt.io import write_json_atomic
@@ -578,7 +579,10 @@ def simulate_plan(
     cfg.pop("jobs")
     sim = {
         "format": SIM_FORMAT,
-        "plan": str(Path(out).resolve().name),
+        "plan": {
+            "assembly": folder.plan["assembly"]["name"],
+            "plan_json_sha256": hashlib.sha256((Path(out) / "plan.json").read_bytes()).hexdigest(),
+        },
         "config": cfg,
         "model": {
             "timestep_s": config.physics.timestep_s,
@@ -634,3 +638,30 @@ def write_simulation(
     frames = recorded_frames(folder, result.keep["recording"])
     write_viewer(folder, frames=frames, name="sim.html")
     return result
+
+
+def settle(
+    assembly: Assembly,
+    present: list[str],
+    seconds: float = 1.5,
+    physics: PhysicsConfig | None = None,
+    decomposition: DecompositionConfig | None = None,
+) -> dict[str, tuple[float, float]]:
+    """Let the parts ``present`` go at their assembled poses on a table (top at z = 0 in
+    the assembly's frame) with no arm; per part, how far it moved in ``seconds``: (m at
+    its centre of mass, rad). The physics' answer to "does this sub-assembly stand?"."""
+    decomposition = decomposition or DecompositionConfig()
+    pieces = {p: convex_pieces(assembly.part(p).mesh, decomposition) for p in present}
+    lo, hi = assembly.bounds_m
+    size = np.r_[(hi - lo)[:2] + 1.0, 0.05]
+    table = (make_pose(translation=(*((lo + hi) / 2)[:2], -0.025)), size)
+    scene = build_scene({}, assembly, pieces, [table], None, physics, parts=present)
+    data = scene.new_data()
+    for p in present:
+        scene.set_part_pose(data, p, np.eye(4))
+    for _ in range(round(seconds / scene.model.opt.timestep)):
+        mujoco.mj_step(scene.model, data)
+    return {
+        p: _pose_error(scene.part_pose(data, p), np.eye(4), assembly.part(p).mass.com_m)
+        for p in present
+    }

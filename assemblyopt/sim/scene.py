@@ -385,20 +385,22 @@ def fixture_heightfield(
 
 def build_scene(
     robots: dict[str, Robot],
-    assembly: Assembly,
+    assembly: Assembly | None,
     pieces: dict[str, ConvexPieces],
     table_boxes: list[tuple[Mat4, NDArray]],
     fixture: trimesh.Trimesh | None,
     config: PhysicsConfig | None = None,
     masses: dict[str, MassProperties] | None = None,
     friction_scale: float = 1.0,
+    parts: list[str] | None = None,
 ) -> SimScene:
     """Compile the scene. ``pieces``: per part its convex pieces (part frame);
     ``table_boxes``: (centre pose, full size m); ``masses`` overrides the domain's mass
-    properties per part; ``friction_scale`` multiplies every friction coefficient."""
+    properties per part; ``friction_scale`` multiplies every friction coefficient;
+    ``parts``: the parts in the scene (default all)."""
     cfg = config or PhysicsConfig()
     spec = mujoco.MjSpec()
-    spec.modelname = f"assemblyopt_{assembly.name}"
+    spec.modelname = f"assemblyopt_{assembly.name if assembly is not None else 'robots'}"
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
     spec.compiler.autolimits = True
     spec.compiler.degree = False  # joint ranges in radians
@@ -447,7 +449,10 @@ def build_scene(
                 geom.friction = [geom.friction[0] * friction_scale, *geom.friction[1:]]
 
     part_geoms: dict[str, list[str]] = {}
-    for pid in assembly.part_ids:
+    if parts is None:
+        parts = [] if assembly is None else assembly.part_ids
+    for pid in parts:
+        assert assembly is not None
         mass = (masses or {}).get(pid, assembly.part(pid).mass)
         body = spec.worldbody.add_body()
         body.name = f"part/{pid}"

@@ -1,0 +1,180 @@
+"""Physics execution (MuJoCo): the model against Pinocchio, the decomposition against the
+CAD, stability against the stability program, and a whole plan executed."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import jsonschema
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+
+from assemblyopt.assembly import Assembly
+from assemblyopt.formulations.stability import StabilityData
+from assemblyopt.geometry import make_pose
+from assemblyopt.sim.decompose import DecompositionConfig, convex_pieces
+from assemblyopt.sim.run import SimConfig, settle, write_simulation
+from assemblyopt.sim.scene import build_scene
+from assemblyopt.solvers.stability import StabilitySolver
+
+SCHEMA = Path(__file__).parents[1] / "assemblyopt" / "schemas" / "sim.schema.json"
+
+
+def test_mujoco_tcp_matches_pinocchio_on_every_preset_arm(any_workcell):
+    robots = {role: any_workcell.robot(role) for role in ("assemble", "hold")}
+    scene = build_scene(robots, None, {}, [], None)
+    data = scene.new_data()
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for role, robot in robots.items():
+        for _ in range(25):
+            q = robot.random_q(rng)
+            data.qpos[scene.arms[role].qpos] = q
+            mujoco.mj_kinematics(scene.model, data)
+            worst = max(worst, float(np.abs(scene.tcp_pose(data, role) - robot.fk(q)).max()))
+    assert worst < 1e-6
+
+
+def test_decomposed_peg_fits_its_hole_and_a_shifted_one_does_not(peg_beam):
+    pieces = {p: convex_pieces(peg_beam.part(p).mesh) for p in ("beam", "peg_left")}
+    scene = build_scene({}, peg_beam, pieces, [], None, parts=["beam", "peg_left"])
+    data = scene.new_data()
+
+    def depth(dx: float) -> float:
+        scene.set_part_pose(data, "beam", np.eye(4))
+        scene.set_part_pose(data, "peg_left", make_pose(translation=(dx, 0.0, 0.0)))
+        mujoco.mj_forward(scene.model, data)
+        return max([-float(c.dist) for c in data.contact[: data.ncon]] + [0.0])
+
+    # the CAD has 0.2 mm of clearance and no interpenetration: the pieces keep the hole
+    assert depth(0.0) < 1e-4
+    # 1 mm sideways the peg is 0.8 mm into the hole's wall
+    assert 0.5e-3 < depth(1e-3) < 1.1e-3
+    assert len(pieces["beam"]) > 4  # the hole is not one convex hull
+
+
+def test_decomposition_is_cached_by_digest(tmp_path, monkeypatch):
+    monkeypatch.setenv("ASSEMBLYOPT_CACHE", str(tmp_path))
+    ring = trimesh.creation.annulus(r_min=0.01, r_max=0.02, height=0.01, sections=24)
+    cfg = DecompositionConfig(threshold=0.05)
+    first = convex_pieces(ring, cfg)
+    again = convex_pieces(ring, cfg)
+    assert not first.cached and again.cached and first.digest == again.digest
+    assert len(first) == len(again) >= 3
+    for (V1, F1), (V2, F2) in zip(first.pieces, again.pieces, strict=True):
+        assert np.array_equal(V1, V2) and np.array_equal(F1, F2)
+    assert list(tmp_path.glob("coacd/*.npz"))
+
+
+def _box(lo, hi):
+    lo, hi = np.asarray(lo, float) * 1e-3, np.asarray(hi, float) * 1e-3
+    return trimesh.creation.box(extents=hi - lo, transform=make_pose(translation=(lo + hi) / 2))
+
+
+def test_what_the_stability_program_calls_unstable_falls_and_stable_stands():
+    bridge = {
+        "post_a": _box((-70, -10, 0), (-50, 10, 40)),
+        "post_b": _box((50, -10, 0), (70, 10, 40)),
+        "beam": _box((-75, -10, 40), (75, 10, 50)),
+    }
+    asm = Assembly.from_meshes("bridge", bridge, source="test")
+    solver = StabilitySolver(StabilityData.from_assembly(asm))
+    both, one = ["post_a", "post_b", "beam"], ["post_a", "beam"]
+    assert solver.check(set(both)).stable and not solver.check(set(one)).stable
+    stands = settle(asm, both, seconds=1.0)
+    falls = settle(asm, one, seconds=1.0)
+    assert max(d for d, _ in stands.values()) < 0.5e-3
+    assert falls["beam"][0] > 0.01 and falls["beam"][1] > np.radians(10)
+
+
+def _shift_insertion(out: Path, step: int, offset_m: np.ndarray) -> None:
+    """Move the assembling arm's approach, insertion and release of ``step`` by
+    ``offset_m`` (world) at the TCP: ramped in over the last transfer, ramped out over
+    the retract (first-order IK, exact to micrometres for millimetres)."""
+    from assemblyopt.plan import robots_from_plan
+
+    plan = json.loads((out / "plan.json").read_text())
+    robot = robots_from_plan(plan)["assemble"]
+    mine = [
+        k
+        for k, tr in enumerate(plan["trajectories"])
+        if tr["arm"] == "assemble" and tr["step"] == step
+    ]
+    kinds = [plan["trajectories"][k]["kind"] for k in mine]
+    first = mine[max(i for i, kd in enumerate(kinds) if kd == "transfer")]
+    last = mine[max(i for i, kd in enumerate(kinds) if kd == "retract")]
+    for k in mine:
+        if not first <= k <= last:
+            continue
+        tr = plan["trajectories"][k]
+        Q = np.asarray(tr["q"], float)
+        n = len(Q)
+        ramp = np.ones(n)
+        if k == first:
+            ramp = np.linspace(0.0, 1.0, n)
+        elif k == last:
+            ramp = np.linspace(1.0, 0.0, n)
+        for i in range(n):
+            J = robot.frame_jacobian(Q[i])
+            dq = np.linalg.lstsq(J, np.r_[offset_m * ramp[i], 0.0, 0.0, 0.0], rcond=None)[0]
+            Q[i] = Q[i] + dq
+        tr["q"] = Q.tolist()
+    (out / "plan.json").write_text(json.dumps(plan))
+
+
+@pytest.fixture(scope="module")
+def simulated(planned: Path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim_peg_beam")
+    shutil.copytree(planned, out, dirs_exist_ok=True)
+    write_simulation(out, SimConfig(seed=0))
+    return out
+
+
+def test_simulated_plan_outputs(simulated: Path):
+    sim = json.loads((simulated / "sim.json").read_text())
+    jsonschema.validate(sim, json.loads(SCHEMA.read_text()))
+    steps = {s["part"]: s for s in sim["trials"][0]["steps"]}
+    # the posts go onto the table and the beam onto them within 1 mm and 2 degrees
+    for part in ("post_left", "post_right", "beam"):
+        s = steps[part]
+        assert s["success"], s["failure"]
+        assert s["slip_mm"] is not None and s["slip_mm"] < 1.0
+    # the stability program and the physics agree where the physics could tell
+    agree = sim["summary"]["stability_agreement"]
+    assert agree["stands_fell"] == 0 and agree["falls_stood"] == 0
+    stats = json.loads((simulated / "sim_stats.json").read_text())
+    assert stats["trials"][0]["real_time_factor"] > 0
+    page = (simulated / "sim.html").read_text()
+    assert "<html" in page.lower() and len(page) > 100_000
+
+
+def test_same_seed_same_sim_json(simulated: Path, tmp_path):
+    out = tmp_path / "again"
+    shutil.copytree(simulated, out)
+    (out / "sim.json").unlink()
+    write_simulation(out, SimConfig(seed=0))
+    assert (out / "sim.json").read_bytes() == (simulated / "sim.json").read_bytes()
+
+
+def test_an_insertion_shifted_3_mm_sideways_fails_that_step(simulated: Path, tmp_path):
+    out = tmp_path / "shifted"
+    shutil.copytree(simulated, out)
+    plan = json.loads((out / "plan.json").read_text())
+    beam_step = next(s for s, st in enumerate(plan["sequence"]["steps"]) if st["part"] == "beam")
+    _shift_insertion(out, beam_step, np.array([0.0, 0.003, 0.0]))
+    result = write_simulation(out, SimConfig(seed=0))
+    steps = {s["step"]: s for s in result.sim["trials"][0]["steps"]}
+    exact = {
+        s["step"]: s for s in json.loads((simulated / "sim.json").read_text())["trials"][0]["steps"]
+    }
+    assert exact[beam_step]["success"]
+    bad = steps[beam_step]
+    assert not bad["success"] and "beam" in bad["failure"]
+    assert 2.0 < bad["position_error_mm"] < 4.5
+    # the steps before it are untouched
+    for s in range(beam_step):
+        assert steps[s]["success"]
