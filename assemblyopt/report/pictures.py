@@ -8,6 +8,7 @@ sheet of all steps: the qualitative figure of the paper, from the plan's files a
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,7 @@ from numpy.typing import NDArray
 from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.geometry import pose_from_json
 from assemblyopt.io import write_bytes_atomic
-from assemblyopt.plan import PlanFolder, timeline
+from assemblyopt.plan import Frame, PlanFolder, timeline
 
 STATE_COLOURS = {
     "fixture": "#B0B0B0",
@@ -93,6 +94,46 @@ class _Canvas:
         ax.add_collection3d(poly)
 
 
+def _assembly_box(plan: dict[str, Any], part_meshes: dict[str, trimesh.Trimesh]) -> NDArray:
+    """World bounds (2, 3) of the assembled parts at their goal poses, 3 cm around."""
+    pts = []
+    for p, mesh in part_meshes.items():
+        T = pose_from_json(plan["assembly"]["parts"][p]["T_world_goal"])
+        pts.append(np.asarray(mesh.bounds) @ T[:3, :3].T + T[:3, 3])
+    b = np.concatenate(pts)
+    lo, hi = b.min(axis=0) - 0.03, b.max(axis=0) + 0.03
+    lo[2] = max(lo[2], -0.005)
+    return np.array([lo, hi])
+
+
+def _draw(
+    ax: Any,
+    canvas: _Canvas,
+    lo: NDArray,
+    hi: NDArray,
+    title: str,
+) -> None:
+    # the table as a fine grid over the view (one big quad would sort badly against parts)
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 13), np.linspace(lo[1], hi[1], 13))
+    grid = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    idx = np.arange(169).reshape(13, 13)
+    quads = np.c_[
+        idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    ]
+    table = _Canvas()
+    table.add(grid, np.r_[quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], "#E8DCC4")
+    both = _Canvas()
+    both.tris, both.rgba = canvas.tris + table.tris, canvas.rgba + table.rgba
+    both.draw(ax)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(hi - lo))
+    ax.view_init(elev=35, azim=-72)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=10)
+
+
 def render_frame(
     plan: dict[str, Any],
     out: Path,
@@ -103,11 +144,13 @@ def render_frame(
     part_meshes: dict[str, trimesh.Trimesh] | None = None,
     fixture: trimesh.Trimesh | None = None,
     size_px: tuple[int, int] = (900, 700),
+    close_up: bool = True,
 ) -> bytes:
-    """One picture of the plan at a :class:`assemblyopt.plan.Frame`, as PNG bytes."""
-    fig = plt.figure(figsize=(size_px[0] / 100, size_px[1] / 100), dpi=100)
-    ax = fig.add_subplot(projection="3d")
-    ax.set_proj_type("persp", focal_length=0.3)
+    """One picture of the plan at a :class:`assemblyopt.plan.Frame`, as PNG bytes: the
+    working area (arms, fixture, assembly) and, with ``close_up``, beside it the assembly
+    alone, framed on its parts."""
+    width = size_px[0] * (2 if close_up else 1)
+    fig = plt.figure(figsize=(width / 100, size_px[1] / 100), dpi=100)
     shapes = shapes or {r: body_triangles(rb) for r, rb in robots.items()}
     canvas = _Canvas()
     for role, robot in robots.items():
@@ -128,22 +171,20 @@ def render_frame(
     centre = pose_from_json(plan["workcell"]["T_world_assembly"])[:3, 3]
     lo = centre + np.array([-0.32, -0.2, 0.0])
     hi = centre + np.array([0.32, 0.55, 0.45])
-    # the table as a fine grid (one big quad would sort badly against the parts on it)
-    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 13), np.linspace(lo[1], hi[1], 13))
-    grid = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
-    idx = np.arange(169).reshape(13, 13)
-    quads = np.c_[
-        idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
-    ]
-    canvas.add(grid, np.r_[quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], "#E8DCC4")
-    canvas.draw(ax)
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(tuple(hi - lo))
-    ax.view_init(elev=35, azim=-72)
-    ax.set_axis_off()
-    ax.set_title(title, fontsize=11)
+    ax = fig.add_subplot(1, 2 if close_up else 1, 1, projection="3d")
+    ax.set_proj_type("persp", focal_length=0.3)
+    _draw(ax, canvas, lo, hi, title)
+    if close_up and part_meshes:
+        box = _assembly_box(plan, part_meshes)
+        near = _Canvas()
+        for tri, rgba in zip(canvas.tris, canvas.rgba, strict=True):
+            keep = np.all((tri.max(axis=1) >= box[0]) & (tri.min(axis=1) <= box[1]), axis=1)
+            if keep.any():
+                near.tris.append(tri[keep])
+                near.rgba.append(rgba[keep])
+        ax2 = fig.add_subplot(1, 2, 2, projection="3d")
+        ax2.set_proj_type("persp", focal_length=0.3)
+        _draw(ax2, near, box[0], box[1], "close-up of the assembly")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     plt.close(fig)
@@ -151,10 +192,15 @@ def render_frame(
 
 
 def step_pictures(
-    plan: PlanFolder | Path | str, size_px: tuple[int, int] = (800, 620)
+    plan: PlanFolder | Path | str,
+    size_px: tuple[int, int] = (800, 620),
+    frames_at: Callable[[list[float]], list[Frame]] | None = None,
+    subdir: str = "steps",
 ) -> list[Path]:
-    """Write ``steps/step_NN.png`` per step and ``steps/contact_sheet.png`` into the plan
-    folder (a path, or a :class:`PlanFolder` already read)."""
+    """Write ``<subdir>/step_NN.png`` per step (the working area and a close-up of the
+    assembly) and ``<subdir>/contact_sheet.png`` into the plan folder (a path, or a
+    :class:`PlanFolder` already read). ``frames_at`` gives the frames at the end of each
+    step's insertion (default: the plan's own timeline; a simulation gives its own)."""
     folder = PlanFolder.of(plan)
     out, plan, robots = folder.out, folder.plan, folder.robots
     parts = {p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan["assembly"]["parts"]}
@@ -166,9 +212,9 @@ def step_pictures(
             last[int(t["step"])] = t
     inserts = [last[k] for k in sorted(last)]
     times = [t["t"][-1] for t in inserts]
-    frames = timeline(plan, robots, times)
+    frames = timeline(plan, robots, times) if frames_at is None else frames_at(times)
     shapes = {r: body_triangles(rb) for r, rb in robots.items()}
-    steps_dir = out / "steps"
+    steps_dir = out / subdir
     written = []
     images = []
     steps = plan["sequence"]["steps"]

@@ -627,7 +627,9 @@ def write_simulation(
     progress: Callable[[str, float], None] | None = None,
 ) -> SimulationResult:
     """:func:`simulate_plan`, then write ``sim.json`` (deterministic), ``sim_stats.json``
-    (wall-clock figures) and ``sim.html`` (trial 0 replayed) into ``out`` (atomic)."""
+    (wall-clock figures), ``sim.html`` (trial 0 replayed) and ``sim_steps/`` (trial 0 at
+    the end of each insertion, with a close-up of the assembly) into ``out`` (atomic)."""
+    from assemblyopt.report.pictures import step_pictures
     from assemblyopt.report.viewer import write_viewer
 
     out = Path(out)
@@ -635,8 +637,13 @@ def write_simulation(
     write_json_atomic(out / "sim.json", result.sim)
     write_json_atomic(out / "sim_stats.json", result.stats)
     folder = PlanFolder.load(out)
-    frames = recorded_frames(folder, result.keep["recording"])
-    write_viewer(folder, frames=frames, name="sim.html")
+    rec = result.keep["recording"]
+    write_viewer(folder, frames=recorded_frames(folder, rec), name="sim.html")
+    step_pictures(
+        folder,
+        frames_at=lambda times: recorded_frames(folder, rec, times=times),
+        subdir="sim_steps",
+    )
     return result
 
 
