@@ -148,6 +148,7 @@ def test_simulated_plan_outputs(simulated: Path):
     assert agree["stands_fell"] == 0 and agree["falls_stood"] == 0
     stats = json.loads((simulated / "sim_stats.json").read_text())
     assert stats["trials"][0]["real_time_factor"] > 0
+    assert (simulated / "sim_steps" / "step_01.png").is_file()
     page = (simulated / "sim.html").read_text()
     assert "<html" in page.lower() and len(page) > 100_000
 

@@ -601,11 +601,17 @@ def simulate_plan(
     return SimulationResult(sim, stats, keep)
 
 
-def recorded_frames(folder: PlanFolder, rec: Recording, fps: float = 10.0) -> list[Frame]:
-    """The recording as viewer frames at ``fps``: simulated arm joints, apertures and
-    part poses; part states (colours) as the plan has them at that time."""
-    step = max(1, round(1.0 / (fps * (rec.t[1] - rec.t[0])))) if len(rec.t) > 1 else 1
-    ks = list(range(0, len(rec.t), step))
+def recorded_frames(
+    folder: PlanFolder, rec: Recording, fps: float = 10.0, times: list[float] | None = None
+) -> list[Frame]:
+    """The recording as viewer frames at ``fps`` (or at the recorded instants nearest
+    ``times``): simulated arm joints, apertures and part poses; part states (colours) as
+    the plan has them at that time."""
+    if times is None:
+        step = max(1, round(1.0 / (fps * (rec.t[1] - rec.t[0])))) if len(rec.t) > 1 else 1
+        ks = list(range(0, len(rec.t), step))
+    else:
+        ks = [min(int(np.searchsorted(rec.t, t)), len(rec.t) - 1) for t in times]
     planned = timeline(folder.plan, folder.robots, rec.t[ks])
     out = []
     for k, f in zip(ks, planned, strict=True):
