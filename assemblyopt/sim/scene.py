@@ -221,6 +221,22 @@ def _set_group(geom: mujoco.MjsGeom, bit: int, friction: float, condim: int = 3)
     geom.density = 0.0
 
 
+def _add_servo(
+    spec: mujoco.MjSpec, name: str, joint: str, kp: float, kv: float, max_force: float
+) -> None:
+    """A position servo on ``joint``: force kp·(ctrl − q) − kv·q̇ within ±max_force."""
+    act = spec.add_actuator()
+    act.name = name
+    act.target = joint
+    act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+    act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+    act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+    act.gainprm = [kp] + [0.0] * 9
+    act.biasprm = [0.0, -kp, -kv] + [0.0] * 7
+    act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    act.forcerange = [-max_force, max_force]
+
+
 def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig) -> dict:
     model = robot.model
     g = robot.spec.gripper
@@ -318,29 +334,19 @@ def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig)
         j = model.getJointId(name)
         effort = float(model.effortLimit[model.idx_vs[j]])
         k = effort / cfg.servo_full_torque_error_rad
-        act = spec.add_actuator()
-        act.name = f"{role}/servo/{name}"
-        act.target = joint_names[j]
-        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        act.gainprm = [k] + [0.0] * 9
-        act.biasprm = [0.0, -k, 0.0] + [0.0] * 7  # damping set once compiled
-        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        act.forcerange = [-effort, effort]
+        # damping is set once compiled, from the joint's inertia
+        _add_servo(spec, f"{role}/servo/{name}", joint_names[j], k, 0.0, effort)
         kp.append(k)
     for name in g.finger_joints:
         j = model.getJointId(name)
-        act = spec.add_actuator()
-        act.name = f"{role}/finger/{name}"
-        act.target = joint_names[j]
-        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        act.gainprm = [cfg.finger_stiffness_n_m] + [0.0] * 9
-        act.biasprm = [0.0, -cfg.finger_stiffness_n_m, -cfg.finger_damping_n_s_m] + [0.0] * 7
-        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        act.forcerange = [-g.max_force_n, g.max_force_n]
+        _add_servo(
+            spec,
+            f"{role}/finger/{name}",
+            joint_names[j],
+            cfg.finger_stiffness_n_m,
+            cfg.finger_damping_n_s_m,
+            g.max_force_n,
+        )
     # the fingers move together, as the real hand's mimic joint makes them
     first = joint_names[model.getJointId(g.finger_joints[0])]
     for name in g.finger_joints[1:]:
