@@ -432,6 +432,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         seed=args.seed,
         controller=args.controller,
         randomisation=rand,
+        fixture=args.fixture,
         jobs=args.jobs,
     )
     out = Path(args.dir)
@@ -587,6 +588,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--yaw", type=float, default=2.0, help="placement yaw noise, ±degrees (with --noise)"
     )
     p.add_argument("--controller", default="open-loop", help="registered controller name")
+    p.add_argument(
+        "--fixture",
+        choices=("mould", "held"),
+        default="mould",
+        help="parts rest in the mould pockets (default) or stay put until gripped",
+    )
     p.add_argument("--jobs", type=int, default=1, help="processes for trials after the first")
     p.set_defaults(func=cmd_simulate)
 

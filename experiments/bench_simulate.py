@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--noise", default="1,3", help="placement noise levels, ±mm")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--fixture", choices=("mould", "held"), default="mould")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     noises = [float(x) for x in args.noise.split(",")]
@@ -62,6 +63,7 @@ def main() -> None:
                 trials=args.trials,
                 seed=args.seed,
                 randomisation=Randomisation(placement_m=noise / 1e3),
+                fixture=args.fixture,
                 jobs=args.jobs,
             )
             t1 = time.perf_counter()
@@ -69,6 +71,7 @@ def main() -> None:
             row = {
                 "assembly": name,
                 "noise_mm": noise,
+                "fixture": args.fixture,
                 "trials": args.trials,
                 "plan_s": round(plan_s, 1),
                 "simulate_s": round(time.perf_counter() - t1, 1),
@@ -83,7 +86,8 @@ def main() -> None:
             rows.append(row)
             print(name, noise, row["summary"]["steps"], flush=True)
     lines = markdown_table(
-        f"Open-loop execution in MuJoCo ({args.workcell}, {args.trials} trials per noise level)",
+        f"Open-loop execution in MuJoCo ({args.workcell}, fixture {args.fixture}, "
+        f"{args.trials} trials per noise level)",
         [
             "assembly",
             "noise ±mm",

@@ -14,8 +14,10 @@ import pytest
 import trimesh
 
 from assemblyopt.assembly import Assembly
+from assemblyopt.errors import ConfigError, UnknownController
 from assemblyopt.formulations.stability import StabilityData
 from assemblyopt.geometry import make_pose
+from assemblyopt.sim.controllers import make_controller
 from assemblyopt.sim.decompose import DecompositionConfig, convex_pieces
 from assemblyopt.sim.run import SimConfig, settle, write_simulation
 from assemblyopt.sim.scene import build_scene
@@ -55,6 +57,15 @@ def test_decomposed_peg_fits_its_hole_and_a_shifted_one_does_not(peg_beam):
     # 1 mm sideways the peg is 0.8 mm into the hole's wall
     assert 0.5e-3 < depth(1e-3) < 1.1e-3
     assert len(pieces["beam"]) > 4  # the hole is not one convex hull
+
+
+def test_bad_simulation_settings_are_typed_errors():
+    with pytest.raises(ConfigError, match="fixture model"):
+        SimConfig(fixture="glue")
+    with pytest.raises(ConfigError, match="trials"):
+        SimConfig(trials=0)
+    with pytest.raises(UnknownController, match="open-loop"):
+        make_controller("learned", None, None)  # type: ignore[arg-type]
 
 
 def test_decomposition_is_cached_by_digest(tmp_path, monkeypatch):

@@ -73,11 +73,17 @@ class SimConfig:
     #: simulated time after the plan's end
     tail_s: float = 1.0
     record_dt_s: float = 0.02
+    #: "mould": parts rest in the fixture's pockets by contact; "held": each part stays
+    #: at its placement until the fingers squeeze it (an ideal fixture: isolates the
+    #: execution from how well the mould holds the parts)
+    fixture: str = "mould"
     jobs: int = 1
 
     def __post_init__(self) -> None:
         if self.trials < 1:
             raise ConfigError(f"trials = {self.trials}.", "Ask for at least one trial.")
+        if self.fixture not in ("mould", "held"):
+            raise ConfigError(f"unknown fixture model {self.fixture!r}.", "Use 'mould' or 'held'.")
         if self.randomisation.placement_m < 0:
             raise ConfigError("negative placement noise.", "Give the noise as a magnitude.")
 
@@ -236,14 +242,30 @@ class _Trial:
             for t_rel in w.releases:
                 releases[max(ref.index(t_rel) - 1, 0)] = t_rel
         release_snap: dict[float, tuple[Mat4, Mat4]] = {}
+        # fixture "held": each part stays at its placement until the fingers squeeze it
+        pinned: list[tuple[slice, slice, NDArray, int]] = []
+        if cfg.fixture == "held":
+            pre = set(self.folder.plan["sequence"].get("pre_placed", []))
+            for p in parts:
+                grips = [g for g in ref.grips if g.part == p and g.role == "assemble"]
+                if p in pre or not grips:
+                    continue
+                h = sc.parts[p]
+                qs, vs = slice(h.qpos, h.qpos + 7), slice(h.qvel, h.qvel + 6)
+                pinned.append((qs, vs, data.qpos[qs].copy(), ref.index(grips[0].t_start)))
         start = time.perf_counter()
         for _ in range(round(cfg.settle_s / dt)):
             self.controller.apply(0, data)
             mujoco.mj_step(model, data)
+            for qs, vs, q0, _ in pinned:
+                data.qpos[qs], data.qvel[vs] = q0, 0.0
         j = 0
         for k in range(ref.n_steps):
             self.controller.apply(k, data)
             mujoco.mj_step(model, data)
+            for qs, vs, q0, until in pinned:
+                if k < until:
+                    data.qpos[qs], data.qvel[vs] = q0, 0.0
             nc = data.ncon
             if nc:
                 geom = data.contact.geom[:nc]
