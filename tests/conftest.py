@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,15 @@ from assemblyopt.assembly import Assembly, load_assembly
 from assemblyopt.workcell import Workcell, load_workcell
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "assemblies" / "fabrica"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """The tests' convex decompositions go to a temporary cache, not the user's."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("ASSEMBLYOPT_CACHE", str(tmp_path_factory.mktemp("cache")))
+    yield
+    mp.undo()
 
 
 def shared_assembly_dir(name: str) -> Path:
