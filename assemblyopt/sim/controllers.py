@@ -42,11 +42,10 @@ class OpenLoopTracking:
         k = scene.config.finger_stiffness_n_m
         self._squeeze = {r: 1.5 * a.finger_max_force_n / k for r, a in scene.arms.items()}
         self._lead = {role: arm.kv / arm.kp for role, arm in scene.arms.items()}
-        self._qdd = np.zeros(scene.model.nv)
+        self._qdd = np.zeros(scene.model.nv)  # only the arms' entries are ever set
         self._tau = np.zeros(scene.model.nv)
 
     def apply(self, k: int, data: mujoco.MjData) -> None:
-        self._qdd[:] = 0.0
         for role, arm in self.scene.arms.items():
             r = self.ref.arms[role]
             data.ctrl[arm.actuators] = r.q[k] + self._lead[role] * r.qd[k]
@@ -61,8 +60,13 @@ class OpenLoopTracking:
 CONTROLLERS: dict[str, type] = {OpenLoopTracking.name: OpenLoopTracking}
 
 
-def make_controller(name: str, scene: SimScene, reference: PlanReference) -> Controller:
-    """The registered controller ``name`` for a scene and plan."""
+def controller_class(name: str) -> type:
+    """The registered controller class ``name``; a typed error listing the valid names."""
     if name not in CONTROLLERS:
         raise UnknownController(name, CONTROLLERS)
-    return CONTROLLERS[name](scene, reference)
+    return CONTROLLERS[name]
+
+
+def make_controller(name: str, scene: SimScene, reference: PlanReference) -> Controller:
+    """The registered controller ``name`` for a scene and plan."""
+    return controller_class(name)(scene, reference)

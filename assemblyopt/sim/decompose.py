@@ -65,9 +65,6 @@ class ConvexPieces:
     def __len__(self) -> int:
         return len(self.pieces)
 
-    def meshes(self) -> list[trimesh.Trimesh]:
-        return [trimesh.Trimesh(V, F, process=False) for V, F in self.pieces]
-
 
 def _cells(mesh: trimesh.Trimesh, cell_m: float) -> list[tuple[NDArray, NDArray]]:
     """The mesh cut into the cells of a grid over its bounds (edges ≤ ``cell_m``),

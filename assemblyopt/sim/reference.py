@@ -1,10 +1,11 @@
 """What the plan asks of each arm over time, sampled at the physics rate.
 
 Joint targets are the plan's piecewise-linear (t, q) rows with their slopes as velocity
-feed-forward; between an arm's motions it stands at its last row. The gripper follows
-the planned aperture, except while it grips a part: from the start of a closing action on
-a part until the start of the next opening, the fingers squeeze with the rated force
-(the planned aperture is the part's width, so a servo to it would hold nothing).
+feed-forward and a smoothed acceleration; between an arm's motions it stands at its last
+row. The gripper follows the planned aperture, except while it grips a part: from the
+end of a closing action on a part (the fingers at the part's width) until the start of
+the next opening, the fingers squeeze with the rated force (a servo to the planned
+aperture would hold nothing).
 """
 
 from __future__ import annotations
@@ -56,7 +57,6 @@ class PlanReference:
     arms: dict[str, ArmReference]
     grips: list[Grip]
     steps: list[StepWindow]
-    duration_s: float
 
     def t(self, k: int) -> float:
         return k * self.dt_s
@@ -152,5 +152,4 @@ def plan_reference(
         arms=arms,
         grips=sorted(grips, key=lambda g: g.t_start),
         steps=[steps[k] for k in sorted(steps)],
-        duration_s=float(duration),
     )

@@ -32,11 +32,11 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from assemblyopt.assembly import Assembly, MassProperties
-from assemblyopt.errors import ConfigError, UnknownController
-from assemblyopt.geometry import Mat4, make_pose, pose_from_json
+from assemblyopt.errors import ConfigError
+from assemblyopt.geometry import Mat4, make_pose, pose_from_json, rot_z, rotation_distance
 from assemblyopt.io import write_json_atomic
 from assemblyopt.plan import Frame, PlanFolder, timeline
-from assemblyopt.sim.controllers import CONTROLLERS, make_controller
+from assemblyopt.sim.controllers import controller_class, make_controller
 from assemblyopt.sim.decompose import ConvexPieces, DecompositionConfig, convex_pieces
 from assemblyopt.sim.reference import PlanReference, StepWindow, plan_reference
 from assemblyopt.sim.scene import PhysicsConfig, SimScene, build_scene
@@ -82,6 +82,7 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.trials < 1:
             raise ConfigError(f"trials = {self.trials}.", "Ask for at least one trial.")
+        controller_class(self.controller)  # a typed error listing the valid names
         if self.fixture not in ("mould", "held"):
             raise ConfigError(f"unknown fixture model {self.fixture!r}.", "Use 'mould' or 'held'.")
         if self.randomisation.placement_m < 0:
@@ -127,10 +128,6 @@ class Recording:
     wall_s: float
 
 
-def _angle(R: NDArray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-
-
 def _pose_error(A: Mat4, B: Mat4, point: NDArray | None = None) -> tuple[float, float]:
     """(distance m, angle rad) between two poses of a body: the distance between the two
     places of ``point`` (body frame; default its origin), and the angle between them.
@@ -139,7 +136,7 @@ def _pose_error(A: Mat4, B: Mat4, point: NDArray | None = None) -> tuple[float, 
     possibly far away, where a small turn would read as a large shift)."""
     p = np.zeros(3) if point is None else np.asarray(point, float)
     d = (A[:3, :3] @ p + A[:3, 3]) - (B[:3, :3] @ p + B[:3, 3])
-    return float(np.linalg.norm(d)), _angle(A[:3, :3].T @ B[:3, :3])
+    return float(np.linalg.norm(d)), rotation_distance(A[:3, :3], B[:3, :3])
 
 
 class _Trial:
@@ -198,18 +195,19 @@ class _Trial:
             T = pick[p].copy()
             com = T[:3, :3] @ self.folder.assembly.part(p).mass.com_m + T[:3, 3]
             # turn about the vertical through the centre of mass, then shift
-            Rz = make_pose(rotation=_rot_z(yaw))
+            Rz = make_pose(rotation=rot_z(yaw))
             to_com = make_pose(translation=com)
             T = to_com @ Rz @ np.linalg.inv(to_com) @ T
             T[:2, 3] += [dx, dy]
             sc.set_part_pose(data, p, T)
         mujoco.mj_forward(sc.model, data)
         # a part put down out of its cavity rests on the fixture, not inside it
+        part_geoms = frozenset().union(*(h.geoms for h in sc.parts.values()))
         for p in sc.parts:
             if p in pre:
                 continue
             for _ in range(60):
-                depth = _depth(sc, data, p)
+                depth = _depth(sc.parts[p].geoms, part_geoms, data)
                 if depth < 2e-4:
                     break
                 data.qpos[sc.parts[p].qpos + 2] += depth + 1e-4
@@ -237,10 +235,10 @@ class _Trial:
         rec_q = {r: np.zeros((n_rec, len(a.qpos))) for r, a in sc.arms.items()}
         rec_ap = {r: np.zeros(n_rec) for r in sc.arms}
         force = np.zeros((ref.n_steps, n_parts))
-        releases: dict[int, float] = {}
+        releases: dict[int, tuple[float, str]] = {}  # physics step -> (release time, part)
         for w in ref.steps:
             for t_rel in w.releases:
-                releases[max(ref.index(t_rel) - 1, 0)] = t_rel
+                releases[max(ref.index(t_rel) - 1, 0)] = (t_rel, w.part)
         release_snap: dict[float, tuple[Mat4, Mat4]] = {}
         # fixture "held": each part stays at its placement until the fingers squeeze it
         pinned: list[tuple[slice, slice, NDArray, int]] = []
@@ -277,11 +275,8 @@ class _Trial:
                     if ok.any():
                         force[k] += np.bincount(who[ok], weights=fn[ok], minlength=n_parts)
             if k in releases:
-                w = next(w for w in ref.steps if releases[k] in w.releases)
-                release_snap[releases[k]] = (
-                    sc.tcp_pose(data, "assemble"),
-                    sc.part_pose(data, w.part),
-                )
+                t_rel, part = releases[k]
+                release_snap[t_rel] = (sc.tcp_pose(data, "assemble"), sc.part_pose(data, part))
             if k % every == 0:
                 rec_t[j] = ref.t(k)
                 for i, p in enumerate(parts):
@@ -307,15 +302,9 @@ class _Trial:
         )
 
 
-def _rot_z(a: float) -> NDArray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _depth(sc: SimScene, data: mujoco.MjData, part: str) -> float:
-    """Deepest penetration (m) of ``part`` into anything but another part."""
-    geoms = sc.parts[part].geoms
-    all_parts = set().union(*(h.geoms for h in sc.parts.values()))
+def _depth(geoms: frozenset[int], all_parts: frozenset[int], data: mujoco.MjData) -> float:
+    """Deepest penetration (m) of the part made of ``geoms`` into anything but a part
+    (``all_parts``: the geoms of every part)."""
     depth = 0.0
     for c in data.contact[: data.ncon]:
         a, b = int(c.geom[0]), int(c.geom[1])
@@ -378,7 +367,7 @@ def step_outcomes(
             P = rec.poses[k_start : k_end + 1, index[p]]
             c = np.r_[com[p], 1.0]
             d = np.linalg.norm((P @ c)[:, :3] - (P[0] @ c)[:3], axis=1).max()
-            a = max(_angle(P[0, :3, :3].T @ R) for R in P[:, :3, :3])
+            a = max(rotation_distance(P[0, :3, :3], R) for R in P[:, :3, :3])
             disp, rot = max(disp, float(d)), max(rot, a)
         i0, i1 = ref.index(w.insert_start or w.t_start), ref.index(w.t_end)
         peak = float(rec.force[i0 : i1 + 1, index[w.part]].max()) if i1 >= i0 else 0.0
@@ -462,15 +451,25 @@ def _stood(
     )
 
 
-def _decompose_all(folder: PlanFolder, config: DecompositionConfig) -> dict[str, ConvexPieces]:
-    asm = folder.assembly
-    return {p: convex_pieces(asm.part(p).mesh, config) for p in asm.part_ids}
+def _decompose(
+    assembly: Assembly,
+    parts: list[str],
+    config: DecompositionConfig,
+    progress: Callable[[str, float], None] | None = None,
+) -> dict[str, ConvexPieces]:
+    """The convex pieces of each of ``parts`` (cached by mesh digest)."""
+    out = {}
+    for p in parts:
+        if progress is not None:
+            progress(f"convex decomposition of {p}", 0.0)
+        out[p] = convex_pieces(assembly.part(p).mesh, config)
+    return out
 
 
 def _run_trial(args: tuple[str, SimConfig, int]) -> tuple[dict[str, Any], dict[str, Any]]:
     out, config, trial = args
     folder = PlanFolder.load(out)
-    pieces = _decompose_all(folder, config.decomposition)
+    pieces = _decompose(folder.assembly, folder.assembly.part_ids, config.decomposition)
     return run_trial(folder, pieces, config, trial)
 
 
@@ -552,6 +551,8 @@ def summarise(plan: dict[str, Any], trials: list[dict[str, Any]]) -> dict[str, A
 class SimulationResult:
     sim: dict[str, Any]
     stats: dict[str, Any]
+    #: the plan folder as read, and trial 0's scene, reference and recording
+    folder: PlanFolder
     keep: dict[str, Any] = field(default_factory=dict)
 
 
@@ -563,19 +564,14 @@ def simulate_plan(
     """Run ``config.trials`` trials of the plan in folder ``out`` (trial 0 in this
     process, kept for the viewer; the others over ``config.jobs`` processes)."""
     config = config or SimConfig()
-    if config.controller not in CONTROLLERS:
-        raise UnknownController(config.controller, CONTROLLERS)
     folder = PlanFolder.load(out)
     t0 = time.perf_counter()
-    pieces = {}
-    decomposition = {}
-    for p in folder.assembly.part_ids:
-        if progress is not None:
-            progress(f"convex decomposition of {p}", 0.0)
-        c = convex_pieces(folder.assembly.part(p).mesh, config.decomposition)
-        pieces[p] = c
-        decomposition[p] = {"pieces": len(c), "seconds": round(c.seconds, 2), "cached": c.cached}
+    pieces = _decompose(folder.assembly, folder.assembly.part_ids, config.decomposition, progress)
     decompose_s = time.perf_counter() - t0
+    decomposition = {
+        p: {"pieces": len(c), "seconds": round(c.seconds, 2), "cached": c.cached}
+        for p, c in pieces.items()
+    }
     keep: dict[str, Any] = {}
 
     def tick(t: float) -> None:
@@ -620,7 +616,7 @@ def simulate_plan(
         "trials": [r[1] for r in results],
         "real_time_factor_median": float(np.median([r[1]["real_time_factor"] for r in results])),
     }
-    return SimulationResult(sim, stats, keep)
+    return SimulationResult(sim, stats, folder, keep)
 
 
 def recorded_frames(
@@ -664,7 +660,7 @@ def write_simulation(
     result = simulate_plan(out, config, progress)
     write_json_atomic(out / "sim.json", result.sim)
     write_json_atomic(out / "sim_stats.json", result.stats)
-    folder = PlanFolder.load(out)
+    folder = result.folder
     rec = result.keep["recording"]
     write_viewer(folder, frames=recorded_frames(folder, rec), name="sim.html")
     step_pictures(
@@ -685,8 +681,7 @@ def settle(
     """Let the parts ``present`` go at their assembled poses on a table (top at z = 0 in
     the assembly's frame) with no arm; per part, how far it moved in ``seconds``: (m at
     its centre of mass, rad). The physics' answer to "does this sub-assembly stand?"."""
-    decomposition = decomposition or DecompositionConfig()
-    pieces = {p: convex_pieces(assembly.part(p).mesh, decomposition) for p in present}
+    pieces = _decompose(assembly, present, decomposition or DecompositionConfig())
     lo, hi = assembly.bounds_m
     size = np.r_[(hi - lo)[:2] + 1.0, 0.05]
     table = (make_pose(translation=(*((lo + hi) / 2)[:2], -0.025)), size)

@@ -22,7 +22,7 @@ self-collision free and the validator checks it) nor the table it stands on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -30,11 +30,10 @@ import pinocchio as pin
 import trimesh
 from numpy.typing import NDArray
 from scipy.ndimage import grey_erosion
-from scipy.spatial.transform import Rotation
 
 from assemblyopt.assembly import Assembly, MassProperties
 from assemblyopt.coal_utils import bvh_triangles
-from assemblyopt.geometry import Mat4
+from assemblyopt.geometry import Mat4, make_pose, matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from assemblyopt.robots import Robot
 from assemblyopt.sim.decompose import ConvexPieces
 
@@ -57,21 +56,6 @@ def _affinity(bit: int) -> int:
         if bit == b:
             return _ENV | _PART | _ARM[other[role]] | _HAND[other[role]]
     raise ValueError(bit)
-
-
-def wxyz(R: NDArray) -> NDArray:
-    """Quaternion (w, x, y, z) of a rotation matrix."""
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, float)).as_quat()
-    return np.array([w, x, y, z])
-
-
-def pose_of(pos: NDArray, quat_wxyz: NDArray) -> Mat4:
-    """4×4 pose from a position and a (w, x, y, z) quaternion."""
-    T = np.eye(4)
-    w, x, y, z = quat_wxyz
-    T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
-    T[:3, 3] = pos
-    return T
 
 
 @dataclass(frozen=True)
@@ -114,7 +98,6 @@ class PhysicsConfig:
 class ArmHandles:
     """Indices of one arm in the compiled model."""
 
-    role: str
     qpos: NDArray[np.int64]
     qvel: NDArray[np.int64]
     actuators: NDArray[np.int64]
@@ -123,7 +106,6 @@ class ArmHandles:
     tcp_site: int
     #: geom ids of the fingers (their contacts with a part are the grip)
     finger_geoms: frozenset[int]
-    hand_geoms: frozenset[int]
     kp: NDArray[np.float64]
     kv: NDArray[np.float64]
     finger_max_force_n: float
@@ -131,7 +113,6 @@ class ArmHandles:
 
 @dataclass
 class PartHandles:
-    body: int
     qpos: int  # first of the 7 free-joint coordinates
     qvel: int
     geoms: frozenset[int]
@@ -144,22 +125,20 @@ class SimScene:
     model: mujoco.MjModel
     arms: dict[str, ArmHandles]
     parts: dict[str, PartHandles]
-    pieces: dict[str, int]
-    fixture_geom: int | None
     config: PhysicsConfig
-    extras: dict = field(default_factory=dict)
 
     def new_data(self) -> mujoco.MjData:
         return mujoco.MjData(self.model)
 
     def part_pose(self, data: mujoco.MjData, part: str) -> Mat4:
         h = self.parts[part]
-        return pose_of(data.qpos[h.qpos : h.qpos + 3], data.qpos[h.qpos + 3 : h.qpos + 7])
+        quat = matrix_from_quat_wxyz(data.qpos[h.qpos + 3 : h.qpos + 7])
+        return make_pose(quat, data.qpos[h.qpos : h.qpos + 3])
 
     def set_part_pose(self, data: mujoco.MjData, part: str, T: Mat4) -> None:
         h = self.parts[part]
         data.qpos[h.qpos : h.qpos + 3] = T[:3, 3]
-        data.qpos[h.qpos + 3 : h.qpos + 7] = wxyz(T[:3, :3])
+        data.qpos[h.qpos + 3 : h.qpos + 7] = quat_wxyz_from_matrix(T[:3, :3])
         data.qvel[h.qvel : h.qvel + 6] = 0.0
 
     def tcp_pose(self, data: mujoco.MjData, role: str) -> Mat4:
@@ -208,7 +187,7 @@ def _add_mesh_geom(
     geom.meshname = name
     if T is not None:
         geom.pos = T[:3, 3]
-        geom.quat = wxyz(T[:3, :3])
+        geom.quat = quat_wxyz_from_matrix(T[:3, :3])
     return geom
 
 
@@ -237,7 +216,9 @@ def _add_servo(
     act.forcerange = [-max_force, max_force]
 
 
-def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig) -> dict:
+def _add_robot(
+    spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig, friction_scale: float
+) -> dict:
     model = robot.model
     g = robot.spec.gripper
     arm_joints = set(robot.spec.arm_joints)
@@ -248,7 +229,7 @@ def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig)
         body = bodies[model.parents[j]].add_body()
         body.name = f"{role}/{model.names[j]}"
         body.pos = M.translation
-        body.quat = wxyz(M.rotation)
+        body.quat = quat_wxyz_from_matrix(M.rotation)
         Y = model.inertias[j]
         _body_inertia(body, Y.mass, Y.lever, Y.inertia)
         body.gravcomp = 1.0
@@ -278,7 +259,8 @@ def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig)
             raise ValueError(f"joint {model.names[j]} is neither an arm nor a finger joint")
 
     arm_bit, hand_bit = _ARM[role], _HAND[role]
-    finger_geom_names, hand_geom_names = [], []
+    friction = cfg.friction_finger * friction_scale
+    finger_geom_names = []
     for k, obj in enumerate(robot.geometry.geometryObjects):
         body = bodies[obj.parentJoint]
         name = f"{role}/geom{k}_{obj.name}"
@@ -290,13 +272,13 @@ def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig)
             geom.name = name
             geom.type = mujoco.mjtGeom.mjGEOM_BOX
             geom.size = np.asarray(geo.halfSide, float)
-            geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
         elif kind == "Sphere":
             geom = body.add_geom()
             geom.name = name
             geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
             geom.size = [geo.radius, 0, 0]
-            geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
         elif kind in ("Cylinder", "Capsule"):
             geom = body.add_geom()
             geom.name = name
@@ -306,19 +288,18 @@ def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig)
                 else mujoco.mjtGeom.mjGEOM_CAPSULE
             )
             geom.size = [geo.radius, geo.halfLength, 0]
-            geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
         else:
             V, F = bvh_triangles(geo)
             geom = _add_mesh_geom(spec, body, name, V, F, T)
         cls_ = robot.body_classes[k]
         if cls_ == "finger":
-            _set_group(geom, hand_bit, cfg.friction_finger, condim=4)
+            _set_group(geom, hand_bit, friction, condim=4)
             finger_geom_names.append(name)
         elif cls_ == "hand":
-            _set_group(geom, hand_bit, cfg.friction_finger)
-            hand_geom_names.append(name)
+            _set_group(geom, hand_bit, friction)
         else:
-            _set_group(geom, arm_bit, cfg.friction_finger)
+            _set_group(geom, arm_bit, friction)
 
     # the TCP as a site
     fid = model.getFrameId(g.tcp_frame)
@@ -326,7 +307,7 @@ def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig)
     site = bodies[frame.parentJoint].add_site()
     site.name = f"{role}/tcp"
     site.pos = frame.placement.translation
-    site.quat = wxyz(frame.placement.rotation)
+    site.quat = quat_wxyz_from_matrix(frame.placement.rotation)
 
     # servos: arm joints (position, velocity feed-forward through the target), fingers
     kp: list[float] = []
@@ -360,7 +341,6 @@ def _add_robot(spec: mujoco.MjSpec, role: str, robot: Robot, cfg: PhysicsConfig)
         "joints": [joint_names[model.getJointId(n)] for n in robot.spec.arm_joints],
         "fingers": [joint_names[model.getJointId(n)] for n in g.finger_joints],
         "finger_geoms": finger_geom_names,
-        "hand_geoms": hand_geom_names,
         "kp": np.array(kp),
         "max_force": g.max_force_n,
     }
@@ -434,9 +414,8 @@ def build_scene(
         geom.name = f"table{k}"
         geom.type = mujoco.mjtGeom.mjGEOM_BOX
         geom.size = np.asarray(size, float) / 2
-        geom.pos, geom.quat = T[:3, 3], wxyz(T[:3, :3])
+        geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
         _set_group(geom, _ENV, cfg.friction_table * friction_scale)
-    fixture_name = None
     if fixture is not None:
         H, centre, z0 = fixture_heightfield(fixture, cfg.fixture_cell_m)
         ny, nx = H.shape
@@ -447,17 +426,13 @@ def build_scene(
         hf.size = [(nx - 1) * cfg.fixture_cell_m / 2, (ny - 1) * cfg.fixture_cell_m / 2, top, 0.005]
         hf.userdata = (H / top).ravel().tolist()
         geom = spec.worldbody.add_geom()
-        geom.name = fixture_name = "fixture"
+        geom.name = "fixture"
         geom.type = mujoco.mjtGeom.mjGEOM_HFIELD
         geom.hfieldname = "fixture"
         geom.pos = [centre[0], centre[1], z0]
         _set_group(geom, _ENV, cfg.friction_table * friction_scale)
 
-    handles = {role: _add_robot(spec, role, r, cfg) for role, r in robots.items()}
-    if friction_scale != 1.0:
-        for geom in spec.geoms:
-            if geom.name.startswith(tuple(robots)):
-                geom.friction = [geom.friction[0] * friction_scale, *geom.friction[1:]]
+    handles = {role: _add_robot(spec, role, r, cfg, friction_scale) for role, r in robots.items()}
 
     part_geoms: dict[str, list[str]] = {}
     if parts is None:
@@ -479,59 +454,50 @@ def build_scene(
         part_geoms[pid] = names
 
     model = spec.compile()
-    # servo damping: critical for each joint's own inertia at the rest configuration
-    data = mujoco.MjData(model)
-    kv_of: dict[str, NDArray] = {}
-    for role, h in handles.items():
-        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["joints"]]
-        data.qpos[[model.jnt_qposadr[j] for j in jids]] = robots[role].rest_q
-    mujoco.mj_forward(model, data)
-    M = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, M)
-    for role, h in handles.items():
-        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["joints"]]
-        dofs = [model.jnt_dofadr[j] for j in jids]
-        kv = 2.0 * cfg.servo_damping_ratio * np.sqrt(h["kp"] * np.diag(M)[dofs])
-        for n, d in zip(robots[role].spec.arm_joints, kv, strict=True):
-            a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{role}/servo/{n}")
-            model.actuator_biasprm[a, 2] = -d
-        kv_of[role] = kv
 
     def gid(name: str) -> int:
         return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
 
+    def ids(kind: mujoco.mjtObj, names: list[str]) -> NDArray[np.int64]:
+        return np.array([mujoco.mj_name2id(model, kind, n) for n in names], np.int64)
+
     arms = {}
     for role, h in handles.items():
-        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["joints"]]
-        fids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in h["fingers"]]
-        act = [
-            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{role}/servo/{n}")
-            for n in robots[role].spec.arm_joints
-        ]
-        fact = [
-            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{role}/finger/{n}")
-            for n in robots[role].spec.gripper.finger_joints
-        ]
+        jids = ids(mujoco.mjtObj.mjOBJ_JOINT, h["joints"])
+        fids = ids(mujoco.mjtObj.mjOBJ_JOINT, h["fingers"])
+        spec_r = robots[role].spec
         arms[role] = ArmHandles(
-            role=role,
-            qpos=np.array([model.jnt_qposadr[j] for j in jids]),
-            qvel=np.array([model.jnt_dofadr[j] for j in jids]),
-            actuators=np.array(act),
-            finger_qpos=np.array([model.jnt_qposadr[j] for j in fids]),
-            finger_actuators=np.array(fact),
+            qpos=model.jnt_qposadr[jids],
+            qvel=model.jnt_dofadr[jids],
+            actuators=ids(
+                mujoco.mjtObj.mjOBJ_ACTUATOR, [f"{role}/servo/{n}" for n in spec_r.arm_joints]
+            ),
+            finger_qpos=model.jnt_qposadr[fids],
+            finger_actuators=ids(
+                mujoco.mjtObj.mjOBJ_ACTUATOR,
+                [f"{role}/finger/{n}" for n in spec_r.gripper.finger_joints],
+            ),
             tcp_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{role}/tcp"),
             finger_geoms=frozenset(gid(n) for n in h["finger_geoms"]),
-            hand_geoms=frozenset(gid(n) for n in h["hand_geoms"]),
             kp=h["kp"],
-            kv=kv_of[role],
+            kv=np.zeros(len(jids)),
             finger_max_force_n=float(h["max_force"]),
         )
+    # servo damping: critical for each joint's own inertia at the rest configuration
+    data = mujoco.MjData(model)
+    for role, arm in arms.items():
+        data.qpos[arm.qpos] = robots[role].rest_q
+    mujoco.mj_forward(model, data)
+    M = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, M)
+    for arm in arms.values():
+        arm.kv = 2.0 * cfg.servo_damping_ratio * np.sqrt(arm.kp * np.diag(M)[arm.qvel])
+        model.actuator_biasprm[arm.actuators, 2] = -arm.kv
     parts = {}
     for pid, names in part_geoms.items():
         b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"part/{pid}")
         j = model.body_jntadr[b]
         parts[pid] = PartHandles(
-            body=b,
             qpos=int(model.jnt_qposadr[j]),
             qvel=int(model.jnt_dofadr[j]),
             geoms=frozenset(gid(n) for n in names),
@@ -540,7 +506,5 @@ def build_scene(
         model=model,
         arms=arms,
         parts=parts,
-        pieces={p: len(c) for p, c in pieces.items()},
-        fixture_geom=None if fixture_name is None else gid(fixture_name),
         config=cfg,
     )
