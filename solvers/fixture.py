@@ -9,8 +9,10 @@
    disjoint (``add_no_overlap_2d``), each gripper room clear of the footprints it would
    hit, board sides on the 25 mm optical-board pitch, minimal area, warm-started from
    MaxRects on the union rectangles. An exact check confirms the pickups are clear.
-3. Mold (manifold3d): a base plate, a pad per part with the part's silhouette cut to the
-   minimal depth at which its centre of mass projects inside the hull of its supports,
+3. Mold (manifold3d): a base plate, a pad per part with the room above the part's lower
+   envelope cut out (a floor that fits the part's underside, walls along its silhouette)
+   to the minimal depth at which its centre of mass projects inside the hull of the floor
+   that carries it (walls only push sideways; the finger cavities take floor away),
    finger cavities swept along the vertical approach, four countersunk mounting holes.
 """
 
@@ -25,12 +27,12 @@ import manifold3d as mf
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
-from scipy.spatial import ConvexHull, Delaunay
+from scipy.ndimage import grey_erosion
+from scipy.spatial import ConvexHull
 
 from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
-from assemblyopt.contacts import surface_samples
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.geometry import Mat4, make_pose, rot_z
 from assemblyopt.robots import Robot
@@ -52,6 +54,11 @@ class FixtureConfig:
     gap_m: float = 0.02
     base_m: float = 0.005
     min_depth_m: float = 0.003
+    #: a part stands in its pocket when its centre of mass is this far inside the hull
+    #: of the floor that carries it
+    support_margin_m: float = 0.001
+    #: grid of the pocket floors fitted to the parts' undersides
+    floor_cell_m: float = 0.0005
     finger_buffer_m: float = 0.0025
     #: the pickup gripper's lowest point stays this far above the table top
     table_clearance_m: float = 0.005
@@ -416,29 +423,105 @@ def gripper_lowest_z(robot: Robot, T_world_tcp: Mat4, aperture_m: float) -> floa
 
 
 def stable_depth(
-    points_world: NDArray, com_world: NDArray, min_depth: float, tol: float = 5e-4
+    floor_points: NDArray,
+    com_world: NDArray,
+    min_depth: float,
+    margin_m: float = 0.0,
+    step_m: float = 1e-3,
 ) -> float:
-    """Smallest pocket depth at which the CoM's xy lies inside the hull of the supports.
+    """Smallest pocket depth at which the part stands on its pocket's floor.
 
-    Supports at depth d: surface points within ``tol`` of the lowest point (the floor),
-    and points on the silhouette (xy near the outline's hull) no higher than z_min + d.
+    ``floor_points``: points of the part's lower envelope that the pocket's conforming
+    floor carries (the finger cavities' points left out). At depth d the floor carries the
+    points no higher than z_min + d; the part stands when its centre of mass's xy lies at
+    least ``margin_m`` inside their convex hull. Walls only push sideways, so they are not
+    counted; a part the floor never carries gets a pocket as deep as the part is tall.
     """
-    P = np.asarray(points_world, float)
+    P = np.asarray(floor_points, float)
     z0 = P[:, 2].min()
-    hull = ConvexHull(P[:, :2])
-    eq = hull.equations  # a x + b y + c <= 0 inside
-    outline = np.max(P[:, :2] @ eq[:, :2].T + eq[:, 2], axis=1) > -tol
     height = P[:, 2].max() - z0
-    for d in np.arange(min_depth, height + 1e-3, 1e-3):
-        support = (P[:, 2] <= z0 + tol) | (outline & (P[:, 2] <= z0 + d))
-        S = P[support, :2]
-        if len(S) >= 3:
-            try:
-                if Delaunay(S).find_simplex(com_world[:2][None])[0] >= 0:
-                    return float(d)
-            except Exception:  # degenerate (collinear) supports
-                pass
+    xy1 = np.r_[np.asarray(com_world, float)[:2], 1.0]
+    for d in np.arange(min_depth, height + step_m, step_m):
+        S = P[P[:, 2] <= z0 + d, :2]
+        if len(S) < 3:
+            continue
+        try:
+            eq = ConvexHull(S).equations  # a x + b y + c <= 0 inside, (a, b) unit
+        except Exception:  # degenerate (collinear) supports
+            continue
+        if float(np.max(eq @ xy1)) <= -margin_m:
+            return float(d)
     return float(max(min_depth, height))
+
+
+def _lower_envelope(
+    mesh: trimesh.Trimesh, cell_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The part's underside on a grid over its footprint (two cells of border): rays cast
+    up from below; per grid point the height where the ray first meets the part (nan
+    where it misses). Returns (xs, ys, heights (len(ys), len(xs)))."""
+    lo, hi = np.asarray(mesh.bounds, float)
+    nx = int(np.ceil((hi[0] - lo[0]) / cell_m)) + 5
+    ny = int(np.ceil((hi[1] - lo[1]) / cell_m)) + 5
+    # a grid off the footprint's edges by a fraction of a cell: a grid line on a vertical
+    # face of the part (CAD dimensions are round) would make the mould's solids touch
+    # along it, which leaves non-manifold edges
+    xs = lo[0] + (np.arange(nx) - 2.3137) * cell_m
+    ys = lo[1] + (np.arange(ny) - 2.3137) * cell_m
+    X, Y = np.meshgrid(xs, ys)
+    origins = np.c_[X.ravel(), Y.ravel(), np.full(X.size, lo[2] - 0.01)]
+    dirs = np.tile([0.0, 0.0, 1.0], (len(origins), 1))
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+    loc, idx, _ = caster.intersects_location(origins, dirs, multiple_hits=False)
+    Z = np.full(X.size, np.nan)
+    Z[idx] = loc[:, 2]
+    return xs, ys, Z.reshape(ny, nx)
+
+
+def _heightfield_solid(xs: NDArray, ys: NDArray, H: NDArray, z_bottom: float) -> mf.Manifold:
+    """A closed solid: the surface z = H on the grid (linear over each half cell) above a
+    flat bottom at ``z_bottom`` (below every height)."""
+    ny, nx = H.shape
+    X, Y = np.meshgrid(xs, ys)
+    n = X.size
+    idx = np.arange(n).reshape(ny, nx)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = [np.c_[a, b, d], np.c_[a, d, c]]  # top, counter-clockwise seen from above
+    faces += [np.c_[a, d, b] + n, np.c_[a, c, d] + n]  # bottom, facing down
+    ring = np.r_[idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]]  # anticlockwise
+    u, v = ring, np.roll(ring, -1)
+    faces += [np.c_[u, v + n, v], np.c_[u, u + n, v + n]]  # sides, facing out
+    V = np.vstack(
+        [np.c_[X.ravel(), Y.ravel(), H.ravel()], np.c_[X.ravel(), Y.ravel(), np.full(n, z_bottom)]]
+    )
+    return mf.Manifold(
+        mf.Mesh(vert_properties=V.astype(np.float32), tri_verts=np.vstack(faces).astype(np.uint32))
+    )
+
+
+def pocket_floor(mesh: trimesh.Trimesh, cell_m: float) -> tuple[mf.Manifold, NDArray[np.float64]]:
+    """The floor of a part's pocket, fitted to its underside: a solid whose top lies, at
+    each grid point under the part, at the lowest point of the part's underside within
+    one cell (so that it stays below the underside between grid points), and 1.7 mm below
+    the part's lowest point off its footprint. Returns (the solid, its top's points under the part)."""
+    xs, ys, Z = _lower_envelope(mesh, cell_m)
+    z_floor = float(np.asarray(mesh.vertices)[:, 2].min())
+    under = ~np.isnan(Z)
+    H = grey_erosion(np.where(under, Z, np.inf), size=(3, 3))
+    H = np.where(under, H, z_floor - 1.7e-3)
+    X, Y = np.meshgrid(xs, ys)
+    points = np.c_[X[under], Y[under], H[under]]
+    return _heightfield_solid(xs, ys, H, z_floor - 3e-3), points
+
+
+def outside(points: NDArray, removed: Collection[NDArray]) -> NDArray[np.bool_]:
+    """Which points lie outside every convex region of ``removed`` (hull equations,
+    ``A x + b <= 0`` inside)."""
+    keep = np.ones(len(points), bool)
+    for eq in removed:
+        keep &= np.max(points @ eq[:, :3].T + eq[:, 3], axis=1) > 1e-6
+    return keep
 
 
 def _manifold(mesh: trimesh.Trimesh) -> mf.Manifold:
@@ -454,17 +537,27 @@ def _box(lo: NDArray, hi: NDArray) -> mf.Manifold:
     return mf.Manifold.cube(list(map(float, hi - lo))).translate(list(map(float, lo)))
 
 
+def finger_sweep_points(
+    robot: Robot, T_world_tcp: Mat4, aperture: float, buffer: float, up: float
+) -> list[NDArray]:
+    """Per hand and finger box at this width, inflated by ``buffer``: its corners and
+    the same raised by ``up`` (16 points whose hull is the box swept up)."""
+    out = []
+    for _, geom, T in robot.gripper_geometry_in_tcp(aperture):
+        pts = _box_corners(geom, T_world_tcp @ T, buffer)
+        out.append(np.vstack([pts, pts + np.array([0.0, 0.0, up])]))
+    return out
+
+
 def finger_sweeps(
     robot: Robot, T_world_tcp: Mat4, aperture: float, buffer: float, up: float
 ) -> list[mf.Manifold]:
     """Hand and finger bounding boxes at the release width, inflated, swept up along the
     vertical approach: the room the pickup motion needs."""
-    out = []
-    for _, geom, T in robot.gripper_geometry_in_tcp(aperture):
-        pts = _box_corners(geom, T_world_tcp @ T, buffer)
-        pts = np.vstack([pts, pts + np.array([0.0, 0.0, up])])
-        out.append(mf.Manifold.hull_points([tuple(map(float, p)) for p in pts]))
-    return out
+    return [
+        mf.Manifold.hull_points(pts.tolist())
+        for pts in finger_sweep_points(robot, T_world_tcp, aperture, buffer, up)
+    ]
 
 
 # --- the whole design --------------------------------------------------------------------
@@ -508,10 +601,18 @@ def _part_levels(
     )
     lift = max(0.0, c.table_clearance_m - c.base_m - z_grip)
     part = assembly.part(opt.part)
-    S = surface_samples(part.mesh, 3000, seed=c.seed + 5)
     R, t = opt.T_local_part[:3, :3], opt.T_local_part[:3, 3]
-    depth = stable_depth(S @ R.T + t, R @ part.mass.com_m + t, c.min_depth_m)
-    height = float((np.asarray(part.mesh.vertices) @ R.T + t)[:, 2].max())
+    posed = part.mesh.copy().apply_transform(opt.T_local_part)
+    height = float(posed.vertices[:, 2].max())
+    fingers = [
+        ConvexHull(pts).equations
+        for ap in (aperture_m, aperture_m * 1.1)
+        for pts in finger_sweep_points(robot, opt.T_local_tcp, ap, c.finger_buffer_m, 1.0)
+    ]
+    _, floor = pocket_floor(posed, c.floor_cell_m)
+    floor = floor[outside(floor, fingers)]
+    com = R @ part.mass.com_m + t
+    depth = stable_depth(floor, com, c.min_depth_m, c.support_margin_m) if len(floor) else height
     return lift, depth, height
 
 
@@ -725,17 +826,16 @@ def mold(
 def _pocket_cavities(
     assembly: Assembly, robot: Robot, pl: Placement, c: FixtureConfig
 ) -> list[mf.Manifold]:
-    """The part's silhouette from its lowest point up, and the room of its pickup fingers
-    (closing on it and releasing it)."""
-    part_m = _manifold(assembly.part(pl.part).mesh.copy().apply_transform(pl.T_world_part))
-    # the lowest point of a mesh is a vertex (samples can miss a thin protrusion, which
-    # would then sink into the pad below the cavity)
-    V_w = np.asarray(assembly.part(pl.part).mesh.vertices) @ pl.T_world_part[:3, :3].T
-    z_floor = float((V_w + pl.T_world_part[:3, 3])[:, 2].min())
+    """The room of the part above its lower envelope (a floor that fits its underside,
+    walls along its silhouette) and of its pickup fingers (closing on it and releasing
+    it)."""
+    posed = assembly.part(pl.part).mesh.copy().apply_transform(pl.T_world_part)
     # simplify (10 µm): projections can carry degenerate sliver contours, which act as
     # holes and leave a thin wall of material standing inside the part
-    shadow = part_m.project().simplify(1e-5)
-    out = [mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor])]
+    shadow = _manifold(posed).project().simplify(1e-5)
+    z_floor = float(posed.vertices[:, 2].min())
+    floor, _ = pocket_floor(posed, c.floor_cell_m)
+    out = [mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor - 5e-4]) - floor]
     for ap in (pl.aperture_m, pl.aperture_m * 1.1):
         out += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)
     return out

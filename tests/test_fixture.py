@@ -83,6 +83,7 @@ def test_parts_stand_in_their_pockets_and_the_gripper_is_clear(planned):
         ["fixture"], ["fixture"], [bvh_from_mesh(fixture.vertices, fixture.faces)]
     )
     checker = CollisionChecker({"finger": 0.0, "hand": 0.0})
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(fixture)
     parts = BodyGroup(order, ["part"] * len(order), [asm.part(p).collision_geometry for p in order])
     for i, p in enumerate(order):
         entry = data["parts"][p]
@@ -90,18 +91,18 @@ def test_parts_stand_in_their_pockets_and_the_gripper_is_clear(planned):
         T_tcp = pose_from_json(entry["T_world_tcp"])
         assert np.allclose(T_tcp, T_part @ grasps[p][0], atol=1e-9)  # the planned grasp, no regrasp
         assert T_tcp[2, 2] < -0.999  # approaching straight down
-        # centre of mass over the hull of the supports at the pocket depth (independent check)
+        # the centre of mass over the hull of the points where the mould carries the part
+        # (independent check on the STL: rays cast down from the part's surface meet the
+        # mould within 1 mm)
         S = (
             trimesh.sample.sample_surface(asm.part(p).mesh, 4000, seed=3)[0] @ T_part[:3, :3].T
             + T_part[:3, 3]
         )
-        z0 = S[:, 2].min()
-        hull_all = ConvexHull(S[:, :2])
-        eq = hull_all.equations
-        rim = np.max(S[:, :2] @ eq[:, :2].T + eq[:, 2], axis=1) > -1e-3
-        support = S[
-            (S[:, 2] <= z0 + 1e-3) | (rim & (S[:, 2] <= z0 + entry["pocket_depth_m"] + 1e-3))
-        ][:, :2]
+        hit, ray, _ = caster.intersects_location(
+            S - [0.0, 0.0, 1e-5], np.tile([0.0, 0.0, -1.0], (len(S), 1)), multiple_hits=False
+        )
+        gap = S[ray, 2] - hit[:, 2]
+        support = S[ray[gap < 1e-3]][:, :2]
         hull = ConvexHull(support)
         com = T_part[:3, :3] @ asm.part(p).mass.com_m + T_part[:3, 3]
         assert PolyPath(support[hull.vertices]).contains_point(com[:2], radius=1e-4), p
@@ -292,3 +293,30 @@ def test_excluded_pickup_poses_are_not_used(planned):
     every = [(p, i) for i in range(12)]
     with pytest.raises(FixtureError, match="every pickup pose"):
         design_fixture(asm, wc, order, grasps, excluded_pickups=every)
+
+
+def test_pocket_depth_of_a_tilted_bar_against_its_geometry():
+    """A bar tilted 30° stands on its pocket's conforming floor once the floor reaches past
+    its centre of mass: depth = tan 30° × (horizontal distance from the low end to the
+    centre of mass + margin), from the box's own geometry."""
+    from assemblyopt.solvers.fixture import pocket_floor, stable_depth
+
+    L, t, tilt = 0.10, 0.012, np.radians(30.0)
+    bar = trimesh.creation.box(extents=(L, 0.02, t))
+    R = trimesh.transformations.rotation_matrix(tilt, (0, 1, 0))
+    bar.apply_transform(R)
+    bar.apply_translation(-bar.bounds[0])
+    com = bar.center_mass
+    x_low = bar.vertices[np.argmin(bar.vertices[:, 2]), 0]
+    margin = 1e-3
+    expected = np.tan(tilt) * (abs(com[0] - x_low) + margin)
+    _, floor = pocket_floor(bar, 5e-4)
+    depth = stable_depth(floor, com, 0.003, margin)
+    assert expected - 1e-3 <= depth <= expected + 2e-3
+    # the floor never rises into the bar (a ray up from each floor point meets the bar
+    # no lower than the point)
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(bar)
+    hit, ray, _ = caster.intersects_location(
+        floor - [0.0, 0.0, 1e-3], np.tile([0.0, 0.0, 1.0], (len(floor), 1)), multiple_hits=False
+    )
+    assert np.all(hit[:, 2] >= floor[ray, 2] - 1e-7)

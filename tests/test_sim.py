@@ -16,7 +16,7 @@ import trimesh
 from assemblyopt.assembly import Assembly
 from assemblyopt.errors import ConfigError, UnknownController
 from assemblyopt.formulations.stability import StabilityData
-from assemblyopt.geometry import make_pose
+from assemblyopt.geometry import make_pose, pose_from_json
 from assemblyopt.sim.controllers import make_controller
 from assemblyopt.sim.decompose import DecompositionConfig, convex_pieces
 from assemblyopt.sim.run import SimConfig, settle, write_simulation
@@ -135,6 +135,38 @@ def _shift_insertion(out: Path, step: int, offset_m: np.ndarray) -> None:
             Q[i] = Q[i] + dq
         tr["q"] = Q.tolist()
     (out / "plan.json").write_text(json.dumps(plan))
+
+
+def test_parts_rest_in_their_pockets_and_a_misplaced_pad_carries_its_part(planned: Path):
+    """On the fixture alone (no arms), every part settles where its pocket is: in place,
+    and 2 mm / 3° off when its pad is misplaced by that much (the part with it)."""
+    from assemblyopt.plan import PlanFolder
+    from assemblyopt.sim.run import _misplacement
+    from assemblyopt.sim.scene import FixtureModel
+
+    folder = PlanFolder.load(planned)
+    asm = folder.assembly
+    pick = {
+        p: pose_from_json(v["T_world_part"]) for p, v in folder.plan["fixture"]["parts"].items()
+    }
+    pieces = {p: convex_pieces(asm.part(p).mesh) for p in pick}
+    for offset in ([0.0, 0.0, 0.0], [0.002, -0.002, np.radians(3.0)]):
+        error = {
+            p: _misplacement(offset, T @ np.r_[asm.part(p).mass.com_m, 1.0])
+            for p, T in pick.items()
+        }
+        scene = build_scene(
+            {}, asm, pieces, [], FixtureModel(folder.fixture, pick, error), parts=list(pick)
+        )
+        data = scene.new_data()
+        start = {p: error[p] @ T for p, T in pick.items()}
+        for p, T in start.items():
+            scene.set_part_pose(data, p, T)
+        for _ in range(250):
+            mujoco.mj_step(scene.model, data)
+        for p, T in start.items():
+            moved = scene.part_pose(data, p)[:3, 3] - T[:3, 3]
+            assert np.linalg.norm(moved) < 5e-4, (p, offset, moved)
 
 
 @pytest.fixture(scope="module")

@@ -39,15 +39,17 @@ from assemblyopt.plan import Frame, PlanFolder, timeline
 from assemblyopt.sim.controllers import controller_class, make_controller
 from assemblyopt.sim.decompose import ConvexPieces, DecompositionConfig, convex_pieces
 from assemblyopt.sim.reference import PlanReference, StepWindow, plan_reference
-from assemblyopt.sim.scene import PhysicsConfig, SimScene, build_scene
+from assemblyopt.sim.scene import FixtureModel, PhysicsConfig, SimScene, build_scene
 
 SIM_FORMAT = "assemblyopt.sim/1"
 
 
 @dataclass(frozen=True)
 class Randomisation:
-    """Per-trial variation (uniform draws). Placement: offset of each part on the fixture
-    in x and y (±``placement_m``) and about z (±``yaw_deg``, only if placement_m > 0)."""
+    """Per-trial variation (uniform draws). Placement: each part's pad (with the part in
+    it) is off its planned place by a shift in x and y (±``placement_m``) and a turn about
+    the vertical through the part's centre of mass (±``yaw_deg``, only if placement_m > 0):
+    the part is where its pocket is, and the robot does not know it."""
 
     placement_m: float = 0.0
     yaw_deg: float = 2.0
@@ -139,6 +141,19 @@ def _pose_error(A: Mat4, B: Mat4, point: NDArray | None = None) -> tuple[float, 
     return float(np.linalg.norm(d)), rotation_distance(A[:3, :3], B[:3, :3])
 
 
+def _misplacement(placement: list[float], com_world: NDArray) -> Mat4:
+    """The world transform of a misplaced pad (and the part in it): a turn of ``yaw`` rad
+    about the vertical through the part's centre of mass, then a shift (dx, dy) m."""
+    dx, dy, yaw = placement
+    to_com = make_pose(translation=com_world[:3])
+    return (
+        make_pose(translation=(dx, dy, 0.0))
+        @ to_com
+        @ make_pose(rot_z(yaw))
+        @ np.linalg.inv(to_com)
+    )
+
+
 class _Trial:
     """One run of the plan in a freshly built scene."""
 
@@ -166,12 +181,20 @@ class _Trial:
             for o in plan["workcell"]["obstacles"]
             if o["kind"] == "box"
         ]
+        pick = {p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()}
+        self.pad_error = {
+            p: _misplacement(variation.placement[p], pick[p] @ np.r_[asm.part(p).mass.com_m, 1])
+            for p in pick
+        }
+        fixture = None
+        if folder.fixture is not None:
+            fixture = FixtureModel(folder.fixture, pick, self.pad_error)
         self.scene: SimScene = build_scene(
             folder.robots,
             asm,
             pieces,
             tables,
-            folder.fixture,
+            fixture,
             config.physics,
             masses,
             variation.friction_scale,
@@ -191,17 +214,10 @@ class _Trial:
             if p in pre or p not in pick:
                 sc.set_part_pose(data, p, goal[p])
                 continue
-            dx, dy, yaw = self.variation.placement[p]
-            T = pick[p].copy()
-            com = T[:3, :3] @ self.folder.assembly.part(p).mass.com_m + T[:3, 3]
-            # turn about the vertical through the centre of mass, then shift
-            Rz = make_pose(rotation=rot_z(yaw))
-            to_com = make_pose(translation=com)
-            T = to_com @ Rz @ np.linalg.inv(to_com) @ T
-            T[:2, 3] += [dx, dy]
-            sc.set_part_pose(data, p, T)
+            sc.set_part_pose(data, p, self.pad_error[p] @ pick[p])
         mujoco.mj_forward(sc.model, data)
-        # a part put down out of its cavity rests on the fixture, not inside it
+        # a part that would overlap the fixture (a finger cavity of a neighbour's
+        # misplaced pad, ...) rests on it, not inside it
         part_geoms = frozenset().union(*(h.geoms for h in sc.parts.values()))
         for p in sc.parts:
             if p in pre:
@@ -605,7 +621,7 @@ def simulate_plan(
         "model": {
             "timestep_s": config.physics.timestep_s,
             "parts": {p: {"pieces": d["pieces"]} for p, d in decomposition.items()},
-            "fixture": "height field" if folder.fixture is not None else None,
+            "fixture": "height field per pad" if folder.fixture is not None else None,
         },
         "summary": summarise(folder.plan, trials),
         "trials": trials,

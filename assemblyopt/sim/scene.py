@@ -13,7 +13,8 @@ gripper's rated grip force) and the two fingers are coupled like the real mimic 
 Parts are free bodies made of convex pieces (:mod:`assemblyopt.sim.decompose`) with the
 domain's mass properties; the fixture is a height field of its top surface (a pickup
 mould is carved from above, so its surface is one height per point, and a height field
-keeps every cavity exactly, where a convex decomposition would fill the shallow ones).
+keeps every cavity exactly, where a convex decomposition would fill the shallow ones),
+one per part's pad, so that a trial can misplace a pad with its part.
 
 Contacts: parts touch everything; the table and fixture touch parts and hands; an arm
 touches parts and the other arm; an arm does not touch itself (the plan is
@@ -22,7 +23,7 @@ self-collision free and the validator checks it) nor the table it stands on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -346,11 +347,22 @@ def _add_robot(
     }
 
 
+@dataclass(frozen=True)
+class FixtureModel:
+    """The fixture for the physics: its mould (metres, world frame), each part's pickup
+    pose, and per part the error of the pad it sits in (a rigid world transform applied
+    to that pad and, by the trial, to its part; missing: where the plan put it)."""
+
+    mesh: trimesh.Trimesh
+    T_world_pickup: dict[str, Mat4]
+    pad_error: dict[str, Mat4] = field(default_factory=dict)
+
+
 def fixture_heightfield(
     mesh: trimesh.Trimesh, cell_m: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float]:
     """Top-surface heights of a fixture mesh on a grid (rows along y), with a border of
-    zero height; returns (heights (nrow, ncol) m above z_min, centre xy, z_min)."""
+    zero height; returns (heights (nrow, ncol) m above z_min, cell centres' x, y, z_min)."""
     lo, hi = mesh.bounds
     nx = int(np.ceil((hi[0] - lo[0]) / cell_m)) + 3
     ny = int(np.ceil((hi[1] - lo[1]) / cell_m)) + 3
@@ -365,11 +377,43 @@ def fixture_heightfield(
     H = np.zeros(X.size)
     H[idx] = loc[:, 2] - lo[2]
     # each cell at the lowest of its neighbours: a height field interpolates across a
-    # cell, which would slant a vertical cavity wall inwards; eroded, a cavity is at most
-    # one cell wider than the mould's and never narrower
+    # cell, which would slant a vertical cavity wall inwards and lift a curved floor into
+    # the part; eroded, a cavity is at most one cell wider than the mould's, never narrower
     H = grey_erosion(H.reshape(ny, nx), size=(3, 3))
     H[0, :] = H[-1, :] = H[:, 0] = H[:, -1] = 0.0
-    return np.clip(H, 0.0, None), np.array([cx, cy]), float(lo[2])
+    return np.clip(H, 0.0, None), xs, ys, float(lo[2])
+
+
+def pad_heightfields(
+    mesh: trimesh.Trimesh, footprints: dict[str, tuple[NDArray, NDArray]], cell_m: float
+) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """The fixture's height field split into one per part (the cells nearer that part's
+    xy footprint (lo, hi) than any other's), each cropped to its cells with a border of
+    zero height, so that a pad can be moved with its part; per part (heights m above the
+    mould's lowest point, the world pose of the field's centre at that height)."""
+    H, xs, ys, z0 = fixture_heightfield(mesh, cell_m)
+    X, Y = np.meshgrid(xs, ys)
+    names = sorted(footprints)
+    dist = np.stack(
+        [
+            np.hypot(
+                np.maximum.reduce([footprints[p][0][0] - X, X - footprints[p][1][0], 0 * X]),
+                np.maximum.reduce([footprints[p][0][1] - Y, Y - footprints[p][1][1], 0 * Y]),
+            )
+            for p in names
+        ]
+    )
+    label = np.argmin(dist, axis=0)
+    out = {}
+    for k, p in enumerate(names):
+        rows, cols = np.nonzero(label == k)
+        r0, r1 = max(rows.min() - 1, 0), min(rows.max() + 2, H.shape[0])
+        c0, c1 = max(cols.min() - 1, 0), min(cols.max() + 2, H.shape[1])
+        Hk = np.where(label == k, H, 0.0)[r0:r1, c0:c1]
+        Hk[0, :] = Hk[-1, :] = Hk[:, 0] = Hk[:, -1] = 0.0
+        centre = ((xs[c0] + xs[c1 - 1]) / 2, (ys[r0] + ys[r1 - 1]) / 2, z0)
+        out[p] = (Hk, make_pose(translation=centre))
+    return out
 
 
 def build_scene(
@@ -377,7 +421,7 @@ def build_scene(
     assembly: Assembly | None,
     pieces: dict[str, ConvexPieces],
     table_boxes: list[tuple[Mat4, NDArray]],
-    fixture: trimesh.Trimesh | None,
+    fixture: FixtureModel | None,
     config: PhysicsConfig | None = None,
     masses: dict[str, MassProperties] | None = None,
     friction_scale: float = 1.0,
@@ -417,20 +461,28 @@ def build_scene(
         geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
         _set_group(geom, _ENV, cfg.friction_table * friction_scale)
     if fixture is not None:
-        H, centre, z0 = fixture_heightfield(fixture, cfg.fixture_cell_m)
-        ny, nx = H.shape
-        hf = spec.add_hfield()
-        hf.name = "fixture"
-        hf.nrow, hf.ncol = ny, nx
-        top = max(float(H.max()), 1e-4)
-        hf.size = [(nx - 1) * cfg.fixture_cell_m / 2, (ny - 1) * cfg.fixture_cell_m / 2, top, 0.005]
-        hf.userdata = (H / top).ravel().tolist()
-        geom = spec.worldbody.add_geom()
-        geom.name = "fixture"
-        geom.type = mujoco.mjtGeom.mjGEOM_HFIELD
-        geom.hfieldname = "fixture"
-        geom.pos = [centre[0], centre[1], z0]
-        _set_group(geom, _ENV, cfg.friction_table * friction_scale)
+        footprints = {}
+        for p, T in fixture.T_world_pickup.items():
+            V = np.asarray(assembly.part(p).mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+            footprints[p] = (V[:, :2].min(0), V[:, :2].max(0))
+        for p, (H, T_centre) in pad_heightfields(
+            fixture.mesh, footprints, cfg.fixture_cell_m
+        ).items():
+            ny, nx = H.shape
+            hf = spec.add_hfield()
+            hf.name = f"fixture/{p}"
+            hf.nrow, hf.ncol = ny, nx
+            top = max(float(H.max()), 1e-4)
+            cell = cfg.fixture_cell_m
+            hf.size = [(nx - 1) * cell / 2, (ny - 1) * cell / 2, top, 0.005]
+            hf.userdata = (H / top).ravel().tolist()
+            geom = spec.worldbody.add_geom()
+            geom.name = f"fixture/{p}"
+            geom.type = mujoco.mjtGeom.mjGEOM_HFIELD
+            geom.hfieldname = hf.name
+            T = fixture.pad_error.get(p, np.eye(4)) @ T_centre
+            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
+            _set_group(geom, _ENV, cfg.friction_table * friction_scale)
 
     handles = {role: _add_robot(spec, role, r, cfg, friction_scale) for role, r in robots.items()}
 
