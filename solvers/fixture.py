@@ -503,8 +503,9 @@ def _heightfield_solid(xs: NDArray, ys: NDArray, H: NDArray, z_bottom: float) ->
 def pocket_floor(mesh: trimesh.Trimesh, cell_m: float) -> tuple[mf.Manifold, NDArray[np.float64]]:
     """The floor of a part's pocket, fitted to its underside: a solid whose top lies, at
     each grid point under the part, at the lowest point of the part's underside within
-    one cell (so that it stays below the underside between grid points), and 1.7 mm below
-    the part's lowest point off its footprint. Returns (the solid, its top's points under the part)."""
+    one cell (so that it stays below the underside between grid points), and 1.7 mm
+    below the part's lowest point off its footprint. Returns (the solid, its top's points
+    under the part)."""
     xs, ys, Z = _lower_envelope(mesh, cell_m)
     z_floor = float(np.asarray(mesh.vertices)[:, 2].min())
     under = ~np.isnan(Z)
