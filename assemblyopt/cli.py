@@ -459,7 +459,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     console.print(
         f"plan success {summary['plan_success_rate']:.0%}; stability model vs simulation: "
         f"{agree['agreement_rate']:.0%} agree ({agree['not_tested']} states never left "
-        f"unheld); real-time factor {result.stats['real_time_factor_median']:.2f}; wrote "
+        f"unheld, {agree['not_as_planned']} not reached as planned); real-time factor "
+        f"{result.stats['real_time_factor_median']:.2f}; wrote "
         f"{out / 'sim.json'}, sim_stats.json, sim.html",
         soft_wrap=True,
     )

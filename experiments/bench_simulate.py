@@ -93,7 +93,7 @@ def main() -> None:
             "noise ±mm",
             "success rate per step",
             "whole plan",
-            "stability agreement (ss/sf/fs/ff, untested)",
+            "stability agreement (ss/sf/fs/ff; untested, not as planned)",
             "RTF",
             "pieces",
         ],
@@ -106,13 +106,12 @@ def main() -> None:
                 else r["error"],
                 f"{r['summary']['plan_success_rate']:.0%}" if "summary" in r else "-",
                 (
-                    "{stands_stood}/{stands_fell}/{falls_stood}/{falls_fell}, {not_tested}".format(
-                        **r["summary"]["stability_agreement"]
-                    )
+                    "{stands_stood}/{stands_fell}/{falls_stood}/{falls_fell}; {not_tested}, "
+                    "{not_as_planned}".format(**r["summary"]["stability_agreement"])
                     if "summary" in r
                     else "-"
                 ),
-                r.get("real_time_factor_median", "-"),
+                round(r["real_time_factor_median"], 2) if "summary" in r else "-",
                 sum(r.get("pieces", {}).values()) or "-",
             ]
             for r in rows

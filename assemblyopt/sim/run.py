@@ -362,6 +362,7 @@ def step_outcomes(
     pre = list(plan["sequence"].get("pre_placed", []))
     out = []
     windows = ref.steps
+    as_planned = True
     for n, w in enumerate(windows):
         k_end = int(np.searchsorted(rec.t, w.t_end + 1e-9))
         k_end = min(k_end, len(rec.t) - 1)
@@ -398,6 +399,7 @@ def step_outcomes(
             # a screwed part is regripped: its grasp at the last release is another one
             if seq[w.step].get("screw"):
                 slip_mm = slip_deg = None
+        as_planned = as_planned and bool(ok)
         nxt = windows[n + 1] if n + 1 < len(windows) else None
         stood = _stood(ref, rec, w, nxt, before, config, com)
         verdict = verdicts.get(w.step, {}).get("without_hold", {}).get("stands")
@@ -425,6 +427,7 @@ def step_outcomes(
                 "slip_deg": slip_deg,
                 "stood_unheld": stood,
                 "stability_model_stands": verdict,
+                "as_planned": as_planned,
                 "failure": failure,
             }
         )
@@ -534,7 +537,7 @@ def summarise(plan: dict[str, Any], trials: list[dict[str, Any]]) -> dict[str, A
     """Success rate per step and the stability agreement table over all trials."""
     per_step: dict[int, dict[str, Any]] = {}
     agree = {"stands_stood": 0, "stands_fell": 0, "falls_stood": 0, "falls_fell": 0}
-    untested = 0
+    untested = off_plan = 0
     for tr in trials:
         for s in tr["steps"]:
             e = per_step.setdefault(s["step"], {"step": s["step"], "part": s["part"], "ok": 0})
@@ -542,6 +545,9 @@ def summarise(plan: dict[str, Any], trials: list[dict[str, Any]]) -> dict[str, A
             model, sim = s["stability_model_stands"], s["stood_unheld"]
             if model is None or sim is None:
                 untested += 1
+                continue
+            if not s["as_planned"]:  # the physics judged another state than the model
+                off_plan += 1
                 continue
             agree[f"{'stands' if model else 'falls'}_{'stood' if sim else 'fell'}"] += 1
     n = len(trials)
@@ -559,6 +565,7 @@ def summarise(plan: dict[str, Any], trials: list[dict[str, Any]]) -> dict[str, A
                 (agree["stands_stood"] + agree["falls_fell"]) / max(sum(agree.values()), 1), 4
             ),
             "not_tested": untested,
+            "not_as_planned": off_plan,
         },
     }
 
