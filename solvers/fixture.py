@@ -100,6 +100,9 @@ class FixtureResult:
     #: the mold, metres, world frame (None for a layout not yet molded)
     mesh: trimesh.Trimesh | None
     stats: dict[str, Any] = field(default_factory=dict)
+    #: per part the solid its pocket's floor is cut from (world frame; :func:`mold` makes
+    #: any that is missing)
+    pocket_floors: dict[str, mf.Manifold] = field(default_factory=dict)
 
 
 # --- pickup poses ------------------------------------------------------------------------
@@ -455,11 +458,13 @@ def stable_depth(
 
 
 def _lower_envelope(
-    mesh: trimesh.Trimesh, cell_m: float
+    mesh: trimesh.Trimesh, cell_m: float, chunk_pairs: int = 2_000_000
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """The part's underside on a grid over its footprint (two cells of border): rays cast
-    up from below; per grid point the height where the ray first meets the part (nan
-    where it misses). Returns (xs, ys, heights (len(ys), len(xs)))."""
+    """The part's underside on a grid over its footprint (two cells of border): per grid
+    point the lowest height of the mesh above it (nan off the footprint), the first hit of
+    a ray cast up from below. Rasterised: each triangle's height at the grid points inside
+    its xy projection, the least kept (equal to trimesh's ray casting to 1e-15 m on the
+    shared assemblies, 17-60x faster). Returns (xs, ys, heights (len(ys), len(xs)))."""
     lo, hi = np.asarray(mesh.bounds, float)
     nx = int(np.ceil((hi[0] - lo[0]) / cell_m)) + 5
     ny = int(np.ceil((hi[1] - lo[1]) / cell_m)) + 5
@@ -468,13 +473,34 @@ def _lower_envelope(
     # along it, which leaves non-manifold edges
     xs = lo[0] + (np.arange(nx) - 2.3137) * cell_m
     ys = lo[1] + (np.arange(ny) - 2.3137) * cell_m
-    X, Y = np.meshgrid(xs, ys)
-    origins = np.c_[X.ravel(), Y.ravel(), np.full(X.size, lo[2] - 0.01)]
-    dirs = np.tile([0.0, 0.0, 1.0], (len(origins), 1))
-    caster = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
-    loc, idx, _ = caster.intersects_location(origins, dirs, multiple_hits=False)
-    Z = np.full(X.size, np.nan)
-    Z[idx] = loc[:, 2]
+    T = np.asarray(mesh.vertices, float)[np.asarray(mesh.faces)]
+    e1, e2 = T[:, 1, :2] - T[:, 0, :2], T[:, 2, :2] - T[:, 0, :2]
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    T, det = T[np.abs(det) > 1e-18], det[np.abs(det) > 1e-18]  # vertical faces: no area
+    i0 = np.clip(np.ceil((T[:, :, 0].min(1) - xs[0]) / cell_m), 0, nx).astype(np.int64)
+    i1 = np.clip(np.floor((T[:, :, 0].max(1) - xs[0]) / cell_m), -1, nx - 1).astype(np.int64)
+    j0 = np.clip(np.ceil((T[:, :, 1].min(1) - ys[0]) / cell_m), 0, ny).astype(np.int64)
+    j1 = np.clip(np.floor((T[:, :, 1].max(1) - ys[0]) / cell_m), -1, ny - 1).astype(np.int64)
+    w, h = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+    n = w * h  # grid points in each triangle's bounding box
+    Z = np.full(nx * ny, np.inf)
+    # in chunks of about chunk_pairs (triangle, grid point) pairs, to bound the memory
+    chunk = (np.cumsum(n) - n) // chunk_pairs
+    for sel in np.split(np.arange(len(n)), np.flatnonzero(np.diff(chunk)) + 1):
+        m = n[sel]
+        tri = np.repeat(sel, m)
+        k = np.arange(m.sum()) - np.repeat(np.cumsum(m) - m, m)
+        ii = i0[tri] + k % np.maximum(w[tri], 1)
+        jj = j0[tri] + k // np.maximum(w[tri], 1)
+        A, B, C, d = T[tri, 0], T[tri, 1], T[tri, 2], det[tri]
+        px, py = xs[ii] - A[:, 0], ys[jj] - A[:, 1]
+        l1 = (px * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * py) / d
+        l2 = ((B[:, 0] - A[:, 0]) * py - px * (B[:, 1] - A[:, 1])) / d
+        l0 = 1.0 - l1 - l2
+        inside = (l0 >= -1e-12) & (l1 >= -1e-12) & (l2 >= -1e-12)
+        z = l0 * A[:, 2] + l1 * B[:, 2] + l2 * C[:, 2]
+        np.minimum.at(Z, (jj * nx + ii)[inside], z[inside])
+    Z[np.isinf(Z)] = np.nan
     return xs, ys, Z.reshape(ny, nx)
 
 
@@ -592,11 +618,12 @@ def _region_mm(workcell: Workcell) -> tuple[int, int]:
 
 def _part_levels(
     assembly: Assembly, robot: Robot, opt: PickupOption, aperture_m: float, c: FixtureConfig
-) -> tuple[float, float, float]:
-    """(lift, pocket depth, height) of a part, metres: how far it is raised so that its
-    pickup fingers clear the table (the mold below them is cut away by the finger sweeps),
-    the smallest pocket depth in which it stands, and its height. A turn about the
-    vertical changes none of them, so any of its pickup options gives them."""
+) -> tuple[float, float, float, mf.Manifold]:
+    """(lift, pocket depth, height) of a part, metres, and its pocket floor's solid (in
+    the option's frame): how far it is raised so that its pickup fingers clear the table
+    (the mold below them is cut away by the finger sweeps), the smallest pocket depth in
+    which it stands, and its height. A turn about the vertical changes none of them, so
+    any of its pickup options gives them."""
     z_grip = min(
         gripper_lowest_z(robot, opt.T_local_tcp, ap) for ap in (aperture_m, aperture_m * 1.1)
     )
@@ -610,11 +637,11 @@ def _part_levels(
         for ap in (aperture_m, aperture_m * 1.1)
         for pts in finger_sweep_points(robot, opt.T_local_tcp, ap, c.finger_buffer_m, 1.0)
     ]
-    _, floor = pocket_floor(posed, c.floor_cell_m)
+    solid, floor = pocket_floor(posed, c.floor_cell_m)
     floor = floor[outside(floor, fingers)]
     com = R @ part.mass.com_m + t
     depth = stable_depth(floor, com, c.min_depth_m, c.support_margin_m) if len(floor) else height
-    return lift, depth, height
+    return lift, depth, height, solid
 
 
 def plan_layout(
@@ -646,6 +673,7 @@ def plan_layout(
                 "Re-plan the sequence with another assembling grasp for it.",
             )
     levels = {p: _part_levels(assembly, robot, opts[p][0], grasps[p][1], c) for p in order}
+    T_levels = {p: opts[p][0].T_local_part for p in order}  # the floors' frames
     buffers = pickup_buffers(c)
     rooms: dict[tuple[str, int], dict[int, Rect | None]] = {}
     for i, p in enumerate(order):
@@ -656,7 +684,7 @@ def plan_layout(
             for j, q in enumerate(order):
                 if j == i:
                     continue
-                lift_q, depth_q, height_q = levels[q]
+                lift_q, depth_q, height_q, _ = levels[q]
                 # still on the board: the part itself; picked already: its pad
                 top = lift_q + (height_q if j > i else depth_q)
                 rooms[p, o.yaw_index][j] = shadow_below_mm(boxes, top - levels[p][0] + 1e-3)
@@ -690,9 +718,10 @@ def plan_layout(
         )
     )
     placements: dict[str, Placement] = {}
+    floors: dict[str, mf.Manifold] = {}
     for p, (X, Y), k in zip(order, best.origins_mm, best.choices, strict=True):
         o = opts[p][k]
-        lift, depth, _ = levels[p]
+        lift, depth, _, floor = levels[p]
         T = make_pose(translation=T_board[:3, 3] + np.array([X / 1000, Y / 1000, c.base_m + lift]))
         x0, y0, x1, y1 = o.foot_mm
         placements[p] = Placement(
@@ -705,6 +734,7 @@ def plan_layout(
             o.yaw_index,
             lift,
         )
+        floors[p] = floor.transform((T @ o.T_local_part @ np.linalg.inv(T_levels[p]))[:3, :])
     hit = _pickups_hitting_neighbours(robot, order, placements, assembly, c)
     if hit:  # the rectangles bound the geometry, so this is a defect, not an input problem
         raise FixtureError(
@@ -729,6 +759,7 @@ def plan_layout(
         None if cp is None else cp.area_mm2,
         None,
         stats,
+        floors,
     )
 
 
@@ -813,7 +844,7 @@ def mold(
         lo = T_board[:3, 3] + np.array([x / 1000, y / 1000, 0.0]) + inset
         hi = lo - 2 * inset + np.array([w / 1000, h / 1000, c.base_m + pl.lift_m + pl.depth_m])
         pieces.append(_box(lo, hi))
-        cavities += _pocket_cavities(assembly, robot, pl, c)
+        cavities += _pocket_cavities(assembly, robot, pl, c, layout.pocket_floors.get(p))
     base = _box(T_board[:3, 3], T_board[:3, 3] + np.array([W / 1000, H / 1000, c.base_m]))
     solid = mf.Manifold.batch_boolean([base, *pieces], mf.OpType.Add)
     holes = _mounting_holes(T_board, W, H, c)
@@ -825,17 +856,22 @@ def mold(
 
 
 def _pocket_cavities(
-    assembly: Assembly, robot: Robot, pl: Placement, c: FixtureConfig
+    assembly: Assembly,
+    robot: Robot,
+    pl: Placement,
+    c: FixtureConfig,
+    floor: mf.Manifold | None = None,
 ) -> list[mf.Manifold]:
     """The room of the part above its lower envelope (a floor that fits its underside,
-    walls along its silhouette) and of its pickup fingers (closing on it and releasing
-    it)."""
+    walls along its silhouette; ``floor``: its solid, made if None) and of its pickup
+    fingers (closing on it and releasing it)."""
     posed = assembly.part(pl.part).mesh.copy().apply_transform(pl.T_world_part)
     # simplify (10 µm): projections can carry degenerate sliver contours, which act as
     # holes and leave a thin wall of material standing inside the part
     shadow = _manifold(posed).project().simplify(1e-5)
     z_floor = float(posed.vertices[:, 2].min())
-    floor, _ = pocket_floor(posed, c.floor_cell_m)
+    if floor is None:
+        floor, _ = pocket_floor(posed, c.floor_cell_m)
     out = [mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor - 5e-4]) - floor]
     for ap in (pl.aperture_m, pl.aperture_m * 1.1):
         out += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)

@@ -320,3 +320,25 @@ def test_pocket_depth_of_a_tilted_bar_against_its_geometry():
         floor - [0.0, 0.0, 1e-3], np.tile([0.0, 0.0, 1.0], (len(floor), 1)), multiple_hits=False
     )
     assert np.all(hit[:, 2] >= floor[ray, 2] - 1e-7)
+
+
+def test_rasterised_underside_equals_ray_casting(peg_beam):
+    """The pocket floor's heights (rasterised triangles) against trimesh's rays cast up
+    from below, on a tilted part with holes; small chunks give the same grid."""
+    from assemblyopt.solvers.fixture import _lower_envelope
+
+    mesh = peg_beam.part("beam").mesh.copy()
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(0.6, (1.0, 0.3, 0.0)))
+    xs, ys, Z = _lower_envelope(mesh, 1e-3)
+    X, Y = np.meshgrid(xs, ys)
+    origins = np.c_[X.ravel(), Y.ravel(), np.full(X.size, mesh.bounds[0][2] - 0.01)]
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+    hit, ray, _ = caster.intersects_location(
+        origins, np.tile([0.0, 0.0, 1.0], (len(origins), 1)), multiple_hits=False
+    )
+    expected = np.full(X.size, np.nan)
+    expected[ray] = hit[:, 2]
+    got = Z.ravel()
+    assert np.array_equal(np.isnan(got), np.isnan(expected))
+    assert np.nanmax(np.abs(got - expected)) < 1e-9
+    assert np.array_equal(_lower_envelope(mesh, 1e-3, chunk_pairs=997)[2], Z, equal_nan=True)
