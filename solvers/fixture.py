@@ -100,9 +100,6 @@ class FixtureResult:
     #: the mold, metres, world frame (None for a layout not yet molded)
     mesh: trimesh.Trimesh | None
     stats: dict[str, Any] = field(default_factory=dict)
-    #: per part the solid its pocket's floor is cut from (world frame; :func:`mold` makes
-    #: any that is missing)
-    pocket_floors: dict[str, mf.Manifold] = field(default_factory=dict)
 
 
 # --- pickup poses ------------------------------------------------------------------------
@@ -458,7 +455,7 @@ def stable_depth(
 
 
 def _lower_envelope(
-    mesh: trimesh.Trimesh, cell_m: float, chunk_pairs: int = 2_000_000
+    mesh: trimesh.Trimesh, cell_m: float, chunk_pairs: int = 2_000_000, phase: float = 2.3137
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """The part's underside on a grid over its footprint (two cells of border): per grid
     point the lowest height of the mesh above it (nan off the footprint), the first hit of
@@ -471,8 +468,8 @@ def _lower_envelope(
     # a grid off the footprint's edges by a fraction of a cell: a grid line on a vertical
     # face of the part (CAD dimensions are round) would make the mould's solids touch
     # along it, which leaves non-manifold edges
-    xs = lo[0] + (np.arange(nx) - 2.3137) * cell_m
-    ys = lo[1] + (np.arange(ny) - 2.3137) * cell_m
+    xs = lo[0] + (np.arange(nx) - phase) * cell_m
+    ys = lo[1] + (np.arange(ny) - phase) * cell_m
     T = np.asarray(mesh.vertices, float)[np.asarray(mesh.faces)]
     e1, e2 = T[:, 1, :2] - T[:, 0, :2], T[:, 2, :2] - T[:, 0, :2]
     det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
@@ -526,13 +523,15 @@ def _heightfield_solid(xs: NDArray, ys: NDArray, H: NDArray, z_bottom: float) ->
     )
 
 
-def pocket_floor(mesh: trimesh.Trimesh, cell_m: float) -> tuple[mf.Manifold, NDArray[np.float64]]:
+def pocket_floor(
+    mesh: trimesh.Trimesh, cell_m: float, phase: float = 2.3137
+) -> tuple[mf.Manifold, NDArray[np.float64]]:
     """The floor of a part's pocket, fitted to its underside: a solid whose top lies, at
     each grid point under the part, at the lowest point of the part's underside within
     one cell (so that it stays below the underside between grid points), and 1.7 mm
     below the part's lowest point off its footprint. Returns (the solid, its top's points
     under the part)."""
-    xs, ys, Z = _lower_envelope(mesh, cell_m)
+    xs, ys, Z = _lower_envelope(mesh, cell_m, phase=phase)
     z_floor = float(np.asarray(mesh.vertices)[:, 2].min())
     under = ~np.isnan(Z)
     H = grey_erosion(np.where(under, Z, np.inf), size=(3, 3))
@@ -618,12 +617,11 @@ def _region_mm(workcell: Workcell) -> tuple[int, int]:
 
 def _part_levels(
     assembly: Assembly, robot: Robot, opt: PickupOption, aperture_m: float, c: FixtureConfig
-) -> tuple[float, float, float, mf.Manifold]:
-    """(lift, pocket depth, height) of a part, metres, and its pocket floor's solid (in
-    the option's frame): how far it is raised so that its pickup fingers clear the table
-    (the mold below them is cut away by the finger sweeps), the smallest pocket depth in
-    which it stands, and its height. A turn about the vertical changes none of them, so
-    any of its pickup options gives them."""
+) -> tuple[float, float, float]:
+    """(lift, pocket depth, height) of a part, metres: how far it is raised so that its
+    pickup fingers clear the table (the mold below them is cut away by the finger sweeps),
+    the smallest pocket depth in which it stands, and its height. A turn about the
+    vertical changes none of them, so any of its pickup options gives them."""
     z_grip = min(
         gripper_lowest_z(robot, opt.T_local_tcp, ap) for ap in (aperture_m, aperture_m * 1.1)
     )
@@ -637,11 +635,11 @@ def _part_levels(
         for ap in (aperture_m, aperture_m * 1.1)
         for pts in finger_sweep_points(robot, opt.T_local_tcp, ap, c.finger_buffer_m, 1.0)
     ]
-    solid, floor = pocket_floor(posed, c.floor_cell_m)
+    _, floor = pocket_floor(posed, c.floor_cell_m)
     floor = floor[outside(floor, fingers)]
     com = R @ part.mass.com_m + t
     depth = stable_depth(floor, com, c.min_depth_m, c.support_margin_m) if len(floor) else height
-    return lift, depth, height, solid
+    return lift, depth, height
 
 
 def plan_layout(
@@ -673,7 +671,6 @@ def plan_layout(
                 "Re-plan the sequence with another assembling grasp for it.",
             )
     levels = {p: _part_levels(assembly, robot, opts[p][0], grasps[p][1], c) for p in order}
-    T_levels = {p: opts[p][0].T_local_part for p in order}  # the floors' frames
     buffers = pickup_buffers(c)
     rooms: dict[tuple[str, int], dict[int, Rect | None]] = {}
     for i, p in enumerate(order):
@@ -684,7 +681,7 @@ def plan_layout(
             for j, q in enumerate(order):
                 if j == i:
                     continue
-                lift_q, depth_q, height_q, _ = levels[q]
+                lift_q, depth_q, height_q = levels[q]
                 # still on the board: the part itself; picked already: its pad
                 top = lift_q + (height_q if j > i else depth_q)
                 rooms[p, o.yaw_index][j] = shadow_below_mm(boxes, top - levels[p][0] + 1e-3)
@@ -718,10 +715,9 @@ def plan_layout(
         )
     )
     placements: dict[str, Placement] = {}
-    floors: dict[str, mf.Manifold] = {}
     for p, (X, Y), k in zip(order, best.origins_mm, best.choices, strict=True):
         o = opts[p][k]
-        lift, depth, _, floor = levels[p]
+        lift, depth, _ = levels[p]
         T = make_pose(translation=T_board[:3, 3] + np.array([X / 1000, Y / 1000, c.base_m + lift]))
         x0, y0, x1, y1 = o.foot_mm
         placements[p] = Placement(
@@ -734,7 +730,6 @@ def plan_layout(
             o.yaw_index,
             lift,
         )
-        floors[p] = floor.transform((T @ o.T_local_part @ np.linalg.inv(T_levels[p]))[:3, :])
     hit = _pickups_hitting_neighbours(robot, order, placements, assembly, c)
     if hit:  # the rectangles bound the geometry, so this is a defect, not an input problem
         raise FixtureError(
@@ -759,7 +754,6 @@ def plan_layout(
         None if cp is None else cp.area_mm2,
         None,
         stats,
-        floors,
     )
 
 
@@ -826,15 +820,20 @@ def _pickups_hitting_neighbours(
     return hit
 
 
+#: grid phases of the pocket floors (cells), tried in turn until the mold is watertight
+_FLOOR_PHASES = (2.3137, 2.6781, 2.1429)
+
+
 def mold(
     assembly: Assembly, robot: Robot, order: list[str], layout: FixtureResult, c: FixtureConfig
 ) -> trimesh.Trimesh:
     """The mold (metres, world frame): base plate, a pad per part cut to its stable pocket
-    depth (of its placement), finger cavities and four countersunk holes."""
+    depth (of its placement), finger cavities and four countersunk holes. Watertight in
+    the STL's float32 millimetres: where a floor's grid happens to meet the geometry
+    exactly (solids touching along an edge), the floors are made again on a shifted grid."""
     T_board = layout.T_world_board
     W, H = layout.board_mm
     pieces = []
-    cavities = []
     for p in order:
         pl = layout.placements[p]
         x, y, w, h = pl.rect_mm
@@ -844,34 +843,34 @@ def mold(
         lo = T_board[:3, 3] + np.array([x / 1000, y / 1000, 0.0]) + inset
         hi = lo - 2 * inset + np.array([w / 1000, h / 1000, c.base_m + pl.lift_m + pl.depth_m])
         pieces.append(_box(lo, hi))
-        cavities += _pocket_cavities(assembly, robot, pl, c, layout.pocket_floors.get(p))
     base = _box(T_board[:3, 3], T_board[:3, 3] + np.array([W / 1000, H / 1000, c.base_m]))
     solid = mf.Manifold.batch_boolean([base, *pieces], mf.OpType.Add)
     holes = _mounting_holes(T_board, W, H, c)
-    solid = mf.Manifold.batch_boolean([solid, *cavities, *holes], mf.OpType.Subtract)
-    out = solid.to_mesh()
-    return trimesh.Trimesh(
-        np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts), process=True
-    )
+    for phase in _FLOOR_PHASES:
+        cavities = [
+            m
+            for p in order
+            for m in _pocket_cavities(assembly, robot, layout.placements[p], c, phase)
+        ]
+        out = mf.Manifold.batch_boolean([solid, *cavities, *holes], mf.OpType.Subtract).to_mesh()
+        V, F = np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts)
+        if trimesh.Trimesh((V * 1e3).astype(np.float32), F).is_watertight:
+            break
+    return trimesh.Trimesh(V, F, process=True)
 
 
 def _pocket_cavities(
-    assembly: Assembly,
-    robot: Robot,
-    pl: Placement,
-    c: FixtureConfig,
-    floor: mf.Manifold | None = None,
+    assembly: Assembly, robot: Robot, pl: Placement, c: FixtureConfig, phase: float = 2.3137
 ) -> list[mf.Manifold]:
     """The room of the part above its lower envelope (a floor that fits its underside,
-    walls along its silhouette; ``floor``: its solid, made if None) and of its pickup
-    fingers (closing on it and releasing it)."""
+    walls along its silhouette) and of its pickup fingers (closing on it and releasing
+    it)."""
     posed = assembly.part(pl.part).mesh.copy().apply_transform(pl.T_world_part)
     # simplify (10 µm): projections can carry degenerate sliver contours, which act as
     # holes and leave a thin wall of material standing inside the part
     shadow = _manifold(posed).project().simplify(1e-5)
     z_floor = float(posed.vertices[:, 2].min())
-    if floor is None:
-        floor, _ = pocket_floor(posed, c.floor_cell_m)
+    floor, _ = pocket_floor(posed, c.floor_cell_m, phase)
     out = [mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor - 5e-4]) - floor]
     for ap in (pl.aperture_m, pl.aperture_m * 1.1):
         out += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)
