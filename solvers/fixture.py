@@ -454,14 +454,21 @@ def stable_depth(
     return float(max(min_depth, height))
 
 
+#: grid phases of the pocket floors (cells), tried in turn until the mold is watertight
+_FLOOR_PHASES = (2.3137, 2.6781, 2.1429)
+
+
 def _lower_envelope(
-    mesh: trimesh.Trimesh, cell_m: float, chunk_pairs: int = 2_000_000, phase: float = 2.3137
+    mesh: trimesh.Trimesh,
+    cell_m: float,
+    chunk_pairs: int = 2_000_000,
+    phase: float = _FLOOR_PHASES[0],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """The part's underside on a grid over its footprint (two cells of border): per grid
     point the lowest height of the mesh above it (nan off the footprint), the first hit of
     a ray cast up from below. Rasterised: each triangle's height at the grid points inside
     its xy projection, the least kept (equal to trimesh's ray casting to 1e-15 m on the
-    shared assemblies, 17-60x faster). Returns (xs, ys, heights (len(ys), len(xs)))."""
+    shared assemblies, 7-35x faster). Returns (xs, ys, heights (len(ys), len(xs)))."""
     lo, hi = np.asarray(mesh.bounds, float)
     nx = int(np.ceil((hi[0] - lo[0]) / cell_m)) + 5
     ny = int(np.ceil((hi[1] - lo[1]) / cell_m)) + 5
@@ -524,7 +531,7 @@ def _heightfield_solid(xs: NDArray, ys: NDArray, H: NDArray, z_bottom: float) ->
 
 
 def pocket_floor(
-    mesh: trimesh.Trimesh, cell_m: float, phase: float = 2.3137
+    mesh: trimesh.Trimesh, cell_m: float, phase: float = _FLOOR_PHASES[0]
 ) -> tuple[mf.Manifold, NDArray[np.float64]]:
     """The floor of a part's pocket, fitted to its underside: a solid whose top lies, at
     each grid point under the part, at the lowest point of the part's underside within
@@ -820,10 +827,6 @@ def _pickups_hitting_neighbours(
     return hit
 
 
-#: grid phases of the pocket floors (cells), tried in turn until the mold is watertight
-_FLOOR_PHASES = (2.3137, 2.6781, 2.1429)
-
-
 def mold(
     assembly: Assembly, robot: Robot, order: list[str], layout: FixtureResult, c: FixtureConfig
 ) -> trimesh.Trimesh:
@@ -860,7 +863,11 @@ def mold(
 
 
 def _pocket_cavities(
-    assembly: Assembly, robot: Robot, pl: Placement, c: FixtureConfig, phase: float = 2.3137
+    assembly: Assembly,
+    robot: Robot,
+    pl: Placement,
+    c: FixtureConfig,
+    phase: float = _FLOOR_PHASES[0],
 ) -> list[mf.Manifold]:
     """The room of the part above its lower envelope (a floor that fits its underside,
     walls along its silhouette) and of its pickup fingers (closing on it and releasing

@@ -397,8 +397,8 @@ def pad_heightfields(
     dist = np.stack(
         [
             np.hypot(
-                np.maximum.reduce([footprints[p][0][0] - X, X - footprints[p][1][0], 0 * X]),
-                np.maximum.reduce([footprints[p][0][1] - Y, Y - footprints[p][1][1], 0 * Y]),
+                np.maximum(np.maximum(footprints[p][0][0] - X, X - footprints[p][1][0]), 0.0),
+                np.maximum(np.maximum(footprints[p][0][1] - Y, Y - footprints[p][1][1]), 0.0),
             )
             for p in names
         ]
