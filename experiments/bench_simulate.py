@@ -67,7 +67,12 @@ def main() -> None:
                 jobs=args.jobs,
             )
             t1 = time.perf_counter()
-            result = simulate_plan(plan_dir, config)
+
+            def done(what: str, t: float, name: str = name, noise: float = noise) -> None:
+                if what.startswith("trial ") and " of " in what:  # a trial finished
+                    print(f"  {name} ±{noise:g} mm: {what} done", flush=True)
+
+            result = simulate_plan(plan_dir, config, done)
             row = {
                 "assembly": name,
                 "noise_mm": noise,
@@ -77,6 +82,9 @@ def main() -> None:
                 "simulate_s": round(time.perf_counter() - t1, 1),
                 "summary": result.sim["summary"],
                 "pieces": {p: d["pieces"] for p, d in result.stats["decomposition"].items()},
+                "hull_fallbacks": {
+                    p: d["hull_fallbacks"] for p, d in result.stats["decomposition"].items()
+                },
                 "decomposition_s": {
                     p: d["seconds"] for p, d in result.stats["decomposition"].items()
                 },

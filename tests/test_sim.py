@@ -81,6 +81,23 @@ def test_decomposition_is_cached_by_digest(tmp_path, monkeypatch):
     assert list(tmp_path.glob("coacd/*.npz"))
 
 
+def test_decomposition_over_budget_is_split_then_kept_as_hulls(tmp_path, monkeypatch):
+    """CoACD stopped by its work budget: the cell is halved, and once no halving is left
+    each half is kept as its convex hull; the pieces still fill the ring's volume."""
+    monkeypatch.setenv("ASSEMBLYOPT_CACHE", str(tmp_path))
+    ring = trimesh.creation.annulus(r_min=0.01, r_max=0.02, height=0.01, sections=24)
+    within = convex_pieces(ring, DecompositionConfig(threshold=0.05))
+    assert within.splits == within.hull_fallbacks == 0
+    tight = DecompositionConfig(threshold=0.05, max_pieces_examined=1, max_splits=1)
+    over = convex_pieces(ring, tight)
+    assert (over.splits, over.hull_fallbacks) == (1, 2)  # one cell, two halves as hulls
+    assert len(over) == 2
+    hull_volume = sum(trimesh.Trimesh(V, F).volume for V, F in over.pieces)
+    assert hull_volume >= ring.volume * (1 - 1e-9)
+    again = convex_pieces(ring, tight)
+    assert again.cached and (again.splits, again.hull_fallbacks) == (1, 2)
+
+
 def _box(lo, hi):
     lo, hi = np.asarray(lo, float) * 1e-3, np.asarray(hi, float) * 1e-3
     return trimesh.creation.box(extents=hi - lo, transform=make_pose(translation=(lo + hi) / 2))

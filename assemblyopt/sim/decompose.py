@@ -5,13 +5,27 @@ convex pieces for the hole to exist in simulation. :func:`convex_pieces` runs ``
 once per (mesh, settings) and keeps the pieces in the user cache folder
 (``$ASSEMBLYOPT_CACHE``, else ``$XDG_CACHE_HOME/assemblyopt``, else
 ``~/.cache/assemblyopt``), under ``coacd/<digest>.npz``.
+
+CoACD has no bound on its own work and, on some inputs, keeps splitting pieces without end
+(a 40 × 30 × 35 mm cell of cooling_manifold's plate: its waiting pool doubles every
+iteration, while the mirror-image cell 0.2 mm away finishes in 6 s). Each run is therefore
+made in a child process whose progress log is read and which is stopped once it has
+examined ``DecompositionConfig.max_pieces_examined`` pieces; a cell that exceeds the budget
+is halved across its longest edge and each half decomposed (at most ``max_splits`` times),
+and a cell still over budget then is kept as its convex hull. The budget counts work, not
+seconds, so the result does not depend on the machine's load.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
+import re
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from importlib.metadata import version
@@ -50,6 +64,11 @@ class DecompositionConfig:
     #: (the domain guarantees it), so that holes are not first blurred by the voxels
     preprocess: str = "off"
     seed: int = 0
+    #: CoACD's work budget per run: pieces it may examine (the sum of its waiting pools;
+    #: the cells of the shared assemblies' parts take 30-170)
+    max_pieces_examined: int = 400
+    #: how many times a cell over budget may be halved before it is kept as its hull
+    max_splits: int = 3
 
 
 @dataclass(frozen=True)
@@ -61,6 +80,10 @@ class ConvexPieces:
     #: seconds CoACD took when the pieces were made (0 if the pieces predate timing)
     seconds: float
     cached: bool
+    #: cells halved because CoACD exceeded its budget on them
+    splits: int = 0
+    #: cells kept as their convex hull (over budget after ``max_splits`` halvings)
+    hull_fallbacks: int = 0
 
     def __len__(self) -> int:
         return len(self.pieces)
@@ -114,23 +137,13 @@ def convex_pieces(mesh: trimesh.Trimesh, config: DecompositionConfig | None = No
         with np.load(path) as z:
             n = int(z["count"])
             pieces = tuple((z[f"v{i}"], z[f"f{i}"]) for i in range(n))
-            return ConvexPieces(pieces, digest, float(z["seconds"]), cached=True)
-    import coacd
-
-    coacd.set_log_level("error")
+            splits, hulls = int(z["splits"]), int(z["hulls"])
+            return ConvexPieces(pieces, digest, float(z["seconds"]), True, splits, hulls)
     start = time.perf_counter()
-    raw = []
+    raw: list[tuple[NDArray, NDArray]] = []
+    counts = [0, 0]  # splits, hull fallbacks
     for V, F in _cells(mesh, config.cell_m):
-        raw += coacd.run_coacd(
-            coacd.Mesh(V, F),
-            threshold=config.threshold,
-            max_convex_hull=config.max_hulls,
-            resolution=2000,
-            preprocess_mode=config.preprocess,
-            preprocess_resolution=config.preprocess_resolution,
-            max_ch_vertex=config.max_hull_vertices,
-            seed=config.seed,
-        )
+        raw += _decompose_cell(V, F, config, config.max_splits, counts)
     seconds = time.perf_counter() - start
     pieces = []
     for V, F in raw:
@@ -143,6 +156,93 @@ def convex_pieces(mesh: trimesh.Trimesh, config: DecompositionConfig | None = No
     buf = io.BytesIO()
     arrays = {f"v{i}": V for i, (V, _) in enumerate(pieces)}
     arrays |= {f"f{i}": F for i, (_, F) in enumerate(pieces)}
-    np.savez_compressed(buf, count=len(pieces), seconds=seconds, **arrays)
+    np.savez_compressed(
+        buf, count=len(pieces), seconds=seconds, splits=counts[0], hulls=counts[1], **arrays
+    )
     write_bytes_atomic(path, buf.getvalue())
-    return ConvexPieces(tuple(pieces), digest, seconds, cached=False)
+    return ConvexPieces(tuple(pieces), digest, seconds, False, counts[0], counts[1])
+
+
+_POOL = re.compile(rb"waiting pool: (\d+)")
+
+
+def _coacd_within_budget(
+    V: NDArray, F: NDArray, config: DecompositionConfig
+) -> list[tuple[NDArray, NDArray]] | None:
+    """CoACD's pieces of one closed mesh, or None if it examined more than
+    ``config.max_pieces_examined`` pieces (the child process is then stopped)."""
+    kwargs = {
+        "threshold": config.threshold,
+        "max_convex_hull": config.max_hulls,
+        "resolution": 2000,
+        "preprocess_mode": config.preprocess,
+        "preprocess_resolution": config.preprocess_resolution,
+        "max_ch_vertex": config.max_hull_vertices,
+        "seed": config.seed,
+    }
+    with tempfile.TemporaryDirectory(prefix="assemblyopt-coacd-") as tmp:
+        src, dst, err = Path(tmp, "in.npz"), Path(tmp, "out.npz"), Path(tmp, "stderr")
+        np.savez(src, V=np.asarray(V, float), F=np.asarray(F, np.int64), kwargs=json.dumps(kwargs))
+        with open(err, "wb") as err_fh:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "assemblyopt.sim.coacd_worker", str(src), str(dst)],
+                stdout=subprocess.PIPE,
+                stderr=err_fh,
+            )
+            examined = 0
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                m = _POOL.search(line)
+                if m:
+                    examined += int(m.group(1))
+                    if examined > config.max_pieces_examined:
+                        proc.kill()
+                        proc.wait()
+                        return None
+            code = proc.wait()
+        if code != 0:
+            tail = err.read_text(errors="replace").strip().splitlines()[-3:]
+            raise RuntimeError(f"coacd failed (exit {code}): {' | '.join(tail)}")
+        with np.load(dst) as z:
+            return [(z[f"v{i}"], z[f"f{i}"]) for i in range(int(z["count"]))]
+
+
+def _halves(V: NDArray, F: NDArray) -> list[tuple[NDArray, NDArray]]:
+    """The closed mesh (V, F) cut in two across the middle of its longest edge."""
+    import manifold3d as mf
+
+    solid = mf.Manifold(
+        mf.Mesh(vert_properties=np.asarray(V, np.float32), tri_verts=F.astype(np.uint32))
+    )
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    axis = int(np.argmax(hi - lo))
+    mid = 0.5 * (lo[axis] + hi[axis])
+    out = []
+    for sign in (1.0, -1.0):
+        normal = [0.0, 0.0, 0.0]
+        normal[axis] = sign
+        piece = solid.trim_by_plane(normal, sign * mid).to_mesh()
+        if len(piece.tri_verts):
+            out.append(
+                (np.asarray(piece.vert_properties[:, :3], float), np.asarray(piece.tri_verts))
+            )
+    return out
+
+
+def _decompose_cell(
+    V: NDArray, F: NDArray, config: DecompositionConfig, splits_left: int, counts: list[int]
+) -> list[tuple[NDArray, NDArray]]:
+    """Convex pieces of one cell: CoACD within budget, else the cell's halves, else its hull
+    (``counts`` gains the splits and hull fallbacks made)."""
+    raw = _coacd_within_budget(V, F, config)
+    if raw is not None:
+        return raw
+    if splits_left > 0:
+        counts[0] += 1
+        out = []
+        for hv, hf in _halves(V, F):
+            out += _decompose_cell(hv, hf, config, splits_left - 1, counts)
+        return out
+    counts[1] += 1
+    hull = trimesh.Trimesh(np.asarray(V, float), np.asarray(F, np.int64)).convex_hull
+    return [(np.asarray(hull.vertices), np.asarray(hull.faces))]

@@ -592,7 +592,13 @@ def simulate_plan(
     pieces = _decompose(folder.assembly, folder.assembly.part_ids, config.decomposition, progress)
     decompose_s = time.perf_counter() - t0
     decomposition = {
-        p: {"pieces": len(c), "seconds": round(c.seconds, 2), "cached": c.cached}
+        p: {
+            "pieces": len(c),
+            "splits": c.splits,
+            "hull_fallbacks": c.hull_fallbacks,
+            "seconds": round(c.seconds, 2),
+            "cached": c.cached,
+        }
         for p, c in pieces.items()
     }
     keep: dict[str, Any] = {}
@@ -627,7 +633,10 @@ def simulate_plan(
         "config": cfg,
         "model": {
             "timestep_s": config.physics.timestep_s,
-            "parts": {p: {"pieces": d["pieces"]} for p, d in decomposition.items()},
+            "parts": {
+                p: {k: d[k] for k in ("pieces", "splits", "hull_fallbacks")}
+                for p, d in decomposition.items()
+            },
             "fixture": "height field per pad" if folder.fixture is not None else None,
         },
         "summary": summarise(folder.plan, trials),
