@@ -186,6 +186,60 @@ def test_parts_rest_in_their_pockets_and_a_misplaced_pad_carries_its_part(planne
             assert np.linalg.norm(moved) < 5e-4, (p, offset, moved)
 
 
+def test_height_field_boxes_rebuild_the_field_cell_by_cell():
+    """Brute force: every cell centre lies in exactly one box, whose top is the cell's
+    height rounded down to the level step (none where that is zero)."""
+    from assemblyopt.sim.scene import height_field_boxes
+
+    rng = np.random.default_rng(3)
+    cell, level = 1e-3, 1e-4
+    H = np.round(rng.uniform(0, 6e-4, (23, 31)), 4)
+    H[5:15, 4:20] = 3e-3  # a plateau: few large boxes
+    H[0, :] = H[:, 0] = 0.0
+    boxes = height_field_boxes(H, cell, level)
+    ny, nx = H.shape
+    xs, ys = (np.arange(nx) - (nx - 1) / 2) * cell, (np.arange(ny) - (ny - 1) / 2) * cell
+    expected = np.floor(H / level + 1e-9) * level
+    for r in range(ny):
+        for c in range(nx):
+            inside = [
+                (ctr, half)
+                for ctr, half in boxes
+                if abs(xs[c] - ctr[0]) < half[0] and abs(ys[r] - ctr[1]) < half[1]
+            ]
+            if expected[r, c] == 0:
+                assert not inside
+                continue
+            assert len(inside) == 1
+            ctr, half = inside[0]
+            assert ctr[2] - half[2] == pytest.approx(0.0, abs=1e-12)
+            assert ctr[2] + half[2] == pytest.approx(expected[r, c], abs=1e-12)
+    plateau = [half for _, half in boxes if half[2] == pytest.approx(1.5e-3)]
+    assert len(plateau) == 1 and np.allclose(plateau[0][:2], [8e-3, 5e-3])  # one box
+
+
+def test_a_wide_flat_part_rests_flat_in_its_pocket():
+    """A 160 x 45 mm plate in a pocket of a mould block: it stays where it is. (On a
+    MuJoCo height field at 1 mm it tipped 7° over its first rows, the only ones given
+    contacts out of the 50 MuJoCo keeps per geom pair.)"""
+    from assemblyopt.sim.scene import FixtureModel
+
+    plate = _box((-80, -22.5, 0), (80, 22.5, 6))
+    asm = Assembly.from_meshes("plate", {"plate": plate}, source="test")
+    block = _box((-90, -32.5, -5), (90, 32.5, 5))
+    mould = block.difference(_box((-80.5, -23, 0), (80.5, 23, 6)))
+    pick = {"plate": make_pose(translation=[0.0, 0.0, 0.0])}
+    pieces = {"plate": convex_pieces(plate)}
+    scene = build_scene({}, asm, pieces, [], FixtureModel(mould, pick), parts=["plate"])
+    data = scene.new_data()
+    scene.set_part_pose(data, "plate", pick["plate"])
+    for _ in range(250):
+        mujoco.mj_step(scene.model, data)
+    T = scene.part_pose(data, "plate")
+    assert np.linalg.norm(T[:3, 3]) < 2e-4
+    assert np.degrees(np.arccos(np.clip(T[2, 2], -1, 1))) < 0.1
+
+
 @pytest.fixture(scope="module")
 def simulated(planned: Path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim_peg_beam")

@@ -637,7 +637,7 @@ def simulate_plan(
                 p: {k: d[k] for k in ("pieces", "splits", "hull_fallbacks")}
                 for p, d in decomposition.items()
             },
-            "fixture": "height field per pad" if folder.fixture is not None else None,
+            "fixture": "boxes from a height field per pad" if folder.fixture is not None else None,
         },
         "summary": summarise(folder.plan, trials),
         "trials": trials,

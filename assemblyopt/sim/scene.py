@@ -11,10 +11,14 @@ Arms follow position servos (stiffness and damping per joint, torques within the
 effort limits) with gravity compensated; each finger is a force-limited servo (the
 gripper's rated grip force) and the two fingers are coupled like the real mimic joint.
 Parts are free bodies made of convex pieces (:mod:`assemblyopt.sim.decompose`) with the
-domain's mass properties; the fixture is a height field of its top surface (a pickup
-mould is carved from above, so its surface is one height per point, and a height field
-keeps every cavity exactly, where a convex decomposition would fill the shallow ones),
-one per part's pad, so that a trial can misplace a pad with its part.
+domain's mass properties; the fixture is its top surface sampled as a height field (a
+pickup mould is carved from above, so its surface is one height per point, and a height
+field keeps every cavity, where a convex decomposition would fill the shallow ones), one
+per part's pad so that a trial can misplace a pad with its part, and built as boxes: the
+field's cells merged into rectangles of one height (a step of ``fixture_level_m``).
+MuJoCo's own height fields are not used: it keeps at most 50 contacts per geom pair
+(mjMAXCONPAIR), taken in grid order, so a flat-bottomed part on a 1 mm field was held
+along its first rows only and tipped over them (car's part 2, 7.5° before the pick).
 
 Contacts: parts touch everything; the table and fixture touch parts and hands; an arm
 touches parts and the other arm; an arm does not touch itself (the plan is
@@ -79,6 +83,8 @@ class PhysicsConfig:
     finger_armature_kg: float = 0.5
     #: height-field cell size of the fixture (m)
     fixture_cell_m: float = 0.001
+    #: the fixture's boxes are the field's cells rounded down to a multiple of this (m)
+    fixture_level_m: float = 1e-4
     #: contact solver softness (time constant s, damping ratio): stiffer than MuJoCo's
     #: default 0.02 s so that a 70 N grip sinks well under a millimetre
     contact_solref: tuple[float, float] = (0.005, 1.0)
@@ -416,6 +422,44 @@ def pad_heightfields(
     return out
 
 
+def height_field_boxes(
+    H: NDArray[np.float64], cell_m: float, level_m: float
+) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """Boxes (centre, half extents; m, in the field's frame: its grid centred on the
+    origin, heights from z = 0) standing on z = 0 whose tops are the field ``H`` (rows
+    along y) rounded down to a multiple of ``level_m``: per row the runs of cells of
+    one level, each run merged with the identical runs of the rows after it. Cells lower
+    than one level get no box."""
+    ny, nx = H.shape
+    Q = np.floor(H / level_m + 1e-9).astype(np.int64)
+    rects: list[tuple[int, int, int, int, int]] = []  # rows r0..r1, columns c0..c1, level
+    open_runs: dict[tuple[int, int, int], int] = {}  # (c0, c1, level) -> first row
+    for r in range(ny + 1):
+        runs: list[tuple[int, int, int]] = []
+        if r < ny:
+            row = Q[r]
+            edges = np.flatnonzero(np.diff(row)) + 1
+            for c0, c1 in zip(np.r_[0, edges], np.r_[edges, nx] - 1, strict=True):
+                if row[c0] > 0:
+                    runs.append((int(c0), int(c1), int(row[c0])))
+        still = {run: open_runs.pop(run) for run in runs if run in open_runs}
+        for (c0, c1, q), r0 in open_runs.items():
+            rects.append((r0, r - 1, c0, c1, q))
+        open_runs = still | {run: r for run in runs if run not in still}
+    boxes = []
+    for r0, r1, c0, c1, q in sorted(rects):
+        half = np.array([(c1 - c0 + 1) * cell_m / 2, (r1 - r0 + 1) * cell_m / 2, q * level_m / 2])
+        centre = np.array(
+            [
+                ((c0 + c1) / 2 - (nx - 1) / 2) * cell_m,
+                ((r0 + r1) / 2 - (ny - 1) / 2) * cell_m,
+                half[2],
+            ]
+        )
+        boxes.append((centre, half))
+    return boxes
+
+
 def build_scene(
     robots: dict[str, Robot],
     assembly: Assembly | None,
@@ -468,21 +512,18 @@ def build_scene(
         for p, (H, T_centre) in pad_heightfields(
             fixture.mesh, footprints, cfg.fixture_cell_m
         ).items():
-            ny, nx = H.shape
-            hf = spec.add_hfield()
-            hf.name = f"fixture/{p}"
-            hf.nrow, hf.ncol = ny, nx
-            top = max(float(H.max()), 1e-4)
-            cell = cfg.fixture_cell_m
-            hf.size = [(nx - 1) * cell / 2, (ny - 1) * cell / 2, top, 0.005]
-            hf.userdata = (H / top).ravel().tolist()
-            geom = spec.worldbody.add_geom()
-            geom.name = f"fixture/{p}"
-            geom.type = mujoco.mjtGeom.mjGEOM_HFIELD
-            geom.hfieldname = hf.name
+            pad = spec.worldbody.add_body()
+            pad.name = f"fixture/{p}"
             T = fixture.pad_error.get(p, np.eye(4)) @ T_centre
-            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-            _set_group(geom, _ENV, cfg.friction_table * friction_scale)
+            pad.pos, pad.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
+            for k, (centre, half) in enumerate(
+                height_field_boxes(H, cfg.fixture_cell_m, cfg.fixture_level_m)
+            ):
+                geom = pad.add_geom()
+                geom.name = f"fixture/{p}/{k}"
+                geom.type = mujoco.mjtGeom.mjGEOM_BOX
+                geom.size, geom.pos = half, centre
+                _set_group(geom, _ENV, cfg.friction_table * friction_scale)
 
     handles = {role: _add_robot(spec, role, r, cfg, friction_scale) for role, r in robots.items()}
 
