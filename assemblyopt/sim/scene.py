@@ -27,6 +27,7 @@ self-collision free and the validator checks it) nor the table it stands on.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 
 import mujoco
@@ -460,6 +461,37 @@ def height_field_boxes(
     return boxes
 
 
+_PAD_CACHE: dict[str, dict[str, tuple[list[tuple[NDArray, NDArray]], Mat4]]] = {}
+
+
+def _pad_boxes(
+    fixture: FixtureModel, assembly: Assembly | None, cfg: PhysicsConfig
+) -> dict[str, tuple[list[tuple[NDArray, NDArray]], Mat4]]:
+    """Per part its pad's boxes and the pad's planned pose (:func:`pad_heightfields`,
+    :func:`height_field_boxes`), computed once per process for a fixture, its pickup
+    poses and the grid settings (the trials of a plan only move the pads)."""
+    assert assembly is not None
+    h = hashlib.sha256()
+    h.update(np.asarray(fixture.mesh.vertices, float).tobytes())
+    h.update(np.asarray(fixture.mesh.faces, np.int64).tobytes())
+    footprints = {}
+    for p, T in sorted(fixture.T_world_pickup.items()):
+        V = np.asarray(assembly.part(p).mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+        footprints[p] = (V[:, :2].min(0), V[:, :2].max(0))
+        h.update(p.encode() + np.asarray(footprints[p]).tobytes())
+    h.update(repr((cfg.fixture_cell_m, cfg.fixture_level_m)).encode())
+    key = h.hexdigest()
+    if key not in _PAD_CACHE:
+        _PAD_CACHE.clear()  # one fixture at a time
+        _PAD_CACHE[key] = {
+            p: (height_field_boxes(H, cfg.fixture_cell_m, cfg.fixture_level_m), T_centre)
+            for p, (H, T_centre) in pad_heightfields(
+                fixture.mesh, footprints, cfg.fixture_cell_m
+            ).items()
+        }
+    return _PAD_CACHE[key]
+
+
 def build_scene(
     robots: dict[str, Robot],
     assembly: Assembly | None,
@@ -505,20 +537,12 @@ def build_scene(
         geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
         _set_group(geom, _ENV, cfg.friction_table * friction_scale)
     if fixture is not None:
-        footprints = {}
-        for p, T in fixture.T_world_pickup.items():
-            V = np.asarray(assembly.part(p).mesh.vertices) @ T[:3, :3].T + T[:3, 3]
-            footprints[p] = (V[:, :2].min(0), V[:, :2].max(0))
-        for p, (H, T_centre) in pad_heightfields(
-            fixture.mesh, footprints, cfg.fixture_cell_m
-        ).items():
+        for p, (boxes, T_centre) in _pad_boxes(fixture, assembly, cfg).items():
             pad = spec.worldbody.add_body()
             pad.name = f"fixture/{p}"
             T = fixture.pad_error.get(p, np.eye(4)) @ T_centre
             pad.pos, pad.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-            for k, (centre, half) in enumerate(
-                height_field_boxes(H, cfg.fixture_cell_m, cfg.fixture_level_m)
-            ):
+            for k, (centre, half) in enumerate(boxes):
                 geom = pad.add_geom()
                 geom.name = f"fixture/{p}/{k}"
                 geom.type = mujoco.mjtGeom.mjGEOM_BOX
