@@ -293,3 +293,27 @@ def test_an_insertion_shifted_3_mm_sideways_fails_that_step(simulated: Path, tmp
     # the steps before it are untouched
     for s in range(beam_step):
         assert steps[s]["success"]
+
+
+def test_the_reference_carries_each_parts_planned_weight_in_the_hand(planned: Path):
+    """Payload feed-forward data: while the assembling arm squeezes a part, its planned
+    mass at its centre by the planned grasp (TCP frame); the holding arm carries none."""
+    from assemblyopt.sim.reference import plan_reference
+
+    plan = json.loads((planned / "plan.json").read_text())
+    ref = plan_reference(plan, 0.002)
+    arm = ref.arms["assemble"]
+    parts = plan["assembly"]["parts"]
+    grasps = {s["part"]: s["assembling_grasp"] for s in plan["sequence"]["steps"]}
+    grips = [g for g in ref.grips if g.role == "assemble"]
+    assert grips
+    for g in grips:
+        k = ref.index(0.5 * (g.t_start + g.t_end))
+        mass = parts[g.part]["mass"]
+        assert arm.payload_kg[k] == pytest.approx(mass["mass_kg"])
+        T_tcp_part = np.linalg.inv(pose_from_json(grasps[g.part]["T_part_tcp"]))
+        com = T_tcp_part @ np.r_[mass["com_m"], 1.0]
+        assert np.allclose(arm.payload_com_tcp[k], com[:3])
+    free = ~arm.squeeze
+    assert np.all(arm.payload_kg[free] == 0.0)
+    assert np.all(ref.arms["hold"].payload_kg == 0.0)

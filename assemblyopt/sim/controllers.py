@@ -28,7 +28,9 @@ class OpenLoopTracking:
     """Joint servo tracking of the planned (t, q), insertions included, with velocity
     and acceleration feed-forward (the method's "open-loop tracking" baseline). A servo
     target of q + (kv/kp)·q̇ makes the actuator force kp·(q_ref − q) + kv·(q̇_ref − q̇);
-    the inertial torque M(q)·q̈_ref is applied on top (gravity is compensated).
+    the inertial torque M(q)·q̈_ref is applied on top (gravity is compensated, and so is
+    the planned weight of a part the arm carries, at its planned place in the hand, as a
+    robot's payload setting does: without it the servo sags 0.25 mm under car's part 1).
 
     The fingers follow the planned aperture, and squeeze with the rated force while
     gripping (a target far enough inside the planned width that the force limit binds).
@@ -44,6 +46,8 @@ class OpenLoopTracking:
         self._lead = {role: arm.kv / arm.kp for role, arm in scene.arms.items()}
         self._qdd = np.zeros(scene.model.nv)  # only the arms' entries are ever set
         self._tau = np.zeros(scene.model.nv)
+        self._jac = np.zeros((3, scene.model.nv))
+        self._gravity = -np.asarray(scene.model.opt.gravity, float)
 
     def apply(self, k: int, data: mujoco.MjData) -> None:
         for role, arm in self.scene.arms.items():
@@ -53,8 +57,17 @@ class OpenLoopTracking:
             half = r.aperture[k] / 2.0
             data.ctrl[arm.finger_actuators] = half - self._squeeze[role] if r.squeeze[k] else half
         mujoco.mj_mulM(self.scene.model, data, self._tau, self._qdd)
-        for arm in self.scene.arms.values():
+        model = self.scene.model
+        for role, arm in self.scene.arms.items():
             data.qfrc_applied[arm.qvel] = self._tau[arm.qvel]
+            r = self.ref.arms[role]
+            if r.payload_kg is None or r.payload_kg[k] <= 0.0:
+                continue
+            T = self.scene.tcp_pose(data, role)
+            point = T[:3, :3] @ r.payload_com_tcp[k] + T[:3, 3]
+            mujoco.mj_jac(model, data, self._jac, None, point, model.site_bodyid[arm.tcp_site])
+            lift = r.payload_kg[k] * self._gravity
+            data.qfrc_applied[arm.qvel] += self._jac[:, arm.qvel].T @ lift
 
 
 CONTROLLERS: dict[str, type] = {OpenLoopTracking.name: OpenLoopTracking}

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from assemblyopt.geometry import pose_from_json
+
 
 @dataclass
 class Grip:
@@ -35,6 +37,11 @@ class ArmReference:
     qdd: NDArray[np.float64]
     aperture: NDArray[np.float64]  # (n_steps,)
     squeeze: NDArray[np.bool_]  # (n_steps,)
+    #: the planned mass (kg) the arm carries: a part it squeezes and lifts (the
+    #: assembling arm's grips; a held sub-assembly rests on the table), else 0
+    payload_kg: NDArray[np.float64] | None = None
+    #: where that mass's centre is in the TCP frame (m), by the planned grasp
+    payload_com_tcp: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -80,6 +87,16 @@ def plan_reference(
     times = np.arange(n) * dt_s
     arms: dict[str, ArmReference] = {}
     grips: list[Grip] = []
+    # per part the assembling arm carries: its planned mass and centre in the TCP frame
+    carried: dict[str, tuple[float, NDArray[np.float64]]] = {}
+    for st in plan["sequence"]["steps"]:
+        grasp = st.get("assembling_grasp")
+        if grasp is None or st.get("pre_placed"):
+            continue
+        mass = plan["assembly"]["parts"][st["part"]]["mass"]
+        T_tcp_part = np.linalg.inv(pose_from_json(grasp["T_part_tcp"]))
+        com = T_tcp_part[:3, :3] @ np.asarray(mass["com_m"], float) + T_tcp_part[:3, 3]
+        carried[st["part"]] = (float(mass["mass_kg"]), com)
     for role, arm in wc["arms"].items():
         mine = [tr for tr in trajs if tr["arm"] == role]
         home = np.asarray(arm["home_q"], float)
@@ -122,10 +139,15 @@ def plan_reference(
                 start = None
         if start is not None:
             grips.append(Grip(role, start[1], start[0], float(times[-1]) + dt_s))
+        payload = np.zeros(n)
+        com_tcp = np.zeros((n, 3))
         for g in grips:
             if g.role == role:
-                squeeze[(times >= g.t_start) & (times < g.t_end)] = True
-        arms[role] = ArmReference(q, qd, qdd, ap, squeeze)
+                span = (times >= g.t_start) & (times < g.t_end)
+                squeeze[span] = True
+                if role == "assemble" and g.part in carried:
+                    payload[span], com_tcp[span] = carried[g.part]
+        arms[role] = ArmReference(q, qd, qdd, ap, squeeze, payload, com_tcp)
 
     steps: dict[int, StepWindow] = {}
     seq = plan["sequence"]["steps"]
