@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from assemblyopt.errors import UnknownController
+from assemblyopt.geometry import transform_points
 from assemblyopt.sim.reference import PlanReference
 from assemblyopt.sim.scene import SimScene
 
@@ -61,10 +62,9 @@ class OpenLoopTracking:
         for role, arm in self.scene.arms.items():
             data.qfrc_applied[arm.qvel] = self._tau[arm.qvel]
             r = self.ref.arms[role]
-            if r.payload_kg is None or r.payload_kg[k] <= 0.0:
+            if r.payload_kg[k] <= 0.0:
                 continue
-            T = self.scene.tcp_pose(data, role)
-            point = T[:3, :3] @ r.payload_com_tcp[k] + T[:3, 3]
+            point = transform_points(self.scene.tcp_pose(data, role), [r.payload_com_tcp[k]])[0]
             mujoco.mj_jac(model, data, self._jac, None, point, model.site_bodyid[arm.tcp_site])
             lift = r.payload_kg[k] * self._gravity
             data.qfrc_applied[arm.qvel] += self._jac[:, arm.qvel].T @ lift

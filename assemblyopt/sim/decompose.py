@@ -30,12 +30,16 @@ import time
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
 from assemblyopt.io import write_bytes_atomic
+
+if TYPE_CHECKING:
+    import manifold3d as mf
 
 
 def cache_dir() -> Path:
@@ -65,7 +69,7 @@ class DecompositionConfig:
     preprocess: str = "off"
     seed: int = 0
     #: CoACD's work budget per run: pieces it may examine (the sum of its waiting pools;
-    #: the cells of the shared assemblies' parts take 30-170)
+    #: the cells of the shared assemblies' parts that finish take 1-163)
     max_pieces_examined: int = 400
     #: how many times a cell over budget may be halved before it is kept as its hull
     max_splits: int = 3
@@ -81,12 +85,30 @@ class ConvexPieces:
     seconds: float
     cached: bool
     #: cells halved because CoACD exceeded its budget on them
-    splits: int = 0
+    splits: int
     #: cells kept as their convex hull (over budget after ``max_splits`` halvings)
-    hull_fallbacks: int = 0
+    hull_fallbacks: int
 
     def __len__(self) -> int:
         return len(self.pieces)
+
+
+def _solid(V: NDArray, F: NDArray) -> mf.Manifold:
+    """The closed mesh (V, F) as a manifold3d solid."""
+    import manifold3d as mf
+
+    # fresh C-ordered copies: manifold3d refused (TypeError) the arrays its own to_mesh returned
+    V32, F32 = np.array(V, np.float32, order="C"), np.array(F, np.uint32, order="C")
+    mesh = mf.Mesh(vert_properties=V32, tri_verts=F32)
+    return mf.Manifold(mesh)
+
+
+def _arrays(solid: mf.Manifold) -> tuple[NDArray, NDArray] | None:
+    """A manifold3d solid as (vertices, faces), None if it is empty."""
+    mesh = solid.to_mesh()
+    if len(mesh.tri_verts) == 0:
+        return None
+    return np.asarray(mesh.vert_properties[:, :3], float), np.asarray(mesh.tri_verts)
 
 
 def _cells(mesh: trimesh.Trimesh, cell_m: float) -> list[tuple[NDArray, NDArray]]:
@@ -96,7 +118,7 @@ def _cells(mesh: trimesh.Trimesh, cell_m: float) -> list[tuple[NDArray, NDArray]
 
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.faces, np.uint32)
-    solid = mf.Manifold(mf.Mesh(vert_properties=V.astype(np.float32), tri_verts=F))
+    solid = _solid(V, F)
     if solid.status() != mf.Error.NoError or solid.is_empty():
         return [(V, F.astype(np.int32))]  # not a manifold to cut: decompose it whole
     lo, hi = mesh.bounds
@@ -109,12 +131,9 @@ def _cells(mesh: trimesh.Trimesh, cell_m: float) -> list[tuple[NDArray, NDArray]
                 a = np.array([edges[0][i], edges[1][j], edges[2][k]])
                 b = np.array([edges[0][i + 1], edges[1][j + 1], edges[2][k + 1]])
                 box = mf.Manifold.cube((b - a).tolist()).translate(a.tolist())
-                piece = (solid ^ box).to_mesh()
-                if len(piece.tri_verts) == 0:
-                    continue
-                out.append(
-                    (np.asarray(piece.vert_properties[:, :3], float), np.asarray(piece.tri_verts))
-                )
+                piece = _arrays(solid ^ box)
+                if piece is not None:
+                    out.append(piece)
     return out
 
 
@@ -209,11 +228,7 @@ def _coacd_within_budget(
 
 def _halves(V: NDArray, F: NDArray) -> list[tuple[NDArray, NDArray]]:
     """The closed mesh (V, F) cut in two across the middle of its longest edge."""
-    import manifold3d as mf
-
-    solid = mf.Manifold(
-        mf.Mesh(vert_properties=np.asarray(V, np.float32), tri_verts=F.astype(np.uint32))
-    )
+    solid = _solid(V, F)
     lo, hi = V.min(axis=0), V.max(axis=0)
     axis = int(np.argmax(hi - lo))
     mid = 0.5 * (lo[axis] + hi[axis])
@@ -221,11 +236,9 @@ def _halves(V: NDArray, F: NDArray) -> list[tuple[NDArray, NDArray]]:
     for sign in (1.0, -1.0):
         normal = [0.0, 0.0, 0.0]
         normal[axis] = sign
-        piece = solid.trim_by_plane(normal, sign * mid).to_mesh()
-        if len(piece.tri_verts):
-            out.append(
-                (np.asarray(piece.vert_properties[:, :3], float), np.asarray(piece.tri_verts))
-            )
+        piece = _arrays(solid.trim_by_plane(normal, sign * mid))
+        if piece is not None:
+            out.append(piece)
     return out
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from assemblyopt.geometry import pose_from_json
+from assemblyopt.geometry import pose_from_json, transform_points
 
 
 @dataclass
@@ -39,9 +39,9 @@ class ArmReference:
     squeeze: NDArray[np.bool_]  # (n_steps,)
     #: the planned mass (kg) the arm carries: a part it squeezes and lifts (the
     #: assembling arm's grips; a held sub-assembly rests on the table), else 0
-    payload_kg: NDArray[np.float64] | None = None
+    payload_kg: NDArray[np.float64]  # (n_steps,)
     #: where that mass's centre is in the TCP frame (m), by the planned grasp
-    payload_com_tcp: NDArray[np.float64] | None = None
+    payload_com_tcp: NDArray[np.float64]  # (n_steps, 3)
 
 
 @dataclass
@@ -95,7 +95,7 @@ def plan_reference(
             continue
         mass = plan["assembly"]["parts"][st["part"]]["mass"]
         T_tcp_part = np.linalg.inv(pose_from_json(grasp["T_part_tcp"]))
-        com = T_tcp_part[:3, :3] @ np.asarray(mass["com_m"], float) + T_tcp_part[:3, 3]
+        com = transform_points(T_tcp_part, [mass["com_m"]])[0]
         carried[st["part"]] = (float(mass["mass_kg"]), com)
     for role, arm in wc["arms"].items():
         mine = [tr for tr in trajs if tr["arm"] == role]
