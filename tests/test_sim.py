@@ -18,7 +18,7 @@ from assemblyopt.errors import ConfigError, UnknownController
 from assemblyopt.formulations.stability import StabilityData
 from assemblyopt.geometry import make_pose, pose_from_json
 from assemblyopt.sim.controllers import make_controller
-from assemblyopt.sim.decompose import DecompositionConfig, convex_pieces
+from assemblyopt.sim.decompose import DecompositionConfig, convex_pieces, excess_m
 from assemblyopt.sim.run import SimConfig, settle, write_simulation
 from assemblyopt.sim.scene import build_scene
 from assemblyopt.solvers.stability import StabilitySolver
@@ -59,6 +59,33 @@ def test_decomposed_peg_fits_its_hole_and_a_shifted_one_does_not(peg_beam):
     assert len(pieces["beam"]) > 4  # the hole is not one convex hull
 
 
+def test_pieces_keep_a_blind_hole_open_down_to_its_bottom(peg_beam):
+    """CoACD alone fills the post's blind hole by 0.2-0.4 mm (its pieces bridge the bore),
+    more than the 0.2 mm clearance: the peg stopped 14 mm short. Refined, every piece lies
+    within the post to less than the clearance (most to 0.1 mm; what is left is at the
+    bore's bottom corner, under the peg's end), and the peg goes in at every height."""
+    post = peg_beam.part("post_left").mesh
+    raw = convex_pieces(post, DecompositionConfig(max_refinements=0))
+    assert max(excess_m(post, V, F) for V, F in raw.pieces) > 2e-4
+    refined = convex_pieces(post)
+    assert refined.refined > 0
+    excess = np.array([excess_m(post, V, F) for V, F in refined.pieces])
+    assert excess.max() < 2e-4 and np.mean(excess > 1e-4) < 0.05
+    # no material lost: the pieces' volumes add up to the post's (the pieces may overlap
+    # only where CoACD's did, a few tenths of a percent)
+    volume = sum(trimesh.Trimesh(V, F).volume for V, F in refined.pieces)
+    assert abs(volume / post.volume - 1.0) < 5e-3
+    pieces = {"post_left": refined, "peg_left": convex_pieces(peg_beam.part("peg_left").mesh)}
+    scene = build_scene({}, peg_beam, pieces, [], None, parts=["post_left", "peg_left"])
+    data = scene.new_data()
+    for dz in (0.0, 0.004, 0.008, 0.012, 0.016):  # the bore is 17 mm deep
+        scene.set_part_pose(data, "post_left", np.eye(4))
+        scene.set_part_pose(data, "peg_left", make_pose(translation=(0.0, 0.0, dz)))
+        mujoco.mj_forward(scene.model, data)
+        depth = max([-float(c.dist) for c in data.contact[: data.ncon]] + [0.0])
+        assert depth < 1e-4, (dz, depth)
+
+
 def test_bad_simulation_settings_are_typed_errors():
     with pytest.raises(ConfigError, match="fixture model"):
         SimConfig(fixture="glue")
@@ -88,7 +115,9 @@ def test_decomposition_over_budget_is_split_then_kept_as_hulls(tmp_path, monkeyp
     ring = trimesh.creation.annulus(r_min=0.01, r_max=0.02, height=0.01, sections=24)
     within = convex_pieces(ring, DecompositionConfig(threshold=0.05))
     assert within.splits == within.hull_fallbacks == 0
-    tight = DecompositionConfig(threshold=0.05, max_pieces_examined=1, max_splits=1)
+    tight = DecompositionConfig(
+        threshold=0.05, max_pieces_examined=1, max_splits=1, max_refinements=0
+    )
     over = convex_pieces(ring, tight)
     assert (over.splits, over.hull_fallbacks) == (1, 2)  # one cell, two halves as hulls
     assert len(over) == 2

@@ -14,6 +14,14 @@ examined ``DecompositionConfig.max_pieces_examined`` pieces; a cell that exceeds
 is halved across its longest edge and each half decomposed (at most ``max_splits`` times),
 and a cell still over budget then is kept as its convex hull. The budget counts work, not
 seconds, so the result does not depend on the machine's load.
+
+CoACD's pieces are not within the part: on the shared assemblies they stick out by
+0.2-0.4 mm (a piece's hull bridges the curve of a bore), as much as the parts' clearances,
+so pegs jammed in holes that the CAD leaves open. Each piece is therefore measured against
+the part (:func:`excess_m`: the outside distance of its surface samples) and, when it
+sticks out by more than ``max_excess_m``, replaced by the hulls of the two parts of the
+material under it, cut where that helps most (:func:`_refine`), recursively. CoACD's raw
+pieces and the refined ones are cached apart, so a change of tolerance does not rerun it.
 """
 
 from __future__ import annotations
@@ -73,6 +81,12 @@ class DecompositionConfig:
     max_pieces_examined: int = 400
     #: how many times a cell over budget may be halved before it is kept as its hull
     max_splits: int = 3
+    #: a piece may stick out of the part by at most this (m): CoACD's pieces reached
+    #: 0.2-0.4 mm out of the shared parts, into holes of 0.2-0.25 mm clearance; a piece
+    #: further out is replaced by the hulls of the halves of the material under it
+    max_excess_m: float = 5e-5
+    #: how many times a piece may be halved so
+    max_refinements: int = 4
 
 
 @dataclass(frozen=True)
@@ -88,6 +102,8 @@ class ConvexPieces:
     splits: int
     #: cells kept as their convex hull (over budget after ``max_splits`` halvings)
     hull_fallbacks: int
+    #: pieces that stuck out of the part and were replaced by their halves' hulls
+    refined: int
 
     def __len__(self) -> int:
         return len(self.pieces)
@@ -137,49 +153,168 @@ def _cells(mesh: trimesh.Trimesh, cell_m: float) -> list[tuple[NDArray, NDArray]
     return out
 
 
-def mesh_digest(mesh: trimesh.Trimesh, config: DecompositionConfig) -> str:
-    """Digest of the mesh's geometry (to 0.1 µm), the settings and the coacd version."""
+_REFINEMENT = ("max_excess_m", "max_refinements")
+#: the refinement's own version, digested with its settings: change it with its code
+_REFINE_VERSION = 5
+
+
+def _settings_key(config: DecompositionConfig, refined: bool) -> str:
+    """The settings as digested: CoACD's own alone (the cache of its raw pieces, as it was
+    before refinement existed), or all of them."""
+    fields = [f for f in config.__dataclass_fields__ if refined or f not in _REFINEMENT]
+    key = f"DecompositionConfig({', '.join(f'{f}={getattr(config, f)!r}' for f in fields)})"
+    return key + f"; refinement {_REFINE_VERSION}" if refined else key
+
+
+def mesh_digest(mesh: trimesh.Trimesh, config: DecompositionConfig, refined: bool = True) -> str:
+    """Digest of the mesh's geometry (to 0.1 µm), the settings and the coacd version
+    (``refined=False``: CoACD's settings only, the key of its raw pieces)."""
     h = hashlib.sha256()
     h.update(np.round(np.asarray(mesh.vertices, float), 7).tobytes())
     h.update(np.asarray(mesh.faces, np.int64).tobytes())
-    h.update(repr(config).encode())
+    h.update(_settings_key(config, refined).encode())
     h.update(version("coacd").encode())
     return h.hexdigest()[:32]
 
 
+def _load_pieces(path: Path, digest: str) -> ConvexPieces:
+    with np.load(path) as z:
+        n = int(z["count"])
+        pieces = tuple((z[f"v{i}"], z[f"f{i}"]) for i in range(n))
+        splits, hulls = int(z["splits"]), int(z["hulls"])
+        refined = int(z["refined"]) if "refined" in z else 0
+        return ConvexPieces(pieces, digest, float(z["seconds"]), True, splits, hulls, refined)
+
+
+def _save_pieces(path: Path, p: ConvexPieces) -> None:
+    buf = io.BytesIO()
+    arrays = {f"v{i}": V for i, (V, _) in enumerate(p.pieces)}
+    arrays |= {f"f{i}": F for i, (_, F) in enumerate(p.pieces)}
+    np.savez_compressed(
+        buf,
+        count=len(p.pieces),
+        seconds=p.seconds,
+        splits=p.splits,
+        hulls=p.hull_fallbacks,
+        refined=p.refined,
+        **arrays,
+    )
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def excess_m(mesh: trimesh.Trimesh, V: NDArray, F: NDArray) -> float:
+    """How far (m) the convex piece (V, F) sticks out of ``mesh``: the largest outside
+    distance of its vertices, face centres and surface samples (one per mm², 200-2000)."""
+    return _excess(mesh, V, F)[0]
+
+
+def _excess(mesh: trimesh.Trimesh, V: NDArray, F: NDArray) -> tuple[float, NDArray]:
+    """(excess m, the point furthest out)."""
+    piece = trimesh.Trimesh(np.asarray(V, float), np.asarray(F, np.int64), process=False)
+    n = int(np.clip(piece.area / 1e-6, 200, 2000))
+    samples, _ = trimesh.sample.sample_surface(piece, n, seed=0)
+    points = np.vstack([piece.vertices, samples, piece.triangles_center])
+    inside = trimesh.proximity.signed_distance(mesh, points)  # > 0 inside
+    k = int(np.argmin(inside))
+    return float(max(0.0, -inside[k])), points[k]
+
+
+def _hull(V: NDArray) -> tuple[NDArray, NDArray] | None:
+    hull = trimesh.Trimesh(np.asarray(V, float)).convex_hull
+    if hull.volume <= 0.0 or len(hull.vertices) < 4:
+        return None  # a flat sliver: no volume to collide with
+    return np.asarray(hull.vertices, float), np.asarray(hull.faces, np.int32)
+
+
+def _refine(
+    mesh: trimesh.Trimesh,
+    material: mf.Manifold,
+    piece: tuple[NDArray, NDArray],
+    config: DecompositionConfig,
+    depth: int,
+    counts: list[int],
+    excess: tuple[float, NDArray] | None = None,
+) -> list[tuple[NDArray, NDArray]]:
+    """``piece`` (the hull of ``material``, the part's material it stands for) if it lies
+    within the part to ``max_excess_m``; else the refined hulls of the two parts of the
+    material cut by whichever of six planes (normal to each axis, through the point
+    furthest out or the middle) leaves them sticking out least (``counts[2]`` gains the
+    cuts; a cut that does not lower the excess yet may let the next one). The material is
+    cut as a solid, never rebuilt from a hull, so no volume is lost."""
+    ex, worst = excess if excess is not None else _excess(mesh, *piece)
+    if depth == 0 or ex <= config.max_excess_m:
+        return [piece]
+    arrays = _arrays(material)
+    if arrays is None:
+        return [piece]
+    lo, hi = arrays[0].min(axis=0), arrays[0].max(axis=0)
+    best: tuple[float, list] | None = None
+    for axis in range(3):
+        for at in (worst[axis], 0.5 * (lo[axis] + hi[axis])):
+            if not lo[axis] + 1e-5 < at < hi[axis] - 1e-5:
+                continue
+            scored = []
+            for sign in (1.0, -1.0):
+                normal = [0.0, 0.0, 0.0]
+                normal[axis] = sign
+                part = material.trim_by_plane(normal, sign * at)
+                part_arrays = _arrays(part)
+                hull = None if part_arrays is None else _hull(part_arrays[0])
+                if hull is not None:
+                    scored.append((part, hull, _excess(mesh, *hull)))
+            if len(scored) < 2:
+                continue  # a cut that loses a side (a sliver without volume) is no cut
+            top = max(e[0] for _, _, e in scored)
+            if best is None or top < best[0] - 1e-9:
+                best = (top, scored)
+    if best is None:
+        return [piece]
+    counts[2] += 1
+    out = []
+    for part, hull, e in best[1]:
+        out += _refine(mesh, part, hull, config, depth - 1, counts, e)
+    return out
+
+
 def convex_pieces(mesh: trimesh.Trimesh, config: DecompositionConfig | None = None) -> ConvexPieces:
-    """The convex pieces of ``mesh`` (metres), from the cache or made by CoACD now."""
+    """The convex pieces of ``mesh`` (metres), from the cache or made now: CoACD's pieces
+    (cached on their own), each then kept within the part (:func:`_refine`)."""
     config = config or DecompositionConfig()
     digest = mesh_digest(mesh, config)
     path = cache_dir() / "coacd" / f"{digest}.npz"
     if path.is_file():
-        with np.load(path) as z:
-            n = int(z["count"])
-            pieces = tuple((z[f"v{i}"], z[f"f{i}"]) for i in range(n))
-            splits, hulls = int(z["splits"]), int(z["hulls"])
-            return ConvexPieces(pieces, digest, float(z["seconds"]), True, splits, hulls)
+        return _load_pieces(path, digest)
+    raw_digest = mesh_digest(mesh, config, refined=False)
+    raw_path = cache_dir() / "coacd" / f"{raw_digest}.npz"
+    if raw_path.is_file():
+        raw = _load_pieces(raw_path, raw_digest)
+    else:
+        start = time.perf_counter()
+        found: list[tuple[NDArray, NDArray]] = []
+        counts = [0, 0]  # splits, hull fallbacks
+        for V, F in _cells(mesh, config.cell_m):
+            found += _decompose_cell(V, F, config, config.max_splits, counts)
+        hulls = [h for V, _ in found if (h := _hull(V)) is not None]
+        raw = ConvexPieces(
+            tuple(_ordered(hulls)), raw_digest, time.perf_counter() - start, False, *counts, 0
+        )
+        _save_pieces(raw_path, raw)
     start = time.perf_counter()
-    raw: list[tuple[NDArray, NDArray]] = []
-    counts = [0, 0]  # splits, hull fallbacks
-    for V, F in _cells(mesh, config.cell_m):
-        raw += _decompose_cell(V, F, config, config.max_splits, counts)
-    seconds = time.perf_counter() - start
-    pieces = []
-    for V, F in raw:
-        hull = trimesh.Trimesh(np.asarray(V, float), np.asarray(F, np.int64)).convex_hull
-        if hull.volume <= 0.0 or len(hull.vertices) < 4:
-            continue  # a flat sliver: no volume to collide with
-        pieces.append((np.asarray(hull.vertices, float), np.asarray(hull.faces, np.int32)))
-    # a stable order whatever order CoACD returns them in: by centroid
-    pieces.sort(key=lambda p: tuple(np.round(p[0].mean(axis=0), 6)))
-    buf = io.BytesIO()
-    arrays = {f"v{i}": V for i, (V, _) in enumerate(pieces)}
-    arrays |= {f"f{i}": F for i, (_, F) in enumerate(pieces)}
-    np.savez_compressed(
-        buf, count=len(pieces), seconds=seconds, splits=counts[0], hulls=counts[1], **arrays
-    )
-    write_bytes_atomic(path, buf.getvalue())
-    return ConvexPieces(tuple(pieces), digest, seconds, False, counts[0], counts[1])
+    solid = _solid(np.asarray(mesh.vertices, float), np.asarray(mesh.faces))
+    counts = [raw.splits, raw.hull_fallbacks, 0]
+    refined: list[tuple[NDArray, NDArray]] = []
+    for piece in raw.pieces:
+        material = solid ^ _solid(*piece)
+        refined += _refine(mesh, material, piece, config, config.max_refinements, counts)
+    seconds = raw.seconds + time.perf_counter() - start
+    out = ConvexPieces(tuple(_ordered(refined)), digest, seconds, False, *counts)
+    _save_pieces(path, out)
+    return out
+
+
+def _ordered(pieces: list[tuple[NDArray, NDArray]]) -> list[tuple[NDArray, NDArray]]:
+    """A stable order whatever order CoACD returns them in: by centroid."""
+    return sorted(pieces, key=lambda p: tuple(np.round(p[0].mean(axis=0), 6)))
 
 
 _POOL = re.compile(rb"waiting pool: (\d+)")
@@ -226,20 +361,24 @@ def _coacd_within_budget(
             return [(z[f"v{i}"], z[f"f{i}"]) for i in range(int(z["count"]))]
 
 
-def _halves(V: NDArray, F: NDArray) -> list[tuple[NDArray, NDArray]]:
-    """The closed mesh (V, F) cut in two across the middle of its longest edge."""
+def _cut(V: NDArray, F: NDArray, axis: int, at: float) -> list[tuple[NDArray, NDArray]]:
+    """The closed mesh (V, F) cut in two by the plane ``x[axis] = at``."""
     solid = _solid(V, F)
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    axis = int(np.argmax(hi - lo))
-    mid = 0.5 * (lo[axis] + hi[axis])
     out = []
     for sign in (1.0, -1.0):
         normal = [0.0, 0.0, 0.0]
         normal[axis] = sign
-        piece = _arrays(solid.trim_by_plane(normal, sign * mid))
+        piece = _arrays(solid.trim_by_plane(normal, sign * at))
         if piece is not None:
             out.append(piece)
     return out
+
+
+def _halves(V: NDArray, F: NDArray) -> list[tuple[NDArray, NDArray]]:
+    """The closed mesh (V, F) cut in two across the middle of its longest edge."""
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    axis = int(np.argmax(hi - lo))
+    return _cut(V, F, axis, 0.5 * (lo[axis] + hi[axis]))
 
 
 def _decompose_cell(

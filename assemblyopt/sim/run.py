@@ -596,6 +596,7 @@ def simulate_plan(
             "pieces": len(c),
             "splits": c.splits,
             "hull_fallbacks": c.hull_fallbacks,
+            "refined": c.refined,
             "seconds": round(c.seconds, 2),
             "cached": c.cached,
         }
@@ -634,7 +635,7 @@ def simulate_plan(
         "model": {
             "timestep_s": config.physics.timestep_s,
             "parts": {
-                p: {k: d[k] for k in ("pieces", "splits", "hull_fallbacks")}
+                p: {k: d[k] for k in ("pieces", "splits", "hull_fallbacks", "refined")}
                 for p, d in decomposition.items()
             },
             "fixture": "boxes from a height field per pad" if folder.fixture is not None else None,
