@@ -19,7 +19,7 @@ from rich.table import Table
 
 from assemblyopt import __version__
 from assemblyopt.assembly import AssemblyWarning
-from assemblyopt.errors import AssemblyOptError
+from assemblyopt.errors import AssemblyOptError, ConfigError
 from assemblyopt.workcell import DEFAULT_WORKCELL
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
@@ -467,6 +467,50 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["plan_success_rate"] > 0 else EXIT_ERROR
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    try:
+        from assemblyopt.sim.learn import TrainConfig, train_plan
+    except ImportError as exc:
+        raise ConfigError(
+            f"training needs the learn extra ({exc.name} is not installed).",
+            "pip install 'assemblyopt[learn]' (torch CPU build, stable-baselines3, gymnasium).",
+        ) from exc
+    from rich.progress import Progress
+
+    from assemblyopt.formulations.insertion import GoalOffset
+    from assemblyopt.sim.insertion import InsertionEnvConfig
+
+    env = InsertionEnvConfig(
+        frame=args.frame, action=args.action, goal_offset=GoalOffset(args.noise / 1e3)
+    )
+    config = TrainConfig(
+        steps=args.steps, seed=args.seed, n_envs=args.envs, threads=args.jobs, env=env
+    )
+    out = Path(args.dir)
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task(f"training {args.frame}/{args.action}", total=args.steps)
+
+        def progress(done: int, total: int) -> None:
+            bar.update(task, completed=min(done, total))
+
+        record = train_plan(out, config, args.eval, progress)
+    table = Table(title=f"insertion specialist for {out} ({args.frame}/{args.action})")
+    for col in ("step", "open loop", "trained"):
+        table.add_column(col)
+    for name, rate in record["trained"]["per_step"].items():
+        table.add_row(name, f"{record['open_loop']['per_step'][name]:.0%}", f"{rate:.0%}")
+    console.print(table)
+    console.print(
+        f"{record['steps']} steps in {record['wall_s']:.0f} s "
+        f"({record['steps_per_s']:.0f} steps/s); success over "
+        f"{record['trained']['episodes']} randomised insertions (±{args.noise:g} mm): "
+        f"open loop {record['open_loop']['success']:.0%}, trained "
+        f"{record['trained']['success']:.0%}; wrote {record['policy']}",
+        soft_wrap=True,
+    )
+    return EXIT_OK
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from assemblyopt.report.viewer import plan_scene
 
@@ -597,6 +641,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--jobs", type=int, default=1, help="processes for trials after the first")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("train", help="train the insertion specialist of OUT/plan.json (PPO)")
+    p.add_argument("dir", help="folder with plan.json")
+    p.add_argument("--frame", choices=("path", "world"), default="path")
+    p.add_argument("--action", choices=("residual", "nominal"), default="residual")
+    p.add_argument("--steps", type=int, default=200_000, help="environment steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--envs", type=int, default=64, help="environments stepped together")
+    p.add_argument("--noise", type=float, default=3.0, help="true goal offset, ±mm per axis")
+    p.add_argument("--eval", type=int, default=256, help="randomised insertions to evaluate")
+    p.add_argument("--jobs", type=int, default=1, help="threads stepping the physics")
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("view", help="show a plan in meshcat (local server, or --html FILE)")
     p.add_argument("dir", help="folder with plan.json (and grasps.json for --grasps)")

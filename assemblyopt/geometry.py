@@ -47,16 +47,20 @@ def rpy_matrix(roll: float, pitch: float, yaw: float) -> Mat3:
 
 
 def rotation_aligning(a: ArrayLike, b: ArrayLike) -> Mat3:
-    """The smallest rotation taking unit direction ``a`` onto ``b``; for opposite
-    directions (where Rodrigues' formula divides by zero) a half turn about an axis
-    normal to ``a`` (the coordinate axis least aligned with it)."""
+    """The smallest rotation taking unit direction ``a`` onto ``b``. Within 1e-6 of
+    opposite directions (where Rodrigues' formula divides by ~0) it is a half turn about
+    an axis normal to ``b`` (made with the coordinate axis least aligned with it) after
+    the small rotation taking ``a`` onto ``-b``: exact, not the smallest."""
     a = np.asarray(a, float) / np.linalg.norm(a)
     b = np.asarray(b, float) / np.linalg.norm(b)
     v, c = np.cross(a, b), float(np.dot(a, b))
-    if c < -1.0 + 1e-12:
-        axis = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+    if c < -1.0 + 1e-6:
+        # near-opposite: a half turn about an axis normal to b (b -> -b) after the
+        # well-conditioned rotation a -> -b
+        axis = np.cross(b, np.eye(3)[int(np.argmin(np.abs(b)))])
         axis /= np.linalg.norm(axis)
-        return 2.0 * np.outer(axis, axis) - np.eye(3)
+        half = 2.0 * np.outer(axis, axis) - np.eye(3)
+        return half @ rotation_aligning(a, -b)
     K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
     return np.eye(3) + K + K @ K / (1.0 + c)
 

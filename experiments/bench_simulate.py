@@ -17,22 +17,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import RESULTS, SHARED, markdown_table, write_results
+from common import RESULTS, markdown_table, source_of, write_results
 
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.pipeline.run import run_plan
 from assemblyopt.sim.run import Randomisation, SimConfig, simulate_plan
 
 DEFAULT = ("beam", "plumbers_block", "car", "cooling_manifold")
-
-
-def source_of(name: str) -> tuple[str, str]:
-    if name.startswith("bundled:"):
-        return name, "m"
-    for folder in (SHARED, SHARED.parent / "extra"):
-        if (folder / name).is_dir():
-            return str(folder / name), "cm"
-    raise SystemExit(f"unknown assembly {name!r}")
 
 
 def main() -> None:

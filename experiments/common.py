@@ -24,6 +24,17 @@ def benchmark_sources() -> list[tuple[str, str]]:
     return out
 
 
+def source_of(name: str) -> tuple[str, str]:
+    """(source, units) of an assembly named on a benchmark's command line: ``bundled:…``,
+    or a folder name of the shared Fabrica or extra assemblies."""
+    if name.startswith("bundled:"):
+        return name, "m"
+    for folder in (SHARED, SHARED.parent / "extra"):
+        if (folder / name).is_dir():
+            return str(folder / name), "cm"
+    raise SystemExit(f"unknown assembly {name!r}")
+
+
 def markdown_table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> list[str]:
     """A titled Markdown table: one row per item of ``rows`` (cells formatted already)."""
     lines = [f"# {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]

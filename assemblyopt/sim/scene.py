@@ -199,6 +199,32 @@ def _add_mesh_geom(
     return geom
 
 
+def add_coal_geom(
+    spec: mujoco.MjSpec, body: mujoco.MjsBody, name: str, geo: object, T: Mat4
+) -> mujoco.MjsGeom:
+    """A Coal collision geometry (box, sphere, cylinder, capsule; anything else as its
+    triangles) as a geom of ``body`` at pose ``T`` in the body's frame."""
+    kind = type(geo).__name__
+    if kind not in ("Box", "Sphere", "Cylinder", "Capsule"):
+        V, F = bvh_triangles(geo)
+        return _add_mesh_geom(spec, body, name, V, F, T)
+    geom = body.add_geom()
+    geom.name = name
+    if kind == "Box":
+        geom.type = mujoco.mjtGeom.mjGEOM_BOX
+        geom.size = np.asarray(geo.halfSide, float)  # type: ignore[attr-defined]
+    elif kind == "Sphere":
+        geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
+        geom.size = [geo.radius, 0, 0]  # type: ignore[attr-defined]
+    else:
+        geom.type = (
+            mujoco.mjtGeom.mjGEOM_CYLINDER if kind == "Cylinder" else mujoco.mjtGeom.mjGEOM_CAPSULE
+        )
+        geom.size = [geo.radius, geo.halfLength, 0]  # type: ignore[attr-defined]
+    geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
+    return geom
+
+
 def _set_group(geom: mujoco.MjsGeom, bit: int, friction: float, condim: int = 3) -> None:
     geom.contype = bit
     geom.conaffinity = _affinity(bit)
@@ -270,36 +296,10 @@ def _add_robot(
     friction = cfg.friction_finger * friction_scale
     finger_geom_names = []
     for k, obj in enumerate(robot.geometry.geometryObjects):
-        body = bodies[obj.parentJoint]
         name = f"{role}/geom{k}_{obj.name}"
-        T = obj.placement.homogeneous
-        geo = obj.geometry
-        kind = type(geo).__name__
-        if kind == "Box":
-            geom = body.add_geom()
-            geom.name = name
-            geom.type = mujoco.mjtGeom.mjGEOM_BOX
-            geom.size = np.asarray(geo.halfSide, float)
-            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-        elif kind == "Sphere":
-            geom = body.add_geom()
-            geom.name = name
-            geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
-            geom.size = [geo.radius, 0, 0]
-            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-        elif kind in ("Cylinder", "Capsule"):
-            geom = body.add_geom()
-            geom.name = name
-            geom.type = (
-                mujoco.mjtGeom.mjGEOM_CYLINDER
-                if kind == "Cylinder"
-                else mujoco.mjtGeom.mjGEOM_CAPSULE
-            )
-            geom.size = [geo.radius, geo.halfLength, 0]
-            geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-        else:
-            V, F = bvh_triangles(geo)
-            geom = _add_mesh_geom(spec, body, name, V, F, T)
+        geom = add_coal_geom(
+            spec, bodies[obj.parentJoint], name, obj.geometry, obj.placement.homogeneous
+        )
         cls_ = robot.body_classes[k]
         if cls_ == "finger":
             _set_group(geom, hand_bit, friction, condim=4)

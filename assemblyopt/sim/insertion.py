@@ -1,0 +1,418 @@
+"""The insertion training environment: a part in a compliant floating hand against the
+parts already assembled, many environments per process (the method's training task,
+App. D; ``../shared/notes/insertion-learning.md``).
+
+One MuJoCo model per insertion step (:class:`InsertionScene`): the assembled parts are
+fixed at their assembled poses (convex pieces, as in ``simulate``), the table boxes of the
+workcell, and a hand body at the TCP carrying the inserted part at its planned grasp and
+the gripper's hand and finger geometry at the planned aperture. The hand moves on three
+world slides and three small-angle hinges at the TCP, each a position servo: that is the
+method's Cartesian impedance τ = Jᵀ(Kp·e − Kd·v) for a floating hand (Kp = 1000 N/m and
+50 N·m/rad, Kd = 63.2 and 1.41, forces within ±100), orientation held by the hinge
+servos at zero, weight compensated (as the robot's payload setting does).
+
+The true goal is the modelled one; the robot believes it is off by the drawn offset
+(:class:`~assemblyopt.formulations.insertion.GoalOffset`): it starts from the free end
+of the believed path and observes the believed goal. That is the method's "true goal
+offset, observed at the nominal value", without recompiling anything per episode.
+
+:class:`InsertionBatch` steps ``n`` environments (round-robin over the tasks) at the
+policy rate (30 Hz; each policy step is ``substeps`` physics steps done in C by
+``mj_step(..., nstep)``, threads over the environments since MuJoCo releases the GIL).
+:class:`InsertionEnv` is one of them behind the gymnasium API.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from assemblyopt.errors import ConfigError
+from assemblyopt.formulations.insertion import (
+    ACTIONS,
+    FRAMES,
+    GoalDistance,
+    GoalObservation,
+    GoalOffset,
+    Inserted,
+    InsertionAction,
+    InsertionState,
+    InsertionTask,
+    insertion_tasks,
+)
+from assemblyopt.geometry import Mat4, pose_from_json, quat_wxyz_from_matrix
+from assemblyopt.plan import PlanFolder
+from assemblyopt.robots import Robot
+from assemblyopt.sim.decompose import ConvexPieces, DecompositionConfig, convex_pieces
+from assemblyopt.sim.scene import (
+    PhysicsConfig,
+    _add_mesh_geom,
+    _set_group,
+    add_coal_geom,
+)
+
+_FIXED, _HAND = 1, 2
+
+
+@dataclass(frozen=True)
+class InsertionEnvConfig:
+    """Settings of the training task (SI units; defaults are the method's)."""
+
+    frame: str = "path"
+    action: str = "residual"
+    policy_hz: float = 30.0
+    episode_steps: int = 128
+    substeps: int = 10
+    #: Cartesian impedance of the floating hand: translation (N/m, N·s/m), rotation
+    #: (N·m/rad, N·m·s/rad), force/torque limit
+    kp_translation: float = 1000.0
+    kd_translation: float = 63.2
+    kp_rotation: float = 50.0
+    kd_rotation: float = 1.41
+    force_limit: float = 100.0
+    #: mass of the hand without the part (kg; a Panda hand with fingers is ~0.73 kg)
+    hand_mass_kg: float = 0.73
+    goal_offset: GoalOffset = field(default_factory=GoalOffset)
+    #: actor and critic inputs are multiplied by this (1/m): O(1) inputs for the network
+    observation_scale: float = 100.0
+    #: the reward handed to the learner is the method's reward times this
+    reward_scale: float = 0.01
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+    @property
+    def timestep_s(self) -> float:
+        return 1.0 / (self.policy_hz * self.substeps)
+
+    def __post_init__(self) -> None:
+        if self.substeps < 1 or self.episode_steps < 1 or self.policy_hz <= 0:
+            raise ConfigError(
+                f"substeps {self.substeps}, episode_steps {self.episode_steps}, "
+                f"policy_hz {self.policy_hz}.",
+                "Give positive numbers.",
+            )
+        if self.action not in ACTIONS:
+            raise ConfigError(
+                f"unknown action mode {self.action!r}.", f"Use one of {', '.join(ACTIONS)}."
+            )
+        if self.frame not in FRAMES:
+            raise ConfigError(f"unknown frame {self.frame!r}.", f"Use one of {', '.join(FRAMES)}.")
+
+
+@dataclass
+class InsertionScene:
+    """A compiled model of one insertion task and where the hand is in it."""
+
+    task: InsertionTask
+    model: mujoco.MjModel
+    hand_body: int
+    #: world position of the TCP at qpos = 0 (the true goal)
+    tcp_goal_m: NDArray[np.float64]
+
+
+def build_insertion_scene(
+    task: InsertionTask,
+    pieces: dict[str, ConvexPieces],
+    robot: Robot,
+    table_boxes: list[tuple[Mat4, NDArray]],
+    config: InsertionEnvConfig,
+) -> InsertionScene:
+    """Compile the floating-hand model of ``task`` (see the module docstring)."""
+    cfg = config
+    ph = cfg.physics
+    spec = mujoco.MjSpec()
+    spec.modelname = f"insertion_{task.assembly}_{task.step}"
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    spec.compiler.autolimits = True
+    opt = spec.option
+    opt.timestep = cfg.timestep_s
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.impratio = ph.impratio
+    opt.iterations = 50
+    opt.enableflags |= mujoco.mjtEnableBit.mjENBL_OVERRIDE
+    # contacts as soft as the policy step allows (time constant ≥ 2 physics steps)
+    opt.o_solref = [max(ph.contact_solref[0], 2.0 * cfg.timestep_s), 1.0]
+    opt.o_solimp = list(ph.contact_solimp)
+    opt.o_margin = 0.0
+    for k, (T, size) in enumerate(table_boxes):
+        geom = spec.worldbody.add_geom()
+        geom.name = f"table{k}"
+        geom.type = mujoco.mjtGeom.mjGEOM_BOX
+        geom.size = np.asarray(size, float) / 2
+        geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
+        _set_group(geom, _FIXED, ph.friction_table)
+    for p in task.assembled:
+        T = task.T_world_goal[p]
+        body = spec.worldbody.add_body()
+        body.name = f"fixed/{p}"
+        body.pos, body.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
+        for k, (V, F) in enumerate(pieces[p].pieces):
+            geom = _add_mesh_geom(spec, body, f"fixed/{p}/{k}", V, F)
+            _set_group(geom, _FIXED, ph.friction_part)
+    # the hand: a body at the goal TCP, on world slides and TCP hinges
+    T_goal = task.T_world_tcp_goal
+    hand = spec.worldbody.add_body()
+    hand.name = "hand"
+    hand.pos, hand.quat = T_goal[:3, 3], quat_wxyz_from_matrix(T_goal[:3, :3])
+    hand.gravcomp = 1.0
+    T_tcp_part = np.linalg.inv(task.T_part_tcp)
+    for k, (V, F) in enumerate(pieces[task.part].pieces):
+        geom = _add_mesh_geom(spec, hand, f"hand/part/{k}", V, F, T_tcp_part)
+        _set_group(geom, _HAND, ph.friction_part)
+    for i, geo, T in robot.gripper_geometry_in_tcp(task.aperture_m):
+        geom = add_coal_geom(spec, hand, f"hand/gripper/{i}", geo, T)
+        _set_group(geom, _HAND, ph.friction_finger)
+    hand.explicitinertial = True
+    hand.mass = cfg.hand_mass_kg + task.part_mass_kg
+    hand.ipos = [0.0, 0.0, 0.0]
+    hand.inertia = [2e-3, 2e-3, 2e-3]
+    R_world_tcp = T_goal[:3, :3]
+    for i, axis in enumerate("xyz"):
+        j = hand.add_joint()
+        j.name = f"slide_{axis}"
+        j.type = mujoco.mjtJoint.mjJNT_SLIDE
+        j.axis = R_world_tcp.T[:, i]  # world axis i in the hand frame
+        j.armature = 0.0
+    for axis in "xyz":
+        j = hand.add_joint()
+        j.name = f"hinge_{axis}"
+        j.type = mujoco.mjtJoint.mjJNT_HINGE
+        j.axis = np.eye(3)["xyz".index(axis)]
+    gains = [(cfg.kp_translation, cfg.kd_translation)] * 3 + [
+        (cfg.kp_rotation, cfg.kd_rotation)
+    ] * 3
+    names = [f"slide_{a}" for a in "xyz"] + [f"hinge_{a}" for a in "xyz"]
+    for name, (kp, kd) in zip(names, gains, strict=True):
+        act = spec.add_actuator()
+        act.name = name
+        act.target = name
+        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+        act.gainprm = [kp] + [0.0] * 9
+        act.biasprm = [0.0, -kp, -kd] + [0.0] * 7
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [-cfg.force_limit, cfg.force_limit]
+    model = spec.compile()
+    # the hand touches the fixed things only
+    return InsertionScene(
+        task=task,
+        model=model,
+        hand_body=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "hand"),
+        tcp_goal_m=T_goal[:3, 3].copy(),
+    )
+
+
+class InsertionBatch:
+    """``n`` insertion environments, round-robin over ``scenes``, stepped together.
+
+    :meth:`reset` and :meth:`step` return actor observations ``(n, 3)`` and critic
+    observations ``(n, 6)`` (both × ``observation_scale``); :meth:`step` also returns the
+    method's reward ``(n,)``, and per environment whether the episode ended and whether
+    it succeeded (at any step of it). Finished environments are reset automatically."""
+
+    def __init__(
+        self,
+        scenes: list[InsertionScene],
+        n_envs: int,
+        config: InsertionEnvConfig,
+        seed: int = 0,
+        threads: int = 1,
+        auto_reset: bool = True,
+    ):
+        if not scenes:
+            raise ConfigError(
+                "no insertion step to train on.",
+                "Plan an assembly whose steps are insertions (not only pre-placed parts).",
+            )
+        self.scenes = scenes
+        self.auto_reset = auto_reset
+        self.n = int(n_envs)
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.scene_of = np.arange(self.n) % len(scenes)
+        self.data = [mujoco.MjData(scenes[i].model) for i in self.scene_of]
+        self.frames = [s.task.frame(config.frame) for s in scenes]
+        self.observation = [GoalObservation(f) for f in self.frames]
+        self.action = [InsertionAction(f, config.action) for f in self.frames]  # type: ignore[arg-type]
+        # reward and success are measured in the path frame whatever frame the policy
+        # sees and acts in (the designs of the ablation are judged alike)
+        measure = [s.task.frame("path") for s in scenes]
+        self.cost = [GoalDistance(f) for f in measure]
+        self.success_test = [Inserted(f) for f in measure]
+        self.tcp = np.zeros((self.n, 3))
+        self.goal_true = np.stack([scenes[i].tcp_goal_m for i in self.scene_of])
+        self.offset = np.zeros((self.n, 3))
+        self.t = np.zeros(self.n, np.int64)
+        self.succeeded = np.zeros(self.n, bool)
+        self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
+        self._chunks = np.array_split(np.arange(self.n), max(threads, 1))
+
+    @property
+    def goal_observed(self) -> NDArray[np.float64]:
+        return self.goal_true + self.offset
+
+    def _state(self, idx: NDArray) -> list[tuple[int, NDArray, InsertionState]]:
+        out = []
+        for s in range(len(self.scenes)):
+            sel = idx[self.scene_of[idx] == s]
+            if sel.size:
+                st = InsertionState(self.tcp[sel], self.goal_true[sel], self.goal_observed[sel])
+                out.append((s, sel, st))
+        return out
+
+    def _read_tcp(self, i: int) -> None:
+        self.tcp[i] = self.data[i].xpos[self.scenes[self.scene_of[i]].hand_body]
+
+    def _reset_env(self, i: int) -> None:
+        scene = self.scenes[self.scene_of[i]]
+        d = self.data[i]
+        mujoco.mj_resetData(scene.model, d)
+        self.offset[i] = self.config.goal_offset.draw(self.rng, 1)[0]
+        start = scene.task.path_tcp_m[-1] + self.offset[i]
+        d.qpos[:3] = start - scene.tcp_goal_m
+        d.ctrl[:3] = d.qpos[:3]
+        mujoco.mj_forward(scene.model, d)
+        self._read_tcp(i)
+        self.t[i] = 0
+        self.succeeded[i] = False
+
+    def observe(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        actor = np.zeros((self.n, 3))
+        critic = np.zeros((self.n, 6))
+        for s, sel, st in self._state(np.arange(self.n)):
+            critic[sel] = self.observation[s].privileged(st)
+            actor[sel] = critic[sel, :3]
+        k = self.config.observation_scale
+        return actor * k, critic * k
+
+    def reset(self, seed: int | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        for i in range(self.n):
+            self._reset_env(i)
+        return self.observe()
+
+    def _physics(self, idx: NDArray) -> None:
+        nsub = self.config.substeps
+        for i in idx:
+            mujoco.mj_step(self.scenes[self.scene_of[i]].model, self.data[i], nsub)
+
+    def step(
+        self, actions: NDArray
+    ) -> tuple[
+        NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray, NDArray, dict
+    ]:
+        """Apply ``actions`` (n, 3); (actor obs, critic obs, reward, done, success so far
+        in the episode, info). With ``auto_reset`` the observations of finished
+        environments are of their new episodes; the last ones are in
+        ``info["final_actor"]`` and ``info["final_critic"]``."""
+        a = np.clip(np.asarray(actions, float).reshape(self.n, 3), -1.0, 1.0)
+        for s, sel, st in self._state(np.arange(self.n)):
+            target = self.action[s].target(st, a[sel])
+            for j, i in enumerate(sel):
+                self.data[i].ctrl[:3] = target[j] - self.scenes[s].tcp_goal_m
+        if self._pool is None:
+            self._physics(np.arange(self.n))
+        else:
+            list(self._pool.map(self._physics, self._chunks))
+        for i in range(self.n):
+            self._read_tcp(i)
+        reward = np.zeros(self.n)
+        for s, sel, st in self._state(np.arange(self.n)):
+            reward[sel] = -self.cost[s].values(st)
+            self.succeeded[sel] |= self.success_test[s].evaluate(st) <= 0.0
+        self.t += 1
+        done = self.t >= self.config.episode_steps
+        success = self.succeeded.copy()
+        info: dict[str, Any] = {}
+        if done.any() and self.auto_reset:
+            info["final_actor"], info["final_critic"] = self.observe()
+            for i in np.nonzero(done)[0]:
+                self._reset_env(i)
+        actor, critic = self.observe()
+        return actor, critic, reward, done, success, info
+
+    def back_off(self, idx: NDArray, steps: int = 15) -> None:
+        """Retry environments ``idx`` (the method's retry): the hand backs off along the
+        path by its length, from wherever it is, for ``steps`` policy steps; then a new
+        try starts there (time and success reset, the same true goal)."""
+        idx = np.asarray(idx, np.int64)
+        for i in idx:
+            task = self.scenes[self.scene_of[i]].task
+            back = task.path_tcp_m[-1] - task.path_tcp_m[0]
+            self.data[i].ctrl[:3] = self.tcp[i] + back - self.scenes[self.scene_of[i]].tcp_goal_m
+        for _ in range(steps):
+            self._physics(idx)
+        for i in idx:
+            self._read_tcp(i)
+        self.t[idx] = 0
+        self.succeeded[idx] = False
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+
+def observation_space() -> gym.spaces.Box:
+    """The critic's 6 numbers (the actor's 3 first), scaled: a TCP 3 cm from its goal in
+    the scaled frame reads 3; the bounds are far beyond anything an episode reaches."""
+    return gym.spaces.Box(-1e3, 1e3, (6,), np.float32)
+
+
+class InsertionEnv(gym.Env):
+    """One insertion environment behind the gymnasium API: observation = actor (3) and
+    critic (3) numbers (see :class:`InsertionBatch`), action in [-1, 1]³; the episode is
+    truncated after ``episode_steps``; ``info["is_success"]`` at its end."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(self, scenes: list[InsertionScene], config: InsertionEnvConfig, seed: int = 0):
+        self.batch = InsertionBatch(scenes, 1, config, seed)
+        self.observation_space = observation_space()
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        _, critic = self.batch.reset(seed)
+        return critic[0].astype(np.float32), {}
+
+    def step(self, action):
+        _, critic, reward, done, success, info = self.batch.step(np.asarray(action)[None])
+        obs = info["final_critic"][0] if done[0] else critic[0]
+        return (
+            obs.astype(np.float32),
+            float(reward[0] * self.batch.config.reward_scale),
+            False,
+            bool(done[0]),
+            {"is_success": bool(success[0])} if done[0] else {},
+        )
+
+
+def insertion_scenes(
+    folder: PlanFolder | Path | str,
+    config: InsertionEnvConfig,
+    decomposition: DecompositionConfig | None = None,
+) -> list[InsertionScene]:
+    """The training scene of every learnable insertion step of a plan folder (the
+    assembling arm's gripper; the convex pieces from the cache or CoACD)."""
+    folder = PlanFolder.of(folder)
+    plan = folder.plan
+    tasks = insertion_tasks(plan)
+    dec = decomposition or DecompositionConfig()
+    needed = sorted({p for t in tasks for p in (t.part, *t.assembled)})
+    pieces = {p: convex_pieces(folder.assembly.part(p).mesh, dec) for p in needed}
+    tables = [
+        (pose_from_json(o["pose"]), np.asarray(o["size_m"], float))
+        for o in plan["workcell"]["obstacles"]
+        if o["kind"] == "box"
+    ]
+    robot = folder.robots["assemble"]
+    return [build_insertion_scene(t, pieces, robot, tables, config) for t in tasks]

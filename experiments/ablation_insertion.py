@@ -1,0 +1,211 @@
+"""The insertion ablation (the method's Table 2, in our simulator): world / path-centric
+frame × nominal / residual actions, one specialist per assembly and design, the same
+budget and seeds, evaluated on randomised insertions beside the open-loop baseline, with
+1, 2 and 3 tries (the method's Table 3, in simulation).
+
+    python experiments/ablation_insertion.py [--assembly beam ...] [--steps 200000]
+        [--seed 0] [--episodes 1024] [--tries 3] [--envs 64] [--noise 3] [--jobs 2]
+        [--out DIR]
+
+Plans each assembly (dual_panda; or reuses ``OUT/plans/<name>_dual_panda``), measures the
+training environment's speed (environment steps per second, 64 environments, 1 and 2
+threads), then trains and evaluates the (assembly, design) cells over ``--jobs``
+processes (one thread each). Writes ``ablation_insertion.json`` and ``.md`` and the
+policies under ``OUT/policies/<assembly>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from common import RESULTS, markdown_table, source_of, write_results
+
+from assemblyopt.formulations.insertion import GoalOffset
+from assemblyopt.pipeline.run import run_plan
+from assemblyopt.sim.insertion import InsertionBatch, InsertionEnvConfig, insertion_scenes
+from assemblyopt.sim.learn import TrainConfig, evaluate_insertions, train_specialist
+
+DEFAULT = ("beam", "plumbers_block", "car", "cooling_manifold")
+DESIGNS = (("world", "nominal"), ("world", "residual"), ("path", "nominal"), ("path", "residual"))
+#: the method's Table 2 (% successful steps without intervention, 1,024 runs, Isaac Gym)
+METHOD_TABLE_2 = {
+    ("world", "nominal"): {"beam": 99.71, "plumbers_block": 49.32, "car": 73.24,
+                           "cooling_manifold": 94.92},
+    ("world", "residual"): {"beam": 99.71, "plumbers_block": 95.02, "car": 71.09,
+                            "cooling_manifold": 95.02},
+    ("path", "nominal"): {"beam": 99.71, "plumbers_block": 93.95, "car": 60.35,
+                          "cooling_manifold": 92.58},
+    ("path", "residual"): {"beam": 99.12, "plumbers_block": 97.46, "car": 70.12,
+                           "cooling_manifold": 95.02},
+}  # fmt: skip
+
+
+def env_speed(plan_dir: Path, env: InsertionEnvConfig, threads: int) -> float:
+    """Environment steps per second: 64 environments, zero actions, one episode."""
+    scenes = insertion_scenes(plan_dir, env)
+    batch = InsertionBatch(scenes, 64, env, seed=0, threads=threads)
+    batch.reset()
+    start = time.perf_counter()
+    for _ in range(env.episode_steps):
+        batch.step(np.zeros((64, 3)))
+    wall = time.perf_counter() - start
+    batch.close()
+    return 64 * env.episode_steps / wall
+
+
+def cell(args: tuple[str, Path, str, str, argparse.Namespace]) -> dict[str, Any]:
+    """Train and evaluate one (assembly, design); ``design`` "open-loop" only evaluates."""
+    name, plan_dir, frame, action, a = args
+    env = InsertionEnvConfig(frame=frame, action=action, goal_offset=GoalOffset(a.noise / 1e3))
+    scenes = insertion_scenes(plan_dir, env)
+    row: dict[str, Any] = {"assembly": name, "frame": frame, "action": action}
+    if frame == "open-loop":
+        env = InsertionEnvConfig(action="residual", goal_offset=GoalOffset(a.noise / 1e3))
+        row["eval"] = evaluate_insertions(scenes, env, None, a.episodes, a.seed + 1, 1, a.tries)
+        return row
+    config = TrainConfig(steps=a.steps, seed=a.seed, n_envs=a.envs, env=env)
+    result = train_specialist(scenes, config)
+    folder = a.out / "policies" / name
+    folder.mkdir(parents=True, exist_ok=True)
+    result.policy.save(folder / f"{frame}_{action}.pt")
+    row["train"] = {
+        "steps": result.steps,
+        "wall_s": round(result.wall_s, 1),
+        "steps_per_s": round(result.steps_per_s, 1),
+        "curve": result.curve,
+    }
+    start = time.perf_counter()
+    row["eval"] = evaluate_insertions(
+        scenes, env, result.policy, a.episodes, a.seed + 1, 1, a.tries
+    )
+    row["eval_wall_s"] = round(time.perf_counter() - start, 1)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--assembly", nargs="+", default=list(DEFAULT))
+    ap.add_argument("--steps", type=int, default=200_000, help="training budget per policy")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=1024)
+    ap.add_argument("--tries", type=int, default=3)
+    ap.add_argument("--envs", type=int, default=64)
+    ap.add_argument("--noise", type=float, default=3.0, help="true goal offset, ±mm per axis")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    plans: dict[str, Path] = {}
+    speed: dict[str, dict[str, float]] = {}
+    for name in args.assembly:
+        source, units = source_of(name)
+        plan_dir = args.out / "plans" / f"{Path(source).name}_dual_panda"
+        stats = run_plan(source, plan_dir, units=units, workcell_name="dual_panda", jobs=2)
+        if not stats["success"]:
+            print(f"{name}: no valid plan, left out")
+            continue
+        plans[name] = plan_dir
+        env = InsertionEnvConfig()
+        speed[name] = {f"threads_{t}": round(env_speed(plan_dir, env, t), 1) for t in (1, 2)}
+        print(name, "environment steps/s", speed[name], flush=True)
+    tasks = [(n, p, "open-loop", "", args) for n, p in plans.items()]
+    tasks += [(n, p, f, a, args) for n, p in plans.items() for f, a in DESIGNS]
+    rows = []
+    with ProcessPoolExecutor(args.jobs) as pool:
+        for row in pool.map(cell, tasks):
+            e = row["eval"]
+            print(row["assembly"], row["frame"], row["action"], e["success_by_tries"], flush=True)
+            rows.append(row)
+    by = {(r["assembly"], r["frame"], r["action"]): r for r in rows}
+
+    def pct(x: float) -> str:
+        return f"{100 * x:.1f}"
+
+    names = list(plans)
+    lines = markdown_table(
+        f"Insertion ablation: % successful steps without intervention, {args.episodes} "
+        f"randomised insertions per assembly (±{args.noise:g} mm), ours / the method's "
+        f"Table 2; {args.steps} training steps per policy, seed {args.seed}",
+        ["frame / action", *names],
+        [
+            [
+                "open loop (ours)",
+                *[pct(by[(n, "open-loop", "")]["eval"]["success"]) for n in names],
+            ],
+            *[
+                [
+                    f"{f} / {a}",
+                    *[
+                        f"{pct(by[(n, f, a)]['eval']['success_by_tries'][0])} / "
+                        f"{METHOD_TABLE_2[(f, a)].get(n, '–')}"
+                        for n in names
+                    ],
+                ]
+                for f, a in DESIGNS
+            ],
+        ],
+    )
+    tries = markdown_table(
+        "Tries (the method's Table 3 in simulation): % steps successful within 1 / 2 / 3 tries",
+        ["design", *names],
+        [
+            [
+                label,
+                *[" / ".join(pct(x) for x in by[(n, f, a)]["eval"]["success_by_tries"])
+                  for n in names],
+            ]
+            for label, f, a in (("open loop", "open-loop", ""), ("path / residual", "path",
+                                                                  "residual"))
+        ],
+    )  # fmt: skip
+    budget = markdown_table(
+        "Training budget per policy (2 cores, one process per policy)",
+        [
+            "assembly",
+            "design",
+            "steps",
+            "wall s",
+            "steps/s",
+            "env steps/s (64 envs, 1 / 2 threads)",
+        ],
+        [
+            [
+                n,
+                f"{f} / {a}",
+                by[(n, f, a)]["train"]["steps"],
+                by[(n, f, a)]["train"]["wall_s"],
+                by[(n, f, a)]["train"]["steps_per_s"],
+                f"{speed[n]['threads_1']:.0f} / {speed[n]['threads_2']:.0f}",
+            ]
+            for n in names
+            for f, a in DESIGNS
+        ],
+    )
+    per_step = markdown_table(
+        "Per step, path / residual after 1 try (ours)",
+        ["assembly", "step", "open loop", "path / residual"],
+        [
+            [n, k, pct(by[(n, "open-loop", "")]["eval"]["per_step"][k]), pct(v)]
+            for n in names
+            for k, v in by[(n, "path", "residual")]["eval"]["per_step_by_tries"][0].items()
+        ],
+    )
+    lines += ["", *tries, "", *budget, "", *per_step]
+    data = {
+        "steps": args.steps,
+        "seed": args.seed,
+        "episodes": args.episodes,
+        "noise_mm": args.noise,
+        "env_steps_per_s": speed,
+        "rows": rows,
+        "method_table_2": {f"{f}/{a}": v for (f, a), v in METHOD_TABLE_2.items()},
+    }
+    write_results(args.out, "ablation_insertion", data, lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,203 @@
+"""Learned insertion: the path-centric frame, the actions, the training environment, PPO.
+
+The frame is checked against an independent construction (a rotation found by SVD of
+the path direction's complement); the residual action with a zero policy against
+open-loop tracking of the planned line computed here; training against the untrained
+policy on the bundled peg_beam (fixed seeds, a few seconds of PPO).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from assemblyopt.errors import ConfigError
+from assemblyopt.formulations.insertion import (
+    GoalDistance,
+    GoalOffset,
+    Inserted,
+    InsertionAction,
+    InsertionState,
+    PathFrame,
+    insertion_tasks,
+    resample_path,
+)
+
+DIRECTIONS = [
+    (1, 0, 0),
+    (-1, 0, 0),
+    (0, 1, 0),
+    (0, -1, 0),
+    (0, 0, 1),  # the naive formula divides by zero here
+    (0, 0, -1),
+    (1, 1, 1),
+    (0.3, -0.2, 0.9),
+    (1e-9, 0.0, 1.0),  # within 1e-9 of +z
+    (-0.5, 0.1, -0.8),
+]
+
+
+@pytest.mark.parametrize("direction", DIRECTIONS)
+def test_path_frame_maps_the_insertion_to_minus_z_scaled_to_2_cm(direction):
+    d = np.asarray(direction, float)
+    d /= np.linalg.norm(d)
+    free = np.array([0.1, -0.2, 0.3])
+    length = 0.037
+    assembled = free + length * d
+    frame = PathFrame.along(free, assembled)
+    R = frame.R_frame_world
+    assert np.all(np.isfinite(R))
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1.0)
+    assert frame.scale == pytest.approx(length / 0.02)
+    u = frame.to_frame(assembled - free)
+    assert np.allclose(u, [0.0, 0.0, -0.02], atol=1e-12)
+    # lateral directions keep their length; the mapping inverts
+    lateral = np.linalg.svd(d[None])[2][1:]  # an independent basis of the normal plane
+    for v in lateral:
+        w = frame.to_frame(v)
+        assert abs(w[2]) < 1e-12 and np.linalg.norm(w) == pytest.approx(1.0)
+    v = np.random.default_rng(0).normal(size=(5, 3))
+    assert np.allclose(frame.from_frame(frame.to_frame(v)), v, atol=1e-12)
+
+
+def test_world_frame_is_identity_and_bad_names_are_typed_errors():
+    f = PathFrame.world()
+    v = np.array([[0.1, 0.2, 0.3]])
+    assert np.array_equal(f.to_frame(v), v)
+    with pytest.raises(ConfigError, match="path, world"):
+        PathFrame.named("tool", np.zeros(3), np.ones(3))
+    with pytest.raises(ConfigError, match="residual, nominal"):
+        InsertionAction(f, "delta")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="zero length"):
+        PathFrame.along(np.zeros(3), np.zeros(3))
+
+
+def test_reward_and_success_terms_evaluate_in_the_scaled_frame():
+    free, goal = np.array([0.0, 0.0, 0.05]), np.zeros(3)  # 5 cm: scale 2.5
+    frame = PathFrame.along(free, goal)
+    at = InsertionState(np.array([[0.0, 0.0, 0.01], [0.004, 0.0, 0.0]]), goal, goal)
+    cost = GoalDistance(frame)
+    assert np.allclose(cost.values(at), [1000 * 0.01 / 2.5, 1000 * 0.004])
+    far = InsertionState(np.array([0.0, 0.2, 0.0]), goal, goal)
+    assert cost.evaluate(far) == pytest.approx(30.0)  # capped at 3 cm
+    ok = Inserted(frame)
+    assert ok.evaluate(at).tolist() == pytest.approx([0.004 - 0.005, 0.004 - 0.005])
+    assert ok.is_satisfied(InsertionState(np.array([0.0, 0.0, 0.012]), goal, goal))
+    assert not ok.is_satisfied(InsertionState(np.array([0.0, 0.006, 0.0]), goal, goal))
+
+
+def test_residual_with_a_zero_policy_tracks_the_planned_line_to_the_goal():
+    """Targets of a zero residual policy, against the planned line stepped here: each
+    target is one 5 mm step (scaled frame) from the TCP along the line, the last lands on
+    the goal; the nominal mode with a zero policy stays put."""
+    free, goal = np.array([0.02, 0.01, 0.08]), np.array([0.0, 0.0, 0.0])
+    frame = PathFrame.along(free, goal)
+    act = InsertionAction(frame, "residual")
+    tcp = free.copy()
+    line = (goal - free) / np.linalg.norm(goal - free)
+    step_world = 0.005 * frame.scale  # along the path, the scaled step is this long
+    for _ in range(40):
+        target = act.target(InsertionState(tcp, goal, goal), np.zeros(3))
+        expect = tcp + line * min(step_world, np.linalg.norm(goal - tcp))
+        assert np.allclose(target, expect, atol=1e-12)
+        tcp = target  # a perfect tracker
+    assert np.allclose(tcp, goal, atol=1e-12)
+    nominal = InsertionAction(frame, "nominal")
+    assert np.array_equal(nominal.target(InsertionState(free, goal, goal), np.zeros(3)), free)
+
+
+def test_resample_path_is_even_by_arc_length():
+    P = np.array([[0, 0, 0], [0, 0, 1.0], [0, 1.0, 1.0]])
+    Q = resample_path(P, 5)
+    assert np.allclose(Q[[0, -1]], P[[0, -1]])
+    assert np.allclose(np.linalg.norm(np.diff(Q, axis=0), axis=1), 0.5)
+
+
+def test_goal_offset_draws_within_its_range():
+    off = GoalOffset(0.003).draw(np.random.default_rng(0), 1000)
+    assert off.shape == (1000, 3) and np.abs(off).max() <= 0.003
+    assert np.abs(off).max() > 0.0029
+
+
+# --- environments and training on a plan of bundled:peg_beam ------------------------------
+
+
+@pytest.fixture(scope="module")
+def scenes(planned: Path):
+    from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_scenes
+
+    return insertion_scenes(planned, InsertionEnvConfig())
+
+
+def test_insertion_tasks_of_a_plan(planned: Path):
+    plan = json.loads((planned / "plan.json").read_text())
+    tasks = insertion_tasks(plan)
+    order = [s["part"] for s in plan["sequence"]["steps"]]
+    assert [t.part for t in tasks] == order[1:]  # every step after the first placement
+    for t in tasks:
+        k = order.index(t.part)
+        assert t.assembled == tuple(order[:k])
+        assert np.allclose(t.path_tcp_m[0], t.T_world_tcp_goal[:3, 3], atol=1e-9)
+        assert len(t.path_tcp_m) == 10 and t.length_m > 0.0
+
+
+def test_exact_insertions_succeed_open_loop_and_offsets_make_them_fail(scenes):
+    from assemblyopt.sim.insertion import InsertionEnvConfig
+    from assemblyopt.sim.learn import evaluate_insertions
+
+    exact = InsertionEnvConfig(goal_offset=GoalOffset(0.0))
+    r = evaluate_insertions(scenes, exact, None, episodes=len(scenes), seed=0)
+    assert r["success"] == 1.0, r  # the pegs go into their bores through the beam
+    off = evaluate_insertions(scenes, InsertionEnvConfig(), None, episodes=64, seed=0)
+    pegs = [v for k, v in off["per_step"].items() if "peg" in k]
+    assert max(pegs) < 0.5, off  # ±3 mm offsets: open loop jams on the 0.2 mm clearance
+
+
+def test_gymnasium_api(scenes):
+    from gymnasium.utils.env_checker import check_env
+
+    from assemblyopt.sim.insertion import InsertionEnv, InsertionEnvConfig
+
+    env = InsertionEnv(scenes, InsertionEnvConfig(episode_steps=8))
+    check_env(env, skip_render_check=True)
+    env.reset(seed=3)
+    total, end = 0.0, {}
+    for _ in range(8):
+        _, r, terminated, truncated, end = env.step(np.zeros(3, np.float32))
+        total += r
+    assert truncated and not terminated and "is_success" in end and total < 0.0
+
+
+def test_training_improves_on_the_untrained_policy_and_the_saved_policy_acts_alike(
+    scenes, tmp_path: Path
+):
+    """Nominal actions in the world frame (the hardest design to start from: an untrained
+    policy barely moves). A few seconds of PPO at ±3 mm must beat it on fixed seeds."""
+    from assemblyopt.sim.insertion import InsertionEnvConfig
+    from assemblyopt.sim.learn import (
+        InsertionPolicy,
+        TrainConfig,
+        evaluate_insertions,
+        make_policy,
+        train_specialist,
+    )
+
+    env = InsertionEnvConfig(frame="world", action="nominal")
+    config = TrainConfig(steps=12_288, seed=0, n_envs=32, env=env)
+    untrained = InsertionPolicy(make_policy(config.ppo), env, {"net_arch": [256, 128, 64]})
+    before = evaluate_insertions(scenes, env, untrained, episodes=128, seed=5)
+    result = train_specialist(scenes, config)
+    after = evaluate_insertions(scenes, env, result.policy, episodes=128, seed=5)
+    assert after["success"] >= before["success"] + 0.1, (before, after)
+    assert result.curve and result.steps >= 12_288
+    path = result.policy.save(tmp_path / "p.pt")
+    assert path.stat().st_size < 1_000_000
+    loaded = InsertionPolicy.load(path)
+    x = np.random.default_rng(1).normal(size=(64, 3))
+    assert np.array_equal(loaded.act(x), result.policy.act(x))
+    assert loaded.env == env
+    with pytest.raises(ConfigError, match="no policy file"):
+        InsertionPolicy.load(tmp_path / "missing.pt")
