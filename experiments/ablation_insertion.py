@@ -61,13 +61,15 @@ def env_speed(plan_dir: Path, env: InsertionEnvConfig, threads: int) -> float:
 def cell(args: tuple[str, Path, str, str, argparse.Namespace]) -> dict[str, Any]:
     """Train and evaluate one (assembly, design); ``design`` "open-loop" only evaluates."""
     name, plan_dir, frame, action, a = args
-    env = InsertionEnvConfig(frame=frame, action=action, goal_offset=GoalOffset(a.noise / 1e3))
-    scenes = insertion_scenes(plan_dir, env)
     row: dict[str, Any] = {"assembly": name, "frame": frame, "action": action}
-    if frame == "open-loop":
-        env = InsertionEnvConfig(action="residual", goal_offset=GoalOffset(a.noise / 1e3))
+    offset = GoalOffset(a.noise / 1e3)
+    if frame == "open-loop":  # a zero residual: tracking the planned line
+        env = InsertionEnvConfig(action="residual", goal_offset=offset)
+        scenes = insertion_scenes(plan_dir, env)
         row["eval"] = evaluate_insertions(scenes, env, None, a.episodes, a.seed + 1, 1, a.tries)
         return row
+    env = InsertionEnvConfig(frame=frame, action=action, goal_offset=offset)
+    scenes = insertion_scenes(plan_dir, env)
     config = TrainConfig(steps=a.steps, seed=a.seed, n_envs=a.envs, env=env)
     result = train_specialist(scenes, config)
     folder = a.out / "policies" / name

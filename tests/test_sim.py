@@ -7,18 +7,26 @@ import json
 import shutil
 from pathlib import Path
 
+import igl
 import jsonschema
 import mujoco
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
 
 from assemblyopt.assembly import Assembly
 from assemblyopt.errors import ConfigError, UnknownController
 from assemblyopt.formulations.stability import StabilityData
 from assemblyopt.geometry import make_pose, pose_from_json
 from assemblyopt.sim.controllers import make_controller
-from assemblyopt.sim.decompose import DecompositionConfig, convex_pieces, excess_m
+from assemblyopt.sim.decompose import (
+    DecompositionConfig,
+    _excess,
+    convex_pieces,
+    excess_m,
+)
 from assemblyopt.sim.run import SimConfig, settle, write_simulation
 from assemblyopt.sim.scene import build_scene
 from assemblyopt.solvers.stability import StabilitySolver
@@ -69,12 +77,29 @@ def test_pieces_keep_a_blind_hole_open_down_to_its_bottom(peg_beam):
     assert max(excess_m(post, V, F) for V, F in raw.pieces) > 2e-4
     refined = convex_pieces(post)
     assert refined.refined > 0
-    excess = np.array([excess_m(post, V, F) for V, F in refined.pieces])
-    assert excess.max() < 2e-4 and np.mean(excess > 1e-4) < 0.05
-    # no material lost: the pieces' volumes add up to the post's (the pieces may overlap
-    # only where CoACD's did, a few tenths of a percent)
-    volume = sum(trimesh.Trimesh(V, F).volume for V, F in refined.pieces)
-    assert abs(volume / post.volume - 1.0) < 5e-3
+    worst = [_excess(post, V, F) for V, F in refined.pieces]
+    assert max(e for e, _ in worst) < 2e-4
+    # what sticks out more than 0.1 mm is at the bore's bottom (z = 24 mm), under the
+    # peg's end (z = 26 mm)
+    assert all(p[2] < 0.025 for e, p in worst if e > 1e-4)
+    # no material lost, none added, on 20,000 random points (libigl's signed distance,
+    # the pieces' own half-spaces): deeper than 0.1 mm inside the post is in a piece, and
+    # nothing in a piece is further than 0.2 mm outside the post
+    rng = np.random.default_rng(0)
+    lo, hi = post.bounds
+    points = rng.uniform(lo - 1e-3, hi + 1e-3, size=(20_000, 3))
+    outside = igl.signed_distance(
+        points,
+        np.asarray(post.vertices, float),
+        np.asarray(post.faces, np.int64),
+        igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
+    )[0]
+    in_piece = np.zeros(len(points), bool)
+    for V, _ in refined.pieces:
+        eq = ConvexHull(V).equations
+        in_piece |= np.all(points @ eq[:, :3].T + eq[:, 3] <= 1e-9, axis=1)
+    assert in_piece[outside < -1e-4].all()
+    assert (outside[in_piece] < 2e-4).all()
     pieces = {"post_left": refined, "peg_left": convex_pieces(peg_beam.part("peg_left").mesh)}
     scene = build_scene({}, peg_beam, pieces, [], None, parts=["post_left", "peg_left"])
     data = scene.new_data()
@@ -84,6 +109,23 @@ def test_pieces_keep_a_blind_hole_open_down_to_its_bottom(peg_beam):
         mujoco.mj_forward(scene.model, data)
         depth = max([-float(c.dist) for c in data.contact[: data.ncon]] + [0.0])
         assert depth < 1e-4, (dz, depth)
+
+
+def test_an_axisymmetric_part_is_judged_by_the_swing_of_its_axis():
+    """A peg turned about its own axis is where it should be; tilted, it is not. A square
+    prism has no axis of symmetry: any turn counts."""
+    from assemblyopt.sim.run import _angle_error, symmetry_axis
+
+    peg = trimesh.creation.cylinder(radius=0.004, height=0.03, sections=48)
+    box = trimesh.creation.box((0.01, 0.01, 0.03))
+    axis = symmetry_axis(peg, peg.center_mass, peg.moment_inertia)
+    assert axis is not None and abs(abs(axis[2]) - 1.0) < 1e-9
+    assert symmetry_axis(box, box.center_mass, box.moment_inertia) is None
+    twist = make_pose(Rotation.from_euler("z", 5, degrees=True).as_matrix())
+    tilt = make_pose(Rotation.from_euler("x", 3, degrees=True).as_matrix())
+    assert _angle_error(twist, np.eye(4), axis) < 1e-9
+    assert np.rad2deg(_angle_error(twist @ tilt, np.eye(4), axis)) == pytest.approx(3.0)
+    assert np.rad2deg(_angle_error(twist, np.eye(4), None)) == pytest.approx(5.0)
 
 
 def test_bad_simulation_settings_are_typed_errors():
@@ -281,11 +323,14 @@ def test_simulated_plan_outputs(simulated: Path):
     sim = json.loads((simulated / "sim.json").read_text())
     jsonschema.validate(sim, json.loads(SCHEMA.read_text()))
     steps = {s["part"]: s for s in sim["trials"][0]["steps"]}
-    # the posts go onto the table and the beam onto them within 1 mm and 2 degrees
-    for part in ("post_left", "post_right", "beam"):
+    # the posts go onto the table, the beam onto them and the pegs through the beam into
+    # the posts' bores (0.2 mm clearance), each within 1 mm and 2 degrees
+    for part in ("post_left", "post_right", "beam", "peg_left", "peg_right"):
         s = steps[part]
         assert s["success"], s["failure"]
-        assert s["slip_mm"] is not None and s["slip_mm"] < 1.0
+        assert s["slip_mm"] is not None
+        # placed parts stay put in the hand; a peg pushed down a bore may slip ~1 mm
+        assert s["slip_mm"] < (1.0 if "peg" not in part else 3.0)
     # the stability program and the physics agree where the physics could tell
     agree = sim["summary"]["stability_agreement"]
     assert agree["stands_fell"] == 0 and agree["falls_stood"] == 0

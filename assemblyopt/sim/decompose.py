@@ -156,7 +156,7 @@ def _cells(mesh: trimesh.Trimesh, cell_m: float) -> list[tuple[NDArray, NDArray]
 
 _REFINEMENT = ("max_excess_m", "max_refinements")
 #: the refinement's own version, digested with its settings: change it with its code
-_REFINE_VERSION = 6
+_REFINE_VERSION = 7
 
 
 def _settings_key(config: DecompositionConfig, refined: bool) -> str:
@@ -283,6 +283,41 @@ def _refine(
     return out
 
 
+def _merge(
+    mesh: trimesh.Trimesh, pieces: list[tuple[NDArray, NDArray]], config: DecompositionConfig
+) -> tuple[list[tuple[NDArray, NDArray]], int]:
+    """Greedy merging of touching pieces (bounding boxes within 0.01 mm) whose joint hull
+    still lies within the part to ``max_excess_m``: fewer, larger pieces (the cost of
+    MuJoCo's narrow phase grows with the pairs of pieces near each other). Returns the
+    pieces and the number of merges."""
+    out = [p for p in pieces]
+    lo = np.array([p[0].min(axis=0) for p in out]).reshape(-1, 3)
+    hi = np.array([p[0].max(axis=0) for p in out]).reshape(-1, 3)
+    alive = np.ones(len(out), bool)
+    merges = 0
+    i = 0
+    while i < len(out):
+        if not alive[i]:
+            i += 1
+            continue
+        grown = False
+        near = np.all((lo <= hi[i] + 1e-5) & (hi >= lo[i] - 1e-5), axis=1) & alive
+        near[: i + 1] = False
+        for j in np.nonzero(near)[0]:
+            hull = _hull(np.vstack([out[i][0], out[j][0]]))
+            if hull is None or _excess(mesh, *hull)[0] > config.max_excess_m:
+                continue
+            out[i] = hull
+            lo[i], hi[i] = hull[0].min(axis=0), hull[0].max(axis=0)
+            alive[j] = False
+            merges += 1
+            grown = True
+            break
+        if not grown:
+            i += 1
+    return [p for p, a in zip(out, alive, strict=True) if a], merges
+
+
 def convex_pieces(mesh: trimesh.Trimesh, config: DecompositionConfig | None = None) -> ConvexPieces:
     """The convex pieces of ``mesh`` (metres), from the cache or made now: CoACD's pieces
     (cached on their own), each then kept within the part (:func:`_refine`)."""
@@ -313,6 +348,7 @@ def convex_pieces(mesh: trimesh.Trimesh, config: DecompositionConfig | None = No
     for piece in raw.pieces:
         material = solid ^ _solid(*piece)
         refined += _refine(mesh, material, piece, config, config.max_refinements, counts)
+    refined, _ = _merge(mesh, _ordered(refined), config)
     seconds = raw.seconds + time.perf_counter() - start
     out = ConvexPieces(tuple(_ordered(refined)), digest, seconds, False, *counts)
     _save_pieces(path, out)

@@ -56,6 +56,8 @@ from assemblyopt.sim.scene import (
     _add_mesh_geom,
     _set_group,
     add_coal_geom,
+    add_servo,
+    add_table_boxes,
 )
 
 _FIXED, _HAND = 1, 2
@@ -69,7 +71,9 @@ class InsertionEnvConfig:
     action: str = "residual"
     policy_hz: float = 30.0
     episode_steps: int = 128
-    substeps: int = 10
+    #: physics steps per policy step (150 Hz; the method's Isaac Gym ran 120 Hz): 10 gave
+    #: the same open-loop outcomes on peg_beam at 0.6x the speed, 3 let parts pass
+    substeps: int = 5
     #: Cartesian impedance of the floating hand: translation (N/m, N·s/m), rotation
     #: (N·m/rad, N·m·s/rad), force/torque limit
     kp_translation: float = 1000.0
@@ -141,13 +145,7 @@ def build_insertion_scene(
     opt.o_solref = [max(ph.contact_solref[0], 2.0 * cfg.timestep_s), 1.0]
     opt.o_solimp = list(ph.contact_solimp)
     opt.o_margin = 0.0
-    for k, (T, size) in enumerate(table_boxes):
-        geom = spec.worldbody.add_geom()
-        geom.name = f"table{k}"
-        geom.type = mujoco.mjtGeom.mjGEOM_BOX
-        geom.size = np.asarray(size, float) / 2
-        geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-        _set_group(geom, _FIXED, ph.friction_table)
+    add_table_boxes(spec, table_boxes, _FIXED, ph.friction_table)
     for p in task.assembled:
         T = task.T_world_goal[p]
         body = spec.worldbody.add_body()
@@ -190,16 +188,7 @@ def build_insertion_scene(
     ] * 3
     names = [f"slide_{a}" for a in "xyz"] + [f"hinge_{a}" for a in "xyz"]
     for name, (kp, kd) in zip(names, gains, strict=True):
-        act = spec.add_actuator()
-        act.name = name
-        act.target = name
-        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        act.gainprm = [kp] + [0.0] * 9
-        act.biasprm = [0.0, -kp, -kd] + [0.0] * 7
-        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        act.forcerange = [-cfg.force_limit, cfg.force_limit]
+        add_servo(spec, name, name, kp, kd, cfg.force_limit)
     model = spec.compile()
     # the hand touches the fixed things only
     return InsertionScene(

@@ -141,6 +141,37 @@ def _pose_error(A: Mat4, B: Mat4, point: NDArray | None = None) -> tuple[float, 
     return float(np.linalg.norm(d)), rotation_distance(A[:3, :3], B[:3, :3])
 
 
+def symmetry_axis(mesh: Any, com_m: NDArray, inertia: NDArray) -> NDArray[np.float64] | None:
+    """The part's axis of rotational symmetry (unit, part frame, through its centre of
+    mass), if it has one: the principal axis of inertia about which a turn of 5° moves no
+    vertex off the part's surface by more than 2 % of its radius about that axis (0.1 mm
+    at least; a faceted 16-gon cylinder moves 0.8 %, a square prism 9 %). None if no axis
+    is such."""
+    import igl
+
+    V = np.asarray(mesh.vertices, float)
+    F = np.asarray(mesh.faces, np.int64)
+    c = np.asarray(com_m, float)
+    _, axes = np.linalg.eigh(np.asarray(inertia, float))
+    for k in range(3):
+        a = axes[:, k]
+        radius = float(np.linalg.norm(np.cross(V - c, a), axis=1).max())
+        turned = (V - c) @ Rotation.from_rotvec(np.deg2rad(5.0) * a).as_matrix().T + c
+        off = np.abs(igl.signed_distance(turned, V, F)[0]).max()
+        if off <= max(1e-4, 0.02 * radius):
+            return a
+    return None
+
+
+def _angle_error(A: Mat4, B: Mat4, axis: NDArray | None) -> float:
+    """The angle (rad) between two orientations of a part; for a part with an axis of
+    rotational symmetry, the swing of that axis only (a turn about it changes nothing)."""
+    if axis is None:
+        return rotation_distance(A[:3, :3], B[:3, :3])
+    a1, a2 = A[:3, :3] @ axis, B[:3, :3] @ axis
+    return float(np.arccos(np.clip(np.dot(a1, a2), -1.0, 1.0)))
+
+
 def _misplacement(placement: list[float], com_world: NDArray) -> Mat4:
     """The world transform of a misplaced pad (and the part in it): a turn of ``yaw`` rad
     about the vertical through the part's centre of mass, then a shift (dx, dy) m."""
@@ -351,9 +382,13 @@ def step_outcomes(
     rec: Recording,
     config: SimConfig,
     neighbours: dict[str, list[str]],
+    symmetry: dict[str, NDArray | None] | None = None,
 ) -> list[dict[str, Any]]:
     """Per sequence step: success, errors, forces, slip, stood vs the stability model.
-    ``neighbours``: per part the parts it touches when assembled."""
+    ``neighbours``: per part the parts it touches when assembled; ``symmetry``: per part
+    its axis of rotational symmetry or None (:func:`symmetry_axis`): the angle error of
+    such a part is the swing of its axis."""
+    symmetry = symmetry or {}
     com = {p: np.asarray(v["mass"]["com_m"], float) for p, v in plan["assembly"]["parts"].items()}
     goal = {p: pose_from_json(v["T_world_goal"]) for p, v in plan["assembly"]["parts"].items()}
     seq = plan["sequence"]["steps"]
@@ -374,8 +409,10 @@ def step_outcomes(
         mates = [p for p in neighbours.get(w.part, []) if p in before]
         D = _mean_displacement([rec.poses[k_end, index[p]] @ np.linalg.inv(goal[p]) for p in mates])
         c = com[w.part]
-        pos_err, ang_err = _pose_error(T_end, D @ goal[w.part], c)
-        world_err, world_ang = _pose_error(T_end, goal[w.part], c)
+        pos_err, _ = _pose_error(T_end, D @ goal[w.part], c)
+        world_err, _ = _pose_error(T_end, goal[w.part], c)
+        ang_err = _angle_error(T_end, D @ goal[w.part], symmetry.get(w.part))
+        world_ang = _angle_error(T_end, goal[w.part], symmetry.get(w.part))
         ok = pos_err <= config.success_position_m and np.rad2deg(ang_err) <= (
             config.success_angle_deg
         )
@@ -510,7 +547,11 @@ def run_trial(
     rec = sim.run(progress)
     contacts = folder.assembly.contacts
     neighbours = {p: contacts.neighbours(p) for p in folder.assembly.part_ids}
-    steps = step_outcomes(folder.plan, sim.ref, rec, config, neighbours)
+    symmetry = {}
+    for p in folder.assembly.part_ids:
+        part = folder.assembly.part(p)
+        symmetry[p] = symmetry_axis(part.mesh, part.mass.com_m, part.mass.inertia_kg_m2)
+    steps = step_outcomes(folder.plan, sim.ref, rec, config, neighbours, symmetry)
     if keep is not None:
         keep.update(scene=sim.scene, reference=sim.ref, recording=rec)
     record = {

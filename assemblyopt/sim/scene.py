@@ -234,7 +234,7 @@ def _set_group(geom: mujoco.MjsGeom, bit: int, friction: float, condim: int = 3)
     geom.density = 0.0
 
 
-def _add_servo(
+def add_servo(
     spec: mujoco.MjSpec, name: str, joint: str, kp: float, kv: float, max_force: float
 ) -> None:
     """A position servo on ``joint``: force kp·(ctrl − q) − kv·q̇ within ±max_force."""
@@ -324,11 +324,11 @@ def _add_robot(
         effort = float(model.effortLimit[model.idx_vs[j]])
         k = effort / cfg.servo_full_torque_error_rad
         # damping is set once compiled, from the joint's inertia
-        _add_servo(spec, f"{role}/servo/{name}", joint_names[j], k, 0.0, effort)
+        add_servo(spec, f"{role}/servo/{name}", joint_names[j], k, 0.0, effort)
         kp.append(k)
     for name in g.finger_joints:
         j = model.getJointId(name)
-        _add_servo(
+        add_servo(
             spec,
             f"{role}/finger/{name}",
             joint_names[j],
@@ -492,6 +492,19 @@ def _pad_boxes(
     return _PAD_CACHE[key]
 
 
+def add_table_boxes(
+    spec: mujoco.MjSpec, boxes: list[tuple[Mat4, NDArray]], group: int, friction: float
+) -> None:
+    """The workcell's table boxes ((centre pose, full size m)) as static geoms."""
+    for k, (T, size) in enumerate(boxes):
+        geom = spec.worldbody.add_geom()
+        geom.name = f"table{k}"
+        geom.type = mujoco.mjtGeom.mjGEOM_BOX
+        geom.size = np.asarray(size, float) / 2
+        geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
+        _set_group(geom, group, friction)
+
+
 def build_scene(
     robots: dict[str, Robot],
     assembly: Assembly | None,
@@ -529,13 +542,7 @@ def build_scene(
     spec.nconmax = 2000
     spec.njmax = 6000
 
-    for k, (T, size) in enumerate(table_boxes):
-        geom = spec.worldbody.add_geom()
-        geom.name = f"table{k}"
-        geom.type = mujoco.mjtGeom.mjGEOM_BOX
-        geom.size = np.asarray(size, float) / 2
-        geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-        _set_group(geom, _ENV, cfg.friction_table * friction_scale)
+    add_table_boxes(spec, table_boxes, _ENV, cfg.friction_table * friction_scale)
     if fixture is not None:
         for p, (boxes, T_centre) in _pad_boxes(fixture, assembly, cfg).items():
             pad = spec.worldbody.add_body()
