@@ -7,7 +7,6 @@ import json
 import shutil
 from pathlib import Path
 
-import igl
 import jsonschema
 import mujoco
 import numpy as np
@@ -26,6 +25,7 @@ from assemblyopt.sim.decompose import (
     _excess,
     convex_pieces,
     excess_m,
+    outside_m,
 )
 from assemblyopt.sim.run import SimConfig, settle, write_simulation
 from assemblyopt.sim.scene import build_scene
@@ -88,12 +88,7 @@ def test_pieces_keep_a_blind_hole_open_down_to_its_bottom(peg_beam):
     rng = np.random.default_rng(0)
     lo, hi = post.bounds
     points = rng.uniform(lo - 1e-3, hi + 1e-3, size=(20_000, 3))
-    outside = igl.signed_distance(
-        points,
-        np.asarray(post.vertices, float),
-        np.asarray(post.faces, np.int64),
-        igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
-    )[0]
+    outside = outside_m(post, points)
     in_piece = np.zeros(len(points), bool)
     for V, _ in refined.pieces:
         eq = ConvexHull(V).equations

@@ -215,15 +215,20 @@ def _excess(mesh: trimesh.Trimesh, V: NDArray, F: NDArray) -> tuple[float, NDArr
     n = int(np.clip(piece.area / 1e-6, 200, 2000))
     samples, _ = trimesh.sample.sample_surface(piece, n, seed=0)
     points = np.vstack([piece.vertices, samples, piece.triangles_center])
-    # libigl's exact distance with pseudonormal signs (> 0 outside): 45x trimesh's
-    outside = igl.signed_distance(
-        points,
+    outside = outside_m(mesh, points)
+    k = int(np.argmax(outside))
+    return float(max(0.0, outside[k])), points[k]
+
+
+def outside_m(mesh: trimesh.Trimesh, points: NDArray) -> NDArray[np.float64]:
+    """Signed distance (m) of ``points`` to the closed ``mesh``, > 0 outside: libigl's
+    exact distance with pseudonormal signs (45x trimesh's)."""
+    return igl.signed_distance(
+        np.asarray(points, float),
         np.asarray(mesh.vertices, float),
         np.asarray(mesh.faces, np.int64),
         igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
     )[0]
-    k = int(np.argmax(outside))
-    return float(max(0.0, outside[k])), points[k]
 
 
 def _hull(V: NDArray) -> tuple[NDArray, NDArray] | None:
