@@ -136,7 +136,7 @@ def main() -> None:
         [
             [
                 "open loop (ours)",
-                *[pct(by[(n, "open-loop", "")]["eval"]["success"]) for n in names],
+                *[pct(by[(n, "open-loop", "")]["eval"]["success_by_tries"][0]) for n in names],
             ],
             *[
                 [
@@ -191,7 +191,7 @@ def main() -> None:
         "Per step, path / residual after 1 try (ours)",
         ["assembly", "step", "open loop", "path / residual"],
         [
-            [n, k, pct(by[(n, "open-loop", "")]["eval"]["per_step"][k]), pct(v)]
+            [n, k, pct(by[(n, "open-loop", "")]["eval"]["per_step_by_tries"][0][k]), pct(v)]
             for n in names
             for k, v in by[(n, "path", "residual")]["eval"]["per_step_by_tries"][0].items()
         ],
