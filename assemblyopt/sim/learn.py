@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -421,7 +421,7 @@ def train_plan(
             "placement, pre-placed or screwed).",
             "Train on a plan with parts inserted into others.",
         )
-    open_loop_env = InsertionEnvConfig(**{**_shallow(config.env), "action": "residual"})
+    open_loop_env = replace(config.env, action="residual")
     before = evaluate_insertions(
         scenes, open_loop_env, None, evaluation_episodes, config.seed + 1, config.threads
     )
@@ -449,7 +449,3 @@ def train_plan(
         "wall_s": result.wall_s,
         "steps_per_s": result.steps_per_s,
     }
-
-
-def _shallow(cfg: Any) -> dict[str, Any]:
-    return {f: getattr(cfg, f) for f in cfg.__dataclass_fields__}
