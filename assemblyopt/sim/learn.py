@@ -30,6 +30,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
@@ -307,6 +308,8 @@ def train_specialist(
         device="cpu",
         verbose=0,
     )
+    # SB3's default logger makes a folder SB3-<date> in the temporary directory per run
+    model.set_logger(Logger(folder=None, output_formats=[]))
     curve = _Curve(venv, config.steps, progress or (lambda a, b: None))
     start = time.perf_counter()
     model.learn(total_timesteps=config.steps, callback=curve)
