@@ -467,6 +467,80 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["plan_success_rate"] > 0 else EXIT_ERROR
 
 
+def cmd_execute(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
+    from assemblyopt.execute.run import ExecuteConfig, execute_plan, replay_check, write_execution
+    from assemblyopt.sim.run import Randomisation
+
+    out = Path(args.dir)
+    if args.replay is not None:
+        check = replay_check(out, args.replay)
+        console.print(
+            f"replayed {check['ticks']} ticks of {args.replay} in simulation: final part poses "
+            f"{'match' if check['same'] else 'differ'} (largest difference "
+            f"{check['max_difference_m'] * 1e3:.3g} mm)",
+            soft_wrap=True,
+        )
+        return EXIT_OK if check["same"] else EXIT_ERROR
+    controller, _, policy_path = args.controller.partition(":")
+    record = None
+    if args.backend.startswith("record:"):
+        record = args.backend[len("record:") :]
+        if not record:
+            raise ConfigError("--backend record: names no file.", "Give it as record:FILE.")
+    elif args.backend != "sim":
+        raise ConfigError(
+            f"unknown backend {args.backend!r}.",
+            "Use sim or record:FILE (the simulation, recorded).",
+        )
+    config = ExecuteConfig(
+        controller=controller,
+        policy_path=policy_path or None,
+        tries=args.tries,
+        advisor=args.advisor,
+        runs=args.runs,
+        seed=args.seed,
+        randomisation=Randomisation(placement_m=args.noise / 1e3, yaw_deg=args.yaw),
+        jobs=args.jobs,
+    )
+
+    def log(line: str) -> None:
+        console.print(line, soft_wrap=True, markup=False)
+
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("runs", total=args.runs)
+        execution = execute_plan(
+            out, config, record, log, lambda done, total: bar.update(task, completed=done)
+        )
+    path, md = write_execution(out, execution)
+    s = execution["summary"]
+    table = Table(
+        title=f"execution of {out} ({args.controller}, {args.tries} tries, "
+        f"advisor {args.advisor}, {s['runs']} runs)"
+    )
+    for col in ("step", "part", "mode", "without intervention", "placed", "mean tries"):
+        table.add_column(col)
+    for e in s["steps"]:
+        table.add_row(
+            str(e["step"]),
+            e["part"],
+            e["mode"],
+            f"{e['without_intervention']:.0%}",
+            f"{e['placed']:.0%}",
+            f"{e['mean_tries']:g}",
+        )
+    console.print(table)
+    console.print(
+        f"insertion steps without intervention: {s['steps_without_intervention']:.1%} "
+        f"(placed: {s['steps_placed']:.1%}); real-time factor "
+        f"{execution['stats']['real_time_factor_median']:.2f}; wrote {path}, {md.name}"
+        + (f", {record}" if record else ""),
+        soft_wrap=True,
+    )
+    return EXIT_OK
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     try:
         from assemblyopt.sim.learn import TrainConfig, train_plan
@@ -653,6 +727,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval", type=int, default=256, help="randomised insertions to evaluate")
     p.add_argument("--jobs", type=int, default=1, help="threads stepping the physics")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "execute", help="run OUT/plan.json on a robot backend: retries, advice, interventions"
+    )
+    p.add_argument("dir", help="folder with plan.json (and policies/ for the policy)")
+    p.add_argument(
+        "--backend", default="sim", help="sim, or record:FILE (the simulation, commands recorded)"
+    )
+    p.add_argument(
+        "--controller",
+        default="open-loop",
+        help="open-loop, or policy[:FILE] (default file OUT/policies/path_residual.pt)",
+    )
+    p.add_argument("--tries", type=int, default=1, help="tries per insertion before a person")
+    p.add_argument("--advisor", default="none", help="none, oracle, image or http:URL[#model]")
+    p.add_argument("--runs", type=int, default=1, help="randomised runs of the whole plan")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=3.0, help="part placement noise, ±mm")
+    p.add_argument("--yaw", type=float, default=2.0, help="placement yaw noise, ±degrees")
+    p.add_argument("--jobs", type=int, default=1, help="processes for runs after the first")
+    p.add_argument(
+        "--replay", metavar="FILE", help="replay a recorded command stream in simulation instead"
+    )
+    p.set_defaults(func=cmd_execute)
 
     p = sub.add_parser("view", help="show a plan in meshcat (local server, or --html FILE)")
     p.add_argument("dir", help="folder with plan.json (and grasps.json for --grasps)")

@@ -109,7 +109,7 @@ def test_pieces_keep_a_blind_hole_open_down_to_its_bottom(peg_beam):
 def test_an_axisymmetric_part_is_judged_by_the_swing_of_its_axis():
     """A peg turned about its own axis is where it should be; tilted, it is not. A square
     prism has no axis of symmetry: any turn counts."""
-    from assemblyopt.sim.run import _angle_error, symmetry_axis
+    from assemblyopt.sim.run import angle_error, symmetry_axis
 
     peg = trimesh.creation.cylinder(radius=0.004, height=0.03, sections=48)
     box = trimesh.creation.box((0.01, 0.01, 0.03))
@@ -118,9 +118,9 @@ def test_an_axisymmetric_part_is_judged_by_the_swing_of_its_axis():
     assert symmetry_axis(box, box.center_mass, box.moment_inertia) is None
     twist = make_pose(Rotation.from_euler("z", 5, degrees=True).as_matrix())
     tilt = make_pose(Rotation.from_euler("x", 3, degrees=True).as_matrix())
-    assert _angle_error(twist, np.eye(4), axis) < 1e-9
-    assert np.rad2deg(_angle_error(twist @ tilt, np.eye(4), axis)) == pytest.approx(3.0)
-    assert np.rad2deg(_angle_error(twist, np.eye(4), None)) == pytest.approx(5.0)
+    assert angle_error(twist, np.eye(4), axis) < 1e-9
+    assert np.rad2deg(angle_error(twist @ tilt, np.eye(4), axis)) == pytest.approx(3.0)
+    assert np.rad2deg(angle_error(twist, np.eye(4), None)) == pytest.approx(5.0)
 
 
 def test_bad_simulation_settings_are_typed_errors():

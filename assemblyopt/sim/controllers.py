@@ -12,6 +12,7 @@ from typing import Protocol
 
 import mujoco
 import numpy as np
+from numpy.typing import NDArray
 
 from assemblyopt.errors import UnknownController
 from assemblyopt.geometry import transform_points
@@ -48,7 +49,6 @@ class OpenLoopTracking:
         self._qdd = np.zeros(scene.model.nv)  # only the arms' entries are ever set
         self._tau = np.zeros(scene.model.nv)
         self._jac = np.zeros((3, scene.model.nv))
-        self._gravity = -np.asarray(scene.model.opt.gravity, float)
 
     def apply(self, k: int, data: mujoco.MjData) -> None:
         for role, arm in self.scene.arms.items():
@@ -58,16 +58,34 @@ class OpenLoopTracking:
             half = r.aperture[k] / 2.0
             data.ctrl[arm.finger_actuators] = half - self._squeeze[role] if r.squeeze[k] else half
         mujoco.mj_mulM(self.scene.model, data, self._tau, self._qdd)
-        model = self.scene.model
         for role, arm in self.scene.arms.items():
             data.qfrc_applied[arm.qvel] = self._tau[arm.qvel]
             r = self.ref.arms[role]
-            if r.payload_kg[k] <= 0.0:
-                continue
-            point = transform_points(self.scene.tcp_pose(data, role), [r.payload_com_tcp[k]])[0]
-            mujoco.mj_jac(model, data, self._jac, None, point, model.site_bodyid[arm.tcp_site])
-            lift = r.payload_kg[k] * self._gravity
-            data.qfrc_applied[arm.qvel] += self._jac[:, arm.qvel].T @ lift
+            data.qfrc_applied[arm.qvel] += payload_torque(
+                self.scene, data, role, r.payload_kg[k], r.payload_com_tcp[k], self._jac
+            )
+
+
+def payload_torque(
+    scene: SimScene,
+    data: mujoco.MjData,
+    role: str,
+    mass_kg: float,
+    com_tcp_m: NDArray,
+    jac: NDArray | None = None,
+) -> NDArray[np.float64]:
+    """Joint torques (N·m, the arm's joints) that carry the weight of a payload of
+    ``mass_kg`` whose centre is at ``com_tcp_m`` in the TCP frame (a robot's payload
+    setting); ``jac`` a (3, nv) work array."""
+    arm = scene.arms[role]
+    if mass_kg <= 0.0:
+        return np.zeros(len(arm.qvel))
+    model = scene.model
+    jac = np.zeros((3, model.nv)) if jac is None else jac
+    point = transform_points(scene.tcp_pose(data, role), [com_tcp_m])[0]
+    mujoco.mj_jac(model, data, jac, None, point, model.site_bodyid[arm.tcp_site])
+    lift = -mass_kg * np.asarray(model.opt.gravity, float)
+    return jac[:, arm.qvel].T @ lift
 
 
 CONTROLLERS: dict[str, type] = {OpenLoopTracking.name: OpenLoopTracking}

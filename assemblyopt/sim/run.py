@@ -39,7 +39,13 @@ from assemblyopt.plan import Frame, PlanFolder, timeline
 from assemblyopt.sim.controllers import controller_class, make_controller
 from assemblyopt.sim.decompose import ConvexPieces, DecompositionConfig, convex_pieces
 from assemblyopt.sim.reference import PlanReference, StepWindow, plan_reference
-from assemblyopt.sim.scene import FixtureModel, PhysicsConfig, SimScene, build_scene
+from assemblyopt.sim.scene import (
+    FixtureModel,
+    PhysicsConfig,
+    SimScene,
+    WristCameraMount,
+    build_scene,
+)
 
 SIM_FORMAT = "assemblyopt.sim/1"
 
@@ -130,7 +136,7 @@ class Recording:
     wall_s: float
 
 
-def _pose_error(A: Mat4, B: Mat4, point: NDArray | None = None) -> tuple[float, float]:
+def pose_error(A: Mat4, B: Mat4, point: NDArray | None = None) -> tuple[float, float]:
     """(distance m, angle rad) between two poses of a body: the distance between the two
     places of ``point`` (body frame; default its origin), and the angle between them.
 
@@ -163,7 +169,7 @@ def symmetry_axis(mesh: Any, com_m: NDArray, inertia: NDArray) -> NDArray[np.flo
     return None
 
 
-def _angle_error(A: Mat4, B: Mat4, axis: NDArray | None) -> float:
+def angle_error(A: Mat4, B: Mat4, axis: NDArray | None) -> float:
     """The angle (rad) between two orientations of a part; for a part with an axis of
     rotational symmetry, the swing of that axis only (a turn about it changes nothing)."""
     if axis is None:
@@ -185,8 +191,9 @@ def _misplacement(placement: list[float], com_world: NDArray) -> Mat4:
     )
 
 
-class _Trial:
-    """One run of the plan in a freshly built scene."""
+class Trial:
+    """One run of the plan in a freshly built scene (``cameras``: wrist cameras per arm
+    role, for the execution layer's advisors)."""
 
     def __init__(
         self,
@@ -194,6 +201,7 @@ class _Trial:
         pieces: dict[str, ConvexPieces],
         config: SimConfig,
         variation: TrialVariation,
+        cameras: dict[str, WristCameraMount] | None = None,
     ):
         self.folder = folder
         self.config = config
@@ -229,6 +237,7 @@ class _Trial:
             config.physics,
             masses,
             variation.friction_scale,
+            cameras=cameras,
         )
         self.ref: PlanReference = plan_reference(plan, config.physics.timestep_s, config.tail_s)
         self.controller = make_controller(config.controller, self.scene, self.ref)
@@ -376,6 +385,13 @@ def _mean_displacement(Ds: list[Mat4]) -> Mat4:
     return D
 
 
+def mates_displacement(poses: dict[str, Mat4], goal: dict[str, Mat4], mates: list[str]) -> Mat4:
+    """Where the parts a part mates with are against their goals: the mean rigid
+    displacement ``poses[p] · goal[p]⁻¹`` over ``mates`` (identity for none). The part's
+    assembled pose is ``D · goal[part]``: where its mates actually are."""
+    return _mean_displacement([poses[p] @ np.linalg.inv(goal[p]) for p in mates])
+
+
 def step_outcomes(
     plan: dict[str, Any],
     ref: PlanReference,
@@ -407,12 +423,12 @@ def step_outcomes(
         # the assembled pose where the parts it mates with actually are (their mean
         # rigid displacement from their own goals; the world if none is in place yet)
         mates = [p for p in neighbours.get(w.part, []) if p in before]
-        D = _mean_displacement([rec.poses[k_end, index[p]] @ np.linalg.inv(goal[p]) for p in mates])
+        D = mates_displacement({p: rec.poses[k_end, index[p]] for p in mates}, goal, mates)
         c = com[w.part]
-        pos_err, _ = _pose_error(T_end, D @ goal[w.part], c)
-        world_err, _ = _pose_error(T_end, goal[w.part], c)
-        ang_err = _angle_error(T_end, D @ goal[w.part], symmetry.get(w.part))
-        world_ang = _angle_error(T_end, goal[w.part], symmetry.get(w.part))
+        pos_err, _ = pose_error(T_end, D @ goal[w.part], c)
+        world_err, _ = pose_error(T_end, goal[w.part], c)
+        ang_err = angle_error(T_end, D @ goal[w.part], symmetry.get(w.part))
+        world_ang = angle_error(T_end, goal[w.part], symmetry.get(w.part))
         ok = pos_err <= config.success_position_m and np.rad2deg(ang_err) <= (
             config.success_angle_deg
         )
@@ -431,7 +447,7 @@ def step_outcomes(
             planned = pose_from_json(seq[w.step]["assembling_grasp"]["T_part_tcp"])
             # where the part is in the hand against where the plan holds it (at its CoM)
             got = np.linalg.inv(T_tcp) @ T_part
-            e_p, e_a = _pose_error(got, np.linalg.inv(planned), com[w.part])
+            e_p, e_a = pose_error(got, np.linalg.inv(planned), com[w.part])
             slip_mm, slip_deg = _r(e_p * 1e3, 3), _r(np.rad2deg(e_a), 3)
             # a screwed part is regripped: its grasp at the last release is another one
             if seq[w.step].get("screw"):
@@ -499,7 +515,7 @@ def _stood(
         if prev is None or k != prev + 1:
             run_start = k
         for p in parts:
-            e_p, e_a = _pose_error(rec.poses[k, index[p]], rec.poses[run_start, index[p]], com[p])
+            e_p, e_a = pose_error(rec.poses[k, index[p]], rec.poses[run_start, index[p]], com[p])
             worst_p, worst_a = max(worst_p, e_p), max(worst_a, e_a)
         prev = k
     return bool(
@@ -507,7 +523,7 @@ def _stood(
     )
 
 
-def _decompose(
+def decompose_parts(
     assembly: Assembly,
     parts: list[str],
     config: DecompositionConfig,
@@ -525,7 +541,7 @@ def _decompose(
 def _run_trial(args: tuple[str, SimConfig, int]) -> tuple[dict[str, Any], dict[str, Any]]:
     out, config, trial = args
     folder = PlanFolder.load(out)
-    pieces = _decompose(folder.assembly, folder.assembly.part_ids, config.decomposition)
+    pieces = decompose_parts(folder.assembly, folder.assembly.part_ids, config.decomposition)
     return run_trial(folder, pieces, config, trial)
 
 
@@ -542,7 +558,7 @@ def run_trial(
     rng = np.random.default_rng([config.seed, trial])
     variation = TrialVariation.draw(folder.assembly.part_ids, config.randomisation, rng)
     t_build = time.perf_counter()
-    sim = _Trial(folder, pieces, config, variation)
+    sim = Trial(folder, pieces, config, variation)
     build_s = time.perf_counter() - t_build
     rec = sim.run(progress)
     contacts = folder.assembly.contacts
@@ -630,7 +646,9 @@ def simulate_plan(
     config = config or SimConfig()
     folder = PlanFolder.load(out)
     t0 = time.perf_counter()
-    pieces = _decompose(folder.assembly, folder.assembly.part_ids, config.decomposition, progress)
+    pieces = decompose_parts(
+        folder.assembly, folder.assembly.part_ids, config.decomposition, progress
+    )
     decompose_s = time.perf_counter() - t0
     decomposition = {
         p: {
@@ -755,7 +773,7 @@ def settle(
     """Let the parts ``present`` go at their assembled poses on a table (top at z = 0 in
     the assembly's frame) with no arm; per part, how far it moved in ``seconds``: (m at
     its centre of mass, rad). The physics' answer to "does this sub-assembly stand?"."""
-    pieces = _decompose(assembly, present, decomposition or DecompositionConfig())
+    pieces = decompose_parts(assembly, present, decomposition or DecompositionConfig())
     lo, hi = assembly.bounds_m
     size = np.r_[(hi - lo)[:2] + 1.0, 0.05]
     table = (make_pose(translation=(*((lo + hi) / 2)[:2], -0.025)), size)
@@ -766,6 +784,6 @@ def settle(
     for _ in range(round(seconds / scene.model.opt.timestep)):
         mujoco.mj_step(scene.model, data)
     return {
-        p: _pose_error(scene.part_pose(data, p), np.eye(4), assembly.part(p).mass.com_m)
+        p: pose_error(scene.part_pose(data, p), np.eye(4), assembly.part(p).mass.com_m)
         for p in present
     }

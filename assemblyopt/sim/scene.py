@@ -64,6 +64,47 @@ def _affinity(bit: int) -> int:
     raise ValueError(bit)
 
 
+#: part colours (RGB) in a scene with cameras, in part order: saturated hues far apart in
+#: chromaticity, so that a part can be told from another by colour alone
+PART_COLOURS: tuple[tuple[float, float, float], ...] = (
+    (0.85, 0.15, 0.15),
+    (0.15, 0.35, 0.85),
+    (0.15, 0.7, 0.2),
+    (0.85, 0.75, 0.1),
+    (0.6, 0.2, 0.75),
+    (0.1, 0.7, 0.75),
+    (0.9, 0.45, 0.1),
+    (0.85, 0.2, 0.55),
+)
+
+
+def _look_at(eye: NDArray, target: NDArray, up: NDArray) -> Mat4:
+    """A camera pose at ``eye`` looking at ``target`` (MuJoCo cameras look along their
+    −z, image up along +y), ``up`` roughly the image's up."""
+    z = np.asarray(eye, float) - np.asarray(target, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    return make_pose(np.column_stack([x, np.cross(z, x), z]), eye)
+
+
+@dataclass(frozen=True)
+class WristCameraMount:
+    """A camera fixed to the hand (TCP frame: z along the approach, y along the finger
+    opening): beside the hand, behind the fingertips, looking just past them where the
+    held part meets what it goes into; image up along the finger opening (TCP y)."""
+
+    eye_tcp_m: tuple[float, float, float] = (0.09, 0.0, -0.06)
+    look_at_tcp_m: tuple[float, float, float] = (0.0, 0.0, 0.03)
+    fovy_deg: float = 60.0
+    width_px: int = 160
+    height_px: int = 120
+
+    @property
+    def T_tcp_camera(self) -> Mat4:
+        return _look_at(np.array(self.eye_tcp_m), np.array(self.look_at_tcp_m), [0.0, 1.0, 0.0])
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     """Simulation settings (SI units). Friction coefficients as in the method's
@@ -351,6 +392,8 @@ def _add_robot(
         "finger_geoms": finger_geom_names,
         "kp": np.array(kp),
         "max_force": g.max_force_n,
+        "tcp_body": bodies[frame.parentJoint].name,
+        "T_body_tcp": frame.placement.homogeneous,
     }
 
 
@@ -515,11 +558,13 @@ def build_scene(
     masses: dict[str, MassProperties] | None = None,
     friction_scale: float = 1.0,
     parts: list[str] | None = None,
+    cameras: dict[str, WristCameraMount] | None = None,
 ) -> SimScene:
     """Compile the scene. ``pieces``: per part its convex pieces (part frame);
     ``table_boxes``: (centre pose, full size m); ``masses`` overrides the domain's mass
     properties per part; ``friction_scale`` multiplies every friction coefficient;
-    ``parts``: the parts in the scene (default all)."""
+    ``parts``: the parts in the scene (default all); ``cameras``: a wrist camera per arm
+    role (named ``<role>/wrist``), parts then coloured by :data:`PART_COLOURS`."""
     cfg = config or PhysicsConfig()
     spec = mujoco.MjSpec()
     spec.modelname = f"assemblyopt_{assembly.name if assembly is not None else 'robots'}"
@@ -541,6 +586,11 @@ def build_scene(
     opt.o_margin = 0.0
     spec.nconmax = 2000
     spec.njmax = 6000
+    if cameras:
+        spec.visual.global_.offwidth = max(c.width_px for c in cameras.values())
+        spec.visual.global_.offheight = max(c.height_px for c in cameras.values())
+        spec.visual.headlight.ambient = [0.5, 0.5, 0.5]
+        spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
 
     add_table_boxes(spec, table_boxes, _ENV, cfg.friction_table * friction_scale)
     if fixture is not None:
@@ -557,6 +607,14 @@ def build_scene(
                 _set_group(geom, _ENV, cfg.friction_table * friction_scale)
 
     handles = {role: _add_robot(spec, role, r, cfg, friction_scale) for role, r in robots.items()}
+    for role, mount in (cameras or {}).items():
+        if role not in handles:
+            raise ValueError(f"no arm {role!r} to mount a camera on")
+        cam = spec.body(handles[role]["tcp_body"]).add_camera()
+        cam.name = f"{role}/wrist"
+        T = handles[role]["T_body_tcp"] @ mount.T_tcp_camera
+        cam.pos, cam.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
+        cam.fovy = mount.fovy_deg
 
     part_geoms: dict[str, list[str]] = {}
     if parts is None:
@@ -570,10 +628,12 @@ def build_scene(
         fj = body.add_freejoint()
         fj.name = f"part/{pid}"
         names = []
+        colour = PART_COLOURS[len(part_geoms) % len(PART_COLOURS)]
         for k, (V, F) in enumerate(pieces[pid].pieces):
             name = f"part/{pid}/{k}"
             geom = _add_mesh_geom(spec, body, name, V, F)
             _set_group(geom, _PART, cfg.friction_part * friction_scale)
+            geom.rgba = [*colour, 1.0]
             names.append(name)
         part_geoms[pid] = names
 
