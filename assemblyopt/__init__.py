@@ -11,7 +11,15 @@ Layers above, each importing only those below it (README, "Where things are"):
 (stages, cache, ``run_plan``), and :mod:`assemblyopt.cli` on top.
 """
 
+import os
+import sys
 from importlib.metadata import PackageNotFoundError, version
+
+# offscreen rendering (the simulation's wrist cameras) on a machine without a display:
+# EGL (Mesa's software rasteriser where there is no GPU). MuJoCo reads this variable
+# when it is first imported, so it is set here, before anything imports it.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 try:
     __version__ = version("assemblyopt")

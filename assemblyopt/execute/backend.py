@@ -298,12 +298,14 @@ def render_wrist_camera(
         except Exception as err:  # no OpenGL context (EGL/OSMesa) on this machine
             raise ConfigError(
                 f"offscreen rendering is not available ({type(err).__name__}: {err}).",
-                "Install Mesa's EGL (Debian: libegl1 libgl1-mesa-dri) or set MUJOCO_GL.",
+                "Install Mesa's EGL (Debian: libegl1 libgl1-mesa-dri); set MUJOCO_GL=egl "
+                "(or osmesa) before mujoco is first imported.",
             ) from err
     r = backend._renderer
     cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, f"{role}/wrist")
     if data is not backend.data:  # a state set by hand (an expected view): its kinematics
         mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
     r.update_scene(data, camera=cam)
     rgb = r.render().copy()
     r.enable_depth_rendering()

@@ -7,10 +7,3 @@
 - :mod:`assemblyopt.sim.run`: trials, per-step outcomes, ``sim.json``.
 """
 
-import os
-import sys
-
-# offscreen rendering (wrist cameras) on a machine without a display: EGL (Mesa's
-# software rasteriser where there is no GPU). MuJoCo reads this when it is imported.
-if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")

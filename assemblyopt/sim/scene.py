@@ -97,8 +97,8 @@ class WristCameraMount:
     eye_tcp_m: tuple[float, float, float] = (0.09, 0.0, -0.06)
     look_at_tcp_m: tuple[float, float, float] = (0.0, 0.0, 0.03)
     fovy_deg: float = 60.0
-    width_px: int = 160
-    height_px: int = 120
+    width_px: int = 320
+    height_px: int = 240
 
     @property
     def T_tcp_camera(self) -> Mat4:
