@@ -5,6 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 BROWSER_STAMP := $(VENV)/.browser-stamp
+GL_STAMP := $(VENV)/.gl-stamp
 DEMO_OUT := out/demo
 
 .PHONY: setup demo test lint lock clean
@@ -30,7 +31,18 @@ $(BROWSER_STAMP): | $(STAMP)
 	} || echo "note: chromium could not be installed; the browser tests will be skipped"
 	touch $@
 
-test: setup $(BROWSER_STAMP)
+# Mesa's EGL for offscreen rendering (the simulation's wrist cameras, MUJOCO_GL=egl):
+# software rasterising where there is no GPU. Where it cannot be installed the camera
+# tests are skipped and say why.
+$(GL_STAMP): | $(STAMP)
+	@ldconfig -p 2>/dev/null | grep -q libEGL_mesa || { \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo "sudo -n" ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 >/dev/null; \
+	} || echo "note: Mesa EGL could not be installed; the camera tests will be skipped"
+	touch $@
+
+test: setup $(BROWSER_STAMP) $(GL_STAMP)
 	$(PY) -m pytest -q
 
 lint: setup

@@ -75,7 +75,7 @@ from assemblyopt.sim.run import (
     pose_error,
     symmetry_axis,
 )
-from assemblyopt.sim.scene import PART_COLOURS, WristCameraMount
+from assemblyopt.sim.scene import WristCameraMount
 
 EXECUTION_FORMAT = "assemblyopt.execution/1"
 CONTROLLERS: tuple[str, ...] = ("open-loop", "policy")
@@ -416,11 +416,7 @@ class Executor:
 # -- simulation runs ----------------------------------------------------------------------
 
 
-def _colours(part_ids: list[str]) -> dict[str, tuple[float, float, float]]:
-    return {p: PART_COLOURS[i % len(PART_COLOURS)] for i, p in enumerate(part_ids)}
-
-
-class _SimWorld:
+class SimWorld:
     """The simulation's side of a run: ground truth for the oracle and the step test,
     the intervention, and the expected camera view."""
 
@@ -516,11 +512,11 @@ class _SimWorld:
         return f"{rec.part} is {1000 * e_p:.1f} mm and {e_a:.1f} deg off its goal"
 
 
-class _CameraLog(MujocoBackend):
+class SimBackend(MujocoBackend):
     """The simulated backend keeping the state at each camera frame (for the expected
     view rendered after the try)."""
 
-    world: _SimWorld
+    world: SimWorld
 
     def camera_image(self, role: str) -> CameraImage:
         img = super().camera_image(role)
@@ -544,11 +540,12 @@ def _load_policy(folder: Path, config: ExecuteConfig) -> Any:
     return InsertionPolicy.load(path)
 
 
-def _sim_run(
+def simulated_workcell(
     folder: PlanFolder, config: ExecuteConfig, run: int
-) -> tuple[Trial, _CameraLog, _SimWorld, dict[str, NDArray | None]]:
+) -> tuple[Trial, SimBackend, SimWorld, dict[str, NDArray | None]]:
     """The simulated workcell of run ``run``: its trial scene (placement, friction and
-    masses drawn from the seed and the run), backend and world."""
+    masses drawn from the seed and the run), backend, world (ground truth, a person's
+    interventions, the expected camera view) and each part's symmetry axis."""
     sim_cfg = SimConfig(randomisation=config.randomisation, seed=config.seed)
     pieces = decompose_parts(folder.assembly, folder.assembly.part_ids, sim_cfg.decomposition)
     rng = np.random.default_rng([config.seed, run])
@@ -561,8 +558,8 @@ def _sim_run(
     trial = Trial(folder, pieces, sim_cfg, variation, cameras)
     data = trial.scene.new_data()
     trial.initial_state(data)
-    backend = _CameraLog(trial.scene, data, cameras)
-    world = _SimWorld(folder, trial, backend)
+    backend = SimBackend(trial.scene, data, cameras)
+    world = SimWorld(folder, trial, backend)
     backend.world = world
     backend.on_intervention = world.intervene
     return trial, backend, world, symmetry
@@ -590,7 +587,7 @@ def replay_check(out: Path | str, recording: Path | str) -> dict[str, Any]:
             "Record it with `assemblyopt execute OUT --backend record:FILE`.",
         ) from err
     folder = PlanFolder.load(out)
-    trial, backend, _, _ = _sim_run(folder, config, run)
+    trial, backend, _, _ = simulated_workcell(folder, config, run)
     ticks, final = replay(recording, backend)
     diff = 0.0
     for p, T in final.get("part_poses", {}).items():
@@ -610,7 +607,7 @@ def run_once(
     out = Path(out)
     folder = PlanFolder.load(out)
     advisor = make_advisor(config.advisor)
-    trial, backend, world, symmetry = _sim_run(folder, config, run)
+    trial, backend, world, symmetry = simulated_workcell(folder, config, run)
     data = backend.data
     b: RobotBackend = backend
     if record_path is not None:
@@ -625,7 +622,7 @@ def run_once(
         advisor,
         truth=world.true_offset,
         expected_view=world.expected_view,
-        colours=_colours(list(trial.scene.parts)),
+        colours={p: h.rgb for p, h in trial.scene.parts.items()},
         log=log,
         grip_force_n={r: rb.spec.gripper.max_force_n for r, rb in folder.robots.items()},
         inspect=lambda rec: world.inspect(rec, config, symmetry),

@@ -165,6 +165,8 @@ class PartHandles:
     qpos: int  # first of the 7 free-joint coordinates
     qvel: int
     geoms: frozenset[int]
+    #: its colour in rendered images (RGB in [0, 1])
+    rgb: tuple[float, float, float] = (0.5, 0.5, 0.5)
 
 
 @dataclass
@@ -563,8 +565,8 @@ def build_scene(
     """Compile the scene. ``pieces``: per part its convex pieces (part frame);
     ``table_boxes``: (centre pose, full size m); ``masses`` overrides the domain's mass
     properties per part; ``friction_scale`` multiplies every friction coefficient;
-    ``parts``: the parts in the scene (default all); ``cameras``: a wrist camera per arm
-    role (named ``<role>/wrist``), parts then coloured by :data:`PART_COLOURS`."""
+    ``parts``: the parts in the scene (default all), coloured by :data:`PART_COLOURS` in
+    this order; ``cameras``: a wrist camera per arm role (named ``<role>/wrist``)."""
     cfg = config or PhysicsConfig()
     spec = mujoco.MjSpec()
     spec.modelname = f"assemblyopt_{assembly.name if assembly is not None else 'robots'}"
@@ -617,6 +619,7 @@ def build_scene(
         cam.fovy = mount.fovy_deg
 
     part_geoms: dict[str, list[str]] = {}
+    part_rgb: dict[str, tuple[float, float, float]] = {}
     if parts is None:
         parts = [] if assembly is None else assembly.part_ids
     for pid in parts:
@@ -628,7 +631,7 @@ def build_scene(
         fj = body.add_freejoint()
         fj.name = f"part/{pid}"
         names = []
-        colour = PART_COLOURS[len(part_geoms) % len(PART_COLOURS)]
+        colour = part_rgb[pid] = PART_COLOURS[len(part_geoms) % len(PART_COLOURS)]
         for k, (V, F) in enumerate(pieces[pid].pieces):
             name = f"part/{pid}/{k}"
             geom = _add_mesh_geom(spec, body, name, V, F)
@@ -685,6 +688,7 @@ def build_scene(
             qpos=int(model.jnt_qposadr[j]),
             qvel=int(model.jnt_dofadr[j]),
             geoms=frozenset(gid(n) for n in names),
+            rgb=part_rgb[pid],
         )
     return SimScene(
         model=model,
