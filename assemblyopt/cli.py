@@ -426,6 +426,24 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from assemblyopt.sim.run import Randomisation, SimConfig, write_simulation
 
+    if args.controller.split(":")[0] == "policy":
+        # a learned policy needs tries, back-offs and a clock of its own: the execution
+        # layer runs it, in the same simulated workcell
+        ns = argparse.Namespace(
+            dir=args.dir,
+            replay=None,
+            backend="sim",
+            controller=args.controller,
+            tries=args.tries,
+            advisor="none",
+            runs=args.trials,
+            seed=args.seed,
+            noise=args.noise,
+            yaw=args.yaw,
+            jobs=args.jobs,
+        )
+        return cmd_execute(ns)
+
     rand = Randomisation(placement_m=args.noise / 1e3, yaw_deg=args.yaw)
     config = SimConfig(
         trials=args.trials,
@@ -706,7 +724,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--yaw", type=float, default=2.0, help="placement yaw noise, ±degrees (with --noise)"
     )
-    p.add_argument("--controller", default="open-loop", help="registered controller name")
+    p.add_argument(
+        "--controller",
+        default="open-loop",
+        help="registered controller name, or policy[:FILE] (run by the execution layer, "
+        "as `execute --controller policy`: writes execution.json)",
+    )
+    p.add_argument("--tries", type=int, default=1, help="tries per insertion (policy)")
     p.add_argument(
         "--fixture",
         choices=("mould", "held"),

@@ -61,7 +61,7 @@ from assemblyopt.formulations.insertion import (
     insertion_tasks,
 )
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
-from assemblyopt.io import write_json_atomic
+from assemblyopt.io import write_json_atomic, write_text_atomic
 from assemblyopt.plan import PlanFolder
 from assemblyopt.sim.reference import PlanReference, plan_reference
 from assemblyopt.sim.run import (
@@ -659,9 +659,18 @@ def _run_args(args: tuple[str, ExecuteConfig, int]) -> dict[str, Any]:
     return run_once(args[0], args[1], args[2])
 
 
-def summarise_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per step and over the insertion steps: the share without intervention, the
-    share placed (the simulation's test), the mean number of tries."""
+def _done_within(s: dict[str, Any], k: int) -> bool:
+    """A step done without a person within its first ``k`` tries: a try among them
+    succeeded, and the step was right (no failure the robot missed)."""
+    first = next((i for i, t in enumerate(s["tries"]) if t["outcome"] == "success"), None)
+    return first is not None and first < k and not s["unnoticed_failure"]
+
+
+def summarise_runs(runs: list[dict[str, Any]], max_tries: int = 3) -> dict[str, Any]:
+    """Per step and over the insertion steps: the share without intervention (and within
+    1 … ``max_tries`` tries, from the same runs: a step that needed its third try counts
+    as needing a person with one or two), the share placed (the simulation's test), the
+    mean number of tries."""
     per: dict[int, dict[str, Any]] = {}
     for r in runs:
         for s in r["steps"]:
@@ -675,12 +684,15 @@ def summarise_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
                     "free": 0,
                     "placed": 0,
                     "tries": 0,
+                    "within": [0] * max_tries,
                 },
             )
             e["n"] += 1
             e["free"] += int(s["without_intervention"])
             e["placed"] += int(bool(s["placed"]))
             e["tries"] += len(s["tries"])
+            for k in range(max_tries):
+                e["within"][k] += int(_done_within(s, k + 1))
     steps = []
     for e in sorted(per.values(), key=lambda e: e["step"]):
         steps.append(
@@ -694,12 +706,15 @@ def summarise_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
             }
         )
     ins = [e for e in per.values() if e["mode"] != "placement"]
-    n = sum(e["n"] for e in ins)
+    n = max(sum(e["n"] for e in ins), 1)
     return {
         "runs": len(runs),
         "insertion_steps": len(ins),
-        "steps_without_intervention": round(sum(e["free"] for e in ins) / max(n, 1), 4),
-        "steps_placed": round(sum(e["placed"] for e in ins) / max(n, 1), 4),
+        "steps_without_intervention": round(sum(e["free"] for e in ins) / n, 4),
+        "steps_without_intervention_by_tries": [
+            round(sum(e["within"][k] for e in ins) / n, 4) for k in range(max_tries)
+        ],
+        "steps_placed": round(sum(e["placed"] for e in ins) / n, 4),
         "steps": steps,
     }
 
@@ -781,8 +796,5 @@ def write_execution(out: Path | str, execution: dict[str, Any]) -> tuple[Path, P
     body = {k: v for k, v in execution.items() if k != "stats"}
     p = write_json_atomic(out / "execution.json", body)
     write_json_atomic(out / "execution_stats.json", execution["stats"])
-    md = out / "execution.md"
-    tmp = md.with_suffix(".md.tmp")
-    tmp.write_text(summary_table(execution))
-    tmp.replace(md)
+    md = write_text_atomic(out / "execution.md", summary_table(execution))
     return p, md

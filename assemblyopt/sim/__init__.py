@@ -6,4 +6,3 @@
 - :mod:`assemblyopt.sim.controllers`: controllers by name (``open-loop`` tracking);
 - :mod:`assemblyopt.sim.run`: trials, per-step outcomes, ``sim.json``.
 """
-
