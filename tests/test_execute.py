@@ -342,6 +342,9 @@ def test_execute_cli_refuses_bad_input_in_one_line(planned: Path, capsys):
     assert main(["execute", str(planned), "--controller", "policy:/nonexistent.pt"]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no policy file" in err[0]
+    assert main(["simulate", str(planned), "--controller", "policy:/nonexistent.pt"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no policy file" in err[0]  # simulate hands a policy to execute
     assert main(["execute", str(planned), "--replay", str(planned / "plan.json")]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a command recording" in err[0]

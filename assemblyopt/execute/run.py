@@ -25,6 +25,7 @@ arm keeps that joint offset while the grippers act and sheds it over its next mo
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -534,6 +535,9 @@ def _load_policy(folder: Path, config: ExecuteConfig) -> Any:
             f"the policy controller needs the learn extra ({err.name} is missing).",
             "pip install 'assemblyopt[learn]'.",
         ) from err
+    import torch
+
+    torch.set_num_threads(1)  # a small network, one action at a time: one thread
     path = (
         Path(config.policy_path) if config.policy_path else folder / "policies" / "path_residual.pt"
     )
@@ -736,7 +740,10 @@ def execute_plan(
         progress(1, config.runs)
     rest = [(str(out), config, r) for r in range(1, config.runs)]
     if rest and config.jobs > 1:
-        with ProcessPoolExecutor(max_workers=config.jobs) as pool:
+        # spawned, not forked: a forked child of a process that has run torch hangs in
+        # torch's thread pool
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=config.jobs, mp_context=ctx) as pool:
             for r in pool.map(_run_args, rest):
                 runs.append(r)
                 if progress is not None:
