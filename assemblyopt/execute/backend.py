@@ -280,6 +280,12 @@ class MujocoBackend:
     def camera_image(self, role: str) -> CameraImage:
         return render_wrist_camera(self, role, self.data, self.time_s())
 
+    def close(self) -> None:
+        """Free the renderer (its OpenGL context) now, not at interpreter exit."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
 
 def render_wrist_camera(
     backend: MujocoBackend, role: str, data: mujoco.MjData, t_s: float

@@ -635,6 +635,7 @@ def run_once(
     ex.hold(config.settle_s)
     steps = ex.run()
     wall = time.perf_counter() - start
+    backend.close()
     final = {p: trial.scene.part_pose(data, p) for p in trial.scene.parts}
     if world.recorder is not None:
         world.recorder.close({"part_poses": {p: T.tolist() for p, T in final.items()}})
