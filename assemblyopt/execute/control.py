@@ -28,7 +28,8 @@ from assemblyopt.formulations.insertion import PathFrame
 @dataclass(frozen=True)
 class ImpedanceGains:
     """Stiffness in the path frame: translation across (x, y) and along (z) the path
-    (N/m), rotation (N·m/rad); damping ``2·√K`` (critical for a unit mass)."""
+    (N/m), rotation (N·m/rad); damping ``2·√K`` (critical for a unit mass). The defaults
+    are the method's real-robot ones."""
 
     across_n_m: float = 800.0
     along_n_m: float = 400.0

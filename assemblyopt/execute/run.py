@@ -95,11 +95,15 @@ class ExecuteConfig:
     seed: int = 0
     #: per-run placement error of each part on the fixture, as ``simulate --noise``
     randomisation: Randomisation = field(default_factory=lambda: Randomisation(0.003))
-    gains: ImpedanceGains = field(default_factory=ImpedanceGains)
+    #: the insertion's impedance; None: the one the policy was trained under (its hand's
+    #: translation and rotation stiffness, damping 2√K). The method's real-robot one
+    #: (800 across, 400 along the path) is ``ImpedanceGains()``.
+    gains: ImpedanceGains | None = None
     rules: FailureRules = field(default_factory=FailureRules)
     policy_hz: float = 30.0
-    #: the leaky integrator: metres per unit action, band around the hand (path frame)
-    action_scale_m: float = 0.001
+    #: the leaky integrator: metres per unit action (None: the policy's training step,
+    #: 5 mm; the method's real robot used 1 mm), band around the hand (path frame)
+    action_scale_m: float | None = None
     band_m: tuple[float, float, float] = (0.01, 0.01, 0.02)
     #: an advisor's move (m, across the path)
     advice_step_m: float = 0.002
@@ -192,6 +196,20 @@ class Executor:
         #: the squeeze while gripping (N; the gripper's rated force)
         self._max_force = grip_force_n or dict.fromkeys(backend.roles, 70.0)
 
+    @property
+    def gains(self) -> ImpedanceGains:
+        """The insertion's impedance: the configured one, else the policy's training hand
+        (the same stiffness across and along the path)."""
+        if self.config.gains is not None:
+            return self.config.gains
+        env = self.policy.env
+        return ImpedanceGains(
+            across_n_m=env.kp_translation,
+            along_n_m=env.kp_translation,
+            rotation_nm_rad=env.kp_rotation,
+            force_limit_n=env.force_limit,
+        )
+
     # -- streaming the plan -------------------------------------------------------------
     def _send_tick(self, k: int, ramp: dict[str, float] | None = None) -> None:
         ref, b = self.ref, self.backend
@@ -234,9 +252,11 @@ class Executor:
         frame = task.frame(env.frame)  # the policy's frame
         pframe = task.frame("path")  # impedance, band and success: always along the path
         R_pf = pframe.R_frame_world
-        K, D = path_impedance(pframe, cfg.gains)
+        gains = self.gains
+        K, D = path_impedance(pframe, gains)
         obs_term = GoalObservation(frame)
-        action = InsertionAction(frame, env.action, step_m=cfg.action_scale_m)
+        scale = env.action_step_m if cfg.action_scale_m is None else cfg.action_scale_m
+        action = InsertionAction(frame, env.action, step_m=scale)
         integ = LeakyActionIntegrator(pframe, cfg.band_m)
         monitor = FailureMonitor(cfg.rules, cfg.policy_hz)
         R_goal = task.T_world_tcp_goal[:3, :3]
@@ -261,11 +281,7 @@ class Executor:
                 increment = action.target(state, a)[0] - tcp
                 target = integ.update(tcp, increment)
                 imp = ImpedanceTarget(
-                    make_pose(R_goal, target),
-                    K,
-                    D,
-                    cfg.gains.force_limit_n,
-                    cfg.gains.torque_limit_nm,
+                    make_pose(R_goal, target), K, D, gains.force_limit_n, gains.torque_limit_nm
                 )
                 b.command_impedance(role, imp)
                 for _ in range(self.ticks_per_action):
@@ -348,7 +364,7 @@ class Executor:
             b.command_impedance(
                 role,
                 ImpedanceTarget(
-                    make_pose(R_goal, p), K, D, cfg.gains.force_limit_n, cfg.gains.torque_limit_nm
+                    make_pose(R_goal, p), K, D, self.gains.force_limit_n, self.gains.torque_limit_nm
                 ),
             )
             b.tick()
@@ -580,7 +596,7 @@ def replay_check(out: Path | str, recording: Path | str) -> dict[str, Any]:
     try:
         cfg = dict(meta["config"])
         cfg["randomisation"] = Randomisation(**cfg["randomisation"])
-        cfg["gains"] = ImpedanceGains(**cfg["gains"])
+        cfg["gains"] = None if cfg["gains"] is None else ImpedanceGains(**cfg["gains"])
         cfg["rules"] = FailureRules(**cfg["rules"])
         cfg["band_m"] = tuple(cfg["band_m"])
         config = ExecuteConfig(**cfg)

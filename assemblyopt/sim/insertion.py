@@ -69,6 +69,8 @@ class InsertionEnvConfig:
 
     frame: str = "path"
     action: str = "residual"
+    #: metres per unit action (the increment's length in the scaled frame)
+    action_step_m: float = 0.005
     policy_hz: float = 30.0
     episode_steps: int = 128
     #: physics steps per policy step (150 Hz; the method's Isaac Gym ran 120 Hz): 10 gave
@@ -230,7 +232,10 @@ class InsertionBatch:
         self.data = [mujoco.MjData(scenes[i].model) for i in self.scene_of]
         self.frames = [s.task.frame(config.frame) for s in scenes]
         self.observation = [GoalObservation(f) for f in self.frames]
-        self.action = [InsertionAction(f, config.action) for f in self.frames]  # type: ignore[arg-type]
+        self.action = [
+            InsertionAction(f, config.action, config.action_step_m)  # type: ignore[arg-type]
+            for f in self.frames
+        ]
         # reward and success are measured in the path frame whatever frame the policy
         # sees and acts in (the designs of the ablation are judged alike)
         measure = [s.task.frame("path") for s in scenes]
