@@ -182,7 +182,6 @@ def silhouette_edges(
     hold it, the part held over it) and the image's border are left out: they stay put
     when the region moves."""
     h, w = mask.shape
-    keep = np.zeros_like(mask)
     behind = np.zeros_like(mask)
     front = np.zeros_like(mask)
     for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
@@ -197,8 +196,7 @@ def silhouette_edges(
         out = nb_in & ~nb_mask
         behind |= out & (nb_depth > depth + step_m)
         front |= out & (nb_depth < depth - step_m)
-    keep = mask & behind & ~front
-    return keep
+    return mask & behind & ~front
 
 
 def _blur(x: NDArray, sigma_px: float = 1.5) -> NDArray[np.float64]:

@@ -25,6 +25,7 @@ arm keeps that joint offset while the grippers act and sheds it over its next mo
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import time
 from collections.abc import Callable
@@ -774,7 +775,7 @@ def execute_plan(
     sim_s = [r["simulated_s"] for r in runs]
     return {
         "format": EXECUTION_FORMAT,
-        "plan": folder_name(out),
+        "plan": json.loads((out / "plan.json").read_text())["assembly"]["name"],
         "config": _config_json(config),
         "summary": summarise_runs(runs),
         "runs": runs,
@@ -783,10 +784,6 @@ def execute_plan(
             "real_time_factor_median": float(np.median(np.array(sim_s) / np.maximum(walls, 1e-9))),
         },
     }
-
-
-def folder_name(out: Path) -> str:
-    return PlanFolder.load(out).plan["assembly"]["name"]
 
 
 def summary_table(execution: dict[str, Any]) -> str:
