@@ -632,6 +632,51 @@ def cmd_view(args: argparse.Namespace) -> int:
         return EXIT_OK
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
+    from assemblyopt.sweep import load_spec, run_sweep
+    from assemblyopt.sweep.run import summary_table
+
+    spec = load_spec(args.spec)
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs {args.jobs}.", "Give at least one CPU.")
+    cells = spec.cells()
+    where = f"Ray at {args.address}" if args.address else f"a local pool of {args.jobs} CPU(s)"
+    console.print(
+        f"[bold]assemblyopt sweep[/bold] {args.spec} → {args.out}: {len(cells)} cells "
+        f"({', '.join(spec.commands)}) on {where}"
+    )
+    with Progress(console=console) as bar:
+        task = bar.add_task("cells", total=len(cells))
+
+        def progress(event: str, cell: Any, record: dict[str, Any]) -> None:
+            bar.advance(task)
+            if event == "error":
+                text = record["error"].strip().splitlines()[-1]
+                bar.console.print(f"  [red]error[/red] {cell.key}: {text}", soft_wrap=True)
+                return
+            res = record["results"]
+            note = res["status"] if res["status"] == "ok" else f"failed: {res['reason'][:100]}"
+            spent = sum(record["seconds"].get(c, 0.0) for c in cell.commands)
+            took = "" if event == "skipped" else f" in {spent:.0f} s"
+            bar.console.print(
+                f"  {'done before' if event == 'skipped' else 'done'} {cell.key}: {note}{took}",
+                soft_wrap=True,
+            )
+
+        summary = run_sweep(spec, Path(args.out), args.jobs, args.address, progress)
+    console.print("\n".join(summary_table(summary)[2:]), soft_wrap=True)
+    counts = summary["counts"]
+    console.print(
+        f"{counts['ok']} of {counts['cells']} cells ok, {counts['failed']} failed, "
+        f"{counts['error']} errors in {summary['run']['wall_s']:.0f} s; wrote "
+        f"{Path(args.out) / 'summary.json'}, summary.md, sweep_seconds.png, sweep_success.png",
+        soft_wrap=True,
+    )
+    return EXIT_OK if counts["error"] == 0 else EXIT_ERROR
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="assemblyopt", description="Dual-arm robotic assembly planning."
@@ -775,6 +820,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--replay", metavar="FILE", help="replay a recorded command stream in simulation instead"
     )
     p.set_defaults(func=cmd_execute)
+
+    p = sub.add_parser("sweep", help="run a grid of assemblies × workcells × seeds (pool or Ray)")
+    p.add_argument("spec", help="sweep spec (YAML): assemblies, workcells, seeds, commands")
+    p.add_argument("--out", required=True, help="output folder: <assembly>/<workcell>/<seed>/")
+    p.add_argument("--jobs", type=int, default=1, help="CPUs of the local pool (or local Ray)")
+    p.add_argument(
+        "--address",
+        help="run on Ray: auto, HOST:PORT of a cluster, or local (a Ray instance here)",
+    )
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("view", help="show a plan in meshcat (local server, or --html FILE)")
     p.add_argument("dir", help="folder with plan.json (and grasps.json for --grasps)")

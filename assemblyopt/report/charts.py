@@ -155,3 +155,56 @@ def stage_timing_png(stats: dict, title: str = "") -> bytes:
         title or f"stages, total {stats.get('total_seconds', sum(secs)):.1f} s", fontsize=10
     )
     return _png(fig)
+
+
+def sweep_seconds_png(summary: dict) -> bytes:
+    """Wall seconds per cell of a sweep, stacked by plan stage, simulation and training."""
+    keys = [c["key"] for c in summary["cells"]]
+    parts: list[str] = []
+    for sec in summary["seconds"].values():
+        parts += [k for k in sec if k != "plan" and k not in parts]
+    fig, ax = plt.subplots(figsize=(7.5, 0.8 + 0.32 * len(keys)), dpi=110)
+    colours = plt.get_cmap("tab10")
+    labelled: set[str] = set()
+    for y, key in enumerate(keys):
+        sec = summary["seconds"].get(key, {})
+        left = 0.0
+        for i, part in enumerate(parts):
+            s = float(sec.get(part, 0.0))
+            label = None if part in labelled or s <= 0 else part
+            if label:
+                labelled.add(part)
+            ax.barh(y, s, left=left, color=colours(i % 10), label=label)
+            left += s
+        ax.text(left, y, f" {left:.0f} s", va="center", fontsize=7)
+    ax.set_yticks(range(len(keys)), keys, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("wall time (s)")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("sweep: time per cell and stage", fontsize=10)
+    return _png(fig)
+
+
+def sweep_success_png(summary: dict) -> bytes:
+    """Per assembly: the share of its cells with a valid plan, and the mean simulated
+    whole-plan success where the sweep simulated."""
+    names: list[str] = []
+    for c in summary["cells"]:
+        if c["assembly"] not in names:
+            names.append(c["assembly"])
+    valid, sim = [], []
+    for n in names:
+        cells = [c for c in summary["cells"] if c["assembly"] == n]
+        valid.append(sum(c.get("plan", {}).get("valid", False) for c in cells) / len(cells))
+        rates = [c["simulate"]["plan_success_rate"] for c in cells if c.get("simulate")]
+        sim.append(sum(rates) / len(rates) if rates else 0.0)
+    fig, ax = plt.subplots(figsize=(1.5 + 0.9 * len(names), 3.2), dpi=110)
+    x = range(len(names))
+    ax.bar([i - 0.2 for i in x], valid, width=0.4, color="#55A868", label="valid plans")
+    ax.bar([i + 0.2 for i in x], sim, width=0.4, color="#4C72B0", label="simulated success")
+    ax.set_xticks(list(x), names, rotation=20, fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("share")
+    ax.legend(fontsize=7)
+    ax.set_title("sweep: success per assembly", fontsize=10)
+    return _png(fig)
