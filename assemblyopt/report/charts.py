@@ -157,30 +157,39 @@ def stage_timing_png(stats: dict, title: str = "") -> bytes:
     return _png(fig)
 
 
+#: the order in which a sweep cell's work happens (plan stages, then the other commands)
+_CELL_ORDER = ("precedence", "grasps", "sequence", "fixture", "motion", "validate", "viewer")
+
+
 def sweep_seconds_png(summary: dict) -> bytes:
-    """Wall seconds per cell of a sweep, stacked by plan stage, simulation and training."""
+    """Wall seconds per cell of a sweep, stacked by plan stage (the last orientation tried;
+    "plan, before" is the time of earlier orientations and re-plans), simulation and
+    training."""
     keys = [c["key"] for c in summary["cells"]]
-    parts: list[str] = []
-    for sec in summary["seconds"].values():
-        parts += [k for k in sec if k != "plan" and k not in parts]
-    fig, ax = plt.subplots(figsize=(7.5, 0.8 + 0.32 * len(keys)), dpi=110)
+    seconds = {}
+    for key, sec in summary["seconds"].items():
+        stages = sum(v for k, v in sec.items() if k.startswith("plan."))
+        seconds[key] = {**sec, "plan, before": max(0.0, sec.get("plan", 0.0) - stages)}
+    found = {k for sec in seconds.values() for k in sec if k != "plan"}
+    order = ["plan, before"] + [f"plan.{n}" for n in _CELL_ORDER] + ["simulate", "train"]
+    parts = [k for k in order if k in found] + sorted(found - set(order))
+    fig, ax = plt.subplots(figsize=(8.5, 0.8 + 0.32 * len(keys)), dpi=110)
     colours = plt.get_cmap("tab10")
     labelled: set[str] = set()
     for y, key in enumerate(keys):
-        sec = summary["seconds"].get(key, {})
+        sec = seconds.get(key, {})
         left = 0.0
         for i, part in enumerate(parts):
             s = float(sec.get(part, 0.0))
-            label = None if part in labelled or s <= 0 else part
-            if label:
-                labelled.add(part)
+            label = None if part in labelled or part not in sec else part
+            labelled.update([label] if label else [])
             ax.barh(y, s, left=left, color=colours(i % 10), label=label)
             left += s
         ax.text(left, y, f" {left:.0f} s", va="center", fontsize=7)
     ax.set_yticks(range(len(keys)), keys, fontsize=7)
     ax.invert_yaxis()
     ax.set_xlabel("wall time (s)")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("sweep: time per cell and stage", fontsize=10)
     return _png(fig)
 
@@ -200,8 +209,23 @@ def sweep_success_png(summary: dict) -> bytes:
         sim.append(sum(rates) / len(rates) if rates else 0.0)
     fig, ax = plt.subplots(figsize=(1.5 + 0.9 * len(names), 3.2), dpi=110)
     x = range(len(names))
-    ax.bar([i - 0.2 for i in x], valid, width=0.4, color="#55A868", label="valid plans")
-    ax.bar([i + 0.2 for i in x], sim, width=0.4, color="#4C72B0", label="simulated success")
+    simulated = any(c.get("simulate") for c in summary["cells"])
+    width = 0.4 if simulated else 0.6
+    ax.bar(
+        [i - (0.2 if simulated else 0) for i in x],
+        valid,
+        width=width,
+        color="#55A868",
+        label="valid plans",
+    )
+    if simulated:
+        ax.bar(
+            [i + 0.2 for i in x],
+            sim,
+            width=0.4,
+            color="#4C72B0",
+            label="simulated whole-plan success",
+        )
     ax.set_xticks(list(x), names, rotation=20, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("share")

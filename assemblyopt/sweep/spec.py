@@ -136,12 +136,12 @@ def _bad(problem: str, fix: str) -> ConfigError:
 
 
 def _list(data: dict[str, Any], key: str) -> list[Any]:
+    """``data[key]`` as a non-empty list (a single value is a list of one)."""
     value = data.get(key)
     if value is None:
         raise _bad(f"'{key}' is missing.", f"Add a list under '{key}'.")
-    if not isinstance(value, list) or not value:
-        value = [value] if isinstance(value, (str, int)) else value
-    if not isinstance(value, list) or not value:
+    value = value if isinstance(value, list) else [value]
+    if not value or any(v is None for v in value):
         raise _bad(f"'{key}' must be a non-empty list.", f"Write '{key}: [...]'.")
     return value
 
