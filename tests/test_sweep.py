@@ -238,15 +238,19 @@ def test_ray_gives_the_same_summary_and_retries_a_killed_worker(
     ray = pytest.importorskip("ray", reason="Ray is the cluster extra (pip install '.[cluster]')")
     spec = load_spec(local_sweep["out"].parent / "sweep.yaml")
     out = tmp_path / "ray"
-    # one finished cell copied over: it is skipped there too
-    key = local_sweep["summary"]["cells"][0]["key"]
-    shutil.copytree(local_sweep["out"] / key, out / key)
+    # the local run's cell folders as the stage cache (each Ray task still runs its cell:
+    # re-validates its plan, ships its folder both ways); one keeps its cell.json and is
+    # skipped
+    for i, cell in enumerate(local_sweep["summary"]["cells"]):
+        shutil.copytree(local_sweep["out"] / cell["key"], out / cell["key"])
+        if i > 0:
+            (out / cell["key"] / CELL_FILE).unlink()
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=256 * 2**20)
     killed: list[int] = []
 
     def kill_one_task() -> None:
         pids = wait_for(_ray_task_pids, 300, "a Ray task")
-        time.sleep(1.0)
+        time.sleep(0.5)
         os.kill(pids[0], signal.SIGKILL)
         killed.append(pids[0])
 
@@ -262,6 +266,7 @@ def test_ray_gives_the_same_summary_and_retries_a_killed_worker(
     assert summary["counts"]["ok"] == 4
     assert results_only(summary) == results_only(local_sweep["summary"])
     assert len(cells_done(out)) == 4 and (out / "summary.md").is_file()
+    assert summary["seconds"][summary["cells"][1]["key"]]["plan.validate"] > 0  # it ran
 
 
 # --- one cell: plan (from the stage cache), simulate, train ----------------------------------
