@@ -12,7 +12,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.table import Table
@@ -21,6 +21,9 @@ from assemblyopt import __version__
 from assemblyopt.assembly import AssemblyWarning
 from assemblyopt.errors import AssemblyOptError, ConfigError
 from assemblyopt.workcell import DEFAULT_WORKCELL
+
+if TYPE_CHECKING:
+    from assemblyopt.execute.run import ExecuteConfig
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 
@@ -429,20 +432,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.controller.split(":")[0] == "policy":
         # a learned policy needs tries, back-offs and a clock of its own: the execution
         # layer runs it, in the same simulated workcell
-        ns = argparse.Namespace(
-            dir=args.dir,
-            replay=None,
-            backend="sim",
-            controller=args.controller,
-            tries=args.tries,
-            advisor="none",
-            runs=args.trials,
-            seed=args.seed,
-            noise=args.noise,
-            yaw=args.yaw,
-            jobs=args.jobs,
-        )
-        return cmd_execute(ns)
+        return _execute(Path(args.dir), _execute_config(args, advisor="none", runs=args.trials))
 
     rand = Randomisation(placement_m=args.noise / 1e3, yaw_deg=args.yaw)
     config = SimConfig(
@@ -486,10 +476,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_execute(args: argparse.Namespace) -> int:
-    from rich.progress import Progress
 
-    from assemblyopt.execute.run import ExecuteConfig, execute_plan, replay_check, write_execution
-    from assemblyopt.sim.run import Randomisation
+    from assemblyopt.execute.run import replay_check
 
     out = Path(args.dir)
     if args.replay is not None:
@@ -501,7 +489,6 @@ def cmd_execute(args: argparse.Namespace) -> int:
             soft_wrap=True,
         )
         return EXIT_OK if check["same"] else EXIT_ERROR
-    controller, _, policy_path = args.controller.partition(":")
     record = None
     if args.backend.startswith("record:"):
         record = args.backend[len("record:") :]
@@ -512,30 +499,47 @@ def cmd_execute(args: argparse.Namespace) -> int:
             f"unknown backend {args.backend!r}.",
             "Use sim or record:FILE (the simulation, recorded).",
         )
-    config = ExecuteConfig(
+    return _execute(out, _execute_config(args, args.advisor, args.runs), record)
+
+
+def _execute_config(args: argparse.Namespace, advisor: str, runs: int) -> ExecuteConfig:
+    """The ExecuteConfig of ``execute``'s (or ``simulate --controller policy``'s) options."""
+    from assemblyopt.execute.run import ExecuteConfig
+    from assemblyopt.sim.run import Randomisation
+
+    controller, _, policy_path = args.controller.partition(":")
+    return ExecuteConfig(
         controller=controller,
         policy_path=policy_path or None,
         tries=args.tries,
-        advisor=args.advisor,
-        runs=args.runs,
+        advisor=advisor,
+        runs=runs,
         seed=args.seed,
         randomisation=Randomisation(placement_m=args.noise / 1e3, yaw_deg=args.yaw),
         jobs=args.jobs,
     )
 
+
+def _execute(out: Path, config: ExecuteConfig, record: str | None = None) -> int:
+    """Run, write and print an execution (progress, per-step table, summary line)."""
+    from rich.progress import Progress
+
+    from assemblyopt.execute.run import execute_plan, write_execution
+
     def log(line: str) -> None:
         console.print(line, soft_wrap=True, markup=False)
 
     with Progress(console=console, transient=True) as bar:
-        task = bar.add_task("runs", total=args.runs)
+        task = bar.add_task("runs", total=config.runs)
         execution = execute_plan(
             out, config, record, log, lambda done, total: bar.update(task, completed=done)
         )
     path, md = write_execution(out, execution)
     s = execution["summary"]
+    controller = config.controller + (f":{config.policy_path}" if config.policy_path else "")
     table = Table(
-        title=f"execution of {out} ({args.controller}, {args.tries} tries, "
-        f"advisor {args.advisor}, {s['runs']} runs)"
+        title=f"execution of {out} ({controller}, {config.tries} tries, "
+        f"advisor {config.advisor}, {s['runs']} runs)"
     )
     for col in ("step", "part", "mode", "without intervention", "placed", "mean tries"):
         table.add_column(col)
