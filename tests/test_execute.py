@@ -293,7 +293,7 @@ def test_image_advisor_agrees_with_the_oracle_on_misaligned_frames(planned: Path
             ctx = AdviceContext(
                 [img],
                 path,
-                [world.expected_view(task, img, task.path_tcp_m[0])],
+                [world.expected_view(task, img)],
                 sc.parts[task.part].rgb,
                 [sc.parts[p].rgb for p in task.assembled],
                 fix,

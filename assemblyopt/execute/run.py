@@ -172,7 +172,7 @@ class Executor:
         policy: Any = None,
         advisor: Advisor | None = None,
         truth: Callable[[InsertionTask, NDArray], NDArray] | None = None,
-        expected_view: Callable[[InsertionTask, CameraImage, NDArray], CameraImage] | None = None,
+        expected_view: Callable[[InsertionTask, CameraImage], CameraImage] | None = None,
         colours: dict[str, tuple[float, float, float]] | None = None,
         log: Callable[[str], None] | None = None,
         grip_force_n: dict[str, float] | None = None,
@@ -329,7 +329,7 @@ class Executor:
         direction = task.path_tcp_m[0] - task.path_tcp_m[-1]
         expected = []
         if self.expected_view is not None:
-            expected = [self.expected_view(task, f, goal) for f in frames]
+            expected = [self.expected_view(task, f) for f in frames]
         ctx = AdviceContext(
             frames=frames,
             path_direction=direction,
@@ -493,11 +493,10 @@ class SimWorld:
                 return float(tr["t"][-1])
         raise ValueError(f"step {step} has no insertion")
 
-    def expected_view(self, task: InsertionTask, frame: CameraImage, goal: NDArray) -> CameraImage:
+    def expected_view(self, task: InsertionTask, frame: CameraImage) -> CameraImage:
         """What the robot's model expects the wrist camera to see at ``frame``'s
         instant: the arm where it is, the held part at the planned grasp, the assembled
-        parts at their planned poses."""
-        del goal
+        parts at their planned poses (whatever goal the advice has moved it to)."""
         b, sc = self.backend, self.trial.scene
         snap = self._snapshots[frame.t_s]
         self._twin.qpos[:] = snap
