@@ -9,6 +9,7 @@ names the process (pid and host), so a person or a test can find it.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -89,7 +90,7 @@ def _plan(cell: Cell, folder: Path, seconds: dict[str, float]) -> dict[str, Any]
     options = cell.options.get("plan", {})
     config = plan_settings(PlanConfig.seeded(cell.seed), options.get("settings", {}))
     if "orientations" in options:
-        config = _with(config, orientations=options["orientations"])
+        config = dataclasses.replace(config, orientations=options["orientations"])
     try:
         stats = run_plan(
             cell.assembly.source,
@@ -191,12 +192,6 @@ _COMMANDS = {"plan": _plan, "simulate": _simulate, "train": _train}
 
 def _mean(values: list[float]) -> float | None:
     return round(sum(values) / len(values), 6) if values else None
-
-
-def _with(config: Any, **changes: Any) -> Any:
-    import dataclasses
-
-    return dataclasses.replace(config, **changes)
 
 
 # --- moving a cell folder between machines (a Ray cluster shares no file system) ---------
