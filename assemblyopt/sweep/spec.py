@@ -237,10 +237,13 @@ def spec_from_dict(data: dict[str, Any], base: Path | None = None) -> SweepSpec:
         raise _bad(f"assembly name(s) {twice} appear twice.", "Give each a distinct 'name'.")
     from assemblyopt.workcell import load_workcell
 
-    workcells = tuple(str(w) for w in _list(data, "workcells"))
+    # presets by name, workcell files relative to the spec
+    workcells = tuple(
+        str(w) if not Path(str(w)).suffix else str((base / str(w)).resolve())
+        for w in _list(data, "workcells")
+    )
     for w in workcells:
-        load_workcell(w if not Path(w).suffix else str((base / w).resolve()))
-    workcells = tuple(w if not Path(w).suffix else str((base / w).resolve()) for w in workcells)
+        load_workcell(w)
     seeds = _list(data, "seeds")
     if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
         raise _bad(f"seeds {seeds} are not all integers.", "Write seeds: [0, 1, 2].")
