@@ -16,7 +16,7 @@ import numpy as np
 from common import RESULTS, markdown_table, write_results
 
 from assemblyopt.formulations.ik import JointLimits
-from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK
+from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PinocchioIK, PlacoIK
 from assemblyopt.workcell import load_workcell, preset_names
 
 
@@ -33,6 +33,7 @@ def main() -> None:
         lim = JointLimits(robot, 0.05)
         targets = [robot.fk(rng.uniform(lim.lower, lim.upper)) for _ in range(args.targets)]
         for solver, n in (
+            (PinocchioIK(), args.targets),
             (CasadiIK(), args.targets),
             (DampedLeastSquaresIK(), args.targets),
             (PlacoIK(), args.targets),

@@ -26,7 +26,7 @@ from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.geometry import Mat4
 from assemblyopt.plan import Trajectory
-from assemblyopt.solvers.ik import CasadiIK, solve_along
+from assemblyopt.solvers.ik import PinocchioIK, solve_along
 from assemblyopt.solvers.motion import (
     ArmScene,
     Attached,
@@ -158,7 +158,7 @@ class ArmMotions:
         self.config = c = config or MotionConfig()
         self.buffered = CollisionChecker(workcell.buffers_m)
         self.exact = CollisionChecker({})
-        self.ik = CasadiIK(random_starts=6, seed=c.seed)
+        self.ik = PinocchioIK(random_starts=6, seed=c.seed)
         self.T_world_asm = workcell.T_world_assembly
         self.table = BodyGroup.boxes({"table": ("table", workcell.table.size_m)})
         self.T_world_table = workcell.table.T_world_table[None]

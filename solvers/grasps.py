@@ -34,7 +34,7 @@ from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
 from assemblyopt.solvers.grasp_sampling import GraspConfig, sample_grasps, sample_until
-from assemblyopt.solvers.ik import CasadiIK
+from assemblyopt.solvers.ik import PinocchioIK
 from assemblyopt.workcell import Workcell
 
 
@@ -54,7 +54,7 @@ class GraspPlanner:
         self.config = config or GraspConfig()
         self.checker = CollisionChecker(workcell.buffers_m)
         self.tight = CollisionChecker({})  # against the grasped part: contact is intended
-        self.ik = CasadiIK(random_starts=4, seed=self.config.seed)
+        self.ik = PinocchioIK(random_starts=4, seed=self.config.seed)
         ids = assembly.part_ids
         self.parts = BodyGroup(
             ids, ["part"] * len(ids), [assembly.part(p).collision_geometry for p in ids]

@@ -1,6 +1,8 @@
 """IK solvers for :func:`assemblyopt.formulations.ik.ik_problem` programs.
 
-- :class:`CasadiIK` (default): box-constrained Levenberg–Marquardt on the pose residual,
+- :class:`PinocchioIK` (the planner's): box-constrained Levenberg–Marquardt on the pose
+  residual, its Jacobian from Pinocchio's frame Jacobian.
+- :class:`CasadiIK`: the same Levenberg–Marquardt on the pose residual,
   with the residual and its exact Jacobian generated once per robot frame by CasADi from
   the transcribed Pinocchio model. Posture regularisation steers the first iterations and
   is dropped for the final convergence, so the target is met exactly.
@@ -18,7 +20,7 @@ return a :class:`Result` whose solution is the joint vector.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -72,14 +74,18 @@ def _parse(problem: Problem) -> _IKSpec:
 
 def _initial_guesses(
     spec: _IKSpec, given: Sequence[NDArray] | None, n_random: int, rng_seed: int
-) -> list[NDArray]:
-    rng = np.random.default_rng(rng_seed)
-    out = [np.asarray(s, float) for s in (given or [])]
-    out.append(np.clip(spec.robot.rest_q, spec.lower, spec.upper))
-    hi = np.maximum(np.minimum(spec.upper, np.pi), spec.lower)
-    lo = np.minimum(np.maximum(spec.lower, -np.pi), hi)
-    out += [rng.uniform(lo, hi) for _ in range(n_random)]
-    return [np.clip(s, spec.lower, spec.upper) for s in out]
+) -> Iterator[NDArray]:
+    """The given guesses, the rest pose, then ``n_random`` uniform draws from ``rng_seed``,
+    clipped to the bounds; made as they are asked for (most solves need the first)."""
+    for s in given or []:
+        yield np.clip(np.asarray(s, float), spec.lower, spec.upper)
+    yield np.clip(spec.robot.rest_q, spec.lower, spec.upper)
+    if n_random:
+        rng = np.random.default_rng(rng_seed)
+        hi = np.maximum(np.minimum(spec.upper, np.pi), spec.lower)
+        lo = np.minimum(np.maximum(spec.lower, -np.pi), hi)
+        for _ in range(n_random):
+            yield np.clip(rng.uniform(lo, hi), spec.lower, spec.upper)
 
 
 class _IKBase(Solver):
@@ -107,14 +113,24 @@ class _IKBase(Solver):
         return []
 
     def _solve(
-        self, problem: Problem, initial_guesses: Sequence[NDArray] | None = None, **_: Any
+        self,
+        problem: Problem,
+        initial_guesses: Sequence[NDArray] | None = None,
+        only_given: bool = False,
+        **_: Any,
     ) -> Result:
+        """``only_given``: try the given initial guesses alone (no rest pose, no random
+        starts)."""
         spec = _parse(problem)
         t0 = time.perf_counter()
         iterations = 0
         best: tuple[float, NDArray] | None = None
         tried = 0
-        guesses = _initial_guesses(spec, initial_guesses, self.random_starts, self.seed)
+        guesses = (
+            (np.clip(np.asarray(g, float), spec.lower, spec.upper) for g in initial_guesses or [])
+            if only_given and initial_guesses
+            else _initial_guesses(spec, initial_guesses, self.random_starts, self.seed)
+        )
         for k, q0 in enumerate(guesses):
             tried += 1
             q, its = self._from_seed(spec, q0)
@@ -159,76 +175,63 @@ class _IKBase(Solver):
         q_prev: NDArray | None = None,
         max_step: float | None = None,
     ) -> Result:
-        """Convenience: build :func:`ik_problem` for the TCP and solve it."""
+        """Convenience: build :func:`ik_problem` for the TCP and solve it.
+
+        Tracking (``q_prev`` and ``max_step`` given, as along a path) tries the given
+        initial guesses only: the rest pose and random starts, clipped into the joint-step
+        box around ``q_prev``, never reached a target the previous solution did not (0 of
+        2,127 tracking solves of beam's grasps) and made each failure 6x dearer."""
         problem = ik_problem(robot, T_target, q_prev=q_prev, max_step=max_step)
-        return self.solve(problem, initial_guesses=initial_guesses)
+        tracking = q_prev is not None and max_step is not None and bool(initial_guesses)
+        return self.solve(problem, initial_guesses=initial_guesses, only_given=tracking)
 
 
-class CasadiIK(_IKBase):
-    """Box-constrained Levenberg–Marquardt with CasADi-generated residual and Jacobian."""
-
-    id = "casadi-lm"
+class _LevenbergMarquardtIK(_IKBase):
+    """Box-constrained Levenberg–Marquardt on the stacked residual
+    ``[√w_p (p - p*); √w_o vec(R - R*); √w_q (q - q_ref)]``; subclasses give the residual
+    and its Jacobian."""
 
     def __init__(self, max_iterations: int = 60, **kw: Any) -> None:
         super().__init__(**kw)
         self.max_iterations = max_iterations
-        self._functions: dict[tuple[int, str], ca.Function] = {}
 
-    def residual_function(self, robot: Robot, frame: str) -> ca.Function:
-        """``(q, p*, R*, w_p, w_o, w_q, q_ref) -> (r, J)``, built once per robot frame."""
-        key = (id(robot), frame)
-        if key not in self._functions:
-            kin = CasadiKinematics.from_pinocchio(robot.arm_model)
-            q = kin.q
-            p_t, R_t = ca.SX.sym("p_t", 3), ca.SX.sym("R_t", 3, 3)
-            wp, wo, wq = ca.SX.sym("wp"), ca.SX.sym("wo"), ca.SX.sym("wq")
-            q_ref = ca.SX.sym("q_ref", kin.nq)
-            R, p = kin.frame_pose(frame, q)
-            # chordal orientation error ‖R - R*‖_F = 2√2 sin(θ/2): monotonic on [0, π], so
-            # no spurious minimum at θ = π (which the sin θ "vee" error has)
-            e_o = ca.reshape(R - R_t, 9, 1)
-            r = ca.vertcat(ca.sqrt(wp) * (p - p_t), ca.sqrt(wo) * e_o, ca.sqrt(wq) * (q - q_ref))
-            self._functions[key] = ca.Function(
-                f"ik_res_{frame}", [q, p_t, R_t, wp, wo, wq, q_ref], [r, ca.jacobian(r, q)]
-            )
-        return self._functions[key]
+    def residual(self, spec: _IKSpec) -> Callable[[NDArray, float], tuple[NDArray, NDArray]]:
+        """``(q, w_q) -> (r, J)`` for the program's target and weights."""
+        raise NotImplementedError
 
     @staticmethod
     def _step(J: NDArray, r: NDArray, lam: float, q: NDArray, spec: _IKSpec) -> NDArray:
         """Damped Gauss-Newton step with joints at a bound that would leave it frozen
         (projected LM), scaled to at most 0.5 rad."""
         n = len(q)
-        free = np.ones(n, bool)
-        for _ in range(n):
-            Jf = J[:, free]
-            step_f = -np.linalg.solve(Jf.T @ Jf + lam * np.eye(int(free.sum())), Jf.T @ r)
-            step = np.zeros(n)
-            step[free] = step_f
-            out = ((q <= spec.lower + 1e-12) & (step < 0)) | (
-                (q >= spec.upper - 1e-12) & (step > 0)
-            )
-            if not out.any():
-                break
-            free &= ~out
-            if not free.any():
-                return np.zeros(n)
+        A = J.T @ J
+        A[np.diag_indices(n)] += lam
+        g = J.T @ r
+        step = -np.linalg.solve(A, g)
+        at_lo, at_hi = q <= spec.lower + 1e-12, q >= spec.upper - 1e-12
+        out = (at_lo & (step < 0)) | (at_hi & (step > 0))
+        if out.any():
+            free = np.ones(n, bool)
+            for _ in range(n):
+                free &= ~out
+                if not free.any():
+                    return np.zeros(n)
+                step = np.zeros(n)
+                step[free] = -np.linalg.solve(A[np.ix_(free, free)], g[free])
+                out = (at_lo & (step < 0)) | (at_hi & (step > 0))
+                if not out.any():
+                    break
         norm = float(np.linalg.norm(step))
         return step * (0.5 / norm) if norm > 0.5 else step
 
     def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
-        f = self.residual_function(spec.robot, spec.task.frame)
-        T = spec.task.T_target
-        wp, wo = 1.0, spec.task.orientation_weight
+        eval_at = self.residual(spec)
+        wo = spec.task.orientation_weight
         q = q0.copy()
         lam = 1e-2
         # the posture only regularises (it must not compete with the task): tiny weight,
         # and none at all for the final convergence
         wq = min(spec.posture_weight, 1e-6)
-
-        def eval_at(qv, wq_):
-            r, J = f(qv, T[:3, 3], T[:3, :3], wp, wo, wq_, spec.q_ref)
-            return np.asarray(r).ravel(), np.asarray(J)
-
         r, J = eval_at(q, wq)
         cost = float(r @ r)
         its = 0
@@ -255,6 +258,84 @@ class CasadiIK(_IKBase):
                 if lam > 1e8:
                     break
         return q, its
+
+
+class PinocchioIK(_LevenbergMarquardtIK):
+    """The LM of :class:`CasadiIK` with the residual's Jacobian from Pinocchio's frame
+    Jacobian (``dR/dq_i = [ω_i]× R``), about 30x cheaper per evaluation than a CasADi
+    function call from Python (8 µs against 240 µs on the Panda); the default of the
+    grasp and motion stages."""
+
+    id = "pinocchio-lm"
+
+    def residual(self, spec: _IKSpec) -> Callable[[NDArray, float], tuple[NDArray, NDArray]]:
+        robot = spec.robot
+        model, data, fid = robot.arm_model, robot.arm_model.createData(), robot.tcp_frame_id
+        if spec.task.frame != robot.tcp_frame:
+            fid = robot.frame_id(spec.task.frame)
+        T = spec.task.T_target
+        p_t, R_t = T[:3, 3], T[:3, :3]
+        sp, so = 1.0, float(np.sqrt(spec.task.orientation_weight))
+        q_ref, n = spec.q_ref, model.nq
+        S, eye = np.zeros((n, 3, 3)), np.eye(n)
+
+        def eval_at(q: NDArray, wq: float) -> tuple[NDArray, NDArray]:
+            pin.computeJointJacobians(model, data, q)
+            pin.updateFramePlacements(model, data)
+            M = data.oMf[fid]
+            R, p = M.rotation, M.translation
+            Jw = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+            sq = float(np.sqrt(wq))
+            r = np.concatenate([sp * (p - p_t), so * (R - R_t).ravel(order="F"), sq * (q - q_ref)])
+            wx, wy, wz = Jw[3], Jw[4], Jw[5]  # angular velocity columns
+            S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -wz, wy, -wx
+            S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = wz, -wy, wx
+            # d vec_F(R)/dq_i = vec_F([ω_i]× R)
+            dR = (S @ R).transpose(0, 2, 1).reshape(n, 9).T
+            J = np.vstack([sp * Jw[:3], so * dR, sq * eye])
+            return r, J
+
+        return eval_at
+
+
+class CasadiIK(_LevenbergMarquardtIK):
+    """Box-constrained Levenberg–Marquardt with CasADi-generated residual and Jacobian."""
+
+    id = "casadi-lm"
+
+    def __init__(self, max_iterations: int = 60, **kw: Any) -> None:
+        super().__init__(max_iterations=max_iterations, **kw)
+        self._functions: dict[tuple[int, str], ca.Function] = {}
+
+    def residual_function(self, robot: Robot, frame: str) -> ca.Function:
+        """``(q, p*, R*, w_p, w_o, w_q, q_ref) -> (r, J)``, built once per robot frame."""
+        key = (id(robot), frame)
+        if key not in self._functions:
+            kin = CasadiKinematics.from_pinocchio(robot.arm_model)
+            q = kin.q
+            p_t, R_t = ca.SX.sym("p_t", 3), ca.SX.sym("R_t", 3, 3)
+            wp, wo, wq = ca.SX.sym("wp"), ca.SX.sym("wo"), ca.SX.sym("wq")
+            q_ref = ca.SX.sym("q_ref", kin.nq)
+            R, p = kin.frame_pose(frame, q)
+            # chordal orientation error ‖R - R*‖_F = 2√2 sin(θ/2): monotonic on [0, π], so
+            # no spurious minimum at θ = π (which the sin θ "vee" error has)
+            e_o = ca.reshape(R - R_t, 9, 1)
+            r = ca.vertcat(ca.sqrt(wp) * (p - p_t), ca.sqrt(wo) * e_o, ca.sqrt(wq) * (q - q_ref))
+            self._functions[key] = ca.Function(
+                f"ik_res_{frame}", [q, p_t, R_t, wp, wo, wq, q_ref], [r, ca.jacobian(r, q)]
+            )
+        return self._functions[key]
+
+    def residual(self, spec: _IKSpec) -> Callable[[NDArray, float], tuple[NDArray, NDArray]]:
+        f = self.residual_function(spec.robot, spec.task.frame)
+        T = spec.task.T_target
+        wo = spec.task.orientation_weight
+
+        def eval_at(q: NDArray, wq: float) -> tuple[NDArray, NDArray]:
+            r, J = f(q, T[:3, 3], T[:3, :3], 1.0, wo, wq, spec.q_ref)
+            return np.asarray(r).ravel(), np.asarray(J)
+
+        return eval_at
 
 
 class IpoptIK(_IKBase):

@@ -5,7 +5,14 @@ import pytest
 
 from assemblyopt.formulations.base import Objective, Problem, Status
 from assemblyopt.formulations.ik import FramePoseTask, JointLimits, ik_problem, pose_error
-from assemblyopt.solvers.ik import CasadiIK, DampedLeastSquaresIK, IpoptIK, PlacoIK, solve_along
+from assemblyopt.solvers.ik import (
+    CasadiIK,
+    DampedLeastSquaresIK,
+    IpoptIK,
+    PinocchioIK,
+    PlacoIK,
+    solve_along,
+)
 
 
 def _targets(robot, n, seed=0):
@@ -162,3 +169,48 @@ def test_placo_backend_agrees_with_casadi(name):
         assert pose_error(robot.fk(b.solution), T)[0] <= 1e-4
         if robot.dof == 6 and b.stats["start_index"] == 0:
             assert np.max(np.abs(a.solution - b.solution)) < 1e-3
+
+
+@pytest.mark.parametrize("name", ["dual_panda", "dual_ur5", "dual_xarm"])
+def test_pinocchio_residual_equals_casadi_residual(name):
+    """Two independent computations of the LM residual and its Jacobian: CasADi's
+    symbolic differentiation of the transcribed model and Pinocchio's frame Jacobian
+    (dR/dq_i = [w_i]x R); both then solve the same targets from the same seeds."""
+    from assemblyopt.solvers.ik import _parse
+    from assemblyopt.workcell import load_workcell
+
+    robot = load_workcell(name).robot("assemble")
+    rng = np.random.default_rng(5)
+    T = robot.fk(robot.rest_q + 0.3)
+    spec = _parse(ik_problem(robot, T, q_prev=robot.rest_q, max_step=0.4))
+    a, b = CasadiIK().residual(spec), PinocchioIK().residual(spec)
+    for _ in range(5):
+        q = robot.rest_q + rng.normal(0, 0.5, robot.dof)
+        for wq in (0.0, 1e-4):
+            (ra, Ja), (rb, Jb) = a(q, wq), b(q, wq)
+            assert np.allclose(ra, rb, atol=1e-12)
+            assert np.allclose(Ja, Jb, atol=1e-10)
+    for _ in range(5):
+        q_true = robot.rest_q + rng.normal(0, 0.3, robot.dof)
+        seed = q_true + rng.normal(0, 0.03, robot.dof)
+        T = robot.fk(q_true)
+        ra = CasadiIK(random_starts=0).solve_pose(robot, T, initial_guesses=[seed])
+        rb = PinocchioIK(random_starts=0).solve_pose(robot, T, initial_guesses=[seed])
+        assert ra.success and rb.success
+        assert np.max(np.abs(ra.solution - rb.solution)) < 1e-6
+
+
+def test_tracking_tries_only_the_previous_solution(dual_panda):
+    """Along a path (q_prev and a joint step given) the solver starts from the given guess
+    alone; without a step bound the rest pose and random starts follow it."""
+    robot = dual_panda.robot("assemble")
+    far = robot.fk(robot.rest_q + 0.8)
+    ik = PinocchioIK(random_starts=3)
+    tracked = ik.solve_pose(
+        robot, far, initial_guesses=[robot.rest_q], q_prev=robot.rest_q, max_step=0.05
+    )
+    assert not tracked.success and tracked.stats["starts_tried"] == 1
+    unreachable = far.copy()
+    unreachable[:3, 3] += 5.0
+    cold = ik.solve_pose(robot, unreachable, initial_guesses=[robot.rest_q])
+    assert not cold.success and cold.stats["starts_tried"] == 1 + 1 + 3  # given, rest, random
