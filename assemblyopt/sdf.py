@@ -16,12 +16,27 @@ from numpy.typing import NDArray
 class MeshSDF:
     """Signed distance to one mesh in its own frame: negative inside, metres."""
 
-    def __init__(self, mesh: trimesh.Trimesh) -> None:
+    def __init__(self, mesh: trimesh.Trimesh, max_edge_m: float | None = None) -> None:
+        """``max_edge_m``: the closest-point tree is built over the triangles split until
+        no edge is longer (the surface, and so every distance, is unchanged; signs come
+        from the original mesh's features). A mesh with slivers across its whole extent
+        (a fixture's flat top beside millimetre pocket walls) otherwise gives a tree whose
+        boxes all overlap: queries 6-9x slower."""
         self.V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         self.F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
         self.bounds = np.asarray(mesh.bounds, float)
         self._tree = igl.AABB()
-        self._tree.init(self.V, self.F)
+        self._tree_V, self._tree_F = self.V, self.F
+        self._tree_face: NDArray | None = None  # tree triangle -> original face
+        if max_edge_m is not None:
+            V, F, idx = trimesh.remesh.subdivide_to_size(
+                self.V, self.F, max_edge=max_edge_m, return_index=True
+            )
+            if len(F) > len(self.F):
+                self._tree_V = np.ascontiguousarray(V, dtype=np.float64)
+                self._tree_F = np.ascontiguousarray(F, dtype=np.int64)
+                self._tree_face = np.asarray(idx, dtype=np.int64)
+        self._tree.init(self._tree_V, self._tree_F)
         self._FN = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
         self._VN = igl.per_vertex_normals(
             self.V, self.F, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_ANGLE
@@ -47,7 +62,9 @@ class MeshSDF:
         P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if len(P) == 0:
             return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, bool)
-        sqr, face, C = self._tree.squared_distance(self.V, self.F, P)
+        sqr, face, C = self._tree.squared_distance(self._tree_V, self._tree_F, P)
+        if self._tree_face is not None:
+            face = self._tree_face[face]
         tri = self.V[self.F[face]]  # (n, 3, 3)
         bary = _barycentric(C, tri)
         zero = bary <= 1e-6

@@ -105,6 +105,11 @@ class ValidationReport:
         }
 
 
+#: triangles longer than this are split for the signed-distance tree (queries 6-9x faster
+#: on a fixture; distances unchanged)
+_SDF_MAX_EDGE_M = 0.01
+
+
 class _TooMany(Exception):
     pass
 
@@ -137,7 +142,7 @@ class _Body:
         if self._sdf is None:
             from assemblyopt.sdf import MeshSDF
 
-            self._sdf = MeshSDF(self.mesh)
+            self._sdf = MeshSDF(self.mesh, max_edge_m=_SDF_MAX_EDGE_M)
         return self._sdf(points)
 
     def samples(self) -> NDArray:
@@ -182,10 +187,28 @@ _REQUEST = coal.CollisionRequest()
 _RESULT = coal.CollisionResult()
 
 
-def _collide(g_a: Any, T_a: Mat4, g_b: Any, T_b: Mat4) -> bool:
+def _collide(
+    g_a: Any, T_a: Mat4 | coal.Transform3s, g_b: Any, T_b: Mat4 | coal.Transform3s
+) -> bool:
     """Exact Coal collision, no margin (one request reused; the validator is sequential)."""
     _RESULT.clear()
-    return coal.collide(g_a, to_coal(T_a), g_b, to_coal(T_b), _REQUEST, _RESULT) > 0
+    t_a = T_a if isinstance(T_a, coal.Transform3s) else to_coal(T_a)
+    t_b = T_b if isinstance(T_b, coal.Transform3s) else to_coal(T_b)
+    return coal.collide(g_a, t_a, g_b, t_b, _REQUEST, _RESULT) > 0
+
+
+class _Transforms:
+    """Coal transforms of an (n, 4, 4) stack of poses, converted when first asked for."""
+
+    def __init__(self, poses: NDArray) -> None:
+        self.poses = poses
+        self._tf: dict[int, coal.Transform3s] = {}
+
+    def __getitem__(self, i: int) -> coal.Transform3s:
+        tf = self._tf.get(i)
+        if tf is None:
+            tf = self._tf[i] = to_coal(self.poses[i])
+        return tf
 
 
 class _Replay:
@@ -330,6 +353,7 @@ class _Replay:
             )
             return
         P = self.arm_poses(arm, q, ap)
+        tf_P, tf_o = _Transforms(P), _Transforms(other_poses)
         C = np.einsum("nij,nj->ni", P[:, :3, :3], arm.centres) + P[:, :3, 3]
         P_o = other_poses
         C_o = np.einsum("nij,nj->ni", P_o[:, :3, :3], other.centres) + P_o[:, :3, 3]
@@ -338,7 +362,7 @@ class _Replay:
             np.linalg.norm(C[:, None] - C_o[None], axis=2) <= arm.radii[:, None] + other.radii[None]
         )
         for i, j in zip(*np.nonzero(near), strict=True):
-            if _collide(arm.geometries[i], P[i], other.geometries[j], P_o[j]):
+            if _collide(arm.geometries[i], tf_P[i], other.geometries[j], tf_o[j]):
                 self.fail(
                     "collision",
                     f"{role} {arm.names[i]} hits the other arm's {other.names[j]}",
@@ -352,13 +376,14 @@ class _Replay:
         for body, T in bodies:
             c = T[:3, :3] @ body.centre + T[:3, 3]
             near_i = np.nonzero(np.linalg.norm(C - c, axis=1) <= arm.radii + body.radius)[0]
+            tf_T = to_coal(T) if len(near_i) else None
             for i in near_i:
                 cls = arm.classes[i]
                 if cls == "base" and body.kind == "table":
                     continue
                 if cls == "finger" and body.name in (grips[role], touch_ok):
                     continue
-                if _collide(arm.geometries[i], P[i], body.geometry, T):
+                if _collide(arm.geometries[i], tf_P[i], body.geometry, tf_T):
                     self.fail("collision", f"{role} {arm.names[i]} hits {body.name}", k, row)
                     return
         if gripped is None:
@@ -385,13 +410,14 @@ class _Replay:
                     row,
                 )
                 return
-        for arm_x, P_x, own in ((other, P_o, False), (arm, P, True)):
+        tf_p = to_coal(T_p)
+        for arm_x, tf_x, own in ((other, tf_o, False), (arm, tf_P, True)):
             C_x = C_o if arm_x is other else C
             near_i = np.nonzero(np.linalg.norm(C_x - c, axis=1) <= arm_x.radii + part.radius)[0]
             for i in near_i:
                 if own and arm_x.classes[i] == "finger":
                     continue
-                if _collide(arm_x.geometries[i], P_x[i], part.geometry, T_p):
+                if _collide(arm_x.geometries[i], tf_x[i], part.geometry, tf_p):
                     who = role if own else ("hold" if role == "assemble" else "assemble")
                     self.fail(
                         "collision",

@@ -263,3 +263,32 @@ def test_fabrica_assemblies_load_connected(name):
     asm = load_assembly(shared_assembly_dir(name), units="cm")
     assert asm.contacts.is_connected(asm.part_ids)
     assert all(c.penetration_m <= asm.contact_eps_m for c in asm.contacts.contacts.values())
+
+
+def test_sdf_on_split_triangles_equals_the_original():
+    """MeshSDF(max_edge_m) searches split triangles but signs with the original mesh's
+    features: the same distances, signs and normals, near and far, as without."""
+    from assemblyopt.sdf import MeshSDF
+
+    slab = trimesh.creation.box((0.3, 0.2, 0.02))  # long flat faces: two triangles each
+    pocket = trimesh.creation.box((0.05, 0.05, 0.02))
+    pocket.apply_translation((0.05, 0.0, 0.012))
+    mesh = slab.difference(pocket)
+    rng = np.random.default_rng(3)
+    surface, _ = trimesh.sample.sample_surface(mesh, 2000, seed=4)
+    P = np.vstack(
+        [
+            rng.uniform(mesh.bounds[0] - 0.01, mesh.bounds[1] + 0.01, (2000, 3)),
+            surface + rng.normal(0.0, 3e-4, surface.shape),
+            mesh.vertices + rng.normal(0.0, 2e-4, mesh.vertices.shape),
+        ]
+    )
+    a, b = MeshSDF(mesh), MeshSDF(mesh, max_edge_m=0.01)
+    assert len(b._tree_F) > 10 * len(a.F)
+    da, db = a.query_features(P), b.query_features(P)
+    assert np.allclose(da[0], db[0], atol=1e-12)
+    assert np.array_equal(np.sign(da[0]), np.sign(db[0]))
+    assert np.allclose(da[2], db[2], atol=1e-9)
+    # and against trimesh's own inside test
+    inside = mesh.contains(P[:2000])
+    assert np.array_equal(inside, db[0][:2000] < 0)
