@@ -20,7 +20,15 @@ from assemblyopt.coal_utils import bvh_from_mesh, to_coal
 from assemblyopt.geometry import Mat4, matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from assemblyopt.robots import Robot
 
-__all__ = ["BodyGroup", "CollisionChecker", "Hit", "bvh_from_mesh", "densify_path", "to_coal"]
+__all__ = [
+    "BodyGroup",
+    "CollisionChecker",
+    "Hit",
+    "PairTable",
+    "bvh_from_mesh",
+    "densify_path",
+    "to_coal",
+]
 
 
 def _local_corners(geom: coal.CollisionGeometry) -> NDArray[np.float64]:
@@ -60,9 +68,15 @@ class BodyGroup:
         return self.names.index(name)
 
     def world_aabbs(self, poses: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
-        """(lo, hi), each (n, 3): world AABBs of the bodies at ``poses`` (n, 4, 4)."""
-        pts = np.einsum("nij,nkj->nki", poses[:, :3, :3], self.corners) + poses[:, None, :3, 3]
-        return pts.min(axis=1), pts.max(axis=1)
+        """(lo, hi), each (..., n, 3): world AABBs of the bodies at ``poses`` (..., n, 4, 4)
+        (a leading axis checks many configurations at once)."""
+        if poses.ndim == 3:
+            pts = np.einsum("nij,nkj->nki", poses[:, :3, :3], self.corners)
+            pts += poses[:, None, :3, 3]
+            return pts.min(axis=1), pts.max(axis=1)
+        pts = np.einsum("mnij,nkj->mnki", poses[..., :3, :3], self.corners)
+        pts += poses[..., None, :3, 3]
+        return pts.min(axis=2), pts.max(axis=2)
 
     @classmethod
     def boxes(cls, named: Mapping[str, tuple[str, Sequence[float]]]) -> BodyGroup:
@@ -89,6 +103,26 @@ def stack_poses(poses: Sequence[Mat4] | NDArray) -> NDArray[np.float64]:
     return arr.reshape(-1, 4, 4)
 
 
+@dataclass(eq=False)
+class PairTable:
+    """Per pair of bodies (i in ``a``, j in ``b``): the security margin (sum of the class
+    buffers, m) and whether the pair is checked at all (ignored class pairs and excluded
+    classes of ``a`` are not)."""
+
+    a: BodyGroup
+    b: BodyGroup
+    margin: NDArray[np.float64]  # (n_a, n_b)
+    checked: NDArray[np.bool_]  # (n_a, n_b)
+
+    def overlapping(self, lo_a: NDArray, hi_a: NDArray, lo_b: NDArray, hi_b: NDArray) -> NDArray:
+        """Checked pairs whose AABBs, grown by the margin, overlap: (..., n_a, n_b) for
+        AABBs (..., n_a, 3) of ``a`` and (..., n_b, 3) of ``b``."""
+        pad = self.margin[..., None]
+        lo_a, hi_a = lo_a[..., :, None, :], hi_a[..., :, None, :]
+        lo_b, hi_b = lo_b[..., None, :, :], hi_b[..., None, :, :]
+        return np.all((lo_a - pad <= hi_b) & (lo_b - pad <= hi_a), axis=-1) & self.checked
+
+
 class CollisionChecker:
     """Reusable collision queries with per-class buffers (metres)."""
 
@@ -100,6 +134,7 @@ class CollisionChecker:
         self._functors: dict[tuple[int, int], coal.ComputeCollision] = {}
         self._robot_groups: dict[int, BodyGroup] = {}
         self._gripper_groups: dict[tuple[int, float], tuple[BodyGroup, NDArray]] = {}
+        self._pair_tables: dict[tuple[int, int, frozenset[str]], PairTable] = {}
         self._request = coal.CollisionRequest()
         self._result = coal.CollisionResult()
         self.narrow_phase_calls = 0
@@ -155,26 +190,42 @@ class CollisionChecker:
         poses_a, poses_b = stack_poses(poses_a), stack_poses(poses_b)
         lo_a, hi_a = A.world_aabbs(poses_a)
         lo_b, hi_b = B.world_aabbs(poses_b)
-        buf_a = np.array([self.buffers_m.get(c, 0.0) for c in A.classes])
-        buf_b = np.array([self.buffers_m.get(c, 0.0) for c in B.classes])
-        pad = (buf_a[:, None] + buf_b[None, :])[..., None]
-        overlap = np.all(
-            (lo_a[:, None] - pad <= hi_b[None]) & (lo_b[None] - pad <= hi_a[:, None]), axis=-1
-        )
+        pairs = self.pair_table(A, B, exclude_classes_a)
+        overlap = pairs.overlapping(lo_a, hi_a, lo_b, hi_b)
         hits: list[Hit] = []
         for i, j in zip(*np.nonzero(overlap), strict=True):
             if skip and (int(i), int(j)) in skip:
                 continue
-            if A.classes[i] in exclude_classes_a:
-                continue
-            if frozenset((A.classes[i], B.classes[j])) in self.IGNORED_CLASS_PAIRS:
-                continue
-            m = self.margin(A.classes[i], B.classes[j])
+            m = float(pairs.margin[i, j])
             if self.collide(A.geometries[i], poses_a[i], B.geometries[j], poses_b[j], m):
                 hits.append(Hit(A.names[i], B.names[j], A.classes[i], B.classes[j]))
                 if first_only:
                     break
         return hits
+
+    def pair_table(
+        self, A: BodyGroup, B: BodyGroup, exclude_classes_a: frozenset[str] | set[str] = frozenset()
+    ) -> PairTable:
+        """Margins and checked pairs of two groups (built once per pair of groups)."""
+        key = (id(A), id(B), frozenset(exclude_classes_a))
+        table = self._pair_tables.get(key)
+        if table is None or table.a is not A or table.b is not B:
+            buf_a = np.array([self.buffers_m.get(c, 0.0) for c in A.classes])
+            buf_b = np.array([self.buffers_m.get(c, 0.0) for c in B.classes])
+            margin = buf_a[:, None] + buf_b[None, :]
+            checked = np.array(
+                [
+                    [
+                        ca not in exclude_classes_a
+                        and frozenset((ca, cb)) not in self.IGNORED_CLASS_PAIRS
+                        for cb in B.classes
+                    ]
+                    for ca in A.classes
+                ],
+                dtype=bool,
+            ).reshape(len(A), len(B))
+            table = self._pair_tables[key] = PairTable(A, B, margin, checked)
+        return table
 
     # --- robots ----------------------------------------------------------------------
 

@@ -136,27 +136,111 @@ class ArmScene:
         """No self-collision, no collision with obstacles or the other arm, within limits."""
         return not self.collisions(q, first_only=True)
 
+    def first_colliding(self, qs: Sequence[NDArray[np.float64]]) -> int:
+        """Index of the first configuration of ``qs`` that :meth:`collisions` would find in
+        collision, or -1: the same checks, in bulk. Configurations go in chunks of 1, 2,
+        4, ... 32; per chunk the arm's link placements and every broad phase (arm against
+        the scene, the carried body against the scene and the arm) are computed at once in
+        numpy, then Coal's narrow phase runs on the overlapping pairs only, configuration by
+        configuration, stopping at the first hit."""
+        r, ck = self.robot, self.checker
+        static, static_poses = self.static_bodies()
+        own = ck.robot_group(r)
+        lo_s, hi_s = static.world_aabbs(static_poses) if len(static) else (None, None)
+        table = ck.pair_table(own, static)
+        may_touch = [i for i, n in enumerate(static.names) if n in self.robot_may_touch]
+        a = self.attached
+        if a is not None:
+            others, other_poses = self._static_except(a.may_touch)
+            lo_o, hi_o = others.world_aabbs(other_poses) if len(others) else (None, None)
+            t_att = ck.pair_table(a.group, others)
+            t_arm = ck.pair_table(own, a.group, {"finger"})
+        start, size = 0, 1
+        while start < len(qs):
+            chunk = [np.asarray(q, float) for q in qs[start : start + size]]
+            qa = np.asarray(chunk)
+            bad = np.any((qa < r.lower_limits - 1e-9) | (qa > r.upper_limits + 1e-9), axis=1)
+            P = np.stack([ck.robot_poses(r, q, self.aperture_m) for q in chunk])
+            lo, hi = own.world_aabbs(P)
+            near = (
+                table.overlapping(lo, hi, lo_s, hi_s)
+                if lo_s is not None
+                else np.zeros((len(chunk), len(own), 0), bool)
+            )
+            if may_touch:
+                near[:, :, may_touch] = False
+            if a is not None:
+                T_att = np.stack([r.fk(q) @ a.T_tcp_body for q in chunk])[:, None]
+                lo_b, hi_b = a.group.world_aabbs(T_att)
+                near_att = (
+                    t_att.overlapping(lo_b, hi_b, lo_o, hi_o)
+                    if lo_o is not None
+                    else np.zeros((len(chunk), len(a.group), 0), bool)
+                )
+                near_arm = t_arm.overlapping(lo, hi, lo_b, hi_b)
+            for k, q in enumerate(chunk):
+                self.checks += 1
+                if bad[k] or ck.self_collisions(r, q, self.aperture_m):
+                    return start + k
+                for i, j in zip(*np.nonzero(near[k]), strict=True):
+                    if ck.collide(
+                        own.geometries[i],
+                        P[k, i],
+                        static.geometries[j],
+                        static_poses[j],
+                        float(table.margin[i, j]),
+                    ):
+                        return start + k
+                if a is None:
+                    continue
+                for i, j in zip(*np.nonzero(near_att[k]), strict=True):
+                    if ck.collide(
+                        a.group.geometries[i],
+                        T_att[k, 0],
+                        others.geometries[j],
+                        other_poses[j],
+                        float(t_att.margin[i, j]),
+                    ):
+                        return start + k
+                for i, j in zip(*np.nonzero(near_arm[k]), strict=True):
+                    if ck.collide(
+                        own.geometries[i],
+                        P[k, i],
+                        a.group.geometries[j],
+                        T_att[k, 0],
+                        float(t_arm.margin[i, j]),
+                    ):
+                        return start + k
+            start += len(chunk)
+            size = min(2 * size, 32)
+        return -1
+
     def interpolate(
         self, q0: NDArray[np.float64], q1: NDArray[np.float64]
     ) -> list[NDArray[np.float64]]:
         """Configurations from q0 to q1 (both included) at the checking resolution."""
+        fk = self.robot.fk
         dq = float(np.max(np.abs(q1 - q0)))
-        dp = float(np.linalg.norm(self.robot.fk(q1)[:3, 3] - self.robot.fk(q0)[:3, 3]))
+        dp = float(np.linalg.norm(fk(q1)[:3, 3] - fk(q0)[:3, 3]))
         n = max(1, int(np.ceil(max(dq / self.max_joint_step_rad, dp / self.max_tcp_step_m))))
         out = [q0 + (q1 - q0) * s for s in np.linspace(0.0, 1.0, n + 1)]
         # a straight joint line can bow in Cartesian space: refine where the TCP jumps
+        tcp = np.array([fk(q)[:3, 3] for q in out])
+        jumps = np.linalg.norm(np.diff(tcp, axis=0), axis=1)
+        ks = np.maximum(1, np.ceil(jumps / self.max_tcp_step_m).astype(int))
         refined = [out[0]]
-        for a, b in itertools.pairwise(out):
-            jump = float(np.linalg.norm(self.robot.fk(b)[:3, 3] - self.robot.fk(a)[:3, 3]))
-            k = max(1, int(np.ceil(jump / self.max_tcp_step_m)))
-            refined += [a + (b - a) * s for s in np.linspace(0.0, 1.0, k + 1)[1:]]
+        for (a, b), k in zip(itertools.pairwise(out), ks, strict=True):
+            if k == 1:
+                refined.append(a + (b - a))  # what the linspace below gives, bit for bit
+            else:
+                refined += [a + (b - a) * s for s in np.linspace(0.0, 1.0, k + 1)[1:]]
         return refined
 
     def segment_free(self, q0: NDArray[np.float64], q1: NDArray[np.float64]) -> bool:
         """Every configuration of the straight joint segment is free (end included, start
         not), checked coarse to fine so that blocked segments fail early."""
         steps = self.interpolate(q0, q1)[1:]
-        return all(self.is_free(steps[i]) for i in _bisection_order(len(steps)))
+        return self.first_colliding([steps[i] for i in _bisection_order(len(steps))]) < 0
 
     def path_collisions(self, path: Sequence[NDArray[np.float64]]) -> list[str]:
         """What the first colliding configuration along the path (start excluded) hits."""

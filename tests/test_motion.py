@@ -117,3 +117,31 @@ def test_through_parametrisation_stays_within_velocity_and_acceleration_limits(d
         lin = np.vstack([np.linspace(p, q, 10) for p, q in itertools.pairwise(path)])
         gap = np.min(np.linalg.norm(q[:, None, :] - lin[None], axis=2), axis=1)
         assert gap.max() < 0.01
+
+
+def test_bulk_check_agrees_with_one_configuration_at_a_time(dual_panda):
+    """first_colliding (chunks, broad phases in numpy) finds exactly the configurations
+    collisions() finds one by one: with the other arm, a carried box, bodies the arm or
+    the carried box may touch, and configurations outside the joint limits."""
+    from assemblyopt.solvers.motion import Attached
+
+    scene, q0, _ = _scene(dual_panda)
+    robot = scene.robot
+    box = BodyGroup.boxes({"carried": ("part", (0.05, 0.05, 0.12))})
+    rng = np.random.default_rng(2)
+    variants = [
+        {},
+        {"attached": Attached(box, make_pose(translation=(0, 0, 0.07)))},
+        {
+            "attached": Attached(box, make_pose(translation=(0, 0, 0.07)), frozenset({"table"})),
+            "robot_may_touch": frozenset({"block"}),
+        },
+    ]
+    for kw in variants:
+        s = ArmScene(robot, scene.checker, scene.obstacles, scene.other, **kw)
+        qs = [q0 + rng.normal(0.0, 0.9, robot.dof) for _ in range(150)]
+        one_by_one = [bool(s.collisions(q)) for q in qs]
+        assert 10 < sum(one_by_one) < 140  # both kinds are there
+        for i in range(0, 150, 7):
+            expected = next((k for k, hit in enumerate(one_by_one[i:]) if hit), -1)
+            assert s.first_colliding(qs[i:]) == expected
