@@ -7,7 +7,12 @@ Writes ``experiments/results/plan.json`` and ``plan.md``; the plans themselves g
 ``experiments/results/plans/<workcell>/<assembly>/``.
 
     .venv/bin/python experiments/bench_plan.py [--workcell dual_panda dual_ur5 dual_xarm]
-        [--assembly beam car] [--jobs 2] [--seed 0]
+        [--assembly beam car] [--jobs 2] [--seed 0] [--baseline DIR]
+
+``--baseline DIR``: another checkout with its own ``.venv`` (for example
+``git worktree add /tmp/base speed-baseline && make -C /tmp/base setup``) plans every
+assembly too, just before the current code, so both are measured in one run under the
+same load; ``plan_baseline.md`` then compares them (times, ratio, validity, f1-f4).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -32,23 +38,25 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--baseline", type=Path, help="a checkout with its own .venv")
     args = parser.parse_args()
     exe = Path(sys.executable).parent / "assemblyopt"
+    base_exe = None if args.baseline is None else args.baseline / ".venv" / "bin" / "assemblyopt"
+    if base_exe is not None and not base_exe.is_file():
+        raise SystemExit(f"{base_exe} is missing: run `make setup` in {args.baseline}")
     rows = []
+    compared = []
     for cell in args.workcell:
         for src, units in benchmark_sources():
             name = src.split(":")[-1] if src.startswith("bundled:") else Path(src).name
             if args.assembly and name not in args.assembly:
                 continue
+            run = (src, units, cell, args.jobs, args.seed)
+            if base_exe is not None:
+                base_out = args.out / "plans_baseline" / cell / name
+                _, base_wall, base_stats = _plan(base_exe, base_out, *run)
             out = args.out / "plans" / cell / name
-            shutil.rmtree(out, ignore_errors=True)
-            cmd = [str(exe), "plan", src, "--units", units, "--out", str(out)]
-            cmd += ["--workcell", cell, "--jobs", str(args.jobs), "--seed", str(args.seed)]
-            t0 = time.perf_counter()
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            wall = time.perf_counter() - t0
-            stats_path = out / "stats.json"
-            stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+            proc, wall, stats = _plan(exe, out, *run)
             stages = stats.get("stages", {})
             per_part = (stages.get("grasps", {}).get("counts") or {}).get("per_part") or {}
             row = {
@@ -78,6 +86,8 @@ def main() -> None:
             row["orientation"] = orientation.get("label", "–")
             row.update(_sequence_figures(out))
             rows.append(row)
+            if base_exe is not None:
+                compared.append(_compare(row, stats, base_wall, base_stats, base_out))
             print(f"{cell} {name}: {'ok' if row['success'] else 'FAILED'} in {wall:.1f} s")
     lines = [
         f"End-to-end `assemblyopt plan`, {args.jobs} jobs, seed {args.seed}; seconds per stage "
@@ -121,6 +131,83 @@ def main() -> None:
         lines += ["", "Failures:"]
         lines += [f"- {r['workcell']} {r['assembly']}: {' '.join(r['error'])}" for r in failures]
     write_results(args.out, "plan", {"jobs": args.jobs, "seed": args.seed, "runs": rows}, lines)
+    if compared:
+        _write_comparison(args, compared)
+
+
+def _plan(
+    exe: Path, out: Path, src: str, units: str, cell: str, jobs: int, seed: int
+) -> tuple[subprocess.CompletedProcess, float, dict]:
+    """One `assemblyopt plan` from an empty folder: (process, wall seconds, stats.json)."""
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [str(exe), "plan", src, "--units", units, "--out", str(out)]
+    cmd += ["--workcell", cell, "--jobs", str(jobs), "--seed", str(seed)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    stats_path = out / "stats.json"
+    stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    return proc, wall, stats
+
+
+def _compare(row: dict, stats: dict, base_wall: float, base_stats: dict, base_out: Path) -> dict:
+    """The current run beside the baseline's: wall and stage seconds, validity, f1-f4."""
+
+    def seconds(st: dict) -> dict:
+        return {k: v.get("seconds") for k, v in st.get("stages", {}).items()}
+
+    base_fig = _sequence_figures(base_out)
+    return {
+        "workcell": row["workcell"],
+        "assembly": row["assembly"],
+        "baseline_wall_s": round(base_wall, 2),
+        "wall_s": row["wall_s"],
+        "ratio": round(base_wall / row["wall_s"], 2) if row["wall_s"] else None,
+        "baseline_success": bool(base_stats.get("success")),
+        "success": row["success"],
+        "baseline_stages": seconds(base_stats),
+        "stages": seconds(stats),
+        "baseline_objective": base_fig.get("objective"),
+        "objective": row.get("objective"),
+        "baseline_validate": base_stats.get("stages", {}).get("validate", {}).get("counts"),
+    }
+
+
+def _write_comparison(args: argparse.Namespace, compared: list[dict]) -> None:
+    shown = ("grasps", "motion", "validate")
+    lines = [
+        f"`assemblyopt plan` against the baseline in {args.baseline} (each assembly planned "
+        f"by the baseline, then by this code, in one run), {args.jobs} jobs, seed "
+        f"{args.seed}; seconds.",
+        "",
+        "| workcell | assembly | baseline (s) | now (s) | ratio | "
+        + " | ".join(f"{s}: baseline → now" for s in shown)
+        + " | valid: baseline → now | f1–f4 baseline | f1–f4 now |",
+        "|---|---|---|---|---|" + "---|" * len(shown) + "---|---|---|",
+    ]
+    for c in compared:
+        stage_cells = []
+        for s in shown:
+            a, b = c["baseline_stages"].get(s), c["stages"].get(s)
+            stage_cells.append(f"{_fmt_s(a)} → {_fmt_s(b)}")
+        lines.append(
+            f"| {c['workcell']} | {c['assembly']} | {c['baseline_wall_s']:.1f} | "
+            f"{c['wall_s']:.1f} | {c['ratio']} | "
+            + " | ".join(stage_cells)
+            + f" | {'yes' if c['baseline_success'] else 'no'} → {'yes' if c['success'] else 'no'}"
+            f" | {' / '.join(_fmt(v) for v in c['baseline_objective'] or ['–'])}"
+            f" | {' / '.join(_fmt(v) for v in c['objective'] or ['–'])} |"
+        )
+    ratios = [c["ratio"] for c in compared if c["ratio"]]
+    if ratios:
+        lines += ["", f"Median ratio baseline / now: {statistics.median(ratios):.2f}."]
+    write_results(
+        args.out, "plan_baseline", {"baseline": str(args.baseline), "runs": compared}, lines
+    )
+
+
+def _fmt_s(v: float | None) -> str:
+    return "–" if v is None else f"{v:.1f}"
 
 
 def _fmt(v: object) -> str:
