@@ -203,6 +203,28 @@ class CollisionChecker:
                     break
         return hits
 
+    def first_colliding_placement(
+        self, A: BodyGroup, poses_a: NDArray, B: BodyGroup, placements_b: NDArray
+    ) -> int:
+        """Index of the first of the placements ``placements_b`` (m, n_b, 4, 4) of ``B`` at
+        which it collides with ``A`` at ``poses_a``, or -1: :meth:`group_vs_group` for every
+        placement, one broad phase for all of them."""
+        if len(A) == 0 or len(B) == 0 or len(placements_b) == 0:
+            return -1
+        poses_a = stack_poses(poses_a)
+        lo_a, hi_a = A.world_aabbs(poses_a)
+        lo_b, hi_b = B.world_aabbs(np.asarray(placements_b, float))
+        table = self.pair_table(A, B)
+        near = table.overlapping(lo_a, hi_a, lo_b, hi_b)  # (m, n_a, n_b)
+        for k in np.nonzero(near.any(axis=(1, 2)))[0]:
+            for i, j in zip(*np.nonzero(near[k]), strict=True):
+                m = float(table.margin[i, j])
+                if self.collide(
+                    A.geometries[i], poses_a[i], B.geometries[j], placements_b[k, j], m
+                ):
+                    return int(k)
+        return -1
+
     def pair_table(
         self, A: BodyGroup, B: BodyGroup, exclude_classes_a: frozenset[str] | set[str] = frozenset()
     ) -> PairTable:

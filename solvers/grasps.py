@@ -63,6 +63,7 @@ class GraspPlanner:
         self.T_world_table = workcell.table.T_world_table[None]
         self.T_world_asm = workcell.T_world_assembly
         self._dense_paths: dict[str, list[Mat4]] = {}
+        self._placements: dict[str, NDArray] = {}
         self._surface: dict[str, NDArray] = {}  # dense surface samples (symmetry checks)
         self._groups: dict[tuple[str, ...], BodyGroup] = {}
 
@@ -75,6 +76,12 @@ class GraspPlanner:
             path = densify_path(list(self.graph.paths[part].poses), c.path_step_m, c.path_step_rad)
             self._dense_paths[part] = [self.T_world_asm @ T for T in path]
         return self._dense_paths[part]
+
+    def _path_placements(self, part: str) -> NDArray:
+        """The part's dense disassembly path without its goal, as (m, 1, 4, 4) placements."""
+        if part not in self._placements:
+            self._placements[part] = np.asarray(self.dense_path(part)[1:], float)[:, None]
+        return self._placements[part]
 
     def _group(self, names: Sequence[str]) -> BodyGroup:
         """Parts as a collision group, built once per set of names (hot path)."""
@@ -245,9 +252,17 @@ class GraspPlanner:
     # --- Alg. 3 and 4 ----------------------------------------------------------------
 
     def plan_part(self, part: str) -> PartGrasps:
+        """Alg. 3 and 4 for one part: its candidates, then each one checked for both
+        roles."""
+        sampled = self.sample_part(part)
+        return merge_checked(sampled, [self.check_candidates(part, sampled.candidates)])
+
+    def sample_part(self, part: str) -> PartGrasps:
+        """The part's grasp candidates (none checked yet); the sampling record under
+        ``rejected["sampling"]``."""
         t0 = time.perf_counter()
         c = self.config
-        arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")
+        arm_a = self.workcell.robot("assemble")
         before = sorted(self.graph.assembled_before(part))
         hard_g = self._group(before)
         hard_poses = self._goal_poses(len(before))
@@ -266,8 +281,20 @@ class GraspPlanner:
         candidates, sampling = sample_until(self.assembly, part, arm_a, c, keep, axis)
         out = PartGrasps(part, candidates)
         out.rejected["sampling"] = sampling
+        out.seconds = time.perf_counter() - t0
+        return out
+
+    def check_candidates(self, part: str, candidates: Sequence[Grasp]) -> PartGrasps:
+        """Alg. 3 and 4 for some of a part's candidates: the feasible assembling and holding
+        grasps among them (in their order) and the rejections. A candidate's verdict does
+        not depend on the others, so the candidates may be split and the pieces merged in
+        order (:func:`merge_checked`)."""
+        t0 = time.perf_counter()
+        arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")
+        before = sorted(self.graph.assembled_before(part))
         others = [p for p in self.assembly.part_ids if p != part and p not in before]
-        for g in out.candidates:
+        out = PartGrasps(part, list(candidates))
+        for g in candidates:
             fa = self.assembling(arm_a, g, before, others, out)
             if fa is not None:
                 out.assembling.append(fa)
@@ -489,12 +516,14 @@ class GraspPlanner:
         for other in self.assembly.part_ids:
             if other == g.part:
                 continue
-            path = self.dense_path(other)
-            group = self._group([other])
-            for T in path[1:]:
-                if self.checker.group_vs_group(robot_group, poses, group, T[None], first_only=True):
-                    blocks.add(other)
-                    break
+            path = self._path_placements(other)
+            if (
+                self.checker.first_colliding_placement(
+                    robot_group, poses, self._group([other]), path
+                )
+                >= 0
+            ):
+                blocks.add(other)
         return FeasibleGrasp(g, "hold", ap_grasp, q, (), None, frozenset(soft), frozenset(blocks))
 
     # --- Alg. 5 ----------------------------------------------------------------------
@@ -560,9 +589,34 @@ class GraspPlanner:
 _PLANNER: GraspPlanner | None = None
 
 
-def _part_task(part: str) -> PartGrasps:
+def _sample_task(part: str) -> PartGrasps:
     assert _PLANNER is not None
-    return _PLANNER.plan_part(part)
+    return _PLANNER.sample_part(part)
+
+
+def _check_task(args: tuple[str, list[Grasp]]) -> PartGrasps:
+    assert _PLANNER is not None
+    return _PLANNER.check_candidates(*args)
+
+
+def merge_checked(sampled: PartGrasps, pieces: Sequence[PartGrasps]) -> PartGrasps:
+    """A part's sampled candidates with the checked pieces of them, in order: the same
+    record as checking them all at once (rejection counts summed in first-seen order)."""
+    out = PartGrasps(sampled.part, sampled.candidates, rejected=dict(sampled.rejected))
+    out.seconds = sampled.seconds
+    for piece in pieces:
+        out.assembling += piece.assembling
+        out.holding += piece.holding
+        for role, counts in piece.rejected.items():
+            merged = out.rejected.setdefault(role, {})
+            for reason, n in counts.items():
+                merged[reason] = merged.get(reason, 0) + n
+        out.seconds += piece.seconds
+    return out
+
+
+#: candidates per checking task: small enough that two workers stay busy to the end
+CHECK_CHUNK = 10
 
 
 def _pair_task(args: tuple[PartGrasps, list[PartGrasps]]) -> dict[str, list[tuple[int, int]]]:
@@ -618,9 +672,24 @@ def plan_grasps(
     pool = mp.get_context("fork").Pool(jobs) if jobs > 1 else None
     try:
         ids = assembly.part_ids
-        mapper = pool.map if pool is not None else lambda f, xs: [f(x) for x in xs]
-        results = mapper(_part_task, ids)
-        parts = dict(zip(ids, results, strict=True))
+
+        def mapper(f: Callable, xs: list) -> list:
+            return pool.map(f, xs, chunksize=1) if pool is not None else [f(x) for x in xs]
+
+        sampled = dict(zip(ids, mapper(_sample_task, ids), strict=True))
+        # every part's candidates in chunks, so the work spreads evenly over the workers
+        tasks = [
+            (p, sampled[p].candidates[i : i + CHECK_CHUNK])
+            for p in ids
+            for i in range(0, len(sampled[p].candidates), CHECK_CHUNK)
+        ]
+        pieces = mapper(_check_task, tasks)
+        parts = {
+            p: merge_checked(
+                sampled[p], [x for (q, _), x in zip(tasks, pieces, strict=True) if q == p]
+            )
+            for p in ids
+        }
         for p in ids:
             r = parts[p]
             say(
