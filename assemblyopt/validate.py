@@ -10,7 +10,9 @@ replays the trajectories in order and checks, as ../shared/PLAN_FORMAT.md asks:
   safety margin). The only contacts allowed: the fingers of an arm on the part it grips,
   and a carried part on the fixture, the table or an assembled part up to a penetration of
   ``contact_tolerance_m`` beyond what the pair already has in its reference poses
-  (assembled, or on the fixture), measured by signed distances in both directions;
+  (assembled, or on the fixture), measured by signed distances in both directions (4,000
+  surface samples and every vertex of each part, 20,000 and every vertex of the fixture),
+  which decide those pairs;
 - every grasp: the TCP by forward kinematics within ``grasp_tolerance_m`` /
   ``grasp_tolerance_rad`` of the part pose × the planned grasp when the gripper closes, and
   every part released within the same tolerance of its assembled pose;
@@ -79,7 +81,7 @@ class ValidationReport:
     violations: list[Violation] = field(default_factory=list)
     trajectories: int = 0
     configurations: int = 0
-    #: carried-part contacts measured by signed distance, and the deepest one (m)
+    #: carried-part overlaps (a sample of one body inside the other) and the deepest (m)
     contacts: int = 0
     max_contact_depth_m: float = 0.0
     #: largest joint acceleration found, as a fraction of its limit
@@ -153,19 +155,38 @@ class _Body:
         return self._samples
 
 
-def _penetration(a: _Body, T_a: Mat4, b: _Body, T_b: Mat4) -> float:
-    """Deepest penetration between two bodies (m), from signed distances both ways."""
+def _penetration(
+    a: _Body, T_a: Mat4, b: _Body, T_b: Mat4, memo: dict[tuple[str, str], Any] | None = None
+) -> float:
+    """Deepest penetration between two bodies (m), from signed distances both ways: the
+    samples of each inside the other.
+
+    ``memo`` carries, per direction, each sample's last position in the other body's frame
+    and a lower bound of its signed distance there. The signed distance is 1-Lipschitz, so
+    a sample that moved by less than that bound is still outside and is not queried: along
+    a motion only the samples near the other surface are (exact, and what makes a screw's
+    thousands of configurations in thread contact affordable)."""
     T_ba = np.linalg.inv(T_b) @ T_a
     depth = 0.0
     for x, y, T_yx in ((a, b, T_ba), (b, a, np.linalg.inv(T_ba))):
         S = x.samples()
         P = S @ T_yx[:3, :3].T + T_yx[:3, 3]
-        # only points inside y's bounding box can penetrate it
-        lo, hi = np.asarray(y.mesh.bounds[0]), np.asarray(y.mesh.bounds[1])
-        near = np.all((lo - 1e-4 <= P) & (hi + 1e-4 >= P), axis=1)
-        if near.any():
-            d = y.sdf(P[near])
+        key = (x.name, y.name)
+        last = None if memo is None else memo.get(key)
+        if last is None:
+            # outside y's bounding box: at least that far from its surface, and outside
+            lo, hi = np.asarray(y.mesh.bounds[0]), np.asarray(y.mesh.bounds[1])
+            bound = np.linalg.norm(np.maximum(lo - P, 0.0) + np.maximum(P - hi, 0.0), axis=1)
+        else:
+            P_last, d_last = last
+            bound = d_last - np.linalg.norm(P - P_last, axis=1)
+        ask = bound <= 1e-9
+        if ask.any():
+            d = y.sdf(P[ask])
+            bound[ask] = d
             depth = max(depth, float(-d.min()))
+        if memo is not None:
+            memo[key] = (P, bound)
     return depth
 
 
@@ -277,6 +298,10 @@ class _Replay:
             p: pose_from_json(v["T_world_part"]) for p, v in plan["fixture"]["parts"].items()
         }
         self._reference: dict[tuple[str, str], float] = {}
+        #: per (body, other body): samples' last positions and distance bounds (_penetration)
+        self._depth_memo: dict[tuple[str, str], Any] = {}
+        self._mated: dict[tuple[str, str], bool] = {}
+        self.screwed = {s["part"] for s in self.steps if s.get("screw")}
 
     def _check_acceleration(self, role: str, arm: _Arm, t: NDArray, q: NDArray, k: int) -> None:
         """Second differences of the rows: every joint within its acceleration limit."""
@@ -325,6 +350,16 @@ class _Replay:
                 else 0.0
             )
         return self._reference[key]
+
+    def mated(self, a: str, b: str) -> bool:
+        """The two parts touch (within 1 mm) in their assembled poses."""
+        key = (min(a, b), max(a, b))
+        if key not in self._mated:
+            A, B = self.parts[a], self.parts[b]
+            T_ba = np.linalg.inv(self.goal[b]) @ self.goal[a]
+            near = np.abs(B.sdf(transform_points(T_ba, A.samples()))).min() < 1e-3
+            self._mated[key] = bool(near)
+        return self._mated[key]
 
     def arm_poses(self, arm: _Arm, q: NDArray, ap: float) -> NDArray:
         return arm.robot.geometry_placements(q, ap)
@@ -395,9 +430,17 @@ class _Replay:
         for body, T in bodies:
             if np.linalg.norm(c - (T[:3, :3] @ body.centre + T[:3, 3])) > part.radius + body.radius:
                 continue
-            if not _collide(part.geometry, T_p, body.geometry, T):
+            # a screwed part against the parts it mates with: signed distances decide
+            # (Coal's mesh-mesh test is exact but takes up to a second for a thread in its
+            # thread, surfaces close over a large area); elsewhere Coal says if they touch
+            threaded = gripped in self.screwed and body.kind == "part"
+            if not (threaded and self.mated(gripped, body.name)) and not _collide(
+                part.geometry, T_p, body.geometry, T
+            ):
                 continue
-            depth = _penetration(part, T_p, body, T)
+            depth = _penetration(part, T_p, body, T, self._depth_memo)
+            if depth <= 0.0:
+                continue
             self.report.contacts += 1
             self.report.max_contact_depth_m = max(self.report.max_contact_depth_m, depth)
             allowed = self.tol + self.reference_depth(gripped, body, T)

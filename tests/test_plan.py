@@ -403,3 +403,35 @@ def test_validator_and_planner_collision_checks_agree(planned: Path) -> None:
         verdicts.append((bool(report.violations), planner_hit))
     assert all(a == b for a, b in verdicts), sum(a != b for a, b in verdicts)
     assert any(a for a, _ in verdicts) and not all(a for a, _ in verdicts)
+
+
+def test_validator_depth_along_a_motion_equals_fresh_queries():
+    """The validator's penetration depth with its per-pair memo (samples skipped while
+    they moved less than their distance bound) equals the depth measured afresh at every
+    pose, for a peg sliding into, through and out of a block's tight hole."""
+    import trimesh
+
+    from assemblyopt.coal_utils import bvh_from_mesh
+    from assemblyopt.geometry import make_pose
+    from assemblyopt.validate import _Body, _penetration
+
+    block = trimesh.creation.box((0.06, 0.06, 0.04)).difference(
+        trimesh.creation.cylinder(radius=0.0101, height=0.05, sections=48)
+    )
+    peg = trimesh.creation.cylinder(radius=0.0103, height=0.08, sections=40)  # 0.2 mm over
+    bodies = [
+        _Body(n, "part", bvh_from_mesh(m.vertices, m.faces), m)
+        for n, m in (("block", block), ("peg", peg))
+    ]
+    memo: dict = {}
+    depths = []
+    for k, z in enumerate(np.linspace(0.09, -0.09, 61)):
+        T = make_pose(
+            rotation=trimesh.transformations.rotation_matrix(0.02 * k, [0, 0, 1])[:3, :3],
+            translation=(0.0005 * np.sin(k), 0.0, z),
+        )
+        fresh = _penetration(bodies[1], T, bodies[0], np.eye(4))
+        tracked = _penetration(bodies[1], T, bodies[0], np.eye(4), memo)
+        assert tracked == pytest.approx(fresh, abs=1e-12)
+        depths.append(fresh)
+    assert max(depths) > 1.5e-4 and min(depths) == 0.0  # inside the hole it overlaps
