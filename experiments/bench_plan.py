@@ -10,7 +10,7 @@ Writes ``experiments/results/plan.json`` and ``plan.md``; the plans themselves g
         [--assembly beam car] [--jobs 2] [--seed 0] [--baseline DIR]
 
 ``--baseline DIR``: another checkout with its own ``.venv`` (for example
-``git worktree add /tmp/base speed-baseline && make -C /tmp/base setup``) plans every
+``git worktree add /tmp/base 210e1bb && make -C /tmp/base setup``) plans every
 assembly too, just before the current code, so both are measured in one run under the
 same load; ``plan_baseline.md`` then compares them (times, ratio, validity, f1-f4).
 """
