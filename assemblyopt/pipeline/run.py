@@ -10,6 +10,7 @@ order they run.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import resource
 import time
 from pathlib import Path
@@ -471,6 +472,14 @@ def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
     stats["success"] = report.ok
 
 
+_REPORT_FOLDER: PlanFolder | None = None
+
+
+def _pictures_task() -> list[Path]:
+    assert _REPORT_FOLDER is not None
+    return step_pictures(_REPORT_FOLDER)
+
+
 def _report(run: PlanRun, given: Assembly, stats: dict[str, Any]) -> None:
     """viewer.html, the step pictures and the charts of a valid plan (plan.json's part
     frames are the mesh files': ``given`` is the assembly as loaded)."""
@@ -478,8 +487,19 @@ def _report(run: PlanRun, given: Assembly, stats: dict[str, Any]) -> None:
     out, asm = run.out, given
     run.say("viewer: viewer.html, step pictures, charts")
     folder = PlanFolder.load(out, asm)  # read once for the page, the pictures and the chart
-    page = write_viewer(folder)
-    pictures = step_pictures(folder)
+    if run.jobs > 1:  # the pictures in a second process while this one writes the page
+        global _REPORT_FOLDER
+        _REPORT_FOLDER = folder
+        try:
+            with mp.get_context("fork").Pool(1) as pool:
+                pending = pool.apply_async(_pictures_task)
+                page = write_viewer(folder)
+                pictures = pending.get()
+        finally:
+            _REPORT_FOLDER = None
+    else:
+        page = write_viewer(folder)
+        pictures = step_pictures(folder)
     trajectories = folder.plan["trajectories"]
     write_bytes_atomic(out / "gantt.png", gantt_png(trajectories, f"{asm.name}: both arms"))
     stats["stages"]["viewer"] = {
