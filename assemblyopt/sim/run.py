@@ -175,7 +175,9 @@ def angle_error(A: Mat4, B: Mat4, axis: NDArray | None) -> float:
     if axis is None:
         return rotation_distance(A[:3, :3], B[:3, :3])
     a1, a2 = A[:3, :3] @ axis, B[:3, :3] @ axis
-    return float(np.arccos(np.clip(np.dot(a1, a2), -1.0, 1.0)))
+    # atan2 of sine and cosine: exact near 0 (arccos of a dot product rounded to 1 - 1 ulp
+    # gives 1.5e-8 rad for axes that are the same)
+    return float(np.arctan2(np.linalg.norm(np.cross(a1, a2)), np.dot(a1, a2)))
 
 
 def _misplacement(placement: list[float], com_world: NDArray) -> Mat4:
