@@ -169,8 +169,7 @@ def _penetration(
     T_ba = np.linalg.inv(T_b) @ T_a
     depth = 0.0
     for x, y, T_yx in ((a, b, T_ba), (b, a, np.linalg.inv(T_ba))):
-        S = x.samples()
-        P = S @ T_yx[:3, :3].T + T_yx[:3, 3]
+        P = transform_points(T_yx, x.samples())
         key = (x.name, y.name)
         last = None if memo is None else memo.get(key)
         if last is None:

@@ -73,12 +73,19 @@ def _parse(problem: Problem) -> _IKSpec:
 
 
 def _initial_guesses(
-    spec: _IKSpec, given: Sequence[NDArray] | None, n_random: int, rng_seed: int
+    spec: _IKSpec,
+    given: Sequence[NDArray] | None,
+    n_random: int,
+    rng_seed: int,
+    only_given: bool = False,
 ) -> Iterator[NDArray]:
-    """The given guesses, the rest pose, then ``n_random`` uniform draws from ``rng_seed``,
-    clipped to the bounds; made as they are asked for (most solves need the first)."""
+    """The given guesses, the rest pose, then ``n_random`` uniform draws from ``rng_seed``
+    (``only_given`` and some given: those alone), clipped to the bounds; made as they are
+    asked for (most solves need the first)."""
     for s in given or []:
         yield np.clip(np.asarray(s, float), spec.lower, spec.upper)
+    if only_given and given:
+        return
     yield np.clip(spec.robot.rest_q, spec.lower, spec.upper)
     if n_random:
         rng = np.random.default_rng(rng_seed)
@@ -126,11 +133,7 @@ class _IKBase(Solver):
         iterations = 0
         best: tuple[float, NDArray] | None = None
         tried = 0
-        guesses = (
-            (np.clip(np.asarray(g, float), spec.lower, spec.upper) for g in initial_guesses or [])
-            if only_given and initial_guesses
-            else _initial_guesses(spec, initial_guesses, self.random_starts, self.seed)
-        )
+        guesses = _initial_guesses(spec, initial_guesses, self.random_starts, self.seed, only_given)
         for k, q0 in enumerate(guesses):
             tried += 1
             q, its = self._from_seed(spec, q0)
@@ -270,9 +273,8 @@ class PinocchioIK(_LevenbergMarquardtIK):
 
     def residual(self, spec: _IKSpec) -> Callable[[NDArray, float], tuple[NDArray, NDArray]]:
         robot = spec.robot
-        model, data, fid = robot.arm_model, robot.arm_model.createData(), robot.tcp_frame_id
-        if spec.task.frame != robot.tcp_frame:
-            fid = robot.frame_id(spec.task.frame)
+        model, data = robot.arm_model, robot.arm_model.createData()
+        fid = robot.frame_id(spec.task.frame)
         T = spec.task.T_target
         p_t, R_t = T[:3, 3], T[:3, :3]
         sp, so = 1.0, float(np.sqrt(spec.task.orientation_weight))
@@ -303,8 +305,8 @@ class CasadiIK(_LevenbergMarquardtIK):
 
     id = "casadi-lm"
 
-    def __init__(self, max_iterations: int = 60, **kw: Any) -> None:
-        super().__init__(max_iterations=max_iterations, **kw)
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(**kw)
         self._functions: dict[tuple[int, str], ca.Function] = {}
 
     def residual_function(self, robot: Robot, frame: str) -> ca.Function:
