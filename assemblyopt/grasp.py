@@ -130,7 +130,15 @@ class PartGrasps:
 
 
 #: keys of a part's sampling record that are settings, not rejection counts
-_SAMPLING_SETTINGS = ("kept", "round", "surface_points", "rolls", "depths", "budget_stopped_round")
+_SAMPLING_SETTINGS = (
+    "kept",
+    "round",
+    "surface_points",
+    "rolls",
+    "depths",
+    "budget_stopped_round",
+    "on the axis",
+)
 
 
 def grasp_table(items: Sequence[FeasibleGrasp]) -> dict[int, FeasibleGrasp]:

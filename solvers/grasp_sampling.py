@@ -1,7 +1,8 @@
 """Grasp candidates of a part (Alg. 2, sampling): antipodal point pairs found by casting a
 ray from surface samples along the inward normal, several rolls about the finger axis and
 contact depths along the finger, widths within the gripper's range, finger room checked with
-the gripper alone; ranked, taken round-robin over the pairs, capped. Where few survive,
+the gripper alone (a pair whose grasp line meets the part inside a finger is dropped before
+any roll is checked); ranked, taken round-robin over the pairs, capped. Where few survive,
 :func:`sample_until` samples again along :data:`SAMPLING_LADDER` (more surface points, rolls
 and depths).
 """
@@ -12,7 +13,9 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any
 
+import coal
 import numpy as np
+import trimesh
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
@@ -54,7 +57,45 @@ class GraspConfig:
 
 
 #: (surface points ×, rolls ×, depths) of each denser round of :func:`sample_until`
-SAMPLING_LADDER: tuple[tuple[int, int, int], ...] = ((1, 1, 2), (4, 1, 2), (4, 2, 3))
+SAMPLING_LADDER: tuple[tuple[int, int, int], ...] = ((1, 1, 2), (4, 1, 2), (4, 2, 3), (16, 2, 3))
+
+
+@dataclass(frozen=True)
+class LineObstacles:
+    """What the gripper must clear besides the grasped part, in the part's frame: boxes
+    (``T_part_box`` of the centre, full size in metres) and closed meshes. Only used to
+    drop grasp options early: a finger that is solid where a box or a mesh is on the
+    grasp line collides at every roll."""
+
+    boxes: tuple[tuple[NDArray, NDArray], ...] = ()
+    meshes: tuple[trimesh.Trimesh, ...] = ()
+
+    def crossings(self, origins: NDArray, dirs: NDArray) -> list[list[tuple[float, float]]]:
+        """Per ray (unit ``dirs``): stretches ``(t_in, t_out)`` along it inside a box, and
+        ``(t, t)`` where it crosses a mesh's surface (``t`` ≥ 0.1 mm, metres)."""
+        out: list[list[tuple[float, float]]] = [[] for _ in range(len(origins))]
+        for T, size in self.boxes:
+            o = (origins - T[:3, 3]) @ T[:3, :3]
+            d = dirs @ T[:3, :3]
+            half = 0.5 * np.asarray(size, float)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1, t2 = (-half - o) / d, (half - o) / d
+            # a ray parallel to a slab: always inside it, or never
+            parallel, within = np.abs(d) < 1e-12, np.abs(o) <= half
+            t1 = np.where(parallel, np.where(within, -np.inf, np.inf), t1)
+            t2 = np.where(parallel, np.inf, t2)
+            t_in = np.minimum(t1, t2).max(axis=1)
+            t_out = np.maximum(t1, t2).min(axis=1)
+            for k in np.nonzero((t_in < t_out) & (t_out > 0))[0]:
+                out[k].append((float(t_in[k]), float(t_out[k])))
+        if self.meshes and len(origins):
+            merged = trimesh.util.concatenate(list(self.meshes))
+            hits, ray_idx, _ = merged.ray.intersects_location(origins, dirs, multiple_hits=True)
+            for h, r in zip(hits, ray_idx, strict=True):
+                t = float(np.linalg.norm(h - origins[r]))
+                if t >= 1e-4:
+                    out[r].append((t, t))
+        return out
 
 
 def sample_until(
@@ -64,37 +105,45 @@ def sample_until(
     config: GraspConfig,
     keep: Callable[[Grasp, float], bool] | None = None,
     axis: tuple[NDArray, NDArray] | None = None,
+    obstacles: LineObstacles | None = None,
 ) -> tuple[list[Grasp], dict[str, int]]:
     """:func:`sample_grasps`, denser round after round of :data:`SAMPLING_LADDER` until at
-    least ``min(min_candidates, max_grasps)`` candidates are found. Every round's new
-    candidates are added after the earlier ones (the first round's come first, so a denser
-    round never loses one), up to ``max_grasps``. Returns (candidates, the rejection counts
-    of the last round and its settings)."""
+    least ``min(min_candidates, max_grasps)`` candidates are found or
+    ``config.sampling_budget`` grasp options have been checked over all rounds (a round cut
+    short by the budget keeps what it found; options dropped on the grasp line cost
+    nothing). Every round's new candidates are added after the earlier ones (the first
+    round's come first, so a denser round never loses one), up to ``max_grasps``. Returns
+    (candidates, the rejection counts of the last round and its settings)."""
     want = min(config.min_candidates, config.max_grasps)
     found: list[Grasp] = []
     seen: set[bytes] = set()  # the TCP poses found so far (rounded to 1 µm)
     counts: dict[str, int] = {}
-    spent, last = 0, None
+    spent = 0
     for level, (points, rolls, depths) in enumerate(SAMPLING_LADDER):
+        if spent >= config.sampling_budget:
+            counts["budget_stopped_round"] = level
+            break
         cfg = replace(
             config,
             surface_points=points * config.surface_points,
             rolls=rolls * config.rolls,
             depths=max(depths, config.depths),
         )
-        if last is not None:  # the work of this round, scaled from the last one's
-            prev_cfg, prev_work = last
-            scale = (cfg.surface_points * cfg.rolls * cfg.depths) / (
-                prev_cfg.surface_points * prev_cfg.rolls * prev_cfg.depths
-            )
-            if spent + scale * prev_work > config.sampling_budget:
-                counts["budget_stopped_round"] = level
-                break
         counts = {}
-        new = sample_grasps(assembly, part, robot, cfg, keep, counts, axis)
-        work = _options_evaluated(counts)
-        spent += work
-        last = (cfg, work)
+        new = sample_grasps(
+            assembly,
+            part,
+            robot,
+            cfg,
+            keep,
+            counts,
+            axis,
+            config.sampling_budget - spent,
+            obstacles,
+        )
+        spent += _options_evaluated(counts)
+        if counts.pop("budget_stopped", 0):
+            counts["budget_stopped_round"] = level
         counts.update(
             round=level, surface_points=cfg.surface_points, rolls=cfg.rolls, depths=cfg.depths
         )
@@ -109,9 +158,61 @@ def sample_until(
     return found, counts
 
 
+#: rejections decided per contact pair, before any grasp option is built
+PAIR_REJECTIONS = ("not antipodal", "width out of range", "finger on the grasp line")
+
+
 def _options_evaluated(counts: dict[str, int]) -> int:
     """Grasp options a sampling round checked (rejected after the pair filters, or kept)."""
-    return sum(v for k, v in counts.items() if k not in ("not antipodal", "width out of range"))
+    return sum(v for k, v in counts.items() if k not in PAIR_REJECTIONS)
+
+
+_FINGER_MATERIAL: dict[tuple[int, tuple[float, ...]], NDArray[np.float64]] = {}
+
+
+def finger_material_m(robot: Robot, depths: NDArray, step_m: float = 2.5e-4) -> NDArray:
+    """Where each finger is solid on the closing axis: ``[depth, side, (start, end)]``, the
+    first stretch of finger material crossed going outward along y from the TCP's centre
+    line at contact depth ``z = depth`` (side 0: −y, side 1: +y), as distances beyond the
+    jaw's half-opening (the pad face is at about 0; at any aperture ``a`` the stretch is
+    ``a/2 + start … a/2 + end`` from the centre line, each finger opening by half the
+    aperture); ``inf`` where none is found. Probed to ``step_m`` with a point against the
+    finger geometries that Coal treats as solids (primitives and convex shapes; a triangle
+    mesh is only a surface, so it shows no material and prunes nothing)."""
+    key = (id(robot), tuple(float(d) for d in depths))
+    cached = _FINGER_MATERIAL.get(key)
+    if cached is not None:
+        return cached
+    aperture = float(np.mean(robot.spec.gripper.aperture_range_m))
+    fingers = [
+        (g, T)
+        for i, g, T in robot.gripper_geometry_in_tcp(aperture)
+        if robot.body_classes[i] == "finger" and not isinstance(g, coal.BVHModelBase)
+    ]
+    checker = CollisionChecker({})
+    probe = coal.Sphere(1e-6)
+    ys = np.arange(0.0, robot.spec.gripper.aperture_range_m[1] / 2 + 0.05, step_m)
+    out = np.full((len(depths), 2, 2), np.inf)
+    for j, depth in enumerate(depths):
+        for side, sign in enumerate((-1.0, 1.0)):
+            inside = np.array(
+                [
+                    any(
+                        checker.collide(probe, make_pose(np.eye(3), [0.0, sign * y, depth]), g, T)
+                        for g, T in fingers
+                    )
+                    for y in ys
+                ],
+                bool,
+            )
+            if not inside.any():
+                continue
+            k0 = int(np.argmax(inside))
+            rest = ~inside[k0:]
+            k1 = k0 + int(np.argmax(rest)) if rest.any() else len(ys) - 1
+            out[j, side] = (ys[k0] - aperture / 2, ys[k1 - 1] - aperture / 2)
+    _FINGER_MATERIAL[key] = out
+    return out
 
 
 def sample_grasps(
@@ -122,6 +223,8 @@ def sample_grasps(
     keep: Callable[[Grasp, float], bool] | None = None,
     stats: dict[str, int] | None = None,
     axis: tuple[NDArray, NDArray] | None = None,
+    budget: int | None = None,
+    obstacles: LineObstacles | None = None,
 ) -> list[Grasp]:
     """Antipodal candidates of one part for ``robot``'s gripper, ranked and capped.
 
@@ -134,6 +237,13 @@ def sample_grasps(
     grasps that can turn it come first: for every pair across the axis (its centre within
     3 mm of it across the jaw), the jaw closing normal to it, the TCP moved onto the axis
     within the pads' plane and the approach along it (towards the part).
+
+    ``obstacles`` are what ``keep`` checks the gripper against, for the grasp-line test
+    (a finger that enters one on the grasp line is not checked further).
+
+    With ``budget``, no grasp option is checked once that many have been (the gripper
+    against the part, then ``keep``), in the round-robin's order: the same options are
+    checked on every machine.
     """
     P = assembly.part(part)
     mesh = P.mesh
@@ -151,8 +261,44 @@ def sample_grasps(
     # features such as a peg's head above the parts around it)
     depths = np.linspace(0.0, max(0.0, pad_l / 2 - 2e-3), max(1, config.depths))
 
-    def options(width: float, p: NDArray, q: NDArray, quality: float):
+    # a finger stretch that meets the part on the grasp line (past p along its outward
+    # normal, past q along the ray), or enters what the gripper must clear at the goal,
+    # collides at every roll: such depths are not tried
+    material = finger_material_m(robot, depths)
+    clearance = np.full(len(pts), np.inf)
+    used = np.unique(np.array([pair[2] for pair in pairs], dtype=np.int64))
+    clearance[used] = _outward_clearance(mesh, pts[used], normals[used])
+    p_side = np.array([pair[4] for pair in pairs]).reshape(-1, 3)
+    out_dir = np.array([normals[pair[2]] for pair in pairs]).reshape(-1, 3)
+    # each pair's rays: from p outward (k), from q onward (len(pairs) + k)
+    origins = np.vstack([p_side, np.array([pair[5] for pair in pairs]).reshape(-1, 3)])
+    obstacle_hits = (obstacles or LineObstacles()).crossings(
+        origins, np.vstack([out_dir, -out_dir])
+    )
+    tol = 5e-4
+
+    def line_blocked(k: int, width: float, ray: int, beyond_q: float) -> NDArray[np.bool_]:
+        """Per contact depth: does a finger of pair ``k``, open at the release width, meet
+        the part or an obstacle on the grasp line?"""
+        pad = width * config.release_margin / 2  # the pad face's distance past the contact
+        blocked = np.zeros(len(depths), bool)
+        for side, first in ((0, clearance[ray]), (1, beyond_q)):
+            lo = pad + material[:, side, 0] + tol
+            hi = pad + material[:, side, 1] - tol
+            blocked |= (first > lo) & (first < hi)
+            for t_in, t_out in obstacle_hits[side * len(pairs) + k]:
+                blocked |= (np.maximum(lo, t_in) < np.minimum(hi, t_out)) | (
+                    (t_in > lo) & (t_in < hi)
+                )
+        return blocked
+
+    work = [0]  # grasp options checked so far (all pairs)
+
+    def options(
+        k: int, width: float, p: NDArray, q: NDArray, quality: float, ray: int, beyond_q: float
+    ):
         """The pair's surviving grasps, lazily, in roll/depth order."""
+        blocked = line_blocked(k, width, ray, beyond_q)
         y = (q - p) / width
         centre = 0.5 * (p + q)
         helper = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -160,8 +306,17 @@ def sample_grasps(
         u /= np.linalg.norm(u)
         w = np.cross(y, u)
         ap_release = width * (1 + config.release_margin)
-        for depth in depths:
+        for depth, on_line in zip(depths, blocked, strict=True):
+            if on_line:
+                counts["finger on the grasp line"] = (
+                    counts.get("finger on the grasp line", 0) + config.rolls
+                )
+                continue
             for k in rolls:
+                if budget is not None and work[0] >= budget:
+                    counts["budget_stopped"] = 1
+                    return
+                work[0] += 1
                 a = 2 * np.pi * k / config.rolls
                 z = np.cos(a) * u + np.sin(a) * w
                 R = np.column_stack([np.cross(y, z), y, z])
@@ -205,11 +360,14 @@ def sample_grasps(
 
     # round-robin over the pairs (best first): the r-th survivor of every pair, then the
     # (r+1)-th, ... until the cap; candidates beyond the cap are never evaluated
-    live = [options(width, p, q, quality) for _, _, _, width, p, q, quality in pairs]
+    live = [
+        options(k, width, p, q, quality, r, bq)
+        for k, (_, _, r, width, p, q, quality, bq) in enumerate(pairs)
+    ]
     chosen = _round_robin(live, config.max_grasps)
     if axis is not None:
         turning = _round_robin(
-            [on_axis(width, p, q, quality) for _, _, _, width, p, q, quality in pairs],
+            [on_axis(width, p, q, quality) for _, _, _, width, p, q, quality, _ in pairs],
             config.max_grasps // 2,
         )
         counts["on the axis"] = len(turning)
@@ -229,7 +387,7 @@ def _antipodal_pairs(
 ) -> list[tuple[Any, ...]]:
     """Contact pairs (p, q) across the part, antipodal and within the gripper's range,
     best first: (-antipodality, distance of the centre to the CoM, ray, width, p, q,
-    antipodality)."""
+    antipodality, distance past q to the part's next surface along the ray)."""
     mesh = P.mesh
     lo_ap, hi_ap = aperture_range_m
     origins = pts - 1e-6 * normals
@@ -244,7 +402,10 @@ def _antipodal_pairs(
     pairs = []
     for r in sorted(along):
         crossings = sorted(along[r], key=lambda x: x[0])
-        for _, q, t in crossings[0:6:2]:
+        for k in range(0, min(6, len(crossings)), 2):
+            d_q, q, t = crossings[k]
+            # how far past q the ray meets the part again (where q's finger would be)
+            beyond_q = crossings[k + 1][0] - d_q if k + 1 < len(crossings) else np.inf
             p, n_p = pts[r], normals[r]
             quality = -float(n_p @ mesh.face_normals[t])
             width = float(np.linalg.norm(q - p))
@@ -255,9 +416,27 @@ def _antipodal_pairs(
                 counts["width out of range"] = counts.get("width out of range", 0) + 1
                 continue
             dist_com = float(np.linalg.norm(0.5 * (p + q) - P.mass.com_m))
-            pairs.append((-round(quality, 2), round(dist_com, 4), r, width, p, q, quality))
+            pairs.append(
+                (-round(quality, 2), round(dist_com, 4), r, width, p, q, quality, beyond_q)
+            )
     pairs.sort(key=lambda x: x[:3])
     return pairs
+
+
+def _outward_clearance(mesh: Any, pts: NDArray, normals: NDArray) -> NDArray:
+    """Distance (m) from each surface sample along its outward normal to where that ray
+    first meets the part again (``inf`` if never)."""
+    out = np.full(len(pts), np.inf)
+    if len(pts) == 0:
+        return out
+    hits, ray_idx, _ = mesh.ray.intersects_location(
+        pts + 1e-6 * normals, normals, multiple_hits=True
+    )
+    for h, r in zip(hits, ray_idx, strict=True):
+        d = float(np.linalg.norm(h - pts[r]))
+        if 1e-4 <= d < out[r]:
+            out[r] = d
+    return out
 
 
 def _round_robin(live: list[Iterator[Grasp]], cap: int) -> list[Grasp]:

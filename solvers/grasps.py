@@ -33,7 +33,12 @@ from assemblyopt.geometry import Mat4, make_pose, rot_z, screw_poses
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
-from assemblyopt.solvers.grasp_sampling import GraspConfig, sample_grasps, sample_until
+from assemblyopt.solvers.grasp_sampling import (
+    GraspConfig,
+    LineObstacles,
+    sample_grasps,
+    sample_until,
+)
 from assemblyopt.solvers.ik import PinocchioIK
 from assemblyopt.workcell import Workcell
 
@@ -257,18 +262,17 @@ class GraspPlanner:
         sampled = self.sample_part(part)
         return merge_checked(sampled, [self.check_candidates(part, sampled.candidates)])
 
-    def sample_part(self, part: str) -> PartGrasps:
-        """The part's grasp candidates (none checked yet); the sampling record under
-        ``rejected["sampling"]``."""
-        t0 = time.perf_counter()
-        c = self.config
+    def goal_filter(self, part: str) -> tuple[Callable[[Grasp, float], bool], LineObstacles]:
+        """What a candidate of ``part`` must clear at its assembled pose, for sampling:
+        ``keep(grasp, aperture)`` checks the gripper alone against the table and the parts
+        that must already be assembled; the same bodies in the part's frame for the
+        grasp-line test."""
         arm_a = self.workcell.robot("assemble")
         before = sorted(self.graph.assembled_before(part))
         hard_g = self._group(before)
         hard_poses = self._goal_poses(len(before))
 
         def keep(g: Grasp, aperture: float) -> bool:
-            """Gripper alone at the assembled pose: clear of the table and preceding parts."""
             T = self.T_world_asm @ g.T_part_tcp
             if self.checker.gripper_vs_bodies(arm_a, T, aperture, self.table, self.T_world_table):
                 return False
@@ -276,9 +280,23 @@ class GraspPlanner:
                 before and self.checker.gripper_vs_bodies(arm_a, T, aperture, hard_g, hard_poses)
             )
 
+        T_asm_world = np.linalg.inv(self.T_world_asm)
+        obstacles = LineObstacles(
+            boxes=((T_asm_world @ self.T_world_table[0], self.workcell.table.size_m),),
+            meshes=tuple(self.assembly.part(p).mesh for p in before),
+        )
+        return keep, obstacles
+
+    def sample_part(self, part: str) -> PartGrasps:
+        """The part's grasp candidates (none checked yet); the sampling record under
+        ``rejected["sampling"]``."""
+        t0 = time.perf_counter()
+        c = self.config
+        arm_a = self.workcell.robot("assemble")
+        keep, obstacles = self.goal_filter(part)
         screw = self.graph.paths[part].screw
         axis = None if screw is None else (np.asarray(screw.point_m), np.asarray(screw.direction))
-        candidates, sampling = sample_until(self.assembly, part, arm_a, c, keep, axis)
+        candidates, sampling = sample_until(self.assembly, part, arm_a, c, keep, axis, obstacles)
         out = PartGrasps(part, candidates)
         out.rejected["sampling"] = sampling
         out.seconds = time.perf_counter() - t0

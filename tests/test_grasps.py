@@ -116,17 +116,8 @@ def test_parts_with_few_survivors_are_sampled_denser(peg_beam, dual_panda):
 
     graph = plan_precedence(peg_beam)
     planner = GraspPlanner(peg_beam, dual_panda, graph)
-    before = sorted(graph.assembled_before("peg_left"))
     arm = dual_panda.robot("assemble")
-    group, poses = planner._group(before), planner._goal_poses(len(before))
-
-    def keep(g, aperture):
-        T = planner.T_world_asm @ g.T_part_tcp
-        table = planner.checker.gripper_vs_bodies(
-            arm, T, aperture, planner.table, planner.T_world_table
-        )
-        return not table and not planner.checker.gripper_vs_bodies(arm, T, aperture, group, poses)
-
+    keep, _ = planner.goal_filter("peg_left")
     first = sample_grasps(peg_beam, "peg_left", arm, GraspConfig(), keep, {})
     denser, record = sample_until(peg_beam, "peg_left", arm, GraspConfig(), keep)
     assert len(first) < 50 and len(denser) > len(first)
@@ -264,3 +255,76 @@ def test_symmetry_turn_of_a_square_and_a_round_shaft() -> None:
         )
         is None
     )
+
+
+def test_finger_material_is_the_generic_fingers_thickness() -> None:
+    """The generic gripper's fingers are boxes of known thickness: probed on the closing
+    axis, each is solid from its pad face outward by exactly that (to the probe's step)."""
+    from assemblyopt.solvers.grasp_sampling import finger_material_m
+
+    robot = load_workcell("dual_ur5").robot("assemble")
+    assert robot.spec.gripper.kind == "generic"
+    thickness = robot.spec.gripper.generic.finger_size_m[1]
+    m = finger_material_m(robot, np.array([0.0, 0.005]))
+    assert np.allclose(m[..., 0], 0.0, atol=2.5e-4)
+    assert np.allclose(m[..., 1] - m[..., 0], thickness, atol=5e-4)
+
+
+def test_box_crossings_match_points_sampled_along_the_rays() -> None:
+    from assemblyopt.solvers.grasp_sampling import LineObstacles
+
+    rng = np.random.default_rng(0)
+    T = make_pose(np.linalg.qr(rng.normal(size=(3, 3)))[0] * [1, 1, -1], [0.1, -0.05, 0.02])
+    if np.linalg.det(T[:3, :3]) < 0:
+        T[:3, 0] *= -1
+    size = np.array([0.2, 0.1, 0.05])
+    origins = rng.uniform(-0.2, 0.3, size=(200, 3))
+    dirs = rng.normal(size=(200, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs[:20] = [1.0, 0.0, 0.0]  # some parallel to world axes (not to the box's)
+    got = LineObstacles(boxes=((T, size),)).crossings(origins, dirs)
+    ts = np.linspace(0.0, 1.0, 20001)
+    for o, d, stretches in zip(origins, dirs, got, strict=True):
+        local = (o + ts[:, None] * d - T[:3, 3]) @ T[:3, :3]
+        inside = np.all(np.abs(local) <= size / 2, axis=1)
+        want = ts[inside]
+        if want.size == 0:
+            assert not stretches or stretches[0][1] < 0 or stretches[0][0] > 1.0
+            continue
+        ((t_in, t_out),) = stretches
+        assert abs(max(t_in, 0.0) - want.min()) < 1e-4 and abs(min(t_out, 1.0) - want.max()) < 1e-4
+
+
+def test_grasp_line_test_drops_only_options_the_full_checks_reject(
+    peg_beam, dual_panda, monkeypatch
+) -> None:
+    """With and without the grasp-line test, the same candidates in the same order, and
+    every option it drops is one the finger-room or goal check would have rejected."""
+    from assemblyopt.solvers import grasp_sampling
+
+    graph = plan_precedence(peg_beam)
+    planner = GraspPlanner(peg_beam, dual_panda, graph)
+    part = "peg_left"
+    arm = dual_panda.robot("assemble")
+    keep, obstacles = planner.goal_filter(part)
+    assert obstacles.meshes  # the beam and the post come first
+    config = GraspConfig(surface_points=400, max_grasps=1000)
+    pruned_counts: dict[str, int] = {}
+    pruned = sample_grasps(peg_beam, part, arm, config, keep, pruned_counts, None, None, obstacles)
+    monkeypatch.setattr(
+        grasp_sampling,
+        "finger_material_m",
+        lambda robot, depths: np.full((len(depths), 2, 2), np.inf),
+    )
+    full_counts: dict[str, int] = {}
+    full = sample_grasps(peg_beam, part, arm, config, keep, full_counts)
+    assert [g.T_part_tcp.tobytes() for g in pruned] == [g.T_part_tcp.tobytes() for g in full]
+    assert (
+        pruned_counts["finger on the grasp line"] > 0
+        and "finger on the grasp line" not in full_counts
+    )
+    rejected = ("no finger room", "gripper collides at the goal", "finger on the grasp line")
+    assert sum(pruned_counts.get(k, 0) for k in rejected) == sum(
+        full_counts.get(k, 0) for k in rejected
+    )
+    assert pruned_counts["no finger room"] < full_counts["no finger room"]
