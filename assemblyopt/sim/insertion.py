@@ -300,30 +300,36 @@ class InsertionBatch:
             mujoco.mj_step(self.scenes[self.scene_of[i]].model, self.data[i], nsub)
 
     def step(
-        self, actions: NDArray
+        self, actions: NDArray, active: NDArray | None = None
     ) -> tuple[
         NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray, NDArray, dict
     ]:
         """Apply ``actions`` (n, 3); (actor obs, critic obs, reward, done, success so far
         in the episode, info). With ``auto_reset`` the observations of finished
         environments are of their new episodes; the last ones are in
-        ``info["final_actor"]`` and ``info["final_critic"]``."""
+        ``info["final_actor"]`` and ``info["final_critic"]``. With ``active`` (n booleans)
+        only those environments move on (the others keep their state, time and success:
+        an evaluation stops simulating an insertion once it has succeeded)."""
         a = np.clip(np.asarray(actions, float).reshape(self.n, 3), -1.0, 1.0)
-        for s, sel, st in self._state(np.arange(self.n)):
+        idx = np.arange(self.n) if active is None else np.nonzero(active)[0]
+        for s, sel, st in self._state(idx):
             target = self.action[s].target(st, a[sel])
             for j, i in enumerate(sel):
                 self.data[i].ctrl[:3] = target[j] - self.scenes[s].tcp_goal_m
         if self._pool is None:
-            self._physics(np.arange(self.n))
-        else:
+            self._physics(idx)
+        elif active is None:
             list(self._pool.map(self._physics, self._chunks))
-        for i in range(self.n):
+        else:
+            list(self._pool.map(self._physics, np.array_split(idx, len(self._chunks))))
+        for i in idx:
             self._read_tcp(i)
         reward = np.zeros(self.n)
         for s, sel, st in self._state(np.arange(self.n)):
             reward[sel] = -self.cost[s].values(st)
+        for s, sel, st in self._state(idx):
             self.succeeded[sel] |= self.success_test[s].evaluate(st) <= 0.0
-        self.t += 1
+        self.t[idx] += 1
         done = self.t >= self.config.episode_steps
         success = self.succeeded.copy()
         info: dict[str, Any] = {}

@@ -349,8 +349,11 @@ def evaluate_insertions(
             batch.back_off(np.nonzero(~success)[0])
             actor, _ = batch.observe()
         for _ in range(env.episode_steps):
+            if success.all():
+                break
+            # the policy sees every row (one batch shape: the same actions as stepping all)
             a = np.zeros((n, 3)) if policy is None else policy.act(actor)
-            actor, _, _, _, ok, _ = batch.step(a)
+            actor, _, _, _, ok, _ = batch.step(a, ~success)  # a success is final
             success |= ok
         after.append(success.copy())
     batch.close()
