@@ -12,11 +12,18 @@ training environment's speed (environment steps per second, 64 environments, 1 a
 threads), then trains and evaluates the (assembly, design) cells over ``--jobs``
 processes (one thread each). Writes ``ablation_insertion.json`` and ``.md`` and the
 policies under ``OUT/policies/<assembly>/``.
+
+Resumable: every finished cell (and each assembly's speed figure) is kept in
+``OUT/cells/`` under a key of its settings and its plan's digest, and a rerun with the
+same settings takes it from there instead of training again (the whole ablation is many
+core-hours; it can be run a piece at a time).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -26,6 +33,7 @@ import numpy as np
 from common import RESULTS, markdown_table, source_of, write_results
 
 from assemblyopt.formulations.insertion import GoalOffset
+from assemblyopt.io import write_json_atomic
 from assemblyopt.pipeline.run import run_plan
 from assemblyopt.sim.insertion import InsertionBatch, InsertionEnvConfig, insertion_scenes
 from assemblyopt.sim.learn import TrainConfig, evaluate_insertions, train_specialist
@@ -58,9 +66,35 @@ def env_speed(plan_dir: Path, env: InsertionEnvConfig, threads: int) -> float:
     return 64 * env.episode_steps / wall
 
 
+def cached(a: argparse.Namespace, plan_dir: Path, label: str, settings: dict[str, Any]):
+    """The record file of one piece of work and its key: the settings and the plan."""
+    digest = hashlib.sha256((plan_dir / "plan.json").read_bytes()).hexdigest()[:16]
+    key = {"label": label, "plan": digest, **settings}
+    path = a.out / "cells" / f"{label}.json"
+    if path.exists():
+        record = json.loads(path.read_text())
+        if record.get("key") == key:
+            return path, key, record["value"]
+    return path, key, None
+
+
 def cell(args: tuple[str, Path, str, str, argparse.Namespace]) -> dict[str, Any]:
-    """Train and evaluate one (assembly, design); ``design`` "open-loop" only evaluates."""
+    """Train and evaluate one (assembly, design), or take it from its record of an earlier
+    run with the same settings; ``design`` "open-loop" only evaluates."""
     name, plan_dir, frame, action, a = args
+    settings = {k: getattr(a, k) for k in ("steps", "seed", "episodes", "tries", "envs", "noise")}
+    path, key, done = cached(a, plan_dir, f"{name}_{frame}_{action or 'none'}", settings)
+    if done is not None:
+        return done
+    row = train_and_evaluate(name, plan_dir, frame, action, a)
+    write_json_atomic(path, {"key": key, "value": row})
+    return row
+
+
+def train_and_evaluate(
+    name: str, plan_dir: Path, frame: str, action: str, a: argparse.Namespace
+) -> dict[str, Any]:
+    """One cell, computed."""
     row: dict[str, Any] = {"assembly": name, "frame": frame, "action": action}
     offset = GoalOffset(a.noise / 1e3)
     if frame == "open-loop":  # a zero residual: tracking the planned line
@@ -111,8 +145,12 @@ def main() -> None:
             print(f"{name}: no valid plan, left out")
             continue
         plans[name] = plan_dir
-        env = InsertionEnvConfig()
-        speed[name] = {f"threads_{t}": round(env_speed(plan_dir, env, t), 1) for t in (1, 2)}
+        path, key, known = cached(args, plan_dir, f"{name}_speed", {})
+        if known is None:
+            env = InsertionEnvConfig()
+            known = {f"threads_{t}": round(env_speed(plan_dir, env, t), 1) for t in (1, 2)}
+            write_json_atomic(path, {"key": key, "value": known})
+        speed[name] = known
         print(name, "environment steps/s", speed[name], flush=True)
     tasks = [(n, p, "open-loop", "", args) for n, p in plans.items()]
     tasks += [(n, p, f, a, args) for n, p in plans.items() for f, a in DESIGNS]
