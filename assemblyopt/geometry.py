@@ -148,6 +148,17 @@ def rotation_distance(R_a: ArrayLike, R_b: ArrayLike) -> float:
     return rotation_angle(np.asarray(R_a).T @ np.asarray(R_b))
 
 
+def interpolate_pose(T_a: Mat4, T_b: Mat4, s: float) -> Mat4:
+    """The pose a fraction ``s`` of the way from ``T_a`` to ``T_b``: the position on the
+    straight line, the rotation on the shortest arc (about the axis of ``R_aᵀ R_b``)."""
+    from scipy.spatial.transform import Rotation
+
+    R_a = np.asarray(T_a, float)[:3, :3]
+    turn = Rotation.from_matrix(R_a.T @ np.asarray(T_b, float)[:3, :3]).as_rotvec()
+    R = R_a @ Rotation.from_rotvec(s * turn).as_matrix()
+    return make_pose(R, (1.0 - s) * np.asarray(T_a)[:3, 3] + s * np.asarray(T_b)[:3, 3])
+
+
 def pose_to_json(T: Mat4, decimals: int = 12) -> dict[str, list[float]]:
     """``{"xyz": [3], "quat_wxyz": [4]}``, rounded so that the text is stable."""
     xyz = np.round(np.asarray(T)[:3, 3], decimals) + 0.0  # + 0.0 turns -0.0 into 0.0

@@ -81,6 +81,8 @@ class MotionConfig:
     cartesian_step_m: float = 0.005
     #: largest joint step between consecutive Cartesian IK solutions
     cartesian_max_joint_step_rad: float = 0.15
+    #: a step out of that reach is taken in 2, 4, … 2^this sub-steps (see solve_along)
+    cartesian_refine: int = 3
     #: checking resolution (the validator's)
     max_joint_step_rad: float = 0.02
     max_tcp_step_m: float = 0.005
@@ -383,7 +385,9 @@ class ArmMotions:
             T = T0.copy()
             T[:3, 3] = T0[:3, 3] + s * d
             targets.append(T)
-        qs, bad = solve_along(self.ik, robot, targets, q_start, c.cartesian_max_joint_step_rad)
+        qs, bad = solve_along(
+            self.ik, robot, targets, q_start, c.cartesian_max_joint_step_rad, c.cartesian_refine
+        )
         if qs is None:
             return None, f"ik fails {bad + 1} of {n} steps along the straight motion"
         path = [q_start, *qs]

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from assemblyopt.formulations.base import Capability, Problem, Result, Status, Term
 from assemblyopt.formulations.ik import PoseTarget, ik_problem, pose_error
 from assemblyopt.formulations.kinematics import CasadiKinematics
-from assemblyopt.geometry import Mat4
+from assemblyopt.geometry import Mat4, interpolate_pose
 from assemblyopt.robots import Robot
 from assemblyopt.solvers.base import Solver
 
@@ -483,22 +483,52 @@ def solve_along(
     targets: Sequence[Mat4],
     q_start: NDArray | None = None,
     max_step_rad: float = 0.3,
+    refine: int = 0,
 ) -> tuple[list[NDArray] | None, int]:
     """IK at each waypoint, seeded from the previous solution, joint motion bounded per step.
 
+    With ``refine`` = k, a waypoint out of one step's reach from the last is approached
+    through 2, 4, … 2^k evenly spaced poses between them (first that works): a steep but
+    continuous stretch (an elbow folding near its limit needs more joint motion per
+    metre) then passes, while a branch flip, whose jump does not shrink with the step,
+    still fails. The intermediate solutions are returned in order among the waypoints'.
+
     Returns (joint vectors, -1) or (None, index of the first waypoint without a solution).
     """
+
+    def track(q_prev: NDArray, T: Mat4) -> NDArray | None:
+        res = ik.solve_pose(
+            robot, T, initial_guesses=[q_prev], q_prev=q_prev, max_step=max_step_rad
+        )
+        return res.solution if res.success else None
+
     qs: list[NDArray] = []
     q_prev = q_start
+    T_prev = None if q_start is None else robot.fk(q_start)
     for i, T in enumerate(targets):
         if q_prev is None:
             res = ik.solve_pose(robot, T)
+            if not res.success:
+                return None, i
+            q_prev = res.solution
+            qs.append(q_prev)
+            T_prev = T
+            continue
+        q = track(q_prev, T)
+        if q is not None:
+            steps = [q]
         else:
-            res = ik.solve_pose(
-                robot, T, initial_guesses=[q_prev], q_prev=q_prev, max_step=max_step_rad
-            )
-        if not res.success:
-            return None, i
-        q_prev = res.solution
-        qs.append(q_prev)
+            for k in range(1, refine + 1):
+                n, q, steps = 2**k, q_prev, []
+                for j in range(1, n + 1):
+                    q = track(q, T if j == n else interpolate_pose(T_prev, T, j / n))
+                    if q is None:
+                        break
+                    steps.append(q)
+                if q is not None:
+                    break
+            else:
+                return None, i
+        qs.extend(steps)
+        q_prev, T_prev = steps[-1], T
     return qs, -1

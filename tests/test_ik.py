@@ -214,3 +214,31 @@ def test_tracking_tries_only_the_previous_solution(dual_panda):
     unreachable[:3, 3] += 5.0
     cold = ik.solve_pose(robot, unreachable, initial_guesses=[robot.rest_q])
     assert not cold.success and cold.stats["starts_tried"] == 1 + 1 + 3  # given, rest, random
+
+
+def test_a_step_out_of_reach_is_refined_and_a_jump_still_fails(dual_panda):
+    """Waypoints 2 cm apart with a 0.05 rad joint bound: one step cannot reach the next,
+    2-8 sub-steps can (each within the bound, on the straight line); a 30 cm jump stays
+    out of reach at any refinement."""
+    robot = dual_panda.robot("assemble")
+    ik = PinocchioIK()
+    q0 = robot.rest_q
+    T0 = robot.fk(q0)
+    path = []
+    for k in range(4):
+        T = T0.copy()
+        T[:3, 3] += [0.0, 0.0, 0.02 * (k + 1)]
+        path.append(T)
+    qs, bad = solve_along(ik, robot, path, q_start=q0, max_step_rad=0.05)
+    assert qs is None and bad == 0
+    qs, bad = solve_along(ik, robot, path, q_start=q0, max_step_rad=0.05, refine=3)
+    assert bad == -1 and len(qs) > len(path)
+    assert np.abs(np.diff(np.vstack([q0, *qs]), axis=0)).max() <= 0.05 + 1e-9
+    tcp = np.array([robot.fk(q)[:3, 3] for q in qs])
+    assert np.allclose(tcp[:, :2], T0[:2, 3], atol=1e-4)  # on the vertical line
+    assert np.all(np.diff(tcp[:, 2]) > 0)  # in order
+    hits = [min(pose_error(robot.fk(q), T)[0] for q in qs) for T in path]
+    assert max(hits) <= 1e-4  # every waypoint is among the solutions
+    far = T0.copy()
+    far[:3, 3] += [0.3, 0.0, 0.0]
+    assert solve_along(ik, robot, [far], q_start=q0, max_step_rad=0.05, refine=3) == (None, 0)
