@@ -9,6 +9,7 @@ and depths).
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any
@@ -167,7 +168,8 @@ def _options_evaluated(counts: dict[str, int]) -> int:
     return sum(v for k, v in counts.items() if k not in PAIR_REJECTIONS)
 
 
-_FINGER_MATERIAL: dict[tuple[int, tuple[float, ...]], NDArray[np.float64]] = {}
+#: (id of the robot, depths) -> (the robot, weakly, its finger material)
+_FINGER_MATERIAL: dict[tuple[int, tuple[float, ...]], tuple[weakref.ref, NDArray[np.float64]]] = {}
 
 
 def finger_material_m(robot: Robot, depths: NDArray, step_m: float = 2.5e-4) -> NDArray:
@@ -181,8 +183,8 @@ def finger_material_m(robot: Robot, depths: NDArray, step_m: float = 2.5e-4) -> 
     mesh is only a surface, so it shows no material and prunes nothing)."""
     key = (id(robot), tuple(float(d) for d in depths))
     cached = _FINGER_MATERIAL.get(key)
-    if cached is not None:
-        return cached
+    if cached is not None and cached[0]() is robot:  # (an id can be reused after a robot)
+        return cached[1]
     aperture = float(np.mean(robot.spec.gripper.aperture_range_m))
     fingers = [
         (g, T)
@@ -211,7 +213,7 @@ def finger_material_m(robot: Robot, depths: NDArray, step_m: float = 2.5e-4) -> 
             rest = ~inside[k0:]
             k1 = k0 + int(np.argmax(rest)) if rest.any() else len(ys) - 1
             out[j, side] = (ys[k0] - aperture / 2, ys[k1 - 1] - aperture / 2)
-    _FINGER_MATERIAL[key] = out
+    _FINGER_MATERIAL[key] = (weakref.ref(robot), out)
     return out
 
 
