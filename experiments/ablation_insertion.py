@@ -66,7 +66,9 @@ def env_speed(plan_dir: Path, env: InsertionEnvConfig, threads: int) -> float:
     return 64 * env.episode_steps / wall
 
 
-def cached(a: argparse.Namespace, plan_dir: Path, label: str, settings: dict[str, Any]):
+def cached(
+    a: argparse.Namespace, plan_dir: Path, label: str, settings: dict[str, Any]
+) -> tuple[Path, dict[str, Any], Any]:
     """The record file of one piece of work and its key: the settings and the plan."""
     digest = hashlib.sha256((plan_dir / "plan.json").read_bytes()).hexdigest()[:16]
     key = {"label": label, "plan": digest, **settings}

@@ -274,9 +274,9 @@ def test_box_crossings_match_points_sampled_along_the_rays() -> None:
     from assemblyopt.solvers.grasp_sampling import LineObstacles
 
     rng = np.random.default_rng(0)
-    T = make_pose(np.linalg.qr(rng.normal(size=(3, 3)))[0] * [1, 1, -1], [0.1, -0.05, 0.02])
-    if np.linalg.det(T[:3, :3]) < 0:
-        T[:3, 0] *= -1
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R[:, 0] *= np.sign(np.linalg.det(R))  # a rotation, not a reflection
+    T = make_pose(R, [0.1, -0.05, 0.02])
     size = np.array([0.2, 0.1, 0.05])
     origins = rng.uniform(-0.2, 0.3, size=(200, 3))
     dirs = rng.normal(size=(200, 3))
@@ -327,4 +327,8 @@ def test_grasp_line_test_drops_only_options_the_full_checks_reject(
     assert sum(pruned_counts.get(k, 0) for k in rejected) == sum(
         full_counts.get(k, 0) for k in rejected
     )
+    # both tests dropped some: the part on the line, and the table or a placed part
     assert pruned_counts["no finger room"] < full_counts["no finger room"]
+    assert (
+        pruned_counts["gripper collides at the goal"] < full_counts["gripper collides at the goal"]
+    )
