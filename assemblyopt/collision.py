@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.coal_utils import bvh_from_mesh, to_coal
-from assemblyopt.geometry import Mat4, matrix_from_quat_wxyz, quat_wxyz_from_matrix
+from assemblyopt.geometry import Mat4, interpolate_poses, quat_wxyz_from_matrix
 from assemblyopt.robots import Robot
 
 __all__ = [
@@ -392,22 +392,7 @@ def densify_path(
         T0, T1 = np.asarray(T0, float), np.asarray(T1, float)
         dp = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         q0, q1 = quat_wxyz_from_matrix(T0[:3, :3]), quat_wxyz_from_matrix(T1[:3, :3])
-        if np.dot(q0, q1) < 0.0:
-            q1 = -q1
         angle = 2.0 * float(np.arccos(np.clip(abs(np.dot(q0, q1)), -1.0, 1.0)))
         n = max(1, int(np.ceil(max(dp / max_step_m, angle / max_step_rad))))
-        for s in np.linspace(0.0, 1.0, n + 1)[1:]:
-            T = np.eye(4)
-            T[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
-            T[:3, :3] = matrix_from_quat_wxyz(_slerp(q0, q1, s))
-            out.append(T)
+        out += interpolate_poses(T0, T1, np.linspace(0.0, 1.0, n + 1)[1:])
     return out
-
-
-def _slerp(q0: NDArray, q1: NDArray, s: float) -> NDArray:
-    d = float(np.clip(np.dot(q0, q1), -1.0, 1.0))
-    if d > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(d)
-    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)

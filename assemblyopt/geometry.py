@@ -148,15 +148,29 @@ def rotation_distance(R_a: ArrayLike, R_b: ArrayLike) -> float:
     return rotation_angle(np.asarray(R_a).T @ np.asarray(R_b))
 
 
-def interpolate_pose(T_a: Mat4, T_b: Mat4, s: float) -> Mat4:
-    """The pose a fraction ``s`` of the way from ``T_a`` to ``T_b``: the position on the
-    straight line, the rotation on the shortest arc (about the axis of ``R_aᵀ R_b``)."""
-    from scipy.spatial.transform import Rotation
+def interpolate_poses(T_a: Mat4, T_b: Mat4, fractions: ArrayLike) -> list[Mat4]:
+    """The poses at ``fractions`` of the way from ``T_a`` to ``T_b``: the position on the
+    straight line, the rotation by quaternion slerp (the shorter arc)."""
+    T_a, T_b = np.asarray(T_a, float), np.asarray(T_b, float)
+    q0, q1 = quat_wxyz_from_matrix(T_a[:3, :3]), quat_wxyz_from_matrix(T_b[:3, :3])
+    if np.dot(q0, q1) < 0.0:
+        q1 = -q1
+    out = []
+    for s in np.asarray(fractions, float).ravel():
+        T = np.eye(4)
+        T[:3, 3] = (1 - s) * T_a[:3, 3] + s * T_b[:3, 3]
+        T[:3, :3] = matrix_from_quat_wxyz(_slerp(q0, q1, float(s)))
+        out.append(T)
+    return out
 
-    R_a = np.asarray(T_a, float)[:3, :3]
-    turn = Rotation.from_matrix(R_a.T @ np.asarray(T_b, float)[:3, :3]).as_rotvec()
-    R = R_a @ Rotation.from_rotvec(s * turn).as_matrix()
-    return make_pose(R, (1.0 - s) * np.asarray(T_a)[:3, 3] + s * np.asarray(T_b)[:3, 3])
+
+def _slerp(q0: NDArray, q1: NDArray, s: float) -> NDArray:
+    d = float(np.clip(np.dot(q0, q1), -1.0, 1.0))
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(d)
+    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)
 
 
 def pose_to_json(T: Mat4, decimals: int = 12) -> dict[str, list[float]]:

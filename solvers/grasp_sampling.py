@@ -9,6 +9,7 @@ and depths).
 
 from __future__ import annotations
 
+import functools
 import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
@@ -71,6 +72,11 @@ class LineObstacles:
     boxes: tuple[tuple[NDArray, NDArray], ...] = ()
     meshes: tuple[trimesh.Trimesh, ...] = ()
 
+    @functools.cached_property
+    def _merged(self) -> trimesh.Trimesh:
+        """The meshes as one, with its ray accelerator (built once, for every round)."""
+        return self.meshes[0] if len(self.meshes) == 1 else trimesh.util.concatenate(self.meshes)
+
     def crossings(self, origins: NDArray, dirs: NDArray) -> list[list[tuple[float, float]]]:
         """Per ray (unit ``dirs``): stretches ``(t_in, t_out)`` along it inside a box, and
         ``(t, t)`` where it crosses a mesh's surface (``t`` ≥ 0.1 mm, metres)."""
@@ -90,8 +96,9 @@ class LineObstacles:
             for k in np.nonzero((t_in < t_out) & (t_out > 0))[0]:
                 out[k].append((float(t_in[k]), float(t_out[k])))
         if self.meshes and len(origins):
-            merged = trimesh.util.concatenate(list(self.meshes))
-            hits, ray_idx, _ = merged.ray.intersects_location(origins, dirs, multiple_hits=True)
+            hits, ray_idx, _ = self._merged.ray.intersects_location(
+                origins, dirs, multiple_hits=True
+            )
             for h, r in zip(hits, ray_idx, strict=True):
                 t = float(np.linalg.norm(h - origins[r]))
                 if t >= 1e-4:
@@ -287,11 +294,9 @@ def sample_grasps(
         for side, first in ((0, clearance[ray]), (1, beyond_q)):
             lo = pad + material[:, side, 0] + tol
             hi = pad + material[:, side, 1] - tol
-            blocked |= (first > lo) & (first < hi)
-            for t_in, t_out in obstacle_hits[side * len(pairs) + k]:
-                blocked |= (np.maximum(lo, t_in) < np.minimum(hi, t_out)) | (
-                    (t_in > lo) & (t_in < hi)
-                )
+            # the finger's stretch (lo, hi) meets a surface crossing or a box's stretch
+            for t_in, t_out in [(first, first), *obstacle_hits[side * len(pairs) + k]]:
+                blocked |= (t_in < hi) & (t_out > lo) & (lo < hi)
         return blocked
 
     work = [0]  # grasp options checked so far (all pairs)

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from assemblyopt.formulations.base import Capability, Problem, Result, Status, Term
 from assemblyopt.formulations.ik import PoseTarget, ik_problem, pose_error
 from assemblyopt.formulations.kinematics import CasadiKinematics
-from assemblyopt.geometry import Mat4, interpolate_pose
+from assemblyopt.geometry import Mat4, interpolate_poses
 from assemblyopt.robots import Robot
 from assemblyopt.solvers.base import Solver
 
@@ -514,21 +514,18 @@ def solve_along(
             qs.append(q_prev)
             T_prev = T
             continue
-        q = track(q_prev, T)
-        if q is not None:
-            steps = [q]
-        else:
-            for k in range(1, refine + 1):
-                n, q, steps = 2**k, q_prev, []
-                for j in range(1, n + 1):
-                    q = track(q, T if j == n else interpolate_pose(T_prev, T, j / n))
-                    if q is None:
-                        break
-                    steps.append(q)
-                if q is not None:
+        # one step to the waypoint, else 2, 4, … 2^refine sub-steps
+        for k in range(refine + 1):
+            n, q, steps = 2**k, q_prev, []
+            for T_j in [*interpolate_poses(T_prev, T, np.arange(1, n) / n), T]:
+                q = track(q, T_j)
+                if q is None:
                     break
-            else:
-                return None, i
+                steps.append(q)
+            if q is not None:
+                break
+        else:
+            return None, i
         qs.extend(steps)
         q_prev, T_prev = steps[-1], T
     return qs, -1

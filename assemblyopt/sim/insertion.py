@@ -247,7 +247,7 @@ class InsertionBatch:
         self.t = np.zeros(self.n, np.int64)
         self.succeeded = np.zeros(self.n, bool)
         self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
-        self._chunks = np.array_split(np.arange(self.n), max(threads, 1))
+        self._threads = max(threads, 1)
 
     @property
     def goal_observed(self) -> NDArray[np.float64]:
@@ -318,10 +318,8 @@ class InsertionBatch:
                 self.data[i].ctrl[:3] = target[j] - self.scenes[s].tcp_goal_m
         if self._pool is None:
             self._physics(idx)
-        elif active is None:
-            list(self._pool.map(self._physics, self._chunks))
         else:
-            list(self._pool.map(self._physics, np.array_split(idx, len(self._chunks))))
+            list(self._pool.map(self._physics, np.array_split(idx, self._threads)))
         for i in idx:
             self._read_tcp(i)
         reward = np.zeros(self.n)
