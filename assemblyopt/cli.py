@@ -20,6 +20,7 @@ from rich.table import Table
 from assemblyopt import __version__
 from assemblyopt.assembly import AssemblyWarning
 from assemblyopt.errors import AssemblyOptError, ConfigError
+from assemblyopt.formulations.insertion import POLICY_ACTIONS
 from assemblyopt.workcell import DEFAULT_WORKCELL
 
 if TYPE_CHECKING:
@@ -511,6 +512,7 @@ def _execute_config(args: argparse.Namespace, advisor: str, runs: int) -> Execut
     return ExecuteConfig(
         controller=controller,
         policy_path=policy_path or None,
+        policy_actions=args.policy_actions,
         tries=args.tries,
         advisor=advisor,
         runs=runs,
@@ -591,17 +593,21 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         record = train_plan(out, config, args.eval, progress)
     table = Table(title=f"insertion specialist for {out} ({args.frame}/{args.action})")
-    for col in ("step", "open loop", "trained"):
+    for col in ("step", "open loop", "trained (sampled actions)", "trained (mean action)"):
         table.add_column(col)
     for name, rate in record["trained"]["per_step"].items():
-        table.add_row(name, f"{record['open_loop']['per_step'][name]:.0%}", f"{rate:.0%}")
+        mean = record["trained_mean"]["per_step"][name]
+        table.add_row(
+            name, f"{record['open_loop']['per_step'][name]:.0%}", f"{rate:.0%}", f"{mean:.0%}"
+        )
     console.print(table)
     console.print(
         f"{record['steps']} steps in {record['wall_s']:.0f} s "
         f"({record['steps_per_s']:.0f} steps/s); success over "
         f"{record['trained']['episodes']} randomised insertions (±{args.noise:g} mm): "
         f"open loop {record['open_loop']['success']:.0%}, trained "
-        f"{record['trained']['success']:.0%}; wrote {record['policy']}",
+        f"{record['trained']['success']:.0%} (sampled actions; mean action "
+        f"{record['trained_mean']['success']:.0%}); wrote {record['policy']}",
         soft_wrap=True,
     )
     return EXIT_OK
@@ -781,6 +787,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--tries", type=int, default=1, help="tries per insertion (policy)")
     p.add_argument(
+        "--policy-actions",
+        choices=POLICY_ACTIONS,
+        default="sample",
+        help="a policy's actions: drawn from its Gaussian (seeded; default) or its mean",
+    )
+    p.add_argument(
         "--fixture",
         choices=("mould", "held"),
         default="mould",
@@ -814,6 +826,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="open-loop, or policy[:FILE] (default file OUT/policies/path_residual.pt)",
     )
     p.add_argument("--tries", type=int, default=1, help="tries per insertion before a person")
+    p.add_argument(
+        "--policy-actions",
+        choices=POLICY_ACTIONS,
+        default="sample",
+        help="a policy's actions: drawn from its Gaussian (seeded; default) or its mean",
+    )
     p.add_argument("--advisor", default="none", help="none, oracle, image or http:URL[#model]")
     p.add_argument("--runs", type=int, default=1, help="randomised runs of the whole plan")
     p.add_argument("--seed", type=int, default=0)

@@ -10,13 +10,15 @@ budget and seeds, evaluated on randomised insertions beside the open-loop baseli
 Plans each assembly (dual_panda; or reuses ``OUT/plans/<name>_dual_panda``), measures the
 training environment's speed (environment steps per second, 64 environments, 1 and 2
 threads), then trains and evaluates the (assembly, design) cells over ``--jobs``
-processes (one thread each). Writes ``ablation_insertion.json`` and ``.md`` and the
-policies under ``OUT/policies/<assembly>/``.
+processes (one thread each). Each policy is evaluated acting both ways: sampled actions
+(drawn from its Gaussian, seeded: the policy PPO optimised) and its mean action. Writes
+``ablation_insertion.json`` and ``.md`` and the policies under ``OUT/policies/<assembly>/``.
 
-Resumable: every finished cell (and each assembly's speed figure) is kept in
-``OUT/cells/`` under a key of its settings and its plan's digest, and a rerun with the
-same settings takes it from there instead of training again (the whole ablation is many
-core-hours; it can be run a piece at a time).
+Resumable: every finished training and evaluation (and each assembly's speed figure) is
+kept in ``OUT/cells/`` under a key of its settings, its plan's digest and (evaluations)
+its policy file's digest, and a rerun with the same settings takes it from there instead
+of doing it again (the whole ablation is many core-hours; it can be run a piece at a
+time).
 """
 
 from __future__ import annotations
@@ -32,11 +34,16 @@ from typing import Any
 import numpy as np
 from common import RESULTS, markdown_table, source_of, write_results
 
-from assemblyopt.formulations.insertion import GoalOffset
+from assemblyopt.formulations.insertion import POLICY_ACTIONS, GoalOffset
 from assemblyopt.io import write_json_atomic
 from assemblyopt.pipeline.run import run_plan
 from assemblyopt.sim.insertion import InsertionBatch, InsertionEnvConfig, insertion_scenes
-from assemblyopt.sim.learn import TrainConfig, evaluate_insertions, train_specialist
+from assemblyopt.sim.learn import (
+    InsertionPolicy,
+    TrainConfig,
+    evaluate_insertions,
+    train_specialist,
+)
 
 DEFAULT = ("beam", "plumbers_block", "car", "cooling_manifold")
 DESIGNS = (("world", "nominal"), ("world", "residual"), ("path", "nominal"), ("path", "residual"))
@@ -80,48 +87,79 @@ def cached(
     return path, key, None
 
 
-def cell(args: tuple[str, Path, str, str, argparse.Namespace]) -> dict[str, Any]:
-    """Train and evaluate one (assembly, design), or take it from its record of an earlier
-    run with the same settings; ``design`` "open-loop" only evaluates."""
-    name, plan_dir, frame, action, a = args
-    settings = {k: getattr(a, k) for k in ("steps", "seed", "episodes", "tries", "envs", "noise")}
-    path, key, done = cached(a, plan_dir, f"{name}_{frame}_{action or 'none'}", settings)
-    if done is not None:
-        return done
-    row = train_and_evaluate(name, plan_dir, frame, action, a)
-    write_json_atomic(path, {"key": key, "value": row})
-    return row
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else ""
 
 
-def train_and_evaluate(
-    name: str, plan_dir: Path, frame: str, action: str, a: argparse.Namespace
-) -> dict[str, Any]:
-    """One cell, computed."""
-    row: dict[str, Any] = {"assembly": name, "frame": frame, "action": action}
-    offset = GoalOffset(a.noise / 1e3)
-    if frame == "open-loop":  # a zero residual: tracking the planned line
-        env = InsertionEnvConfig(action="residual", goal_offset=offset)
-        scenes = insertion_scenes(plan_dir, env)
-        row["eval"] = evaluate_insertions(scenes, env, None, a.episodes, a.seed + 1, 1, a.tries)
-        return row
-    env = InsertionEnvConfig(frame=frame, action=action, goal_offset=offset)
+def trained(
+    a: argparse.Namespace, name: str, plan_dir: Path, env: InsertionEnvConfig
+) -> tuple[InsertionPolicy, dict[str, Any]]:
+    """The specialist of one (assembly, design) and its training record: trained, or
+    taken from an earlier run with the same training settings (its policy file intact)."""
+    label = f"{name}_{env.frame}_{env.action}"
+    policy_path = a.out / "policies" / name / f"{env.frame}_{env.action}.pt"
+    settings = {k: getattr(a, k) for k in ("steps", "seed", "envs", "noise")}
+    path, key, done = cached(a, plan_dir, f"{label}_train", settings)
+    if done is not None and done["policy_digest"] == _digest(policy_path):
+        return InsertionPolicy.load(policy_path), done
     scenes = insertion_scenes(plan_dir, env)
     config = TrainConfig(steps=a.steps, seed=a.seed, n_envs=a.envs, env=env)
     result = train_specialist(scenes, config)
-    folder = a.out / "policies" / name
-    folder.mkdir(parents=True, exist_ok=True)
-    result.policy.save(folder / f"{frame}_{action}.pt")
-    row["train"] = {
+    policy_path.parent.mkdir(parents=True, exist_ok=True)
+    result.policy.save(policy_path)
+    record = {
         "steps": result.steps,
         "wall_s": round(result.wall_s, 1),
         "steps_per_s": round(result.steps_per_s, 1),
         "curve": result.curve,
+        "policy_digest": _digest(policy_path),
     }
+    write_json_atomic(path, {"key": key, "value": record})
+    return result.policy, record
+
+
+def evaluated(
+    a: argparse.Namespace,
+    label: str,
+    plan_dir: Path,
+    env: InsertionEnvConfig,
+    policy: InsertionPolicy | None,
+    policy_digest: str = "",
+    actions: str = "sample",
+) -> dict[str, Any]:
+    """``a.episodes`` randomised insertions with up to ``a.tries`` tries, or their record
+    from an earlier run with the same settings and policy file."""
+    settings = {k: getattr(a, k) for k in ("episodes", "tries", "noise", "seed")}
+    settings |= {"policy": policy_digest, "actions": actions}
+    path, key, done = cached(a, plan_dir, label, settings)
+    if done is not None:
+        return done
     start = time.perf_counter()
-    row["eval"] = evaluate_insertions(
-        scenes, env, result.policy, a.episodes, a.seed + 1, 1, a.tries
-    )
-    row["eval_wall_s"] = round(time.perf_counter() - start, 1)
+    scenes = insertion_scenes(plan_dir, env)
+    row = evaluate_insertions(scenes, env, policy, a.episodes, a.seed + 1, 1, a.tries, actions)
+    row["wall_s"] = round(time.perf_counter() - start, 1)
+    write_json_atomic(path, {"key": key, "value": row})
+    return row
+
+
+def cell(args: tuple[str, Path, str, str, argparse.Namespace]) -> dict[str, Any]:
+    """Train and evaluate one (assembly, design) (each piece taken from its record when an
+    earlier run did it with the same settings); ``frame`` "open-loop" only evaluates, a
+    trained policy is evaluated acting both ways (sampled actions and its mean)."""
+    name, plan_dir, frame, action, a = args
+    row: dict[str, Any] = {"assembly": name, "frame": frame, "action": action}
+    offset = GoalOffset(a.noise / 1e3)
+    if frame == "open-loop":  # a zero residual: tracking the planned line
+        env = InsertionEnvConfig(action="residual", goal_offset=offset)
+        row["eval"] = evaluated(a, f"{name}_open-loop_eval", plan_dir, env, None)
+        return row
+    env = InsertionEnvConfig(frame=frame, action=action, goal_offset=offset)
+    policy, row["train"] = trained(a, name, plan_dir, env)
+    for actions in POLICY_ACTIONS:
+        label = f"{name}_{frame}_{action}_eval_{actions}"
+        digest = row["train"]["policy_digest"]
+        result = evaluated(a, label, plan_dir, env, policy, digest, actions)
+        row["eval" if actions == "sample" else f"eval_{actions}"] = result
     return row
 
 
@@ -168,21 +206,23 @@ def main() -> None:
         return f"{100 * x:.1f}"
 
     names = list(plans)
+
+    def first(n: str, f: str, a: str, kind: str = "eval") -> str:
+        return pct(by[(n, f, a)][kind]["success_by_tries"][0])
+
     lines = markdown_table(
-        f"Insertion ablation: % successful steps without intervention, {args.episodes} "
-        f"randomised insertions per assembly (±{args.noise:g} mm), ours / the method's "
-        f"Table 2; {args.steps} training steps per policy, seed {args.seed}",
+        f"Insertion ablation: % successful steps without intervention (1 try), "
+        f"{args.episodes} randomised insertions per assembly (±{args.noise:g} mm true goal "
+        f"offset); each cell: ours with sampled actions / ours with the mean action / the "
+        f"method's Table 2; {args.steps} training steps per policy, seed {args.seed}",
         ["frame / action", *names],
         [
-            [
-                "open loop (ours)",
-                *[pct(by[(n, "open-loop", "")]["eval"]["success_by_tries"][0]) for n in names],
-            ],
+            ["open loop (ours)", *[first(n, "open-loop", "") for n in names]],
             *[
                 [
                     f"{f} / {a}",
                     *[
-                        f"{pct(by[(n, f, a)]['eval']['success_by_tries'][0])} / "
+                        f"{first(n, f, a)} / {first(n, f, a, 'eval_mean')} / "
                         f"{METHOD_TABLE_2[(f, a)].get(n, '–')}"
                         for n in names
                     ],
@@ -191,19 +231,22 @@ def main() -> None:
             ],
         ],
     )
+
+    def by_tries(n: str, f: str, a: str, kind: str) -> str:
+        return " / ".join(pct(x) for x in by[(n, f, a)][kind]["success_by_tries"])
+
     tries = markdown_table(
         "Tries (the method's Table 3 in simulation): % steps successful within 1 / 2 / 3 tries",
         ["design", *names],
         [
-            [
-                label,
-                *[" / ".join(pct(x) for x in by[(n, f, a)]["eval"]["success_by_tries"])
-                  for n in names],
-            ]
-            for label, f, a in (("open loop", "open-loop", ""), ("path / residual", "path",
-                                                                  "residual"))
+            [label, *[by_tries(n, f, a, kind) for n in names]]
+            for label, f, a, kind in (
+                ("open loop", "open-loop", "", "eval"),
+                ("path / residual, sampled actions", "path", "residual", "eval"),
+                ("path / residual, mean action", "path", "residual", "eval_mean"),
+            )
         ],
-    )  # fmt: skip
+    )
     budget = markdown_table(
         "Training budget per policy (2 cores, one process per policy)",
         [
@@ -227,13 +270,23 @@ def main() -> None:
             for f, a in DESIGNS
         ],
     )
+
+    def step_rate(n: str, f: str, a: str, kind: str, k: str) -> str:
+        return pct(by[(n, f, a)][kind]["per_step_by_tries"][0][k])
+
     per_step = markdown_table(
-        "Per step, path / residual after 1 try (ours)",
-        ["assembly", "step", "open loop", "path / residual"],
+        "Per step, after 1 try (ours)",
+        ["assembly", "step", "open loop", "path / residual, sampled", "path / residual, mean"],
         [
-            [n, k, pct(by[(n, "open-loop", "")]["eval"]["per_step_by_tries"][0][k]), pct(v)]
+            [
+                n,
+                k,
+                step_rate(n, "open-loop", "", "eval", k),
+                step_rate(n, "path", "residual", "eval", k),
+                step_rate(n, "path", "residual", "eval_mean", k),
+            ]
             for n in names
-            for k, v in by[(n, "path", "residual")]["eval"]["per_step_by_tries"][0].items()
+            for k in by[(n, "open-loop", "")]["eval"]["per_step"]
         ],
     )
     lines += ["", *tries, "", *budget, "", *per_step]

@@ -38,6 +38,18 @@ FrameName = Literal["path", "world"]
 ActionMode = Literal["residual", "nominal"]
 FRAMES: tuple[str, ...] = ("path", "world")
 ACTIONS: tuple[str, ...] = ("residual", "nominal")
+#: how a trained Gaussian policy acts: "sample" draws from it (what PPO optimised: the goal
+#: offset is hidden from the actor, and a memoryless policy that cannot see it may need
+#: its spread to get out of a jam), "mean" takes its mean
+POLICY_ACTIONS: tuple[str, ...] = ("sample", "mean")
+
+
+def check_policy_actions(actions: str) -> None:
+    """A typed error unless ``actions`` is one of :data:`POLICY_ACTIONS`."""
+    if actions not in POLICY_ACTIONS:
+        raise ConfigError(
+            f"unknown policy actions {actions!r}.", f"Use one of {', '.join(POLICY_ACTIONS)}."
+        )
 
 
 @dataclass(frozen=True)

@@ -308,9 +308,10 @@ def test_image_advisor_agrees_with_the_oracle_on_misaligned_frames(planned: Path
 def test_a_recorded_run_replays_to_the_same_end_and_the_record_is_complete(
     planned: Path, tmp_path: Path
 ):
-    """A run with the policy controller (an untrained policy: its residual follows the
-    planned line), two tries, ±3 mm placement noise, recorded; its replay in a fresh
-    simulation ends with every part where the run left it."""
+    """A run with the policy controller (an untrained policy: its residual, drawn from its
+    Gaussian, dithers about the planned line), two tries, ±3 mm placement noise,
+    recorded; its replay in a fresh simulation ends with every part where the run left
+    it."""
     from assemblyopt.execute.run import ExecuteConfig, replay_check, run_once
     from assemblyopt.sim.insertion import InsertionEnvConfig
     from assemblyopt.sim.learn import InsertionPolicy, PPOSettings, make_policy
@@ -348,3 +349,7 @@ def test_execute_cli_refuses_bad_input_in_one_line(planned: Path, capsys):
     assert main(["execute", str(planned), "--replay", str(planned / "plan.json")]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a command recording" in err[0]
+    from assemblyopt.execute.run import ExecuteConfig
+
+    with pytest.raises(ConfigError, match=r"unknown policy actions 'median'.*sample, mean"):
+        ExecuteConfig(controller="policy", policy_actions="median")

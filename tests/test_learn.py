@@ -171,6 +171,38 @@ def test_gymnasium_api(scenes):
     assert truncated and not terminated and "is_success" in end and total < 0.0
 
 
+def test_a_policy_acts_by_its_mean_or_by_seeded_draws_from_its_gaussian():
+    """Checked against SB3's own action distribution of the same network."""
+    import torch
+
+    from assemblyopt.sim.insertion import InsertionEnvConfig
+    from assemblyopt.sim.learn import InsertionPolicy, PPOSettings, make_policy
+
+    torch.manual_seed(0)
+    net = make_policy(PPOSettings())
+    with torch.no_grad():
+        net.log_std.copy_(torch.log(torch.tensor([0.05, 0.1, 0.2])))
+    policy = InsertionPolicy(net, InsertionEnvConfig(), {"net_arch": [256, 128, 64]})
+    x = np.random.default_rng(1).normal(size=(4, 3))
+    obs = torch.as_tensor(np.hstack([x, 100.0 * np.ones((4, 3))]), dtype=torch.float32)
+    with torch.no_grad():
+        dist = net.get_distribution(obs).distribution  # the critic-only inputs are ignored
+        mean = dist.mean.numpy()
+        std = dist.stddev.numpy()
+    assert np.allclose(policy.act(x), np.clip(mean, -1, 1), atol=1e-6)
+    drawn = policy.act(x, np.random.default_rng(7))
+    assert np.array_equal(drawn, policy.act(x, np.random.default_rng(7)))  # seeded
+    assert not np.allclose(drawn, policy.act(x))
+    # many draws at one observation: the Gaussian's mean and spread (clipped to the box)
+    one = np.repeat(x[:1], 20_000, axis=0)
+    draws = policy.act(one, np.random.default_rng(3))
+    assert np.all(np.abs(draws) <= 1.0)
+    inside = np.abs(mean[0]) + 4 * std[0] < 1.0
+    assert inside.any()
+    assert np.allclose(draws.mean(0)[inside], mean[0][inside], atol=4 * std[0][inside] / 140)
+    assert np.allclose(draws.std(0)[inside], std[0][inside], rtol=0.03)
+
+
 def test_training_improves_on_the_untrained_policy_and_the_saved_policy_acts_alike(
     scenes, tmp_path: Path
 ):

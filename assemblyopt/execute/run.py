@@ -60,6 +60,7 @@ from assemblyopt.formulations.insertion import (
     InsertionAction,
     InsertionState,
     InsertionTask,
+    check_policy_actions,
     insertion_tasks,
 )
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
@@ -90,6 +91,9 @@ class ExecuteConfig:
     controller: str = "open-loop"
     #: the policy file for ``policy`` (default: OUT/policies/path_residual.pt)
     policy_path: str | None = None
+    #: how the policy acts: "sample" (draws from its Gaussian, seeded by the seed and the
+    #: run) or "mean" (:data:`~assemblyopt.formulations.insertion.POLICY_ACTIONS`)
+    policy_actions: str = "sample"
     tries: int = 1
     advisor: str = "none"
     runs: int = 1
@@ -128,6 +132,7 @@ class ExecuteConfig:
                 f"tries = {self.tries}, runs = {self.runs}.", "Ask for at least one of each."
             )
         make_advisor(self.advisor)  # a typed error naming the valid advisors
+        check_policy_actions(self.policy_actions)
 
 
 @dataclass
@@ -177,8 +182,11 @@ class Executor:
         log: Callable[[str], None] | None = None,
         grip_force_n: dict[str, float] | None = None,
         inspect: Callable[[StepRecord], str | None] | None = None,
+        draws: np.random.Generator | None = None,
     ):
         self.plan = plan
+        #: the policy's action draws (``policy_actions`` "sample"; None: a fixed seed)
+        self.draws = draws if draws is not None else np.random.default_rng([config.seed, 0, 1])
         self.backend = backend
         self.config = config
         self.policy = policy
@@ -278,7 +286,8 @@ class Executor:
             while outcome is None:
                 state = InsertionState(tcp[None], goal[None], goal[None])
                 obs = obs_term.values(state) * env.observation_scale
-                a = self.policy.act(obs)
+                sample = self.config.policy_actions == "sample"
+                a = self.policy.act(obs, self.draws if sample else None)
                 increment = action.target(state, a)[0] - tcp
                 target = integ.update(tcp, increment)
                 imp = ImpedanceTarget(
@@ -646,6 +655,7 @@ def run_once(
         log=log,
         grip_force_n={r: rb.spec.gripper.max_force_n for r, rb in folder.robots.items()},
         inspect=lambda rec: world.inspect(rec, config, symmetry),
+        draws=np.random.default_rng([config.seed, run, 1]),
     )
     start = time.perf_counter()
     ex.hold(config.settle_s)

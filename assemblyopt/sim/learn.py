@@ -37,6 +37,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
 from assemblyopt.errors import ConfigError
+from assemblyopt.formulations.insertion import POLICY_ACTIONS, check_policy_actions
 from assemblyopt.io import write_json_atomic
 from assemblyopt.sim.insertion import (
     InsertionBatch,
@@ -159,7 +160,7 @@ class TrainConfig:
 
 
 class InsertionPolicy:
-    """A trained actor, alone: ``act(actor_obs) -> action`` (deterministic mean), with the
+    """A trained actor, alone: ``act(actor_obs[, rng]) -> action`` (the mean, or a draw), with the
     environment settings it was trained under. Saved with :meth:`save` as one torch file
     (state of the actor's layers and a JSON header)."""
 
@@ -169,14 +170,21 @@ class InsertionPolicy:
         self.meta = meta
 
     @torch.no_grad()
-    def act(self, actor_obs: NDArray) -> NDArray[np.float64]:
-        """Actions (n, 3) in [-1, 1] for actor observations (n, 3) (already scaled)."""
+    def act(
+        self, actor_obs: NDArray, rng: np.random.Generator | None = None
+    ) -> NDArray[np.float64]:
+        """Actions (n, 3) in [-1, 1] for actor observations (n, 3) (already scaled): the
+        Gaussian's mean, or with ``rng`` a draw from the Gaussian (its learned spread, the
+        policy PPO optimised), clipped to the action box as in training."""
         obs = np.zeros((len(actor_obs), 2 * ACTOR_INPUTS), np.float32)
         obs[:, :ACTOR_INPUTS] = actor_obs
         x = torch.as_tensor(obs)
         latent = self.policy.mlp_extractor.forward_actor(self.policy.pi_features_extractor(x))
-        mean = self.policy.action_net(latent)
-        return np.clip(mean.numpy().astype(np.float64), -1.0, 1.0)
+        a = self.policy.action_net(latent).numpy().astype(np.float64)
+        if rng is not None:
+            std = np.exp(self.policy.log_std.numpy().astype(np.float64))
+            a = a + std * rng.standard_normal(a.shape)
+        return np.clip(a, -1.0, 1.0)
 
     def save(self, path: Path | str) -> Path:
         path = Path(path)
@@ -334,11 +342,15 @@ def evaluate_insertions(
     seed: int = 1,
     threads: int = 1,
     tries: int = 1,
+    actions: str = "sample",
 ) -> dict[str, Any]:
     """``episodes`` randomised insertions, spread evenly over the scenes (the steps),
-    with ``policy`` (None: a zero action, i.e. open-loop tracking with ``residual``), with
-    up to ``tries`` tries each (back off along the path and retry, the same true goal).
+    with ``policy`` (None: a zero action, i.e. open-loop tracking with ``residual``) acting
+    as ``actions`` says (:data:`POLICY_ACTIONS`; the draws are seeded), with up to
+    ``tries`` tries each (back off along the path and retry, the same true goal).
     Success per step and overall (the share of successful steps), after each try."""
+    check_policy_actions(actions)
+    draws = np.random.default_rng([seed, 1]) if actions == "sample" else None
     n = max(episodes, len(scenes))
     batch = InsertionBatch(scenes, n, env, seed, threads, auto_reset=False)
     actor, _ = batch.reset()
@@ -352,7 +364,7 @@ def evaluate_insertions(
             if success.all():
                 break
             # the policy sees every row (one batch shape: the same actions as stepping all)
-            a = np.zeros((n, 3)) if policy is None else policy.act(actor)
+            a = np.zeros((n, 3)) if policy is None else policy.act(actor, draws)
             actor, _, _, _, ok, _ = batch.step(a, ~success)  # a success is final
             success |= ok
         after.append(success.copy())
@@ -432,9 +444,18 @@ def train_plan(
         scenes, open_loop_env, None, evaluation_episodes, config.seed + 1, config.threads
     )
     result = train_specialist(scenes, config, progress)
-    after = evaluate_insertions(
-        scenes, config.env, result.policy, evaluation_episodes, config.seed + 1, config.threads
-    )
+    after = {
+        actions: evaluate_insertions(
+            scenes,
+            config.env,
+            result.policy,
+            evaluation_episodes,
+            config.seed + 1,
+            config.threads,
+            actions=actions,
+        )
+        for actions in POLICY_ACTIONS
+    }
     name = f"{config.env.frame}_{config.env.action}"
     folder = out / "policies"
     folder.mkdir(exist_ok=True)
@@ -445,7 +466,8 @@ def train_plan(
         "n_envs": config.n_envs,
         "goal_offset_m": config.env.goal_offset.range_m,
         "open_loop": before,
-        "trained": after,
+        "trained": after["sample"],
+        "trained_mean": after["mean"],
     }
     path = write_training(folder, result, name, record)
     return {
