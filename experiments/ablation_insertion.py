@@ -192,8 +192,10 @@ def main() -> None:
             write_json_atomic(path, {"key": key, "value": known})
         speed[name] = known
         print(name, "environment steps/s", speed[name], flush=True)
+    # the open-loop baselines and the target design first (a partial run has them)
+    order = [("path", "residual")] + [d for d in DESIGNS if d != ("path", "residual")]
     tasks = [(n, p, "open-loop", "", args) for n, p in plans.items()]
-    tasks += [(n, p, f, a, args) for n, p in plans.items() for f, a in DESIGNS]
+    tasks += [(n, p, f, a, args) for f, a in order for n, p in plans.items()]
     rows = []
     with ProcessPoolExecutor(args.jobs) as pool:
         for row in pool.map(cell, tasks):
