@@ -14,6 +14,10 @@ masses as ``simulate``'s; run r of every design sees the same draw) for: open lo
 try), the policy with up to 3 tries (the 1- and 2-try figures from the same runs), and
 the policy with 3 tries and the image advisor. Writes ``execute.json`` and
 ``execute.md``.
+
+Resumable: every finished run is kept in ``OUT/runs/`` (``execute_plan(keep_runs=)``,
+keyed by the settings, the plan and the policy file), and a rerun takes the runs it finds
+there (100 runs of four assemblies and three designs are many core-hours).
 """
 
 from __future__ import annotations
@@ -91,7 +95,7 @@ def main() -> None:
                 jobs=args.jobs,
             )
             t0 = time.perf_counter()
-            ex = execute_plan(plan_dir, config)
+            ex = execute_plan(plan_dir, config, keep_runs=args.out / "runs")
             s = ex["summary"]
             row[label] = {
                 "without_intervention": s["steps_without_intervention"],

@@ -353,3 +353,43 @@ def test_execute_cli_refuses_bad_input_in_one_line(planned: Path, capsys):
 
     with pytest.raises(ConfigError, match=r"unknown policy actions 'median'.*sample, mean"):
         ExecuteConfig(controller="policy", policy_actions="median")
+
+
+def test_kept_runs_are_taken_again_and_only_the_missing_runs_are_run(tmp_path, monkeypatch):
+    """``execute_plan(keep_runs=)``: the bookkeeping of resumable runs (a stub stands in
+    for the simulation of a run)."""
+    import assemblyopt.execute.run as ex
+
+    (tmp_path / "plan.json").write_text(json.dumps({"assembly": {"name": "stub"}}))
+    ran: list[int] = []
+
+    def fake_run(out, config, run, record_path=None, log=None):
+        ran.append(run)
+        step = {
+            "step": 1,
+            "part": "p",
+            "mode": "open-loop",
+            "without_intervention": run % 2 == 0,
+            "placed": True,
+            "tries": [{"outcome": "success" if run % 2 == 0 else "failure"}],
+            "unnoticed_failure": False,
+        }
+        return {"run": run, "steps": [step], "wall_s": 0.5, "simulated_s": 1.0 + config.seed}
+
+    monkeypatch.setattr(ex, "run_once", fake_run)
+    kept = tmp_path / "runs"
+    first = ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=2), keep_runs=kept)
+    assert ran == [0, 1] and len(list(kept.iterdir())) == 2
+    again = ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=2), keep_runs=kept)
+    assert ran == [0, 1] and again["runs"] == first["runs"]  # nothing run again
+    more = ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=3), keep_runs=kept)
+    assert ran == [0, 1, 2] and more["runs"][:2] == first["runs"]
+    assert [r["run"] for r in more["runs"]] == [0, 1, 2]
+    assert more["summary"]["steps_without_intervention"] == round(2 / 3, 4)
+    ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=2, seed=1), keep_runs=kept)
+    assert ran == [0, 1, 2, 0, 1]  # other settings: other runs
+    (tmp_path / "plan.json").write_text(json.dumps({"assembly": {"name": "changed"}}))
+    ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=1), keep_runs=kept)
+    assert ran[-1:] == [0] and len(ran) == 6  # another plan: run again
+    ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=1), keep_runs=kept, record_path="x")
+    assert len(ran) == 7  # a recorded run 0 is always run

@@ -65,6 +65,7 @@ from assemblyopt.formulations.insertion import (
 )
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
 from assemblyopt.io import write_json_atomic, write_text_atomic
+from assemblyopt.pipeline.cache import file_digest, inputs_key
 from assemblyopt.plan import PlanFolder
 from assemblyopt.sim.reference import PlanReference, plan_reference
 from assemblyopt.sim.run import (
@@ -550,6 +551,12 @@ class SimBackend(MujocoBackend):
         return img
 
 
+def _policy_path(folder: Path, config: ExecuteConfig) -> Path:
+    """The policy file of the ``policy`` controller (default OUT/policies/path_residual.pt)."""
+    default = folder / "policies" / "path_residual.pt"
+    return Path(config.policy_path) if config.policy_path else default
+
+
 def _load_policy(folder: Path, config: ExecuteConfig) -> Any:
     if config.controller != "policy":
         return None
@@ -563,10 +570,7 @@ def _load_policy(folder: Path, config: ExecuteConfig) -> Any:
     import torch
 
     torch.set_num_threads(1)  # a small network, one action at a time: one thread
-    path = (
-        Path(config.policy_path) if config.policy_path else folder / "policies" / "path_residual.pt"
-    )
-    return InsertionPolicy.load(path)
+    return InsertionPolicy.load(_policy_path(folder, config))
 
 
 def simulated_workcell(
@@ -750,36 +754,66 @@ def summarise_runs(runs: list[dict[str, Any]], max_tries: int = 3) -> dict[str, 
     }
 
 
+def _runs_key(out: Path, config: ExecuteConfig) -> str:
+    """What a run's outcome depends on: the settings (but the run count and the
+    processes), the plan and the policy file."""
+    settings = {k: v for k, v in _config_json(config).items() if k != "runs"}
+    policy = file_digest(_policy_path(out, config)) if config.controller == "policy" else ""
+    return inputs_key(
+        {"settings": settings, "plan": file_digest(out / "plan.json"), "policy": policy}
+    )
+
+
 def execute_plan(
     out: Path | str,
     config: ExecuteConfig,
     record_path: Path | str | None = None,
     log: Callable[[str], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    keep_runs: Path | str | None = None,
 ) -> dict[str, Any]:
     """``config.runs`` randomised runs of the plan in ``out`` in simulation (run 0 here,
     logged and recorded if asked; the others over ``config.jobs`` processes); the
-    ``execution.json`` record (deterministic for a seed: wall times kept apart)."""
+    ``execution.json`` record (deterministic for a seed: wall times kept apart).
+
+    ``keep_runs``: a folder where every finished run's record is kept, under a key of the
+    settings, the plan and the policy file; a later call with the same ones takes the
+    runs it finds there instead of running them again (a run is the same whatever else
+    is asked for: runs 0 … 19 of 100 are those of 20), so many runs can be done a
+    piece at a time. Run 0 is always run when it is recorded (``record_path``). The code
+    is not part of the key: empty the folder after changing the simulation."""
     out = Path(out)
     _load_policy(out, config)  # a missing policy fails now, not in a worker
-    runs = [run_once(out, config, 0, record_path, log)]
-    if progress is not None:
-        progress(1, config.runs)
-    rest = [(str(out), config, r) for r in range(1, config.runs)]
+    kept = Path(keep_runs) if keep_runs is not None else None
+    key = _runs_key(out, config) if kept is not None else ""
+    by_run: dict[int, dict[str, Any]] = {}
+    if kept is not None:
+        for r in range(1 if record_path is not None else 0, config.runs):
+            path = kept / f"{key}_{r}.json"
+            if path.is_file():
+                by_run[r] = json.loads(path.read_text())
+
+    def done(r: int, record: dict[str, Any]) -> None:
+        by_run[r] = record
+        if kept is not None:
+            write_json_atomic(kept / f"{key}_{r}.json", record)
+        if progress is not None:
+            progress(len(by_run), config.runs)
+
+    if 0 not in by_run:
+        done(0, run_once(out, config, 0, record_path, log))
+    rest = [(str(out), config, r) for r in range(1, config.runs) if r not in by_run]
     if rest and config.jobs > 1:
         # spawned, not forked: a forked child of a process that has run torch hangs in
         # torch's thread pool
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=config.jobs, mp_context=ctx) as pool:
-            for r in pool.map(_run_args, rest):
-                runs.append(r)
-                if progress is not None:
-                    progress(len(runs), config.runs)
+            for a, record in zip(rest, pool.map(_run_args, rest), strict=True):
+                done(a[2], record)
     else:
         for a in rest:
-            runs.append(_run_args(a))
-            if progress is not None:
-                progress(len(runs), config.runs)
+            done(a[2], _run_args(a))
+    runs = [dict(by_run[r]) for r in range(config.runs)]
     walls = [r.pop("wall_s") for r in runs]
     sim_s = [r["simulated_s"] for r in runs]
     return {
