@@ -58,6 +58,7 @@ from assemblyopt.sim.scene import (
     add_coal_geom,
     add_servo,
     add_table_boxes,
+    set_contact_parameters,
 )
 
 _FIXED, _HAND = 1, 2
@@ -142,11 +143,6 @@ def build_insertion_scene(
     opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     opt.impratio = ph.impratio
     opt.iterations = 50
-    opt.enableflags |= mujoco.mjtEnableBit.mjENBL_OVERRIDE
-    # contacts as soft as the policy step allows (time constant ≥ 2 physics steps)
-    opt.o_solref = [max(ph.contact_solref[0], 2.0 * cfg.timestep_s), 1.0]
-    opt.o_solimp = list(ph.contact_solimp)
-    opt.o_margin = 0.0
     add_table_boxes(spec, table_boxes, _FIXED, ph.friction_table)
     for p in task.assembled:
         T = task.T_world_goal[p]
@@ -192,6 +188,9 @@ def build_insertion_scene(
     for name, (kp, kd) in zip(names, gains, strict=True):
         add_servo(spec, name, name, kp, kd, cfg.force_limit)
     model = spec.compile()
+    # contacts as soft as the policy step allows (time constant ≥ 2 physics steps)
+    solref = (max(ph.contact_solref[0], 2.0 * cfg.timestep_s), 1.0)
+    set_contact_parameters(model, solref, ph.contact_solimp)
     # the hand touches the fixed things only
     return InsertionScene(
         task=task,

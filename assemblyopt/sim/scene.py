@@ -28,6 +28,7 @@ self-collision free and the validator checks it) nor the table it stands on.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import mujoco
@@ -266,6 +267,21 @@ def add_coal_geom(
         geom.size = [geo.radius, geo.halfLength, 0]  # type: ignore[attr-defined]
     geom.pos, geom.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
     return geom
+
+
+def set_contact_parameters(
+    model: mujoco.MjModel, solref: Sequence[float], solimp: Sequence[float]
+) -> None:
+    """Give every geom of a compiled model the scene's contact softness and no margin.
+    MuJoCo mixes two geoms' equal values into the same, so every contact gets these,
+    while its friction stays the larger of the two geoms' own (part 0.5, table 0.3,
+    fingers 1.0, and a trial's friction scale). MuJoCo's global override
+    (``mjENBL_OVERRIDE``) would set every contact's friction to ``opt.o_friction``
+    (1.0) as well, and mujoco-warp does not take it."""
+    model.geom_solref[:] = solref
+    model.geom_solimp[:] = solimp
+    model.geom_margin[:] = 0.0
+    model.geom_gap[:] = 0.0
 
 
 def _set_group(geom: mujoco.MjsGeom, bit: int, friction: float, condim: int = 3) -> None:
@@ -582,10 +598,6 @@ def build_scene(
     opt.noslip_iterations = cfg.noslip_iterations
     if cfg.sleep:
         opt.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
-    opt.enableflags |= mujoco.mjtEnableBit.mjENBL_OVERRIDE
-    opt.o_solref = list(cfg.contact_solref)
-    opt.o_solimp = list(cfg.contact_solimp)
-    opt.o_margin = 0.0
     spec.nconmax = 2000
     spec.njmax = 6000
     if cameras:
@@ -641,6 +653,7 @@ def build_scene(
         part_geoms[pid] = names
 
     model = spec.compile()
+    set_contact_parameters(model, cfg.contact_solref, cfg.contact_solimp)
 
     def gid(name: str) -> int:
         return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
