@@ -14,7 +14,7 @@ setup: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev,learn,cluster]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev,learn,cluster,warp]'
 	touch $(STAMP)
 
 # The main job on a bundled assembly: every stage, the motions, the validator, a summary.
@@ -52,7 +52,7 @@ lint: setup
 # Re-resolve the lock file in a throw-away venv (needs network; not used by demo/test).
 lock:
 	rm -rf /tmp/assemblyopt-lock && $(PYTHON) -m venv /tmp/assemblyopt-lock
-	/tmp/assemblyopt-lock/bin/pip install --quiet -e '.[dev,learn,cluster]'
+	/tmp/assemblyopt-lock/bin/pip install --quiet -e '.[dev,learn,cluster,warp]'
 	/tmp/assemblyopt-lock/bin/pip freeze --exclude-editable > constraints.txt.new
 	@echo "review constraints.txt.new, then move it over constraints.txt"
 

@@ -579,7 +579,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from assemblyopt.sim.insertion import InsertionEnvConfig
 
     env = InsertionEnvConfig(
-        frame=args.frame, action=args.action, goal_offset=GoalOffset(args.noise / 1e3)
+        frame=args.frame,
+        action=args.action,
+        goal_offset=GoalOffset(args.noise / 1e3),
+        backend=args.physics,
     )
     config = TrainConfig(
         steps=args.steps, seed=args.seed, n_envs=args.envs, threads=args.jobs, env=env
@@ -811,6 +814,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=3.0, help="true goal offset, ±mm per axis")
     p.add_argument("--eval", type=int, default=256, help="randomised insertions to evaluate")
     p.add_argument("--jobs", type=int, default=1, help="threads stepping the physics")
+    p.add_argument(
+        "--physics",
+        choices=("mujoco", "warp"),
+        default="mujoco",
+        help="MuJoCo on the CPU (default), or mujoco-warp (a GPU if there is one; the warp extra)",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(

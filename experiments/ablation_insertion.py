@@ -37,7 +37,7 @@ from common import RESULTS, markdown_table, source_of, write_results
 from assemblyopt.formulations.insertion import POLICY_ACTIONS, GoalOffset
 from assemblyopt.io import write_json_atomic
 from assemblyopt.pipeline.run import run_plan
-from assemblyopt.sim.insertion import InsertionBatch, InsertionEnvConfig, insertion_scenes
+from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_batch, insertion_scenes
 from assemblyopt.sim.learn import (
     InsertionPolicy,
     TrainConfig,
@@ -63,7 +63,7 @@ METHOD_TABLE_2 = {
 def env_speed(plan_dir: Path, env: InsertionEnvConfig, threads: int) -> float:
     """Environment steps per second: 64 environments, zero actions, one episode."""
     scenes = insertion_scenes(plan_dir, env)
-    batch = InsertionBatch(scenes, 64, env, seed=0, threads=threads)
+    batch = insertion_batch(scenes, 64, env, seed=0, threads=threads)
     batch.reset()
     start = time.perf_counter()
     for _ in range(env.episode_steps):

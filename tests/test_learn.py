@@ -156,6 +156,44 @@ def test_exact_insertions_succeed_open_loop_and_offsets_make_them_fail(scenes):
     assert max(pegs) < 0.5, off  # ±3 mm offsets: open loop jams on the 0.2 mm clearance
 
 
+def test_the_warp_backend_steps_the_same_insertions(scenes, monkeypatch):
+    """mujoco-warp (here on warp's CPU device) against MuJoCo's C: the exact insertions
+    tracked open loop, the same TCP to 10 µm at every policy step, through the contact of
+    the pegs in their bores (contact that jams and slides diverges in time: float32 and
+    another solver); an environment left out of ``active`` keeps its state on both."""
+    import sys
+    from dataclasses import replace
+
+    from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_batch
+
+    with pytest.raises(ConfigError, match=r"unknown physics backend 'gpu'.*mujoco, warp"):
+        InsertionEnvConfig(backend="gpu")
+    pytest.importorskip("mujoco_warp", reason="the warp extra is not installed")
+    cpu = InsertionEnvConfig(goal_offset=GoalOffset(0.0))
+    n = len(scenes)
+    batches = [
+        insertion_batch(scenes, n, cfg, 3, auto_reset=False)
+        for cfg in (cpu, replace(cpu, backend="warp"))
+    ]
+    for b in batches:
+        b.reset()
+    active = np.ones(n, bool)
+    success = np.zeros((2, n), bool)
+    a = np.zeros((n, 3))
+    for k in range(30):
+        active[0] = not 3 <= k < 8  # environment 0 sits out five steps
+        before = [b.tcp[0].copy() for b in batches]
+        for j, b in enumerate(batches):
+            success[j] |= b.step(a, active)[4]
+        assert np.abs(batches[0].tcp - batches[1].tcp).max() < 1e-5, k
+        if not active[0]:
+            assert all(np.array_equal(b.tcp[0], p) for b, p in zip(batches, before, strict=True))
+    assert success[0].all() and np.array_equal(success[0], success[1])
+    monkeypatch.setitem(sys.modules, "mujoco_warp", None)
+    with pytest.raises(ConfigError, match=r"needs mujoco-warp.*warp"):
+        insertion_batch(scenes, 1, replace(cpu, backend="warp"))
+
+
 def test_gymnasium_api(scenes):
     from gymnasium.utils.env_checker import check_env
 

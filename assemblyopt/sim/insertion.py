@@ -62,6 +62,8 @@ from assemblyopt.sim.scene import (
 )
 
 _FIXED, _HAND = 1, 2
+#: physics backends of the training environment (:attr:`InsertionEnvConfig.backend`)
+BACKENDS: tuple[str, ...] = ("mujoco", "warp")
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,9 @@ class InsertionEnvConfig:
     observation_scale: float = 100.0
     #: the reward handed to the learner is the method's reward times this
     reward_scale: float = 0.01
+    #: what steps the physics (:data:`BACKENDS`): MuJoCo's C on the CPU, or mujoco-warp
+    #: (a GPU where there is one; the ``warp`` extra)
+    backend: str = "mujoco"
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
     @property
@@ -110,6 +115,10 @@ class InsertionEnvConfig:
             )
         if self.frame not in FRAMES:
             raise ConfigError(f"unknown frame {self.frame!r}.", f"Use one of {', '.join(FRAMES)}.")
+        if self.backend not in BACKENDS:
+            raise ConfigError(
+                f"unknown physics backend {self.backend!r}.", f"Use one of {', '.join(BACKENDS)}."
+            )
 
 
 @dataclass
@@ -262,7 +271,10 @@ class InsertionBatch:
         return out
 
     def _read_tcp(self, i: int) -> None:
-        self.tcp[i] = self.data[i].xpos[self.scenes[self.scene_of[i]].hand_body]
+        # the hand sits at the goal TCP at qpos = 0 and its slides run along the world
+        # axes (the hinges turn about its origin): its position is the goal + the slides,
+        # as of the state now (``xpos`` after mj_step is of the state one step before)
+        self.tcp[i] = self.scenes[self.scene_of[i]].tcp_goal_m + self.data[i].qpos[:3]
 
     def _reset_env(self, i: int) -> None:
         scene = self.scenes[self.scene_of[i]]
@@ -358,6 +370,125 @@ class InsertionBatch:
             self._pool.shutdown()
 
 
+def _mujoco_warp() -> Any:
+    """mujoco-warp and warp, or a typed error saying how to install them."""
+    try:
+        import mujoco_warp
+        import warp
+    except ImportError as err:
+        raise ConfigError(
+            f"the warp physics backend needs mujoco-warp ({err.name} is missing).",
+            "pip install 'assemblyopt[warp]', or use the default backend 'mujoco'.",
+        ) from err
+    warp.config.quiet = True
+    warp.init()
+    return mujoco_warp
+
+
+class WarpInsertionBatch(InsertionBatch):
+    """:class:`InsertionBatch` stepped by mujoco-warp (MJWarp): the environments of each
+    scene are one batch of worlds on a warp device (``device``: a GPU where there is one,
+    so that thousands of environments step together; warp's CPU device otherwise, where
+    it runs but far slower than MuJoCo's C, useful to check the path). The MjData of
+    each environment stays on the host as its mirror (resets, targets, the TCP read from
+    the slides); the device holds the state that is stepped. Environments left out of
+    ``active`` are stepped with their world and put back, so they keep their state."""
+
+    def __init__(
+        self,
+        scenes: list[InsertionScene],
+        n_envs: int,
+        config: InsertionEnvConfig,
+        seed: int = 0,
+        threads: int = 1,
+        auto_reset: bool = True,
+        device: str | None = None,
+    ):
+        self._mjw = _mujoco_warp()
+        import warp as wp
+
+        self._wp = wp
+        self.device = device or str(wp.get_preferred_device())
+        super().__init__(scenes, n_envs, config, seed, 1, auto_reset)
+        self._stale = np.ones(self.n, bool)  # host state not yet on the device
+        #: per scene: its environments (in world order), model and data on the device
+        self._worlds = [np.nonzero(self.scene_of == s)[0] for s in range(len(scenes))]
+        self._world_of = np.zeros(self.n, np.int64)
+        self._models, self._datas = [], []
+        with wp.ScopedDevice(self.device):
+            for s, envs in enumerate(self._worlds):
+                self._world_of[envs] = np.arange(len(envs))
+                m = scenes[s].model
+                self._models.append(self._mjw.put_model(m))
+                self._datas.append(
+                    self._mjw.make_data(m, nworld=max(len(envs), 1), nconmax=512, njmax=2048)
+                )
+
+    def _reset_env(self, i: int) -> None:
+        super()._reset_env(i)
+        self._stale[i] = True
+
+    def _push(self, s: int, envs: NDArray) -> None:
+        """The host state of environments ``envs`` of scene ``s`` onto the device."""
+        wp, d = self._wp, self._datas[s]
+        w = self._world_of[envs]
+        mask = np.zeros(d.nworld, bool)
+        mask[w] = True
+        self._mjw.reset_data(self._models[s], d, reset=wp.array(mask, dtype=bool))
+        for name in ("qpos", "qvel", "ctrl"):
+            arr = getattr(d, name).numpy()
+            arr[w] = np.stack([getattr(self.data[i], name) for i in envs])
+            getattr(d, name).assign(arr)
+        self._stale[envs] = False
+
+    def _physics(self, idx: NDArray) -> None:
+        wp = self._wp
+        with wp.ScopedDevice(self.device):
+            for s, envs in enumerate(self._worlds):
+                moving = envs[np.isin(envs, idx)]
+                if not moving.size:
+                    continue
+                stale = envs[self._stale[envs]]
+                if stale.size:
+                    self._push(s, stale)
+                d = self._datas[s]
+                keep = envs[~np.isin(envs, idx)]
+                saved = (
+                    {f: getattr(d, f).numpy().copy() for f in ("qpos", "qvel", "qacc_warmstart")}
+                    if keep.size
+                    else {}
+                )
+                ctrl = d.ctrl.numpy()
+                ctrl[self._world_of[envs]] = np.stack([self.data[i].ctrl for i in envs])
+                d.ctrl.assign(ctrl)
+                for _ in range(self.config.substeps):
+                    self._mjw.step(self._models[s], d)
+                qpos, qvel = d.qpos.numpy(), d.qvel.numpy()
+                for i in moving:
+                    self.data[i].qpos[:] = qpos[self._world_of[i]]
+                    self.data[i].qvel[:] = qvel[self._world_of[i]]
+                if keep.size:
+                    for f, before in saved.items():
+                        now = getattr(d, f).numpy()
+                        now[self._world_of[keep]] = before[self._world_of[keep]]
+                        getattr(d, f).assign(now)
+
+
+def insertion_batch(
+    scenes: list[InsertionScene],
+    n_envs: int,
+    config: InsertionEnvConfig,
+    seed: int = 0,
+    threads: int = 1,
+    auto_reset: bool = True,
+) -> InsertionBatch:
+    """The batch of ``config.backend``: :class:`InsertionBatch` (MuJoCo) or
+    :class:`WarpInsertionBatch` (mujoco-warp)."""
+    if config.backend == "warp":
+        return WarpInsertionBatch(scenes, n_envs, config, seed, threads, auto_reset)
+    return InsertionBatch(scenes, n_envs, config, seed, threads, auto_reset)
+
+
 def observation_space() -> gym.spaces.Box:
     """The critic's 6 numbers (the actor's 3 first), scaled: a TCP 3 cm from its goal in
     the scaled frame reads 3; the bounds are far beyond anything an episode reaches."""
@@ -372,7 +503,7 @@ class InsertionEnv(gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(self, scenes: list[InsertionScene], config: InsertionEnvConfig, seed: int = 0):
-        self.batch = InsertionBatch(scenes, 1, config, seed)
+        self.batch = insertion_batch(scenes, 1, config, seed)
         self.observation_space = observation_space()
         self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
 

@@ -43,6 +43,7 @@ from assemblyopt.sim.insertion import (
     InsertionBatch,
     InsertionEnvConfig,
     InsertionScene,
+    insertion_batch,
     insertion_scenes,
     observation_space,
 )
@@ -293,7 +294,7 @@ def train_specialist(
     """Train one specialist on every scene (the steps of one assembly)."""
     torch.manual_seed(config.seed)
     torch.set_num_threads(1)  # small networks: one thread is fastest and deterministic
-    batch = InsertionBatch(scenes, config.n_envs, config.env, config.seed, config.threads)
+    batch = insertion_batch(scenes, config.n_envs, config.env, config.seed, config.threads)
     venv = InsertionVecEnv(batch)
     venv.seed(config.seed)
     p = config.ppo
@@ -352,7 +353,7 @@ def evaluate_insertions(
     check_policy_actions(actions)
     draws = np.random.default_rng([seed, 1]) if actions == "sample" else None
     n = max(episodes, len(scenes))
-    batch = InsertionBatch(scenes, n, env, seed, threads, auto_reset=False)
+    batch = insertion_batch(scenes, n, env, seed, threads, auto_reset=False)
     actor, _ = batch.reset()
     success = np.zeros(n, bool)
     after: list[NDArray] = []
