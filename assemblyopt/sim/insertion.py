@@ -18,8 +18,10 @@ offset, observed at the nominal value", without recompiling anything per episode
 
 :class:`InsertionBatch` steps ``n`` environments (round-robin over the tasks) at the
 policy rate (30 Hz; each policy step is ``substeps`` physics steps done in C by
-``mj_step(..., nstep)``, threads over the environments since MuJoCo releases the GIL).
-:class:`InsertionEnv` is one of them behind the gymnasium API.
+``mj_step(..., nstep)``, threads over the environments since MuJoCo releases the GIL);
+:class:`WarpInsertionBatch` steps them on mujoco-warp instead (``backend="warp"``;
+:func:`insertion_batch` picks the class). :class:`InsertionEnv` is one of them behind the
+gymnasium API.
 """
 
 from __future__ import annotations
@@ -127,7 +129,6 @@ class InsertionScene:
 
     task: InsertionTask
     model: mujoco.MjModel
-    hand_body: int
     #: world position of the TCP at qpos = 0 (the true goal)
     tcp_goal_m: NDArray[np.float64]
 
@@ -204,7 +205,6 @@ def build_insertion_scene(
     return InsertionScene(
         task=task,
         model=model,
-        hand_body=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "hand"),
         tcp_goal_m=T_goal[:3, 3].copy(),
     )
 
