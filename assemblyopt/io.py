@@ -5,6 +5,8 @@ A crash or a raised error never leaves a partial file under the final name.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import os
 import tempfile
@@ -64,3 +66,23 @@ def dumps_json(data: Any) -> str:
 def write_json_atomic(path: str | Path, data: Any) -> Path:
     """Serialise ``data`` first (so a bad value raises before anything is written)."""
     return write_text_atomic(path, dumps_json(data))
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of a file's bytes, 16 hex digits."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def inputs_key(inputs: Any) -> str:
+    """Digest of a JSON-able description of inputs (dataclasses as their fields)."""
+    text = json.dumps(as_json(inputs), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def as_json(value: Any) -> Any:
+    """Dataclasses (nested too) as dicts of their fields; everything else as it is."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if isinstance(value, dict):
+        return {k: as_json(v) for k, v in value.items()}
+    return value

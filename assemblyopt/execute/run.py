@@ -64,8 +64,7 @@ from assemblyopt.formulations.insertion import (
     insertion_tasks,
 )
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
-from assemblyopt.io import write_json_atomic, write_text_atomic
-from assemblyopt.pipeline.cache import file_digest, inputs_key
+from assemblyopt.io import file_digest, inputs_key, write_json_atomic, write_text_atomic
 from assemblyopt.plan import PlanFolder
 from assemblyopt.sim.reference import PlanReference, plan_reference
 from assemblyopt.sim.run import (

@@ -8,34 +8,13 @@ outputs of another build are planned again).
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from assemblyopt.io import write_json_atomic
-
-
-def file_digest(path: Path) -> str:
-    """sha256 of a file's bytes, 16 hex digits."""
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-
-
-def inputs_key(inputs: Any) -> str:
-    """Digest of a JSON-able description of inputs (dataclasses as their fields)."""
-    text = json.dumps(as_json(inputs), sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def as_json(value: Any) -> Any:
-    """Dataclasses (nested too) as dicts of their fields; everything else as it is."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return dataclasses.asdict(value)
-    if isinstance(value, dict):
-        return {k: as_json(v) for k, v in value.items()}
-    return value
+from assemblyopt.io import file_digest, write_json_atomic
 
 
 def code_digest() -> str:

@@ -20,8 +20,8 @@ from assemblyopt import __version__
 from assemblyopt.assembly import Assembly, load_assembly
 from assemblyopt.errors import AssemblyOptError, DisassemblyError
 from assemblyopt.formulations.sequence import InfeasibleSequence
-from assemblyopt.io import write_bytes_atomic, write_json_atomic
-from assemblyopt.pipeline.cache import StageCache, code_digest, file_digest, inputs_key
+from assemblyopt.io import file_digest, inputs_key, write_bytes_atomic, write_json_atomic
+from assemblyopt.pipeline.cache import StageCache, code_digest
 from assemblyopt.pipeline.records import assembly_record
 from assemblyopt.pipeline.stages import (
     PlanConfig,
