@@ -49,11 +49,16 @@ class Solver(ABC):
                 reasons += [r for t in terms if (r := self.refusal(kind, t, needs)) is not None]
         return reasons + self.unsupported_structure(problem)
 
-    def solve(self, problem: Problem, **options: Any) -> Result:
+    def refused(self, problem: Problem) -> Result | None:
+        """The ``UNSUPPORTED`` result for a problem this solver cannot take (None: it can)."""
         reasons = self.unsupported(problem)
         if reasons:
             return Result(Status.UNSUPPORTED, self.id, message="; ".join(reasons))
-        return self._solve(problem, **options)
+        return None
+
+    def solve(self, problem: Problem, **options: Any) -> Result:
+        refused = self.refused(problem)
+        return refused if refused is not None else self._solve(problem, **options)
 
     @abstractmethod
     def _solve(self, problem: Problem, **options: Any) -> Result:

@@ -39,7 +39,7 @@ from assemblyopt.solvers.grasp_sampling import (
     sample_grasps,
     sample_until,
 )
-from assemblyopt.solvers.ik import PinocchioIK
+from assemblyopt.solvers.ik import IKTask, PinocchioIK, PoseRequest, run_batched
 from assemblyopt.workcell import Workcell
 
 
@@ -132,7 +132,7 @@ class GraspPlanner:
         apertures: Sequence[float],
         initial_guesses: Sequence[NDArray] | None,
         q_prev: NDArray | None = None,
-    ) -> tuple[NDArray | None, str, set[str]]:
+    ) -> IKTask[tuple[NDArray | None, str, set[str]]]:
         """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits)."""
         T_tcp = T_world_part @ grasp.T_part_tcp
         hard_g = self._group(hard)
@@ -145,15 +145,9 @@ class GraspPlanner:
             ):
                 return None, "gripper hits a preceding part", set()
         if q_prev is None:
-            res = self.ik.solve_pose(robot, T_tcp, initial_guesses=initial_guesses)
+            res = yield PoseRequest(robot, T_tcp, initial_guesses)
         else:
-            res = self.ik.solve_pose(
-                robot,
-                T_tcp,
-                initial_guesses=[q_prev],
-                q_prev=q_prev,
-                max_step=self.config.max_joint_step_rad,
-            )
+            res = yield PoseRequest(robot, T_tcp, [q_prev], q_prev, self.config.max_joint_step_rad)
         if not res.success:
             return None, "ik", set()
         q = res.solution
@@ -209,7 +203,7 @@ class GraspPlanner:
         hard: Sequence[str],
         soft: Sequence[str],
         strict: bool,
-    ) -> tuple[NDArray | None, str, set[str]]:
+    ) -> IKTask[tuple[NDArray | None, str, set[str]]]:
         """Back ``retract_m`` along the TCP axis from ``q0`` in 5 IK steps with continuity.
 
         Every step is checked against the gripped part (no buffer) and the ``hard`` parts;
@@ -223,9 +217,7 @@ class GraspPlanner:
         soft_hits: set[str] = set()
         for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
             T = T_world_tcp @ make_pose(translation=(0.0, 0.0, -d))
-            res = self.ik.solve_pose(
-                robot, T, initial_guesses=[q], q_prev=q, max_step=c.max_joint_step_rad
-            )
+            res = yield PoseRequest(robot, T, [q], q, c.max_joint_step_rad)
             if not res.success:
                 return None, "ik", set()
             q = res.solution
@@ -312,24 +304,29 @@ class GraspPlanner:
         before = sorted(self.graph.assembled_before(part))
         others = [p for p in self.assembly.part_ids if p != part and p not in before]
         out = PartGrasps(part, list(candidates))
-        for g in candidates:
-            fa = self.assembling(arm_a, g, before, others, out)
-            if fa is not None:
-                out.assembling.append(fa)
-            fh = self.holding(arm_h, g, before, others, out)
-            if fh is not None:
-                out.holding.append(fh)
-        out.seconds = time.perf_counter() - t0
-        return out
+
+        def check(g: Grasp) -> IKTask[PartGrasps]:
+            own = PartGrasps(part, [g])  # this candidate's verdicts and rejections
+            fa = yield from self.assembling(arm_a, g, before, others, own)
+            own.assembling += [fa] if fa is not None else []
+            fh = yield from self.holding(arm_h, g, before, others, own)
+            own.holding += [fh] if fh is not None else []
+            return own
+
+        # every candidate checked on its own; their IK queries answered in batches
+        verdicts = run_batched(self.ik, [check(g) for g in candidates])
+        merged = merge_checked(out, verdicts)
+        merged.seconds = time.perf_counter() - t0
+        return merged
 
     def assembling(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
-    ) -> FeasibleGrasp | None:
+    ) -> IKTask[FeasibleGrasp | None]:
         if self.graph.paths[g.part].screw is not None:
-            return self.screwing(robot, g, before, others, out)
+            return (yield from self.screwing(robot, g, before, others, out))
         ap_grasp, ap_release = self.apertures(g)
         path = self.dense_path(g.part)
-        q, why, soft = self.check_pose(
+        q, why, soft = yield from self.check_pose(
             robot, g, path[0], before, others, [ap_grasp, ap_release], None
         )
         if q is None:
@@ -337,7 +334,7 @@ class GraspPlanner:
             return None
         qs = [q]
         for T in path[1:]:
-            q, why, hits = self.check_pose(
+            q, why, hits = yield from self.check_pose(
                 robot, g, T, before, others, [ap_grasp], None, q_prev=qs[-1]
             )
             if q is None:
@@ -346,7 +343,7 @@ class GraspPlanner:
             soft |= hits
             qs.append(q)
         # release at the goal, then retract along the approach
-        q_r, why, _ = self._back_off(
+        q_r, why, _ = yield from self._back_off(
             robot, qs[0], path[0] @ g.T_part_tcp, ap_release, g.part, path[0], before, [], False
         )
         if q_r is None:
@@ -358,7 +355,7 @@ class GraspPlanner:
 
     def screwing(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
-    ) -> FeasibleGrasp | None:
+    ) -> IKTask[FeasibleGrasp | None]:
         """Alg. 3 for a part that screws in: the arm turns it along the reversed screw,
         regrasping when its last joint runs out of range.
 
@@ -406,7 +403,9 @@ class GraspPlanner:
         n = int(np.ceil(max(theta_end / c.path_step_rad, travel / c.path_step_m))) + 1
         thetas = np.linspace(0.0, theta_end, n)
         poses = T_asm @ screw_poses(screw.point_m, screw.direction, screw.pitch_m, thetas)
-        q_free, why, soft = self.check_pose(robot, g, poses[-1], before, others, [ap_grasp], None)
+        q_free, why, soft = yield from self.check_pose(
+            robot, g, poses[-1], before, others, [ap_grasp], None
+        )
         if q_free is None:
             out.reject("assemble", f"screw free end: {why}")
             return None
@@ -423,9 +422,7 @@ class GraspPlanner:
         line = [q_free]
         for th, T_part in zip(at[1:], tcp[1:], strict=True):
             T = T_part @ g.T_part_tcp @ make_pose(rot_z(th - theta_end))
-            res = self.ik.solve_pose(
-                robot, T, initial_guesses=[line[-1]], q_prev=line[-1], max_step=c.max_joint_step_rad
-            )
+            res = yield PoseRequest(robot, T, [line[-1]], line[-1], c.max_joint_step_rad)
             if not res.success:
                 out.reject("assemble", "screw: ik along the axis")
                 return None
@@ -487,7 +484,7 @@ class GraspPlanner:
             out.reject("assemble", f"screw goal: {why}")
             return None
         soft |= hits
-        q_r, why, _ = self._back_off(
+        q_r, why, _ = yield from self._back_off(
             robot, q_goal, robot.fk(q_goal), ap_release, g.part, poses[0], before, [], False
         )
         if q_r is None:
@@ -509,10 +506,10 @@ class GraspPlanner:
 
     def holding(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
-    ) -> FeasibleGrasp | None:
+    ) -> IKTask[FeasibleGrasp | None]:
         ap_grasp, ap_release = self.apertures(g)
         T_goal = self.T_world_asm
-        q, why, soft = self.check_pose(
+        q, why, soft = yield from self.check_pose(
             robot, g, T_goal, before, others, [ap_grasp, ap_release], None
         )
         if q is None:
@@ -520,7 +517,7 @@ class GraspPlanner:
             return None
         # the arm must be able to come in: a straight approach along the TCP axis with the
         # jaw open, its end retract_m back (as the assembling arm's retract)
-        q_a, why, hits = self._back_off(
+        q_a, why, hits = yield from self._back_off(
             robot, q, T_goal @ g.T_part_tcp, ap_release, g.part, T_goal, before, others, True
         )
         if q_a is None:
@@ -633,8 +630,9 @@ def merge_checked(sampled: PartGrasps, pieces: Sequence[PartGrasps]) -> PartGras
     return out
 
 
-#: candidates per checking task: small enough that two workers stay busy to the end
-CHECK_CHUNK = 10
+#: candidates per checking task: small enough that two workers stay busy to the end, large
+#: enough for batched IK (beam, jobs 1: 10.5 s of IK at 10, 7.3 s at 25)
+CHECK_CHUNK = 25
 
 
 def _pair_task(args: tuple[PartGrasps, list[PartGrasps]]) -> dict[str, list[tuple[int, int]]]:

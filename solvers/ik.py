@@ -20,10 +20,10 @@ return a :class:`Result` whose solution is the joint vector.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
@@ -37,6 +37,8 @@ from assemblyopt.geometry import Mat4, interpolate_poses
 from assemblyopt.robots import Robot
 from assemblyopt.solvers.base import Solver
 
+_T = TypeVar("_T")
+
 
 @dataclass
 class _IKSpec:
@@ -49,6 +51,28 @@ class _IKSpec:
     @property
     def robot(self) -> Robot:
         return self.task.robot
+
+
+@dataclass(frozen=True)
+class PoseRequest:
+    """One TCP pose query of :meth:`_IKBase.solve_poses` (the arguments of
+    :meth:`_IKBase.solve_pose`)."""
+
+    robot: Robot
+    T_target: Mat4
+    initial_guesses: Sequence[NDArray] | None = None
+    q_prev: NDArray | None = None
+    max_step: float | None = None
+
+    @property
+    def tracking(self) -> bool:
+        """Along a path: the given guesses alone are tried (see :meth:`_IKBase.solve_pose`)."""
+        return self.q_prev is not None and self.max_step is not None and bool(self.initial_guesses)
+
+    def program(self) -> tuple[Problem, dict[str, Any]]:
+        """The :func:`ik_problem` and the options :meth:`Solver.solve` takes for it."""
+        problem = ik_problem(self.robot, self.T_target, q_prev=self.q_prev, max_step=self.max_step)
+        return problem, {"initial_guesses": self.initial_guesses, "only_given": self.tracking}
 
 
 def _offering(terms: Sequence[Term], capability: Capability) -> list[Any]:
@@ -184,83 +208,216 @@ class _IKBase(Solver):
         initial guesses only: the rest pose and random starts, clipped into the joint-step
         box around ``q_prev``, never reached a target the previous solution did not (0 of
         2,127 tracking solves of beam's grasps) and made each failure 6x dearer."""
-        problem = ik_problem(robot, T_target, q_prev=q_prev, max_step=max_step)
-        tracking = q_prev is not None and max_step is not None and bool(initial_guesses)
-        return self.solve(problem, initial_guesses=initial_guesses, only_given=tracking)
+        request = PoseRequest(robot, T_target, initial_guesses, q_prev, max_step)
+        return self.solve_poses([request])[0]
+
+    def solve_poses(self, requests: Sequence[PoseRequest]) -> list[Result]:
+        """:meth:`solve_pose` for each request, in order (a backend may solve them as one
+        batch; each result is the one its request gets alone)."""
+        return [
+            self.solve(problem, **options)
+            for problem, options in map(PoseRequest.program, requests)
+        ]
 
 
 class _LevenbergMarquardtIK(_IKBase):
     """Box-constrained Levenberg–Marquardt on the stacked residual
-    ``[√w_p (p - p*); √w_o vec(R - R*); √w_q (q - q_ref)]``; subclasses give the residual
-    and its Jacobian."""
+    ``[√w_p (p - p*); √w_o vec(R - R*); √w_q (q - q_ref)]``; subclasses give the residuals
+    and their Jacobians.
+
+    Many programs of one robot frame are solved as one batch (:meth:`solve_poses`): every
+    row iterates on its own (its damping, its stopping test), the arithmetic is row-wise
+    numpy, so a row's result is the one it gets alone, for a fraction of the Python
+    overhead per iteration that one program at a time pays."""
 
     def __init__(self, max_iterations: int = 60, **kw: Any) -> None:
         super().__init__(**kw)
         self.max_iterations = max_iterations
 
-    def residual(self, spec: _IKSpec) -> Callable[[NDArray, float], tuple[NDArray, NDArray]]:
-        """``(q, w_q) -> (r, J)`` for the program's target and weights."""
+    def residuals(
+        self, specs: Sequence[_IKSpec]
+    ) -> Callable[[NDArray, NDArray, NDArray], tuple[NDArray, NDArray]]:
+        """``(rows, Q, w_q) -> (r, J)`` for programs of one robot frame: the residuals
+        (m, 12 + n) and their Jacobians (m, 12 + n, n) of ``specs[rows]`` at the joint
+        vectors ``Q`` (m, n) with posture weights ``w_q`` (m)."""
         raise NotImplementedError
 
+    def _solve(
+        self,
+        problem: Problem,
+        initial_guesses: Sequence[NDArray] | None = None,
+        only_given: bool = False,
+        **_: Any,
+    ) -> Result:
+        spec = _parse(problem)
+        guesses = _initial_guesses(spec, initial_guesses, self.random_starts, self.seed, only_given)
+        return self._solve_specs([spec], [guesses])[0]
+
+    def solve_poses(self, requests: Sequence[PoseRequest]) -> list[Result]:
+        results: list[Result | None] = [None] * len(requests)
+        groups: dict[tuple[int, str], list[tuple[int, _IKSpec, Iterator[NDArray]]]] = {}
+        for i, request in enumerate(requests):
+            # ik_problem's terms are all ones this solver takes: no refusal to look for
+            problem, options = request.program()
+            spec = _parse(problem)
+            guesses = _initial_guesses(
+                spec, request.initial_guesses, self.random_starts, self.seed, options["only_given"]
+            )
+            groups.setdefault((id(spec.robot), spec.task.frame), []).append((i, spec, guesses))
+        for members in groups.values():
+            solved = self._solve_specs([m[1] for m in members], [m[2] for m in members])
+            for (i, _, _), res in zip(members, solved, strict=True):
+                results[i] = res
+        assert all(r is not None for r in results)
+        return results  # type: ignore[return-value]
+
+    def _solve_specs(
+        self, specs: Sequence[_IKSpec], guesses: Sequence[Iterator[NDArray]]
+    ) -> list[Result]:
+        """Each program from its guesses in turn until one reaches the target: the first
+        guesses of all programs as one batch, then the next guesses of those not solved."""
+        t0 = time.perf_counter()
+        m = len(specs)
+        results: list[Result | None] = [None] * m
+        best: list[tuple[float, NDArray] | None] = [None] * m
+        iterations, tried = [0] * m, [0] * m
+        pending = list(range(m))
+        while pending:
+            rows, starts = [], []
+            for i in pending:
+                q0 = next(guesses[i], None)
+                if q0 is None:
+                    q_best = best[i][1]  # type: ignore[index]  (every program has a guess)
+                    results[i] = self._result(
+                        Status.INFEASIBLE, q_best, specs[i], t0, iterations[i], tried[i], None
+                    )
+                else:
+                    rows.append(i)
+                    starts.append(q0)
+            if not rows:
+                break
+            Q, its = self._from_seeds([specs[i] for i in rows], np.array(starts))
+            pending = []
+            for i, q, n_its in zip(rows, Q, its, strict=True):
+                tried[i] += 1
+                iterations[i] += int(n_its)
+                dp, dr = specs[i].task.errors(q)
+                if dp <= self.position_tol_m and dr <= self.orientation_tol_rad:
+                    results[i] = self._result(
+                        Status.OPTIMAL, q, specs[i], t0, iterations[i], tried[i], tried[i] - 1
+                    )
+                    continue
+                score = dp + 0.1 * dr
+                if best[i] is None or score < best[i][0]:  # type: ignore[index]
+                    best[i] = (score, q)
+                pending.append(i)
+        return results  # type: ignore[return-value]
+
     @staticmethod
-    def _step(J: NDArray, r: NDArray, lam: float, q: NDArray, spec: _IKSpec) -> NDArray:
-        """Damped Gauss-Newton step with joints at a bound that would leave it frozen
-        (projected LM), scaled to at most 0.5 rad."""
-        n = len(q)
-        A = J.T @ J
-        A[np.diag_indices(n)] += lam
-        g = J.T @ r
-        step = -np.linalg.solve(A, g)
-        at_lo, at_hi = q <= spec.lower + 1e-12, q >= spec.upper - 1e-12
+    def _steps(
+        J: NDArray, r: NDArray, lam: NDArray, q: NDArray, lo: NDArray, hi: NDArray
+    ) -> NDArray:
+        """Damped Gauss-Newton steps, one per row, with joints at a bound that would leave
+        it frozen (projected LM), each scaled to at most 0.5 rad."""
+        n = q.shape[1]
+        Jt = J.transpose(0, 2, 1)
+        A = Jt @ J
+        diag = np.arange(n)
+        A[:, diag, diag] += lam[:, None]
+        g = (Jt @ r[:, :, None])[:, :, 0]
+        step = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
+        at_lo, at_hi = q <= lo + 1e-12, q >= hi - 1e-12
         out = (at_lo & (step < 0)) | (at_hi & (step > 0))
-        if out.any():
-            free = np.ones(n, bool)
+        todo = np.flatnonzero(out.any(axis=1))
+        if todo.size:
+            free = np.ones((len(todo), n), bool)
+            out = out[todo]
             for _ in range(n):
                 free &= ~out
-                if not free.any():
-                    return np.zeros(n)
-                step = np.zeros(n)
-                step[free] = -np.linalg.solve(A[np.ix_(free, free)], g[free])
-                out = (at_lo & (step < 0)) | (at_hi & (step > 0))
-                if not out.any():
+                stuck = ~free.any(axis=1)
+                step[todo[stuck]] = 0.0
+                todo, out, free = todo[~stuck], out[~stuck], free[~stuck]
+                if not todo.size:
                     break
-        norm = float(np.linalg.norm(step))
-        return step * (0.5 / norm) if norm > 0.5 else step
+                # the free joints' block of A, identity elsewhere: the frozen joints get 0
+                A_f = np.where(free[:, :, None] & free[:, None, :], A[todo], np.eye(n))
+                g_f = np.where(free, g[todo], 0.0)
+                step[todo] = x = -np.linalg.solve(A_f, g_f[:, :, None])[:, :, 0]
+                out = (at_lo[todo] & (x < 0)) | (at_hi[todo] & (x > 0))
+                keep = out.any(axis=1)
+                todo, out, free = todo[keep], out[keep], free[keep]
+                if not todo.size:
+                    break
+        norm = np.sqrt((step * step).sum(axis=1))
+        big = norm > 0.5
+        step[big] *= (0.5 / norm[big])[:, None]
+        return step
 
-    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
-        eval_at = self.residual(spec)
-        wo = spec.task.orientation_weight
-        q = q0.copy()
-        lam = 1e-2
+    def _from_seeds(self, specs: Sequence[_IKSpec], Q0: NDArray) -> tuple[NDArray, NDArray]:
+        """Levenberg–Marquardt from ``Q0[i]`` for ``specs[i]``, all rows at once: (final
+        joint vectors, iterations per row). The working arrays hold the rows still
+        iterating; a row that stops is written out and dropped from them."""
+        m = len(specs)
+        evaluate = self.residuals(specs)
+        Q_out, its_out = Q0.astype(float, copy=True), np.zeros(m, int)
+        live = np.arange(m)  # the rows still iterating, in the working arrays' order
+        Q = Q_out.copy()
+        lo = np.stack([s.lower for s in specs])
+        hi = np.stack([s.upper for s in specs])
+        # the stopping test on squared norms: the orientation residual's norm is
+        # √(2 w_o) times the angle's chord
+        wo = np.array([s.task.orientation_weight for s in specs])
+        ori_tol2 = (0.2 * self.orientation_tol_rad) ** 2 * 2 * wo
+        pos_tol2 = (0.2 * self.position_tol_m) ** 2
+        lam = np.full(m, 1e-2)
         # the posture only regularises (it must not compete with the task): tiny weight,
         # and none at all for the final convergence
-        wq = min(spec.posture_weight, 1e-6)
-        r, J = eval_at(q, wq)
-        cost = float(r @ r)
+        wq = np.array([min(s.posture_weight, 1e-6) for s in specs])
+        r, J = evaluate(live, Q, wq)
+        cost = (r * r).sum(axis=1)
         its = 0
-        while its < self.max_iterations:
+        while live.size and its < self.max_iterations:
             its += 1
-            task = r[:12]
-            if np.linalg.norm(task[:3]) < 0.2 * self.position_tol_m and np.linalg.norm(
-                task[3:12]
-            ) < 0.2 * self.orientation_tol_rad * np.sqrt(2 * wo):
-                break
-            if wq and float(task @ task) < 1e-6:
-                wq = 0.0  # close to the target: converge on the task alone
-                r, J = eval_at(q, wq)
-                cost = float(r @ r)
-            step = self._step(J, r, lam, q, spec)
-            q_try = np.clip(q + step, spec.lower, spec.upper)
-            r_try, J_try = eval_at(q_try, wq)
-            cost_try = float(r_try @ r_try)
-            if cost_try < cost:
-                q, r, J, cost = q_try, r_try, J_try, cost_try
-                lam = max(lam * 0.3, 1e-7)
-            else:
-                lam *= 10.0
-                if lam > 1e8:
+            task = r[:, :12]
+            sq_task = task * task
+            stop = (sq_task[:, :3].sum(axis=1) < pos_tol2) & (sq_task[:, 3:].sum(axis=1) < ori_tol2)
+            if stop.any():  # converged: out with the iteration that found it so
+                Q_out[live[stop]], its_out[live[stop]] = Q[stop], its
+                keep = ~stop
+                live, Q, r, J, cost = live[keep], Q[keep], r[keep], J[keep], cost[keep]
+                lo, hi, ori_tol2, lam, wq = lo[keep], hi[keep], ori_tol2[keep], lam[keep], wq[keep]
+                if not live.size:
                     break
-        return q, its
+                task = r[:, :12]
+            near = (wq > 0) & ((task * task).sum(axis=1) < 1e-6)
+            if near.any():  # close to the target: converge on the task alone
+                wq[near] = 0.0
+                r[near], J[near] = evaluate(live[near], Q[near], wq[near])
+                cost[near] = (r[near] * r[near]).sum(axis=1)
+            step = self._steps(J, r, lam, Q, lo, hi)
+            Q_try = np.clip(Q + step, lo, hi)
+            r_try, J_try = evaluate(live, Q_try, wq)
+            cost_try = (r_try * r_try).sum(axis=1)
+            better = cost_try < cost
+            if better.all():
+                Q, r, J, cost = Q_try, r_try, J_try, cost_try
+                lam = np.maximum(lam * 0.3, 1e-7)
+            elif not better.any():
+                lam = lam * 10.0
+            else:
+                Q = np.where(better[:, None], Q_try, Q)
+                r = np.where(better[:, None], r_try, r)
+                J = np.where(better[:, None, None], J_try, J)
+                cost = np.where(better, cost_try, cost)
+                lam = np.where(better, np.maximum(lam * 0.3, 1e-7), lam * 10.0)
+            stop = lam > 1e8
+            if stop.any():  # damping exhausted
+                Q_out[live[stop]], its_out[live[stop]] = Q[stop], its
+                keep = ~stop
+                live, Q, r, J, cost = live[keep], Q[keep], r[keep], J[keep], cost[keep]
+                lo, hi, ori_tol2, lam, wq = lo[keep], hi[keep], ori_tol2[keep], lam[keep], wq[keep]
+        Q_out[live], its_out[live] = Q, its
+        return Q_out, its_out
 
 
 class PinocchioIK(_LevenbergMarquardtIK):
@@ -271,33 +428,52 @@ class PinocchioIK(_LevenbergMarquardtIK):
 
     id = "pinocchio-lm"
 
-    def residual(self, spec: _IKSpec) -> Callable[[NDArray, float], tuple[NDArray, NDArray]]:
-        robot = spec.robot
+    def residuals(
+        self, specs: Sequence[_IKSpec]
+    ) -> Callable[[NDArray, NDArray, NDArray], tuple[NDArray, NDArray]]:
+        robot, frame = specs[0].robot, specs[0].task.frame
         model, data = robot.arm_model, robot.arm_model.createData()
-        fid = robot.frame_id(spec.task.frame)
-        T = spec.task.T_target
-        p_t, R_t = T[:3, 3], T[:3, :3]
-        sp, so = 1.0, float(np.sqrt(spec.task.orientation_weight))
-        q_ref, n = spec.q_ref, model.nq
-        S, eye = np.zeros((n, 3, 3)), np.eye(n)
+        fid = robot.frame_id(frame)
+        p_t = np.stack([s.task.T_target[:3, 3] for s in specs])
+        # vec_F(R*): R*ᵀ flattened row by row
+        R_t = np.stack([s.task.T_target[:3, :3].T.reshape(9) for s in specs])
+        so = np.sqrt([s.task.orientation_weight for s in specs])
+        q_ref = np.stack([s.q_ref for s in specs])
+        n = model.nq
+        eye = np.eye(n)
 
-        def eval_at(q: NDArray, wq: float) -> tuple[NDArray, NDArray]:
-            pin.computeJointJacobians(model, data, q)
-            pin.updateFramePlacements(model, data)
-            M = data.oMf[fid]
-            R, p = M.rotation, M.translation
-            Jw = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-            sq = float(np.sqrt(wq))
-            r = np.concatenate([sp * (p - p_t), so * (R - R_t).ravel(order="F"), sq * (q - q_ref)])
-            wx, wy, wz = Jw[3], Jw[4], Jw[5]  # angular velocity columns
-            S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -wz, wy, -wx
-            S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = wz, -wy, wx
+        def evaluate(rows: NDArray, Q: NDArray, wq: NDArray) -> tuple[NDArray, NDArray]:
+            m = len(rows)
+            p, R, Jw = np.empty((m, 3)), np.empty((m, 3, 3)), np.empty((m, 6, n))
+            for k, q in enumerate(Q):
+                pin.computeJointJacobians(model, data, q)
+                pin.updateFramePlacements(model, data)
+                M = data.oMf[fid]
+                R[k], p[k] = M.rotation, M.translation
+                Jw[k] = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+            sq = np.sqrt(wq)
+            so_r = so[rows]
+            vecR = R.transpose(0, 2, 1).reshape(m, 9)
+            r = np.concatenate(
+                [
+                    p - p_t[rows],
+                    so_r[:, None] * (vecR - R_t[rows]),
+                    sq[:, None] * (Q - q_ref[rows]),
+                ],
+                axis=1,
+            )
+            wx, wy, wz = Jw[:, 3], Jw[:, 4], Jw[:, 5]  # angular velocity columns (m, n)
+            S = np.zeros((m, n, 3, 3))
+            S[:, :, 0, 1], S[:, :, 0, 2], S[:, :, 1, 2] = -wz, wy, -wx
+            S[:, :, 1, 0], S[:, :, 2, 0], S[:, :, 2, 1] = wz, -wy, wx
             # d vec_F(R)/dq_i = vec_F([ω_i]× R)
-            dR = (S @ R).transpose(0, 2, 1).reshape(n, 9).T
-            J = np.vstack([sp * Jw[:3], so * dR, sq * eye])
+            dR = (S @ R[:, None]).transpose(0, 1, 3, 2).reshape(m, n, 9).transpose(0, 2, 1)
+            J = np.concatenate(
+                [Jw[:, :3], so_r[:, None, None] * dR, sq[:, None, None] * eye[None]], axis=1
+            )
             return r, J
 
-        return eval_at
+        return evaluate
 
 
 class CasadiIK(_LevenbergMarquardtIK):
@@ -328,16 +504,22 @@ class CasadiIK(_LevenbergMarquardtIK):
             )
         return self._functions[key]
 
-    def residual(self, spec: _IKSpec) -> Callable[[NDArray, float], tuple[NDArray, NDArray]]:
-        f = self.residual_function(spec.robot, spec.task.frame)
-        T = spec.task.T_target
-        wo = spec.task.orientation_weight
+    def residuals(
+        self, specs: Sequence[_IKSpec]
+    ) -> Callable[[NDArray, NDArray, NDArray], tuple[NDArray, NDArray]]:
+        f = self.residual_function(specs[0].robot, specs[0].task.frame)
 
-        def eval_at(q: NDArray, wq: float) -> tuple[NDArray, NDArray]:
-            r, J = f(q, T[:3, 3], T[:3, :3], 1.0, wo, wq, spec.q_ref)
-            return np.asarray(r).ravel(), np.asarray(J)
+        def evaluate(rows: NDArray, Q: NDArray, wq: NDArray) -> tuple[NDArray, NDArray]:
+            rs, Js = [], []
+            for i, q, w in zip(rows, Q, wq, strict=True):
+                spec = specs[i]
+                T = spec.task.T_target
+                r, J = f(q, T[:3, 3], T[:3, :3], 1.0, spec.task.orientation_weight, w, spec.q_ref)
+                rs.append(np.asarray(r).ravel())
+                Js.append(np.asarray(J))
+            return np.array(rs), np.array(Js)
 
-        return eval_at
+        return evaluate
 
 
 class IpoptIK(_IKBase):
@@ -475,6 +657,39 @@ class PlacoIK(_IKBase):
             solver.remove_task(task)
         q = np.array([wrapper.get_joint(n) for n in robot.joint_names])
         return np.clip(q, spec.lower, spec.upper), its
+
+
+#: a computation that asks for IK solutions along the way: it yields
+#: :class:`PoseRequest` s, is sent each one's :class:`Result` and returns its value
+IKTask = Generator[PoseRequest, Result, _T]
+
+
+def run_batched(ik: _IKBase, tasks: Sequence[IKTask[_T]]) -> list[_T]:
+    """Run IK tasks side by side: each round, the requests of every task waiting for one
+    go to :meth:`_IKBase.solve_poses` as one batch (in task order). Each task sees the
+    results it would alone; their return values, in order."""
+    values: list[Any] = [None] * len(tasks)
+    waiting: dict[int, PoseRequest] = {}
+
+    def advance(i: int, answer: Result | None) -> None:
+        try:
+            waiting[i] = tasks[i].send(answer)  # type: ignore[arg-type]
+        except StopIteration as done:
+            values[i] = done.value
+
+    for i in range(len(tasks)):
+        advance(i, None)
+    while waiting:
+        order = sorted(waiting)
+        answers = ik.solve_poses([waiting.pop(i) for i in order])
+        for i, answer in zip(order, answers, strict=True):
+            advance(i, answer)
+    return values
+
+
+def run_now(ik: _IKBase, task: IKTask[_T]) -> _T:
+    """One IK task's value (:func:`run_batched` of one)."""
+    return run_batched(ik, [task])[0]
 
 
 def solve_along(

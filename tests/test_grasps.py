@@ -13,6 +13,7 @@ from assemblyopt.formulations.ik import pose_error
 from assemblyopt.geometry import make_pose
 from assemblyopt.grasp import Grasp
 from assemblyopt.solvers.grasps import GraspConfig, GraspPlanner, plan_grasps, sample_grasps
+from assemblyopt.solvers.ik import run_now
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.workcell import WorkcellSpec, load_workcell
 from tests.conftest import shared_assembly_dir
@@ -61,9 +62,9 @@ def test_grasp_on_a_part_inside_a_preceding_part_is_rejected(peg_setup):
     )
     before = sorted(graph.assembled_before("peg_left"))
     assert {"beam", "post_left"} <= set(before)
-    q, why, _ = planner.check_pose(
-        wc.robot("assemble"), g, wc.T_world_assembly, before, [], [0.0084], None
-    )
+    robot = wc.robot("assemble")
+    check = planner.check_pose(robot, g, wc.T_world_assembly, before, [], [0.0084], None)
+    q, why, _ = run_now(planner.ik, check)
     assert q is None and why == "gripper hits a preceding part"
 
 

@@ -11,6 +11,7 @@ from assemblyopt.solvers.ik import (
     IpoptIK,
     PinocchioIK,
     PlacoIK,
+    PoseRequest,
     solve_along,
 )
 
@@ -183,13 +184,15 @@ def test_pinocchio_residual_equals_casadi_residual(name):
     rng = np.random.default_rng(5)
     T = robot.fk(robot.rest_q + 0.3)
     spec = _parse(ik_problem(robot, T, q_prev=robot.rest_q, max_step=0.4))
-    a, b = CasadiIK().residual(spec), PinocchioIK().residual(spec)
-    for _ in range(5):
-        q = robot.rest_q + rng.normal(0, 0.5, robot.dof)
-        for wq in (0.0, 1e-4):
-            (ra, Ja), (rb, Jb) = a(q, wq), b(q, wq)
-            assert np.allclose(ra, rb, atol=1e-12)
-            assert np.allclose(Ja, Jb, atol=1e-10)
+    a, b = CasadiIK().residuals([spec]), PinocchioIK().residuals([spec])
+    rows = np.zeros(5, int)
+    Q = robot.rest_q + rng.normal(0, 0.5, (5, robot.dof))
+    for wq in (0.0, 1e-4):
+        w = np.full(5, wq)
+        (ra, Ja), (rb, Jb) = a(rows, Q, w), b(rows, Q, w)
+        assert ra.shape == (5, 12 + robot.dof) and Ja.shape == (5, 12 + robot.dof, robot.dof)
+        assert np.allclose(ra, rb, atol=1e-12)
+        assert np.allclose(Ja, Jb, atol=1e-10)
     for _ in range(5):
         q_true = robot.rest_q + rng.normal(0, 0.3, robot.dof)
         seed = q_true + rng.normal(0, 0.03, robot.dof)
@@ -242,3 +245,34 @@ def test_a_step_out_of_reach_is_refined_and_a_jump_still_fails(dual_panda):
     far = T0.copy()
     far[:3, 3] += [0.3, 0.0, 0.0]
     assert solve_along(ik, robot, [far], q_start=q0, max_step_rad=0.05, refine=3) == (None, 0)
+
+
+@pytest.mark.parametrize("solver", [PinocchioIK, CasadiIK])
+def test_a_batch_of_poses_gives_each_request_its_own_result(dual_panda, solver):
+    """solve_poses on a mixed batch (both arms, cold starts, tracking steps, targets out
+    of reach, joints pressed against their limits) returns what each request gets alone:
+    the same verdict, seeds tried and joints."""
+    rng = np.random.default_rng(2)
+    requests = []
+    for role in ("assemble", "hold"):
+        robot = dual_panda.robot(role)
+        lim = JointLimits(robot, 0.0)
+        for k in range(6):
+            q = rng.uniform(lim.lower, lim.upper)
+            if k % 3 == 0:
+                q[[1, 3]] = lim.upper[[1, 3]]  # at the bounds: the projected step
+            T = robot.fk(q)
+            if k == 4:
+                T[:3, 3] += 3.0  # out of reach: every seed is tried
+            requests.append(PoseRequest(robot, T))
+            q_prev = q + rng.normal(0, 0.05, robot.dof)
+            requests.append(PoseRequest(robot, T, [q_prev], q_prev, 0.3))
+    ik = solver(random_starts=2)
+    batch = ik.solve_poses(requests)
+    alone = [ik.solve_poses([r])[0] for r in requests]
+    assert sum(r.success for r in alone) >= 12 and sum(not r.success for r in alone) >= 2
+    for b, a in zip(batch, alone, strict=True):
+        assert b.status is a.status
+        assert b.stats["starts_tried"] == a.stats["starts_tried"]
+        assert b.stats["iterations"] == a.stats["iterations"]
+        assert np.allclose(b.stats["closest_q"], a.stats["closest_q"], atol=1e-12, rtol=0)
