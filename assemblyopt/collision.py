@@ -51,6 +51,9 @@ class BodyGroup:
     classes: list[str]
     geometries: list[coal.CollisionGeometry]
     corners: NDArray[np.float64] = field(init=False, repr=False)
+    #: centres and half extents (n, 3) of the local AABBs
+    centres: NDArray[np.float64] = field(init=False, repr=False)
+    half_extents: NDArray[np.float64] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (len(self.names) == len(self.classes) == len(self.geometries)):
@@ -60,6 +63,8 @@ class BodyGroup:
             if self.geometries
             else np.zeros((0, 8, 3))
         )
+        lo, hi = self.corners.min(axis=1), self.corners.max(axis=1)
+        self.centres, self.half_extents = (lo + hi) / 2, (hi - lo) / 2
 
     def __len__(self) -> int:
         return len(self.names)
@@ -69,14 +74,13 @@ class BodyGroup:
 
     def world_aabbs(self, poses: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
         """(lo, hi), each (..., n, 3): world AABBs of the bodies at ``poses`` (..., n, 4, 4)
-        (a leading axis checks many configurations at once)."""
-        if poses.ndim == 3:
-            pts = np.einsum("nij,nkj->nki", poses[:, :3, :3], self.corners)
-            pts += poses[:, None, :3, 3]
-            return pts.min(axis=1), pts.max(axis=1)
-        pts = np.einsum("mnij,nkj->mnki", poses[..., :3, :3], self.corners)
-        pts += poses[..., None, :3, 3]
-        return pts.min(axis=2), pts.max(axis=2)
+        (a leading axis checks many configurations at once). The box of a box turned by
+        R is its centre moved, half extents |R| h: exactly the box of its eight corners
+        (grown by 1 nm against rounding)."""
+        R = poses[..., :3, :3]
+        centre = (R @ self.centres[..., None])[..., 0] + poses[..., :3, 3]
+        half = (np.abs(R) @ self.half_extents[..., None])[..., 0] + 1e-9
+        return centre - half, centre + half
 
     @classmethod
     def boxes(cls, named: Mapping[str, tuple[str, Sequence[float]]]) -> BodyGroup:
@@ -154,6 +158,16 @@ class CollisionChecker:
         margin_m: float = 0.0,
     ) -> bool:
         """Narrow phase: True if the two geometries are closer than ``margin_m``."""
+        return self._narrow(geom_a, to_coal(T_a), geom_b, to_coal(T_b), margin_m)
+
+    def _narrow(
+        self,
+        geom_a: coal.CollisionGeometry,
+        tf_a: coal.Transform3s,
+        geom_b: coal.CollisionGeometry,
+        tf_b: coal.Transform3s,
+        margin_m: float,
+    ) -> bool:
         key = (id(geom_a), id(geom_b))
         fn = self._functors.get(key)
         if fn is None:
@@ -161,7 +175,7 @@ class CollisionChecker:
         self._request.security_margin = margin_m
         self._result.clear()
         self.narrow_phase_calls += 1
-        return bool(fn(to_coal(T_a), to_coal(T_b), self._request, self._result))
+        return bool(fn(tf_a, tf_b, self._request, self._result))
 
     @staticmethod
     def distance(
@@ -193,11 +207,18 @@ class CollisionChecker:
         pairs = self.pair_table(A, B, exclude_classes_a)
         overlap = pairs.overlapping(lo_a, hi_a, lo_b, hi_b)
         hits: list[Hit] = []
+        tf_a: dict[int, coal.Transform3s] = {}  # each body's pose converted once
+        tf_b: dict[int, coal.Transform3s] = {}
         for i, j in zip(*np.nonzero(overlap), strict=True):
-            if skip and (int(i), int(j)) in skip:
+            i, j = int(i), int(j)
+            if skip and (i, j) in skip:
                 continue
+            if i not in tf_a:
+                tf_a[i] = to_coal(poses_a[i])
+            if j not in tf_b:
+                tf_b[j] = to_coal(poses_b[j])
             m = float(pairs.margin[i, j])
-            if self.collide(A.geometries[i], poses_a[i], B.geometries[j], poses_b[j], m):
+            if self._narrow(A.geometries[i], tf_a[i], B.geometries[j], tf_b[j], m):
                 hits.append(Hit(A.names[i], B.names[j], A.classes[i], B.classes[j]))
                 if first_only:
                     break

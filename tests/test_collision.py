@@ -81,3 +81,21 @@ def test_peg_slides_out_of_its_hole_but_not_sideways(peg_beam):
     assert set(first) == {"beam", "post_left"}
     # the radial clearance is 0.2 mm: the shaft hits the post's hole wall at the first step
     assert first["post_left"] == 0
+
+
+def test_world_aabbs_bound_the_turned_corners(dual_panda):
+    """The broad phase's boxes (centre moved, half extents |R| h) are those of the eight
+    turned corners of each local box, for one configuration and for a stack of them."""
+    robot = dual_panda.robot("assemble")
+    checker = CollisionChecker(dual_panda.buffers_m)
+    group = checker.robot_group(robot)
+    rng = np.random.default_rng(0)
+    stack = np.stack(
+        [checker.robot_poses(robot, robot.rest_q + rng.normal(0, 0.5, robot.dof), 0.03)] * 2
+    )
+    for poses in (stack[0], stack):
+        lo, hi = group.world_aabbs(poses)
+        pts = np.einsum("...nij,nkj->...nki", poses[..., :3, :3], group.corners)
+        pts += poses[..., None, :3, 3]
+        assert np.allclose(lo, pts.min(axis=-2) - 1e-9, rtol=0, atol=1e-12)
+        assert np.allclose(hi, pts.max(axis=-2) + 1e-9, rtol=0, atol=1e-12)
