@@ -409,7 +409,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from assemblyopt.validate import validate_plan
 
     out = Path(args.dir)
-    report = validate_plan(out, max_violations=args.max_violations)
+    report = validate_plan(out, max_violations=args.max_violations, jobs=args.jobs)
     for v in report.violations:
         console.print(str(v), soft_wrap=True)
     summary = (
@@ -752,7 +752,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (stage outputs are reused)")
     p.add_argument("--workcell", default=DEFAULT_WORKCELL, help="preset name or workcell file")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--jobs", type=int, default=1, help="processes for precedence and grasps")
+    p.add_argument(
+        "--jobs", type=int, default=1, help="processes for precedence, grasps and validation"
+    )
     p.add_argument(
         "--fixed-base",
         metavar="PART",
@@ -770,6 +772,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("validate", help="re-check OUT/plan.json from its files alone")
     p.add_argument("dir", help="folder with plan.json and fixture.stl")
     p.add_argument("--max-violations", type=int, default=50)
+    p.add_argument("--jobs", type=int, default=1, help="processes checking configurations")
     p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("simulate", help="execute OUT/plan.json in MuJoCo: per-step success")

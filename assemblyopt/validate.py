@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import multiprocessing as mp
 import time
 from dataclasses import dataclass, field
 from importlib.resources import files
@@ -112,8 +113,15 @@ class ValidationReport:
 _SDF_MAX_EDGE_M = 0.01
 
 
-class _TooMany(Exception):
-    pass
+#: configurations per checking task (consecutive ones share the contact-depth memo)
+_CONFIG_CHUNK = 250
+
+_REPLAY: _Replay | None = None
+
+
+def _check_configs(chunk: tuple[int, int]) -> list[tuple[Violation | None, int, float]]:
+    assert _REPLAY is not None
+    return _REPLAY.check_configs(*chunk)
 
 
 def _sphere(geom: coal.CollisionGeometry) -> tuple[NDArray, float]:
@@ -210,7 +218,7 @@ _RESULT = coal.CollisionResult()
 def _collide(
     g_a: Any, T_a: Mat4 | coal.Transform3s, g_b: Any, T_b: Mat4 | coal.Transform3s
 ) -> bool:
-    """Exact Coal collision, no margin (one request reused; the validator is sequential)."""
+    """Exact Coal collision, no margin (one request reused: one per process)."""
     _RESULT.clear()
     t_a = T_a if isinstance(T_a, coal.Transform3s) else to_coal(T_a)
     t_b = T_b if isinstance(T_b, coal.Transform3s) else to_coal(T_b)
@@ -301,6 +309,10 @@ class _Replay:
         self._depth_memo: dict[tuple[str, str], Any] = {}
         self._mated: dict[tuple[str, str], bool] = {}
         self.screwed = {s["part"] for s in self.steps if s.get("screw")}
+        #: what the replay found, in order: violations, and configurations to check
+        #: (indices into ``configs``, checked by :meth:`settle`)
+        self.events: list[Violation | int] = []
+        self.configs: list[tuple[Any, ...]] = []
 
     def _check_acceleration(self, role: str, arm: _Arm, t: NDArray, q: NDArray, k: int) -> None:
         """Second differences of the rows: every joint within its acceleration limit."""
@@ -326,9 +338,40 @@ class _Replay:
     # --- reporting -------------------------------------------------------------------
 
     def fail(self, check: str, message: str, k: int | None = None, row: int | None = None) -> None:
-        self.report.violations.append(Violation(check, message, k, row))
-        if len(self.report.violations) >= self.limit:
-            raise _TooMany
+        self.events.append(Violation(check, message, k, row))
+
+    def settle(self, jobs: int) -> None:
+        """Check the configurations the replay met (in ``jobs`` processes, each taking
+        consecutive ones) and report the violations in replay order, up to the limit."""
+        global _REPLAY
+        n = len(self.configs)
+        chunks = [(i, min(i + _CONFIG_CHUNK, n)) for i in range(0, n, _CONFIG_CHUNK)]
+        if jobs > 1 and len(chunks) > 1:
+            _REPLAY = self
+            try:
+                with mp.get_context("fork").Pool(min(jobs, len(chunks))) as pool:
+                    pieces = pool.map(_check_configs, chunks, chunksize=1)
+            finally:
+                _REPLAY = None
+        else:
+            pieces = [self.check_configs(*c) for c in chunks]
+        checked = [r for piece in pieces for r in piece]
+        R = self.report
+        for event in self.events:
+            if isinstance(event, int):
+                violation, contacts, deepest = checked[event]
+                R.contacts += contacts
+                R.max_contact_depth_m = max(R.max_contact_depth_m, deepest)
+                if violation is None:
+                    continue
+                event = violation
+            if len(R.violations) >= self.limit:
+                R.truncated = True
+                break
+            R.violations.append(event)
+
+    def check_configs(self, start: int, stop: int) -> list[tuple[Violation | None, int, float]]:
+        return [self.check_config(*args) for args in self.configs[start:stop]]
 
     # --- geometry --------------------------------------------------------------------
 
@@ -375,17 +418,24 @@ class _Replay:
         T_tcp_part: dict[str, Mat4],
         part_pose: dict[str, Mat4],
         touch_ok: str | None,
-    ) -> None:
+    ) -> tuple[Violation | None, int, float]:
+        """Collisions at one configuration: (the first violation or None, carried-part
+        contacts measured, the deepest of them in m). Pure but for memos that do not change
+        results, so configurations can be checked in any order and in several processes."""
+        contacts, deepest = 0, 0.0
         arm = self.arms[role]
         other = self.arms["hold" if role == "assemble" else "assemble"]
         robot = arm.robot
         if robot.self_collisions_full(robot.q_full(q, ap), stop_at_first=True):
             pairs = robot.self_collisions_full(robot.q_full(q, ap))
             i, j = pairs[0]
-            self.fail(
-                "collision", f"{role} arm self-collision {arm.names[i]}/{arm.names[j]}", k, row
+            return (
+                Violation(
+                    "collision", f"{role} arm self-collision {arm.names[i]}/{arm.names[j]}", k, row
+                ),
+                contacts,
+                deepest,
             )
-            return
         P = self.arm_poses(arm, q, ap)
         tf_P, tf_o = _Transforms(P), _Transforms(other_poses)
         C = np.einsum("nij,nj->ni", P[:, :3, :3], arm.centres) + P[:, :3, 3]
@@ -397,13 +447,16 @@ class _Replay:
         )
         for i, j in zip(*np.nonzero(near), strict=True):
             if _collide(arm.geometries[i], tf_P[i], other.geometries[j], tf_o[j]):
-                self.fail(
-                    "collision",
-                    f"{role} {arm.names[i]} hits the other arm's {other.names[j]}",
-                    k,
-                    row,
+                return (
+                    Violation(
+                        "collision",
+                        f"{role} {arm.names[i]} hits the other arm's {other.names[j]}",
+                        k,
+                        row,
+                    ),
+                    contacts,
+                    deepest,
                 )
-                return
         gripped = grips[role]
         bodies: list[tuple[_Body, Mat4]] = list(self.static)
         bodies += [(self.parts[p], part_pose[p]) for p in self.parts if p != gripped]
@@ -418,10 +471,10 @@ class _Replay:
                 if cls == "finger" and body.name in (grips[role], touch_ok):
                     continue
                 if _collide(arm.geometries[i], tf_P[i], body.geometry, tf_T):
-                    self.fail("collision", f"{role} {arm.names[i]} hits {body.name}", k, row)
-                    return
+                    why = f"{role} {arm.names[i]} hits {body.name}"
+                    return Violation("collision", why, k, row), contacts, deepest
         if gripped is None:
-            return
+            return None, contacts, deepest
         # the carried part
         part = self.parts[gripped]
         T_p = robot.fk(q) @ T_tcp_part[role]
@@ -440,18 +493,21 @@ class _Replay:
             depth = _penetration(part, T_p, body, T, self._depth_memo)
             if depth <= 0.0:
                 continue
-            self.report.contacts += 1
-            self.report.max_contact_depth_m = max(self.report.max_contact_depth_m, depth)
+            contacts += 1
+            deepest = max(deepest, depth)
             allowed = self.tol + self.reference_depth(gripped, body, T)
             if depth > allowed:
-                self.fail(
-                    "collision",
-                    f"carried {gripped} penetrates {body.name} by {depth * 1e3:.2f} mm "
-                    f"(allowed {allowed * 1e3:.2f} mm)",
-                    k,
-                    row,
+                return (
+                    Violation(
+                        "collision",
+                        f"carried {gripped} penetrates {body.name} by {depth * 1e3:.2f} mm "
+                        f"(allowed {allowed * 1e3:.2f} mm)",
+                        k,
+                        row,
+                    ),
+                    contacts,
+                    deepest,
                 )
-                return
         tf_p = to_coal(T_p)
         for arm_x, tf_x, own in ((other, tf_o, False), (arm, tf_P, True)):
             C_x = C_o if arm_x is other else C
@@ -461,13 +517,17 @@ class _Replay:
                     continue
                 if _collide(arm_x.geometries[i], tf_x[i], part.geometry, tf_p):
                     who = role if own else ("hold" if role == "assemble" else "assemble")
-                    self.fail(
-                        "collision",
-                        f"carried {gripped} hits the {who} arm's {arm_x.names[i]}",
-                        k,
-                        row,
+                    return (
+                        Violation(
+                            "collision",
+                            f"carried {gripped} hits the {who} arm's {arm_x.names[i]}",
+                            k,
+                            row,
+                        ),
+                        contacts,
+                        deepest,
                     )
-                    return
+        return None, contacts, deepest
 
     # --- replay ----------------------------------------------------------------------
 
@@ -577,9 +637,11 @@ class _Replay:
             touch = part if kind == "gripper" else None
             P_o = self.arms[other].robot.geometry_placements(q_cur[other], ap_cur[other] or 0.04)
             dense = self.dense(arm, q, ap)
+            snapshot = (dict(grips), dict(T_tcp_part), dict(part_pose), touch)
             for row, x, a in dense[1:] if k > 0 else dense:
                 R.configurations += 1
-                self.check_config(k, row, role, x, a, P_o, grips, T_tcp_part, part_pose, touch)
+                self.events.append(len(self.configs))
+                self.configs.append((k, row, role, x, a, P_o, *snapshot))
             q_cur[role], ap_cur[role] = q[-1].copy(), float(ap[-1])
             if grips[role] is not None and moving:
                 part_pose[grips[role]] = arm.robot.fk(q[-1]) @ T_tcp_part[role]
@@ -726,8 +788,9 @@ def _pose_error(A: Mat4, B: Mat4) -> tuple[float, float]:
     )
 
 
-def validate_plan(out: Path | str, max_violations: int = 50) -> ValidationReport:
-    """Re-check ``out/plan.json`` from the files alone; see the module docstring."""
+def validate_plan(out: Path | str, max_violations: int = 50, jobs: int = 1) -> ValidationReport:
+    """Re-check ``out/plan.json`` from the files alone; see the module docstring. The
+    configurations are checked in ``jobs`` processes (the same report for any number)."""
     import jsonschema
 
     out = Path(out)
@@ -754,9 +817,8 @@ def validate_plan(out: Path | str, max_violations: int = 50) -> ValidationReport
             report.violations.append(Violation("format", f"{where}: {e.message}"))
         report.seconds = time.perf_counter() - t0
         return report
-    try:
-        _Replay(plan, out, report, max_violations).run()
-    except _TooMany:
-        report.truncated = True
+    replay = _Replay(plan, out, report, max_violations)
+    replay.run()
+    replay.settle(jobs)
     report.seconds = time.perf_counter() - t0
     return report

@@ -255,6 +255,11 @@ def test_validator_rejects_an_obstacle_moved_into_a_motion(planned: Path, tmp_pa
     assert not report.ok
     hits = [v for v in report.violations if v.check == "collision" and "intruder" in v.message]
     assert hits and hits[0].trajectory == k
+    # checked in two processes: the same report, in the same order, and the limit holds
+    twice = validate_plan(out, jobs=2)
+    assert twice.to_json() | {"seconds": 0} == report.to_json() | {"seconds": 0}
+    few = validate_plan(out, max_violations=2, jobs=2)
+    assert few.violations == report.violations[:2] and few.truncated == (len(report.violations) > 2)
     # the CLI prints the violations and exits non-zero
     assert main(["validate", str(out)]) == 1
 
@@ -395,12 +400,11 @@ def test_validator_and_planner_collision_checks_agree(planned: Path) -> None:
     verdicts = []
     for _ in range(150):
         q = np.clip(arm.rest_q + rng.normal(0, 0.9, arm.dof), arm.lower_limits, arm.upper_limits)
-        report.violations.clear()
-        replay.check_config(
+        violation, _, _ = replay.check_config(
             0, 0, "assemble", q, 0.04, P_o, {"assemble": None, "hold": None}, {}, dict(poses), None
         )
         planner_hit = bool(scene.collisions(q, first_only=True))
-        verdicts.append((bool(report.violations), planner_hit))
+        verdicts.append((violation is not None, planner_hit))
     assert all(a == b for a, b in verdicts), sum(a != b for a, b in verdicts)
     assert any(a for a, _ in verdicts) and not all(a for a, _ in verdicts)
 

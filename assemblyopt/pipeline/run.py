@@ -458,7 +458,7 @@ def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
     """The independent validator on plan.json (it reloads everything from the files)."""
     t0 = time.perf_counter()
     run.say("validate: re-checking plan.json from the files")
-    report = validate_plan(run.out)
+    report = validate_plan(run.out, jobs=run.jobs)
     stats["stages"]["validate"] = {
         "reused": False,
         "success": report.ok,
