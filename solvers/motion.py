@@ -350,17 +350,31 @@ def rrt_connect(
 def shortcut(
     scene: ArmScene, path: list[NDArray[np.float64]], iterations: int = 100, seed: int = 0
 ) -> list[NDArray[np.float64]]:
-    """Random shortcutting: replace a sub-path by a straight segment when it is free."""
+    """Random shortcutting: replace a sub-path by a straight segment when it is free.
+
+    A segment between two waypoints found blocked stays blocked (the waypoints are kept
+    as they are), so it is not checked again, and once every remaining shortcut is known
+    to be blocked the rest of the draws can change nothing: the same path as checking
+    every draw (beam: 644 segment checks -> the distinct ones), for a fraction of them."""
     rng = np.random.default_rng(seed)
     path = list(path)
+    blocked: set[tuple[int, int]] = set()  # by the waypoints' identities
     for _ in range(iterations):
-        if len(path) < 3:
+        n = len(path)
+        if n < 3 or len(blocked) >= (n - 1) * (n - 2) // 2:  # (the pairs two or more apart)
             break
-        i, j = sorted(rng.choice(len(path), size=2, replace=False))
+        i, j = sorted(rng.choice(n, size=2, replace=False))
         if j - i < 2:
+            continue
+        key = (id(path[i]), id(path[j]))
+        if key in blocked:
             continue
         if scene.segment_free(path[i], path[j]):
             path = path[: i + 1] + path[j:]
+            ids = {id(q) for q in path}
+            blocked = {k for k in blocked if k[0] in ids and k[1] in ids}
+        else:
+            blocked.add(key)
     return path
 
 

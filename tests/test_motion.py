@@ -145,3 +145,39 @@ def test_bulk_check_agrees_with_one_configuration_at_a_time(dual_panda):
         for i in range(0, 150, 7):
             expected = next((k for k, hit in enumerate(one_by_one[i:]) if hit), -1)
             assert s.first_colliding(qs[i:]) == expected
+
+
+def test_shortcut_skips_known_blocked_segments_and_gives_the_plain_result(dual_panda):
+    """Shortcutting with its memo of blocked segments gives exactly the path of the plain
+    algorithm (every draw checked), with fewer segment checks."""
+    scene, q0, q1 = _scene(dual_panda)
+    path = rrt_connect(scene, q0, q1, seed=3)
+    assert path is not None and len(path) >= 4
+    checks, counts = [], []
+    free = scene.segment_free
+
+    def counted(a, b):
+        checks.append(1)
+        return free(a, b)
+
+    scene.segment_free = counted
+    for seed in range(3):
+        checks.clear()
+        fast = shortcut(scene, path, iterations=200, seed=seed)
+        n_fast = len(checks)
+        # the plain algorithm
+        rng = np.random.default_rng(seed)
+        plain, n_plain = list(path), 0
+        for _ in range(200):
+            if len(plain) < 3:
+                break
+            i, j = sorted(rng.choice(len(plain), size=2, replace=False))
+            if j - i < 2:
+                continue
+            n_plain += 1
+            if free(plain[i], plain[j]):
+                plain = plain[: i + 1] + plain[j:]
+        assert len(fast) == len(plain) and all(a is b for a, b in zip(fast, plain, strict=True))
+        assert n_fast <= n_plain
+        counts.append((n_fast, n_plain))
+    assert any(a < b for a, b in counts), counts
