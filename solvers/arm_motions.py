@@ -104,8 +104,10 @@ class MotionConfig:
     dt_s: float = 0.02
     #: IK solutions tried at the pickup pose
     pick_ik_tries: int = 4
-    #: CasADi path optimisation after shortcutting (None: off)
-    trajopt: TrajOptConfig | None = field(default_factory=TrajOptConfig)
+    #: CasADi path optimisation after shortcutting (None: off, the default: on the four
+    #: shared assemblies it shortened no plan's robot time, by 0 to -0.5 s, and cost 3-14 s
+    #: of planning each; ``TrajOptConfig()`` turns it on)
+    trajopt: TrajOptConfig | None = None
 
 
 @dataclass
