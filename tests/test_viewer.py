@@ -67,3 +67,32 @@ def test_view_cli_writes_a_static_page_and_names_unknown_parts(planned, tmp_path
     assert page.stat().st_size > 1e5
     assert main(["view", str(planned), "--grasps", "nope", "--html", str(page)]) == 1
     assert "Valid parts" in capsys.readouterr().err
+
+
+def test_packing_and_animated_poses_match_meshcat(planned) -> None:
+    """The page's commands packed by msgpack are the bytes meshcat's own umsgpack makes,
+    and an animated pose is what meshcat's set_transform sets (the quaternion up to its
+    sign convention w >= 0, which both keep)."""
+    import numpy as np
+    from meshcat.animation import Animation
+    from scipy.spatial.transform import Rotation
+
+    from assemblyopt.report.viewer import _Anchor, _animate_pose
+
+    scene = plan_scene(planned)
+    ours = scene.packed()
+    theirs = [umsgpack.packb(c.lower(), force_float_precision="single") for c in scene.commands]
+    assert ours == theirs
+    a, b = Animation(), Animation()
+    anchor = _Anchor(scene.commands[0].path)
+    rotations = Rotation.random(50, random_state=3).as_matrix()
+    for k, R in enumerate(rotations):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, [0.1 * k, -0.2, 0.3]
+        _animate_pose(a.at_frame(anchor, k), T)
+        b.at_frame(anchor, k).set_transform(T)
+    ca, cb = next(iter(a.clips.values())), next(iter(b.clips.values()))
+    for prop in ("position", "quaternion"):
+        ta, tb = ca.tracks[prop], cb.tracks[prop]
+        assert ta.jstype == tb.jstype and ta.frames == tb.frames
+        assert np.allclose(ta.values, tb.values, rtol=0, atol=1e-12)

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import meshcat.geometry as mg
+import msgpack
 import numpy as np
 import umsgpack
 from meshcat.animation import Animation
@@ -30,7 +31,7 @@ from numpy.typing import NDArray
 from assemblyopt.assembly import Orientation
 from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.errors import ConfigError, PartNotFound
-from assemblyopt.geometry import Mat4, pose_from_json
+from assemblyopt.geometry import Mat4, pose_from_json, quat_wxyz_from_matrix
 from assemblyopt.io import write_text_atomic
 from assemblyopt.plan import Frame, PlanFolder, timeline
 
@@ -88,8 +89,16 @@ class Scene:
         self.commands.append(SetTransform(np.asarray(T, float), path))
 
     def packed(self) -> list[bytes]:
-        # single precision: 0.1 µm at a metre, and half the page size
-        return [umsgpack.packb(c.lower(), force_float_precision="single") for c in self.commands]
+        """The commands as meshcat sends them: msgpack, floats in single precision (0.1 µm
+        at a metre, and half the page size). Packed by msgpack's C extension: the same
+        bytes as meshcat's own umsgpack (beam's page: 3.5 MB, identical), 20x faster."""
+
+        def ext(obj: Any) -> msgpack.ExtType:
+            if isinstance(obj, umsgpack.Ext):  # meshcat's typed arrays
+                return msgpack.ExtType(obj.type, obj.data)
+            raise TypeError(f"cannot pack {type(obj).__name__}")
+
+        return [msgpack.packb(c.lower(), use_single_float=True, default=ext) for c in self.commands]
 
     def static_html(self, title: str = "assemblyopt plan") -> str:
         """A self-contained page: meshcat's viewer script and every command inline."""
@@ -216,11 +225,10 @@ def plan_scene(
         for role, robot in robots.items():
             P = robot.geometry_placements(qk[role], apk[role])
             for i, _, _ in shapes[role]:
-                anim.at_frame(_Anchor(_path(role, str(i))), k).set_transform(P[i])
-            anim.at_frame(_Anchor(_path(f"{role}_tcp")), k).set_transform(robot.fk(qk[role]))
+                _animate_pose(anim.at_frame(_Anchor(_path(role, str(i))), k), P[i])
+            _animate_pose(anim.at_frame(_Anchor(_path(f"{role}_tcp")), k), robot.fk(qk[role]))
         for p, T in posek.items():
-            f = anim.at_frame(_Anchor(_path("parts", p)), k)
-            f.set_transform(T)
+            _animate_pose(anim.at_frame(_Anchor(_path("parts", p)), k), T)
             # meshcat keeps the mesh itself in the child "<object>" of the node it was set at
             anim.at_frame(_Anchor(_path("parts", p, "shape", "<object>")), k).set_property(
                 "material.color", "color", STATE_RGB[statek[p]]
@@ -285,6 +293,15 @@ def _add_grasps(scene: Scene, out: Path, plan: dict[str, Any], part: str) -> Non
     for name, segs, colour in (("feasible", ok, 0x2E7D32), ("rejected", bad, 0xC62828)):
         if segs:
             scene.add_segments(_path("grasps", part, name), np.array(segs), colour)
+
+
+def _animate_pose(frame: Any, T: Mat4) -> None:
+    """An animation frame's pose: what meshcat's ``set_transform`` sets (position and
+    quaternion x, y, z, w), with the quaternion by Shepperd's method rather than meshcat's
+    eigen-decomposition (the viewer's slowest step)."""
+    w, x, y, z = quat_wxyz_from_matrix(T[:3, :3])
+    frame.set_property("position", "vector3", [float(v) for v in T[:3, 3]])
+    frame.set_property("quaternion", "quaternion", [float(x), float(y), float(z), float(w)])
 
 
 @dataclass
