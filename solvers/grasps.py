@@ -713,9 +713,14 @@ def plan_grasps(
                 f"{len(r.holding)} holding ({r.seconds:.1f} s)"
             )
         t_pairs = time.perf_counter()
-        tasks = [(parts[a], [parts[h] for h in ids if h != a]) for a in ids]
+        # one task per (assembled, held) part pair: even work for the workers
+        tasks = [(parts[a], [parts[h]]) for a in ids for h in ids if h != a]
         pair_maps = mapper(_pair_task, tasks)
-        pairs = {(a, h): lst for a, m in zip(ids, pair_maps, strict=True) for h, lst in m.items()}
+        pairs = {
+            (t[0].part, h): lst
+            for t, m in zip(tasks, pair_maps, strict=True)
+            for h, lst in m.items()
+        }
     finally:
         if pool is not None:
             pool.close()
