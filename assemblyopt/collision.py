@@ -23,6 +23,7 @@ from assemblyopt.robots import Robot
 __all__ = [
     "BodyGroup",
     "CollisionChecker",
+    "GripperSweep",
     "Hit",
     "PairTable",
     "bvh_from_mesh",
@@ -338,16 +339,9 @@ class CollisionChecker:
             self.robot_poses(robot_b, q_b, aperture_b_m),
         )
 
-    def gripper_vs_bodies(
-        self,
-        robot: Robot,
-        T_world_tcp: Mat4,
-        aperture_m: float,
-        bodies: BodyGroup,
-        poses: NDArray,
-        exclude_classes: frozenset[str] | set[str] = frozenset(),
-    ) -> list[Hit]:
-        """Hand and fingers alone, with the TCP at ``T_world_tcp`` (no arm, no IK)."""
+    def gripper_group(self, robot: Robot, aperture_m: float) -> tuple[BodyGroup, NDArray]:
+        """The hand and fingers at an aperture as a group, and their poses in the TCP
+        frame (n, 4, 4) (built once per robot and aperture)."""
         key = (id(robot), round(float(aperture_m), 7))
         cached = self._gripper_groups.get(key)
         if cached is None:
@@ -360,11 +354,43 @@ class CollisionChecker:
                 geometries=[g for _, g, _ in parts],
             )
             cached = self._gripper_groups[key] = (group, np.stack([T for _, _, T in parts]))
-        group, T_tcp_geoms = cached
+        return cached
+
+    def gripper_vs_bodies(
+        self,
+        robot: Robot,
+        T_world_tcp: Mat4,
+        aperture_m: float,
+        bodies: BodyGroup,
+        poses: NDArray,
+        exclude_classes: frozenset[str] | set[str] = frozenset(),
+    ) -> list[Hit]:
+        """Hand and fingers alone, with the TCP at ``T_world_tcp`` (no arm, no IK)."""
+        group, T_tcp_geoms = self.gripper_group(robot, aperture_m)
         grip_poses = np.einsum("ij,njk->nik", T_world_tcp, T_tcp_geoms)
         return self.group_vs_group(
             group, grip_poses, bodies, poses, exclude_classes_a=exclude_classes
         )
+
+    def gripper_sweep(
+        self,
+        robot: Robot,
+        T_world_tcps: NDArray,
+        aperture_m: float,
+        bodies: BodyGroup,
+        poses: NDArray,
+    ) -> GripperSweep:
+        """:meth:`gripper_vs_bodies` for many TCP poses (m, 4, 4) at once: one broad phase
+        for all of them now, each pose's narrow phase when it is asked for."""
+        group, T_tcp_geoms = self.gripper_group(robot, aperture_m)
+        # (m, n, 4, 4), as gripper_vs_bodies computes each
+        grip = np.einsum("mij,njk->mnik", np.asarray(T_world_tcps, float), T_tcp_geoms)
+        poses = stack_poses(poses)
+        table = self.pair_table(group, bodies)
+        lo_a, hi_a = group.world_aabbs(grip)
+        lo_b, hi_b = bodies.world_aabbs(poses)
+        near = table.overlapping(lo_a, hi_a, lo_b[None], hi_b[None])  # (m, n_a, n_b)
+        return GripperSweep(self, group, grip, bodies, poses, table, near)
 
     # --- moving bodies ---------------------------------------------------------------
 
@@ -399,6 +425,35 @@ class CollisionChecker:
                 if self.collide(geom, T, others.geometries[j], poses_others[j], margin_m):
                     first[name] = k
         return first
+
+
+@dataclass(eq=False)
+class GripperSweep:
+    """Gripper-alone checks of many TCP poses against fixed bodies
+    (:meth:`CollisionChecker.gripper_sweep`): the broad phase of all poses is done,
+    :meth:`collides` runs one pose's narrow phase (the pairs in the order
+    :meth:`CollisionChecker.group_vs_group` takes them, to the first hit)."""
+
+    checker: CollisionChecker
+    group: BodyGroup
+    grip_poses: NDArray  # (m, n_a, 4, 4)
+    bodies: BodyGroup
+    poses: NDArray  # (n_b, 4, 4)
+    table: PairTable
+    near: NDArray  # (m, n_a, n_b)
+
+    def collides(self, k: int) -> bool:
+        """Does the gripper at the ``k``-th pose touch a body (within the margins)?"""
+        for i, j in zip(*np.nonzero(self.near[k]), strict=True):
+            if self.checker.collide(
+                self.group.geometries[i],
+                self.grip_poses[k, i],
+                self.bodies.geometries[j],
+                self.poses[j],
+                float(self.table.margin[i, j]),
+            ):
+                return True
+        return False
 
 
 def densify_path(

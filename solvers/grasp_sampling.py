@@ -319,18 +319,21 @@ def sample_grasps(
                     counts.get("finger on the grasp line", 0) + config.rolls
                 )
                 continue
+            poses = []
             for k in rolls:
+                a = 2 * np.pi * k / config.rolls
+                z = np.cos(a) * u + np.sin(a) * w
+                poses.append(make_pose(np.column_stack([np.cross(y, z), y, z]), centre - depth * z))
+            # finger room: the gripper alone, open at the release width, clears the part
+            # (at the grasp width only the pads touch it; the hand is the same): the broad
+            # phase of every roll at once, each roll's narrow phase when it comes up
+            room = checker.gripper_sweep(robot, np.array(poses), ap_release, part_group, identity)
+            for r, T in enumerate(poses):
                 if budget is not None and work[0] >= budget:
                     counts["budget_stopped"] = 1
                     return
                 work[0] += 1
-                a = 2 * np.pi * k / config.rolls
-                z = np.cos(a) * u + np.sin(a) * w
-                R = np.column_stack([np.cross(y, z), y, z])
-                T = make_pose(R, centre - depth * z)
-                # finger room: the gripper alone, open at the release width, clears the
-                # part (at the grasp width only the pads touch it; the hand is the same)
-                if checker.gripper_vs_bodies(robot, T, ap_release, part_group, identity):
+                if room.collides(r):
                     counts["no finger room"] = counts.get("no finger room", 0) + 1
                     continue
                 grasp = Grasp(-1, part, T, width, np.vstack([p, q]), np.zeros((0, 3)), quality)

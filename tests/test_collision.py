@@ -99,3 +99,27 @@ def test_world_aabbs_bound_the_turned_corners(dual_panda):
         pts += poses[..., None, :3, 3]
         assert np.allclose(lo, pts.min(axis=-2) - 1e-9, rtol=0, atol=1e-12)
         assert np.allclose(hi, pts.max(axis=-2) + 1e-9, rtol=0, atol=1e-12)
+
+
+def test_gripper_sweep_gives_each_pose_the_single_check_verdict(dual_panda, peg_beam):
+    """Many TCP poses around a part with one broad phase (gripper_sweep): each pose's
+    verdict is gripper_vs_bodies' own, hits and misses alike, with the table's buffers."""
+    from scipy.spatial.transform import Rotation
+
+    robot = dual_panda.robot("assemble")
+    checker = CollisionChecker(dual_panda.buffers_m)
+    parts = _parts_group(peg_beam)
+    poses = np.stack([np.eye(4)] * len(parts))
+    rng = np.random.default_rng(4)
+    lo, hi = np.array([-0.12, -0.05, -0.02]), np.array([0.12, 0.05, 0.12])
+    tcps = np.stack(
+        [
+            make_pose(Rotation.random(random_state=k).as_matrix(), rng.uniform(lo, hi))
+            for k in range(120)
+        ]
+    )
+    for aperture in (0.01, 0.05):
+        sweep = checker.gripper_sweep(robot, tcps, aperture, parts, poses)
+        alone = [bool(checker.gripper_vs_bodies(robot, T, aperture, parts, poses)) for T in tcps]
+        assert [sweep.collides(k) for k in range(len(tcps))] == alone
+        assert any(alone) and not all(alone)
