@@ -364,12 +364,18 @@ class CollisionChecker:
         bodies: BodyGroup,
         poses: NDArray,
         exclude_classes: frozenset[str] | set[str] = frozenset(),
+        first_only: bool = False,
     ) -> list[Hit]:
         """Hand and fingers alone, with the TCP at ``T_world_tcp`` (no arm, no IK)."""
         group, T_tcp_geoms = self.gripper_group(robot, aperture_m)
         grip_poses = np.einsum("ij,njk->nik", T_world_tcp, T_tcp_geoms)
         return self.group_vs_group(
-            group, grip_poses, bodies, poses, exclude_classes_a=exclude_classes
+            group,
+            grip_poses,
+            bodies,
+            poses,
+            first_only=first_only,
+            exclude_classes_a=exclude_classes,
         )
 
     def gripper_sweep(

@@ -261,15 +261,19 @@ class GraspPlanner:
         grasp-line test."""
         arm_a = self.workcell.robot("assemble")
         before = sorted(self.graph.assembled_before(part))
-        hard_g = self._group(before)
-        hard_poses = self._goal_poses(len(before))
+        hard = self._group(before)
+        # the table and those parts as one group: one query per candidate
+        scene = BodyGroup(
+            [*self.table.names, *hard.names],
+            [*self.table.classes, *hard.classes],
+            [*self.table.geometries, *hard.geometries],
+        )
+        poses = np.concatenate([self.T_world_table, self._goal_poses(len(before))])
 
         def keep(g: Grasp, aperture: float) -> bool:
             T = self.T_world_asm @ g.T_part_tcp
-            if self.checker.gripper_vs_bodies(arm_a, T, aperture, self.table, self.T_world_table):
-                return False
-            return not (
-                before and self.checker.gripper_vs_bodies(arm_a, T, aperture, hard_g, hard_poses)
+            return not self.checker.gripper_vs_bodies(
+                arm_a, T, aperture, scene, poses, first_only=True
             )
 
         T_asm_world = np.linalg.inv(self.T_world_asm)
