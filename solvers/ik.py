@@ -153,129 +153,15 @@ class _IKBase(Solver):
         """``only_given``: try the given initial guesses alone (no rest pose, no random
         starts)."""
         spec = _parse(problem)
-        t0 = time.perf_counter()
-        iterations = 0
-        best: tuple[float, NDArray] | None = None
-        tried = 0
-        guesses = _initial_guesses(spec, initial_guesses, self.random_starts, self.seed, only_given)
-        for k, q0 in enumerate(guesses):
-            tried += 1
-            q, its = self._from_seed(spec, q0)
-            iterations += its
-            dp, dr = spec.task.errors(q)
-            if dp <= self.position_tol_m and dr <= self.orientation_tol_rad:
-                return self._result(Status.OPTIMAL, q, spec, t0, iterations, tried, k)
-            score = dp + 0.1 * dr
-            if best is None or score < best[0]:
-                best = (score, q)
-        assert best is not None
-        return self._result(Status.INFEASIBLE, best[1], spec, t0, iterations, tried, None)
-
-    def _result(self, status, q, spec, t0, iterations, tried, start_index) -> Result:
-        dp, dr = spec.task.errors(q)
-        return Result(
-            status=status,
-            solver=self.id,
-            solution=q if status is Status.OPTIMAL else None,
-            cost=float(dp),
-            values={"position_error_m": dp, "orientation_error_rad": dr},
-            stats={
-                "seconds": time.perf_counter() - t0,
-                "iterations": iterations,
-                "starts_tried": tried,
-                "start_index": start_index,
-                "closest_q": q.tolist(),
-            },
-            message=""
-            if status is Status.OPTIMAL
-            else "no seed reached the target within tolerance",
-        )
-
-    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
-        raise NotImplementedError
-
-    def solve_pose(
-        self,
-        robot: Robot,
-        T_target: Mat4,
-        initial_guesses: Sequence[NDArray] | None = None,
-        q_prev: NDArray | None = None,
-        max_step: float | None = None,
-    ) -> Result:
-        """Convenience: build :func:`ik_problem` for the TCP and solve it.
-
-        Tracking (``q_prev`` and ``max_step`` given, as along a path) tries the given
-        initial guesses only: the rest pose and random starts, clipped into the joint-step
-        box around ``q_prev``, never reached a target the previous solution did not (0 of
-        2,127 tracking solves of beam's grasps) and made each failure 6x dearer."""
-        request = PoseRequest(robot, T_target, initial_guesses, q_prev, max_step)
-        return self.solve_poses([request])[0]
-
-    def solve_poses(self, requests: Sequence[PoseRequest]) -> list[Result]:
-        """:meth:`solve_pose` for each request, in order (a backend may solve them as one
-        batch; each result is the one its request gets alone)."""
-        return [
-            self.solve(problem, **options)
-            for problem, options in map(PoseRequest.program, requests)
-        ]
-
-
-class _LevenbergMarquardtIK(_IKBase):
-    """Box-constrained Levenberg–Marquardt on the stacked residual
-    ``[√w_p (p - p*); √w_o vec(R - R*); √w_q (q - q_ref)]``; subclasses give the residuals
-    and their Jacobians.
-
-    Many programs of one robot frame are solved as one batch (:meth:`solve_poses`): every
-    row iterates on its own (its damping, its stopping test), the arithmetic is row-wise
-    numpy, so a row's result is the one it gets alone, for a fraction of the Python
-    overhead per iteration that one program at a time pays."""
-
-    def __init__(self, max_iterations: int = 60, **kw: Any) -> None:
-        super().__init__(**kw)
-        self.max_iterations = max_iterations
-
-    def residuals(
-        self, specs: Sequence[_IKSpec]
-    ) -> Callable[[NDArray, NDArray, NDArray], tuple[NDArray, NDArray]]:
-        """``(rows, Q, w_q) -> (r, J)`` for programs of one robot frame: the residuals
-        (m, 12 + n) and their Jacobians (m, 12 + n, n) of ``specs[rows]`` at the joint
-        vectors ``Q`` (m, n) with posture weights ``w_q`` (m)."""
-        raise NotImplementedError
-
-    def _solve(
-        self,
-        problem: Problem,
-        initial_guesses: Sequence[NDArray] | None = None,
-        only_given: bool = False,
-        **_: Any,
-    ) -> Result:
-        spec = _parse(problem)
         guesses = _initial_guesses(spec, initial_guesses, self.random_starts, self.seed, only_given)
         return self._solve_specs([spec], [guesses])[0]
-
-    def solve_poses(self, requests: Sequence[PoseRequest]) -> list[Result]:
-        results: list[Result | None] = [None] * len(requests)
-        groups: dict[tuple[int, str], list[tuple[int, _IKSpec, Iterator[NDArray]]]] = {}
-        for i, request in enumerate(requests):
-            # ik_problem's terms are all ones this solver takes: no refusal to look for
-            problem, options = request.program()
-            spec = _parse(problem)
-            guesses = _initial_guesses(
-                spec, request.initial_guesses, self.random_starts, self.seed, options["only_given"]
-            )
-            groups.setdefault((id(spec.robot), spec.task.frame), []).append((i, spec, guesses))
-        for members in groups.values():
-            solved = self._solve_specs([m[1] for m in members], [m[2] for m in members])
-            for (i, _, _), res in zip(members, solved, strict=True):
-                results[i] = res
-        assert all(r is not None for r in results)
-        return results  # type: ignore[return-value]
 
     def _solve_specs(
         self, specs: Sequence[_IKSpec], guesses: Sequence[Iterator[NDArray]]
     ) -> list[Result]:
         """Each program from its guesses in turn until one reaches the target: the first
-        guesses of all programs as one batch, then the next guesses of those not solved."""
+        guesses of all programs as one batch (:meth:`_from_seeds`), then the next guesses
+        of those not solved."""
         t0 = time.perf_counter()
         m = len(specs)
         results: list[Result | None] = [None] * m
@@ -312,6 +198,95 @@ class _LevenbergMarquardtIK(_IKBase):
                     best[i] = (score, q)
                 pending.append(i)
         return results  # type: ignore[return-value]
+
+    def _result(self, status, q, spec, t0, iterations, tried, start_index) -> Result:
+        dp, dr = spec.task.errors(q)
+        return Result(
+            status=status,
+            solver=self.id,
+            solution=q if status is Status.OPTIMAL else None,
+            cost=float(dp),
+            values={"position_error_m": dp, "orientation_error_rad": dr},
+            stats={
+                "seconds": time.perf_counter() - t0,
+                "iterations": iterations,
+                "starts_tried": tried,
+                "start_index": start_index,
+                "closest_q": q.tolist(),
+            },
+            message=""
+            if status is Status.OPTIMAL
+            else "no seed reached the target within tolerance",
+        )
+
+    def _from_seed(self, spec: _IKSpec, q0: NDArray) -> tuple[NDArray, int]:
+        """One program from one start: (joint vector, iterations)."""
+        raise NotImplementedError
+
+    def _from_seeds(self, specs: Sequence[_IKSpec], Q0: NDArray) -> tuple[NDArray, NDArray]:
+        """:meth:`_from_seed` for each row (a backend may run the rows as one batch)."""
+        out = [self._from_seed(spec, q0) for spec, q0 in zip(specs, Q0, strict=True)]
+        return np.array([q for q, _ in out]), np.array([its for _, its in out], int)
+
+    def solve_pose(
+        self,
+        robot: Robot,
+        T_target: Mat4,
+        initial_guesses: Sequence[NDArray] | None = None,
+        q_prev: NDArray | None = None,
+        max_step: float | None = None,
+    ) -> Result:
+        """Convenience: build :func:`ik_problem` for the TCP and solve it.
+
+        Tracking (``q_prev`` and ``max_step`` given, as along a path) tries the given
+        initial guesses only: the rest pose and random starts, clipped into the joint-step
+        box around ``q_prev``, never reached a target the previous solution did not (0 of
+        2,127 tracking solves of beam's grasps) and made each failure 6x dearer."""
+        request = PoseRequest(robot, T_target, initial_guesses, q_prev, max_step)
+        return self.solve_poses([request])[0]
+
+    def solve_poses(self, requests: Sequence[PoseRequest]) -> list[Result]:
+        """:meth:`solve_pose` for each request, in order: the programs of one robot frame
+        go to :meth:`_solve_specs` together; each result is the one its request gets
+        alone."""
+        results: list[Result | None] = [None] * len(requests)
+        groups: dict[tuple[int, str], list[tuple[int, _IKSpec, Iterator[NDArray]]]] = {}
+        for i, request in enumerate(requests):
+            # ik_problem's terms are all ones every IK backend takes: no refusal to look for
+            problem, options = request.program()
+            spec = _parse(problem)
+            guesses = _initial_guesses(
+                spec, request.initial_guesses, self.random_starts, self.seed, options["only_given"]
+            )
+            groups.setdefault((id(spec.robot), spec.task.frame), []).append((i, spec, guesses))
+        for members in groups.values():
+            solved = self._solve_specs([m[1] for m in members], [m[2] for m in members])
+            for (i, _, _), res in zip(members, solved, strict=True):
+                results[i] = res
+        return results  # type: ignore[return-value]
+
+
+class _LevenbergMarquardtIK(_IKBase):
+    """Box-constrained Levenberg–Marquardt on the stacked residual
+    ``[√w_p (p - p*); √w_o vec(R - R*); √w_q (q - q_ref)]``; subclasses give the residuals
+    and their Jacobians.
+
+    Many programs of one robot frame are solved as one batch (:meth:`solve_poses`): every
+    row iterates on its own (its damping, its stopping test), the arithmetic is row-wise
+    numpy, so a row's result is the one it gets alone, for a fraction of the Python
+    overhead per iteration that one program at a time pays."""
+
+    def __init__(self, max_iterations: int = 60, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.max_iterations = max_iterations
+
+    def residuals(
+        self, specs: Sequence[_IKSpec]
+    ) -> Callable[[NDArray, NDArray, NDArray], tuple[NDArray, NDArray]]:
+        """``(rows, Q, w_q) -> (r, J)`` for programs of one robot frame: the residuals
+        (m, 12 + n) and their Jacobians (m, 12 + n, n) of ``specs[rows]`` at the joint
+        vectors ``Q`` (m, n) with posture weights ``w_q`` (m)."""
+        raise NotImplementedError
 
     @staticmethod
     def _steps(
