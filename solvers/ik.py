@@ -69,10 +69,9 @@ class PoseRequest:
         """Along a path: the given guesses alone are tried (see :meth:`_IKBase.solve_pose`)."""
         return self.q_prev is not None and self.max_step is not None and bool(self.initial_guesses)
 
-    def program(self) -> tuple[Problem, dict[str, Any]]:
-        """The :func:`ik_problem` and the options :meth:`Solver.solve` takes for it."""
-        problem = ik_problem(self.robot, self.T_target, q_prev=self.q_prev, max_step=self.max_step)
-        return problem, {"initial_guesses": self.initial_guesses, "only_given": self.tracking}
+    def program(self) -> Problem:
+        """The request as an :func:`ik_problem`."""
+        return ik_problem(self.robot, self.T_target, q_prev=self.q_prev, max_step=self.max_step)
 
 
 def _offering(terms: Sequence[Term], capability: Capability) -> list[Any]:
@@ -253,10 +252,9 @@ class _IKBase(Solver):
         groups: dict[tuple[int, str], list[tuple[int, _IKSpec, Iterator[NDArray]]]] = {}
         for i, request in enumerate(requests):
             # ik_problem's terms are all ones every IK backend takes: no refusal to look for
-            problem, options = request.program()
-            spec = _parse(problem)
+            spec = _parse(request.program())
             guesses = _initial_guesses(
-                spec, request.initial_guesses, self.random_starts, self.seed, options["only_given"]
+                spec, request.initial_guesses, self.random_starts, self.seed, request.tracking
             )
             groups.setdefault((id(spec.robot), spec.task.frame), []).append((i, spec, guesses))
         for members in groups.values():
