@@ -80,6 +80,8 @@ class FeasibleGrasp:
     #: screwing: indices i of ``q_path`` after which the wrist regrasps (q_path[i] and
     #: q_path[i + 1] hold the part at one pose, the wrist turned by whole symmetry turns)
     regrasp_after: tuple[int, ...] = ()
+    #: jaw opening at release (assembling) or on the approach (holding), m
+    release_m: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -92,6 +94,7 @@ class FeasibleGrasp:
             "collides_with": sorted(self.collides_with),
             "blocks_insertion_of": sorted(self.blocks_insertion_of),
             "regrasp_after": list(self.regrasp_after),
+            "release_m": self.release_m,
         }
 
 

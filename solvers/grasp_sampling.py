@@ -43,10 +43,15 @@ class GraspConfig:
     #: grasp options (contact pair × roll × depth) evaluated per part over all rounds: a
     #: denser round whose expected work would exceed it is not started (deterministic)
     sampling_budget: int = 30000
-    #: jaw opening for the checks while holding: width × (1 + grasp_margin)
+    #: jaw opening for the checks while holding: width × (1 + grasp_margin), at most
+    #: halfway to the release opening (see :meth:`openings`)
     grasp_margin: float = 0.05
-    #: jaw opening at release and retract: width × (1 + release_margin)
+    #: jaw opening at release and retract: width × (1 + release_margin), at most the
+    #: gripper's widest
     release_margin: float = 0.10
+    #: a grasp wider than the gripper's widest less this cannot be released (both
+    #: fingers together, m)
+    min_release_clearance_m: float = 4e-3
     path_step_m: float = 5e-3
     path_step_rad: float = 0.05
     retract_m: float = 0.05
@@ -56,6 +61,19 @@ class GraspConfig:
     #: a part pair with no free combination among those: pairs sought among the rest
     pair_extra: int = 5
     seed: int = 0
+
+    def openings(self, width_m: float, max_aperture_m: float) -> tuple[float, float] | None:
+        """Jaw openings (while holding, at release) for a grasp ``width_m`` wide with a
+        gripper that opens to ``max_aperture_m`` (m); None if it cannot release the part
+        with :attr:`min_release_clearance_m` to spare."""
+        if width_m + self.min_release_clearance_m > max_aperture_m:
+            return None
+        release = width_m * (1 + self.release_margin)
+        holding = width_m * (1 + self.grasp_margin)
+        if release > max_aperture_m:  # a wide part: open as far as the gripper goes
+            release = max_aperture_m
+            holding = min(holding, width_m + 0.5 * (release - width_m))
+        return holding, release
 
 
 #: (surface points ×, rolls ×, depths) of each denser round of :func:`sample_until`
@@ -286,10 +304,16 @@ def sample_grasps(
     )
     tol = 5e-4
 
+    hi_ap = robot.spec.gripper.aperture_range_m[1]
+
+    def release_of(width: float) -> float:
+        """The jaw opening at release of a pair ``width`` apart (in range: see the pairs)."""
+        return config.openings(width, hi_ap)[1]  # type: ignore[index]
+
     def line_blocked(k: int, width: float, ray: int, beyond_q: float) -> NDArray[np.bool_]:
         """Per contact depth: does a finger of pair ``k``, open at the release width, meet
         the part or an obstacle on the grasp line?"""
-        pad = width * config.release_margin / 2  # the pad face's distance past the contact
+        pad = (release_of(width) - width) / 2  # the pad face's distance past the contact
         blocked = np.zeros(len(depths), bool)
         for side, first in ((0, clearance[ray]), (1, beyond_q)):
             lo = pad + material[:, side, 0] + tol
@@ -312,7 +336,7 @@ def sample_grasps(
         u = np.cross(y, helper)
         u /= np.linalg.norm(u)
         w = np.cross(y, u)
-        ap_release = width * (1 + config.release_margin)
+        ap_release = release_of(width)
         for depth, on_line in zip(depths, blocked, strict=True):
             if on_line:
                 counts["finger on the grasp line"] = (
@@ -358,14 +382,13 @@ def sample_grasps(
         shift = off - float(off @ y) * y
         if float(np.linalg.norm(off - shift)) > 3e-3 or float(np.linalg.norm(shift)) > 5e-3:
             return  # the pair is not across the axis, or too far off it
+        ap_release = release_of(width)
         for depth in depths:
             T = make_pose(np.column_stack([x, y, z]), centre - shift - depth * z)
-            if checker.gripper_vs_bodies(
-                robot, T, width * (1 + config.release_margin), part_group, identity
-            ):
+            if checker.gripper_vs_bodies(robot, T, ap_release, part_group, identity):
                 continue
             grasp = Grasp(-1, part, T, width, np.vstack([p, q]) - shift, np.zeros((0, 3)), quality)
-            if keep is None or keep(grasp, width * (1 + config.release_margin)):
+            if keep is None or keep(grasp, ap_release):
                 yield grasp
 
     # round-robin over the pairs (best first): the r-th survivor of every pair, then the
@@ -422,7 +445,7 @@ def _antipodal_pairs(
             if quality < config.antipodal_threshold:
                 counts["not antipodal"] = counts.get("not antipodal", 0) + 1
                 continue
-            if width * (1 + config.release_margin) > hi_ap or width < max(lo_ap, 2e-3):
+            if config.openings(width, hi_ap) is None or width < max(lo_ap, 2e-3):
                 counts["width out of range"] = counts.get("width out of range", 0) + 1
                 continue
             dist_com = float(np.linalg.norm(0.5 * (p + q) - P.mass.com_m))

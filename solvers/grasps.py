@@ -101,10 +101,15 @@ class GraspPlanner:
             )
         return group
 
-    def apertures(self, g: Grasp) -> tuple[float, float]:
-        """The jaw opening while holding ``g`` and at its release (m)."""
-        c = self.config
-        return g.width_m * (1 + c.grasp_margin), g.width_m * (1 + c.release_margin)
+    def apertures(self, robot: Robot, g: Grasp) -> tuple[float, float]:
+        """The jaw opening of ``robot``'s gripper while holding ``g`` and at its release (m)."""
+        openings = self.config.openings(g.width_m, robot.spec.gripper.aperture_range_m[1])
+        if openings is None:
+            raise ValueError(
+                f"grasp {g.id} of part {g.part!r} is {g.width_m * 1e3:.1f} mm wide: too wide "
+                f"for {robot.spec.gripper.name!r}. Sample grasps for this gripper."
+            )
+        return openings
 
     def _goal_poses(self, n: int) -> NDArray:
         return np.repeat(self.T_world_asm[None], n, axis=0)
@@ -328,7 +333,7 @@ class GraspPlanner:
     ) -> IKTask[FeasibleGrasp | None]:
         if self.graph.paths[g.part].screw is not None:
             return (yield from self.screwing(robot, g, before, others, out))
-        ap_grasp, ap_release = self.apertures(g)
+        ap_grasp, ap_release = self.apertures(robot, g)
         path = self.dense_path(g.part)
         q, why, soft = yield from self.check_pose(
             robot, g, path[0], before, others, [ap_grasp, ap_release], None
@@ -354,7 +359,15 @@ class GraspPlanner:
             out.reject("assemble", f"retract: {why}")
             return None
         return FeasibleGrasp(
-            g, "assemble", ap_grasp, qs[0], tuple(qs), q_r, frozenset(soft), frozenset()
+            g,
+            "assemble",
+            ap_grasp,
+            qs[0],
+            tuple(qs),
+            q_r,
+            frozenset(soft),
+            frozenset(),
+            release_m=ap_release,
         )
 
     def screwing(
@@ -401,7 +414,7 @@ class GraspPlanner:
         if unit is None:
             out.reject("assemble", "screw: no turn of the part looks the same to the fingers")
             return None
-        ap_grasp, ap_release = self.apertures(g)
+        ap_grasp, ap_release = self.apertures(robot, g)
         theta_end = 2.0 * np.pi * screw.turns
         travel = abs(screw.pitch_m) * screw.turns
         n = int(np.ceil(max(theta_end / c.path_step_rad, travel / c.path_step_m))) + 1
@@ -506,12 +519,13 @@ class GraspPlanner:
             frozenset(soft),
             frozenset(),
             regrasp_after=regrasp_after,
+            release_m=ap_release,
         )
 
     def holding(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
     ) -> IKTask[FeasibleGrasp | None]:
-        ap_grasp, ap_release = self.apertures(g)
+        ap_grasp, ap_release = self.apertures(robot, g)
         T_goal = self.T_world_asm
         q, why, soft = yield from self.check_pose(
             robot, g, T_goal, before, others, [ap_grasp, ap_release], None
@@ -543,7 +557,17 @@ class GraspPlanner:
                 >= 0
             ):
                 blocks.add(other)
-        return FeasibleGrasp(g, "hold", ap_grasp, q, (), None, frozenset(soft), frozenset(blocks))
+        return FeasibleGrasp(
+            g,
+            "hold",
+            ap_grasp,
+            q,
+            (),
+            None,
+            frozenset(soft),
+            frozenset(blocks),
+            release_m=ap_release,
+        )
 
     # --- Alg. 5 ----------------------------------------------------------------------
 

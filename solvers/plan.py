@@ -96,8 +96,6 @@ def _blames(role: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
 
 def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[StepInput]:
     """The per-step motion inputs from sequence.json and grasps.json."""
-    cfg = grasps.get("config", {})
-    release_factor = (1 + cfg.get("release_margin", 0.1)) / (1 + cfg.get("grasp_margin", 0.05))
     out = []
     for i, s in enumerate(sequence["steps"]):
         if s.get("pre_placed"):  # in place before the robots start
@@ -123,12 +121,12 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
                 grasp_id=int(ag["id"]),
                 T_part_tcp=pose_from_json(ag["T_part_tcp"]),
                 aperture_m=float(ag["aperture_m"]),
-                release_m=float(ag["aperture_m"]) * release_factor,
+                release_m=float(feas[ag["id"]]["release_m"]),
                 q_path=[np.asarray(q, float) for q in feas[ag["id"]]["q_path"]],
                 held=s["held"],
                 hold_T_part_tcp=None if hg is None else pose_from_json(hg["T_part_tcp"]),
                 hold_aperture_m=None if hg is None else float(hg["aperture_m"]),
-                hold_release_m=None if hg is None else float(hg["aperture_m"]) * release_factor,
+                hold_release_m=None if hg is None else float(hfeas[hg["id"]]["release_m"]),
                 hold_q=hold_q,
                 hold_grasp_id=None if hg is None else int(hg["id"]),
                 regrasp_after=tuple(feas[ag["id"]].get("regrasp_after", ())),

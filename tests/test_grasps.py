@@ -6,6 +6,7 @@ from importlib.resources import files
 import jsonschema
 import numpy as np
 import pytest
+import trimesh
 
 from assemblyopt.cli import main
 from assemblyopt.collision import BodyGroup, CollisionChecker
@@ -38,7 +39,7 @@ def test_candidates_are_antipodal_and_fit_the_gripper(peg_beam, dual_panda):
     for g in grasps:
         R = g.T_part_tcp[:3, :3]
         assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
-        assert g.antipodality >= 0.95 and g.width_m * 1.1 <= hi
+        assert g.antipodality >= 0.95 and config.openings(g.width_m, hi) is not None
         p, q = g.contacts_m
         assert np.allclose(np.abs((q - p) / np.linalg.norm(q - p) @ R[:, 1]), 1.0)  # finger axis
         assert np.abs(mesh.nearest.signed_distance(g.contacts_m)).max() < 1e-6
@@ -231,7 +232,6 @@ def test_the_last_joint_turns_the_tcp_about_its_approach_axis(any_workcell) -> N
 
 
 def test_symmetry_turn_of_a_square_and_a_round_shaft() -> None:
-    import trimesh
 
     from assemblyopt.contacts import surface_samples
     from assemblyopt.sdf import MeshSDF
@@ -256,6 +256,44 @@ def test_symmetry_turn_of_a_square_and_a_round_shaft() -> None:
         )
         is None
     )
+
+
+def test_jaw_openings_of_narrow_and_wide_grasps() -> None:
+    config = GraspConfig()
+    holding, release = config.openings(0.02, 0.085)
+    assert holding == pytest.approx(0.021) and release == pytest.approx(0.022)
+    # wider than the gripper's widest / (1 + release_margin): open fully, hold halfway
+    holding, release = config.openings(0.080, 0.085)
+    assert release == 0.085 and holding == pytest.approx(0.0825)
+    assert config.openings(0.0815, 0.085) is None  # less than 4 mm to spare at release
+
+
+def test_a_box_narrower_than_the_aperture_is_grasped_across_with_the_jaw_wide_open() -> None:
+    """A 78 mm block (the widest 85 mm opening less 7 mm): grasped across its 78 mm with
+    the release opening clamped to the gripper's widest, each finger's pad face then
+    clear of the block face it closes on."""
+    from assemblyopt.assembly import Assembly
+
+    block = trimesh.creation.box((0.078, 0.14, 0.03))
+    block.apply_translation([0.0, 0.0, 0.015])
+    asm = Assembly.from_meshes("block", {"block": block}, source="test")
+    robot = load_workcell("dual_ur5").robot("assemble")
+    hi = robot.spec.gripper.aperture_range_m[1]
+    config = GraspConfig(max_grasps=60)
+    grasps = sample_grasps(asm, "block", robot, config)
+    across = [g for g in grasps if abs(g.width_m - 0.078) < 1e-6]
+    assert len(across) >= 10
+    for g in across:
+        holding, release = config.openings(g.width_m, hi)
+        assert release == hi and g.width_m < holding < release
+        # the inner faces of the fingers at the release opening, in the part frame: each
+        # at least 3.5 mm outside the block face it closes on
+        y = g.T_part_tcp[:3, 1]
+        assert abs(abs(y[0]) - 1.0) < 1e-9  # closing across x
+        centre = g.T_part_tcp[:3, 3]
+        for side in (-1.0, 1.0):
+            face = centre + side * (release / 2) * y
+            assert abs(face[0]) >= 0.039 + 3.5e-3 - 1e-9
 
 
 def test_finger_material_is_the_generic_fingers_thickness() -> None:
