@@ -141,6 +141,7 @@ _SAMPLING_SETTINGS = (
     "depths",
     "budget_stopped_round",
     "on the axis",
+    "refined",
 )
 
 

@@ -43,6 +43,9 @@ class GraspConfig:
     #: grasp options (contact pair × roll × depth) evaluated per part over all rounds: a
     #: denser round whose expected work would exceed it is not started (deterministic)
     sampling_budget: int = 30000
+    #: grasp options checked next to the candidates found when the densest round still
+    #: has fewer than min_candidates (:func:`refine_grasps`), besides sampling_budget
+    refine_budget: int = 3000
     #: jaw opening for the checks while holding: width × (1 + grasp_margin), at most
     #: halfway to the release opening (see :meth:`openings`)
     grasp_margin: float = 0.05
@@ -138,8 +141,10 @@ def sample_until(
     ``config.sampling_budget`` grasp options have been checked over all rounds (a round cut
     short by the budget keeps what it found; options dropped on the grasp line cost
     nothing). Every round's new candidates are added after the earlier ones (the first
-    round's come first, so a denser round never loses one), up to ``max_grasps``. Returns
-    (candidates, the rejection counts of the last round and its settings)."""
+    round's come first, so a denser round never loses one), up to ``max_grasps``. If the
+    densest round still leaves fewer than wanted, :func:`refine_grasps` looks next to the
+    ones found (``config.refine_budget`` options more; their count is ``refined``).
+    Returns (candidates, the rejection counts of the last round and its settings)."""
     want = min(config.min_candidates, config.max_grasps)
     found: list[Grasp] = []
     seen: set[bytes] = set()  # the TCP poses found so far (rounded to 1 µm)
@@ -180,8 +185,99 @@ def sample_until(
                 found.append(replace(g, id=len(found)))
         if len(found) >= want:
             break
+    if found and len(found) < want:
+        # few survive even at the densest: the feasible grasps are a narrow set, so look
+        # next to the ones found (finer rolls and depths) rather than everywhere again
+        refined = refine_grasps(assembly, part, robot, cfg, found, keep, want, config.refine_budget)
+        counts["refined"] = len(refined)
+        for g in refined:
+            if len(found) < config.max_grasps:
+                found.append(replace(g, id=len(found)))
     counts["kept"] = len(found)
     return found, counts
+
+
+def refine_grasps(
+    assembly: Assembly,
+    part: str,
+    robot: Robot,
+    config: GraspConfig,
+    seeds: list[Grasp],
+    keep: Callable[[Grasp, float], bool] | None,
+    want: int,
+    budget: int,
+) -> list[Grasp]:
+    """New grasps next to ``seeds`` (their contacts kept): each turned about its closing
+    axis through the contacts' midpoint by ±½ and ±¼ of ``config``'s roll step, and moved
+    along its approach by ±½ of the depth step, each through the finger-room and ``keep``
+    checks of :func:`sample_grasps`. The grasps found are refined in turn, at half the
+    steps, until ``len(seeds) + found`` reaches ``want``, nothing new survives, or
+    ``budget`` options have been checked. Deterministic; no pose is returned twice or
+    equals a seed's (to 1 µm)."""
+    P = assembly.part(part)
+    hi_ap = robot.spec.gripper.aperture_range_m[1]
+    pad_w, pad_l = robot.spec.gripper.finger_pad_m
+    dense, _ = face_samples(P.mesh, 6000, config.seed + 1)
+    checker = CollisionChecker({})
+    part_group = BodyGroup([part], ["part"], [P.collision_geometry])
+    identity = np.eye(4)[None]
+    max_depth = max(0.0, pad_l / 2 - 2e-3)
+    roll_step = 2 * np.pi / config.rolls
+    depth_step = max_depth / max(1, config.depths - 1)
+    seen = {np.round(g.T_part_tcp, 6).tobytes() for g in seeds}
+    out: list[Grasp] = []
+    spent = 0
+    frontier = list(seeds)
+    while frontier and len(seeds) + len(out) < want and spent < budget:
+        found_now: list[Grasp] = []
+        for g in frontier:
+            T0 = g.T_part_tcp
+            y, z0 = T0[:3, 1], T0[:3, 2]
+            centre = 0.5 * (g.contacts_m[0] + g.contacts_m[1])
+            depth0 = float((centre - T0[:3, 3]) @ z0)
+            poses = []
+            for turn in (0.5, -0.5, 0.25, -0.25):
+                R = _turn_about(y, turn * roll_step) @ T0[:3, :3]
+                poses.append(make_pose(R, centre - depth0 * R[:, 2]))
+            for shift in (0.5, -0.5):
+                depth = depth0 + shift * depth_step
+                if depth_step > 0 and -1e-9 <= depth <= max_depth + 1e-9:
+                    poses.append(make_pose(T0[:3, :3], centre - depth * z0))
+            fresh = []
+            for T in poses:
+                key = np.round(T, 6).tobytes()
+                if key not in seen:
+                    seen.add(key)
+                    fresh.append(T)
+            if not fresh:
+                continue
+            ap_release = config.openings(g.width_m, hi_ap)[1]  # type: ignore[index]
+            room = checker.gripper_sweep(robot, np.array(fresh), ap_release, part_group, identity)
+            for r, T in enumerate(fresh):
+                if spent >= budget or len(seeds) + len(out) >= want:
+                    break
+                spent += 1
+                if room.collides(r):
+                    continue
+                grasp = Grasp(
+                    -1, part, T, g.width_m, g.contacts_m, np.zeros((0, 3)), g.antipodality
+                )
+                if keep is not None and not keep(grasp, ap_release):
+                    continue
+                out.append(_with_pad_points(grasp, -1, dense, pad_w, pad_l))
+                found_now.append(grasp)
+        frontier = found_now
+        roll_step /= 2
+        depth_step /= 2
+    return out
+
+
+def _turn_about(axis: NDArray, angle: float) -> NDArray[np.float64]:
+    """Rotation matrix by ``angle`` (rad) about the unit ``axis``."""
+    x, y, z = axis
+    c, s = np.cos(angle), np.sin(angle)
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
 
 
 #: rejections decided per contact pair, before any grasp option is built

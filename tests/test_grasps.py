@@ -131,6 +131,40 @@ def test_parts_with_few_survivors_are_sampled_denser(peg_beam, dual_panda):
     assert beam["round"] == 0
 
 
+def test_refined_grasps_are_new_and_pass_the_full_checks(peg_beam, dual_panda):
+    """Grasps next to a few seeds: none repeats a seed or another, each keeps its seed's
+    contacts on the finger axis, and each passes the finger-room check (the gripper alone
+    at the release opening, checked pose by pose) and the goal filter."""
+    from assemblyopt.solvers.grasp_sampling import refine_grasps
+
+    graph = plan_precedence(peg_beam)
+    planner = GraspPlanner(peg_beam, dual_panda, graph)
+    arm = dual_panda.robot("assemble")
+    keep, _ = planner.goal_filter("beam")
+    config = GraspConfig()
+    seeds = sample_grasps(peg_beam, "beam", arm, config, keep, {})[:6]
+    refined = refine_grasps(peg_beam, "beam", arm, config, seeds, keep, 40, 10_000)
+    assert len(refined) == 40 - len(seeds)
+    again = refine_grasps(peg_beam, "beam", arm, config, seeds, keep, 40, 10_000)
+    assert [g.T_part_tcp.tobytes() for g in again] == [g.T_part_tcp.tobytes() for g in refined]
+    keys = {np.round(g.T_part_tcp, 6).tobytes() for g in seeds + refined}
+    assert len(keys) == len(seeds) + len(refined)
+    checker = CollisionChecker({})
+    part = peg_beam.part("beam")
+    group = BodyGroup(["beam"], ["part"], [part.collision_geometry])
+    hi = arm.spec.gripper.aperture_range_m[1]
+    for g in refined:
+        _, release = config.openings(g.width_m, hi)
+        assert not checker.gripper_vs_bodies(arm, g.T_part_tcp, release, group, np.eye(4)[None])
+        assert keep(g, release)
+        p, q = g.contacts_m
+        local = (g.contacts_m - g.T_part_tcp[:3, 3]) @ g.T_part_tcp[:3, :3]
+        assert np.allclose(local[:, [0, 2]], local[:1, [0, 2]], atol=1e-9)  # on the y axis
+        assert np.linalg.norm(q - p) == pytest.approx(g.width_m)
+        R = g.T_part_tcp[:3, :3]
+        assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+
+
 def test_unreachable_part_has_no_grasps(peg_beam):
     spec = load_workcell("dual_panda").spec
     far = WorkcellSpec(
