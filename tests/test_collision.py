@@ -123,3 +123,74 @@ def test_gripper_sweep_gives_each_pose_the_single_check_verdict(dual_panda, peg_
         alone = [bool(checker.gripper_vs_bodies(robot, T, aperture, parts, poses)) for T in tcps]
         assert [sweep.collides(k) for k in range(len(tcps))] == alone
         assert any(alone) and not all(alone)
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
+def test_separating_axes_agree_with_coal_box_distances():
+    """boxes_separated is sound (never claims separation of boxes Coal finds within the
+    margin) and, at margin 0, exact (separated iff Coal's distance is positive)."""
+    import coal
+
+    from assemblyopt.collision import boxes_separated
+
+    rng = np.random.default_rng(0)
+    n = 400
+    R_a, R_b = _random_rotations(rng, n), _random_rotations(rng, n)
+    R_b[:40] = R_a[:40]  # parallel edges: the degenerate cross axes
+    h_a, h_b = rng.uniform(0.005, 0.05, (n, 3)), rng.uniform(0.005, 0.05, (n, 3))
+    c_a, c_b = rng.uniform(-0.05, 0.05, (n, 3)), rng.uniform(-0.05, 0.05, (n, 3))
+    margin = rng.uniform(0.0, 0.01, n)
+    dist = np.array(
+        [
+            CollisionChecker.distance(
+                coal.Box(*(2 * h_a[k])),
+                make_pose(R_a[k], c_a[k]),
+                coal.Box(*(2 * h_b[k])),
+                make_pose(R_b[k], c_b[k]),
+            )
+            for k in range(n)
+        ]
+    )
+    sep = boxes_separated(c_a, R_a, h_a, c_b, R_b, h_b, margin)
+    assert np.all(dist[sep] > margin[sep] - 1e-9)
+    exact = boxes_separated(c_a, R_a, h_a, c_b, R_b, h_b, 0.0)
+    clear = np.abs(dist) > 1e-6
+    assert np.array_equal(exact[clear], dist[clear] > 0)
+    assert 0.2 < exact.mean() < 0.8  # both outcomes are exercised
+
+
+def test_placement_matrix_matches_group_checks_one_by_one(dual_panda):
+    """placements_collide answers every (arm A placement, arm B placement) combination as
+    group_vs_group does pair by pair, with fewer narrow-phase calls."""
+    ck = CollisionChecker({"hand": 0.002})
+    a, b = dual_panda.robot("assemble"), dual_panda.robot("hold")
+    A, B = ck.robot_group(a), ck.robot_group(b)
+    rng = np.random.default_rng(1)
+    def placements(robot, n):
+        qs = rng.uniform(robot.lower_limits, robot.upper_limits, (n, len(robot.lower_limits)))
+        return np.stack([ck.robot_poses(robot, q, 0.04) for q in qs])
+
+    Pa, Pb = placements(a, 16), placements(b, 16)
+    before = ck.narrow_phase_calls
+    got = ck.placements_collide(A, Pa, B, Pb)
+    batched_calls = ck.narrow_phase_calls - before
+    before = ck.narrow_phase_calls
+    want = np.array(
+        [[bool(ck.group_vs_group(A, pa, B, pb, first_only=True)) for pb in Pb] for pa in Pa]
+    )
+    assert np.array_equal(got, want)
+    assert 0 < want.sum() < want.size
+    assert batched_calls <= ck.narrow_phase_calls - before
