@@ -179,7 +179,6 @@ def test_placement_matrix_matches_group_checks_one_by_one(dual_panda):
     a, b = dual_panda.robot("assemble"), dual_panda.robot("hold")
     A, B = ck.robot_group(a), ck.robot_group(b)
     rng = np.random.default_rng(1)
-
     def placements(robot, n):
         qs = rng.uniform(robot.lower_limits, robot.upper_limits, (n, len(robot.lower_limits)))
         return np.stack([ck.robot_poses(robot, q, 0.04) for q in qs])
