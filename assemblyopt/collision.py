@@ -103,32 +103,6 @@ class Hit:
     class_b: str
 
 
-def boxes_separated(
-    c_a: NDArray,
-    R_a: NDArray,
-    h_a: NDArray,
-    c_b: NDArray,
-    R_b: NDArray,
-    h_b: NDArray,
-    margin_m: NDArray | float = 0.0,
-) -> NDArray[np.bool_]:
-    """Per row: are the oriented boxes (world centre ``c`` (n, 3), rotation ``R``
-    (n, 3, 3), half extents ``h`` (n, 3)) farther apart than ``margin_m``? True only when
-    one of the 15 separating axes (each box's 3 face normals, the 9 edge cross products)
-    proves it (m); near-parallel edge pairs give no cross axis (never separated by it)."""
-    d = c_b - c_a
-    faces = np.concatenate([R_a, R_b], axis=2).transpose(0, 2, 1)  # (n, 6, 3) unit axes
-    cross = np.cross(R_a.transpose(0, 2, 1)[:, :, None, :], R_b.transpose(0, 2, 1)[:, None, :, :])
-    axes = np.concatenate([faces, cross.reshape(-1, 9, 3)], axis=1)  # (n, 15, 3)
-    length = np.linalg.norm(axes, axis=2)  # (n, 15)
-    r_a = np.einsum("nj,naj->na", h_a, np.abs(np.einsum("nij,nai->naj", R_a, axes)))
-    r_b = np.einsum("nj,naj->na", h_b, np.abs(np.einsum("nij,nai->naj", R_b, axes)))
-    gap = np.abs(np.einsum("ni,nai->na", d, axes)) - r_a - r_b
-    margin = np.broadcast_to(np.asarray(margin_m, float), (len(d),))[:, None]
-    # a gap beyond the margin (and 1 nm for rounding) along a real axis separates them
-    return np.any((length > 1e-6) & (gap > (margin + 1e-9) * length), axis=1)
-
-
 def stack_poses(poses: Sequence[Mat4] | NDArray) -> NDArray[np.float64]:
     arr = np.asarray(poses, dtype=float)
     return arr.reshape(-1, 4, 4)
@@ -272,57 +246,6 @@ class CollisionChecker:
                 ):
                     return int(k)
         return -1
-
-    def placements_collide(
-        self, A: BodyGroup, placements_a: NDArray, B: BodyGroup, placements_b: NDArray
-    ) -> NDArray[np.bool_]:
-        """(m, k): does ``A`` at placement i of ``placements_a`` (m, n_a, 4, 4) collide
-        with ``B`` at placement j of ``placements_b`` (k, n_b, 4, 4)? Every combination
-        at once: one AABB broad phase, then the bodies' boxes tested by separating axes
-        (:func:`boxes_separated`), then Coal's narrow phase on the pairs left, stopping at
-        a combination's first hit (the answers of :meth:`group_vs_group` per pair)."""
-        Pa = np.asarray(placements_a, float).reshape(-1, len(A), 4, 4)
-        Pb = np.asarray(placements_b, float).reshape(-1, len(B), 4, 4)
-        out = np.zeros((len(Pa), len(Pb)), bool)
-        if len(A) == 0 or len(B) == 0 or out.size == 0:
-            return out
-        table = self.pair_table(A, B)
-        lo_a, hi_a = A.world_aabbs(Pa)  # (m, n_a, 3)
-        lo_b, hi_b = B.world_aabbs(Pb)  # (k, n_b, 3)
-        pad = table.margin[None, :, None, :, None]
-        near = (
-            np.all(
-                (lo_a[:, :, None, None, :] - pad <= hi_b[None, None, :, :, :])
-                & (lo_b[None, None, :, :, :] - pad <= hi_a[:, :, None, None, :]),
-                axis=-1,
-            )
-            & table.checked[None, :, None, :]
-        )  # (m, n_a, k, n_b)
-        ia, la, jb, lb = np.nonzero(near)
-        if len(ia) == 0:
-            return out
-        Ra, Rb = Pa[ia, la, :3, :3], Pb[jb, lb, :3, :3]
-        ca = (Ra @ A.centres[la][..., None])[..., 0] + Pa[ia, la, :3, 3]
-        cb = (Rb @ B.centres[lb][..., None])[..., 0] + Pb[jb, lb, :3, 3]
-        keep = ~boxes_separated(
-            ca, Ra, A.half_extents[la], cb, Rb, B.half_extents[lb], table.margin[la, lb]
-        )
-        ia, la, jb, lb = ia[keep], la[keep], jb[keep], lb[keep]
-        tf_a: dict[tuple[int, int], coal.Transform3s] = {}
-        tf_b: dict[tuple[int, int], coal.Transform3s] = {}
-        for i, a, j, b in zip(ia.tolist(), la.tolist(), jb.tolist(), lb.tolist(), strict=True):
-            if out[i, j]:
-                continue
-            ta = tf_a.get((i, a))
-            if ta is None:
-                ta = tf_a[(i, a)] = to_coal(Pa[i, a])
-            tb = tf_b.get((j, b))
-            if tb is None:
-                tb = tf_b[(j, b)] = to_coal(Pb[j, b])
-            m = float(table.margin[a, b])
-            if self._narrow(A.geometries[a], ta, B.geometries[b], tb, m):
-                out[i, j] = True
-        return out
 
     def pair_table(
         self, A: BodyGroup, B: BodyGroup, exclude_classes_a: frozenset[str] | set[str] = frozenset()

@@ -595,43 +595,23 @@ class GraspPlanner:
         a_poses: dict[int, list[NDArray]] = {}
         h_poses: dict[int, NDArray] = {}
 
-        def poses_a(i: int) -> list[NDArray]:
-            """The assembling arm at the goal, halfway along the path and at its end."""
-            fa = ga_list[i]
-            return [
-                self.checker.robot_poses(arm_a, q, fa.aperture_m)
-                for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
-            ]
-
-        def poses_h(j: int) -> NDArray:
-            return self.checker.robot_poses(arm_h, gh_list[j].q_goal, gh_list[j].aperture_m)
-
         def free(i: int, j: int) -> bool:
+            fa, fh = ga_list[i], gh_list[j]
             if i not in a_poses:
-                a_poses[i] = poses_a(i)
+                a_poses[i] = [
+                    self.checker.robot_poses(arm_a, q, fa.aperture_m)
+                    for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
+                ]
             if j not in h_poses:
-                h_poses[j] = poses_h(j)
+                h_poses[j] = self.checker.robot_poses(arm_h, fh.q_goal, fh.aperture_m)
             return not any(
                 self.checker.group_vs_group(group_a, ap, group_h, h_poses[j], first_only=True)
                 for ap in a_poses[i]
             )
 
         n = c.pair_grasps
-        n_a, n_h = min(n, len(ga_list)), min(n, len(gh_list))
-        # the block of first grasps: every combination in one batch
-        out: list[tuple[int, int]] = []
-        if n_a and n_h:
-            for i in range(n_a):
-                a_poses[i] = poses_a(i)
-            for j in range(n_h):
-                h_poses[j] = poses_h(j)
-            hit = self.checker.placements_collide(
-                group_a,
-                np.stack([p for i in range(n_a) for p in a_poses[i]]),
-                group_h,
-                np.stack([h_poses[j] for j in range(n_h)]),
-            ).reshape(n_a, 3, n_h)
-            out = [(i, j) for i in range(n_a) for j in range(n_h) if not hit[i, :, j].any()]
+        block = [(i, j) for i in range(min(n, len(ga_list))) for j in range(min(n, len(gh_list)))]
+        out = [(i, j) for i, j in block if free(i, j)]
         if not out:
             rest = sorted(
                 (i + j, i, j)
