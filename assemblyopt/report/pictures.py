@@ -35,9 +35,13 @@ STATE_COLOURS = {
 }
 
 
-def body_triangles(robot: Any) -> list[tuple[int, NDArray, NDArray]]:
+#: triangles per robot body in the pictures (the xArm's collision meshes have up to 8,000)
+BODY_FACES = 600
+
+
+def body_triangles(robot: Any, faces: int = BODY_FACES) -> list[tuple[int, NDArray, NDArray]]:
     """(geometry index, vertices, faces) of every collision body of a robot, in the body
-    frame (boxes as 12 triangles)."""
+    frame (boxes as 12 triangles; meshes decimated to at most ``faces`` for drawing)."""
     import coal
 
     out = []
@@ -47,7 +51,8 @@ def body_triangles(robot: Any) -> list[tuple[int, NDArray, NDArray]]:
             box = trimesh.creation.box(2 * np.asarray(g.halfSide, float))
             out.append((i, np.asarray(box.vertices), np.asarray(box.faces)))
         elif hasattr(g, "num_vertices"):
-            out.append((i, *bvh_triangles(g)))
+            mesh = _simplify(trimesh.Trimesh(*bvh_triangles(g), process=False), faces)
+            out.append((i, np.asarray(mesh.vertices), np.asarray(mesh.faces)))
     return out
 
 
