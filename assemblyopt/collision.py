@@ -103,6 +103,21 @@ class Hit:
     class_b: str
 
 
+#: meshes with at least this many triangles are first checked by their convex hulls
+HULL_MIN_TRIANGLES = 1000
+#: hulls are checked at the pair's margin plus this (m)
+HULL_SLACK_M = 1e-6
+
+
+def _hull_of(geom: coal.CollisionGeometry) -> coal.ConvexBase | None:
+    """The convex hull of a large triangle mesh (built once, kept on the mesh), else None."""
+    if not isinstance(geom, coal.BVHModelBase) or geom.num_tris < HULL_MIN_TRIANGLES:
+        return None
+    if geom.convex is None:
+        geom.buildConvexHull(False, "Qt")
+    return geom.convex
+
+
 def stack_poses(poses: Sequence[Mat4] | NDArray) -> NDArray[np.float64]:
     arr = np.asarray(poses, dtype=float)
     return arr.reshape(-1, 4, 4)
@@ -136,7 +151,9 @@ class CollisionChecker:
 
     def __init__(self, buffers_m: Mapping[str, float] | None = None) -> None:
         self.buffers_m: dict[str, float] = dict(buffers_m or {})
-        self._functors: dict[tuple[int, int], coal.ComputeCollision] = {}
+        self._functors: dict[
+            tuple[int, int], tuple[coal.ComputeCollision, coal.ComputeCollision | None]
+        ] = {}
         self._robot_groups: dict[int, BodyGroup] = {}
         self._gripper_groups: dict[tuple[int, float], tuple[BodyGroup, NDArray]] = {}
         self._pair_tables: dict[tuple[int, int, frozenset[str]], PairTable] = {}
@@ -170,12 +187,24 @@ class CollisionChecker:
         margin_m: float,
     ) -> bool:
         key = (id(geom_a), id(geom_b))
-        fn = self._functors.get(key)
-        if fn is None:
-            fn = self._functors[key] = coal.ComputeCollision(geom_a, geom_b)
+        fns = self._functors.get(key)
+        if fns is None:
+            hull_a, hull_b = _hull_of(geom_a), _hull_of(geom_b)
+            fns = self._functors[key] = (
+                coal.ComputeCollision(geom_a, geom_b),
+                None if hull_a is None or hull_b is None else coal.ComputeCollision(hull_a, hull_b),
+            )
+        fn, hull_fn = fns
+        self.narrow_phase_calls += 1
+        if hull_fn is not None:
+            # the convex hulls contain the meshes: hulls apart (by the margin and 1 µm
+            # more, against GJK's tolerance) means meshes apart, at a fraction of the cost
+            self._request.security_margin = margin_m + HULL_SLACK_M
+            self._result.clear()
+            if not hull_fn(tf_a, tf_b, self._request, self._result):
+                return False
         self._request.security_margin = margin_m
         self._result.clear()
-        self.narrow_phase_calls += 1
         return bool(fn(tf_a, tf_b, self._request, self._result))
 
     @staticmethod

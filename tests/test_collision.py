@@ -123,3 +123,40 @@ def test_gripper_sweep_gives_each_pose_the_single_check_verdict(dual_panda, peg_
         alone = [bool(checker.gripper_vs_bodies(robot, T, aperture, parts, poses)) for T in tcps]
         assert [sweep.collides(k) for k in range(len(tcps))] == alone
         assert any(alone) and not all(alone)
+
+
+def test_hull_prefilter_gives_the_mesh_verdicts():
+    """Large meshes are checked by their convex hulls first: the verdicts equal Coal's
+    mesh-vs-mesh ones at every pose and margin (the hulls only skip pairs apart)."""
+    import coal
+
+    from assemblyopt.collision import HULL_MIN_TRIANGLES
+    from assemblyopt.workcell import load_workcell
+
+    arm = load_workcell("dual_xarm").robot("assemble")
+    big = [
+        o.geometry
+        for o in arm.geometry.geometryObjects
+        if getattr(o.geometry, "num_tris", 0) >= HULL_MIN_TRIANGLES
+    ]
+    assert len(big) >= 2
+    a, b = big[0], big[-1]
+    checker = CollisionChecker({})
+    rng = np.random.default_rng(3)
+    verdicts = []
+    for _ in range(300):
+        T = make_pose(rot_x(0.0), rng.normal(size=3) * 0.06)
+        T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        T[:3, :3] *= np.sign(np.linalg.det(T[:3, :3]))
+        margin = float(rng.choice([0.0, 0.002, 0.01]))
+        req, res = coal.CollisionRequest(), coal.CollisionResult()
+        req.security_margin = margin
+        tf = coal.Transform3s()
+        tf.setRotation(T[:3, :3])
+        tf.setTranslation(T[:3, 3])
+        want = bool(coal.collide(a, coal.Transform3s(), b, tf, req, res))
+        got = checker.collide(a, np.eye(4), b, T, margin)
+        assert got == want
+        verdicts.append(want)
+    assert 0.2 < np.mean(verdicts) < 0.8
+    assert a.convex is not None  # the hull was built and used
