@@ -733,7 +733,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="folder with precedence.json and grasps.json")
     p.add_argument("--solver", choices=["dp", "cpsat"], help="default dp")
     p.add_argument("--assembling-grasps", type=int, help="kept per part (lowest f3; default 10)")
-    p.add_argument("--holding-grasps", type=int, help="kept per part (most contacts; default 5)")
+    p.add_argument(
+        "--holding-grasps",
+        type=int,
+        help="kept per part (fewest insertions obstructed, then most contacts; default 5)",
+    )
     p.add_argument(
         "--stability",
         type=float,

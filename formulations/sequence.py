@@ -106,7 +106,8 @@ class SequenceData:
         """From an Assembly, its PrecedenceGraph and the grasp stage's ``grasps.json`` data.
 
         Keeps the ``max_assembling`` assembling grasps of lowest torque score and the
-        ``max_holding`` holding grasps with the most pad contacts per part, and for every
+        ``max_holding`` holding grasps that obstruct fewest insertions (one hold can then
+        serve many steps: f2), then with the most pad contacts, per part, and for every
         (inserted, held) part pair whose grasp pairs those miss, the two grasps of its best
         pair (one with a hold already kept if there is one, then by the sum of their
         ranks): every part pair that can be held for stays possible. The search is exact
@@ -145,7 +146,7 @@ class SequenceData:
                         contacts=len(g.pad_points_m),
                     )
                 )
-            holding[p] = tuple(sorted(hopts, key=lambda g: (-g.contacts, g.id)))
+            holding[p] = tuple(sorted(hopts, key=lambda g: (len(g.blocks), -g.contacts, g.id)))
         kept_a = {p: {g.id for g in v[:max_assembling]} for p, v in assembling.items()}
         kept_h = {p: {g.id for g in v[:max_holding]} for p, v in holding.items()}
         rank_a = {p: {g.id: i for i, g in enumerate(v)} for p, v in assembling.items()}
