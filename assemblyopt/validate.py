@@ -509,14 +509,18 @@ class _Replay:
                     deepest,
                 )
         tf_p = to_coal(T_p)
+        other_role = "hold" if role == "assemble" else "assemble"
         for arm_x, tf_x, own in ((other, tf_o, False), (arm, tf_P, True)):
             C_x = C_o if arm_x is other else C
             near_i = np.nonzero(np.linalg.norm(C_x - c, axis=1) <= arm_x.radii + part.radius)[0]
+            # the fingers gripping the part: this arm's, and the other arm's when both
+            # grip it at once (one arm takes the part over before the other lets go)
+            grips_it = own or grips[other_role] == gripped
             for i in near_i:
-                if own and arm_x.classes[i] == "finger":
+                if grips_it and arm_x.classes[i] == "finger":
                     continue
                 if _collide(arm_x.geometries[i], tf_x[i], part.geometry, tf_p):
-                    who = role if own else ("hold" if role == "assemble" else "assemble")
+                    who = role if own else other_role
                     return (
                         Violation(
                             "collision",

@@ -409,6 +409,43 @@ def test_validator_and_planner_collision_checks_agree(planned: Path) -> None:
     assert any(a for a, _ in verdicts) and not all(a for a, _ in verdicts)
 
 
+def test_validator_lets_both_arms_grip_one_part_at_once(planned: Path) -> None:
+    """A part carried by one arm while the other arm's fingers grip it too (the holding
+    arm takes it over before the assembling arm lets go) is not a collision; the same
+    fingers on it without that grip are."""
+    from assemblyopt.validate import ValidationReport, _Replay
+
+    plan = json.loads((planned / "plan.json").read_text())
+    replay = _Replay(plan, planned, ValidationReport(), limit=10**9)
+    grip = next(
+        t
+        for t in plan["trajectories"]
+        if t["arm"] == "hold" and t["kind"] == "gripper" and t["part"] is not None
+    )
+    part = grip["part"]
+    hold_arm, arm = replay.arms["hold"].robot, replay.arms["assemble"].robot
+    # the jaw a little tighter than planned: its fingers touch the part (as they do when
+    # the two arms' views of the part's pose differ by a fraction of a millimetre)
+    q_hold, ap_hold = np.asarray(grip["q"][-1], float), 0.9 * float(grip["aperture_m"][-1])
+    T_part = pose_from_json(plan["assembly"]["parts"][part]["T_world_goal"])
+    # the assembling arm at home, "carrying" the part where the holding arm grips it
+    q = arm.rest_q
+    T_tcp_part = {"assemble": np.linalg.inv(arm.fk(q)) @ T_part}
+    poses = {p: pose_from_json(v["T_world_goal"]) for p, v in plan["assembly"]["parts"].items()}
+    P_hold = hold_arm.geometry_placements(q_hold, ap_hold)
+
+    def check(hold_grips: str | None):
+        grips = {"assemble": part, "hold": hold_grips}
+        violation, _, _ = replay.check_config(
+            0, 0, "assemble", q, 0.04, P_hold, grips, T_tcp_part, poses, None
+        )
+        return violation
+
+    assert check(part) is None
+    lone = check(None)
+    assert lone is not None and f"carried {part} hits the hold arm's" in lone.message
+
+
 def test_validator_depth_along_a_motion_equals_fresh_queries():
     """The validator's penetration depth with its per-pair memo (samples skipped while
     they moved less than their distance bound) equals the depth measured afresh at every
