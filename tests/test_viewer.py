@@ -96,3 +96,23 @@ def test_packing_and_animated_poses_match_meshcat(planned) -> None:
         ta, tb = ca.tracks[prop], cb.tracks[prop]
         assert ta.jstype == tb.jstype and ta.frames == tb.frames
         assert np.allclose(ta.values, tb.values, rtol=0, atol=1e-12)
+
+
+def test_pictures_simplify_meshes_that_are_not_closed() -> None:
+    """Decimation for the pictures gives up on a mesh with a non-manifold edge (as a
+    fixture STL can have): vertex clustering then keeps the shape with fewer triangles."""
+    import numpy as np
+    import trimesh
+
+    from assemblyopt.report.pictures import _simplify
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.05)  # 20,480 triangles
+    # a fin on one edge: three triangles share it (libigl's decimation returns nothing)
+    a, b = sphere.edges_unique[0]
+    V = np.vstack([sphere.vertices, sphere.vertices[a] * 1.2])
+    fin = trimesh.Trimesh(V, np.vstack([sphere.faces, [[a, b, len(V) - 1]]]), process=False)
+    small = _simplify(fin, 2000)
+    assert 0 < len(small.faces) <= 4000
+    assert np.allclose(small.bounds, fin.bounds, atol=0.01)
+    on_sphere = np.abs(np.linalg.norm(small.vertices, axis=1) - 0.05) < 0.005
+    assert on_sphere.mean() > 0.99

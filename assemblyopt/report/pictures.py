@@ -65,7 +65,27 @@ def _simplify(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
     V, F, _, _ = igl.decimate(
         np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64), faces
     )
+    F = np.asarray(F)
+    if F.ndim != 2 or len(F) == 0:  # decimation gives up on a mesh that is not closed
+        return _clustered(mesh, faces)
     return trimesh.Trimesh(V, F, process=False)
+
+
+def _clustered(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
+    """About ``faces`` triangles by vertex clustering on a grid (any mesh, drawing only):
+    the vertices of a cell merged at their mean, the triangles that collapse dropped."""
+    V = np.asarray(mesh.vertices, float)
+    cell = np.sqrt(2.0 * float(mesh.area) / faces)  # about two triangles per cell
+    _, cluster, counts = np.unique(
+        np.floor(V / cell).astype(np.int64), axis=0, return_inverse=True, return_counts=True
+    )
+    cluster = cluster.ravel()
+    centres = np.zeros((len(counts), 3))
+    np.add.at(centres, cluster, V)
+    centres /= counts[:, None]
+    F = cluster[np.asarray(mesh.faces)]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
+    return trimesh.Trimesh(centres, F, process=False)
 
 
 _LIGHT = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
