@@ -88,7 +88,10 @@ def main() -> None:
             rows.append(row)
             if base_exe is not None:
                 compared.append(_compare(row, stats, base_wall, base_stats, base_out))
-            print(f"{cell} {name}: {'ok' if row['success'] else 'FAILED'} in {wall:.1f} s")
+            status = "ok" if row["success"] else "FAILED"
+            if proc.returncode:  # a valid plan whose report then failed still exits non-zero
+                status += f" (exit {proc.returncode}: {' '.join(row['error'])})"
+            print(f"{cell} {name}: {status} in {wall:.1f} s")
     lines = [
         f"End-to-end `assemblyopt plan`, {args.jobs} jobs, seed {args.seed}; seconds per stage "
         "(✗ = failed there).",
