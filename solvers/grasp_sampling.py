@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.contacts import face_samples
-from assemblyopt.geometry import make_pose
+from assemblyopt.geometry import make_pose, screw_poses
 from assemblyopt.grasp import Grasp
 from assemblyopt.robots import Robot
 
@@ -214,14 +214,11 @@ def refine_grasps(
     steps, until ``len(seeds) + found`` reaches ``want``, nothing new survives, or
     ``budget`` options have been checked. Deterministic; no pose is returned twice or
     equals a seed's (to 1 µm)."""
-    P = assembly.part(part)
     hi_ap = robot.spec.gripper.aperture_range_m[1]
     pad_w, pad_l = robot.spec.gripper.finger_pad_m
-    dense, _ = face_samples(P.mesh, 6000, config.seed + 1)
-    checker = CollisionChecker({})
-    part_group = BodyGroup([part], ["part"], [P.collision_geometry])
+    dense, checker, part_group = _finger_room(assembly, part, config.seed)
     identity = np.eye(4)[None]
-    max_depth = max(0.0, pad_l / 2 - 2e-3)
+    max_depth = max_contact_depth_m(robot)
     roll_step = 2 * np.pi / config.rolls
     depth_step = max_depth / max(1, config.depths - 1)
     seen = {np.round(g.T_part_tcp, 6).tobytes() for g in seeds}
@@ -235,10 +232,9 @@ def refine_grasps(
             y, z0 = T0[:3, 1], T0[:3, 2]
             centre = 0.5 * (g.contacts_m[0] + g.contacts_m[1])
             depth0 = float((centre - T0[:3, 3]) @ z0)
-            poses = []
-            for turn in (0.5, -0.5, 0.25, -0.25):
-                R = _turn_about(y, turn * roll_step) @ T0[:3, :3]
-                poses.append(make_pose(R, centre - depth0 * R[:, 2]))
+            # turned about the closing axis through the contacts' midpoint
+            turns = screw_poses(centre, y, 0.0, np.array([0.5, -0.5, 0.25, -0.25]) * roll_step)
+            poses = list(turns @ T0)
             for shift in (0.5, -0.5):
                 depth = depth0 + shift * depth_step
                 if depth_step > 0 and -1e-9 <= depth <= max_depth + 1e-9:
@@ -272,12 +268,20 @@ def refine_grasps(
     return out
 
 
-def _turn_about(axis: NDArray, angle: float) -> NDArray[np.float64]:
-    """Rotation matrix by ``angle`` (rad) about the unit ``axis``."""
-    x, y, z = axis
-    c, s = np.cos(angle), np.sin(angle)
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
+def max_contact_depth_m(robot: Robot) -> float:
+    """The deepest contact along the finger pad (m from its centre): 2 mm from the tip."""
+    return max(0.0, robot.spec.gripper.finger_pad_m[1] / 2 - 2e-3)
+
+
+def _finger_room(
+    assembly: Assembly, part: str, seed: int
+) -> tuple[NDArray, CollisionChecker, BodyGroup]:
+    """What the finger-room check of one part needs: dense surface samples (for the
+    points under the pads), a checker without buffers (the fingers may touch the part)
+    and the part alone as a group."""
+    P = assembly.part(part)
+    dense, _ = face_samples(P.mesh, 6000, seed + 1)
+    return dense, CollisionChecker({}), BodyGroup([part], ["part"], [P.collision_geometry])
 
 
 #: rejections decided per contact pair, before any grasp option is built
@@ -374,15 +378,13 @@ def sample_grasps(
     pts, normals = face_samples(mesh, config.surface_points, config.seed)
     pairs = _antipodal_pairs(P, pts, normals, robot.spec.gripper.aperture_range_m, config, counts)
     pad_w, pad_l = robot.spec.gripper.finger_pad_m
-    dense, _ = face_samples(mesh, 6000, config.seed + 1)
-    checker = CollisionChecker({})  # the grasped part itself: no buffer, fingers may touch
-    part_group = BodyGroup([part], ["part"], [P.collision_geometry])
+    dense, checker, part_group = _finger_room(assembly, part, config.seed)
     identity = np.eye(4)[None]
     # roll order 0, 3, 6, 9, 2, ...: successive picks spread around the finger axis
     rolls = sorted(range(config.rolls), key=lambda k: ((k * 3) % config.rolls, k))
     # depth: contacts at the pad centre, or near the fingertips (shallow, for small
     # features such as a peg's head above the parts around it)
-    depths = np.linspace(0.0, max(0.0, pad_l / 2 - 2e-3), max(1, config.depths))
+    depths = np.linspace(0.0, max_contact_depth_m(robot), max(1, config.depths))
 
     # a finger stretch that meets the part on the grasp line (past p along its outward
     # normal, past q along the ray), or enters what the gripper must clear at the goal,

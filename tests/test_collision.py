@@ -145,9 +145,8 @@ def test_hull_prefilter_gives_the_mesh_verdicts():
     rng = np.random.default_rng(3)
     verdicts = []
     for _ in range(300):
-        T = make_pose(rot_x(0.0), rng.normal(size=3) * 0.06)
-        T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-        T[:3, :3] *= np.sign(np.linalg.det(T[:3, :3]))
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        T = make_pose(R * np.sign(np.linalg.det(R)), rng.normal(size=3) * 0.06)
         margin = float(rng.choice([0.0, 0.002, 0.01]))
         req, res = coal.CollisionRequest(), coal.CollisionResult()
         req.security_margin = margin
