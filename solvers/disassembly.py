@@ -263,7 +263,9 @@ class DisassemblyPlanner:
     # --- pushes --------------------------------------------------------------------
 
     def candidate_directions(self, part: str, obstacles: Iterable[str]) -> list[NDArray]:
-        """±x, ±y, ±z, then mating directions of the part's contacts with ``obstacles``.
+        """±x, ±y, ±z of the assembly's own frame (its mesh files' axes, turned with it
+        when it is planned in another resting orientation), ±z of the table when that
+        differs, then mating directions of the part's contacts with ``obstacles``.
 
         Per contact: the mean normal of each large planar patch (normals within 10° of one
         another, ≥ 10 % of the points), ±axis where the normals all lie in a plane
@@ -272,8 +274,9 @@ class DisassemblyPlanner:
         tenon in a blind bore). Over all contacts: ±the direction along which every
         contact face allows sliding, if there is one.
         """
+        R_planned_source = self.assembly.orientation.T_planned_source[:3, :3]
         dirs: list[NDArray] = [
-            np.array(v, float)
+            R_planned_source @ np.array(v, float)
             for v in ((0, 0, 1), (0, 0, -1), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))
         ]
 
@@ -281,6 +284,9 @@ class DisassemblyPlanner:
             d = d / np.linalg.norm(d)
             if all(float(d @ e) < 0.995 for e in dirs):
                 dirs.append(d)
+
+        add(np.array([0.0, 0.0, 1.0]))  # straight up off the table
+        add(np.array([0.0, 0.0, -1.0]))
 
         normals: list[NDArray] = []
         for ob in sorted(set(obstacles) - {GROUND}):
@@ -429,7 +435,9 @@ class DisassemblyPlanner:
         window of such pitches around the first found is narrowed by bisection and its
         (geometric) middle taken, then swept until free with every sample at 1 mm per pose
         (0.5 mm where the part is half as far from the axis). A screw the table alone
-        blocks is recorded as a blocker (``<ground>``), not taken.
+        blocks is recorded as a blocker (``<ground>``), not taken. No screw is searched
+        about an axis the part slides out along straight (either way), clear of the other
+        parts: engaged threads stop a straight push both ways (that one met the table).
         """
         c = self.config
         parts_only = [o for o in obs if o != GROUND]
@@ -461,6 +469,10 @@ class DisassemblyPlanner:
                 i for i in range(len(grid)) if abs(np.log(grid[i] / abs(guess))) < c.pitch_window
             ]
             order = sorted(near, key=lambda i: abs(np.log(grid[i] / abs(guess))))
+            if any(
+                self.push(part, np.zeros(3), d, parts_only, self.max_travel_m)[1] for d in (u, -u)
+            ):
+                continue  # it slides out along the axis, so no thread holds it there
             for d in (u, -u):
                 for hand in hands:
                     got = self._screw_pitch(part, p, d, hand, grid, order, obs, radius)
