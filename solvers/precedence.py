@@ -26,6 +26,7 @@ import numpy as np
 from assemblyopt.assembly import Assembly
 from assemblyopt.collision import densify_path
 from assemblyopt.errors import DisassemblyError
+from assemblyopt.geometry import Mat4
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.solvers.disassembly import (
     GROUND,
@@ -216,3 +217,37 @@ def _edges(
     for part, hits in runner.map(_edge_task, tasks):
         edges += [(part, h) for h in sorted(hits)]
     return edges
+
+
+def paths_through_table(
+    assembly: Assembly, graph: PrecedenceGraph, T_turned_planned: Mat4, eps_m: float = 2e-4
+) -> list[str]:
+    """Parts whose disassembly path in ``graph`` (planned for ``assembly``) would go into
+    the table (z < 0) with the assembly turned by ``T_turned_planned``.
+
+    Every other path stays valid in the turned assembly: the parts move together, so only
+    the table is new. A part already below the table's plane may go no deeper (as in
+    the planner's ground test, ``eps_m`` of penetration is allowed). A part that alone
+    rests on the table there is not counted: it is the base, the last to be removed, with
+    nothing left around it. The lowest point of a posed part is one of its convex hull's
+    vertices; rotating paths are checked every 0.05 rad.
+    """
+    lowest: dict[str, tuple[float, float]] = {}  # part -> (at rest, along its path)
+    for part in assembly.part_ids:
+        hull = np.asarray(assembly.part(part).mesh.convex_hull.vertices, float)
+        z_rest = float((T_turned_planned[2, :3] @ hull.T + T_turned_planned[2, 3]).min())
+        path = graph.paths.get(part)
+        if path is None:
+            lowest[part] = (z_rest, z_rest)
+            continue
+        poses = np.stack(densify_path(list(path.poses), max_step_m=1.0, max_step_rad=0.05))
+        T = np.einsum("ij,kjl->kil", T_turned_planned, poses)
+        z = np.einsum("kj,nj->kn", T[:, 2, :3], hull) + T[:, 2, 3][:, None]
+        lowest[part] = (z_rest, float(z.min()))
+    floor = min(z for z, _ in lowest.values())
+    resting = [p for p, (z, _) in lowest.items() if z <= floor + assembly.contact_eps_m]
+    return [
+        p
+        for p, (z_rest, z_path) in lowest.items()
+        if z_path < min(z_rest, 0.0) - eps_m and resting != [p]
+    ]

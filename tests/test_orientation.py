@@ -152,6 +152,69 @@ def test_a_stage_record_reloads_the_turned_assembly() -> None:
     assert Orientation.from_json(None).is_given
 
 
+def _lowest_brute_force(mesh: trimesh.Trimesh, poses: list, T: np.ndarray) -> float:
+    """Lowest z of every vertex of ``mesh`` at every pose 1 mm / 0.01 rad apart."""
+    from assemblyopt.collision import densify_path
+
+    dense = densify_path(poses, max_step_m=1e-3, max_step_rad=0.01)
+    return min(float(trimesh.transform_points(mesh.vertices, T @ P)[:, 2].min()) for P in dense)
+
+
+def test_paths_through_the_table_match_every_vertex_at_every_pose() -> None:
+    from assemblyopt.precedence import DisassemblyPath, PrecedenceGraph
+    from assemblyopt.solvers.precedence import paths_through_table
+
+    asm = _l_shape()  # b sits on a; a lies on the table
+    up, side = np.eye(4), np.eye(4)
+    up[2, 3] = 0.05  # b leaves upwards
+    side[0, 3] = -0.15  # a slides out to -x along the table
+    turn = np.eye(4)
+    turn[:3, :3] = trimesh.transformations.rotation_matrix(0.8, [0, 0, 1])[:3, :3]
+    tilt = np.eye(4)
+    tilt[:3, :3] = trimesh.transformations.rotation_matrix(0.6, [1, 0, 0])[:3, :3]
+    tilt[:3, 3] = [0.0, -0.05, 0.0]  # (b comes down through a's end and back up)
+    seen: set[tuple[str, ...]] = set()
+    for a_path, b_path in ((side, up), (side, tilt @ up), (turn, up)):
+        graph = PrecedenceGraph(
+            tiers=(("b",), ("a",)),
+            edges=(("a", "b"),),
+            paths={
+                "b": DisassemblyPath("b", (np.eye(4), b_path), "straight", ((0, 0, 1),), ("a",)),
+                "a": DisassemblyPath("a", (np.eye(4), a_path), "straight", ((-1, 0, 0),), ()),
+            },
+        )
+        for o in asm.resting_orientations(max_count=10, min_stability=0.0):
+            T = o.T_planned_source
+            turned = asm if o.is_given else asm.reoriented(o)
+            expected = []
+            for pid in ("a", "b"):
+                if turned.resting_on_ground() == [pid]:  # the base: removed last, alone
+                    continue
+                mesh = asm.part(pid).mesh
+                rest = float(trimesh.transform_points(mesh.vertices, T)[:, 2].min())
+                low = _lowest_brute_force(mesh, list(graph.paths[pid].poses), T)
+                assert abs(low - (min(rest, 0.0) - 2e-4)) >= 2e-4  # none within the tolerance
+                if low < min(rest, 0.0) - 2e-4:
+                    expected.append(pid)
+            assert paths_through_table(asm, graph, T) == sorted(expected), o.label
+            seen.add(tuple(expected))
+    assert seen == {(), ("a",), ("b",), ("a", "b")}, seen
+    # as given: a slides along the table and b leaves upwards; upside down, b goes down
+    graph_up = PrecedenceGraph(
+        tiers=(("b",), ("a",)),
+        edges=(),
+        paths={
+            "b": DisassemblyPath("b", (np.eye(4), up), "straight", ((0, 0, 1),), ("a",)),
+            "a": DisassemblyPath("a", (np.eye(4), side), "straight", ((-1, 0, 0),), ()),
+        },
+    )
+    flip = np.eye(4)
+    flip[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    flip[2, 3] = 0.04  # upside down, lowest point on the table
+    assert paths_through_table(asm, graph_up, np.eye(4)) == []
+    assert paths_through_table(asm, graph_up, flip) == []  # b is the base there
+
+
 # --- pre-placed parts in the sequence program -------------------------------------------
 
 
@@ -267,6 +330,12 @@ def test_the_table_is_built_upside_down_with_its_top_set_by_hand(small_table_pla
     (given,) = stats["orientations_tried"]
     assert given["orientation"]["index"] == 0 and given["stage"] == "sequence"
     assert "no valid assembling grasp" in given["reason"]
+    # the others were ranked by the given paths the table blocks: upside down, none
+    ranked = stats["orientations_ranked"]
+    assert ranked[0] == {"label": "turned 180° about y", "paths_through_table": 0}
+    assert [r["paths_through_table"] for r in ranked] == sorted(
+        r["paths_through_table"] for r in ranked
+    )
     plan = json.loads((small_table_plan / "plan.json").read_text())
     schema = json.loads(files("assemblyopt.schemas").joinpath("plan.schema.json").read_text())
     jsonschema.validate(plan, schema)

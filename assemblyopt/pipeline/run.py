@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from assemblyopt import __version__
-from assemblyopt.assembly import Assembly, load_assembly
+from assemblyopt.assembly import Assembly, Orientation, load_assembly
 from assemblyopt.errors import AssemblyOptError, DisassemblyError
 from assemblyopt.formulations.sequence import InfeasibleSequence
 from assemblyopt.io import file_digest, inputs_key, write_bytes_atomic, write_json_atomic
@@ -39,6 +39,7 @@ from assemblyopt.report.pictures import step_pictures
 from assemblyopt.report.viewer import write_viewer
 from assemblyopt.solvers.arm_motions import MotionError
 from assemblyopt.solvers.fixture import FixtureError
+from assemblyopt.solvers.precedence import paths_through_table
 from assemblyopt.validate import validate_plan
 from assemblyopt.workcell import DEFAULT_WORKCELL, Workcell, load_workcell
 
@@ -344,10 +345,14 @@ def run_plan(
     workcell = load_workcell(workcell_name)
     config = config or PlanConfig.seeded(seed)
     say = progress or (lambda _m: None)
-    orientations = given.resting_orientations(max(1, config.orientations))
+    pending = given.resting_orientations(max(1, config.orientations))
     tried: list[dict[str, Any]] = []
+    ranking: list[dict[str, Any]] = []
     first_error: AssemblyOptError | None = None
-    for k, orientation in enumerate(orientations):
+    k = -1
+    while pending:
+        orientation = pending.pop(0)
+        k += 1
         asm = given if orientation.is_given else given.reoriented(orientation)
         if tried:
             say(f"planning the assembly {orientation.label} (orientation {k})")
@@ -362,6 +367,7 @@ def run_plan(
             "jobs": jobs,
             "orientation": orientation.to_json(),
             "orientations_tried": tried,
+            "orientations_ranked": ranking,
             "stages": {},
             "success": False,
         }
@@ -380,7 +386,7 @@ def run_plan(
             tried.append(
                 {"orientation": orientation.to_json(), "stage": stage, "reason": exc.problem}
             )
-            if k + 1 == len(orientations) or not _other_orientation_may_help(exc):
+            if not pending or not _other_orientation_may_help(exc):
                 if len(tried) > 1:
                     others = "; ".join(
                         f"{t['orientation']['label']}: {t['reason']}" for t in tried[1:]
@@ -388,6 +394,12 @@ def run_plan(
                     first_error.args = (f"{first_error} (also tried {others})",)
                 raise first_error from None
             say(f"{stage}: {exc.problem} Trying another resting orientation.")
+            if orientation.is_given and stage != "precedence":
+                pending, ranking[:] = _rank_orientations(given, out, pending, config)
+                say(
+                    "the others, fewest planned paths into the table first: "
+                    + ", ".join(f"{r['label']} ({r['paths_through_table']})" for r in ranking)
+                )
             continue
         if tried:
             say(f"planned with the assembly {orientation.label}")
@@ -411,6 +423,25 @@ def _other_orientation_may_help(exc: AssemblyOptError) -> bool:
     if isinstance(exc, DisassemblyError):
         return bool(exc.on_ground)
     return True
+
+
+def _rank_orientations(
+    given: Assembly, out: Path, pending: list[Orientation], config: PlanConfig
+) -> tuple[list[Orientation], list[dict[str, Any]]]:
+    """``pending`` reordered by how many of the given orientation's disassembly paths
+    (precedence.json in ``out``) would go into the table there, fewest first, then as
+    they were (most stable first).
+
+    An orientation no path goes into the table in keeps every path, so its precedence
+    stage succeeds; one where a part must leave through the table often fails there after
+    the longest search of all (car: 99 s on one, 3 s for the one it plans in).
+    """
+    graph = PrecedenceGraph.from_json(json.loads((out / "precedence.json").read_text()))
+    eps = config.disassembly.penetration_eps_m
+    counts = [len(paths_through_table(given, graph, o.T_planned_source, eps)) for o in pending]
+    order = sorted(range(len(pending)), key=lambda i: (counts[i], i))
+    ranked = [{"label": pending[i].label, "paths_through_table": counts[i]} for i in order]
+    return [pending[i] for i in order], ranked
 
 
 def _run_stage(run: PlanRun, stage: Stage, stats: dict[str, Any], save: Any) -> None:
