@@ -19,7 +19,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -87,6 +87,34 @@ class Placement:
     yaw_index: int = 0
     #: how far the part is raised above the base so that its pickup fingers clear the table
     lift_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class StepArms:
+    """Where the arms are while one part is inserted (its index in the pick order): per
+    configuration the arm's role, joint vector and jaw opening (m), and the world poses of
+    the part the assembling arm carries there."""
+
+    configs: tuple[tuple[str, NDArray, float], ...]
+    carried: str | None = None
+    T_world_carried: tuple[Mat4, ...] = ()
+
+
+def step_arm_boxes(
+    workcell: Workcell, assembly: Assembly, arms: StepArms, pad_m: float
+) -> list[NDArray]:
+    """Corners (8 × 3, world) of every arm body's local box at each configuration of
+    ``arms``, and of the carried part's, inflated by ``pad_m``."""
+    boxes: list[NDArray] = []
+    for role, q, aperture in arms.configs:
+        robot = workcell.robot(role)
+        objs = robot.geometry.geometryObjects
+        for o, T in zip(objs, robot.geometry_placements(q, aperture), strict=True):
+            boxes.append(_box_corners(o.geometry, T, pad_m))
+    if arms.carried is not None:
+        geom = assembly.part(arms.carried).collision_geometry
+        boxes += [_box_corners(geom, T, pad_m) for T in arms.T_world_carried]
+    return boxes
 
 
 @dataclass
@@ -337,14 +365,19 @@ def layout_cpsat(
     max_h: int,
     hint: Layout | None,
     time_s: float,
+    keep_out: dict[int, list[Rect]] | None = None,
+    board_x_mm: float = 0.0,
 ) -> Layout | None:
     """Smallest board (sides on the 25 mm pitch) holding every item, by CP-SAT.
 
     Item ``i`` takes one of its options ``k``; its footprint ``foot[i][k]`` (mm, relative
     to the item's origin) lies on the board and clear of every other footprint
     (``add_no_overlap_2d``), and its shadow ``shadows[i, j][k]`` (the room its pickup
-    gripper needs where item ``j`` stands) clear of item ``j``'s footprint. One worker
-    and a budget in CP-SAT's deterministic time: the result does not depend on the load.
+    gripper needs where item ``j`` stands) clear of item ``j``'s footprint. Item ``j``'s
+    footprint is also clear of each rectangle ``keep_out[j]`` (mm, in the frame whose
+    x the board's centre keeps at ``board_x_mm``: the board grows both ways in x and
+    from 0 in y). One worker and a budget in CP-SAT's deterministic time: the result does
+    not depend on the load.
     """
     from ortools.sat.python import cp_model
 
@@ -385,6 +418,16 @@ def layout_cpsat(
             sy.append(m.new_optional_fixed_size_interval_var(Y[i] + y0, y1 - y0, use[i][k], ""))
         if sx:
             m.add_no_overlap_2d(sx + fx[j], sy + fy[j])
+    for j, rects in sorted((keep_out or {}).items()):
+        for x0, y0, x1, y1 in rects:
+            # board x of world x0: x0 - board_x + W / 2, rounded down (the width rounded up)
+            start = m.new_int_var(-4 * span, 4 * span, "")
+            c2 = int(np.floor(2 * (x0 - board_x_mm)))
+            m.add(2 * start <= c2 + W)
+            m.add(2 * start >= c2 + W - 1)
+            kx = m.new_fixed_size_interval_var(start, x1 - x0 + 2, "")
+            ky = m.new_fixed_size_interval_var(y0, y1 - y0, "")
+            m.add_no_overlap_2d([kx, *fx[j]], [ky, *fy[j]])
     area = m.new_int_var(1, (max_w // PITCH_MM) * (max_h // PITCH_MM), "area")
     m.add_multiplication_equality(area, [a, b])
     m.minimize(area)
@@ -603,12 +646,14 @@ def design_fixture(
     grasps: dict[str, tuple[Mat4, float]],
     config: FixtureConfig | None = None,
     excluded_pickups: Collection[tuple[str, int]] = (),
+    arms: Sequence[StepArms] = (),
 ) -> FixtureResult:
     """Fixture for parts picked in ``order`` with ``grasps[part] = (T_part_tcp, aperture)``;
-    ``excluded_pickups`` lists (part, yaw index) pickup poses not to use."""
+    ``excluded_pickups`` lists (part, yaw index) pickup poses not to use; ``arms`` where
+    the arms are at each insertion (see :func:`plan_layout`)."""
     c = config or FixtureConfig()
     t0 = time.perf_counter()
-    layout = plan_layout(assembly, workcell, order, grasps, c, excluded_pickups)
+    layout = plan_layout(assembly, workcell, order, grasps, c, excluded_pickups, arms)
     mesh = mold(assembly, workcell.robot("assemble"), order, layout, c)
     clear = gripper_clearance(workcell, layout.placements, mesh)
     stats = {"seconds": time.perf_counter() - t0, **layout.stats, "gripper_clear_of_fixture": clear}
@@ -656,12 +701,20 @@ def plan_layout(
     grasps: dict[str, tuple[Mat4, float]],
     c: FixtureConfig,
     excluded_pickups: Collection[tuple[str, int]] = (),
+    arms: Sequence[StepArms] = (),
 ) -> FixtureResult:
     """Each part's pickup yaw and place on the smallest board, with the room its pickup
     gripper needs clear of the parts still on the board and of the pads of those already
     picked (whose finger cavities would cut them): MaxRects on those rooms for a start,
     then CP-SAT over the yaws and places. The result has no mesh yet (:func:`mold` makes
-    it); its stats hold each part's yaw, lift and options."""
+    it); its stats hold each part's yaw, lift and options.
+
+    ``arms[i]``, if given, says where the arms are while ``order[i]`` is inserted: every
+    other part's footprint then keeps out of the shadow of each arm body (and of the
+    carried part) below that part's top, or its pad's for a part picked already
+    (:func:`arm_keep_outs`). If no layout keeps out, the layout is made without them and
+    the motion stage's feedback moves what it must.
+    """
     robot = workcell.robot("assemble")
     max_w, max_h = _region_mm(workcell)
     excluded = set(excluded_pickups)
@@ -707,16 +760,23 @@ def plan_layout(
         for j in range(len(order))
         if j != i
     }
+    region = workcell.fixture_region
+    board_x_mm = 1000 * (region.x_range_m[0] + region.x_range_m[1]) / 2
+    keep = arm_keep_outs(workcell, assembly, order, arms, levels, c) if arms else {}
     mr = layout_maxrects(foot, shadows, max_w, max_h)
-    cp = layout_cpsat(foot, shadows, max_w, max_h, mr, c.cpsat_time_s)
+    cp = layout_cpsat(foot, shadows, max_w, max_h, mr, c.cpsat_time_s, keep, board_x_mm)
+    kept = cp is not None or not keep
+    if cp is None and keep:
+        cp = layout_cpsat(foot, shadows, max_w, max_h, mr, c.cpsat_time_s)
+    if mr is not None and kept and not _keeps_out(mr, foot, keep, board_x_mm):
+        mr = None  # it puts a part where an arm will be
     best = cp if cp is not None and (mr is None or cp.area_mm2 <= mr.area_mm2) else mr
     if best is None:
         raise _does_not_fit(order, foot, shadows, max_w, max_h)
-    region = workcell.fixture_region
     W, H = best.board_mm
     T_board = make_pose(
         translation=(
-            (region.x_range_m[0] + region.x_range_m[1]) / 2 - W / 2000,
+            board_x_mm / 1000 - W / 2000,
             region.y_range_m[0],
             workcell.table.top_z_m,
         )
@@ -751,6 +811,8 @@ def plan_layout(
         },
         "pickup_options": {p: len(opts[p]) for p in order},
         "layout_solver": "cpsat" if best is cp else "maxrects",
+        "arm_keep_outs": sum(len(v) for v in keep.values()),
+        "arm_keep_outs_kept": bool(keep) and kept,
         "lift_m": {p: levels[p][0] for p in order},
     }
     return FixtureResult(
@@ -762,6 +824,58 @@ def plan_layout(
         None,
         stats,
     )
+
+
+def arm_keep_outs(
+    workcell: Workcell,
+    assembly: Assembly,
+    order: list[str],
+    arms: Sequence[StepArms],
+    levels: dict[str, tuple[float, float, float]],
+    c: FixtureConfig,
+) -> dict[int, list[Rect]]:
+    """Per part index ``j`` in ``order``, the rectangles (mm, world x and y from the
+    fixture region's near side) its footprint must stay out of: while ``order[i]`` is
+    inserted (``arms[i]``), the shadow of each arm body and of the carried part below
+    the top of part ``j`` if it still waits on the board, or of its pad if it was
+    picked already (boxes inflated by the hand buffer). Shadows outside the fixture
+    region are left out."""
+    region = workcell.fixture_region
+    x_lo, x_hi = (1000 * v for v in region.x_range_m)
+    y0 = 1000 * region.y_range_m[0]
+    y_hi = 1000 * region.y_range_m[1]
+    board_z = workcell.table.top_z_m + c.base_m
+    out: dict[int, list[Rect]] = {}
+    for i, step in enumerate(arms):
+        boxes = step_arm_boxes(workcell, assembly, step, HAND_BUFFER_M)
+        for j, q in enumerate(order):
+            if j == i:
+                continue
+            lift, depth, height = levels[q]
+            top = board_z + lift + (height if j > i else depth) + 1e-3
+            for C in boxes:
+                r = shadow_below_mm([C], top)
+                if r is None or r[2] < x_lo or r[0] > x_hi or r[3] < y0 or r[1] > y_hi:
+                    continue
+                out.setdefault(j, []).append(
+                    (r[0], int(np.floor(r[1] - y0)), r[2], int(np.ceil(r[3] - y0)))
+                )
+    return {j: sorted(set(v)) for j, v in out.items()}
+
+
+def _keeps_out(
+    layout: Layout, foot: list[list[Rect]], keep: dict[int, list[Rect]], board_x_mm: float
+) -> bool:
+    """Whether every footprint of ``layout`` is clear of its keep-out rectangles."""
+    x_board = board_x_mm - layout.board_mm[0] / 2
+    for j, rects in keep.items():
+        (X, Y), k = layout.origins_mm[j], layout.choices[j]
+        f0, g0, f1, g1 = foot[j][k]
+        fx0, fx1, fy0, fy1 = x_board + X + f0, x_board + X + f1, Y + g0, Y + g1
+        for x0, y0, x1, y1 in rects:
+            if fx0 < x1 and x0 < fx1 and fy0 < y1 and y0 < fy1:
+                return False
+    return True
 
 
 def _does_not_fit(

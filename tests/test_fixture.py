@@ -342,3 +342,46 @@ def test_rasterised_underside_equals_ray_casting(peg_beam):
     assert np.array_equal(np.isnan(got), np.isnan(expected))
     assert np.nanmax(np.abs(got - expected)) < 1e-9
     assert np.array_equal(_lower_envelope(mesh, 1e-3, chunk_pairs=997)[2], Z, equal_nan=True)
+
+
+def test_parts_keep_out_of_where_the_arms_are_at_each_insertion(planned):
+    """A body hanging over a part's free place while the first part goes in (as an arm's
+    elbow or a carried part can): with the arms given, the layout moves that part away,
+    checked exactly against the placed parts."""
+    from assemblyopt.geometry import make_pose
+    from assemblyopt.solvers.fixture import StepArms
+
+    asm, order, grasps = _inputs(planned)
+    wc = load_workcell("dual_panda")
+    free = design_fixture(asm, wc, order, grasps)
+    last, first = order[-1], order[0]
+    placed = trimesh.transform_points(
+        asm.part(last).mesh.vertices, free.placements[last].T_world_part
+    )
+    hang = asm.part(first).mesh.bounds
+    centre = placed[:, :2].mean(axis=0)
+    shift = [*(centre - hang.mean(axis=0)[:2]), placed[:, 2].max() - 0.005 - hang[0, 2]]
+    T_hanging = make_pose(translation=shift)
+    rest = wc.robot("hold").rest_q
+    arms = [StepArms((("hold", rest, 0.04),), first, (T_hanging,))] + [
+        StepArms((("hold", rest, 0.04),)) for _ in order[1:]
+    ]
+    waiting = order[1:]
+    group = BodyGroup(
+        waiting, ["part"] * len(waiting), [asm.part(p).collision_geometry for p in waiting]
+    )
+    body = BodyGroup([first], ["part"], [asm.part(first).collision_geometry])
+    checker = CollisionChecker({"part": 0.0})
+
+    def hits(result):
+        poses = np.stack([result.placements[p].T_world_part for p in waiting])
+        return checker.group_vs_group(body, T_hanging[None], group, poses, first_only=False)
+
+    assert [h.b for h in hits(free)] == [last]  # the check can fail
+    kept = design_fixture(asm, wc, order, grasps, arms=arms)
+    assert kept.stats["arm_keep_outs"] > 0 and kept.stats["arm_keep_outs_kept"]
+    assert hits(kept) == []
+    region = wc.fixture_region
+    assert kept.board_mm[0] <= 1000 * (region.x_range_m[1] - region.x_range_m[0]) + 1e-6
+    assert kept.board_mm[1] <= 1000 * (region.y_range_m[1] - region.y_range_m[0]) + 1e-6
+    assert free.stats["arm_keep_outs"] == 0

@@ -46,7 +46,7 @@ from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.report.charts import fixture_layout_png, precedence_graph_png
 from assemblyopt.solvers.arm_motions import MotionConfig
 from assemblyopt.solvers.disassembly import DisassemblyConfig
-from assemblyopt.solvers.fixture import FixtureConfig, FixtureResult, design_fixture
+from assemblyopt.solvers.fixture import FixtureConfig, FixtureResult, StepArms, design_fixture
 from assemblyopt.solvers.grasps import GraspConfig, GraspResult, plan_grasps
 from assemblyopt.solvers.plan import MotionPlanner, steps_from_stages
 from assemblyopt.solvers.precedence import plan_precedence
@@ -361,6 +361,45 @@ def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dic
 # --- fixture -----------------------------------------------------------------------------
 
 
+def step_arms(
+    seq: dict[str, Any], grasps_data: dict[str, Any], workcell: Workcell
+) -> list[StepArms]:
+    """Per step picked from the fixture (sequence.json), where the arms are while it is
+    inserted (grasps.json): the assembling arm at the start, middle and end of its
+    insertion path and at its retract, carrying the part, and the holding arm at its
+    hold."""
+
+    def feasible(part: str, role: str, gid: int) -> dict[str, Any]:
+        key = "assembling" if role == "assemble" else "holding"
+        return next(f for f in grasps_data["parts"][part][key] if int(f["grasp"]) == gid)
+
+    robot = workcell.robot("assemble")
+    out = []
+    for s in seq["steps"]:
+        if s.get("pre_placed"):
+            continue
+        g = s["assembling_grasp"]
+        fa = feasible(s["part"], "assemble", int(g["id"]))
+        path = [np.asarray(q, float) for q in fa["q_path"]]
+        qs = [path[0], path[len(path) // 2], path[-1]]
+        if fa.get("q_retract") is not None:
+            qs.append(np.asarray(fa["q_retract"], float))
+        T_tcp_part = np.linalg.inv(pose_from_json(g["T_part_tcp"]))
+        configs = [("assemble", q, float(fa["aperture_m"])) for q in qs]
+        if s.get("held") is not None and s.get("holding_grasp") is not None:
+            h = s["holding_grasp"]
+            fh = feasible(s["held"], "hold", int(h["id"]))
+            configs.append(("hold", np.asarray(fh["q_goal"], float), float(fh["aperture_m"])))
+        out.append(
+            StepArms(
+                tuple(configs),
+                s["part"],
+                tuple(robot.fk(q) @ T_tcp_part for q in qs),
+            )
+        )
+    return out
+
+
 def fixture_stage(
     out: Path,
     workcell_name: str | None = None,
@@ -387,8 +426,15 @@ def fixture_stage(
         s["part"]: int(s["assembling_grasp"]["id"]) for s in seq["steps"] if not s.get("pre_placed")
     }
     excluded = sorted(e for e in exclude if grasp_ids.get(e[0]) == e[1])  # this grasp's
+    arms = step_arms(seq, grasps_data, workcell)
     result = design_fixture(
-        asm, workcell, order, assembling_grasps(seq), config, [(p, k) for p, _, k in excluded]
+        asm,
+        workcell,
+        order,
+        assembling_grasps(seq),
+        config,
+        [(p, k) for p, _, k in excluded],
+        arms,
     )
     mesh_mm = result.mesh.copy()
     mesh_mm.apply_scale(1000.0)
