@@ -9,6 +9,8 @@
    disjoint (``add_no_overlap_2d``), each gripper room clear of the footprints it would
    hit, board sides on the 25 mm optical-board pitch, minimal area, warm-started from
    MaxRects on the union rectangles. An exact check confirms the pickups are clear.
+   Where an arm (or the part it carries) would touch a waiting part at another part's
+   insertion, the layout is made again with the shadows of the arms' bodies kept out.
 3. Mold (manifold3d): a base plate, a pad per part with the room above the part's lower
    envelope cut out (a floor that fits the part's underside, walls along its silhouette)
    to the minimal depth at which its centre of mass projects inside the hull of the floor
@@ -712,8 +714,10 @@ def plan_layout(
     ``arms[i]``, if given, says where the arms are while ``order[i]`` is inserted: every
     other part's footprint then keeps out of the shadow of each arm body (and of the
     carried part) below that part's top, or its pad's for a part picked already
-    (:func:`arm_keep_outs`). If no layout keeps out, the layout is made without them and
-    the motion stage's feedback moves what it must.
+    (:func:`arm_keep_outs`) when, in the smallest layout, one of them touches a part
+    still waiting there (exact check): CP-SAT lays out again with those rectangles. If
+    no layout keeps out, the smallest is kept and the motion stage's feedback moves what
+    it must; stats name the parts left in the way.
     """
     robot = workcell.robot("assemble")
     max_w, max_h = _region_mm(workcell)
@@ -762,41 +766,47 @@ def plan_layout(
     }
     region = workcell.fixture_region
     board_x_mm = 1000 * (region.x_range_m[0] + region.x_range_m[1]) / 2
-    keep = arm_keep_outs(workcell, assembly, order, arms, levels, c) if arms else {}
     mr = layout_maxrects(foot, shadows, max_w, max_h)
-    cp = layout_cpsat(foot, shadows, max_w, max_h, mr, c.cpsat_time_s, keep, board_x_mm)
-    kept = cp is not None or not keep
-    if cp is None and keep:
-        cp = layout_cpsat(foot, shadows, max_w, max_h, mr, c.cpsat_time_s)
-    if mr is not None and kept and not _keeps_out(mr, foot, keep, board_x_mm):
-        mr = None  # it puts a part where an arm will be
+    cp = layout_cpsat(foot, shadows, max_w, max_h, mr, c.cpsat_time_s)
     best = cp if cp is not None and (mr is None or cp.area_mm2 <= mr.area_mm2) else mr
     if best is None:
         raise _does_not_fit(order, foot, shadows, max_w, max_h)
-    W, H = best.board_mm
-    T_board = make_pose(
-        translation=(
-            board_x_mm / 1000 - W / 2000,
-            region.y_range_m[0],
-            workcell.table.top_z_m,
+
+    def place(layout: Layout) -> tuple[Mat4, dict[str, Placement]]:
+        W = layout.board_mm[0]
+        T_board = make_pose(
+            translation=(board_x_mm / 1000 - W / 2000, region.y_range_m[0], workcell.table.top_z_m)
         )
-    )
-    placements: dict[str, Placement] = {}
-    for p, (X, Y), k in zip(order, best.origins_mm, best.choices, strict=True):
-        o = opts[p][k]
-        lift, depth, _ = levels[p]
-        T = make_pose(translation=T_board[:3, 3] + np.array([X / 1000, Y / 1000, c.base_m + lift]))
-        x0, y0, x1, y1 = o.foot_mm
-        placements[p] = Placement(
-            p,
-            T @ o.T_local_part,
-            T @ o.T_local_tcp,
-            grasps[p][1],
-            (X + x0, Y + y0, x1 - x0, y1 - y0),
-            depth,
-            o.yaw_index,
-            lift,
-        )
+        placements: dict[str, Placement] = {}
+        for p, (X, Y), k in zip(order, layout.origins_mm, layout.choices, strict=True):
+            o = opts[p][k]
+            lift, depth, _ = levels[p]
+            T = make_pose(
+                translation=T_board[:3, 3] + np.array([X / 1000, Y / 1000, c.base_m + lift])
+            )
+            x0, y0, x1, y1 = o.foot_mm
+            placements[p] = Placement(
+                p,
+                T @ o.T_local_part,
+                T @ o.T_local_tcp,
+                grasps[p][1],
+                (X + x0, Y + y0, x1 - x0, y1 - y0),
+                depth,
+                o.yaw_index,
+                lift,
+            )
+        return T_board, placements
+
+    T_board, placements = place(best)
+    in_the_way = _arms_hitting_parts(workcell, assembly, order, arms, placements)
+    keep: dict[int, list[Rect]] = {}
+    if in_the_way:  # a part stands where an arm will be: lay out again, keeping out
+        keep = arm_keep_outs(workcell, assembly, order, arms, levels, c)
+        again = layout_cpsat(foot, shadows, max_w, max_h, best, c.cpsat_time_s, keep, board_x_mm)
+        if again is not None:
+            best = cp = again
+            T_board, placements = place(best)
+            in_the_way = _arms_hitting_parts(workcell, assembly, order, arms, placements)
     hit = _pickups_hitting_neighbours(robot, order, placements, assembly, c)
     if hit:  # the rectangles bound the geometry, so this is a defect, not an input problem
         raise FixtureError(
@@ -812,12 +822,12 @@ def plan_layout(
         "pickup_options": {p: len(opts[p]) for p in order},
         "layout_solver": "cpsat" if best is cp else "maxrects",
         "arm_keep_outs": sum(len(v) for v in keep.values()),
-        "arm_keep_outs_kept": bool(keep) and kept,
+        "parts_in_the_arms_way": [list(x) for x in in_the_way],
         "lift_m": {p: levels[p][0] for p in order},
     }
     return FixtureResult(
         placements,
-        (W, H),
+        best.board_mm,
         T_board,
         None if mr is None else mr.area_mm2,
         None if cp is None else cp.area_mm2,
@@ -863,19 +873,40 @@ def arm_keep_outs(
     return {j: sorted(set(v)) for j, v in out.items()}
 
 
-def _keeps_out(
-    layout: Layout, foot: list[list[Rect]], keep: dict[int, list[Rect]], board_x_mm: float
-) -> bool:
-    """Whether every footprint of ``layout`` is clear of its keep-out rectangles."""
-    x_board = board_x_mm - layout.board_mm[0] / 2
-    for j, rects in keep.items():
-        (X, Y), k = layout.origins_mm[j], layout.choices[j]
-        f0, g0, f1, g1 = foot[j][k]
-        fx0, fx1, fy0, fy1 = x_board + X + f0, x_board + X + f1, Y + g0, Y + g1
-        for x0, y0, x1, y1 in rects:
-            if fx0 < x1 and x0 < fx1 and fy0 < y1 and y0 < fy1:
-                return False
-    return True
+def _arms_hitting_parts(
+    workcell: Workcell,
+    assembly: Assembly,
+    order: list[str],
+    arms: Sequence[StepArms],
+    placements: dict[str, Placement],
+) -> list[tuple[str, str]]:
+    """(inserted part, part on the board) where an arm body or the carried part, at a
+    configuration of ``arms`` for that insertion, touches a part still waiting on the
+    board (exact, no buffer: the motion stage's last resort)."""
+    checker = CollisionChecker({})
+    out = []
+    for i, step in enumerate(arms):
+        waiting = order[i + 1 :]
+        if not waiting:
+            continue
+        parts = BodyGroup(
+            waiting, ["part"] * len(waiting), [assembly.part(q).collision_geometry for q in waiting]
+        )
+        poses = np.stack([placements[q].T_world_part for q in waiting])
+        hits: set[str] = set()
+        for role, q, aperture in step.configs:
+            robot = workcell.robot(role)
+            P = checker.robot_poses(robot, q, aperture)
+            found = checker.group_vs_group(checker.robot_group(robot), P, parts, poses)
+            hits |= {h.b for h in found}
+        if step.carried is not None and step.T_world_carried:
+            body = BodyGroup(
+                [step.carried], ["part"], [assembly.part(step.carried).collision_geometry]
+            )
+            for T in step.T_world_carried:
+                hits |= {h.b for h in checker.group_vs_group(body, T[None], parts, poses)}
+        out += [(order[i], q) for q in waiting if q in hits]
+    return out
 
 
 def _does_not_fit(

@@ -379,9 +379,14 @@ def test_parts_keep_out_of_where_the_arms_are_at_each_insertion(planned):
 
     assert [h.b for h in hits(free)] == [last]  # the check can fail
     kept = design_fixture(asm, wc, order, grasps, arms=arms)
-    assert kept.stats["arm_keep_outs"] > 0 and kept.stats["arm_keep_outs_kept"]
+    assert kept.stats["arm_keep_outs"] > 0 and kept.stats["parts_in_the_arms_way"] == []
     assert hits(kept) == []
     region = wc.fixture_region
     assert kept.board_mm[0] <= 1000 * (region.x_range_m[1] - region.x_range_m[0]) + 1e-6
     assert kept.board_mm[1] <= 1000 * (region.y_range_m[1] - region.y_range_m[0]) + 1e-6
     assert free.stats["arm_keep_outs"] == 0
+    # arms that stay clear of the smallest layout leave it as it is
+    clear = design_fixture(asm, wc, order, grasps, arms=arms[1:] + arms[1:2])
+    assert clear.stats["arm_keep_outs"] == 0 and clear.stats["parts_in_the_arms_way"] == []
+    for p in order:
+        assert np.array_equal(clear.placements[p].T_world_part, free.placements[p].T_world_part)
