@@ -84,6 +84,13 @@ class BodyGroup:
         return centre - half, centre + half
 
     @classmethod
+    def of_class(
+        cls, body_class: str, geometries: Mapping[str, coal.CollisionGeometry]
+    ) -> BodyGroup:
+        """Group of bodies of one class: ``{name: geometry}``, in that order."""
+        return cls(list(geometries), [body_class] * len(geometries), list(geometries.values()))
+
+    @classmethod
     def boxes(cls, named: Mapping[str, tuple[str, Sequence[float]]]) -> BodyGroup:
         """Group of boxes: ``{name: (body_class, (sx, sy, sz))}``, each centred at its pose."""
         return cls(

@@ -206,9 +206,7 @@ class ArmMotions:
     def _parts(self, names: Sequence[str]) -> BodyGroup:
         key = tuple(names)
         if key not in self._groups:
-            self._groups[key] = BodyGroup(
-                list(key), ["part"] * len(key), [self._part_geoms[p] for p in key]
-            )
+            self._groups[key] = BodyGroup.of_class("part", {p: self._part_geoms[p] for p in key})
         return self._groups[key]
 
     def scene(

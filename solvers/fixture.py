@@ -889,8 +889,8 @@ def _arms_hitting_parts(
         waiting = order[i + 1 :]
         if not waiting:
             continue
-        parts = BodyGroup(
-            waiting, ["part"] * len(waiting), [assembly.part(q).collision_geometry for q in waiting]
+        parts = BodyGroup.of_class(
+            "part", {q: assembly.part(q).collision_geometry for q in waiting}
         )
         poses = np.stack([placements[q].T_world_part for q in waiting])
         hits: set[str] = set()
@@ -900,8 +900,8 @@ def _arms_hitting_parts(
             found = checker.group_vs_group(checker.robot_group(robot), P, parts, poses)
             hits |= {h.b for h in found}
         if step.carried is not None and step.T_world_carried:
-            body = BodyGroup(
-                [step.carried], ["part"], [assembly.part(step.carried).collision_geometry]
+            body = BodyGroup.of_class(
+                "part", {step.carried: assembly.part(step.carried).collision_geometry}
             )
             for T in step.T_world_carried:
                 hits |= {h.b for h in checker.group_vs_group(body, T[None], parts, poses)}
@@ -958,9 +958,7 @@ def _pickups_hitting_neighbours(
         later = order[i + 1 :]
         if not later:
             continue
-        sub = BodyGroup(
-            later, ["part"] * len(later), [assembly.part(q).collision_geometry for q in later]
-        )
+        sub = BodyGroup.of_class("part", {q: assembly.part(q).collision_geometry for q in later})
         sub_poses = np.stack([poses[q] for q in later])
         pl = placements[p]
         for dz in (0.0, 0.02, 0.05, c.approach_m):

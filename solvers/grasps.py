@@ -61,8 +61,8 @@ class GraspPlanner:
         self.tight = CollisionChecker({})  # against the grasped part: contact is intended
         self.ik = PinocchioIK(random_starts=4, seed=self.config.seed)
         ids = assembly.part_ids
-        self.parts = BodyGroup(
-            ids, ["part"] * len(ids), [assembly.part(p).collision_geometry for p in ids]
+        self.parts = BodyGroup.of_class(
+            "part", {p: assembly.part(p).collision_geometry for p in ids}
         )
         self.table = BodyGroup.boxes({"table": ("table", workcell.table.size_m)})
         self.T_world_table = workcell.table.T_world_table[None]
@@ -93,11 +93,8 @@ class GraspPlanner:
         key = tuple(names)
         group = self._groups.get(key)
         if group is None:
-            idx = [self.parts.index(n) for n in names]
-            group = self._groups[key] = BodyGroup(
-                [self.parts.names[i] for i in idx],
-                ["part"] * len(idx),
-                [self.parts.geometries[i] for i in idx],
+            group = self._groups[key] = BodyGroup.of_class(
+                "part", {n: self.parts.geometries[self.parts.index(n)] for n in names}
             )
         return group
 

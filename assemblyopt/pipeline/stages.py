@@ -366,8 +366,8 @@ def step_arms(
 ) -> list[StepArms]:
     """Per step picked from the fixture (sequence.json), where the arms are while it is
     inserted (grasps.json): the assembling arm at the start, middle and end of its
-    insertion path and at its retract, carrying the part, and the holding arm at its
-    hold."""
+    insertion path and at its retract, carrying the part, and at the goal with its jaws
+    opened to let go; the holding arm at its hold."""
 
     def feasible(part: str, role: str, gid: int) -> dict[str, Any]:
         key = "assembling" if role == "assemble" else "holding"
@@ -386,6 +386,8 @@ def step_arms(
             qs.append(np.asarray(fa["q_retract"], float))
         T_tcp_part = np.linalg.inv(pose_from_json(g["T_part_tcp"]))
         configs = [("assemble", q, float(fa["aperture_m"])) for q in qs]
+        if fa.get("release_m"):  # it lets go at the goal with the jaws opened to this
+            configs.append(("assemble", path[0], float(fa["release_m"])))
         if s.get("held") is not None and s.get("holding_grasp") is not None:
             h = s["holding_grasp"]
             fh = feasible(s["held"], "hold", int(h["id"]))
