@@ -57,6 +57,8 @@ class StepInput:
     hold_release_m: float | None
     hold_q: NDArray[np.float64] | None
     hold_grasp_id: int | None = None
+    #: the joint vector the grasp stage backed off to from the goal, if any
+    q_retract: NDArray[np.float64] | None = None
     #: screwing: indices of q_path after which the wrist regrasps (see FeasibleGrasp)
     regrasp_after: tuple[int, ...] = ()
 
@@ -130,6 +132,9 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
                 hold_q=hold_q,
                 hold_grasp_id=None if hg is None else int(hg["id"]),
                 regrasp_after=tuple(feas[ag["id"]].get("regrasp_after", ())),
+                q_retract=None
+                if feas[ag["id"]].get("q_retract") is None
+                else np.asarray(feas[ag["id"]]["q_retract"], float),
             )
         )
     return out

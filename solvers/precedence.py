@@ -220,7 +220,10 @@ def _edges(
 
 
 def paths_through_table(
-    assembly: Assembly, graph: PrecedenceGraph, T_turned_planned: Mat4, eps_m: float = 2e-4
+    assembly: Assembly,
+    graph: PrecedenceGraph,
+    T_turned_planned: Mat4,
+    eps_m: float = DisassemblyConfig.penetration_eps_m,
 ) -> list[str]:
     """Parts whose disassembly path in ``graph`` (planned for ``assembly``) would go into
     the table (z < 0) with the assembly turned by ``T_turned_planned``.

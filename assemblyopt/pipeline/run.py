@@ -349,10 +349,9 @@ def run_plan(
     tried: list[dict[str, Any]] = []
     ranking: list[dict[str, Any]] = []
     first_error: AssemblyOptError | None = None
-    k = -1
     while pending:
         orientation = pending.pop(0)
-        k += 1
+        k = len(tried)  # (every orientation before this one failed)
         asm = given if orientation.is_given else given.reoriented(orientation)
         if tried:
             say(f"planning the assembly {orientation.label} (orientation {k})")
@@ -395,7 +394,7 @@ def run_plan(
                 raise first_error from None
             say(f"{stage}: {exc.problem} Trying another resting orientation.")
             if orientation.is_given and stage != "precedence":
-                pending, ranking[:] = _rank_orientations(given, out, pending, config)
+                pending, ranking[:] = _rank_orientations(given, run, pending)
                 say(
                     "the others, fewest planned paths into the table first: "
                     + ", ".join(f"{r['label']} ({r['paths_through_table']})" for r in ranking)
@@ -426,18 +425,18 @@ def _other_orientation_may_help(exc: AssemblyOptError) -> bool:
 
 
 def _rank_orientations(
-    given: Assembly, out: Path, pending: list[Orientation], config: PlanConfig
+    given: Assembly, run: PlanRun, pending: list[Orientation]
 ) -> tuple[list[Orientation], list[dict[str, Any]]]:
     """``pending`` reordered by how many of the given orientation's disassembly paths
-    (precedence.json in ``out``) would go into the table there, fewest first, then as
+    (``run``'s precedence.json) would go into the table there, fewest first, then as
     they were (most stable first).
 
     An orientation no path goes into the table in keeps every path, so its precedence
     stage succeeds; one where a part must leave through the table often fails there after
     the longest search of all (car: 99 s on one, 3 s for the one it plans in).
     """
-    graph = PrecedenceGraph.from_json(json.loads((out / "precedence.json").read_text()))
-    eps = config.disassembly.penetration_eps_m
+    graph = PrecedenceGraph.from_json(run._json("precedence.json"))
+    eps = run.config.disassembly.penetration_eps_m
     counts = [len(paths_through_table(given, graph, o.T_planned_source, eps)) for o in pending]
     order = sorted(range(len(pending)), key=lambda i: (counts[i], i))
     ranked = [{"label": pending[i].label, "paths_through_table": counts[i]} for i in order]

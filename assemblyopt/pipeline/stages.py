@@ -48,7 +48,7 @@ from assemblyopt.solvers.arm_motions import MotionConfig
 from assemblyopt.solvers.disassembly import DisassemblyConfig
 from assemblyopt.solvers.fixture import FixtureConfig, FixtureResult, StepArms, design_fixture
 from assemblyopt.solvers.grasps import GraspConfig, GraspResult, plan_grasps
-from assemblyopt.solvers.plan import MotionPlanner, steps_from_stages
+from assemblyopt.solvers.plan import MotionPlanner, StepInput, steps_from_stages
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.sequence import SOLVERS, infeasible_error
 from assemblyopt.solvers.stability import StabilitySolver
@@ -361,44 +361,25 @@ def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dic
 # --- fixture -----------------------------------------------------------------------------
 
 
-def step_arms(
-    seq: dict[str, Any], grasps_data: dict[str, Any], workcell: Workcell
-) -> list[StepArms]:
-    """Per step picked from the fixture (sequence.json), where the arms are while it is
-    inserted (grasps.json): the assembling arm at the start, middle and end of its
-    insertion path and at its retract, carrying the part, and at the goal with its jaws
-    opened to let go; the holding arm at its hold."""
-
-    def feasible(part: str, role: str, gid: int) -> dict[str, Any]:
-        key = "assembling" if role == "assemble" else "holding"
-        return next(f for f in grasps_data["parts"][part][key] if int(f["grasp"]) == gid)
-
+def step_arms(steps: Sequence[StepInput], workcell: Workcell) -> list[StepArms]:
+    """Per step picked from the fixture, where the arms are while it is inserted: the
+    assembling arm at the start, middle and end of its insertion path and at its retract,
+    carrying the part, and at the goal with its jaws opened to let go; the holding arm at
+    its hold."""
     robot = workcell.robot("assemble")
     out = []
-    for s in seq["steps"]:
-        if s.get("pre_placed"):
-            continue
-        g = s["assembling_grasp"]
-        fa = feasible(s["part"], "assemble", int(g["id"]))
-        path = [np.asarray(q, float) for q in fa["q_path"]]
+    for s in steps:
+        path = s.q_path
         qs = [path[0], path[len(path) // 2], path[-1]]
-        if fa.get("q_retract") is not None:
-            qs.append(np.asarray(fa["q_retract"], float))
-        T_tcp_part = np.linalg.inv(pose_from_json(g["T_part_tcp"]))
-        configs = [("assemble", q, float(fa["aperture_m"])) for q in qs]
-        if fa.get("release_m"):  # it lets go at the goal with the jaws opened to this
-            configs.append(("assemble", path[0], float(fa["release_m"])))
-        if s.get("held") is not None and s.get("holding_grasp") is not None:
-            h = s["holding_grasp"]
-            fh = feasible(s["held"], "hold", int(h["id"]))
-            configs.append(("hold", np.asarray(fh["q_goal"], float), float(fh["aperture_m"])))
-        out.append(
-            StepArms(
-                tuple(configs),
-                s["part"],
-                tuple(robot.fk(q) @ T_tcp_part for q in qs),
-            )
-        )
+        if s.q_retract is not None:
+            qs.append(s.q_retract)
+        configs = [("assemble", q, s.aperture_m) for q in qs]
+        if s.release_m:  # it lets go at the goal with the jaws opened to this
+            configs.append(("assemble", path[0], s.release_m))
+        if s.hold_q is not None and s.hold_aperture_m is not None:
+            configs.append(("hold", s.hold_q, s.hold_aperture_m))
+        T_tcp_part = np.linalg.inv(s.T_part_tcp)
+        out.append(StepArms(tuple(configs), s.part, tuple(robot.fk(q) @ T_tcp_part for q in qs)))
     return out
 
 
@@ -428,7 +409,7 @@ def fixture_stage(
         s["part"]: int(s["assembling_grasp"]["id"]) for s in seq["steps"] if not s.get("pre_placed")
     }
     excluded = sorted(e for e in exclude if grasp_ids.get(e[0]) == e[1])  # this grasp's
-    arms = step_arms(seq, grasps_data, workcell)
+    arms = step_arms(steps_from_stages(seq, grasps_data), workcell)
     result = design_fixture(
         asm,
         workcell,
