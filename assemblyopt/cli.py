@@ -361,6 +361,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
             err_console.print("error: --orientations must be at least 1.")
             return EXIT_USAGE
         config = dataclasses.replace(config, orientations=args.orientations)
+    if args.one_arm_at_a_time:
+        motion = dataclasses.replace(config.motion, concurrent=False)
+        config = dataclasses.replace(config, motion=motion)
     try:
         stats = run_plan(
             args.assembly,
@@ -396,9 +399,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
             f"{stats['orientation']['index']}): as given it failed in the "
             f"{stats['orientations_tried'][0]['stage']} stage"
         )
+    both = ""
+    if motion.get("sequential_duration_s", motion["plan_duration_s"]) > motion["plan_duration_s"]:
+        both = f" (both arms at once; {motion['sequential_duration_s']:.1f} s one at a time)"
     console.print(
         f"valid plan: {motion['trajectories']} trajectories, "
-        f"{motion['plan_duration_s']:.1f} s of robot motion, planned in "
+        f"{motion['plan_duration_s']:.1f} s of robot motion{both}, planned in "
         f"{stats['total_seconds']:.1f} s; wrote {out / 'plan.json'}, stats.json, fixture.stl, "
         "viewer.html, steps/, gantt.png"
     )
@@ -770,6 +776,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="resting orientations of the assembly tried in turn until one plans "
         "(default 4; 1: only as given)",
+    )
+    p.add_argument(
+        "--one-arm-at-a-time",
+        action="store_true",
+        help="do not let the two arms' independent motions overlap in time",
     )
     p.set_defaults(func=cmd_plan)
 

@@ -1,9 +1,10 @@
 """The executable plan: time-parametrised trajectories of both arms, in execution order.
 
-A :class:`Trajectory` is one motion (or gripper action) of one arm while the other arm
-stands still. ``plan.json`` (``assemblyopt.plan/1``, schema in
-``assemblyopt/schemas/plan.schema.json``) holds them with everything needed to re-check the
-plan from the files alone (:mod:`assemblyopt.validate`).
+A :class:`Trajectory` is one motion (or gripper action) of one arm; the two arms'
+trajectories may overlap in time (each arm's follow one another). ``plan.json``
+(``assemblyopt.plan/1``, schema in ``assemblyopt/schemas/plan.schema.json``) holds them
+with everything needed to re-check the plan from the files alone
+(:mod:`assemblyopt.validate`).
 """
 
 from __future__ import annotations
@@ -45,23 +46,27 @@ class Trajectory:
     #: index of the sequence step this motion serves (-1: final return home)
     step: int = -1
     stats: dict[str, Any] = field(default_factory=dict)
+    #: where the part it moves (transfer, insert) is in the TCP frame; kept in memory
+    #: for re-timing the plan (plan.json's readers get it from the grasps)
+    T_tcp_carried: Mat4 | None = field(default=None, compare=False, repr=False)
 
     @property
     def duration_s(self) -> float:
         return float(self.t[-1] - self.t[0])
 
-    def shifted(self, t0: float) -> Trajectory:
-        """The same motion starting at time ``t0``."""
+    def shifted(self, t0: float, assembled: tuple[str, ...] | None = None) -> Trajectory:
+        """The same motion starting at time ``t0`` (with the parts ``assembled`` then)."""
         return Trajectory(
             self.arm,
             self.kind,
             self.part,
-            self.assembled,
+            self.assembled if assembled is None else assembled,
             self.t - self.t[0] + t0,
             self.q,
             self.aperture_m,
             self.step,
             self.stats,
+            self.T_tcp_carried,
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -177,7 +182,8 @@ class Frame:
 
 
 def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[Frame]:
-    """Frames of the plan at the given (increasing) times, from plan.json alone."""
+    """Frames of the plan at the given (increasing) times, from plan.json alone: both
+    arms where their trajectories have them at that instant (they may move at once)."""
     rec = plan["assembly"]
     wc = plan["workcell"]
     times = np.asarray(times, float)
@@ -198,13 +204,24 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
         first = next((tr for tr in plan["trajectories"] if tr["arm"] == role), None)
         if first is not None:
             ap[role] = float(first["aperture_m"][0])
-    frames: list[Frame] = []
-    j = 0  # next time to emit
+    trajs = []
     for tr in plan["trajectories"]:
-        role, t = tr["arm"], np.asarray(tr["t"], float)
-        Q = np.asarray(tr["q"], float).reshape(len(t), -1)
-        A = np.asarray(tr["aperture_m"], float)
-        carried = tr["part"] if tr["kind"] in ("transfer", "insert") else None
+        t = np.asarray(tr["t"], float)
+        trajs.append((tr, t, np.asarray(tr["q"], float).reshape(len(t), -1), tr["aperture_m"]))
+    # starts and ends in time order; at one instant an end comes first
+    events = sorted(
+        [(float(t[0]), 1, k) for k, (_, t, _, _) in enumerate(trajs)]
+        + [(float(t[-1]), 0, k) for k, (_, t, _, _) in enumerate(trajs)]
+    )
+    active: dict[str, int] = {}  # per arm, its trajectory last started
+
+    def carried_of(tr: dict[str, Any]) -> str | None:
+        return tr["part"] if tr["kind"] in ("transfer", "insert") else None
+
+    def start(k: int) -> None:
+        tr, _, Q, A = trajs[k]
+        role = tr["arm"]
+        active[role] = k
         if tr["kind"] == "gripper" and tr["part"] is not None and role == "hold":
             state[tr["part"]] = "held" if A[-1] < A[0] else "assembled"
         if tr["kind"] == "gripper" and tr["part"] in screwed and role == "assemble":
@@ -212,18 +229,10 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
                 grasp[tr["part"]] = np.linalg.inv(robots[role].fk(Q[-1])) @ pose[tr["part"]]
             else:
                 state[tr["part"]] = "placed"
-        while j < len(times) and times[j] <= t[-1] + 1e-9:
-            tk = max(float(times[j]), float(t[0]))
-            if len(t) > 1:
-                i = int(np.clip(np.searchsorted(t, tk), 1, len(t) - 1))
-                s = float(np.clip((tk - t[i - 1]) / max(t[i] - t[i - 1], 1e-12), 0, 1))
-                q[role] = Q[i - 1] + s * (Q[i] - Q[i - 1])
-                ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
-            if carried is not None:
-                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
-                state[carried] = "carried"
-            frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
-            j += 1
+
+    def end(k: int) -> None:
+        tr, _, Q, A = trajs[k]
+        role, carried = tr["arm"], carried_of(tr)
         q[role], ap[role] = Q[-1].copy(), float(A[-1])
         if carried is not None:
             pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
@@ -231,10 +240,31 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
         if tr["kind"] == "insert" and tr["part"] is not None:
             at = pose[tr["part"]]
             if tr["part"] in screwed and np.linalg.norm(at[:3, 3] - goal[tr["part"]][:3, 3]) > 1e-3:
-                continue  # screwed partway: it stays where the wrist turned it to
+                return  # screwed partway: it stays where the wrist turned it to
             pose[tr["part"]] = goal[tr["part"]]
             state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
-    while j < len(times):  # after the end: the final state
-        frames.append(Frame(float(times[j]), dict(q), dict(ap), dict(pose), dict(state)))
-        j += 1
+
+    frames: list[Frame] = []
+    e = 0
+    for tau in times:
+        tau = float(tau)
+        while e < len(events) and (
+            events[e][0] < tau - 1e-9 or (events[e][1] == 1 and events[e][0] <= tau + 1e-9)
+        ):
+            (start if events[e][1] == 1 else end)(events[e][2])
+            e += 1
+        for role, k in active.items():
+            tr, t, Q, A = trajs[k]
+            if not t[0] - 1e-9 <= tau <= t[-1] + 1e-9:
+                continue  # ended: where its end left the arm
+            if len(t) > 1:
+                i = int(np.clip(np.searchsorted(t, tau), 1, len(t) - 1))
+                s = float(np.clip((tau - t[i - 1]) / max(t[i] - t[i - 1], 1e-12), 0, 1))
+                q[role] = Q[i - 1] + s * (Q[i] - Q[i - 1])
+                ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
+            carried = carried_of(tr)
+            if carried is not None:
+                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+                state[carried] = "carried"
+        frames.append(Frame(tau, dict(q), dict(ap), dict(pose), dict(state)))
     return frames

@@ -1,25 +1,29 @@
 """Independent re-check of a plan from its files alone (``assemblyopt validate OUT``).
 
 Reads ``plan.json``, the part meshes it names, the robots' URDFs and ``fixture.stl``;
-replays the trajectories in order and checks, as ../shared/PLAN_FORMAT.md asks:
+replays the trajectories in the order they start, both arms over time (an arm's motions
+follow one another; the two arms' may overlap; grips, releases and arrivals take effect
+when their trajectory ends), and checks, as ../shared/PLAN_FORMAT.md asks:
 
 - collisions at ≤ ``max_joint_step_rad`` / ≤ ``max_tcp_step_m`` spacing along every
-  trajectory (the rows are re-interpolated here, whatever their spacing): each arm against
-  itself (SRDF-filtered pairs), the other arm, the table, the fixture and every part; the
-  carried part against everything but the fingers holding it. Geometry is exact (Coal, no
-  safety margin). The only contacts allowed: the fingers of an arm on the part it grips,
-  and a carried part on the fixture, the table or an assembled part up to a penetration of
-  ``contact_tolerance_m`` beyond what the pair already has in its reference poses
-  (assembled, or on the fixture), measured by signed distances in both directions (4,000
-  surface samples and every vertex of each part, 20,000 and every vertex of the fixture),
-  which decide those pairs;
+  trajectory (the rows are re-interpolated here, whatever their spacing; where the other
+  arm moves too, at its checking instants as well): each arm against itself
+  (SRDF-filtered pairs), the other arm where it is at that instant, the table, the
+  fixture and every part; the carried part against everything but the fingers holding
+  it. Geometry is exact (Coal, no safety margin). The only contacts allowed: the fingers
+  of an arm on the part it grips, and a carried part on the fixture, the table or an
+  assembled part up to a penetration of ``contact_tolerance_m`` beyond what the pair
+  already has in its reference poses (assembled, or on the fixture), measured by signed
+  distances in both directions (4,000 surface samples and every vertex of each part,
+  20,000 and every vertex of the fixture), which decide those pairs;
 - every grasp: the TCP by forward kinematics within ``grasp_tolerance_m`` /
   ``grasp_tolerance_rad`` of the part pose × the planned grasp when the gripper closes, and
   every part released within the same tolerance of its assembled pose;
 - joint position limits at every row, velocity limits between rows, acceleration limits
   (the robot's published ones, else twice the velocity limits) by second differences of
   the rows within ``acceleration_tolerance``, continuous trajectories (each starts where
-  its arm stopped), increasing time;
+  its arm stopped), increasing time, the trajectories listed in the order they start and
+  no arm starting a motion before its last one ends;
 - the sequence: parts assembled in the order of the steps, that order respecting the
   precedence edges, the step's held part gripped by the holding arm during its insertion,
   and both arms home at the end; parts pre-placed by hand (``sequence.pre_placed``) are
@@ -34,6 +38,8 @@ through the robot models rebuilt from the URDFs named in the plan.
 
 from __future__ import annotations
 
+import bisect
+import heapq
 import itertools
 import json
 import multiprocessing as mp
@@ -239,6 +245,76 @@ class _Transforms:
         return tf
 
 
+@dataclass
+class _State:
+    """What the replay knows between two state changes."""
+
+    grips: dict[str, str | None]
+    T_tcp_part: dict[str, Mat4]
+    part_pose: dict[str, Mat4]
+    assembled: list[str]
+
+    def copy(self) -> _State:
+        return _State(
+            dict(self.grips), dict(self.T_tcp_part), dict(self.part_pose), list(self.assembled)
+        )
+
+
+@dataclass
+class _Run:
+    """One trajectory as replayed: its rows, checking samples and the state it starts in."""
+
+    k: int
+    role: str
+    kind: str
+    part: str | None
+    t: NDArray
+    q: NDArray
+    ap: NDArray
+    moving: bool
+    #: (row, q, aperture, time) at the checking resolution
+    dense: list[tuple[int, NDArray, float, float]]
+    start: _State
+
+
+class _ArmTimeline:
+    """Where one arm is at any time: in a trajectory (its rows, linear in time), or
+    standing where its last one ended (at home with its first aperture before any)."""
+
+    def __init__(self, runs: list[_Run], q0: NDArray, ap0: float) -> None:
+        self.runs = runs
+        self.starts = [float(x.t[0]) for x in runs]
+        self.q0, self.ap0 = q0, ap0
+
+    def at(self, tau: float) -> tuple[NDArray, float, _Run | None, tuple[int, bool]]:
+        """(q, aperture, the run ``tau`` is strictly inside or None, a key that is the same
+        wherever the arm stands still: (index of the run last started, at its end))."""
+        i = bisect.bisect_right(self.starts, tau + 1e-9) - 1
+        if i < 0:
+            return self.q0, self.ap0, None, (-1, True)
+        x = self.runs[i]
+        t = x.t
+        if len(t) < 2 or tau >= t[-1] - 1e-9:
+            return x.q[-1], float(x.ap[-1]), None, (i, True)
+        if tau <= t[0] + 1e-9:
+            return x.q[0], float(x.ap[0]), None, (i, False)
+        j = int(np.clip(np.searchsorted(t, tau, side="right") - 1, 0, len(t) - 2))
+        s = (tau - t[j]) / (t[j + 1] - t[j])
+        q = x.q[j] + (x.q[j + 1] - x.q[j]) * s
+        return q, float(x.ap[j] + (x.ap[j + 1] - x.ap[j]) * s), x, (i, False)
+
+    def sample_times(self, t0: float, t1: float) -> list[float]:
+        """The checking times of this arm's runs strictly between ``t0`` and ``t1``."""
+        out: list[float] = []
+        i0 = max(0, bisect.bisect_right(self.starts, t0) - 1)
+        for x in self.runs[i0:]:
+            if x.t[0] >= t1:
+                break
+            if x.t[-1] > t0:
+                out += [d[3] for d in x.dense if t0 + 1e-9 < d[3] < t1 - 1e-9]
+        return out
+
+
 class _Replay:
     def __init__(self, plan: dict[str, Any], out: Path, report: ValidationReport, limit: int):
         from assemblyopt.assembly import load_assembly
@@ -313,6 +389,13 @@ class _Replay:
         #: (indices into ``configs``, checked by :meth:`settle`)
         self.events: list[Violation | int] = []
         self.configs: list[tuple[Any, ...]] = []
+        #: per trajectory: what its start found and its configurations; what its end found
+        self._pre: dict[int, list[Violation | int]] = {}
+        self._post: dict[int, list[Violation | int]] = {}
+        self._bucket: list[Violation | int] = self._post.setdefault(-1, [])
+        self._records: list[tuple[float, int, str, _State]] = []
+        self._record_times: list[float] = []
+        self._start_record: dict[int, int] = {}
 
     def _check_acceleration(self, role: str, arm: _Arm, t: NDArray, q: NDArray, k: int) -> None:
         """Second differences of the rows: every joint within its acceleration limit."""
@@ -338,7 +421,7 @@ class _Replay:
     # --- reporting -------------------------------------------------------------------
 
     def fail(self, check: str, message: str, k: int | None = None, row: int | None = None) -> None:
-        self.events.append(Violation(check, message, k, row))
+        self._bucket.append(Violation(check, message, k, row))
 
     def settle(self, jobs: int) -> None:
         """Check the configurations the replay met (in ``jobs`` processes, each taking
@@ -535,10 +618,13 @@ class _Replay:
 
     # --- replay ----------------------------------------------------------------------
 
-    def dense(self, arm: _Arm, q: NDArray, ap: NDArray) -> list[tuple[int, NDArray, float]]:
-        """(row index, q, aperture) at the checking resolution between every pair of rows."""
+    def dense(
+        self, arm: _Arm, t: NDArray, q: NDArray, ap: NDArray
+    ) -> list[tuple[int, NDArray, float, float]]:
+        """(row index, q, aperture, time s) at the checking resolution between every pair
+        of rows (rows are linear in time between them)."""
         robot = arm.robot
-        out = [(0, q[0], float(ap[0]))]
+        out = [(0, q[0], float(ap[0]), float(t[0]))]
         tcp = [robot.fk(x)[:3, 3] for x in q]
         for i in range(len(q) - 1):
             dq = float(np.abs(q[i + 1] - q[i]).max())
@@ -556,38 +642,56 @@ class _Replay:
                     break
                 n *= 2
             out += [
-                (i + 1 if s == 1.0 else i, x, float(ap[i] + (ap[i + 1] - ap[i]) * s))
+                (
+                    i + 1 if s == 1.0 else i,
+                    x,
+                    float(ap[i] + (ap[i + 1] - ap[i]) * s),
+                    float(t[i] + (t[i + 1] - t[i]) * s),
+                )
                 for s, x in zip(ss, qs, strict=True)
             ]
         return out
 
     def run(self) -> None:
+        """Replay the trajectories in the order they start. An arm's motions follow one
+        another; the two arms' may overlap in time. State changes (grips, releases,
+        arrivals) happen when a trajectory ends; each configuration is checked with the
+        other arm where it is at that instant (and the part it carries), at the union of
+        both arms' checking times where both move."""
         plan, R = self.plan, self.report
         q_cur = {r: a.home.copy() for r, a in self.arms.items()}
         ap_cur: dict[str, float | None] = dict.fromkeys(self.arms)
         for tr in plan["trajectories"]:  # grippers start as their first motion has them
             if tr["arm"] in ap_cur and ap_cur[tr["arm"]] is None and tr["aperture_m"]:
                 ap_cur[tr["arm"]] = float(tr["aperture_m"][0])
-        grips: dict[str, str | None] = dict.fromkeys(self.arms)
-        T_tcp_part: dict[str, Mat4] = {}
-        part_pose = dict(self.fixture_pose)
-        assembled: list[str] = self.check_pre_placed(part_pose)
-        t_prev = -np.inf
+        home_ap = {r: (a if a is not None else 0.04) for r, a in ap_cur.items()}
+        st = _State(dict.fromkeys(self.arms), {}, dict(self.fixture_pose), [])
+        self._bucket = self._pre.setdefault(-1, [])
+        st.assembled = self.check_pre_placed(st.part_pose)
+        self._records = [(-np.inf, -1, "", st.copy())]
+        runs: list[_Run] = []
+        ends: list[tuple[float, int]] = []  # (end time, index): state changes still due
+        t_start_prev = -np.inf
+        arm_free_at = dict.fromkeys(self.arms, -np.inf)
         step_of = {s["part"]: i for i, s in enumerate(self.steps)}
         for k, tr in enumerate(plan["trajectories"]):
             R.trajectories += 1
             role = tr["arm"]
+            self._bucket = self._pre.setdefault(k, [])
             if role not in self.arms:
                 self.fail("format", f"unknown arm {role!r}", k)
                 continue
             arm = self.arms[role]
-            other = "hold" if role == "assemble" else "assemble"
             t = np.asarray(tr["t"], float)
             q = np.asarray(tr["q"], float).reshape(len(t), -1)
             ap = np.asarray(tr["aperture_m"], float)
             if len(q) != len(t) or len(ap) != len(t) or q.shape[1] != len(arm.home):
                 self.fail("format", "t, q and aperture_m rows differ or q has the wrong width", k)
                 continue
+            while ends and ends[0][0] <= t[0] + 1e-9:
+                _, j = heapq.heappop(ends)
+                self._end(runs[j], st)
+            self._bucket = self._pre[k]
             if np.abs(q[0] - q_cur[role]).max() > 1e-6:
                 self.fail(
                     "continuity",
@@ -601,9 +705,14 @@ class _Replay:
                     f"{role} gripper starts at {ap[0]:.4f} m, was {ap_cur[role]:.4f} m",
                     k,
                 )
-            if t[0] < t_prev - 1e-9 or np.any(np.diff(t) <= 0):
+            if np.any(np.diff(t) <= 0):
                 self.fail("time", "times do not increase", k)
-            t_prev = float(t[-1])
+            elif t[0] < t_start_prev - 1e-9:
+                self.fail("time", "the trajectories are not in the order they start", k)
+            elif t[0] < arm_free_at[role] - 1e-9:
+                self.fail("time", f"the {role} arm starts before its last motion ends", k)
+            t_start_prev = max(t_start_prev, float(t[0]))
+            arm_free_at[role] = max(arm_free_at[role], float(t[-1]))
             lo, hi = arm.robot.lower_limits, arm.robot.upper_limits
             bad = np.nonzero(np.any((q < lo - 1e-9) | (q > hi + 1e-9), axis=1))[0]
             if len(bad):
@@ -617,75 +726,163 @@ class _Replay:
                     )
             if len(t) > 2 and np.isfinite(self.a_tol):
                 self._check_acceleration(role, arm, t, q, k)
-            if sorted(tr["assembled"]) != sorted(assembled):
+            if sorted(tr["assembled"]) != sorted(st.assembled):
                 self.fail(
                     "state",
-                    f"says assembled {sorted(tr['assembled'])}, replay has {sorted(assembled)}",
+                    f"says assembled {sorted(tr['assembled'])}, replay has {sorted(st.assembled)}",
                     k,
                 )
             kind = tr["kind"]
             part = tr["part"]
-            if kind in ("transfer", "insert") and part != grips[role]:
+            if kind in ("transfer", "insert") and part != st.grips[role]:
                 self.fail(
-                    "state", f"{kind} of {part!r} but the {role} arm grips {grips[role]!r}", k
+                    "state", f"{kind} of {part!r} but the {role} arm grips {st.grips[role]!r}", k
                 )
             if kind == "insert" and part in step_of:
                 s = self.steps[step_of[part]]
-                if s["held"] is not None and grips["hold"] != s["held"]:
+                if s["held"] is not None and st.grips["hold"] != s["held"]:
                     self.fail("sequence", f"{part} inserted while {s['held']} is not held", k)
-            moving = np.abs(q - q[0]).max() > 1e-9
-            if moving and grips[role] is not None and grips[role] == grips[other]:
-                self.fail(
-                    "state", f"{role} arm moves {grips[role]} while the other arm grips it", k
-                )
-            touch = part if kind == "gripper" else None
-            P_o = self.arms[other].robot.geometry_placements(q_cur[other], ap_cur[other] or 0.04)
-            dense = self.dense(arm, q, ap)
-            snapshot = (dict(grips), dict(T_tcp_part), dict(part_pose), touch)
-            for row, x, a in dense[1:] if k > 0 else dense:
-                R.configurations += 1
-                self.events.append(len(self.configs))
-                self.configs.append((k, row, role, x, a, P_o, *snapshot))
-            q_cur[role], ap_cur[role] = q[-1].copy(), float(ap[-1])
-            if grips[role] is not None and moving:
-                part_pose[grips[role]] = arm.robot.fk(q[-1]) @ T_tcp_part[role]
-            if (
-                kind == "insert"
-                and part is not None
-                and part == grips[role]
-                and not self.on_its_screw(k, part, part_pose)
-            ):
-                self.arrive(k, part, part_pose, assembled)
-            if kind == "gripper" and part is not None:
-                closing = ap[-1] < ap[0]
-                if closing:
-                    self.grasp(k, role, part, q[-1], part_pose)
-                    grips[role] = part
-                    T_tcp_part[role] = np.linalg.inv(arm.robot.fk(q[-1])) @ part_pose[part]
-                else:
-                    if grips[role] != part:
-                        self.fail("state", f"{role} arm releases {part} it does not grip", k)
-                    grips[role] = None
-                    if part not in assembled and not self.on_its_screw(k, part, part_pose):
-                        self.arrive(k, part, part_pose, assembled)
-        # the end
-        order = [s["part"] for s in self.steps]
-        if assembled != order:
-            self.fail(
-                "sequence", f"parts were assembled in the order {assembled}, the steps say {order}"
+            moving = bool(np.abs(q - q[0]).max() > 1e-9)
+            self._start_record[k] = len(self._records) - 1
+            runs.append(
+                _Run(k, role, kind, part, t, q, ap, moving, self.dense(arm, t, q, ap), st.copy())
             )
-        pos = {p: i for i, p in enumerate(assembled)}
+            heapq.heappush(ends, (float(t[-1]), len(runs) - 1))
+            q_cur[role], ap_cur[role] = q[-1].copy(), float(ap[-1])
+        while ends:
+            _, j = heapq.heappop(ends)
+            self._end(runs[j], st)
+        self._bucket = self._post.setdefault(-1, [])
+        self._record_times = [r[0] for r in self._records]
+        # every configuration, with the other arm where it is at that instant
+        timelines = {
+            r: _ArmTimeline([x for x in runs if x.role == r], q0=a.home, ap0=home_ap[r])
+            for r, a in self.arms.items()
+        }
+        for x in runs:
+            self._bucket = self._pre[x.k]
+            self._configs_of(x, timelines, first=x is not runs[0])
+        # the end
+        self._bucket = self._post[-1]
+        order = [s["part"] for s in self.steps]
+        if st.assembled != order:
+            self.fail(
+                "sequence",
+                f"parts were assembled in the order {st.assembled}, the steps say {order}",
+            )
+        pos = {p: i for i, p in enumerate(st.assembled)}
         for u, v in plan["precedence"]["edges"]:
             if u in pos and v in pos and pos[u] > pos[v]:
                 self.fail("precedence", f"{v} is assembled before {u}, against edge [{u}, {v}]")
-        missing = sorted(set(self.parts) - set(assembled))
+        missing = sorted(set(self.parts) - set(st.assembled))
         if missing:
             self.fail("sequence", f"never assembled: {', '.join(missing)}")
         for role, arm in self.arms.items():
             if np.abs(q_cur[role] - arm.home).max() > 1e-6:
                 self.fail("home", f"the {role} arm does not end at home")
-            if grips[role] is not None:
-                self.fail("home", f"the {role} arm still grips {grips[role]}")
+            if st.grips[role] is not None:
+                self.fail("home", f"the {role} arm still grips {st.grips[role]}")
+        # the events in replay order: each trajectory's own findings and configurations,
+        # then what its end found; last, the whole plan's
+        self.events += self._pre[-1]
+        for k in range(len(plan["trajectories"])):
+            self.events += self._pre.get(k, []) + self._post.get(k, [])
+        self.events += self._post[-1]
+
+    def _end(self, x: _Run, st: _State) -> None:
+        """The state changes trajectory ``x`` makes when it ends (recorded)."""
+        self._bucket = self._post.setdefault(x.k, [])
+        arm, role, part, k = self.arms[x.role], x.role, x.part, x.k
+        if st.grips[role] is not None and x.moving:
+            st.part_pose[st.grips[role]] = arm.robot.fk(x.q[-1]) @ st.T_tcp_part[role]
+        if (
+            x.kind == "insert"
+            and part is not None
+            and part == st.grips[role]
+            and not self.on_its_screw(k, part, st.part_pose)
+        ):
+            self.arrive(k, part, st.part_pose, st.assembled)
+        if x.kind == "gripper" and part is not None:
+            closing = x.ap[-1] < x.ap[0]
+            if closing:
+                self.grasp(k, role, part, x.q[-1], st.part_pose)
+                st.grips[role] = part
+                st.T_tcp_part[role] = np.linalg.inv(arm.robot.fk(x.q[-1])) @ st.part_pose[part]
+            else:
+                if st.grips[role] != part:
+                    self.fail("state", f"{role} arm releases {part} it does not grip", k)
+                st.grips[role] = None
+                if part not in st.assembled and not self.on_its_screw(k, part, st.part_pose):
+                    self.arrive(k, part, st.part_pose, st.assembled)
+        self._records.append((float(x.t[-1]), k, role, st.copy()))
+
+    def _state_at(self, x: _Run, tau: float) -> _State:
+        """The state run ``x``'s configuration at time ``tau`` is checked in: its own arm's
+        grip as it started, the rest as the other arm's ends have left it by ``tau``."""
+        recs = self._records
+        i = bisect.bisect_right(self._record_times, tau + 1e-9) - 1
+        # (not this run's own end, nor a later one of its arm: both come after it)
+        while i > 0 and recs[i][2] == x.role and recs[i][1] >= x.k:
+            i -= 1
+        rec = recs[i][3]
+        if rec is x.start or i <= self._start_record[x.k]:
+            return x.start
+        other = "hold" if x.role == "assemble" else "assemble"
+        T_tcp_part = {r: T for r, T in x.start.T_tcp_part.items() if r == x.role}
+        if other in rec.T_tcp_part:
+            T_tcp_part[other] = rec.T_tcp_part[other]
+        return _State(
+            {x.role: x.start.grips[x.role], other: rec.grips[other]},
+            T_tcp_part,
+            rec.part_pose,
+            rec.assembled,
+        )
+
+    def _configs_of(self, x: _Run, timelines: dict[str, _ArmTimeline], first: bool) -> None:
+        """Queue the configurations of run ``x``: its own checking samples and, while the
+        other arm moves, the other arm's checking times too; each with the other arm, the
+        part it carries and the state as they are at that instant."""
+        R = self.report
+        role, k, t = x.role, x.k, x.t
+        other = "hold" if role == "assemble" else "assemble"
+        samples = x.dense[1:] if first else x.dense
+        extra = timelines[other].sample_times(float(t[0]), float(t[-1]))
+        if extra and len(t) > 1:
+            own = {d[3] for d in samples}
+            for tau in extra:
+                if tau in own:
+                    continue
+                i = int(np.clip(np.searchsorted(t, tau, side="right") - 1, 0, len(t) - 2))
+                s = (tau - t[i]) / (t[i + 1] - t[i])
+                q = x.q[i] + (x.q[i + 1] - x.q[i]) * s
+                samples.append((i, q, float(x.ap[i] + (x.ap[i + 1] - x.ap[i]) * s), tau))
+            samples.sort(key=lambda d: d[3])
+        robot_o = self.arms[other].robot
+        placed: dict[tuple[int, bool], NDArray] = {}
+        touch = x.part if x.kind == "gripper" else None
+        warned = False
+        for row, q, a, tau in samples:
+            st = self._state_at(x, tau)
+            q_o, ap_o, active, key = timelines[other].at(tau)
+            if active is None:
+                if key not in placed:
+                    placed[key] = robot_o.geometry_placements(q_o, ap_o)
+                P_o = placed[key]
+            else:
+                P_o = robot_o.geometry_placements(q_o, ap_o)
+            part_pose = st.part_pose
+            carried = st.grips[other]
+            if active is not None and active.moving and carried is not None:
+                part_pose = {**part_pose, carried: robot_o.fk(q_o) @ st.T_tcp_part[other]}
+            gripped = st.grips[role]
+            if x.moving and gripped is not None and gripped == carried and not warned:
+                self.fail("state", f"{role} arm moves {gripped} while the other arm grips it", k)
+                warned = True
+            R.configurations += 1
+            self._bucket.append(len(self.configs))
+            self.configs.append(
+                (k, row, role, q, a, P_o, st.grips, st.T_tcp_part, part_pose, touch)
+            )
 
     def check_pre_placed(self, part_pose: dict[str, Mat4]) -> list[str]:
         """The parts in place before the robots start: the first steps, flagged so and

@@ -108,6 +108,9 @@ class MotionConfig:
     #: shared assemblies it shortened no plan's robot time, by 0 to -0.5 s, and cost 3-14 s
     #: of planning each; ``TrajOptConfig()`` turns it on)
     trajopt: TrajOptConfig | None = None
+    #: let the two arms' independent motions overlap in time
+    #: (:func:`assemblyopt.solvers.schedule.concurrent_schedule`); False: one at a time
+    concurrent: bool = True
 
 
 @dataclass
@@ -311,6 +314,7 @@ class ArmMotions:
             np.full(len(t), state.aperture[role]),
             step,
             {**(stats or {}), "timing": timing},
+            scene.attached.T_tcp_body if scene.attached is not None and part is not None else None,
         )
         state.trajectories.append(traj)
         state.t = float(traj.t[-1])

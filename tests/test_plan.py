@@ -476,3 +476,141 @@ def test_validator_depth_along_a_motion_equals_fresh_queries():
         assert tracked == pytest.approx(fresh, abs=1e-12)
         depths.append(fresh)
     assert max(depths) > 1.5e-4 and min(depths) == 0.0  # inside the hole it overlaps
+
+
+def _moving(tr: dict) -> bool:
+    q = np.asarray(tr["q"], float)
+    return bool(np.abs(q - q[0]).max() > 1e-6)
+
+
+def test_both_arms_move_at_once_and_stay_apart(planned: Path) -> None:
+    """The plan overlaps the two arms' motions (both moving in one interval) and is shorter
+    than one arm at a time; an independent replay (plan.timeline every 5 ms of every
+    overlap, Coal's exact test of every body of one arm against every body of the other)
+    finds the arms apart throughout."""
+    from assemblyopt.collision import CollisionChecker
+    from assemblyopt.plan import PlanFolder, timeline
+
+    folder = PlanFolder.load(planned)
+    plan = folder.plan
+    sched = plan["motion"]["stats"]["schedule"]
+    assert sched["concurrent"] and sched["robot_time_s"] < sched["robot_time_sequential_s"]
+    trs = plan["trajectories"]
+    assert [tr["t"][0] for tr in trs] == sorted(tr["t"][0] for tr in trs)
+    spans = {
+        r: [(tr["t"][0], tr["t"][-1]) for tr in trs if tr["arm"] == r and _moving(tr)]
+        for r in ("assemble", "hold")
+    }
+    overlaps = [
+        (max(a0, h0), min(a1, h1))
+        for a0, a1 in spans["assemble"]
+        for h0, h1 in spans["hold"]
+        if min(a1, h1) - max(a0, h0) > 0.05
+    ]
+    assert overlaps
+    times = np.concatenate([np.arange(t0, t1, 0.005) for t0, t1 in overlaps])
+    checker = CollisionChecker({})
+    ra, rh = folder.robots["assemble"], folder.robots["hold"]
+    for f in timeline(plan, folder.robots, times):
+        hits = checker.robot_vs_robot(
+            ra, f.q["assemble"], f.aperture["assemble"], rh, f.q["hold"], f.aperture["hold"]
+        )
+        assert not hits, (f.t, hits[0])
+
+
+def test_validator_checks_each_arm_against_the_other_where_it_is_at_that_instant(
+    planned: Path, tmp_path: Path
+) -> None:
+    """A holding-arm motion moved in time (nothing else changed) so that it passes where
+    the assembling arm is at that instant: the validator finds the arms hitting each other.
+    The same configurations at their planned times are valid."""
+    from assemblyopt.collision import CollisionChecker
+    from assemblyopt.plan import robots_from_plan
+
+    out, plan = _copy(planned, tmp_path)
+    robots = robots_from_plan(plan)
+    trs = plan["trajectories"]
+    checker = CollisionChecker({})
+
+    def rows(role: str) -> list[tuple[int, int, np.ndarray]]:
+        return [
+            (k, r, np.asarray(q, float))
+            for k, tr in enumerate(trs)
+            if tr["arm"] == role and _moving(tr)
+            for r, q in enumerate(tr["q"])
+        ]
+
+    a_rows, h_rows = rows("assemble"), rows("hold")
+    tcp_a = np.array([robots["assemble"].fk(q)[:3, 3] for _, _, q in a_rows])
+    tcp_h = np.array([robots["hold"].fk(q)[:3, 3] for _, _, q in h_rows])
+    d = np.linalg.norm(tcp_a[:, None] - tcp_h[None], axis=2)
+    hold_starts = [tr["t"][0] for tr in trs if tr["arm"] == "hold"]
+    found = None
+    for flat in np.argsort(d, axis=None)[:1000]:
+        i, j = np.unravel_index(flat, d.shape)
+        (ka, ra, qa), (kh, rh, qh) = a_rows[i], h_rows[j]
+        tau = trs[ka]["t"][ra]
+        shift = tau - trs[kh]["t"][rh]
+        start = trs[kh]["t"][0] + shift
+        # nothing else of the holding arm starts between the moved motion's start and tau
+        if any(start < s <= tau + 1e-9 for s in hold_starts if s != trs[kh]["t"][0]):
+            continue
+        ap_a, ap_h = trs[ka]["aperture_m"][ra], trs[kh]["aperture_m"][rh]
+        if not checker.robot_vs_robot(robots["assemble"], qa, ap_a, robots["hold"], qh, ap_h):
+            continue
+        # ... and the holding arm standing where the moved motion ends is clear of the
+        # assembling arm throughout (a replay that checked the assembling arm against
+        # the holding arm where its last motion ended would pass the plan)
+        window = [
+            (np.asarray(q, float), float(a))
+            for tr in trs
+            if tr["arm"] == "assemble"
+            for t, q, a in zip(tr["t"], tr["q"], tr["aperture_m"], strict=True)
+            if start <= t <= start + trs[kh]["t"][-1] - trs[kh]["t"][0]
+        ]
+        ends = [(np.asarray(trs[kh]["q"][-1], float), trs[kh]["aperture_m"][-1])]
+        pairs = [(w, e) for w in window for e in ends]
+        if window and not any(
+            checker.robot_vs_robot(robots["assemble"], q, a, robots["hold"], q_h, a_h)
+            for (q, a), (q_h, a_h) in pairs
+        ):
+            found = (kh, shift)
+            break
+    assert found is not None, "no pair of arm configurations of this plan meets"
+    kh, shift = found
+    trs[kh]["t"] = [t + shift for t in trs[kh]["t"]]
+    plan["trajectories"] = sorted(trs, key=lambda tr: tr["t"][0])
+    _write(out, plan)
+    report = validate_plan(out)
+    assert any(v.check == "collision" and "other arm" in v.message for v in report.violations), [
+        str(v) for v in report.violations[:8]
+    ]
+
+
+def test_a_concurrent_plan_the_validator_rejects_is_timed_one_arm_at_a_time(
+    planned: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """The validator is the judge: when it rejects the plan with both arms moving at once
+    (here a validator that rejects any overlap), the same motions are timed one arm at a
+    time, that plan is validated, and stats.json keeps what the first check found."""
+    import assemblyopt.pipeline.run as run_module
+    from assemblyopt.validate import ValidationReport, Violation
+
+    real = run_module.validate_plan
+
+    def strict(out: Path, **kw) -> ValidationReport:
+        plan = json.loads((Path(out) / "plan.json").read_text())
+        if plan["motion"]["stats"]["schedule"].get("overlapping_pairs"):
+            return ValidationReport(violations=[Violation("collision", "planted")])
+        return real(out, **kw)
+
+    out, _ = _copy(planned, tmp_path)
+    monkeypatch.setattr(run_module, "validate_plan", strict)
+    stats = run_plan("bundled:peg_beam", out, jobs=2)
+    assert stats["success"]
+    assert stats["stages"]["validate"]["concurrent_violations"] == ["[collision] planted"]
+    plan = json.loads((out / "plan.json").read_text())
+    sched = plan["motion"]["stats"]["schedule"]
+    assert not sched["concurrent"] and sched["robot_time_s"] == sched["robot_time_sequential_s"]
+    first = json.loads((planned / "plan.json").read_text())["motion"]["stats"]["schedule"]
+    assert sched["robot_time_s"] == first["robot_time_sequential_s"]

@@ -2,11 +2,12 @@
 insertion open loop or by a learned policy under path-frame impedance, with retries,
 failure detection, alignment advice and intervention (the method's App. D.4, E.2, F).
 
-:class:`Executor` walks the plan's trajectories in order. A motion or gripper action is
-streamed to the backend at its rate (the plan sampled by
-:func:`assemblyopt.sim.reference.plan_reference`: joint targets with velocity and
-acceleration feed-forward, the planned aperture, a squeeze with the rated force while
-gripping, the carried part's weight as payload). An insertion is:
+:class:`Executor` walks the plan's trajectories in the order they start, streaming the
+plan's samples from where it stopped (the two arms' trajectories may overlap; an insertion
+has the cell to itself). A motion or gripper action is streamed to the backend at its
+rate (the plan sampled by :func:`assemblyopt.sim.reference.plan_reference`: joint targets
+with velocity and acceleration feed-forward, the planned aperture, a squeeze with the
+rated force while gripping, the carried part's weight as payload). An insertion is:
 
 - ``open-loop``: the planned joint motion, as ``assemblyopt simulate`` runs it;
 - ``policy``: the trained specialist at 30 Hz; its increments go through the leaky
@@ -388,8 +389,10 @@ class Executor:
         # a step's motions interleave with the next one's (the hold switch): it ends
         # with its last trajectory
         last = {int(tr["step"]): i for i, tr in enumerate(trajs)}
+        done = 0  # plan samples streamed so far (the two arms' trajectories may overlap)
         for i, tr in enumerate(trajs):
             k0, k1 = ref.index(tr["t"][0]), ref.index(tr["t"][-1])
+            k0, k1 = max(k0, done), max(k1, done)
             step = int(tr["step"])
             if 0 <= step < len(seq) and step not in records and not seq[step].get("pre_placed"):
                 mode = "policy" if step in self.tasks and self.policy is not None else "open-loop"
@@ -410,11 +413,12 @@ class Executor:
                 self._stream(k0, k1, tr["arm"], tr["kind"])
                 if tr["kind"] == "insert" and rec is not None and task is not None:
                     self._open_loop_test(task, rec, k1)
+            done = k1
             if last[step] == i and rec is not None:
                 self._inspect(rec)
                 if step_done is not None:
                     step_done(rec)
-        self._stream(ref.index(trajs[-1]["t"][-1]), ref.n_steps, "assemble", "gripper")
+        self._stream(max(done, ref.index(trajs[-1]["t"][-1])), ref.n_steps, "assemble", "gripper")
         return [records[k] for k in sorted(records)]
 
     def _inspect(self, rec: StepRecord) -> None:

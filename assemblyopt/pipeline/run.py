@@ -9,6 +9,7 @@ order they run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 import resource
@@ -292,6 +293,10 @@ class MotionStage(Stage):
             "timing_fallbacks": st.get("timing_fallbacks"),
             "plan_duration_s": round(st["duration_s"], 2),
         }
+        sched = st.get("schedule")
+        if sched is not None:
+            counts["sequential_duration_s"] = round(sched["robot_time_sequential_s"], 2)
+            counts["overlapping_pairs"] = sched.get("overlapping_pairs", 0)
         if run.motion_stats is not None:  # planned in this run (plan.json has no seconds)
             counts["rrt_seconds"] = round(run.motion_stats["rrt_seconds"], 3)
             counts["trajopt_seconds"] = round(run.motion_stats["trajopt_seconds"], 3)
@@ -403,6 +408,19 @@ def run_plan(
         if tried:
             say(f"planned with the assembly {orientation.label}")
         _validate(run, stats)
+        if not stats["success"] and _overlaps(run):
+            # the re-check is the judge: the same motions, one arm at a time, as planned
+            say(
+                "validate: with both arms moving at once the plan fails; timing it again "
+                "one arm at a time"
+            )
+            failed = stats["stages"]["validate"]["violations"]
+            run.config = dataclasses.replace(
+                run.config, motion=dataclasses.replace(run.config.motion, concurrent=False)
+            )
+            _run_stage(run, MotionStage(), stats, save)
+            _validate(run, stats)
+            stats["stages"]["validate"]["concurrent_violations"] = failed
         save()
         if stats["success"]:
             _report(run, given, stats)
@@ -482,6 +500,12 @@ def _feedback_record(run: PlanRun) -> dict[str, Any]:
             "tried": run.feedback,
         },
     }
+
+
+def _overlaps(run: PlanRun) -> bool:
+    """The plan in ``run.out`` has trajectories of the two arms overlapping in time."""
+    sched = run._json("plan.json")["motion"]["stats"].get("schedule", {})
+    return bool(sched.get("overlapping_pairs"))
 
 
 def _validate(run: PlanRun, stats: dict[str, Any]) -> None:

@@ -50,6 +50,7 @@ from assemblyopt.solvers.fixture import FixtureConfig, FixtureResult, StepArms, 
 from assemblyopt.solvers.grasps import GraspConfig, GraspResult, plan_grasps
 from assemblyopt.solvers.plan import MotionPlanner, StepInput, steps_from_stages
 from assemblyopt.solvers.precedence import plan_precedence
+from assemblyopt.solvers.schedule import ScheduleConfig, concurrent_schedule
 from assemblyopt.solvers.sequence import SOLVERS, infeasible_error
 from assemblyopt.solvers.stability import StabilitySolver
 from assemblyopt.workcell import Workcell, load_workcell
@@ -519,7 +520,18 @@ def motion_stage(
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
     placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
     planner = MotionPlanner(asm, workcell, steps, poses, mesh, config, progress, placed)
-    trajectories = planner.plan()
+    trajectories, planner.stats["schedule"] = concurrent_schedule(
+        planner.plan(),
+        workcell,
+        {p: asm.part(p).collision_geometry for p in asm.part_ids},
+        placed,
+        ScheduleConfig(
+            concurrent=config.concurrent,
+            max_joint_step_rad=config.max_joint_step_rad,
+            max_tcp_step_m=config.max_tcp_step_m,
+        ),
+    )
+    planner.stats["duration_s"] = planner.stats["schedule"]["robot_time_s"]
     graph = PrecedenceGraph.from_json(stages["precedence"])
     T_asm = workcell.T_world_assembly
     # plan.json's part frames are the mesh files' (scaled to metres): a part pose planned
