@@ -76,7 +76,6 @@ def main() -> None:
                     if s in stages
                 },
                 "motion": stages.get("motion", {}).get("counts"),
-                "candidates_min": min((v["candidates"] for v in per_part.values()), default=None),
                 "excluded_grasps": stages.get("motion", {}).get("excluded_grasps"),
                 "feedback": stages.get("motion", {}).get("feedback"),
                 "validate": stages.get("validate", {}).get("counts"),
@@ -85,6 +84,11 @@ def main() -> None:
             orientation = stats.get("orientation") or {}
             row["orientation"] = orientation.get("label", "–")
             row.update(_sequence_figures(out))
+            # (a part set by hand has no candidates by design)
+            placed = set(row.get("pre_placed") or [])
+            row["candidates_min"] = min(
+                (v["candidates"] for p, v in per_part.items() if p not in placed), default=None
+            )
             rows.append(row)
             if base_exe is not None:
                 compared.append(_compare(row, stats, base_wall, base_stats, base_out))
@@ -98,9 +102,10 @@ def main() -> None:
         "",
         "| workcell | assembly | "
         + " | ".join(STAGES)
-        + " | total (s) | valid | motion (s of robot time) | max accel / limit "
+        + " | total (s) | valid | robot time (s): one arm at a time → both | max accel / limit "
         "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) "
-        "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair "
+        "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair, of those the "
+        "precedence allows (of all ordered pairs) "
         "| smallest stability margin | built | pre-placed |",
         "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 9,
     ]
@@ -121,7 +126,7 @@ def main() -> None:
             f"| {r['workcell']} | {r['assembly']} | "
             + " | ".join(cells)
             + f" | {r['wall_s']:.1f} | {'yes' if r['success'] else 'no'} | "
-            f"{motion.get('plan_duration_s', '–')} | {accel} | {r['candidates_min']} | "
+            f"{_robot_time(motion)} | {accel} | {r['candidates_min']} | "
             f"{(r['feedback'] or {}).get('attempts', '–')} | "
             f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} | "
             + " | ".join(_fmt(v) for v in r.get("objective") or ["–"] * 4)
@@ -219,10 +224,20 @@ def _fmt(v: object) -> str:
     return str(v)
 
 
+def _robot_time(motion: dict) -> str:
+    """Robot seconds one arm at a time → with both arms moving at once."""
+    both = motion.get("plan_duration_s")
+    if both is None:
+        return "–"
+    one = motion.get("sequential_duration_s", both)
+    return f"{one:.1f} → {both:.1f} ({100 * (1 - both / one):.0f} % less)" if one else "0"
+
+
 def _sequence_figures(out: Path) -> dict:
     """f1-f4 (their values, f1 and f4 to be maximised), steps held and part-pair coverage: the
     ordered (inserted, held) part pairs with at least one grasp pair in grasps.json, of
-    all ordered part pairs."""
+    those the precedence allows (the held part may be assembled before the inserted one)
+    and of all ordered part pairs."""
     figures: dict = {}
     seq_path, grasps_path = out / "sequence.json", out / "grasps.json"
     if seq_path.is_file():
@@ -236,11 +251,19 @@ def _sequence_figures(out: Path) -> dict:
     if plan_path.is_file():
         margin = json.loads(plan_path.read_text()).get("stability", {}).get("smallest_margin")
         figures["smallest_margin"] = margin
-    if grasps_path.is_file():
+    prec_path = out / "precedence.json"
+    if grasps_path.is_file() and prec_path.is_file():
+        from assemblyopt.precedence import PrecedenceGraph
+
         grasps = json.loads(grasps_path.read_text())
-        n = len(grasps["parts"])
+        graph = PrecedenceGraph.from_json(json.loads(prec_path.read_text()))
+        parts = sorted(grasps["parts"])
+        # a part can be held while another goes in only if it may be assembled first
+        possible = [
+            (a, h) for a in parts for h in parts if a != h and a not in graph.assembled_before(h)
+        ]
         covered = sum(bool(e["grasps"]) for e in grasps["pairs"])
-        figures["pair_coverage"] = f"{covered} of {n * (n - 1)}"
+        figures["pair_coverage"] = f"{covered} of {len(possible)} ({len(parts) * (len(parts) - 1)})"
     return figures
 
 

@@ -10,16 +10,20 @@ every path and its timing and only moves start times earlier, in the plan's orde
   a part that is not waiting on the fixture) keep their order across both arms and do not
   overlap one another, so the assembly passes through the same states as in the
   sequential plan, in the same order (the stability report still holds);
-- an insertion has the cell to itself: nothing of the other arm runs during it (the
-  holding arm holds still; an executor may take longer than planned to insert);
+- an insertion is one of those events, and it has the cell to itself: nothing of the
+  other arm runs during it (the holding arm holds still; an executor may take longer
+  than planned to insert). A motion of the other arm listed after it may still run
+  before it, if it ends before the insertion starts (the holding arm moving up to its
+  next hold while the part is carried in);
 - where a motion would now run beside a motion of the other arm, or beside the other arm
   standing elsewhere than where it was planned against, both arms and the parts they carry
   are checked against each other at the union of the two arms' checking times (≤ the
   validator's joint and TCP steps), with the workcell's buffers, until the other arm has
   done everything the sequential plan had it do first (from then on both stand or move
-  as planned against). A start that collides is moved to the end of the other arm's
-  trajectory it meets, a few times at most, then to where the sequential plan had it
-  relative to the other arm (valid as planned).
+  as planned against). A start that collides is moved later, so that the configuration
+  that met the other arm comes only once the other arm's trajectory there (or, where it
+  stood, its next one) has ended; a few times at most, then to where the sequential plan
+  had it relative to the other arm (valid as planned).
 
 The result is deterministic: no time limit, no randomness.
 """
@@ -119,7 +123,8 @@ def _classify(trajectories: list[Trajectory], pre_placed: set[str]) -> list[tupl
             )
             picked.add(tr.part)
             event = not pickup
-        out.append((event, tr.kind == "insert"))
+        exclusive = tr.kind == "insert"
+        out.append((event or exclusive, exclusive))
     return out
 
 
@@ -180,6 +185,17 @@ class _ArmPlan:
     def free_at(self) -> float:
         return self.runs[-1].end if self.runs else -np.inf
 
+    def clear_of_exclusive(self, s: float, duration_s: float) -> float:
+        """The earliest start from ``s`` of a trajectory lasting ``duration_s`` that does
+        not overlap any of this arm's insertions."""
+        moved = True
+        while moved:
+            moved = False
+            for y in self.runs:
+                if y.exclusive and y.start < s + duration_s - _EPS_S and s < y.end - _EPS_S:
+                    s, moved = y.end, True
+        return s
+
     def at(self, tau: float) -> tuple[NDArray, float, tuple[str, Mat4] | None, int]:
         """(q, aperture, carried, index of the last run started by ``tau`` or -1)."""
         i = bisect.bisect_right(self.starts, tau + _EPS_S) - 1
@@ -239,7 +255,6 @@ def concurrent_schedule(
     }
     timed: list[_Timed] = []
     last_event_end = -np.inf
-    barrier = -np.inf  # the end of the last insertion
     moved_earlier = waited = 0
     for tr, (event, exclusive) in zip(trajectories, flags, strict=True):
         rel_t, q, ap = _samples(workcell.robot(tr.arm), tr, cfg)
@@ -254,24 +269,26 @@ def concurrent_schedule(
         me = arms[tr.arm]
         other_role = "hold" if tr.arm == "assemble" else "assemble"
         other = arms[other_role]
-        s_min = max(me.free_at, barrier, 0.0)
+        s_min = max(me.free_at, 0.0)
         if event:
             s_min = max(s_min, last_event_end)
         # where the sequential plan has it relative to the other arm: valid as planned
         s_seq = max(s_min, other.free_at)
         if exclusive:
             s_min = s_seq
-        s = s_min
+        s = other.clear_of_exclusive(s_min, tr.duration_s)
         tries = 0
         while s < s_seq - _EPS_S:
             hit = _first_hit(x, s, me, other, other_role, pairs)
             if hit is None:
                 break
             tries += 1
-            # wait for the other arm's trajectory it meets (or the next one) to end
+            # reach the configuration that met the other arm only once the other arm's
+            # trajectory there (or, standing, its next one) has ended
             j = other.at(hit)[3]
-            ends = [y.end for y in other.runs[max(j, 0) :] if y.end > s + _EPS_S]
-            s = min(ends) if ends and tries < cfg.max_tries else s_seq
+            ends = [y.end for y in other.runs[max(j, 0) :] if y.end > hit + _EPS_S]
+            late = s + max(min(ends) - hit, 1e-3) if ends else s_seq
+            s = other.clear_of_exclusive(late, tr.duration_s) if tries < cfg.max_tries else s_seq
         s = min(s, s_seq)
         x.start = s
         if s < tr.t[0] - _EPS_S:
@@ -282,8 +299,6 @@ def concurrent_schedule(
         timed.append(x)
         if event:
             last_event_end = max(last_event_end, x.end)
-        if exclusive:
-            barrier = max(barrier, x.end)
     # the assembled parts at each start (a part arrives when its last insertion ends)
     arrival: dict[str, float] = {}
     for x in timed:

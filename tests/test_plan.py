@@ -48,9 +48,12 @@ def test_plan_writes_the_documented_files_and_validates(planned: Path) -> None:
     assert {"transit", "transfer", "insert", "retract", "gripper"} <= kinds
     inserted = [t["part"] for t in plan["trajectories"] if t["kind"] == "insert"]
     assert inserted == [s["part"] for s in plan["sequence"]["steps"]]
-    # time runs forward over the whole plan
-    ends = [(t["t"][0], t["t"][-1]) for t in plan["trajectories"]]
-    assert all(b[0] >= a[1] - 1e-9 for a, b in itertools.pairwise(ends))
+    # listed in the order they start; each arm's time runs forward
+    starts = [t["t"][0] for t in plan["trajectories"]]
+    assert starts == sorted(starts)
+    for role in ("assemble", "hold"):
+        ends = [(t["t"][0], t["t"][-1]) for t in plan["trajectories"] if t["arm"] == role]
+        assert all(b[0] >= a[1] - 1e-9 for a, b in itertools.pairwise(ends))
     report = validate_plan(planned)
     assert report.ok and report.configurations > 1000 and report.contacts > 0
     stats = json.loads((planned / "stats.json").read_text())

@@ -22,7 +22,8 @@ def test_scene_has_every_part_and_robot_body(planned) -> None:
     for role, r in robots.items():
         bodies = {n for n in scene.nodes if n.startswith(f"/assemblyopt/{role}/")}
         assert len(bodies) == len(r.geometry.geometryObjects)
-    assert abs(scene.duration_s - plan["trajectories"][-1]["t"][-1]) < 0.2
+    end = max(tr["t"][-1] for tr in plan["trajectories"])  # (the two arms' may overlap)
+    assert abs(scene.duration_s - end) < 0.2
 
 
 def test_static_page_is_self_contained_and_animated(planned) -> None:
