@@ -1,4 +1,4 @@
-"""The executable plan: time-parametrised trajectories of both arms, in execution order.
+"""The executable plan: time-parametrised trajectories of both arms, in the order they start.
 
 A :class:`Trajectory` is one motion (or gripper action) of one arm; the two arms'
 trajectories may overlap in time (each arm's follow one another). ``plan.json``
