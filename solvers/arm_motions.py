@@ -111,6 +111,11 @@ class MotionConfig:
     #: let the two arms' independent motions overlap in time
     #: (:func:`assemblyopt.solvers.schedule.concurrent_schedule`); False: one at a time
     concurrent: bool = True
+    #: with ``concurrent``, a hold switch after a step whose assembly stands unheld with at
+    #: least this disturbance margin (a fraction of its weight, in the worst direction) is
+    #: first tried after the assembling arm let go and retracted (it then fetches the next
+    #: part while the holding arm switches) instead of while it still grips
+    unheld_switch_margin: float = 0.25
 
 
 @dataclass

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import copy
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -153,9 +153,13 @@ class MotionPlanner:
         config: MotionConfig | None = None,
         progress: Progress | None = None,
         pre_placed: Sequence[str] = (),
+        unheld_margins: Mapping[int, float | None] | None = None,
     ) -> None:
-        """``steps``: the robots' steps; ``pre_placed``: parts in place from the start."""
+        """``steps``: the robots' steps; ``pre_placed``: parts in place from the start;
+        ``unheld_margins``: per step, the disturbance margin of the assembly after its
+        insertion with no hold (None where it does not stand)."""
         self.workcell = workcell
+        self.unheld_margins = dict(unheld_margins or {})
         self.steps = list(steps)
         self.pre_placed = list(pre_placed)
         self.pickup = pickup_poses
@@ -405,7 +409,9 @@ class MotionPlanner:
         The hold switches, in order of preference: while the assembling arm still grips the
         part it inserted (the assembly stays supported); after it retracted; after it went
         home; after it picked the next part; after it carried the next part to the start of
-        its insertion. The first variant with which the next pick also succeeds is kept.
+        its insertion. Where the assembly stands unheld with a margin (and the arms may
+        move at once), after the retract comes first. The first variant with which the
+        next pick also succeeds is kept.
         """
         if not self._needs_switch(state, nxt):
             self._leave(state, s)
@@ -440,6 +446,15 @@ class MotionPlanner:
                 self._switch_hold(state, nxt, nxt.index),
             ),
         }
+        margin = self.unheld_margins.get(s.index)
+        if (
+            self.config.concurrent
+            and margin is not None
+            and margin >= self.config.unheld_switch_margin
+        ):
+            # the assembly stands unheld: let go first, and fetch the next part while the
+            # holding arm switches (the two arms' motions then overlap)
+            variants = {"after retract": variants.pop("after retract"), **variants}
         saved = snapshot(state)
         errors = []
         named: list[tuple[str, str, int]] = []  # what the variants' failures name

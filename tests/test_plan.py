@@ -617,3 +617,39 @@ def test_a_concurrent_plan_the_validator_rejects_is_timed_one_arm_at_a_time(
     assert not sched["concurrent"] and sched["robot_time_s"] == sched["robot_time_sequential_s"]
     first = json.loads((planned / "plan.json").read_text())["motion"]["stats"]["schedule"]
     assert sched["robot_time_s"] == first["robot_time_sequential_s"]
+
+
+def test_concurrent_plan_keeps_insertions_alone_and_events_apart(planned: Path) -> None:
+    """Nothing of the other arm runs during an insertion; the grips and releases of parts
+    in the assembly (and the insertions) never overlap one another; each step's hold is
+    taken before its insertion starts."""
+    plan = json.loads((planned / "plan.json").read_text())
+    trs = plan["trajectories"]
+    inserts = [tr for tr in trs if tr["kind"] == "insert"]
+    for ins in inserts:
+        for tr in trs:
+            if tr["arm"] != ins["arm"]:
+                assert tr["t"][-1] <= ins["t"][0] + 1e-9 or tr["t"][0] >= ins["t"][-1] - 1e-9
+    picked: set[str] = set()
+    events = []
+    for tr in trs:
+        if tr["kind"] == "gripper" and tr["part"] is not None:
+            if tr["part"] not in picked and tr["arm"] == "assemble":
+                picked.add(tr["part"])  # the pickup from the fixture
+                continue
+            events.append(tr)
+        elif tr["kind"] == "insert":
+            events.append(tr)
+    events.sort(key=lambda tr: tr["t"][0])
+    assert all(b["t"][0] >= a["t"][-1] - 1e-9 for a, b in itertools.pairwise(events))
+    for s in plan["sequence"]["steps"]:
+        if s["held"] is None or s.get("pre_placed"):
+            continue
+        ins = next(tr for tr in inserts if tr["part"] == s["part"])
+        grips = [
+            tr
+            for tr in trs
+            if tr["arm"] == "hold" and tr["kind"] == "gripper" and tr["part"] == s["held"]
+        ]
+        closes = [g for g in grips if g["aperture_m"][-1] < g["aperture_m"][0]]
+        assert any(g["t"][-1] <= ins["t"][0] + 1e-9 for g in closes)

@@ -519,7 +519,11 @@ def motion_stage(
     steps = steps_from_stages(seq, grasps)
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
     placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
-    planner = MotionPlanner(asm, workcell, steps, poses, mesh, config, progress, placed)
+    stability = stability_report(asm, seq["steps"])
+    unheld = {e["step"]: e["without_hold"]["disturbance_fraction"] for e in stability["steps"]}
+    planner = MotionPlanner(
+        asm, workcell, steps, poses, mesh, config, progress, placed, unheld_margins=unheld
+    )
     trajectories, planner.stats["schedule"] = concurrent_schedule(
         planner.plan(),
         workcell,
@@ -601,7 +605,7 @@ def motion_stage(
             ],
             "pre_placed": placed,
         },
-        "stability": stability_report(asm, seq["steps"]),
+        "stability": stability,
         "objective": seq["objective"],
         "fixture": {
             "stl": pickup["fixture_stl"],
