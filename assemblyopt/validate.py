@@ -279,7 +279,9 @@ class _Run:
 
 class _ArmTimeline:
     """Where one arm is at any time: in a trajectory (its rows, linear in time), or
-    standing where its last one ended (at home with its first aperture before any)."""
+    standing where its last one ended (at home with its first aperture before any).
+    (The planner's schedule and the report's timeline have their own: the validator
+    shares no code with what it checks.)"""
 
     def __init__(self, runs: list[_Run], q0: NDArray, ap0: float) -> None:
         self.runs = runs
@@ -845,7 +847,7 @@ class _Replay:
         R = self.report
         role, k, t = x.role, x.k, x.t
         other = "hold" if role == "assemble" else "assemble"
-        samples = x.dense[1:] if first else x.dense
+        samples = list(x.dense[1:] if first else x.dense)
         extra = timelines[other].sample_times(float(t[0]), float(t[-1]))
         if extra and len(t) > 1:
             own = {d[3] for d in samples}

@@ -279,7 +279,7 @@ def concurrent_schedule(
         s = other.clear_of_exclusive(s_min, tr.duration_s)
         tries = 0
         while s < s_seq - _EPS_S:
-            hit = _first_hit(x, s, me, other, other_role, pairs)
+            hit = _first_hit(x, s, other, other_role, pairs)
             if hit is None:
                 break
             tries += 1
@@ -328,7 +328,7 @@ def concurrent_schedule(
 
 
 def _first_hit(
-    x: _Timed, s: float, me: _ArmPlan, other: _ArmPlan, other_role: str, pairs: _Pairs
+    x: _Timed, s: float, other: _ArmPlan, other_role: str, pairs: _Pairs
 ) -> float | None:
     """The first instant at which ``x`` started at ``s`` (and its arm standing where it
     ends, after it) meets the other arm as scheduled so far, or what it carries; None if
