@@ -418,7 +418,7 @@ class Executor:
                 self._inspect(rec)
                 if step_done is not None:
                     step_done(rec)
-        self._stream(max(done, ref.index(trajs[-1]["t"][-1])), ref.n_steps, "assemble", "gripper")
+        self._stream(done, ref.n_steps, "assemble", "gripper")
         return [records[k] for k in sorted(records)]
 
     def _inspect(self, rec: StepRecord) -> None:

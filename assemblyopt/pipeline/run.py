@@ -408,7 +408,8 @@ def run_plan(
         if tried:
             say(f"planned with the assembly {orientation.label}")
         _validate(run, stats)
-        if not stats["success"] and _overlaps(run):
+        overlaps = stats["stages"]["motion"]["counts"].get("overlapping_pairs")
+        if not stats["success"] and overlaps:
             # the re-check is the judge: the same motions, one arm at a time, as planned
             say(
                 "validate: with both arms moving at once the plan fails; timing it again "
@@ -500,12 +501,6 @@ def _feedback_record(run: PlanRun) -> dict[str, Any]:
             "tried": run.feedback,
         },
     }
-
-
-def _overlaps(run: PlanRun) -> bool:
-    """The plan in ``run.out`` has trajectories of the two arms overlapping in time."""
-    sched = run._json("plan.json")["motion"]["stats"].get("schedule", {})
-    return bool(sched.get("overlapping_pairs"))
 
 
 def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
