@@ -25,6 +25,7 @@ __all__ = [
     "CollisionChecker",
     "GripperSweep",
     "Hit",
+    "HitMemo",
     "PairTable",
     "bvh_from_mesh",
     "densify_path",
@@ -108,6 +109,17 @@ class Hit:
     b: str
     class_a: str
     class_b: str
+
+
+@dataclass
+class HitMemo:
+    """The pair of bodies (index in A, index in B) that collided last in the queries
+    sharing this memo. A query with ``first_only`` checks that pair first: consecutive
+    queries (neighbouring configurations, the combinations of two grasp lists) mostly
+    collide where the last one did. It changes which hit is reported, never whether
+    there is one."""
+
+    pair: tuple[int, int] | None = None
 
 
 #: meshes with at least this many triangles are first checked by their convex hulls
@@ -231,10 +243,13 @@ class CollisionChecker:
         skip: set[tuple[int, int]] | None = None,
         first_only: bool = False,
         exclude_classes_a: frozenset[str] | set[str] = frozenset(),
+        memo: HitMemo | None = None,
     ) -> list[Hit]:
         """All colliding pairs (i in A, j in B): AABB broad phase, then narrow phase.
 
-        Bodies of A whose class is in ``exclude_classes_a`` are not checked.
+        Bodies of A whose class is in ``exclude_classes_a`` are not checked. With
+        ``first_only``, the first hit found (the pair in ``memo`` first, if it overlaps);
+        ``memo`` then remembers it.
         """
         if len(A) == 0 or len(B) == 0:
             return []
@@ -246,8 +261,12 @@ class CollisionChecker:
         hits: list[Hit] = []
         tf_a: dict[int, coal.Transform3s] = {}  # each body's pose converted once
         tf_b: dict[int, coal.Transform3s] = {}
-        for i, j in zip(*np.nonzero(overlap), strict=True):
-            i, j = int(i), int(j)
+        order = [(int(i), int(j)) for i, j in zip(*np.nonzero(overlap), strict=True)]
+        last = memo.pair if first_only and memo is not None else None
+        if last is not None and last in order:
+            order.remove(last)
+            order.insert(0, last)
+        for i, j in order:
             if skip and (i, j) in skip:
                 continue
             if i not in tf_a:
@@ -258,6 +277,8 @@ class CollisionChecker:
             if self._narrow(A.geometries[i], tf_a[i], B.geometries[j], tf_b[j], m):
                 hits.append(Hit(A.names[i], B.names[j], A.classes[i], B.classes[j]))
                 if first_only:
+                    if memo is not None:
+                        memo.pair = (i, j)
                     break
         return hits
 

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
-from assemblyopt.collision import BodyGroup, CollisionChecker, densify_path
+from assemblyopt.collision import BodyGroup, CollisionChecker, HitMemo, densify_path
 from assemblyopt.contacts import surface_samples
 from assemblyopt.geometry import Mat4, make_pose, rot_z, screw_poses
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
@@ -591,6 +591,11 @@ class GraspPlanner:
         group_a, group_h = self.checker.robot_group(arm_a), self.checker.robot_group(arm_h)
         a_poses: dict[int, list[NDArray]] = {}
         h_poses: dict[int, NDArray] = {}
+        # combinations mostly collide where the last one did (the same wrist links at the
+        # same one of the three configurations): try there first. Only the amount of work
+        # changes, not the answer
+        memo = HitMemo()
+        last_k = [0]
 
         def free(i: int, j: int) -> bool:
             fa, fh = ga_list[i], gh_list[j]
@@ -601,10 +606,14 @@ class GraspPlanner:
                 ]
             if j not in h_poses:
                 h_poses[j] = self.checker.robot_poses(arm_h, fh.q_goal, fh.aperture_m)
-            return not any(
-                self.checker.group_vs_group(group_a, ap, group_h, h_poses[j], first_only=True)
-                for ap in a_poses[i]
-            )
+            k0 = last_k[0]
+            for k in (k0, *(k for k in range(3) if k != k0)):
+                if self.checker.group_vs_group(
+                    group_a, a_poses[i][k], group_h, h_poses[j], first_only=True, memo=memo
+                ):
+                    last_k[0] = k
+                    return False
+            return True
 
         n = c.pair_grasps
         block = [(i, j) for i in range(min(n, len(ga_list))) for j in range(min(n, len(gh_list)))]

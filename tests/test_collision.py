@@ -159,3 +159,42 @@ def test_hull_prefilter_gives_the_mesh_verdicts():
         verdicts.append(want)
     assert 0.2 < np.mean(verdicts) < 0.8
     assert a.convex is not None  # the hull was built and used
+
+
+def test_hit_memo_changes_the_work_not_the_verdicts():
+    """Two close arms at neighbouring configurations: a first-hit query with a memo (the
+    last hit's pair tried first) answers as the plain query, reports a pair that every-hit
+    query finds, and needs fewer narrow-phase calls than the plain first-hit query."""
+    from assemblyopt.collision import HitMemo
+
+    spec = preset_robot_specs()["panda"]
+    cell = WorkcellSpec(
+        name="cramped",
+        arms=(
+            ArmSpec("assemble", spec, make_pose(translation=(0.0, -0.2, 0))),
+            ArmSpec("hold", spec, make_pose(translation=(0.0, 0.2, 0))),
+        ),
+    ).build()
+    a, h = cell.robot("assemble"), cell.robot("hold")
+    every_ck, first_ck, memo_ck = (CollisionChecker(cell.buffers_m) for _ in range(3))
+    memo = HitMemo()
+    rng = np.random.default_rng(3)
+    q_a = a.rest_q.copy()
+    colliding = 0
+    for _ in range(200):
+        q_a = np.clip(q_a + rng.normal(0, 0.15, a.dof), a.lower_limits, a.upper_limits)
+        q_h = h.rest_q + rng.normal(0, 0.3, h.dof)
+        P_a, P_h = every_ck.robot_poses(a, q_a, 0.04), every_ck.robot_poses(h, q_h, 0.04)
+        every = every_ck.group_vs_group(every_ck.robot_group(a), P_a, every_ck.robot_group(h), P_h)
+        first = first_ck.group_vs_group(
+            first_ck.robot_group(a), P_a, first_ck.robot_group(h), P_h, first_only=True
+        )
+        remembered = memo_ck.group_vs_group(
+            memo_ck.robot_group(a), P_a, memo_ck.robot_group(h), P_h, first_only=True, memo=memo
+        )
+        assert bool(remembered) == bool(first) == bool(every)
+        if remembered:
+            colliding += 1
+            assert remembered[0] in every
+    assert 20 < colliding < 180  # both verdicts are exercised
+    assert memo_ck.narrow_phase_calls < first_ck.narrow_phase_calls
