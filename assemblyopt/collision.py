@@ -494,8 +494,9 @@ class CollisionChecker:
 class GripperSweep:
     """Gripper-alone checks of many TCP poses against fixed bodies
     (:meth:`CollisionChecker.gripper_sweep`): the broad phase of all poses is done,
-    :meth:`collides` runs one pose's narrow phase (the pairs in the order
-    :meth:`CollisionChecker.group_vs_group` takes them, to the first hit)."""
+    :meth:`collides` runs one pose's narrow phase to the first hit (the last hit's
+    pair first, then the others in the order :meth:`CollisionChecker.group_vs_group`
+    takes them)."""
 
     checker: CollisionChecker
     group: BodyGroup
@@ -505,9 +506,17 @@ class GripperSweep:
     table: PairTable
     near: NDArray  # (m, n_a, n_b)
 
+    memo: HitMemo = field(default_factory=HitMemo)
+
     def collides(self, k: int) -> bool:
-        """Does the gripper at the ``k``-th pose touch a body (within the margins)?"""
-        for i, j in zip(*np.nonzero(self.near[k]), strict=True):
+        """Does the gripper at the ``k``-th pose touch a body (within the margins)? The
+        pair that collided at the last pose asked is tried first (:class:`HitMemo`)."""
+        order = [(int(i), int(j)) for i, j in zip(*np.nonzero(self.near[k]), strict=True)]
+        last = self.memo.pair
+        if last is not None and last in order:
+            order.remove(last)
+            order.insert(0, last)
+        for i, j in order:
             if self.checker.collide(
                 self.group.geometries[i],
                 self.grip_poses[k, i],
@@ -515,6 +524,7 @@ class GripperSweep:
                 self.poses[j],
                 float(self.table.margin[i, j]),
             ):
+                self.memo.pair = (i, j)
                 return True
         return False
 
