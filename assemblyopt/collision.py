@@ -121,6 +121,15 @@ class HitMemo:
 
     pair: tuple[int, int] | None = None
 
+    def order(self, near: NDArray[np.bool_]) -> list[tuple[int, int]]:
+        """The pairs (i, j) a broad-phase matrix keeps, row by row, the remembered pair
+        first if it is among them."""
+        pairs = [(int(i), int(j)) for i, j in zip(*np.nonzero(near), strict=True)]
+        if self.pair is not None and self.pair in pairs:
+            pairs.remove(self.pair)
+            pairs.insert(0, self.pair)
+        return pairs
+
 
 #: meshes with at least this many triangles are first checked by their convex hulls
 HULL_MIN_TRIANGLES = 1000
@@ -261,12 +270,9 @@ class CollisionChecker:
         hits: list[Hit] = []
         tf_a: dict[int, coal.Transform3s] = {}  # each body's pose converted once
         tf_b: dict[int, coal.Transform3s] = {}
-        order = [(int(i), int(j)) for i, j in zip(*np.nonzero(overlap), strict=True)]
-        last = memo.pair if first_only and memo is not None else None
-        if last is not None and last in order:
-            order.remove(last)
-            order.insert(0, last)
-        for i, j in order:
+        # (without first_only every pair is checked: the order does not matter)
+        memo = memo if first_only and memo is not None else HitMemo()
+        for i, j in memo.order(overlap):
             if skip and (i, j) in skip:
                 continue
             if i not in tf_a:
@@ -277,8 +283,7 @@ class CollisionChecker:
             if self._narrow(A.geometries[i], tf_a[i], B.geometries[j], tf_b[j], m):
                 hits.append(Hit(A.names[i], B.names[j], A.classes[i], B.classes[j]))
                 if first_only:
-                    if memo is not None:
-                        memo.pair = (i, j)
+                    memo.pair = (i, j)
                     break
         return hits
 
@@ -511,12 +516,7 @@ class GripperSweep:
     def collides(self, k: int) -> bool:
         """Does the gripper at the ``k``-th pose touch a body (within the margins)? The
         pair that collided at the last pose asked is tried first (:class:`HitMemo`)."""
-        order = [(int(i), int(j)) for i, j in zip(*np.nonzero(self.near[k]), strict=True)]
-        last = self.memo.pair
-        if last is not None and last in order:
-            order.remove(last)
-            order.insert(0, last)
-        for i, j in order:
+        for i, j in self.memo.order(self.near[k]):
             if self.checker.collide(
                 self.group.geometries[i],
                 self.grip_poses[k, i],
