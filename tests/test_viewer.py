@@ -5,6 +5,8 @@ from __future__ import annotations
 import base64
 import json
 import re
+import shutil
+from pathlib import Path
 
 import umsgpack
 
@@ -117,3 +119,29 @@ def test_pictures_simplify_meshes_that_are_not_closed() -> None:
     assert np.allclose(small.bounds, fin.bounds, atol=0.01)
     on_sphere = np.abs(np.linalg.norm(small.vertices, axis=1) - 0.05) < 0.005
     assert on_sphere.mean() > 0.99
+
+
+def test_step_pictures_drawn_in_two_processes_equal_one(planned: Path, tmp_path: Path) -> None:
+    """The plan's step pictures, drawn by two processes (``--jobs 2``: the first steps in
+    a second process while the page is written), equal those drawn by one, and the
+    contact sheet holds them all."""
+    from PIL import Image
+
+    from assemblyopt.report.pictures import step_pictures
+
+    planned = Path(shutil.copytree(planned, tmp_path / "plan"))
+    written = step_pictures(planned, subdir="steps_one_process")
+    steps = sorted(p.name for p in written if p.name.startswith("step_"))
+    assert steps == sorted(p.name for p in (planned / "steps").glob("step_*.png"))
+    assert len(steps) == len(json.loads((planned / "plan.json").read_text())["sequence"]["steps"])
+    for name in steps:
+        assert (planned / "steps" / name).read_bytes() == (
+            planned / "steps_one_process" / name
+        ).read_bytes(), name
+    tile = Image.open(planned / "steps" / steps[0])
+    sheet = Image.open(planned / "steps" / "contact_sheet.png")
+    cols = min(4, len(steps))
+    rows = -(-len(steps) // cols)
+    assert sheet.width >= cols * round(tile.width / 2) and sheet.height >= rows * round(
+        tile.height / 2
+    )

@@ -36,7 +36,7 @@ from assemblyopt.pipeline.stages import (
 from assemblyopt.plan import PlanFolder
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.report.charts import gantt_png, stage_timing_png
-from assemblyopt.report.pictures import step_pictures
+from assemblyopt.report.pictures import step_picture_pngs, step_pictures, write_step_pictures
 from assemblyopt.report.viewer import write_viewer
 from assemblyopt.solvers.arm_motions import MotionError
 from assemblyopt.solvers.fixture import FixtureError
@@ -524,9 +524,9 @@ def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
 _REPORT_FOLDER: PlanFolder | None = None
 
 
-def _pictures_task() -> list[Path]:
+def _pictures_task(which: slice) -> list[tuple[int, bytes]]:
     assert _REPORT_FOLDER is not None
-    return step_pictures(_REPORT_FOLDER)
+    return step_picture_pngs(_REPORT_FOLDER, which=which)
 
 
 def _report(run: PlanRun, given: Assembly, stats: dict[str, Any]) -> None:
@@ -536,14 +536,19 @@ def _report(run: PlanRun, given: Assembly, stats: dict[str, Any]) -> None:
     out, asm = run.out, given
     run.say("viewer: viewer.html, step pictures, charts")
     folder = PlanFolder.load(out, asm)  # read once for the page, the pictures and the chart
-    if run.jobs > 1:  # the pictures in a second process while this one writes the page
+    if run.jobs > 1:
+        # the first steps' pictures in a second process while this one writes the page
+        # and draws the others (the page takes about as long as two pictures)
         global _REPORT_FOLDER
         _REPORT_FOLDER = folder
+        n = len(folder.plan["sequence"]["steps"])
+        split = (n + 3) // 2
         try:
             with mp.get_context("fork").Pool(1) as pool:
-                pending = pool.apply_async(_pictures_task)
+                pending = pool.apply_async(_pictures_task, (slice(0, split),))
                 page = write_viewer(folder)
-                pictures = pending.get()
+                rest = step_picture_pngs(folder, which=slice(split, None))
+                pictures = write_step_pictures(folder, pending.get() + rest)
         finally:
             _REPORT_FOLDER = None
     else:

@@ -216,6 +216,60 @@ def render_frame(
     return buf.getvalue()
 
 
+def step_picture_pngs(
+    plan: PlanFolder | Path | str,
+    size_px: tuple[int, int] = (800, 620),
+    frames_at: Callable[[list[float]], list[Frame]] | None = None,
+    which: slice = slice(None),
+) -> list[tuple[int, bytes]]:
+    """(step number from 1, PNG bytes) of the steps ``which`` selects, in sequence order:
+    the working area and a close-up of the assembly at the end of each step's insertion
+    (``frames_at`` gives the frames at those times; default: the plan's own timeline, a
+    simulation gives its own)."""
+    folder = PlanFolder.of(plan)
+    out, plan, robots = folder.out, folder.plan, folder.robots
+    # the end of each step's insertion (a screwed part's comes in several segments)
+    last: dict[int, dict] = {}
+    for t in plan["trajectories"]:
+        if t["kind"] == "insert":
+            last[int(t["step"])] = t
+    inserts = [last[k] for k in sorted(last)][which]
+    if not inserts:
+        return []
+    parts = {p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan["assembly"]["parts"]}
+    fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)
+    times = [t["t"][-1] for t in inserts]
+    frames = timeline(plan, robots, times) if frames_at is None else frames_at(times)
+    shapes = {r: body_triangles(rb) for r, rb in robots.items()}
+    steps = plan["sequence"]["steps"]
+    pngs = []
+    for tr, frame in zip(inserts, frames, strict=True):
+        n = int(tr["step"])  # the step's index in the sequence
+        step = steps[n]
+        held = f", holding {step['held']}" if step["held"] else ""
+        title = f"step {n + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
+        png = render_frame(plan, out, robots, frame, title, shapes, parts, fixture, size_px)
+        pngs.append((n + 1, png))
+    return pngs
+
+
+def write_step_pictures(
+    plan: PlanFolder | Path | str, pngs: list[tuple[int, bytes]], subdir: str = "steps"
+) -> list[Path]:
+    """Write ``<subdir>/step_NN.png`` per picture of :func:`step_picture_pngs` and
+    ``<subdir>/contact_sheet.png`` of them all into the plan folder."""
+    steps_dir = PlanFolder.of(plan).out / subdir
+    written = []
+    for n, png in pngs:
+        target = steps_dir / f"step_{n:02d}.png"
+        write_bytes_atomic(target, png)
+        written.append(target)
+    if pngs:
+        write_bytes_atomic(steps_dir / "contact_sheet.png", contact_sheet([b for _, b in pngs]))
+        written.append(steps_dir / "contact_sheet.png")
+    return written
+
+
 def step_pictures(
     plan: PlanFolder | Path | str,
     size_px: tuple[int, int] = (800, 620),
@@ -224,56 +278,32 @@ def step_pictures(
 ) -> list[Path]:
     """Write ``<subdir>/step_NN.png`` per step (the working area and a close-up of the
     assembly) and ``<subdir>/contact_sheet.png`` into the plan folder (a path, or a
-    :class:`PlanFolder` already read). ``frames_at`` gives the frames at the end of each
-    step's insertion (default: the plan's own timeline; a simulation gives its own)."""
+    :class:`PlanFolder` already read): :func:`step_picture_pngs` of every step, then
+    :func:`write_step_pictures`."""
     folder = PlanFolder.of(plan)
-    out, plan, robots = folder.out, folder.plan, folder.robots
-    parts = {p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan["assembly"]["parts"]}
-    fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)
-    # the end of each step's insertion (a screwed part's comes in several segments)
-    last: dict[int, dict] = {}
-    for t in plan["trajectories"]:
-        if t["kind"] == "insert":
-            last[int(t["step"])] = t
-    inserts = [last[k] for k in sorted(last)]
-    times = [t["t"][-1] for t in inserts]
-    frames = timeline(plan, robots, times) if frames_at is None else frames_at(times)
-    shapes = {r: body_triangles(rb) for r, rb in robots.items()}
-    steps_dir = out / subdir
-    written = []
-    images = []
-    steps = plan["sequence"]["steps"]
-    for tr, frame in zip(inserts, frames, strict=True):
-        n = int(tr["step"])  # the step's index in the sequence
-        step = steps[n]
-        held = f", holding {step['held']}" if step["held"] else ""
-        title = f"step {n + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
-        png = render_frame(plan, out, robots, frame, title, shapes, parts, fixture, size_px)
-        target = steps_dir / f"step_{n + 1:02d}.png"
-        write_bytes_atomic(target, png)
-        written.append(target)
-        images.append(png)
-    if images:
-        write_bytes_atomic(steps_dir / "contact_sheet.png", contact_sheet(images))
-        written.append(steps_dir / "contact_sheet.png")
-    return written
+    return write_step_pictures(folder, step_picture_pngs(folder, size_px, frames_at), subdir)
 
 
-def contact_sheet(images: list[bytes], columns: int = 4) -> bytes:
-    """The step pictures in a grid (PNG bytes)."""
-    import matplotlib.image as mpimg
+def contact_sheet(
+    images: list[bytes], columns: int = 4, scale: float = 0.5, gap_px: int = 6
+) -> bytes:
+    """The step pictures, each scaled by ``scale``, in a grid ``columns`` wide on white
+    (PNG bytes)."""
+    from PIL import Image
 
-    arrays = [mpimg.imread(io.BytesIO(b), format="png") for b in images]
-    rows = int(np.ceil(len(arrays) / columns))
-    cols = min(columns, len(arrays))
-    h, w = arrays[0].shape[:2]
-    fig = plt.figure(figsize=(cols * w / 200, rows * h / 200), dpi=100)
-    for k, a in enumerate(arrays):
-        ax = fig.add_subplot(rows, cols, k + 1)
-        ax.imshow(a)
-        ax.set_axis_off()
-    fig.subplots_adjust(0, 0, 1, 1, 0.02, 0.02)
+    tiles = []
+    for b in images:
+        t = Image.open(io.BytesIO(b)).convert("RGB")
+        size = (max(1, round(t.width * scale)), max(1, round(t.height * scale)))
+        tiles.append(t.resize(size, Image.Resampling.LANCZOS))
+    w, h = max(t.width for t in tiles), max(t.height for t in tiles)
+    cols = min(columns, len(tiles))
+    rows = -(-len(tiles) // cols)
+    size = (cols * w + (cols - 1) * gap_px, rows * h + (rows - 1) * gap_px)
+    sheet = Image.new("RGB", size, "white")
+    for k, t in enumerate(tiles):
+        r, c = divmod(k, cols)
+        sheet.paste(t, (c * (w + gap_px), r * (h + gap_px)))
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
+    sheet.save(buf, format="PNG")
     return buf.getvalue()
