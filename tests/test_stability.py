@@ -168,3 +168,17 @@ def test_disturbance_margin_on_a_held_slope():
     assert not steep.disturbance_margin({"ramp", "block"}, held="ramp").stands
     # nothing free to move
     assert solver.disturbance_margin({"block"}, held="block").fraction is None
+
+
+def test_stability_report_is_the_same_over_two_processes(shelf_frame):
+    """The plan's stability report (each step's state with and without its hold) computed
+    over two processes equals the one computed in this one, margin for margin."""
+    from assemblyopt.pipeline.stages import stability_report
+
+    order = ["base", "upright_left", "upright_right", "shelf"]
+    steps = [{"part": p, "held": "upright_left" if k >= 1 else None} for k, p in enumerate(order)]
+    one = stability_report(shelf_frame, steps)
+    two = stability_report(shelf_frame, steps, jobs=2)
+    assert one == two
+    assert [e["step"] for e in one["steps"]] == [0, 1, 2, 3]
+    assert any(e["with_hold"] != e["without_hold"] for e in one["steps"])

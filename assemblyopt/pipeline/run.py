@@ -237,7 +237,7 @@ class MotionStage(Stage):
         while True:
             try:
                 _, run.motion_stats = motion_stage(
-                    run.out, c.motion, run.say, run.assembly, run.workcell
+                    run.out, c.motion, run.say, run.assembly, run.workcell, run.jobs
                 )
                 return
             except MotionError as exc:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing as mp
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +30,11 @@ from assemblyopt.formulations.sequence import (
     SequenceData,
     sequence_problem,
 )
-from assemblyopt.formulations.stability import DEFAULT_FRICTION, StabilityData
+from assemblyopt.formulations.stability import (
+    DEFAULT_FRICTION,
+    DisturbanceMargin,
+    StabilityData,
+)
 from assemblyopt.geometry import pose_from_json, pose_to_json
 from assemblyopt.io import write_bytes_atomic, write_json_atomic
 from assemblyopt.pipeline.records import (
@@ -461,24 +466,52 @@ def fixture_stage(
 # --- motion ------------------------------------------------------------------------------
 
 
+_MARGINS: StabilitySolver | None = None
+
+
+def _margin_task(state: tuple[frozenset[str], str | None]) -> DisturbanceMargin:
+    assert _MARGINS is not None
+    return _MARGINS.disturbance_margin(*state)
+
+
 def stability_report(
-    asm: Assembly, steps: Sequence[dict[str, Any]], friction: float = DEFAULT_FRICTION
+    asm: Assembly,
+    steps: Sequence[dict[str, Any]],
+    friction: float = DEFAULT_FRICTION,
+    jobs: int = 1,
 ) -> dict[str, Any]:
     """Per step, the state after the insertion with its hold and without any (as during a
     hold switch after the assembling arm let go): does it stand under gravity, and its
-    disturbance margin (:meth:`StabilitySolver.disturbance_margin`)."""
+    disturbance margin (:meth:`StabilitySolver.disturbance_margin`), the states shared
+    out over ``jobs`` processes (each state's programs are solved in the same order
+    either way: the same report)."""
+    global _MARGINS
     solver = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
+    asked = []
+    for k, s in enumerate(steps):
+        present = frozenset(t["part"] for t in steps[: k + 1])
+        asked += [(present, s["held"]), (present, None)]
+    states = list(dict.fromkeys(asked))  # (unheld, or held by nothing: once each)
+    if jobs > 1 and len(states) > 1:
+        _MARGINS = solver
+        try:
+            with mp.get_context("fork").Pool(min(jobs, len(states))) as pool:
+                found = pool.map(_margin_task, states, chunksize=1)
+        finally:
+            _MARGINS = None
+    else:
+        found = [solver.disturbance_margin(*state) for state in states]
+    margin = dict(zip(states, found, strict=True))
     out = []
     for k, s in enumerate(steps):
         present = frozenset(t["part"] for t in steps[: k + 1])
-        held = s["held"]
         out.append(
             {
                 "step": k,
                 "part": s["part"],
-                "held": held,
-                "with_hold": solver.disturbance_margin(present, held).to_json(),
-                "without_hold": solver.disturbance_margin(present, None).to_json(),
+                "held": s["held"],
+                "with_hold": margin[present, s["held"]].to_json(),
+                "without_hold": margin[present, None].to_json(),
             }
         )
     fractions = [
@@ -502,8 +535,10 @@ def motion_stage(
     progress: Progress | None = None,
     assembly: Assembly | None = None,
     workcell: Workcell | None = None,
+    jobs: int = 1,
 ) -> tuple[list[Any], dict[str, Any]]:
-    """Read every earlier stage from ``out``, plan the motions, write plan.json.
+    """Read every earlier stage from ``out``, plan the motions, write plan.json (the
+    stability report over ``jobs`` processes).
 
     Returns (trajectories, motion stats with their wall seconds, which plan.json leaves
     out). Raises :class:`MotionError` when a step has no motion (plan.json is then not
@@ -519,7 +554,7 @@ def motion_stage(
     steps = steps_from_stages(seq, grasps)
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
     placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
-    stability = stability_report(asm, seq["steps"])
+    stability = stability_report(asm, seq["steps"], jobs=jobs)
     unheld = {e["step"]: e["without_hold"]["disturbance_fraction"] for e in stability["steps"]}
     planner = MotionPlanner(
         asm, workcell, steps, poses, mesh, config, progress, placed, unheld_margins=unheld
