@@ -393,3 +393,52 @@ def test_kept_runs_are_taken_again_and_only_the_missing_runs_are_run(tmp_path, m
     assert ran[-1:] == [0] and len(ran) == 6  # another plan: run again
     ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=1), keep_runs=kept, record_path="x")
     assert len(ran) == 7  # a recorded run 0 is always run
+
+
+def test_a_part_off_its_place_along_the_jaw_is_picked_between_the_fingers(
+    planned: Path, monkeypatch
+):
+    """The first part to be picked lies 2.5 mm off its planned place along the jaw (more
+    than the release opening's clearance of a 13 mm peg, 0.6 mm): the jaws come down
+    opened by the pickup clearance on each side, close on it, and after the lift it sits
+    in the hand as planned (along the jaw within 0.5 mm)."""
+    import assemblyopt.execute.run as ex
+    from assemblyopt.execute.run import ExecuteConfig, Executor, simulated_workcell
+    from assemblyopt.geometry import pose_from_json
+    from assemblyopt.plan import PlanFolder
+    from assemblyopt.sim.run import Randomisation, TrialVariation
+
+    folder = PlanFolder.load(planned)
+    plan = folder.plan
+    trajs = plan["trajectories"]
+    k = next(i for i, t in enumerate(trajs) if t["arm"] == "assemble" and t["kind"] == "gripper")
+    part = trajs[k]["part"]
+    lift = next(i for i in range(k + 1, len(trajs)) if trajs[i]["arm"] == "assemble")
+    assert trajs[lift]["kind"] == "transfer"
+    pickup = json.loads((planned / "pickup.json").read_text())["parts"][part]
+    assert (pickup["open_m"] - pickup["aperture_m"]) / 2 >= 0.0025
+    step = next(s for s in plan["sequence"]["steps"] if s["part"] == part)
+    T_part_tcp = pose_from_json(step["assembling_grasp"]["T_part_tcp"])
+    T_fixture = pose_from_json(plan["fixture"]["parts"][part]["T_world_part"])
+    jaw = (T_fixture @ T_part_tcp)[:3, 1]
+    jaw_xy = jaw[:2] / np.linalg.norm(jaw[:2])  # (a top-down pickup)
+    draw = TrialVariation.draw
+
+    def misplaced(parts, r, rng):
+        v = draw(parts, Randomisation(0.0), rng)
+        v.placement[part] = [*(0.0025 * jaw_xy), 0.0]
+        return v
+
+    monkeypatch.setattr(ex.TrialVariation, "draw", staticmethod(misplaced))
+    config = ExecuteConfig(randomisation=Randomisation(0.0))
+    trial, backend, _, _ = simulated_workcell(folder, config, 0)
+    run = Executor({**plan, "trajectories": trajs[: lift + 1]}, backend, config)
+    run.hold(config.settle_s)
+    run.run()
+    T_tcp = backend.tcp_pose("assemble")
+    T_part = trial.scene.part_pose(backend.data, part)
+    backend.close()
+    assert T_part[2, 3] > T_fixture[2, 3] + 0.005  # lifted out of its pocket
+    off = (T_part @ T_part_tcp)[:3, 3] - T_tcp[:3, 3]  # from where the hand should be
+    assert abs(float(off @ T_tcp[:3, 1])) < 5e-4
+    assert np.linalg.norm(off) < 2e-3
