@@ -62,11 +62,6 @@ class FixtureConfig:
     #: grid of the pocket floors fitted to the parts' undersides
     floor_cell_m: float = 0.0005
     finger_buffer_m: float = 0.0025
-    #: each finger clears the part by at least this much as the hand comes down to the
-    #: pickup (the jaws open to the grasp width plus twice this, the release opening if
-    #: wider, within the gripper's range; the finger cavities are cut for it): a part up
-    #: to this far from its planned place along the jaw is still taken between the fingers
-    pickup_clearance_m: float = 0.003
     #: the pickup gripper's lowest point stays this far above the table top
     table_clearance_m: float = 0.005
     approach_m: float = 0.10
@@ -94,14 +89,6 @@ class Placement:
     yaw_index: int = 0
     #: how far the part is raised above the base so that its pickup fingers clear the table
     lift_m: float = 0.0
-    #: the jaw opening as the hand comes down to the part and before it closes
-    #: (:func:`pickup_opening_m`)
-    open_m: float = 0.0
-
-    @property
-    def apertures_m(self) -> tuple[float, float]:
-        """The two jaw openings at the pickup: closed on the part, open around it."""
-        return (self.aperture_m, max(self.open_m, self.aperture_m))
 
 
 @dataclass(frozen=True)
@@ -682,14 +669,6 @@ def _region_mm(workcell: Workcell) -> tuple[int, int]:
     return max_w, max_h
 
 
-def pickup_opening_m(aperture_m: float, robot: Robot, c: FixtureConfig) -> float:
-    """The jaw opening (m) as the hand comes down to a part closed on at ``aperture_m``:
-    the release opening (the width × 1.1, as the grasps') or the width plus twice
-    ``c.pickup_clearance_m``, whichever is wider, within the gripper's range."""
-    wide = max(1.1 * aperture_m, aperture_m + 2.0 * c.pickup_clearance_m)
-    return float(min(robot.spec.gripper.aperture_range_m[1], max(wide, aperture_m)))
-
-
 def _part_levels(
     assembly: Assembly, robot: Robot, opt: PickupOption, aperture_m: float, c: FixtureConfig
 ) -> tuple[float, float, float]:
@@ -697,8 +676,9 @@ def _part_levels(
     pickup fingers clear the table (the mold below them is cut away by the finger sweeps),
     the smallest pocket depth in which it stands, and its height. A turn about the
     vertical changes none of them, so any of its pickup options gives them."""
-    apertures = (aperture_m, pickup_opening_m(aperture_m, robot, c))
-    z_grip = min(gripper_lowest_z(robot, opt.T_local_tcp, ap) for ap in apertures)
+    z_grip = min(
+        gripper_lowest_z(robot, opt.T_local_tcp, ap) for ap in (aperture_m, aperture_m * 1.1)
+    )
     lift = max(0.0, c.table_clearance_m - c.base_m - z_grip)
     part = assembly.part(opt.part)
     R, t = opt.T_local_part[:3, :3], opt.T_local_part[:3, 3]
@@ -706,7 +686,7 @@ def _part_levels(
     height = float(posed.vertices[:, 2].max())
     fingers = [
         ConvexHull(pts).equations
-        for ap in apertures
+        for ap in (aperture_m, aperture_m * 1.1)
         for pts in finger_sweep_points(robot, opt.T_local_tcp, ap, c.finger_buffer_m, 1.0)
     ]
     _, floor = pocket_floor(posed, c.floor_cell_m)
@@ -758,7 +738,7 @@ def plan_layout(
     buffers = pickup_buffers(c)
     rooms: dict[tuple[str, int], dict[int, Rect | None]] = {}
     for i, p in enumerate(order):
-        apertures = (grasps[p][1], pickup_opening_m(grasps[p][1], robot, c))
+        apertures = (grasps[p][1], grasps[p][1] * 1.1)
         for o in opts[p]:
             boxes = gripper_boxes(robot, o.T_local_tcp, apertures, buffers)
             rooms[p, o.yaw_index] = {}
@@ -814,7 +794,6 @@ def plan_layout(
                 depth,
                 o.yaw_index,
                 lift,
-                pickup_opening_m(grasps[p][1], robot, c),
             )
         return T_board, placements
 
@@ -984,7 +963,7 @@ def _pickups_hitting_neighbours(
         pl = placements[p]
         for dz in (0.0, 0.02, 0.05, c.approach_m):
             T = make_pose(translation=(0, 0, dz)) @ pl.T_world_tcp
-            apertures = pl.apertures_m
+            apertures = (pl.aperture_m, pl.aperture_m * 1.1)
             if any(checker.gripper_vs_bodies(robot, T, ap, sub, sub_poses) for ap in apertures):
                 hit.append(p)
                 break
@@ -1043,7 +1022,7 @@ def _pocket_cavities(
     z_floor = float(posed.vertices[:, 2].min())
     floor, _ = pocket_floor(posed, c.floor_cell_m, phase)
     out = [mf.Manifold.extrude(shadow, 1.0).translate([0.0, 0.0, z_floor - 5e-4]) - floor]
-    for ap in pl.apertures_m:
+    for ap in (pl.aperture_m, pl.aperture_m * 1.1):
         out += finger_sweeps(robot, pl.T_world_tcp, ap, c.finger_buffer_m, 1.0)
     return out
 
@@ -1080,7 +1059,7 @@ def gripper_clearance(
             or exact.gripper_vs_bodies(
                 robot, pl.T_world_tcp, ap, table, workcell.table.T_world_table[None]
             )
-            for ap in pl.apertures_m
+            for ap in (pl.aperture_m, pl.aperture_m * 1.1)
         )
         for p, pl in placements.items()
     }

@@ -154,15 +154,11 @@ class MotionPlanner:
         progress: Progress | None = None,
         pre_placed: Sequence[str] = (),
         unheld_margins: Mapping[int, float | None] | None = None,
-        pickup_openings_m: Mapping[str, float] | None = None,
     ) -> None:
         """``steps``: the robots' steps; ``pre_placed``: parts in place from the start;
         ``unheld_margins``: per step, the disturbance margin of the assembly after its
-        insertion with no hold (None where it does not stand); ``pickup_openings_m``: per
-        part, the jaw opening as the hand comes down to it on the fixture (the fixture's
-        finger cavities are cut for it; default: the grasp's release opening)."""
+        insertion with no hold (None where it does not stand)."""
         self.workcell = workcell
-        self.pickup_openings_m = dict(pickup_openings_m or {})
         self.unheld_margins = dict(unheld_margins or {})
         self.steps = list(steps)
         self.pre_placed = list(pre_placed)
@@ -259,12 +255,11 @@ class MotionPlanner:
         T_pick_part = self.pickup[p]
         T_pick = T_pick_part @ s.T_part_tcp
         T_tcp_part = np.linalg.inv(s.T_part_tcp)
-        opening = self.pickup_openings_m.get(p, s.release_m)
-        if abs(state.aperture["assemble"] - opening) > 1e-9:
-            self.arms.gripper(state, "assemble", opening, None, s.index)
+        if abs(state.aperture["assemble"] - s.release_m) > 1e-9:
+            self.arms.gripper(state, "assemble", s.release_m, None, s.index)
         # pick configurations (exact scene: the hand reaches into the fixture cavities)
         probe = copy.copy(state)
-        probe.aperture = {**state.aperture, "assemble": opening}
+        probe.aperture = {**state.aperture, "assemble": s.release_m}
         pick_scene = self.arms.scene(probe, "assemble", exact=True)
         guesses = [s.q_path[-1], state.q["assemble"], robot.rest_q]
         picks, hits = self.arms.ik_free(pick_scene, T_pick, guesses, c.pick_ik_tries)
@@ -503,9 +498,7 @@ class MotionPlanner:
         state = MotionState(
             q={"assemble": a.rest_q.copy(), "hold": h.rest_q.copy()},
             aperture={
-                "assemble": self.pickup_openings_m.get(first.part, first.release_m)
-                if first
-                else 0.04,
+                "assemble": first.release_m if first else 0.04,
                 "hold": (first.hold_release_m or 0.04) if first else 0.04,
             },
             assembled=list(self.pre_placed),

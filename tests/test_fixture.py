@@ -14,7 +14,6 @@ from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.geometry import pose_from_json
 from assemblyopt.pipeline.records import assembling_grasps
 from assemblyopt.solvers.fixture import (
-    FixtureConfig,
     FixtureError,
     design_fixture,
     layout_cpsat,
@@ -107,19 +106,14 @@ def test_parts_stand_in_their_pockets_and_the_gripper_is_clear(planned):
         hull = ConvexHull(support)
         com = T_part[:3, :3] @ asm.part(p).mass.com_m + T_part[:3, 3]
         assert PolyPath(support[hull.vertices]).contains_point(com[:2], radius=1e-4), p
-        # the gripper closed on the part and open for the pickup (each finger at least the
-        # pickup clearance from it) clears the fixture and the parts still on it
+        # the gripper at the grasp and release widths clears the fixture and the parts still on it
         later = order[i + 1 :]
         poses = (
             np.stack([pose_from_json(data["parts"][q]["T_world_part"]) for q in later])
             if later
             else None
         )
-        assert entry["open_m"] >= min(
-            entry["aperture_m"] + 2 * FixtureConfig().pickup_clearance_m,
-            robot.spec.gripper.aperture_range_m[1],
-        )
-        for ap in (entry["aperture_m"], entry["open_m"]):
+        for ap in (entry["aperture_m"], entry["aperture_m"] * 1.1):
             assert not checker.gripper_vs_bodies(robot, T_tcp, ap, fix_group, np.eye(4)[None]), p
             if later:
                 sub = BodyGroup(
@@ -275,14 +269,16 @@ def test_ten_small_parts_fit_with_every_pickup_clear(tmp_path):
         for dz in (0.0, 0.03, 0.1):
             T = pl.T_world_tcp.copy()
             T[2, 3] += dz
-            for ap in pl.apertures_m:
+            for ap in (pl.aperture_m, pl.aperture_m * 1.1):
                 assert not checker.gripper_vs_bodies(robot, T, ap, sub, poses), (p, dz)
     assert result.mesh.is_watertight
-    # CP-SAT starts from the MaxRects layout of the same options: never a larger board.
-    # (Not "more yaws, never a larger board": the model keeps each part's 4 yaws needing
-    # least room, which need not include another run's, and its search has a budget.)
-    assert result.cpsat_area_mm2 is not None
-    assert result.board_mm[0] * result.board_mm[1] <= result.maxrects_area_mm2
+    # fewer options (one yaw each) cannot give a smaller board
+    from dataclasses import replace as dc_replace
+
+    from assemblyopt.solvers.fixture import FixtureConfig
+
+    one_yaw = design_fixture(asm, wc, order, grasps, dc_replace(FixtureConfig(), yaw_steps=1))
+    assert result.board_mm[0] * result.board_mm[1] <= one_yaw.board_mm[0] * one_yaw.board_mm[1]
 
 
 def test_excluded_pickup_poses_are_not_used(planned):

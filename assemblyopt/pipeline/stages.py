@@ -445,7 +445,6 @@ def fixture_stage(
                 "T_world_part": pose_to_json(pl.T_world_part),
                 "T_world_tcp": pose_to_json(pl.T_world_tcp),
                 "aperture_m": pl.aperture_m,
-                "open_m": pl.open_m,
                 "rect_mm": list(pl.rect_mm),
                 "pocket_depth_m": pl.depth_m,
                 "grasp": grasp_ids[p],
@@ -554,22 +553,11 @@ def motion_stage(
     mesh.apply_scale(0.001)
     steps = steps_from_stages(seq, grasps)
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
-    # the jaw opening the fixture's finger cavities are cut for (pickup.json before it: none)
-    openings = {p: float(v["open_m"]) for p, v in pickup["parts"].items() if "open_m" in v}
     placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
     stability = stability_report(asm, seq["steps"], jobs=jobs)
     unheld = {e["step"]: e["without_hold"]["disturbance_fraction"] for e in stability["steps"]}
     planner = MotionPlanner(
-        asm,
-        workcell,
-        steps,
-        poses,
-        mesh,
-        config,
-        progress,
-        placed,
-        unheld_margins=unheld,
-        pickup_openings_m=openings,
+        asm, workcell, steps, poses, mesh, config, progress, placed, unheld_margins=unheld
     )
     trajectories, planner.stats["schedule"] = concurrent_schedule(
         planner.plan(),
