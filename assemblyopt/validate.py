@@ -42,7 +42,6 @@ import bisect
 import heapq
 import itertools
 import json
-import multiprocessing as mp
 import time
 from dataclasses import dataclass, field
 from importlib.resources import files
@@ -63,6 +62,7 @@ from assemblyopt.geometry import (
     screw_poses,
     transform_points,
 )
+from assemblyopt.parallel import fork_map
 
 __all__ = ["ValidationReport", "Violation", "validate_plan"]
 
@@ -122,12 +122,11 @@ _SDF_MAX_EDGE_M = 0.01
 #: configurations per checking task (consecutive ones share the contact-depth memo)
 _CONFIG_CHUNK = 250
 
-_REPLAY: _Replay | None = None
 
-
-def _check_configs(chunk: tuple[int, int]) -> list[tuple[Violation | None, int, float]]:
-    assert _REPLAY is not None
-    return _REPLAY.check_configs(*chunk)
+def _check_configs(
+    replay: _Replay, chunk: tuple[int, int]
+) -> list[tuple[Violation | None, int, float]]:
+    return replay.check_configs(*chunk)
 
 
 def _sphere(geom: coal.CollisionGeometry) -> tuple[NDArray, float]:
@@ -428,18 +427,9 @@ class _Replay:
     def settle(self, jobs: int) -> None:
         """Check the configurations the replay met (in ``jobs`` processes, each taking
         consecutive ones) and report the violations in replay order, up to the limit."""
-        global _REPLAY
         n = len(self.configs)
         chunks = [(i, min(i + _CONFIG_CHUNK, n)) for i in range(0, n, _CONFIG_CHUNK)]
-        if jobs > 1 and len(chunks) > 1:
-            _REPLAY = self
-            try:
-                with mp.get_context("fork").Pool(min(jobs, len(chunks))) as pool:
-                    pieces = pool.map(_check_configs, chunks, chunksize=1)
-            finally:
-                _REPLAY = None
-        else:
-            pieces = [self.check_configs(*c) for c in chunks]
+        pieces = fork_map(_check_configs, self, chunks, jobs)
         checked = [r for piece in pieces for r in piece]
         R = self.report
         for event in self.events:

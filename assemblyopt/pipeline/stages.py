@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from assemblyopt.formulations.stability import (
 )
 from assemblyopt.geometry import pose_from_json, pose_to_json
 from assemblyopt.io import write_bytes_atomic, write_json_atomic
+from assemblyopt.parallel import fork_map
 from assemblyopt.pipeline.records import (
     assembling_grasps,
     assembly_of,
@@ -466,12 +466,8 @@ def fixture_stage(
 # --- motion ------------------------------------------------------------------------------
 
 
-_MARGINS: StabilitySolver | None = None
-
-
-def _margin_task(state: tuple[frozenset[str], str | None]) -> DisturbanceMargin:
-    assert _MARGINS is not None
-    return _MARGINS.disturbance_margin(*state)
+def _margin(solver: StabilitySolver, state: tuple[frozenset[str], str | None]) -> DisturbanceMargin:
+    return solver.disturbance_margin(*state)
 
 
 def stability_report(
@@ -485,23 +481,13 @@ def stability_report(
     disturbance margin (:meth:`StabilitySolver.disturbance_margin`), the states shared
     out over ``jobs`` processes (each state's programs are solved in the same order
     either way: the same report)."""
-    global _MARGINS
     solver = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
     asked = []
     for k, s in enumerate(steps):
         present = frozenset(t["part"] for t in steps[: k + 1])
         asked += [(present, s["held"]), (present, None)]
     states = list(dict.fromkeys(asked))  # (unheld, or held by nothing: once each)
-    if jobs > 1 and len(states) > 1:
-        _MARGINS = solver
-        try:
-            with mp.get_context("fork").Pool(min(jobs, len(states))) as pool:
-                found = pool.map(_margin_task, states, chunksize=1)
-        finally:
-            _MARGINS = None
-    else:
-        found = [solver.disturbance_margin(*state) for state in states]
-    margin = dict(zip(states, found, strict=True))
+    margin = dict(zip(states, fork_map(_margin, solver, states, jobs), strict=True))
     out = []
     for k, s in enumerate(steps):
         present = frozenset(t["part"] for t in steps[: k + 1])
