@@ -595,9 +595,10 @@ class GraspPlanner:
         # same one of the three configurations): try there first. Only the amount of work
         # changes, not the answer
         memo = HitMemo()
-        last_k = [0]
+        last_k = 0
 
         def free(i: int, j: int) -> bool:
+            nonlocal last_k
             fa, fh = ga_list[i], gh_list[j]
             if i not in a_poses:
                 a_poses[i] = [
@@ -606,12 +607,11 @@ class GraspPlanner:
                 ]
             if j not in h_poses:
                 h_poses[j] = self.checker.robot_poses(arm_h, fh.q_goal, fh.aperture_m)
-            k0 = last_k[0]
-            for k in (k0, *(k for k in range(3) if k != k0)):
+            for k in (last_k, *(k for k in range(3) if k != last_k)):
                 if self.checker.group_vs_group(
                     group_a, a_poses[i][k], group_h, h_poses[j], first_only=True, memo=memo
                 ):
-                    last_k[0] = k
+                    last_k = k
                     return False
             return True
 
