@@ -36,7 +36,7 @@ from assemblyopt.pipeline.stages import (
 from assemblyopt.plan import PlanFolder
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.report.charts import gantt_png, stage_timing_png
-from assemblyopt.report.pictures import step_picture_pngs, step_pictures, write_step_pictures
+from assemblyopt.report.pictures import StepDrawing, step_pictures, write_step_pictures
 from assemblyopt.report.viewer import write_viewer
 from assemblyopt.solvers.arm_motions import MotionError
 from assemblyopt.solvers.fixture import FixtureError
@@ -521,12 +521,12 @@ def _validate(run: PlanRun, stats: dict[str, Any]) -> None:
     stats["success"] = report.ok
 
 
-_REPORT_FOLDER: PlanFolder | None = None
+_REPORT_DRAWING: StepDrawing | None = None
 
 
 def _pictures_task(which: slice) -> list[tuple[int, bytes]]:
-    assert _REPORT_FOLDER is not None
-    return step_picture_pngs(_REPORT_FOLDER, which=which)
+    assert _REPORT_DRAWING is not None
+    return _REPORT_DRAWING.pngs(which)
 
 
 def _report(run: PlanRun, given: Assembly, stats: dict[str, Any]) -> None:
@@ -539,18 +539,18 @@ def _report(run: PlanRun, given: Assembly, stats: dict[str, Any]) -> None:
     if run.jobs > 1:
         # the first steps' pictures in a second process while this one writes the page
         # and draws the others (the page takes about as long as two pictures)
-        global _REPORT_FOLDER
-        _REPORT_FOLDER = folder
-        n = len(folder.plan["sequence"]["steps"])
-        split = (n + 3) // 2
+        # (prepared once, before the fork)
+        global _REPORT_DRAWING
+        _REPORT_DRAWING = drawing = StepDrawing(folder)
+        split = (len(drawing.inserts) + 3) // 2
         try:
             with mp.get_context("fork").Pool(1) as pool:
                 pending = pool.apply_async(_pictures_task, (slice(0, split),))
                 page = write_viewer(folder)
-                rest = step_picture_pngs(folder, which=slice(split, None))
+                rest = drawing.pngs(slice(split, None))
                 pictures = write_step_pictures(folder, pending.get() + rest)
         finally:
-            _REPORT_FOLDER = None
+            _REPORT_DRAWING = None
     else:
         page = write_viewer(folder)
         pictures = step_pictures(folder)

@@ -482,15 +482,12 @@ def stability_report(
     out over ``jobs`` processes (each state's programs are solved in the same order
     either way: the same report)."""
     solver = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
-    asked = []
-    for k, s in enumerate(steps):
-        present = frozenset(t["part"] for t in steps[: k + 1])
-        asked += [(present, s["held"]), (present, None)]
+    presents = [frozenset(t["part"] for t in steps[: k + 1]) for k in range(len(steps))]
+    asked = [(p, h) for p, s in zip(presents, steps, strict=True) for h in (s["held"], None)]
     states = list(dict.fromkeys(asked))  # (unheld, or held by nothing: once each)
     margin = dict(zip(states, fork_map(_margin, solver, states, jobs), strict=True))
     out = []
-    for k, s in enumerate(steps):
-        present = frozenset(t["part"] for t in steps[: k + 1])
+    for k, (present, s) in enumerate(zip(presents, steps, strict=True)):
         out.append(
             {
                 "step": k,

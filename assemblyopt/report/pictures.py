@@ -216,47 +216,71 @@ def render_frame(
     return buf.getvalue()
 
 
-def step_picture_pngs(
-    plan: PlanFolder | Path | str,
-    size_px: tuple[int, int] = (800, 620),
-    frames_at: Callable[[list[float]], list[Frame]] | None = None,
-    which: slice = slice(None),
-) -> list[tuple[int, bytes]]:
-    """(step number from 1, PNG bytes) of the steps ``which`` selects, in sequence order:
-    the working area and a close-up of the assembly at the end of each step's insertion
-    (``frames_at`` gives the frames at those times; default: the plan's own timeline, a
-    simulation gives its own)."""
-    folder = PlanFolder.of(plan)
-    out, plan, robots = folder.out, folder.plan, folder.robots
-    # the end of each step's insertion (a screwed part's comes in several segments)
-    last: dict[int, dict] = {}
-    for t in plan["trajectories"]:
-        if t["kind"] == "insert":
-            last[int(t["step"])] = t
-    inserts = [last[k] for k in sorted(last)][which]
-    if not inserts:
-        return []
-    parts = {p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan["assembly"]["parts"]}
-    fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)
-    times = [t["t"][-1] for t in inserts]
-    frames = timeline(plan, robots, times) if frames_at is None else frames_at(times)
-    shapes = {r: body_triangles(rb) for r, rb in robots.items()}
-    steps = plan["sequence"]["steps"]
-    pngs = []
-    for tr, frame in zip(inserts, frames, strict=True):
-        n = int(tr["step"])  # the step's index in the sequence
-        step = steps[n]
-        held = f", holding {step['held']}" if step["held"] else ""
-        title = f"step {n + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
-        png = render_frame(plan, out, robots, frame, title, shapes, parts, fixture, size_px)
-        pngs.append((n + 1, png))
-    return pngs
+class StepDrawing:
+    """What a plan's step pictures are drawn from, prepared once: the end of each step's
+    insertion and the frame there (``frames_at`` gives the frames at those times;
+    default: the plan's own timeline, a simulation gives its own), the parts, fixture
+    and robot bodies simplified for drawing. :meth:`pngs` draws any of them (a forked
+    process inherits the preparation)."""
+
+    def __init__(
+        self,
+        plan: PlanFolder | Path | str,
+        size_px: tuple[int, int] = (800, 620),
+        frames_at: Callable[[list[float]], list[Frame]] | None = None,
+    ) -> None:
+        folder = PlanFolder.of(plan)
+        self.folder, self.size_px = folder, size_px
+        # the end of each step's insertion (a screwed part's comes in several segments)
+        last: dict[int, dict] = {}
+        for t in folder.plan["trajectories"]:
+            if t["kind"] == "insert":
+                last[int(t["step"])] = t
+        self.inserts = [last[k] for k in sorted(last)]
+        self.frames: list[Frame] = []
+        self.parts: dict[str, trimesh.Trimesh] = {}
+        self.fixture: trimesh.Trimesh | None = None
+        self.shapes: dict[str, list[tuple[int, NDArray, NDArray]]] = {}
+        if not self.inserts:
+            return
+        plan_data, robots = folder.plan, folder.robots
+        self.parts = {
+            p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan_data["assembly"]["parts"]
+        }
+        self.fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)
+        times = [t["t"][-1] for t in self.inserts]
+        self.frames = timeline(plan_data, robots, times) if frames_at is None else frames_at(times)
+        self.shapes = {r: body_triangles(rb) for r, rb in robots.items()}
+
+    def pngs(self, which: slice = slice(None)) -> list[tuple[int, bytes]]:
+        """(step number from 1, PNG bytes) of the insertions ``which`` selects, in
+        sequence order: the working area and a close-up of the assembly."""
+        folder = self.folder
+        steps = folder.plan["sequence"]["steps"]
+        out = []
+        for tr, frame in list(zip(self.inserts, self.frames, strict=True))[which]:
+            n = int(tr["step"])  # the step's index in the sequence
+            held = f", holding {steps[n]['held']}" if steps[n]["held"] else ""
+            title = f"step {n + 1}: {tr['part']} inserted{held} (t = {frame.t:.1f} s)"
+            png = render_frame(
+                folder.plan,
+                folder.out,
+                folder.robots,
+                frame,
+                title,
+                self.shapes,
+                self.parts,
+                self.fixture,
+                self.size_px,
+            )
+            out.append((n + 1, png))
+        return out
 
 
 def write_step_pictures(
     plan: PlanFolder | Path | str, pngs: list[tuple[int, bytes]], subdir: str = "steps"
 ) -> list[Path]:
-    """Write ``<subdir>/step_NN.png`` per picture of :func:`step_picture_pngs` and
+    """Write ``<subdir>/step_NN.png`` per picture of :meth:`StepDrawing.pngs` and
     ``<subdir>/contact_sheet.png`` of them all into the plan folder."""
     steps_dir = PlanFolder.of(plan).out / subdir
     written = []
@@ -278,10 +302,10 @@ def step_pictures(
 ) -> list[Path]:
     """Write ``<subdir>/step_NN.png`` per step (the working area and a close-up of the
     assembly) and ``<subdir>/contact_sheet.png`` into the plan folder (a path, or a
-    :class:`PlanFolder` already read): :func:`step_picture_pngs` of every step, then
+    :class:`PlanFolder` already read): :class:`StepDrawing` of every step, then
     :func:`write_step_pictures`."""
     folder = PlanFolder.of(plan)
-    return write_step_pictures(folder, step_picture_pngs(folder, size_px, frames_at), subdir)
+    return write_step_pictures(folder, StepDrawing(folder, size_px, frames_at).pngs(), subdir)
 
 
 def contact_sheet(
