@@ -267,6 +267,23 @@ class CollisionChecker:
         lo_b, hi_b = B.world_aabbs(poses_b)
         pairs = self.pair_table(A, B, exclude_classes_a)
         overlap = pairs.overlapping(lo_a, hi_a, lo_b, hi_b)
+        return self.narrow_phase(pairs, poses_a, poses_b, overlap, skip, first_only, memo)
+
+    def narrow_phase(
+        self,
+        table: PairTable,
+        poses_a: NDArray,
+        poses_b: NDArray,
+        overlap: NDArray[np.bool_],
+        skip: set[tuple[int, int]] | None = None,
+        first_only: bool = False,
+        memo: HitMemo | None = None,
+    ) -> list[Hit]:
+        """The narrow phase of :meth:`group_vs_group`: the pairs of ``table.a`` at
+        ``poses_a`` and ``table.b`` at ``poses_b`` that a broad phase kept (``overlap``,
+        (n_a, n_b), from ``table.overlapping``; ``table`` from :meth:`pair_table`). For
+        callers that run the broad phase of many queries at once."""
+        A, B, margin = table.a, table.b, table.margin
         hits: list[Hit] = []
         tf_a: dict[int, coal.Transform3s] = {}  # each body's pose converted once
         tf_b: dict[int, coal.Transform3s] = {}
@@ -279,7 +296,7 @@ class CollisionChecker:
                 tf_a[i] = to_coal(poses_a[i])
             if j not in tf_b:
                 tf_b[j] = to_coal(poses_b[j])
-            m = float(pairs.margin[i, j])
+            m = float(margin[i, j])
             if self._narrow(A.geometries[i], tf_a[i], B.geometries[j], tf_b[j], m):
                 hits.append(Hit(A.names[i], B.names[j], A.classes[i], B.classes[j]))
                 if first_only:

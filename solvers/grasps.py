@@ -588,9 +588,34 @@ class GraspPlanner:
             (f for f in h.holding if a.part not in f.blocks_insertion_of),
             key=lambda f: len(f.blocks_insertion_of),
         )
+        if not ga_list or not gh_list:
+            return []
         group_a, group_h = self.checker.robot_group(arm_a), self.checker.robot_group(arm_h)
-        a_poses: dict[int, list[NDArray]] = {}
-        h_poses: dict[int, NDArray] = {}
+        table = self.checker.pair_table(group_a, group_h)
+        n = c.pair_grasps
+        # the broad phase in bulk: the boxes of every holding configuration at once, and
+        # per assembling grasp (when first needed) its three configurations against the
+        # first n holds (against all of them once the rest is searched); the narrow phase
+        # then runs only on the pairs of bodies whose boxes overlap
+        P_h = np.stack([self.checker.robot_poses(arm_h, f.q_goal, f.aperture_m) for f in gh_list])
+        lo_h, hi_h = group_h.world_aabbs(P_h)  # (n_h, bodies, 3)
+        P_a: dict[int, NDArray] = {}
+        rows: dict[tuple[int, int], tuple[NDArray, NDArray]] = {}
+
+        def row(i: int, j: int) -> tuple[NDArray, NDArray, NDArray]:
+            if i not in P_a:
+                fa = ga_list[i]
+                qs = (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
+                P_a[i] = np.stack([self.checker.robot_poses(arm_a, q, fa.aperture_m) for q in qs])
+            width = n if j < n else len(gh_list)
+            if (i, width) not in rows:
+                lo_a, hi_a = group_a.world_aabbs(P_a[i])  # (3, bodies, 3)
+                near = table.overlapping(
+                    lo_a[:, None], hi_a[:, None], lo_h[None, :width], hi_h[None, :width]
+                )  # (3, width, bodies of a, bodies of h)
+                rows[i, width] = (near, near.any(axis=(2, 3)))
+            return (P_a[i], *rows[i, width])
+
         # combinations mostly collide where the last one did (the same wrist links at the
         # same one of the three configurations): try there first. Only the amount of work
         # changes, not the answer
@@ -599,23 +624,15 @@ class GraspPlanner:
 
         def free(i: int, j: int) -> bool:
             nonlocal last_k
-            fa, fh = ga_list[i], gh_list[j]
-            if i not in a_poses:
-                a_poses[i] = [
-                    self.checker.robot_poses(arm_a, q, fa.aperture_m)
-                    for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
-                ]
-            if j not in h_poses:
-                h_poses[j] = self.checker.robot_poses(arm_h, fh.q_goal, fh.aperture_m)
+            P, near, any_near = row(i, j)
             for k in (last_k, *(k for k in range(3) if k != last_k)):
-                if self.checker.group_vs_group(
-                    group_a, a_poses[i][k], group_h, h_poses[j], first_only=True, memo=memo
+                if any_near[k, j] and self.checker.narrow_phase(
+                    table, P[k], P_h[j], near[k, j], first_only=True, memo=memo
                 ):
                     last_k = k
                     return False
             return True
 
-        n = c.pair_grasps
         block = [(i, j) for i in range(min(n, len(ga_list))) for j in range(min(n, len(gh_list)))]
         out = [(i, j) for i, j in block if free(i, j)]
         if not out:

@@ -110,6 +110,57 @@ def test_pairs_have_no_arm_collision_and_respect_blocking(peg_setup):
             )
 
 
+def test_pair_check_equals_checking_every_combination_one_at_a_time(peg_setup):
+    """The pair check's bulk broad phase and remembered hits change only the work: its
+    pairs are those of checking each combination (three assembling configurations
+    against the holding one, every body pair) by itself, by the rule its docstring
+    states (the first n x n block, else the rest by the sum of positions)."""
+    asm, wc, graph, result = peg_setup
+    planner = GraspPlanner(asm, wc, graph, GraspConfig(max_grasps=40))
+    checker = CollisionChecker(wc.buffers_m)
+    arm_a, arm_h = wc.robot("assemble"), wc.robot("hold")
+    n, extra = planner.config.pair_grasps, planner.config.pair_extra
+    compared = 0
+    for a in asm.part_ids:
+        for h in asm.part_ids:
+            pa, ph = result.parts[a], result.parts[h]
+            got = planner.pairs(pa, ph)
+            if a == h or a in graph.assembled_before(h):
+                assert got == []
+                continue
+            ga = pa.assembling
+            gh = sorted(
+                (f for f in ph.holding if a not in f.blocks_insertion_of),
+                key=lambda f: len(f.blocks_insertion_of),
+            )
+
+            def free(i: int, j: int, ga: list = ga, gh: list = gh) -> bool:
+                fa, fh = ga[i], gh[j]
+                qs = (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
+                return not any(
+                    checker.robot_vs_robot(arm_a, q, fa.aperture_m, arm_h, fh.q_goal, fh.aperture_m)
+                    for q in qs
+                )
+
+            want = [(i, j) for i in range(min(n, len(ga))) for j in range(min(n, len(gh)))]
+            want = [ij for ij in want if free(*ij)]
+            if not want:
+                rest = sorted(
+                    (i + j, i, j)
+                    for i in range(len(ga))
+                    for j in range(len(gh))
+                    if i >= n or j >= n
+                )
+                for _, i, j in rest:
+                    if free(i, j):
+                        want.append((i, j))
+                        if len(want) >= extra:
+                            break
+            assert got == [(ga[i].grasp.id, gh[j].grasp.id) for i, j in want], (a, h)
+            compared += len(ga) * len(gh) > 0
+    assert compared >= 4
+
+
 def test_parts_with_few_survivors_are_sampled_denser(peg_beam, dual_panda):
     """A peg standing in the beam keeps few candidates at the first density (the gripper
     hits the beam and posts at the goal for most): the denser rounds find more, the same
