@@ -152,6 +152,24 @@ class _Body:
 
     def __post_init__(self) -> None:
         self.centre, self.radius = _sphere(self.geometry)
+        #: a box's half sides (m): spheres are tested against the box itself
+        self.box_half = (
+            np.asarray(self.geometry.halfSide, float)
+            if isinstance(self.geometry, coal.Box)
+            else None
+        )
+
+    def near(self, T: Mat4, centres: NDArray, radii: NDArray) -> NDArray[np.bool_]:
+        """Which spheres (world centres (n, 3), radii (n,), m) may touch the body at pose
+        ``T``: they reach its bounding sphere, or, for a box, the box (the distance from
+        the centre to the box against the radius). Spheres that bound bodies: a body
+        that is not near does not touch."""
+        if self.box_half is None:
+            c = T[:3, :3] @ self.centre + T[:3, 3]
+            return np.linalg.norm(centres - c, axis=1) <= radii + self.radius
+        local = (centres - T[:3, 3]) @ T[:3, :3]  # in the box frame
+        outside = np.maximum(np.abs(local) - self.box_half, 0.0)
+        return np.linalg.norm(outside, axis=1) <= radii + 1e-9
 
     def sdf(self, points: NDArray) -> NDArray:
         if self._sdf is None:
@@ -536,8 +554,7 @@ class _Replay:
         bodies: list[tuple[_Body, Mat4]] = list(self.static)
         bodies += [(self.parts[p], part_pose[p]) for p in self.parts if p != gripped]
         for body, T in bodies:
-            c = T[:3, :3] @ body.centre + T[:3, 3]
-            near_i = np.nonzero(np.linalg.norm(C - c, axis=1) <= arm.radii + body.radius)[0]
+            near_i = np.nonzero(body.near(T, C, arm.radii))[0]
             tf_T = to_coal(T) if len(near_i) else None
             for i in near_i:
                 cls = arm.classes[i]
@@ -555,7 +572,7 @@ class _Replay:
         T_p = robot.fk(q) @ T_tcp_part[role]
         c = T_p[:3, :3] @ part.centre + T_p[:3, 3]
         for body, T in bodies:
-            if np.linalg.norm(c - (T[:3, :3] @ body.centre + T[:3, 3])) > part.radius + body.radius:
+            if not body.near(T, c[None], np.array([part.radius]))[0]:
                 continue
             # a screwed part against the parts it mates with: signed distances decide
             # (Coal's mesh-mesh test is exact but takes up to a second for a thread in its

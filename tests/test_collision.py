@@ -198,3 +198,35 @@ def test_hit_memo_changes_the_work_not_the_verdicts():
             assert remembered[0] in every
     assert 20 < colliding < 180  # both verdicts are exercised
     assert memo_ck.narrow_phase_calls < first_ck.narrow_phase_calls
+
+
+def test_validator_sphere_bound_of_a_box_against_exact_distances():
+    """The validator's broad phase against a box (the table) tests each bounding sphere
+    against the box itself: a sphere it calls far is farther than its radius from the
+    box by Coal's distance (sound), and one that overlaps the box is near (tight)."""
+    import coal
+
+    from assemblyopt.coal_utils import to_coal
+    from assemblyopt.validate import _Body
+
+    rng = np.random.default_rng(3)
+    size = (0.8, 0.5, 0.05)
+    T = make_pose(rot_x(0.3), (0.1, -0.2, -0.025))
+    box = _Body("table", "table", coal.Box(*size))
+    centres = rng.uniform(-0.7, 0.7, (400, 3))
+    radii = rng.uniform(0.005, 0.15, 400)
+    near = box.near(T, centres, radii)
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    for c, r, flag in zip(centres, radii, near, strict=True):
+        res.clear()
+        d = coal.distance(coal.Sphere(float(r)), to_coal(make_pose(translation=c)),
+                          box.geometry, to_coal(T), req, res)  # fmt: skip
+        if not flag:
+            assert d > 0.0
+        if d < -1e-6:
+            assert flag
+    assert 0 < near.sum() < len(near)
+    # not a box: the sphere around its local AABB (radius 0.1 * sqrt(3) for a ball of 0.1)
+    ball = _Body("b", "part", coal.Sphere(0.1))
+    far = ball.near(np.eye(4), np.array([[0.0, 0.0, 0.28], [0.0, 0.0, 0.27]]), np.array([0.1, 0.1]))
+    assert far.tolist() == [False, True]
