@@ -138,35 +138,59 @@ class _Pairs:
         self.part_groups = {p: BodyGroup.of_class("part", {p: g}) for p, g in part_geoms.items()}
         self.checks = 0
 
-    def collide(
-        self,
-        conf: dict[str, tuple[NDArray, float, tuple[str, Mat4] | None]],
-    ) -> bool:
-        """True if the arms (and carried parts) at ``conf`` (role: q, aperture, carried)
-        come closer than their buffers."""
-        self.checks += 1
+    def first_colliding(
+        self, confs: list[dict[str, tuple[NDArray, float, tuple[str, Mat4] | None]]]
+    ) -> int:
+        """Index of the first of ``confs`` (each role: q, aperture, carried) at which the
+        arms (and carried parts) come closer than their buffers, or -1. The arms' broad
+        phase runs for chunks of instants at once (8, 16, 32, ...: little is wasted when
+        an early one hits); the narrow phase, instant by instant in order, up to the
+        first hit."""
+        start, size = 0, 8
+        while start < len(confs):
+            k = self._first_in_chunk(confs[start : start + size])
+            if k >= 0:
+                return start + k
+            start, size = start + size, min(2 * size, 256)
+        return -1
+
+    def _first_in_chunk(
+        self, confs: list[dict[str, tuple[NDArray, float, tuple[str, Mat4] | None]]]
+    ) -> int:
         c = self.checker
-        placed = {}
-        for role, (q, ap, carried) in conf.items():
-            bodies = [(self.groups[role], self.robots[role].geometry_placements(q, ap))]
-            if carried is not None:
-                T = self.robots[role].fk(q) @ carried[1]
-                bodies.append((self.part_groups[carried[0]], T[None]))
-            placed[role] = bodies
-        (A, P_a), *carried_a = placed["assemble"]
-        (B, P_b), *carried_b = placed["hold"]
-        if c.group_vs_group(A, P_a, B, P_b, first_only=True):
-            return True
-        for G, P in carried_a:
-            if c.group_vs_group(G, P, B, P_b, first_only=True):
-                return True
-        for G, P in carried_b:
-            if c.group_vs_group(G, P, A, P_a, first_only=True):
-                return True
-            for G2, P2 in carried_a:
-                if c.group_vs_group(G, P, G2, P2, first_only=True):
-                    return True
-        return False
+        A, B = self.groups["assemble"], self.groups["hold"]
+        P = {
+            role: np.stack([self.robots[role].geometry_placements(*x[role][:2]) for x in confs])
+            for role in ("assemble", "hold")
+        }
+        table = c.pair_table(A, B)
+        lo_a, hi_a = A.world_aabbs(P["assemble"])
+        lo_b, hi_b = B.world_aabbs(P["hold"])
+        near = table.overlapping(lo_a, hi_a, lo_b, hi_b)  # (instants, bodies of A, of B)
+        near_any = near.any(axis=(1, 2))
+        for k, conf in enumerate(confs):
+            self.checks += 1
+            P_a, P_b = P["assemble"][k], P["hold"][k]
+            if near_any[k] and c.narrow_phase(table, P_a, P_b, near[k], first_only=True):
+                return k
+            carried = {}
+            for role, (q, _, held) in conf.items():
+                if held is not None:
+                    T = self.robots[role].fk(q) @ held[1]
+                    carried[role] = (self.part_groups[held[0]], T[None])
+            if "assemble" in carried:
+                G, T = carried["assemble"]
+                if c.group_vs_group(G, T, B, P_b, first_only=True):
+                    return k
+            if "hold" in carried:
+                G, T = carried["hold"]
+                if c.group_vs_group(G, T, A, P_a, first_only=True):
+                    return k
+                if "assemble" in carried:
+                    G2, T2 = carried["assemble"]
+                    if c.group_vs_group(G, T, G2, T2, first_only=True):
+                        return k
+        return -1
 
 
 class _ArmPlan:
@@ -340,6 +364,7 @@ def _first_hit(
     own = s + x.rel_t
     times = sorted(set(own[own <= settled + _EPS_S].tolist()) | set(other.times_in(s, settled)))
     last = max(len(x.rel_t) - 2, 0)
+    confs = []
     for tau in times:
         rel = tau - s
         if len(x.rel_t) > 1 and rel < x.rel_t[-1]:
@@ -351,7 +376,6 @@ def _first_hit(
             q, ap = x.q[-1], float(x.ap[-1])
         carried = x.carried if (x.traj.kind == "transfer" or rel < x.traj.duration_s) else None
         q_o, ap_o, carried_o, _ = other.at(tau)
-        conf = {x.traj.arm: (q, ap, carried), other_role: (q_o, ap_o, carried_o)}
-        if pairs.collide(conf):
-            return tau
-    return None
+        confs.append({x.traj.arm: (q, ap, carried), other_role: (q_o, ap_o, carried_o)})
+    k = pairs.first_colliding(confs)
+    return None if k < 0 else times[k]
