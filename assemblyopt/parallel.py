@@ -32,3 +32,53 @@ def fork_map(fn: Callable[[S, X], Y], state: S, items: Sequence[X], jobs: int) -
             return pool.map(_call, list(items), chunksize=1)
     finally:
         _STATE = _FN = None
+
+
+#: the call a ForkedCall's process makes (set while it is forked only)
+_THUNK: Any = None
+
+
+def _run_thunk() -> Any:
+    return _THUNK()
+
+
+class ForkedCall:
+    """``fn()`` started now in a forked process (which inherits what ``fn`` reads, so
+    nothing large is pickled; only the result comes back), for work that can go on
+    beside the caller's: :meth:`result` waits for it. With ``enabled`` False it runs
+    in the caller, when :meth:`result` is first asked for. The same result either way."""
+
+    def __init__(self, fn: Callable[[], Any], enabled: bool = True) -> None:
+        global _THUNK
+        self._fn = fn
+        self._pool: Any = None
+        self._done = False
+        self._value: Any = None
+        if enabled:
+            _THUNK = fn
+            try:
+                self._pool = mp.get_context("fork").Pool(1)
+                self._async = self._pool.apply_async(_run_thunk)
+            finally:
+                _THUNK = None
+
+    def result(self) -> Any:
+        if not self._done:
+            if self._pool is None:
+                self._value = self._fn()
+            else:
+                try:
+                    self._value = self._async.get()
+                finally:
+                    self._pool.close()
+                    self._pool.join()
+                    self._pool = None
+            self._done = True
+        return self._value
+
+    def cancel(self) -> None:
+        """Stop the process (if it still runs) and forget the call."""
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None

@@ -22,6 +22,7 @@ from assemblyopt.assembly import Assembly, Orientation, load_assembly
 from assemblyopt.errors import AssemblyOptError, DisassemblyError
 from assemblyopt.formulations.sequence import InfeasibleSequence
 from assemblyopt.io import file_digest, inputs_key, write_bytes_atomic, write_json_atomic
+from assemblyopt.parallel import ForkedCall
 from assemblyopt.pipeline.cache import StageCache, code_digest
 from assemblyopt.pipeline.records import assembly_record
 from assemblyopt.pipeline.stages import (
@@ -32,6 +33,7 @@ from assemblyopt.pipeline.stages import (
     motion_stage,
     precedence_stage,
     sequence_stage,
+    stability_report,
 )
 from assemblyopt.plan import PlanFolder
 from assemblyopt.precedence import PrecedenceGraph
@@ -75,6 +77,27 @@ class PlanRun:
         self.feedback: list[dict[str, Any]] = []
         #: the motion planner's figures with wall seconds, when it ran in this run
         self.motion_stats: dict[str, Any] | None = None
+        #: the stability report of the sequence's steps (key: their parts and holds),
+        #: made beside the fixture stage
+        self.stability: tuple[str, ForkedCall] | None = None
+
+    def start_stability_report(self) -> None:
+        """Start the stability report of sequence.json's steps in a forked process (with
+        more than one job), for the motion stage: it depends on the sequence only, and
+        the fixture stage's layout search leaves the other core idle."""
+        steps = self._json("sequence.json")["steps"]
+        key = json.dumps([(s["part"], s["held"]) for s in steps])
+        if self.stability is not None:
+            if self.stability[0] == key:
+                return
+            self.stability[1].cancel()
+        asm = self.assembly
+        call = ForkedCall(lambda: stability_report(asm, steps, jobs=1), enabled=self.jobs > 1)
+        self.stability = (key, call)
+
+    def stability_report(self) -> dict[str, Any] | None:
+        """The report :meth:`start_stability_report` started, or None."""
+        return None if self.stability is None else self.stability[1].result()
 
     def _json(self, name: str) -> dict[str, Any]:
         return json.loads((self.out / name).read_text())
@@ -199,6 +222,7 @@ class FixtureStage(Stage):
         return {"config": run.config.fixture}
 
     def compute(self, run: PlanRun) -> None:
+        run.start_stability_report()
         fixture_stage(
             run.out,
             run.workcell_name,
@@ -237,7 +261,13 @@ class MotionStage(Stage):
         while True:
             try:
                 _, run.motion_stats = motion_stage(
-                    run.out, c.motion, run.say, run.assembly, run.workcell, run.jobs
+                    run.out,
+                    c.motion,
+                    run.say,
+                    run.assembly,
+                    run.workcell,
+                    run.jobs,
+                    run.stability_report(),
                 )
                 return
             except MotionError as exc:
@@ -382,8 +412,12 @@ def run_plan(
             run.cache.save()
 
         try:
-            for stage in PIPELINE:
-                _run_stage(run, stage, stats, save)
+            try:
+                for stage in PIPELINE:
+                    _run_stage(run, stage, stats, save)
+            finally:  # (not asked for when the motion stage was reused or failed)
+                if run.stability is not None:
+                    run.stability[1].cancel()
         except ORIENTATION_DEPENDENT as exc:
             first_error = first_error or exc
             stage = next(n for n, e in stats["stages"].items() if not e.get("success", True))

@@ -519,9 +519,11 @@ def motion_stage(
     assembly: Assembly | None = None,
     workcell: Workcell | None = None,
     jobs: int = 1,
+    stability: dict[str, Any] | None = None,
 ) -> tuple[list[Any], dict[str, Any]]:
     """Read every earlier stage from ``out``, plan the motions, write plan.json (the
-    stability report over ``jobs`` processes).
+    stability report over ``jobs`` processes, unless ``stability`` is that of the
+    sequence's steps, from :func:`stability_report`, made beforehand).
 
     Returns (trajectories, motion stats with their wall seconds, which plan.json leaves
     out). Raises :class:`MotionError` when a step has no motion (plan.json is then not
@@ -537,7 +539,10 @@ def motion_stage(
     steps = steps_from_stages(seq, grasps)
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
     placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
-    stability = stability_report(asm, seq["steps"], jobs=jobs)
+    if stability is None or [(e["part"], e["held"]) for e in stability["steps"]] != [
+        (s["part"], s["held"]) for s in seq["steps"]
+    ]:
+        stability = stability_report(asm, seq["steps"], jobs=jobs)
     unheld = {e["step"]: e["without_hold"]["disturbance_fraction"] for e in stability["steps"]}
     planner = MotionPlanner(
         asm, workcell, steps, poses, mesh, config, progress, placed, unheld_margins=unheld
