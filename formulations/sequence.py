@@ -219,6 +219,20 @@ class ValidGrasps(StepConstraint):
     def __init__(self, data: SequenceData, name: str | None = None) -> None:
         super().__init__(name)
         self.data = data
+        # (inserted part, its grasp id) -> {(held part, holding grasp id)} of the pairs
+        self._pair_holds: dict[tuple[str, int], dict[str, frozenset[tuple[str, int]]]] = {}
+        for (p, h), pairs in data.pairs.items():
+            for ga, gh in pairs:
+                self._pair_holds.setdefault((p, ga), {}).setdefault(h, frozenset())
+                self._pair_holds[p, ga][h] |= {(h, gh)}
+
+    def allowed_holds(
+        self, assembled: frozenset[str], part: str, grasp: int
+    ) -> frozenset[tuple[str, int]]:
+        """The holds of assembled parts that form a grasp pair with the assembling grasp
+        (a step with any other hold has a residual of 1 or more)."""
+        by_held = self._pair_holds.get((part, grasp), {})
+        return frozenset().union(*(v for h, v in by_held.items() if h in assembled))
 
     def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
         d = self.data
@@ -351,12 +365,19 @@ class HoldContactRotation(StepObjective):
     """f4: N_hold × geodesic angle between holding and assembling grasps (Eq. 5), to be
     maximised."""
 
+    def __init__(self, data: SequenceData, name: str | None = None) -> None:
+        super().__init__(data, name)
+        self._memo: dict[tuple[str, int, str, int | None], float] = {}
+
     def step_cost(self, assembled, prev, step) -> float:
         if step.held is None:
             return 0.0
-        a = self.data.assembling_option(step.part, step.grasp)
-        h = self.data.holding_option(step.held, int(step.hold_grasp))  # type: ignore[arg-type]
-        return h.contacts * rotation_distance(h.R_world_tcp, a.R_world_tcp)
+        key = (step.part, step.grasp, step.held, step.hold_grasp)
+        if key not in self._memo:  # (the DP asks for the same two grasps in many states)
+            a = self.data.assembling_option(step.part, step.grasp)
+            h = self.data.holding_option(step.held, int(step.hold_grasp))  # type: ignore[arg-type]
+            self._memo[key] = h.contacts * rotation_distance(h.R_world_tcp, a.R_world_tcp)
+        return self._memo[key]
 
     def cpsat_terms(self, v: Any) -> list[tuple[float, Any]]:
         out = []

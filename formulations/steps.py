@@ -93,6 +93,15 @@ class StepConstraint(Constraint):
         """Add the constraint to the CP-SAT model of ``v`` (a ``SequenceVariables``)."""
         raise NotImplementedError
 
+    def allowed_holds(
+        self, assembled: frozenset[str], part: str, grasp: int
+    ) -> frozenset[tuple[str, int]] | None:
+        """Optional, for speed: the holds (held part, holding grasp id) that can have a
+        zero :meth:`step_residual` when ``part`` is inserted with assembling grasp
+        ``grasp`` onto ``assembled`` (a superset is fine; None: any). Stepwise solvers
+        then check only those holds (and no hold). Never changes the answer."""
+        return None
+
     def evaluate(self, candidate: SequencePlan) -> NDArray[np.float64]:
         return np.array([self.step_residual(*state) for state in walk(candidate)], dtype=float)
 

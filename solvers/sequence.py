@@ -78,13 +78,28 @@ class _StepModel:
             for ga in d.assembling.get(p, ()):
                 if ga.collides_with & assembled:
                     continue
+                allowed = self.allowed_holds(assembled, p, ga.id)
                 for hold in self.holds(assembled):
+                    if hold is not None and allowed is not None and hold not in allowed:
+                        continue  # a constraint rules it out: no need to ask them all
                     step = Step(p, ga.id, *(hold or (None, None)))
                     if any(
                         c.step_residual(assembled, prev, step) > self.tol for c in self.constraints
                     ):
                         continue
                     yield step, self.cost(assembled, prev, step)
+
+    def allowed_holds(
+        self, assembled: frozenset[str], part: str, grasp: int
+    ) -> frozenset[tuple[str, int]] | None:
+        """The holds every constraint allows (:meth:`StepConstraint.allowed_holds`), or
+        None if none narrows them."""
+        allowed = None
+        for c in self.constraints:
+            a = c.allowed_holds(assembled, part, grasp)
+            if a is not None:
+                allowed = a if allowed is None else allowed & a
+        return allowed
 
     def cost(self, assembled: frozenset[str], prev: Step | None, step: Step) -> Cost:
         return tuple(

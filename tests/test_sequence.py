@@ -84,6 +84,29 @@ def test_dp_matches_brute_force(seed):
         assert dp.stats["states"] > 0 and dp.stats["edges"] > 0
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_allowed_holds_keep_every_hold_the_constraints_accept(seed):
+    """The stepwise solvers check only the holds ValidGrasps.allowed_holds names: every
+    hold whose step has a zero residual is among them, in every state."""
+    from assemblyopt.formulations.sequence import ValidGrasps
+    from assemblyopt.formulations.steps import Step
+
+    data = random_instance(seed, n_parts=5)
+    valid = ValidGrasps(data)
+    holds = [(h, g.id) for h in data.parts for g in data.holding[h]]
+    checked = 0
+    for r in range(len(data.parts)):
+        for assembled in map(frozenset, itertools.combinations(data.parts, r)):
+            for p in set(data.parts) - assembled:
+                for ga in data.assembling[p]:
+                    allowed = valid.allowed_holds(assembled, p, ga.id)
+                    for h, gh in holds:
+                        if valid.step_residual(assembled, None, Step(p, ga.id, h, gh)) <= 0:
+                            assert (h, gh) in allowed
+                            checked += 1
+    assert checked > 50
+
+
 def test_user_objective_changes_the_solution():
     """ "Keep holding one part all the way": penalise every change of the held part."""
 
