@@ -11,7 +11,7 @@ S = TypeVar("S")
 X = TypeVar("X")
 Y = TypeVar("Y")
 
-#: what the forked workers work on (set around one map only)
+#: what the forked workers work on (set only while they are forked)
 _STATE: Any = None
 _FN: Any = None
 
@@ -34,14 +34,6 @@ def fork_map(fn: Callable[[S, X], Y], state: S, items: Sequence[X], jobs: int) -
         _STATE = _FN = None
 
 
-#: the call a ForkedCall's process makes (set while it is forked only)
-_THUNK: Any = None
-
-
-def _run_thunk() -> Any:
-    return _THUNK()
-
-
 class ForkedCall:
     """``fn()`` started now in a forked process (which inherits what ``fn`` reads, so
     nothing large is pickled; only the result comes back), for work that can go on
@@ -49,18 +41,18 @@ class ForkedCall:
     in the caller, when :meth:`result` is first asked for. The same result either way."""
 
     def __init__(self, fn: Callable[[], Any], enabled: bool = True) -> None:
-        global _THUNK
+        global _STATE, _FN
         self._fn = fn
         self._pool: Any = None
         self._done = False
         self._value: Any = None
-        if enabled:
-            _THUNK = fn
+        if enabled:  # fork_map's way: the forked worker inherits what to call
+            _STATE, _FN = None, lambda _state, _item: fn()
             try:
                 self._pool = mp.get_context("fork").Pool(1)
-                self._async = self._pool.apply_async(_run_thunk)
+                self._async = self._pool.apply_async(_call, (None,))
             finally:
-                _THUNK = None
+                _STATE = _FN = None
 
     def result(self) -> Any:
         if not self._done:

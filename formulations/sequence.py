@@ -220,19 +220,18 @@ class ValidGrasps(StepConstraint):
         super().__init__(name)
         self.data = data
         # (inserted part, its grasp id) -> {(held part, holding grasp id)} of the pairs
-        self._pair_holds: dict[tuple[str, int], dict[str, frozenset[tuple[str, int]]]] = {}
+        holds: dict[tuple[str, int], set[tuple[str, int]]] = {}
         for (p, h), pairs in data.pairs.items():
             for ga, gh in pairs:
-                self._pair_holds.setdefault((p, ga), {}).setdefault(h, frozenset())
-                self._pair_holds[p, ga][h] |= {(h, gh)}
+                holds.setdefault((p, ga), set()).add((h, gh))
+        self._pair_holds = {k: frozenset(v) for k, v in holds.items()}
 
     def allowed_holds(
         self, assembled: frozenset[str], part: str, grasp: int
     ) -> frozenset[tuple[str, int]]:
-        """The holds of assembled parts that form a grasp pair with the assembling grasp
-        (a step with any other hold has a residual of 1 or more)."""
-        by_held = self._pair_holds.get((part, grasp), {})
-        return frozenset().union(*(v for h, v in by_held.items() if h in assembled))
+        """The holds that form a grasp pair with the assembling grasp (a step with any
+        other hold has a residual of 1 or more; one of a part not assembled too)."""
+        return self._pair_holds.get((part, grasp), frozenset())
 
     def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
         d = self.data

@@ -95,7 +95,7 @@ class PlanRun:
         call = ForkedCall(lambda: stability_report(asm, steps, jobs=1), enabled=self.jobs > 1)
         self.stability = (key, call)
 
-    def stability_report(self) -> dict[str, Any] | None:
+    def prepared_stability(self) -> dict[str, Any] | None:
         """The report :meth:`start_stability_report` started, or None."""
         return None if self.stability is None else self.stability[1].result()
 
@@ -267,7 +267,7 @@ class MotionStage(Stage):
                     run.assembly,
                     run.workcell,
                     run.jobs,
-                    run.stability_report(),
+                    run.prepared_stability(),
                 )
                 return
             except MotionError as exc:
