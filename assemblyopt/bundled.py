@@ -16,6 +16,12 @@ They are the demo and the fast test fixtures. Load one with
   tapered blind bores; the legs come out only along their own tilted axes.
 - ``bolt_block`` (2 parts): a block with a threaded hole and a bolt (right-hand, 6 mm
   pitch, 1.9 turns): it comes out only by a screw motion.
+- ``shaft_collars`` (4 parts): a base, two collars standing on it and a 117 mm shaft
+  through both along x, its ends out by 5 and 12 mm: no grasp carries the shaft in last
+  (the fingers would meet a collar); the planner puts it in before the second collar.
+- ``dovetail_slide`` (2 parts): a dovetail slider flush with the top of its rail, slid in
+  along x, 12 mm out at one end: no grasp places it with the rail lying as given; the
+  planner builds it with the rail on its side.
 
 Dimensions are in millimetres in the code and returned in metres; the radial clearance
 of every pin and peg is a parameter.
@@ -241,6 +247,36 @@ def bolt_block(clearance_mm: float = 0.3, pitch_mm: float = 6.0) -> dict[str, tr
     return {"block": mm_to_trimesh(block), "bolt": mm_to_trimesh(bolt)}
 
 
+def shaft_collars(clearance_mm: float = 0.2) -> dict[str, trimesh.Trimesh]:
+    """A 140 × 50 × 15 mm base, two 15 mm collars standing on it 70 mm apart, and a
+    12 mm shaft through both along x whose ends stay out by only 5 and 12 mm."""
+    c, z_axis = clearance_mm, 45.0
+    parts: dict[str, mf.Manifold] = {"base": box_mm((-70, -25, 0), (70, 25, 15))}
+    for side, (x0, x1) in (("left", (-50.0, -35.0)), ("right", (35.0, 50.0))):
+        parts[f"collar_{side}"] = box_mm((x0, -20, 15), (x1, 20, 65)) - cyl_x_mm(
+            x0 - 1, x1 + 1, 0, z_axis, 6.0 + c
+        )
+    parts["shaft"] = cyl_x_mm(-55, 62, 0, z_axis, 6.0)
+    return {k: mm_to_trimesh(v) for k, v in parts.items()}
+
+
+def _dovetail_x_mm(w_top: float, w_bottom: float, z0: float, z1: float, x0: float, x1: float):
+    """A dovetail prism along x: ``w_bottom`` wide at z0, ``w_top`` at z1 (mm)."""
+    outline = [[-w_bottom / 2, z0], [w_bottom / 2, z0], [w_top / 2, z1], [-w_top / 2, z1]]
+    prism = mf.Manifold.extrude(mf.CrossSection([outline]), x1 - x0)  # outline (y, z), along z
+    return prism.transform([[0, 0, 1, x0], [1, 0, 0, 0], [0, 1, 0, 0]])
+
+
+def dovetail_slide(clearance_mm: float = 0.2) -> dict[str, trimesh.Trimesh]:
+    """A 120 × 60 × 25 mm rail with a dovetail groove along x (42 mm wide at the bottom,
+    30 mm at the top) and a slider in it, flush with the rail's top and 12 mm longer."""
+    c = clearance_mm
+    groove = _dovetail_x_mm(30 + 2 * c, 42 + 2 * c, 13 - c, 25.1, -61, 61)
+    rail = box_mm((-60, -30, 0), (60, 30, 25)) - groove
+    slider = _dovetail_x_mm(30, 42, 13, 25, -60, 72)
+    return {"rail": mm_to_trimesh(rail), "slider": mm_to_trimesh(slider)}
+
+
 BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "peg_beam": ("5 parts: posts, beam, two pegs; vertical insertions", peg_beam),
     "shelf_frame": (
@@ -262,6 +298,14 @@ BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "bolt_block": (
         "2 parts: a block with a threaded hole, a bolt (6 mm pitch, 1.9 turns); screwed",
         bolt_block,
+    ),
+    "shaft_collars": (
+        "4 parts: base, two collars, a shaft through both with short ends; horizontal",
+        shaft_collars,
+    ),
+    "dovetail_slide": (
+        "2 parts: a rail, a dovetail slider flush with its top; plans with the rail on its side",
+        dovetail_slide,
     ),
 }
 
