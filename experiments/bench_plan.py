@@ -102,7 +102,8 @@ def main() -> None:
         "",
         "| workcell | assembly | "
         + " | ".join(STAGES)
-        + " | total (s) | valid | robot time (s): one arm at a time → both | max accel / limit "
+        + " | total (s) | valid | robot time (s): one arm at a time → both (at most: "
+        "the busier arm's own motion time) | max accel / limit "
         "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) "
         "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair, of those the "
         "precedence allows (of all ordered pairs) "
@@ -126,7 +127,7 @@ def main() -> None:
             f"| {r['workcell']} | {r['assembly']} | "
             + " | ".join(cells)
             + f" | {r['wall_s']:.1f} | {'yes' if r['success'] else 'no'} | "
-            f"{_robot_time(motion)} | {accel} | {r['candidates_min']} | "
+            f"{_robot_time(motion, r.get('busiest_arm_s'))} | {accel} | {r['candidates_min']} | "
             f"{(r['feedback'] or {}).get('attempts', '–')} | "
             f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} | "
             + " | ".join(_fmt(v) for v in r.get("objective") or ["–"] * 4)
@@ -224,13 +225,19 @@ def _fmt(v: object) -> str:
     return str(v)
 
 
-def _robot_time(motion: dict) -> str:
-    """Robot seconds one arm at a time → with both arms moving at once."""
+def _robot_time(motion: dict, busiest_arm_s: float | None = None) -> str:
+    """Robot seconds one arm at a time → with both arms moving at once, and the bound the
+    busier arm's own motion time puts on the overlap."""
     both = motion.get("plan_duration_s")
     if both is None:
         return "–"
     one = motion.get("sequential_duration_s", both)
-    return f"{one:.1f} → {both:.1f} ({100 * (1 - both / one):.0f} % less)" if one else "0"
+    if not one:
+        return "0"
+    text = f"{one:.1f} → {both:.1f} ({100 * (1 - both / one):.0f} % less"
+    if busiest_arm_s:
+        text += f"; at most {100 * (1 - busiest_arm_s / one):.0f} %"
+    return text + ")"
 
 
 def _sequence_figures(out: Path) -> dict:
@@ -249,8 +256,14 @@ def _sequence_figures(out: Path) -> dict:
         figures["steps_held"] = f"{held} of {len(seq['steps'])}"
     plan_path = out / "plan.json"
     if plan_path.is_file():
-        margin = json.loads(plan_path.read_text()).get("stability", {}).get("smallest_margin")
-        figures["smallest_margin"] = margin
+        plan = json.loads(plan_path.read_text())
+        figures["smallest_margin"] = plan.get("stability", {}).get("smallest_margin")
+        # each arm's own motion time: no re-timing that keeps the arms' roles and motions
+        # can end sooner than the busier arm alone
+        busy: dict[str, float] = {}
+        for tr in plan.get("trajectories", []):
+            busy[tr["arm"]] = busy.get(tr["arm"], 0.0) + tr["t"][-1] - tr["t"][0]
+        figures["busiest_arm_s"] = max(busy.values(), default=None)
     prec_path = out / "precedence.json"
     if grasps_path.is_file() and prec_path.is_file():
         from assemblyopt.precedence import PrecedenceGraph
