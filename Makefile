@@ -42,8 +42,10 @@ $(GL_STAMP): | $(STAMP)
 	} || echo "note: Mesa EGL could not be installed; the camera tests will be skipped"
 	touch $@
 
+# two workers (the machines have 2 cores), each test file on one worker so that its
+# module fixtures are built once
 test: setup $(BROWSER_STAMP) $(GL_STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 lint: setup
 	$(VENV)/bin/ruff check assemblyopt formulations solvers tests experiments

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -52,10 +53,23 @@ def any_workcell(request: pytest.FixtureRequest) -> Workcell:
 
 @pytest.fixture(scope="session")
 def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A valid end-to-end plan of bundled:peg_beam (dual_panda), made once per session."""
+    """A valid end-to-end plan of bundled:peg_beam (dual_panda), made once per session.
+
+    Under pytest-xdist (``make test``: two workers) the first worker to ask plans it in
+    the run's shared temporary folder and the other waits for it (tests only read it, or
+    copy it before they write)."""
+    from filelock import FileLock
+
     from assemblyopt.pipeline import run_plan
 
-    out = tmp_path_factory.mktemp("plan_peg_beam")
-    stats = run_plan("bundled:peg_beam", out, jobs=2)
-    assert stats["success"], stats["stages"]["validate"]["violations"]
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # shared by the run's workers
+    out = base / "plan_peg_beam"
+    with FileLock(str(out) + ".lock"):
+        done = out / "planned.ok"
+        if not done.is_file():
+            stats = run_plan("bundled:peg_beam", out, jobs=2)
+            assert stats["success"], stats["stages"]["validate"]["violations"]
+            done.write_text("ok\n")
     return out
