@@ -63,6 +63,9 @@ class GraspConfig:
     pair_grasps: int = 25
     #: a part pair with no free combination among those: pairs sought among the rest
     pair_extra: int = 5
+    #: where a grasp is let go, the jaw's opening is checked at least this finely (m; the
+    #: motion stage opens in steps of MotionConfig.gripper_step_m, 1 mm)
+    opening_step_m: float = 5e-4
     seed: int = 0
 
     def openings(self, width_m: float, max_aperture_m: float) -> tuple[float, float] | None:

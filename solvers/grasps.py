@@ -146,6 +146,10 @@ class GraspPlanner:
                 robot, T_tcp, ap, hard_g, self._goal_poses(len(hard))
             ):
                 return None, "gripper hits a preceding part", set()
+        if len(apertures) == 2:  # released here: the jaw opens from the first to the second
+            why = self.opening(robot, T_tcp, *apertures, grasp.part, T_world_part, hard)
+            if why:
+                return None, why, set()
         if q_prev is None:
             res = yield PoseRequest(robot, T_tcp, initial_guesses)
         else:
@@ -157,6 +161,39 @@ class GraspPlanner:
             robot, q, grasp.part, T_world_part, hard, soft, apertures
         )
         return (None, why, set()) if why else (q, "", soft_hits)
+
+    def opening(
+        self,
+        robot: Robot,
+        T_world_tcp: Mat4,
+        ap_from: float,
+        ap_to: float,
+        part: str,
+        T_world_part: Mat4,
+        hard: Sequence[str],
+    ) -> str:
+        """The jaw opening from ``ap_from`` to ``ap_to`` (m) with the TCP at ``T_world_tcp``,
+        between the two (both are checked with the arm): the fingers clear the part they
+        let go (as the motion stage checks every opening, at least as finely as its
+        gripper steps), the table and the ``hard`` parts. A pad that cuts into the part at
+        the holding opening (the part is wider under the pad than across the contact
+        pair) is found here. Returns the rejection reason or ""."""
+        n = int(np.ceil(abs(ap_to - ap_from) / self.config.opening_step_m))
+        own = self._group([part])
+        hard_g = self._group(hard)
+        for ap in np.linspace(ap_from, ap_to, n + 1)[1:-1]:
+            ap = float(ap)
+            if self.tight.gripper_vs_bodies(robot, T_world_tcp, ap, own, T_world_part[None]):
+                return "opening: a finger hits the grasped part"
+            if self.checker.gripper_vs_bodies(
+                robot, T_world_tcp, ap, self.table, self.T_world_table
+            ):
+                return "opening: gripper hits table"
+            if hard and self.checker.gripper_vs_bodies(
+                robot, T_world_tcp, ap, hard_g, self._goal_poses(len(hard))
+            ):
+                return "opening: gripper hits a preceding part"
+        return ""
 
     def check_config(
         self,
@@ -491,6 +528,10 @@ class GraspPlanner:
                 return None
             soft |= hits
         q_goal = inserted[-1]
+        why = self.opening(robot, robot.fk(q_goal), ap_grasp, ap_release, g.part, poses[0], before)
+        if why:
+            out.reject("assemble", f"screw goal: {why}")
+            return None
         why, hits = self.check_config(
             robot, q_goal, g.part, poses[0], before, others, [ap_grasp, ap_release]
         )
