@@ -637,18 +637,45 @@ def _first_deep(
     sdf: MeshSDF, X: NDArray, lo: NDArray, hi: NDArray, thr: float
 ) -> tuple[int, float, NDArray] | None:
     """Earliest pose k at which a point of ``X`` (K, n, 3) lies deeper than ``-thr`` inside
-    the mesh: (k, depth, outward normal at the deepest such point of pose k)."""
+    the mesh: (k, depth, outward normal at the deepest such point of pose k).
+
+    A point is queried where it first enters the box (``lo``, ``hi``), then only at the
+    poses where it may have gone deep since its last query: the signed distance is
+    1-Lipschitz, so while its distance then, less how far it has moved, stays above
+    ``thr`` it cannot be. The answer is that of querying every pose in the box; points
+    clear of the surface are queried every few poses, not at each."""
     mask = np.all((lo < X) & (hi > X), axis=2)
     if not mask.any():
         return None
-    kk, nn = np.nonzero(mask)
-    sd, _, N = sdf.query(X[kk, nn])
-    bad = sd < thr
-    if not bad.any():
+    live = np.nonzero(mask.any(axis=0))[0]
+    Xl, Ml = X[:, live], mask[:, live]
+    poses = np.arange(len(X))[:, None]
+    cur = np.argmax(Ml, axis=0)  # each point's next pose to query
+    todo = np.arange(len(live))
+    earliest = len(X)  # the earliest pose found deep so far
+    found: list[tuple[NDArray, NDArray, NDArray]] = []  # (poses, distances, normals)
+    while len(todo):
+        at = cur[todo]
+        sd, _, N = sdf.query(Xl[at, todo])
+        deep = sd < thr
+        if deep.any():
+            found.append((at[deep], sd[deep], N[deep]))
+            earliest = min(earliest, int(at[deep].min()))
+        # a point found deep needs no later pose; the others, the first later pose (not
+        # past the earliest deep one) where the bound no longer rules it out
+        t, c, s = todo[~deep], at[~deep], sd[~deep]
+        moved = np.linalg.norm(Xl[:, t] - Xl[c, t][None], axis=2)
+        need = Ml[:, t] & (poses > c) & (poses <= earliest) & (s - moved < thr + 1e-12)
+        more = need.any(axis=0)
+        cur[t[more]] = np.argmax(need[:, more], axis=0)
+        todo = t[more]
+    if not found:
         return None
-    k = int(kk[bad].min())
-    j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
-    return k, float(-sd[j]), N[j]
+    ks = np.concatenate([f[0] for f in found])
+    sds = np.concatenate([f[1] for f in found])
+    Ns = np.concatenate([f[2] for f in found])
+    j = int(np.argmin(np.where(ks == earliest, sds, np.inf)))
+    return earliest, float(-sds[j]), Ns[j]
 
 
 def _label(d: NDArray) -> str:

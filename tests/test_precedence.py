@@ -351,3 +351,45 @@ def test_a_bolt_comes_out_by_a_screw_motion_with_its_pitch(tmp_path) -> None:
     assert T[2, 3] == pytest.approx(s.turns * s.pitch_m, rel=1e-3)
     again = PrecedenceGraph.from_json(json.loads(json.dumps(graph.to_json())))
     assert again.paths["bolt"].screw == s
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_deep_point_search_skips_only_what_the_distance_bound_rules_out(seed: int) -> None:
+    """_first_deep queries a point again only where its last distance, less how far it
+    moved, no longer keeps it clear: its answer (earliest deep pose, depth, normal) equals
+    querying every point at every pose in the box, for a peg's samples pushed, turned and
+    dragged through a bored block at random."""
+    from assemblyopt.sdf import MeshSDF
+    from assemblyopt.solvers.disassembly import _first_deep
+
+    rng = np.random.default_rng(seed)
+    block = mm_to_trimesh(box_mm((-20, -20, 0), (20, 20, 30)) - cyl_z_mm(0, 0, 10, 31, 6.2))
+    sdf = MeshSDF(block)
+    peg = mm_to_trimesh(cyl_z_mm(0, 0, 0, 40, 6.0))
+    S = peg.sample(300, seed=seed) + np.array([0, 0, 0.012])
+    K = 32
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angles = np.linspace(0.0, rng.uniform(0.0, 0.4), K)
+    shift = np.linspace(0.0, 1.0, K)[:, None] * rng.normal(scale=0.004, size=3)
+    X = (
+        np.stack(
+            [trimesh.transformations.rotation_matrix(a, axis)[:3, :3] @ S.T for a in angles]
+        ).transpose(0, 2, 1)
+        + (shift + rng.normal(scale=2e-4, size=3))[:, None]
+    )
+    lo, hi = block.bounds[0] - 1e-3, block.bounds[1] + 1e-3
+    for thr in (-1e-4, -5e-4, -2e-3, -0.05):  # (nothing is 5 cm deep)
+        got = _first_deep(sdf, X, lo, hi, thr)
+        # every point in the box at every pose
+        mask = np.all((lo < X) & (hi > X), axis=2)
+        kk, nn = np.nonzero(mask)
+        sd, _, N = sdf.query(X[kk, nn])
+        bad = sd < thr
+        if not bad.any():
+            assert got is None
+            continue
+        k = int(kk[bad].min())
+        j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
+        assert got is not None and got[0] == k
+        assert got[1] == float(-sd[j]) and np.array_equal(got[2], N[j])
