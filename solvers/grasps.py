@@ -135,7 +135,11 @@ class GraspPlanner:
         initial_guesses: Sequence[NDArray] | None,
         q_prev: NDArray | None = None,
     ) -> IKTask[tuple[NDArray | None, str, set[str]]]:
-        """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits)."""
+        """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits).
+
+        ``apertures``: the jaw openings checked; two (holding, release) mean the grasp
+        is let go here, and the opening from one to the other is checked too
+        (:meth:`opening`)."""
         T_tcp = T_world_part @ grasp.T_part_tcp
         hard_g = self._group(hard)
         # cheap gripper-only checks first
