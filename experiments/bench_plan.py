@@ -236,7 +236,7 @@ def _robot_time(motion: dict, busiest_arm_s: float | None = None) -> str:
         return "0"
     text = f"{one:.1f} → {both:.1f} ({100 * (1 - both / one):.0f} % less"
     if busiest_arm_s:
-        text += f"; at most {100 * (1 - busiest_arm_s / one):.0f} %"
+        text += f"; at most {max(0.0, 100 * (1 - busiest_arm_s / one)):.0f} %"
     return text + ")"
 
 
