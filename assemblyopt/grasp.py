@@ -16,6 +16,10 @@ from numpy.typing import NDArray
 
 from assemblyopt.geometry import Mat4, pose_from_json, pose_to_json
 
+#: a gripper opens or closes in steps of this much between checked rows (m): the motion
+#: stage's gripper actions, and the grasp stage's check of a release, use the same ones
+GRIPPER_STEP_M = 1e-3
+
 
 @dataclass(frozen=True)
 class Grasp:

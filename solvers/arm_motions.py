@@ -25,6 +25,7 @@ from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.geometry import Mat4
+from assemblyopt.grasp import GRIPPER_STEP_M
 from assemblyopt.plan import Trajectory
 from assemblyopt.solvers.ik import PinocchioIK, solve_along
 from assemblyopt.solvers.motion import (
@@ -99,8 +100,8 @@ class MotionConfig:
     #: acceleration limit per unit of velocity limit (1/s): a_max = this × v_max
     accel_per_velocity: float = 2.0
     gripper_s: float = 0.5
-    #: aperture step between gripper-action rows
-    gripper_step_m: float = 0.001
+    #: aperture step between gripper-action rows (the grasp stage checks releases at them)
+    gripper_step_m: float = GRIPPER_STEP_M
     dt_s: float = 0.02
     #: IK solutions tried at the pickup pose
     pick_ik_tries: int = 4

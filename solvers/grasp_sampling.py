@@ -24,7 +24,7 @@ from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.contacts import face_samples
 from assemblyopt.geometry import make_pose, screw_poses
-from assemblyopt.grasp import Grasp
+from assemblyopt.grasp import GRIPPER_STEP_M, Grasp
 from assemblyopt.robots import Robot
 
 
@@ -63,9 +63,9 @@ class GraspConfig:
     pair_grasps: int = 25
     #: a part pair with no free combination among those: pairs sought among the rest
     pair_extra: int = 5
-    #: where a grasp is let go, the jaw's opening is checked at least this finely (m; the
-    #: motion stage opens in steps of MotionConfig.gripper_step_m, 1 mm)
-    opening_step_m: float = 5e-4
+    #: where a grasp is let go, the jaw's opening is checked at the rows the motion stage
+    #: will check it at: this many metres apart at most (MotionConfig.gripper_step_m)
+    opening_step_m: float = GRIPPER_STEP_M
     seed: int = 0
 
     def openings(self, width_m: float, max_aperture_m: float) -> tuple[float, float] | None:

@@ -177,11 +177,12 @@ class GraspPlanner:
         hard: Sequence[str],
     ) -> str:
         """The jaw opening from ``ap_from`` to ``ap_to`` (m) with the TCP at ``T_world_tcp``,
-        between the two (both are checked with the arm): the fingers clear the part they
-        let go (as the motion stage checks every opening, at least as finely as its
-        gripper steps), the table and the ``hard`` parts. A pad that cuts into the part at
-        the holding opening (the part is wider under the pad than across the contact
-        pair) is found here. Returns the rejection reason or ""."""
+        at the rows between the two that the motion stage checks when it opens the jaw
+        there (``opening_step_m`` apart at most; both ends are checked with the arm): the
+        fingers against the part they let go, the table and the ``hard`` parts, exact (no
+        buffer), as the motion stage checks them. A pad that cuts into the part at the
+        holding opening (the part is wider under the pad than across the contact pair) is
+        found here. Returns the rejection reason or ""."""
         n = int(np.ceil(abs(ap_to - ap_from) / self.config.opening_step_m))
         own = self._group([part])
         hard_g = self._group(hard)
@@ -189,11 +190,9 @@ class GraspPlanner:
             ap = float(ap)
             if self.tight.gripper_vs_bodies(robot, T_world_tcp, ap, own, T_world_part[None]):
                 return "opening: a finger hits the grasped part"
-            if self.checker.gripper_vs_bodies(
-                robot, T_world_tcp, ap, self.table, self.T_world_table
-            ):
+            if self.tight.gripper_vs_bodies(robot, T_world_tcp, ap, self.table, self.T_world_table):
                 return "opening: gripper hits table"
-            if hard and self.checker.gripper_vs_bodies(
+            if hard and self.tight.gripper_vs_bodies(
                 robot, T_world_tcp, ap, hard_g, self._goal_poses(len(hard))
             ):
                 return "opening: gripper hits a preceding part"

@@ -459,22 +459,29 @@ def test_grasp_line_test_drops_only_options_the_full_checks_reject(
 
 
 def test_a_pad_that_cuts_into_the_part_is_found_where_the_jaw_opens(dual_panda):
-    """A 20 mm block with a 21.5 mm wide foot under the pads' lower half: at the holding
-    opening (21 mm, the fingers' contact with the part is not checked) the pads cut into
-    the foot, at the release (22 mm) they clear it, in between they do not. The fingers'
-    inner faces are at ±aperture/2 (checked here by bisection), so the sweep must fail
-    exactly when the foot is wider than the holding opening."""
+    """A 20 mm block with a wider foot under the pads' lower half: at the holding opening
+    (21 mm; the fingers' contact with the part is not checked there) the pads cut into
+    a foot wider than that, at the release (22 mm) they clear it. The fingers' inner
+    faces are at ±aperture/2 (found here by bisection), so the release check must fail
+    exactly when the foot is wider than a row the motion stage checks as it opens the
+    jaw (its gripper step apart, as MotionConfig computes them)."""
     from assemblyopt.assembly import Assembly
     from assemblyopt.bundled import box_mm, mm_to_trimesh
+    from assemblyopt.solvers.arm_motions import MotionConfig
 
     robot = dual_panda.robot("assemble")
     config = GraspConfig()
     ap_grasp, ap_release = config.openings(0.020, robot.spec.gripper.aperture_range_m[1])
     assert (ap_grasp, ap_release) == pytest.approx((0.021, 0.022))
+    step = MotionConfig().gripper_step_m
+    rows = np.linspace(
+        ap_grasp, ap_release, max(2, int(np.ceil((ap_release - ap_grasp) / step)) + 1)
+    )[1:-1]
     R = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]]).astype(float)  # down, jaw along y
     T_tcp = make_pose(R, np.array([0.0, 0.0, 0.025]))  # pads over z 16-34 mm
     tight = CollisionChecker({})
-    for foot_mm, expect_hit in ((20.0, False), (21.5, True), (20.9, False)):
+    verdicts = []
+    for foot_mm in (20.0, 20.9, 21.3, 21.8):
         solid = box_mm((-30, -10, 0), (30, 10, 40)) + box_mm(
             (-30, -foot_mm / 2, 0), (30, foot_mm / 2, 20)
         )
@@ -488,5 +495,8 @@ def test_a_pad_that_cuts_into_the_part_is_found_where_the_jaw_opens(dual_panda):
         ]
         assert min(clear) == pytest.approx(max(20.0, foot_mm) * 1e-3, abs=1.5e-4)
         assert not tight.gripper_vs_bodies(robot, T_tcp, ap_release, group, np.eye(4)[None])
+        expect_hit = bool(np.any(rows < foot_mm * 1e-3))
         why = planner.opening(robot, T_tcp, ap_grasp, ap_release, "block", np.eye(4), [])
         assert why == ("opening: a finger hits the grasped part" if expect_hit else ""), foot_mm
+        verdicts.append(expect_hit)
+    assert verdicts == [False, False, False, True]  # (a row at 21.5 mm)
