@@ -21,6 +21,13 @@ from assemblyopt.geometry import Mat4, pose_from_json, pose_to_json
 GRIPPER_STEP_M = 1e-3
 
 
+def gripper_rows(ap_from: float, ap_to: float, step_m: float = GRIPPER_STEP_M) -> NDArray:
+    """The jaw openings (m) of a gripper action from ``ap_from`` to ``ap_to``, both ends
+    included, at most ``step_m`` apart: the rows the motion stage emits and checks."""
+    n = max(2, int(np.ceil(abs(ap_to - ap_from) / step_m)) + 1)
+    return np.linspace(ap_from, ap_to, n)
+
+
 @dataclass(frozen=True)
 class Grasp:
     """An antipodal grasp candidate of one part (part frame, metres)."""

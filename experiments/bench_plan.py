@@ -263,7 +263,8 @@ def _sequence_figures(out: Path) -> dict:
         busy: dict[str, float] = {}
         for tr in plan.get("trajectories", []):
             busy[tr["arm"]] = busy.get(tr["arm"], 0.0) + tr["t"][-1] - tr["t"][0]
-        figures["busiest_arm_s"] = max(busy.values(), default=None)
+        # (rounded as the durations it is set against: it then never reads below them)
+        figures["busiest_arm_s"] = round(max(busy.values()), 2) if busy else None
     prec_path = out / "precedence.json"
     if grasps_path.is_file() and prec_path.is_file():
         from assemblyopt.precedence import PrecedenceGraph

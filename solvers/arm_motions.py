@@ -25,7 +25,7 @@ from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.geometry import Mat4
-from assemblyopt.grasp import GRIPPER_STEP_M
+from assemblyopt.grasp import GRIPPER_STEP_M, gripper_rows
 from assemblyopt.plan import Trajectory
 from assemblyopt.solvers.ik import PinocchioIK, solve_along
 from assemblyopt.solvers.motion import (
@@ -348,8 +348,8 @@ class ArmMotions:
         a0 = state.aperture[role]
         if abs(aperture - a0) < 1e-9:
             return
-        n = max(2, int(np.ceil(abs(aperture - a0) / self.config.gripper_step_m)) + 1)
-        aps = np.linspace(a0, aperture, n)
+        aps = gripper_rows(a0, aperture, self.config.gripper_step_m)
+        n = len(aps)
         if aperture > a0:  # opening: the fingers must not hit anything on the way
             scene = self.scene(state, role, exact=True)
             for ap in aps[1:]:

@@ -649,7 +649,7 @@ def _first_deep(
         return None
     live = np.nonzero(mask.any(axis=0))[0]
     Xl, Ml = X[:, live], mask[:, live]
-    poses = np.arange(len(X))[:, None]
+    pose_index = np.arange(len(X))[:, None]
     cur = np.argmax(Ml, axis=0)  # each point's next pose to query
     todo = np.arange(len(live))
     earliest = len(X)  # the earliest pose found deep so far
@@ -665,7 +665,7 @@ def _first_deep(
         # past the earliest deep one) where the bound no longer rules it out
         t, c, s = todo[~deep], at[~deep], sd[~deep]
         moved = np.linalg.norm(Xl[:, t] - Xl[c, t][None], axis=2)
-        need = Ml[:, t] & (poses > c) & (poses <= earliest) & (s - moved < thr + 1e-12)
+        need = Ml[:, t] & (pose_index > c) & (pose_index <= earliest) & (s - moved < thr + 1e-12)
         more = need.any(axis=0)
         cur[t[more]] = np.argmax(need[:, more], axis=0)
         todo = t[more]

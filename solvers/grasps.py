@@ -30,7 +30,7 @@ from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker, HitMemo, densify_path
 from assemblyopt.contacts import surface_samples
 from assemblyopt.geometry import Mat4, make_pose, rot_z, screw_poses
-from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps
+from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps, gripper_rows
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
 from assemblyopt.solvers.grasp_sampling import (
@@ -183,10 +183,9 @@ class GraspPlanner:
         buffer), as the motion stage checks them. A pad that cuts into the part at the
         holding opening (the part is wider under the pad than across the contact pair) is
         found here. Returns the rejection reason or ""."""
-        n = int(np.ceil(abs(ap_to - ap_from) / self.config.opening_step_m))
         own = self._group([part])
         hard_g = self._group(hard)
-        for ap in np.linspace(ap_from, ap_to, n + 1)[1:-1]:
+        for ap in gripper_rows(ap_from, ap_to, self.config.opening_step_m)[1:-1]:
             ap = float(ap)
             if self.tight.gripper_vs_bodies(robot, T_world_tcp, ap, own, T_world_part[None]):
                 return "opening: a finger hits the grasped part"

@@ -67,7 +67,7 @@ def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
         base = base.parent  # shared by the run's workers
     out = base / "plan_peg_beam"
     with FileLock(str(out) + ".lock"):
-        done = out / "planned.ok"
+        done = base / "plan_peg_beam.ok"  # (beside it: the folder is the plan's alone)
         if not done.is_file():
             stats = run_plan("bundled:peg_beam", out, jobs=2)
             assert stats["success"], stats["stages"]["validate"]["violations"]

@@ -30,6 +30,7 @@ from assemblyopt.pipeline.stages import (
     Progress,
     fixture_stage,
     grasps_stage,
+    held_steps,
     motion_stage,
     precedence_stage,
     sequence_stage,
@@ -79,14 +80,14 @@ class PlanRun:
         self.motion_stats: dict[str, Any] | None = None
         #: the stability report of the sequence's steps (key: their parts and holds),
         #: made beside the fixture stage
-        self.stability: tuple[str, ForkedCall] | None = None
+        self.stability: tuple[list[tuple[str, str | None]], ForkedCall] | None = None
 
     def start_stability_report(self) -> None:
         """Start the stability report of sequence.json's steps in a forked process (with
         more than one job), for the motion stage: it depends on the sequence only, and
         the fixture stage's layout search leaves the other core idle."""
         steps = self._json("sequence.json")["steps"]
-        key = json.dumps([(s["part"], s["held"]) for s in steps])
+        key = held_steps(steps)
         if self.stability is not None:
             if self.stability[0] == key:
                 return

@@ -470,6 +470,11 @@ def _margin(solver: StabilitySolver, state: tuple[frozenset[str], str | None]) -
     return solver.disturbance_margin(*state)
 
 
+def held_steps(steps: Sequence[dict[str, Any]]) -> list[tuple[str, str | None]]:
+    """(part, held part) of each step: all of a sequence the stability report reads."""
+    return [(s["part"], s["held"]) for s in steps]
+
+
 def stability_report(
     asm: Assembly,
     steps: Sequence[dict[str, Any]],
@@ -539,9 +544,7 @@ def motion_stage(
     steps = steps_from_stages(seq, grasps)
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
     placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
-    if stability is None or [(e["part"], e["held"]) for e in stability["steps"]] != [
-        (s["part"], s["held"]) for s in seq["steps"]
-    ]:
+    if stability is None or held_steps(stability["steps"]) != held_steps(seq["steps"]):
         stability = stability_report(asm, seq["steps"], jobs=jobs)
     unheld = {e["step"]: e["without_hold"]["disturbance_fraction"] for e in stability["steps"]}
     planner = MotionPlanner(
