@@ -9,7 +9,7 @@ colliding when closer than the sum of their class buffers (Coal's security margi
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import coal
@@ -310,8 +310,26 @@ class CollisionChecker:
         """Index of the first of the placements ``placements_b`` (m, n_b, 4, 4) of ``B`` at
         which it collides with ``A`` at ``poses_a``, or -1: :meth:`group_vs_group` for every
         placement, one broad phase for all of them."""
+        for k in self._colliding_placements(A, poses_a, B, placements_b):
+            return k
+        return -1
+
+    def colliding_placements(
+        self, A: BodyGroup, poses_a: NDArray, B: BodyGroup, placements_b: NDArray
+    ) -> NDArray[np.bool_]:
+        """(m,) whether ``B`` at each of the placements ``placements_b`` (m, n_b, 4, 4)
+        collides with ``A`` at ``poses_a``: one broad phase for all of them."""
+        out = np.zeros(len(placements_b), bool)
+        for k in self._colliding_placements(A, poses_a, B, placements_b):
+            out[k] = True
+        return out
+
+    def _colliding_placements(
+        self, A: BodyGroup, poses_a: NDArray, B: BodyGroup, placements_b: NDArray
+    ) -> Iterator[int]:
+        """The indices of the colliding placements, in order (see the two above)."""
         if len(A) == 0 or len(B) == 0 or len(placements_b) == 0:
-            return -1
+            return
         poses_a = stack_poses(poses_a)
         lo_a, hi_a = A.world_aabbs(poses_a)
         lo_b, hi_b = B.world_aabbs(np.asarray(placements_b, float))
@@ -323,8 +341,8 @@ class CollisionChecker:
                 if self.collide(
                     A.geometries[i], poses_a[i], B.geometries[j], placements_b[k, j], m
                 ):
-                    return int(k)
-        return -1
+                    yield int(k)
+                    break
 
     def pair_table(
         self, A: BodyGroup, B: BodyGroup, exclude_classes_a: frozenset[str] | set[str] = frozenset()

@@ -72,6 +72,19 @@ class Grasp:
         )
 
 
+#: a hold in the way of more than this fraction of the probed pickups over the fixture
+#: region reaches across it (on cooling_manifold with dual_panda the base's holds are in
+#: the way of 0-21 % or of 67-71 %; a hold of the second kind cost the motion stage 4
+#: feedback attempts)
+MAX_PICKUPS_BLOCKED = 0.5
+
+
+def across_fixture(pickups_blocked: float) -> bool:
+    """Whether a hold in the way of this fraction of the probed pickups reaches across the
+    fixture region (:data:`MAX_PICKUPS_BLOCKED`)."""
+    return pickups_blocked > MAX_PICKUPS_BLOCKED
+
+
 @dataclass(frozen=True)
 class FeasibleGrasp:
     """A grasp that passed the assembling (Alg. 3) or holding (Alg. 4) checks."""
@@ -93,6 +106,16 @@ class FeasibleGrasp:
     regrasp_after: tuple[int, ...] = ()
     #: jaw opening at release (assembling) or on the approach (holding), m
     release_m: float = 0.0
+    #: holding: the fraction of probe pickups over the workcell's fixture region at which
+    #: the holding arm is in the assembling arm's way (see GraspPlanner.pickups_blocked)
+    pickups_blocked: float = 0.0
+
+    @property
+    def across_fixture(self) -> bool:
+        """Holding: the arm reaches across the air above the fixture (it is in the way of
+        more than :data:`MAX_PICKUPS_BLOCKED` of the probed pickups); such holds are
+        ranked after every other."""
+        return across_fixture(self.pickups_blocked)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -106,6 +129,7 @@ class FeasibleGrasp:
             "blocks_insertion_of": sorted(self.blocks_insertion_of),
             "regrasp_after": list(self.regrasp_after),
             "release_m": self.release_m,
+            "pickups_blocked": self.pickups_blocked,
         }
 
 

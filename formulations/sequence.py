@@ -55,6 +55,8 @@ class GraspOption:
     R_world_tcp: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
     #: number of contact points under the finger pads (N_hold in Eq. 5)
     contacts: int = 0
+    #: holding: the arm reaches across the fixture region (FeasibleGrasp.across_fixture)
+    across_fixture: bool = False
 
 
 @dataclass(frozen=True)
@@ -106,14 +108,15 @@ class SequenceData:
         """From an Assembly, its PrecedenceGraph and the grasp stage's ``grasps.json`` data.
 
         Keeps the ``max_assembling`` assembling grasps of lowest torque score and the
-        ``max_holding`` holding grasps that obstruct fewest insertions (one hold can then
-        serve many steps: f2), then with the most pad contacts, per part, and for every
+        ``max_holding`` holding grasps that do not reach across the fixture region (where
+        the assembling arm picks the parts), then obstruct fewest insertions (one hold can
+        then serve many steps: f2), then with the most pad contacts, per part, and for every
         (inserted, held) part pair whose grasp pairs those miss, the two grasps of its best
         pair (one with a hold already kept if there is one, then by the sum of their
         ranks): every part pair that can be held for stays possible. The search is exact
         over what is kept.
         """
-        from assemblyopt.grasp import Grasp
+        from assemblyopt.grasp import Grasp, across_fixture
 
         T0 = np.eye(4) if T_world_assembly is None else np.asarray(T_world_assembly)
         assembling, holding = {}, {}
@@ -144,9 +147,12 @@ class SequenceData:
                         blocks=frozenset(f["blocks_insertion_of"]),
                         R_world_tcp=(T0 @ g.T_part_tcp)[:3, :3],
                         contacts=len(g.pad_points_m),
+                        across_fixture=across_fixture(f.get("pickups_blocked", 0.0)),
                     )
                 )
-            holding[p] = tuple(sorted(hopts, key=lambda g: (len(g.blocks), -g.contacts, g.id)))
+            holding[p] = tuple(
+                sorted(hopts, key=lambda g: (g.across_fixture, len(g.blocks), -g.contacts, g.id))
+            )
         kept_a = {p: {g.id for g in v[:max_assembling]} for p, v in assembling.items()}
         kept_h = {p: {g.id for g in v[:max_holding]} for p, v in holding.items()}
         rank_a = {p: {g.id: i for i, g in enumerate(v)} for p, v in assembling.items()}

@@ -66,6 +66,11 @@ class GraspConfig:
     #: where a grasp is let go, the jaw's opening is checked at the rows the motion stage
     #: will check it at: this many metres apart at most (MotionConfig.gripper_step_m)
     opening_step_m: float = GRIPPER_STEP_M
+    #: the holding arm's way into the air above the fixture (FeasibleGrasp.pickups_blocked)
+    #: is probed at pickups this far apart over the fixture region, with the TCP this high
+    #: above the table
+    pickup_probe_spacing_m: float = 0.1
+    pickup_probe_height_m: float = 0.05
     seed: int = 0
 
     def openings(self, width_m: float, max_aperture_m: float) -> tuple[float, float] | None:

@@ -71,6 +71,8 @@ class GraspPlanner:
         self._placements: dict[str, NDArray] = {}
         self._surface: dict[str, NDArray] = {}  # dense surface samples (symmetry checks)
         self._groups: dict[tuple[str, ...], BodyGroup] = {}
+        self._probes: NDArray | None = None
+        self._probe_points: NDArray | None = None
 
     # --- helpers ---------------------------------------------------------------------
 
@@ -286,6 +288,73 @@ class GraspPlanner:
                 return None, "collision", set()
             soft_hits |= self._soft_hits(robot, q, aperture, soft, poses)
         return q, "", soft_hits
+
+    def pickup_probes(self) -> tuple[NDArray, NDArray]:
+        """Where the assembling arm is when it picks a part from the fixture, probed: at
+        the points of a grid (``pickup_probe_spacing_m``) over the workcell's fixture
+        region, the TCP pointing straight down ``pickup_probe_height_m`` above the table
+        and turned 0° and 90° about the vertical, one IK solution each (from the arm's
+        rest configuration, as the motion stage starts), clear of the table and itself.
+        Returns the world poses of the arm's bodies, (m, n_bodies, 4, 4), and the index of
+        each one's grid point, (m,). Computed once per planner."""
+        if self._probes is None:
+            c = self.config
+            robot = self.workcell.robot("assemble")
+            region = self.workcell.fixture_region
+            ap = robot.spec.gripper.aperture_range_m[1]
+            z = self.workcell.table.top_z_m + c.pickup_probe_height_m
+
+            def axis(lo: float, hi: float) -> NDArray:
+                n = max(1, int(np.floor((hi - lo) / c.pickup_probe_spacing_m)) + 1)
+                return (
+                    lo
+                    + (hi - lo - (n - 1) * c.pickup_probe_spacing_m) / 2
+                    + np.arange(n) * (c.pickup_probe_spacing_m)
+                )
+
+            down = np.diag([1.0, -1.0, -1.0])
+            rest = [np.asarray(robot.rest_q, float)]
+            grid = [(x, y) for x in axis(*region.x_range_m) for y in axis(*region.y_range_m)]
+            requests = [
+                PoseRequest(robot, make_pose(rot_z(yaw) @ down, (x, y, z)), rest)
+                for x, y in grid
+                for yaw in (0.0, np.pi / 2)
+            ]
+            poses, points = [], []
+            for k, res in enumerate(self.ik.solve_poses(requests)):
+                if not res.success:
+                    continue
+                q = res.solution
+                P = self.tight.robot_poses(robot, q, ap)
+                if self.tight.self_collisions(robot, q, ap) or self.tight.robot_vs_bodies(
+                    robot, q, ap, self.table, self.T_world_table, robot_poses=P
+                ):
+                    continue
+                poses.append(P)
+                points.append(k // 2)
+            n_bodies = len(robot.geometry.geometryObjects)
+            self._probes = np.asarray(poses, float).reshape(-1, n_bodies, 4, 4)
+            self._probe_points = np.asarray(points, int)
+        assert self._probe_points is not None
+        return self._probes, self._probe_points
+
+    def pickups_blocked(self, robot: Robot, q: NDArray, aperture_m: float) -> float:
+        """The fraction of the probed pickup points (:meth:`pickup_probes`) at which
+        ``robot`` (the holding arm) at ``q`` collides with the assembling arm in every
+        probed turn (exact geometry, as the motion stage picks): 0 when it keeps out of
+        the air above the fixture, near 1 when it reaches across it."""
+        probes, points = self.pickup_probes()
+        if not len(points):
+            return 0.0
+        hit = self.tight.colliding_placements(
+            self.tight.robot_group(robot),
+            self.tight.robot_poses(robot, q, aperture_m),
+            self.tight.robot_group(self.workcell.robot("assemble")),
+            probes,
+        )
+        reachable = np.unique(points)
+        free = np.unique(points[~hit])
+        return round(1.0 - len(free) / len(reachable), 6)
 
     # --- Alg. 3 and 4 ----------------------------------------------------------------
 
@@ -607,6 +676,7 @@ class GraspPlanner:
             frozenset(soft),
             frozenset(blocks),
             release_m=ap_release,
+            pickups_blocked=self.pickups_blocked(robot, q, ap_grasp),
         )
 
     # --- Alg. 5 ----------------------------------------------------------------------
@@ -614,11 +684,11 @@ class GraspPlanner:
     def pairs(self, a: PartGrasps, h: PartGrasps) -> list[tuple[int, int]]:
         """(assembling grasp id of a, holding grasp id of h) whose arms do not collide.
 
-        Every combination of the first ``pair_grasps`` grasps of each role (holds that
-        obstruct fewest insertions first); when none of those is free, the others in
-        order of the sum of their positions, until ``pair_extra`` free ones are found (or
-        none is left): a part pair that can be held for at all gets its grasp pairs
-        without checking every combination.
+        Every combination of the first ``pair_grasps`` grasps of each role (holds that do
+        not reach across the fixture, then that obstruct fewest insertions, first); when
+        none of those is free, the others in order of the sum of their positions, until
+        ``pair_extra`` free ones are found (or none is left): a part pair that can be held
+        for at all gets its grasp pairs without checking every combination.
         """
         if a.part == h.part or a.part in self.graph.assembled_before(h.part):
             return []
@@ -629,7 +699,7 @@ class GraspPlanner:
         # inserted parts, and the sequence need not switch it (f2)
         gh_list = sorted(
             (f for f in h.holding if a.part not in f.blocks_insertion_of),
-            key=lambda f: len(f.blocks_insertion_of),
+            key=lambda f: (f.across_fixture, len(f.blocks_insertion_of)),
         )
         if not ga_list or not gh_list:
             return []
@@ -778,6 +848,7 @@ def plan_grasps(
     t0 = time.perf_counter()
     planner = GraspPlanner(assembly, workcell, graph, config)
     _PLANNER = planner
+    planner.pickup_probes()  # once, before the workers fork
     say = progress or (lambda _m: None)
     pool = mp.get_context("fork").Pool(jobs) if jobs > 1 else None
     try:

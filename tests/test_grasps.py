@@ -131,7 +131,7 @@ def test_pair_check_equals_checking_every_combination_one_at_a_time(peg_setup):
             ga = pa.assembling
             gh = sorted(
                 (f for f in ph.holding if a not in f.blocks_insertion_of),
-                key=lambda f: len(f.blocks_insertion_of),
+                key=lambda f: (f.across_fixture, len(f.blocks_insertion_of)),
             )
 
             def free(i: int, j: int, ga: list = ga, gh: list = gh) -> bool:
@@ -500,3 +500,58 @@ def test_a_pad_that_cuts_into_the_part_is_found_where_the_jaw_opens(dual_panda):
         assert why == ("opening: a finger hits the grasped part" if expect_hit else ""), foot_mm
         verdicts.append(expect_hit)
     assert verdicts == [False, False, False, True]  # (a row at 21.5 mm)
+
+
+def test_holds_reaching_across_the_fixture_are_found_and_ranked_last(peg_setup):
+    from assemblyopt.formulations.sequence import SequenceData
+
+    asm, wc, graph, result = peg_setup
+    planner = GraspPlanner(asm, wc, graph, GraspConfig())
+    probes, points = planner.pickup_probes()
+    arm_a, arm_h = wc.robot("assemble"), wc.robot("hold")
+    region = wc.fixture_region
+    # the probes are pickups: the TCP straight down, on the grid over the fixture region
+    assert len(np.unique(points)) >= 20
+    tcp_body = [o.name for o in arm_a.geometry.geometryObjects].index("panda_hand_0")
+    for P in probes:
+        T = P[tcp_body]
+        assert T[2, 2] == pytest.approx(-1.0, abs=1e-6)
+        assert region.x_range_m[0] <= T[0, 3] <= region.x_range_m[1]
+        assert region.y_range_m[0] <= T[1, 3] <= region.y_range_m[1]
+    tight = CollisionChecker({})
+
+    def blocked(q: np.ndarray, aperture: float) -> float:  # one probe at a time
+        P_h = tight.robot_poses(arm_h, q, aperture)
+        hit = [
+            bool(
+                tight.group_vs_group(
+                    tight.robot_group(arm_h), P_h, tight.robot_group(arm_a), P, first_only=True
+                )
+            )
+            for P in probes
+        ]
+        free = {int(k) for k, h in zip(points, hit, strict=True) if not h}
+        return 1.0 - len(free) / len(set(points.tolist()))
+
+    # the holding arm reaching down into the middle of the region, and at rest
+    T_low = make_pose(np.diag([1.0, -1.0, -1.0]), (0.0, np.mean(region.y_range_m), 0.12))
+    res = planner.ik.solve_pose(arm_h, T_low, initial_guesses=[np.asarray(arm_h.rest_q)])
+    assert res.success
+    across = planner.pickups_blocked(arm_h, res.solution, 0.04)
+    assert across > 0.5 and across == pytest.approx(blocked(res.solution, 0.04))
+    rest = np.asarray(arm_h.rest_q)
+    assert planner.pickups_blocked(arm_h, rest, 0.04) == pytest.approx(blocked(rest, 0.04))
+    assert planner.pickups_blocked(arm_h, rest, 0.04) < 0.5
+    for r in result.parts.values():
+        for f in r.holding[:5]:
+            assert f.pickups_blocked == pytest.approx(blocked(f.q_goal, f.aperture_m), abs=1e-6)
+    # the sequence keeps a hold that reaches across the fixture after every other one
+    grasps = json.loads(json.dumps(result.to_json()))
+    part = max(asm.part_ids, key=lambda p: len(grasps["parts"][p]["holding"]))
+    for f in grasps["parts"][part]["holding"]:
+        f["pickups_blocked"] = 0.0
+    full = SequenceData.from_stages(asm, graph, grasps, None, 1000, 1000)
+    first = full.holding[part][0].id
+    next(f for f in grasps["parts"][part]["holding"] if f["grasp"] == first)["pickups_blocked"] = 0.9
+    moved = SequenceData.from_stages(asm, graph, grasps, None, 1000, 1000)
+    assert [g.id for g in moved.holding[part]] == [g.id for g in full.holding[part][1:]] + [first]
