@@ -253,12 +253,14 @@ class CollisionChecker:
         first_only: bool = False,
         exclude_classes_a: frozenset[str] | set[str] = frozenset(),
         memo: HitMemo | None = None,
+        first_per_b: bool = False,
     ) -> list[Hit]:
         """All colliding pairs (i in A, j in B): AABB broad phase, then narrow phase.
 
         Bodies of A whose class is in ``exclude_classes_a`` are not checked. With
         ``first_only``, the first hit found (the pair in ``memo`` first, if it overlaps);
-        ``memo`` then remembers it.
+        ``memo`` then remembers it. With ``first_per_b``, one hit per body of B (which
+        bodies of B are hit, with fewer narrow-phase checks).
         """
         if len(A) == 0 or len(B) == 0:
             return []
@@ -267,7 +269,9 @@ class CollisionChecker:
         lo_b, hi_b = B.world_aabbs(poses_b)
         pairs = self.pair_table(A, B, exclude_classes_a)
         overlap = pairs.overlapping(lo_a, hi_a, lo_b, hi_b)
-        return self.narrow_phase(pairs, poses_a, poses_b, overlap, skip, first_only, memo)
+        return self.narrow_phase(
+            pairs, poses_a, poses_b, overlap, skip, first_only, memo, first_per_b
+        )
 
     def narrow_phase(
         self,
@@ -278,6 +282,7 @@ class CollisionChecker:
         skip: set[tuple[int, int]] | None = None,
         first_only: bool = False,
         memo: HitMemo | None = None,
+        first_per_b: bool = False,
     ) -> list[Hit]:
         """The narrow phase of :meth:`group_vs_group`: the pairs of ``table.a`` at
         ``poses_a`` and ``table.b`` at ``poses_b`` that a broad phase kept (``overlap``,
@@ -289,8 +294,11 @@ class CollisionChecker:
         tf_b: dict[int, coal.Transform3s] = {}
         # (without first_only every pair is checked: the order does not matter)
         memo = memo if first_only and memo is not None else HitMemo()
+        hit_b: set[int] = set()
         for i, j in memo.order(overlap):
             if skip and (i, j) in skip:
+                continue
+            if j in hit_b:
                 continue
             if i not in tf_a:
                 tf_a[i] = to_coal(poses_a[i])
@@ -302,6 +310,8 @@ class CollisionChecker:
                 if first_only:
                     memo.pair = (i, j)
                     break
+                if first_per_b:
+                    hit_b.add(j)
         return hits
 
     def first_colliding_placement(
@@ -407,16 +417,26 @@ class CollisionChecker:
         poses: NDArray,
         exclude_classes: frozenset[str] | set[str] = frozenset(),
         robot_poses: NDArray | None = None,
+        first_per_b: bool = False,
+        first_only: bool = False,
     ) -> list[Hit]:
         """Robot (arm, hand, fingers; minus ``exclude_classes``) against other bodies.
 
-        ``robot_poses`` (from :meth:`robot_poses`) skips recomputing the kinematics.
+        ``robot_poses`` (from :meth:`robot_poses`) skips recomputing the kinematics;
+        ``first_per_b``: one hit per body hit, ``first_only``: the first hit only (see
+        :meth:`group_vs_group`).
         """
         group = self.robot_group(robot)
         if robot_poses is None:
             robot_poses = self.robot_poses(robot, q, aperture_m)
         return self.group_vs_group(
-            group, robot_poses, bodies, poses, exclude_classes_a=exclude_classes
+            group,
+            robot_poses,
+            bodies,
+            poses,
+            exclude_classes_a=exclude_classes,
+            first_per_b=first_per_b,
+            first_only=first_only,
         )
 
     def robot_vs_robot(

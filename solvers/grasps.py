@@ -122,7 +122,13 @@ class GraspPlanner:
             return set()
         group = self._group(soft)
         hits = self.checker.robot_vs_bodies(
-            robot, q, aperture, group, self._goal_poses(len(soft)), robot_poses=poses
+            robot,
+            q,
+            aperture,
+            group,
+            self._goal_poses(len(soft)),
+            robot_poses=poses,
+            first_per_b=True,
         )
         return {h.b for h in hits}
 
@@ -146,10 +152,12 @@ class GraspPlanner:
         hard_g = self._group(hard)
         # cheap gripper-only checks first
         for ap in apertures:
-            if self.checker.gripper_vs_bodies(robot, T_tcp, ap, self.table, self.T_world_table):
+            if self.checker.gripper_vs_bodies(
+                robot, T_tcp, ap, self.table, self.T_world_table, first_only=True
+            ):
                 return None, "gripper hits table", set()
             if hard and self.checker.gripper_vs_bodies(
-                robot, T_tcp, ap, hard_g, self._goal_poses(len(hard))
+                robot, T_tcp, ap, hard_g, self._goal_poses(len(hard)), first_only=True
             ):
                 return None, "gripper hits a preceding part", set()
         if len(apertures) == 2:  # released here: the jaw opens from the first to the second
@@ -189,12 +197,16 @@ class GraspPlanner:
         hard_g = self._group(hard)
         for ap in gripper_rows(ap_from, ap_to, self.config.opening_step_m)[1:-1]:
             ap = float(ap)
-            if self.tight.gripper_vs_bodies(robot, T_world_tcp, ap, own, T_world_part[None]):
+            if self.tight.gripper_vs_bodies(
+                robot, T_world_tcp, ap, own, T_world_part[None], first_only=True
+            ):
                 return "opening: a finger hits the grasped part"
-            if self.tight.gripper_vs_bodies(robot, T_world_tcp, ap, self.table, self.T_world_table):
+            if self.tight.gripper_vs_bodies(
+                robot, T_world_tcp, ap, self.table, self.T_world_table, first_only=True
+            ):
                 return "opening: gripper hits table"
             if hard and self.tight.gripper_vs_bodies(
-                robot, T_world_tcp, ap, hard_g, self._goal_poses(len(hard))
+                robot, T_world_tcp, ap, hard_g, self._goal_poses(len(hard)), first_only=True
             ):
                 return "opening: gripper hits a preceding part"
         return ""
@@ -219,17 +231,30 @@ class GraspPlanner:
             if self.checker.self_collisions(robot, q, ap):
                 return "self collision", set()
             if self.checker.robot_vs_bodies(
-                robot, q, ap, self.table, self.T_world_table, robot_poses=poses
+                robot, q, ap, self.table, self.T_world_table, robot_poses=poses, first_only=True
             ):
                 return "arm hits table", set()
             if hard and self.checker.robot_vs_bodies(
-                robot, q, ap, hard_g, self._goal_poses(len(hard)), robot_poses=poses
+                robot,
+                q,
+                ap,
+                hard_g,
+                self._goal_poses(len(hard)),
+                robot_poses=poses,
+                first_only=True,
             ):
                 return "arm hits a preceding part", set()
             # the grasped part: the fingers hold it at the grasp width, clear it at release
             exclude = {"finger"} if k == 0 else set()
             if self.tight.robot_vs_bodies(
-                robot, q, ap, own, T_world_part[None], exclude_classes=exclude, robot_poses=poses
+                robot,
+                q,
+                ap,
+                own,
+                T_world_part[None],
+                exclude_classes=exclude,
+                robot_poses=poses,
+                first_only=True,
             ):
                 return "arm hits the grasped part", set()
             soft_hits |= self._soft_hits(robot, q, ap, soft, poses)
@@ -271,22 +296,35 @@ class GraspPlanner:
                     and (
                         self.checker.self_collisions(robot, q, aperture)
                         or self.checker.robot_vs_bodies(
-                            robot, q, aperture, self.table, self.T_world_table, robot_poses=poses
+                            robot,
+                            q,
+                            aperture,
+                            self.table,
+                            self.T_world_table,
+                            robot_poses=poses,
+                            first_only=True,
                         )
                     )
                 )
                 or self.tight.robot_vs_bodies(
-                    robot, q, aperture, own, T_world_part[None], robot_poses=poses
+                    robot, q, aperture, own, T_world_part[None], robot_poses=poses, first_only=True
                 )
                 or (
                     hard
                     and self.checker.robot_vs_bodies(
-                        robot, q, aperture, hard_g, self._goal_poses(len(hard)), robot_poses=poses
+                        robot,
+                        q,
+                        aperture,
+                        hard_g,
+                        self._goal_poses(len(hard)),
+                        robot_poses=poses,
+                        first_only=True,
                     )
                 )
             ):
                 return None, "collision", set()
-            soft_hits |= self._soft_hits(robot, q, aperture, soft, poses)
+            unhit = [p for p in soft if p not in soft_hits]
+            soft_hits |= self._soft_hits(robot, q, aperture, unhit, poses)
         return q, "", soft_hits
 
     def pickup_probes(self) -> tuple[NDArray, NDArray]:
@@ -448,8 +486,10 @@ class GraspPlanner:
             return None
         qs = [q]
         for T in path[1:]:
+            # (a part hit already is in the conditional set: not checked again)
+            unhit = [p for p in others if p not in soft]
             q, why, hits = yield from self.check_pose(
-                robot, g, T, before, others, [ap_grasp], None, q_prev=qs[-1]
+                robot, g, T, before, unhit, [ap_grasp], None, q_prev=qs[-1]
             )
             if q is None:
                 out.reject("assemble", f"path: {why}")
@@ -644,8 +684,9 @@ class GraspPlanner:
             return None
         # the arm must be able to come in: a straight approach along the TCP axis with the
         # jaw open, its end retract_m back (as the assembling arm's retract)
+        unhit = [p for p in others if p not in soft]
         q_a, why, hits = yield from self._back_off(
-            robot, q, T_goal @ g.T_part_tcp, ap_release, g.part, T_goal, before, others, True
+            robot, q, T_goal @ g.T_part_tcp, ap_release, g.part, T_goal, before, unhit, True
         )
         if q_a is None:
             out.reject("hold", f"approach: {why}")

@@ -230,3 +230,45 @@ def test_validator_sphere_bound_of_a_box_against_exact_distances():
     ball = _Body("b", "part", coal.Sphere(0.1))
     far = ball.near(np.eye(4), np.array([[0.0, 0.0, 0.28], [0.0, 0.0, 0.27]]), np.array([0.1, 0.1]))
     assert far.tolist() == [False, True]
+
+
+def test_one_hit_per_body_finds_the_bodies_every_hit_finds_with_fewer_checks():
+    """Two close arms at random configurations: ``first_per_b`` names the same bodies of
+    the second arm as the every-hit query, one hit each, with fewer narrow-phase calls;
+    the bulk ``colliding_placements`` gives each placement the single query's verdict."""
+    spec = preset_robot_specs()["panda"]
+    cell = WorkcellSpec(
+        name="cramped",
+        arms=(
+            ArmSpec("assemble", spec, make_pose(translation=(0.0, -0.2, 0))),
+            ArmSpec("hold", spec, make_pose(translation=(0.0, 0.2, 0))),
+        ),
+    ).build()
+    a, h = cell.robot("assemble"), cell.robot("hold")
+    every_ck, per_b_ck = CollisionChecker(cell.buffers_m), CollisionChecker(cell.buffers_m)
+    rng = np.random.default_rng(5)
+    placements, verdicts = [], []
+    for _ in range(120):
+        q_a = a.rest_q + rng.normal(0, 0.4, a.dof)
+        q_h = h.rest_q + rng.normal(0, 0.4, h.dof)
+        P_a, P_h = every_ck.robot_poses(a, q_a, 0.04), every_ck.robot_poses(h, q_h, 0.04)
+        group_a, group_h = every_ck.robot_group(a), every_ck.robot_group(h)
+        every = every_ck.group_vs_group(group_a, P_a, group_h, P_h)
+        per_b = per_b_ck.group_vs_group(group_a, P_a, group_h, P_h, first_per_b=True)
+        assert {x.b for x in per_b} == {x.b for x in every}
+        assert len(per_b) == len({x.b for x in per_b})
+        assert all(x in every for x in per_b)
+        placements.append(P_h)
+        verdicts.append(bool(every))
+    assert 10 < sum(verdicts) < 110
+    assert per_b_ck.narrow_phase_calls < every_ck.narrow_phase_calls
+    # the first arm at its last configuration against the second at every one of them
+    bulk = every_ck.colliding_placements(group_a, P_a, group_h, np.asarray(placements))
+    single = [
+        bool(every_ck.group_vs_group(group_a, P_a, group_h, P, first_only=True)) for P in placements
+    ]
+    assert bulk.tolist() == single
+    assert 0 < sum(single) < len(single)  # both verdicts
+    assert every_ck.first_colliding_placement(group_a, P_a, group_h, np.asarray(placements)) == (
+        single.index(True) if any(single) else -1
+    )

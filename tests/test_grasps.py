@@ -552,6 +552,7 @@ def test_holds_reaching_across_the_fixture_are_found_and_ranked_last(peg_setup):
         f["pickups_blocked"] = 0.0
     full = SequenceData.from_stages(asm, graph, grasps, None, 1000, 1000)
     first = full.holding[part][0].id
-    next(f for f in grasps["parts"][part]["holding"] if f["grasp"] == first)["pickups_blocked"] = 0.9
+    held_first = next(f for f in grasps["parts"][part]["holding"] if f["grasp"] == first)
+    held_first["pickups_blocked"] = 0.9
     moved = SequenceData.from_stages(asm, graph, grasps, None, 1000, 1000)
     assert [g.id for g in moved.holding[part]] == [g.id for g in full.holding[part][1:]] + [first]
