@@ -409,8 +409,10 @@ class MotionPlanner:
         The hold switches, in order of preference: while the assembling arm still grips the
         part it inserted (the assembly stays supported); after it retracted; after it went
         home; after it picked the next part; after it carried the next part to the start of
-        its insertion. Where the assembly stands unheld with a margin (and the arms may
-        move at once), after the retract comes first. The first variant with which the
+        its insertion; last, the holding arm lets go and goes home before the assembling
+        arm leaves and picks, and takes the new hold after the pick (its old hold out of
+        the way of the pick). Where the assembly stands unheld with a margin (and the arms
+        may move at once), after the retract comes first. The first variant with which the
         next pick also succeeds is kept.
         """
         if not self._needs_switch(state, nxt):
@@ -446,6 +448,13 @@ class MotionPlanner:
                 self._switch_hold(state, nxt, nxt.index),
             ),
         }
+        if state.hold is not None:  # the old hold out of the way of the next pick
+            variants["holding arm home first"] = lambda: (
+                self._release_hold(state, s.index, go_home=True),
+                self._leave(state, s),
+                self._pick(state, nxt),
+                self._switch_hold(state, nxt, nxt.index),
+            )
         margin = self.unheld_margins.get(s.index)
         if (
             self.config.concurrent

@@ -653,3 +653,55 @@ def test_concurrent_plan_keeps_insertions_alone_and_events_apart(planned: Path) 
         ]
         closes = [g for g in grips if g["aperture_m"][-1] < g["aperture_m"][0]]
         assert any(g["t"][-1] <= ins["t"][0] + 1e-9 for g in closes)
+
+
+def test_a_hold_in_the_way_of_the_next_pick_goes_home_first() -> None:
+    """The hold-switch variants in order: when every earlier order fails because a hold
+    stands in the way of the next pick, the holding arm lets go and goes home first, the
+    assembling arm leaves and picks, then the new hold is taken; when the next pick is
+    free, the first variant (the switch while gripping) is kept, as before."""
+    from types import SimpleNamespace
+
+    from assemblyopt.solvers.arm_motions import MotionConfig, MotionError, MotionState
+    from assemblyopt.solvers.plan import MotionPlanner
+
+    def planner(hold_blocks_pick: bool) -> tuple[MotionPlanner, list[str]]:
+        calls: list[str] = []
+        p = MotionPlanner.__new__(MotionPlanner)
+        p.config, p.unheld_margins, p.stats = MotionConfig(), {}, {}
+        p.arms = SimpleNamespace(home=lambda state, role, step: calls.append(f"home {role}"))
+
+        def release(state, step, go_home):
+            calls.append("release hold" + (", home" if go_home else ""))
+            state.hold = None
+
+        def switch(state, s, step):
+            if state.hold is not None:
+                release(state, step, False)
+            calls.append(f"take {s.held}")
+            state.hold = (s.held, np.eye(4), 0.04, 1)
+
+        def pick(state, s):
+            if hold_blocks_pick and state.hold is not None:
+                raise MotionError(f"cannot pick {s.part!r} (other arm)", "", [])
+            calls.append(f"pick {s.part}")
+
+        p._release_hold, p._switch_hold, p._pick = release, switch, pick
+        p._leave = lambda state, s: calls.append(f"leave {s.part}")
+        p._transfer = lambda state, s: calls.append(f"transfer {s.part}")
+        return p, calls
+
+    state = MotionState(q={}, aperture={}, assembled=["a"], on_fixture=["c"])
+    s = SimpleNamespace(index=1, part="b", held="a", hold_T_part_tcp=np.eye(4))
+    nxt = SimpleNamespace(index=2, part="c", held="b", hold_T_part_tcp=np.eye(4))
+    p, calls = planner(hold_blocks_pick=True)
+    state.hold = ("a", np.eye(4), 0.04, 1)
+    p._between(state, s, nxt)
+    assert calls[-4:] == ["release hold, home", "leave b", "pick c", "take b"]
+    assert p.stats["hold_switches"] == {"holding arm home first": 1}
+    assert state.hold is not None and state.hold[0] == "b"
+    p, calls = planner(hold_blocks_pick=False)
+    state.hold = ("a", np.eye(4), 0.04, 1)
+    p._between(state, s, nxt)
+    assert calls == ["release hold", "take b", "leave b", "pick c"]
+    assert p.stats["hold_switches"] == {"while gripping": 1}
