@@ -100,14 +100,18 @@ class GraspPlanner:
             )
         return group
 
-    def apertures(self, robot: Robot, g: Grasp) -> tuple[float, float]:
-        """The jaw opening of ``robot``'s gripper while holding ``g`` and at its release (m)."""
-        openings = self.config.openings(g.width_m, robot.spec.gripper.aperture_range_m[1])
+    def apertures(self, robot: Robot, g: Grasp) -> tuple[float, float] | None:
+        """The jaw opening of ``robot``'s gripper while holding ``g`` and at its release (m);
+        None if that gripper cannot let go of it (the candidates are sampled for the
+        assembling arm's gripper: a holding arm with a narrower one cannot take them all)."""
+        return self.config.openings(g.width_m, robot.spec.gripper.aperture_range_m[1])
+
+    def _openings_or_reject(
+        self, robot: Robot, g: Grasp, role: str, out: PartGrasps
+    ) -> tuple[float, float] | None:
+        openings = self.apertures(robot, g)
         if openings is None:
-            raise ValueError(
-                f"grasp {g.id} of part {g.part!r} is {g.width_m * 1e3:.1f} mm wide: too wide "
-                f"for {robot.spec.gripper.name!r}. Sample grasps for this gripper."
-            )
+            out.reject(role, f"too wide for the {robot.spec.gripper.name} gripper")
         return openings
 
     def _goal_poses(self, n: int) -> NDArray:
@@ -476,7 +480,10 @@ class GraspPlanner:
     ) -> IKTask[FeasibleGrasp | None]:
         if self.graph.paths[g.part].screw is not None:
             return (yield from self.screwing(robot, g, before, others, out))
-        ap_grasp, ap_release = self.apertures(robot, g)
+        openings = self._openings_or_reject(robot, g, "assemble", out)
+        if openings is None:
+            return None
+        ap_grasp, ap_release = openings
         path = self.dense_path(g.part)
         q, why, soft = yield from self.check_pose(
             robot, g, path[0], before, others, [ap_grasp, ap_release], None
@@ -559,7 +566,10 @@ class GraspPlanner:
         if unit is None:
             out.reject("assemble", "screw: no turn of the part looks the same to the fingers")
             return None
-        ap_grasp, ap_release = self.apertures(robot, g)
+        openings = self._openings_or_reject(robot, g, "assemble", out)
+        if openings is None:
+            return None
+        ap_grasp, ap_release = openings
         theta_end = 2.0 * np.pi * screw.turns
         travel = abs(screw.pitch_m) * screw.turns
         n = int(np.ceil(max(theta_end / c.path_step_rad, travel / c.path_step_m))) + 1
@@ -674,7 +684,10 @@ class GraspPlanner:
     def holding(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
     ) -> IKTask[FeasibleGrasp | None]:
-        ap_grasp, ap_release = self.apertures(robot, g)
+        openings = self._openings_or_reject(robot, g, "hold", out)
+        if openings is None:
+            return None
+        ap_grasp, ap_release = openings
         T_goal = self.T_world_asm
         q, why, soft = yield from self.check_pose(
             robot, g, T_goal, before, others, [ap_grasp, ap_release], None

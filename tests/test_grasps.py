@@ -2,6 +2,7 @@
 
 import json
 from importlib.resources import files
+from typing import Any
 
 import jsonschema
 import numpy as np
@@ -16,7 +17,7 @@ from assemblyopt.grasp import Grasp
 from assemblyopt.solvers.grasps import GraspConfig, GraspPlanner, plan_grasps, sample_grasps
 from assemblyopt.solvers.ik import run_now
 from assemblyopt.solvers.precedence import plan_precedence
-from assemblyopt.workcell import WorkcellSpec, load_workcell
+from assemblyopt.workcell import ArmSpec, WorkcellSpec, load_workcell, preset_robot_specs
 from tests.conftest import shared_assembly_dir
 
 
@@ -556,3 +557,37 @@ def test_holds_reaching_across_the_fixture_are_found_and_ranked_last(peg_setup):
     held_first["pickups_blocked"] = 0.9
     moved = SequenceData.from_stages(asm, graph, grasps, None, 1000, 1000)
     assert [g.id for g in moved.holding[part]] == [g.id for g in full.holding[part][1:]] + [first]
+
+
+def test_a_holding_gripper_narrower_than_the_sampled_one_rejects_what_it_cannot_take(
+    peg_beam,
+):
+    """Candidates are sampled for the assembling arm's gripper (UR5: 85 mm); a holding
+    Panda hand (80 mm) rejects the grasps it could not let go of, with the reason, instead
+    of stopping the stage; the ones it can take are checked as before."""
+    from assemblyopt.grasp import PartGrasps
+    from assemblyopt.solvers.ik import run_batched
+
+    spec = {"assemble": "ur5", "hold": "panda"}
+    specs = {role: preset_robot_specs()[name] for role, name in spec.items()}
+    cell = WorkcellSpec(
+        name="mixed",
+        arms=(
+            ArmSpec("assemble", specs["assemble"], make_pose(translation=(0.45, 0.2, 0.0))),
+            ArmSpec("hold", specs["hold"], make_pose(translation=(-0.45, 0.2, 0.0))),
+        ),
+    ).build()
+    graph = plan_precedence(peg_beam)
+    planner = GraspPlanner(peg_beam, cell, graph, GraspConfig())
+    part = peg_beam.part_ids[0]
+    base = planner.sample_part(part).candidates[0]
+    wide = Grasp(base.id, part, base.T_part_tcp, 0.078, base.contacts_m, base.pad_points_m, 1.0)
+    panda, ur5 = cell.robot("hold"), cell.robot("assemble")
+    assert planner.apertures(panda, wide) is None and planner.apertures(ur5, wide) is not None
+    out = PartGrasps(part, [wide])
+
+    def hold() -> Any:
+        return (yield from planner.holding(panda, wide, [], [], out))
+
+    assert run_batched(planner.ik, [hold()]) == [None]
+    assert out.rejected["hold"] == {"too wide for the franka_hand gripper": 1}
