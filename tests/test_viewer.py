@@ -121,6 +121,33 @@ def test_pictures_simplify_meshes_that_are_not_closed() -> None:
     assert on_sphere.mean() > 0.99
 
 
+def test_pictures_split_the_long_slivers_of_a_plate_with_holes() -> None:
+    """A plate with two holes, triangulated as a boolean tool does (long slivers across
+    its faces): drawn with no edge longer than a quarter of its diagonal, the same surface
+    (area, bounds), and no more triangles than the drawing budget allows for."""
+    import manifold3d as mf
+    import numpy as np
+    import pytest
+    import trimesh
+
+    from assemblyopt.report.pictures import _for_drawing
+
+    plate = mf.Manifold.cube([0.1, 0.1, 0.01], center=True)
+    for x in (-0.03, 0.03):
+        plate = plate - mf.Manifold.cylinder(0.02, 0.004, 0.004, 64, center=True).translate(
+            [x, 0.0, 0.0]
+        )
+    out = plate.to_mesh()
+    mesh = trimesh.Trimesh(out.vert_properties[:, :3], out.tri_verts)
+    longest = np.linalg.norm(np.ptp(mesh.vertices, axis=0)) / 4
+    assert mesh.edges_unique_length.max() > longest  # slivers to split
+    drawn = _for_drawing(mesh, 1500)
+    assert drawn.edges_unique_length.max() <= longest + 1e-12
+    assert drawn.area == pytest.approx(mesh.area, rel=1e-9)
+    assert np.allclose(drawn.bounds, mesh.bounds)
+    assert len(drawn.faces) < 4 * 1500
+
+
 def test_step_pictures_drawn_in_two_processes_equal_one(planned: Path, tmp_path: Path) -> None:
     """The plan's step pictures, drawn by two processes (``--jobs 2``: the first steps in
     a second process while the page is written), equal those drawn by one, and the

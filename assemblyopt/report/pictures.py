@@ -71,6 +71,17 @@ def _simplify(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
     return trimesh.Trimesh(V, F, process=False)
 
 
+def _for_drawing(mesh: trimesh.Trimesh, faces: int, pieces: int = 4) -> trimesh.Trimesh:
+    """At most ``faces`` triangles (:func:`_simplify`), then no edge longer than the
+    mesh's bounding-box diagonal / ``pieces``: matplotlib draws faces in the order of their
+    centroids' depth, and a long sliver (a plate's face with holes, as CAD and boolean
+    tools triangulate it) is then drawn in front of what it passes behind."""
+    mesh = _simplify(mesh, faces)
+    longest = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0))) / pieces
+    V, F = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, longest)
+    return trimesh.Trimesh(V, F, process=False)
+
+
 def _clustered(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
     """About ``faces`` triangles by vertex clustering on a grid (any mesh, drawing only):
     the vertices of a cell merged at their mean, the triangles that collapse dropped."""
@@ -245,7 +256,8 @@ class StepDrawing:
             return
         plan_data, robots = folder.plan, folder.robots
         self.parts = {
-            p: _simplify(folder.assembly.part(p).mesh, 1500) for p in plan_data["assembly"]["parts"]
+            p: _for_drawing(folder.assembly.part(p).mesh, 1500)
+            for p in plan_data["assembly"]["parts"]
         }
         self.fixture = None if folder.fixture is None else _simplify(folder.fixture, 4000)
         times = [t["t"][-1] for t in self.inserts]
