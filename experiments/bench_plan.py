@@ -121,7 +121,7 @@ def main() -> None:
                 cells.append(f"{st['seconds']:.1f}{mark}")
         motion = r["motion"] or {}
         ratio = (r["validate"] or {}).get("max_acceleration_ratio")
-        accel = "–" if ratio is None else f"{ratio:.2f}"
+        accel = "–" if ratio is None else f"{ratio:.3f}"  # (1.00 would hide 1.0006)
         rss = max((st.get("peak_rss_mb") or 0) for st in r["stages"].values()) if r["stages"] else 0
         lines.append(
             f"| {r['workcell']} | {r['assembly']} | "

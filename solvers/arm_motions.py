@@ -99,6 +99,9 @@ class MotionConfig:
     screw_speed: float = 0.3
     #: acceleration limit per unit of velocity limit (1/s): a_max = this × v_max
     accel_per_velocity: float = 2.0
+    #: motions are planned within this fraction of the robot's joint acceleration limits
+    #: (the validator measures the stored rows against the limits themselves)
+    acceleration_margin: float = 0.995
     gripper_s: float = 0.5
     #: aperture step between gripper-action rows (the grasp stage checks releases at them)
     gripper_step_m: float = GRIPPER_STEP_M
@@ -280,8 +283,11 @@ class ArmMotions:
         """
         robot = self.workcell.robot(role)
         v = robot.velocity_limits * speed
+        # where the robot's own limit binds, a margin below it: rows stored with times to
+        # 1 µs read up to 0.06 % over a profile planned at the limit
         a = np.minimum(
-            robot.velocity_limits * self.config.accel_per_velocity, robot.acceleration_limits
+            robot.velocity_limits * self.config.accel_per_velocity,
+            robot.acceleration_limits * self.config.acceleration_margin,
         )
         # an optimised path is smooth: pass its waypoints without stopping
         through = through or bool(stats and stats.get("trajopt", {}).get("kept"))

@@ -474,7 +474,7 @@ def time_parametrize_through(
             return None
         t, q = rows
         q[0], q[-1] = P[0], P[-1]
-        v_ratio, a_ratio = _rate_ratios(t, q, v_max, a_max)
+        v_ratio, a_ratio = rate_ratios(t, q, v_max, a_max)
         if v_ratio <= 1.0 and a_ratio <= 1.0:
             return t, q
         v = v / max(v_ratio, 1.0) * 0.99
@@ -506,7 +506,7 @@ def _toppra_rows(
     return t, np.asarray(trajectory(t), float)
 
 
-def _rate_ratios(
+def rate_ratios(
     t: NDArray[np.float64], q: NDArray[np.float64], v_max: NDArray, a_max: NDArray
 ) -> tuple[float, float]:
     """Largest joint velocity and acceleration of rows (finite differences) over limits."""

@@ -181,3 +181,29 @@ def test_shortcut_skips_known_blocked_segments_and_gives_the_plain_result(dual_p
         assert n_fast <= n_plain
         counts.append((n_fast, n_plain))
     assert any(a < b for a, b in counts), counts
+
+
+def test_stored_rows_of_a_motion_at_the_limit_stay_within_it(dual_panda):
+    """A UR5's acceleration limit is the one its motions are planned at (no published
+    per-joint figures: twice the velocity limits). Stored as plan.json stores rows (times
+    to 1 µs after the start time of the motion, joints to 1 nrad), profiles planned at the
+    limit read up to 0.06 % over it; planned within MotionConfig.acceleration_margin of it,
+    they read within it, as the validator measures them."""
+    from assemblyopt.solvers.arm_motions import MotionConfig
+    from assemblyopt.solvers.motion import rate_ratios, time_parametrize
+    from assemblyopt.workcell import load_workcell
+
+    robot = load_workcell("dual_ur5").robot("assemble")
+    rng = np.random.default_rng(0)
+    worst = {}
+    for margin in (1.0, MotionConfig().acceleration_margin):
+        a = np.minimum(2.0 * robot.velocity_limits, margin * robot.acceleration_limits)
+        ratios = []
+        for _ in range(30):
+            path = [robot.rest_q + rng.normal(0.0, 0.5, robot.dof) for _ in range(4)]
+            t, q = time_parametrize(path, 0.5 * robot.velocity_limits, a, dt=0.02)
+            t, q = np.round(t + 7.123456789, 6), np.round(q, 9)
+            ratios.append(rate_ratios(t, q, robot.velocity_limits, robot.acceleration_limits)[1])
+        worst[margin] = max(ratios)
+    assert worst[1.0] > 1.0  # the rounding alone reads over the limit
+    assert worst[MotionConfig().acceleration_margin] <= 1.0
