@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
-from assemblyopt.collision import BodyGroup, CollisionChecker, HitMemo, densify_path
+from assemblyopt.collision import BodyGroup, CollisionChecker, Hit, HitMemo, densify_path
 from assemblyopt.contacts import surface_samples
 from assemblyopt.geometry import Mat4, make_pose, rot_z, screw_poses
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps, gripper_rows
@@ -117,24 +117,35 @@ class GraspPlanner:
     def _goal_poses(self, n: int) -> NDArray:
         return np.repeat(self.T_world_asm[None], n, axis=0)
 
+    def _arm_vs_parts(
+        self,
+        robot: Robot,
+        q: NDArray,
+        aperture: float,
+        parts: Sequence[str],
+        poses: Any,
+        **how: Any,
+    ) -> list[Hit]:
+        """The arm at ``q`` (body poses ``poses``) against ``parts`` at their assembled
+        poses, buffered; ``how``: ``first_only`` or ``first_per_b``."""
+        if not parts:
+            return []
+        return self.checker.robot_vs_bodies(
+            robot,
+            q,
+            aperture,
+            self._group(parts),
+            self._goal_poses(len(parts)),
+            robot_poses=poses,
+            **how,
+        )
+
     def _soft_hits(
         self, robot: Robot, q: NDArray, aperture: float, soft: Sequence[str], poses: Any
     ) -> set[str]:
         """The parts of ``soft`` (at their assembled poses) the arm touches at ``q``: they
         go into the grasp's conditional collision set."""
-        if not soft:
-            return set()
-        group = self._group(soft)
-        hits = self.checker.robot_vs_bodies(
-            robot,
-            q,
-            aperture,
-            group,
-            self._goal_poses(len(soft)),
-            robot_poses=poses,
-            first_per_b=True,
-        )
-        return {h.b for h in hits}
+        return {h.b for h in self._arm_vs_parts(robot, q, aperture, soft, poses, first_per_b=True)}
 
     def check_pose(
         self,
@@ -228,7 +239,6 @@ class GraspPlanner:
         """The collision checks of Alg. 2 at a joint vector: (rejection reason or "", soft
         hits). The first aperture grips the part (the fingers may touch it)."""
         own = self._group([part])
-        hard_g = self._group(hard)
         soft_hits: set[str] = set()
         for k, ap in enumerate(apertures):
             poses = self.checker.robot_poses(robot, q, ap)
@@ -238,15 +248,7 @@ class GraspPlanner:
                 robot, q, ap, self.table, self.T_world_table, robot_poses=poses, first_only=True
             ):
                 return "arm hits table", set()
-            if hard and self.checker.robot_vs_bodies(
-                robot,
-                q,
-                ap,
-                hard_g,
-                self._goal_poses(len(hard)),
-                robot_poses=poses,
-                first_only=True,
-            ):
+            if self._arm_vs_parts(robot, q, ap, hard, poses, first_only=True):
                 return "arm hits a preceding part", set()
             # the grasped part: the fingers hold it at the grasp width, clear it at release
             exclude = {"finger"} if k == 0 else set()
@@ -285,7 +287,6 @@ class GraspPlanner:
         c = self.config
         q = q0
         own = self._group([part])
-        hard_g = self._group(hard)
         soft_hits: set[str] = set()
         for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
             T = T_world_tcp @ make_pose(translation=(0.0, 0.0, -d))
@@ -313,18 +314,7 @@ class GraspPlanner:
                 or self.tight.robot_vs_bodies(
                     robot, q, aperture, own, T_world_part[None], robot_poses=poses, first_only=True
                 )
-                or (
-                    hard
-                    and self.checker.robot_vs_bodies(
-                        robot,
-                        q,
-                        aperture,
-                        hard_g,
-                        self._goal_poses(len(hard)),
-                        robot_poses=poses,
-                        first_only=True,
-                    )
-                )
+                or self._arm_vs_parts(robot, q, aperture, hard, poses, first_only=True)
             ):
                 return None, "collision", set()
             unhit = [p for p in soft if p not in soft_hits]

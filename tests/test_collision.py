@@ -161,20 +161,25 @@ def test_hull_prefilter_gives_the_mesh_verdicts():
     assert a.convex is not None  # the hull was built and used
 
 
-def test_hit_memo_changes_the_work_not_the_verdicts():
-    """Two close arms at neighbouring configurations: a first-hit query with a memo (the
-    last hit's pair tried first) answers as the plain query, reports a pair that every-hit
-    query finds, and needs fewer narrow-phase calls than the plain first-hit query."""
-    from assemblyopt.collision import HitMemo
-
+def _cramped_pandas():
+    """Two Pandas 40 cm apart, facing the same way: their arms meet often."""
     spec = preset_robot_specs()["panda"]
-    cell = WorkcellSpec(
+    return WorkcellSpec(
         name="cramped",
         arms=(
             ArmSpec("assemble", spec, make_pose(translation=(0.0, -0.2, 0))),
             ArmSpec("hold", spec, make_pose(translation=(0.0, 0.2, 0))),
         ),
     ).build()
+
+
+def test_hit_memo_changes_the_work_not_the_verdicts():
+    """Two close arms at neighbouring configurations: a first-hit query with a memo (the
+    last hit's pair tried first) answers as the plain query, reports a pair that every-hit
+    query finds, and needs fewer narrow-phase calls than the plain first-hit query."""
+    from assemblyopt.collision import HitMemo
+
+    cell = _cramped_pandas()
     a, h = cell.robot("assemble"), cell.robot("hold")
     every_ck, first_ck, memo_ck = (CollisionChecker(cell.buffers_m) for _ in range(3))
     memo = HitMemo()
@@ -236,14 +241,7 @@ def test_one_hit_per_body_finds_the_bodies_every_hit_finds_with_fewer_checks():
     """Two close arms at random configurations: ``first_per_b`` names the same bodies of
     the second arm as the every-hit query, one hit each, with fewer narrow-phase calls;
     the bulk ``colliding_placements`` gives each placement the single query's verdict."""
-    spec = preset_robot_specs()["panda"]
-    cell = WorkcellSpec(
-        name="cramped",
-        arms=(
-            ArmSpec("assemble", spec, make_pose(translation=(0.0, -0.2, 0))),
-            ArmSpec("hold", spec, make_pose(translation=(0.0, 0.2, 0))),
-        ),
-    ).build()
+    cell = _cramped_pandas()
     a, h = cell.robot("assemble"), cell.robot("hold")
     every_ck, per_b_ck = CollisionChecker(cell.buffers_m), CollisionChecker(cell.buffers_m)
     rng = np.random.default_rng(5)
