@@ -71,8 +71,7 @@ class GraspPlanner:
         self._placements: dict[str, NDArray] = {}
         self._surface: dict[str, NDArray] = {}  # dense surface samples (symmetry checks)
         self._groups: dict[tuple[str, ...], BodyGroup] = {}
-        self._probes: NDArray | None = None
-        self._probe_points: NDArray | None = None
+        self._probes: tuple[NDArray, NDArray] | None = None  # see pickup_probes
 
     # --- helpers ---------------------------------------------------------------------
 
@@ -341,7 +340,7 @@ class GraspPlanner:
                 return (
                     lo
                     + (hi - lo - (n - 1) * c.pickup_probe_spacing_m) / 2
-                    + np.arange(n) * (c.pickup_probe_spacing_m)
+                    + np.arange(n) * c.pickup_probe_spacing_m
                 )
 
             down = np.diag([1.0, -1.0, -1.0])
@@ -365,10 +364,11 @@ class GraspPlanner:
                 poses.append(P)
                 points.append(k // 2)
             n_bodies = len(robot.geometry.geometryObjects)
-            self._probes = np.asarray(poses, float).reshape(-1, n_bodies, 4, 4)
-            self._probe_points = np.asarray(points, int)
-        assert self._probe_points is not None
-        return self._probes, self._probe_points
+            self._probes = (
+                np.asarray(poses, float).reshape(-1, n_bodies, 4, 4),
+                np.asarray(points, int),
+            )
+        return self._probes
 
     def pickups_blocked(self, robot: Robot, q: NDArray, aperture_m: float) -> float:
         """The fraction of the probed pickup points (:meth:`pickup_probes`) at which

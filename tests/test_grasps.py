@@ -580,8 +580,8 @@ def test_a_holding_gripper_narrower_than_the_sampled_one_rejects_what_it_cannot_
     graph = plan_precedence(peg_beam)
     planner = GraspPlanner(peg_beam, cell, graph, GraspConfig())
     part = peg_beam.part_ids[0]
-    base = planner.sample_part(part).candidates[0]
-    wide = Grasp(base.id, part, base.T_part_tcp, 0.078, base.contacts_m, base.pad_points_m, 1.0)
+    # (the width alone decides: the pose is never reached)
+    wide = Grasp(0, part, np.eye(4), 0.078, np.zeros((2, 3)), np.zeros((0, 3)), 1.0)
     panda, ur5 = cell.robot("hold"), cell.robot("assemble")
     assert planner.apertures(panda, wide) is None and planner.apertures(ur5, wide) is not None
     out = PartGrasps(part, [wide])
