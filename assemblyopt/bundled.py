@@ -22,6 +22,9 @@ They are the demo and the fast test fixtures. Load one with
 - ``dovetail_slide`` (2 parts): a dovetail slider flush with the top of its rail, slid in
   along x, 12 mm out at one end: no grasp places it with the rail lying as given; the
   planner builds it with the rail on its side.
+- ``bracket_bolts`` (4 parts): a plate, an L-bracket on it and two headed bolts down
+  through the bracket's foot into the plate: no grasp can bring a bolt to its goal (the
+  fingers would meet the foot or the upright); each is let go short of it and pushed home.
 
 Dimensions are in millimetres in the code and returned in metres; the radial clearance
 of every pin and peg is a parameter.
@@ -277,6 +280,26 @@ def dovetail_slide(clearance_mm: float = 0.2) -> dict[str, trimesh.Trimesh]:
     return {"rail": mm_to_trimesh(rail), "slider": mm_to_trimesh(slider)}
 
 
+def bracket_bolts(clearance_mm: float = 0.05) -> dict[str, trimesh.Trimesh]:
+    """An 80 × 60 × 10 mm plate with two blind holes 8 mm deep, an L-bracket whose 5 mm
+    foot lies on it (an upright 5 mm behind the bolt heads) and two headed bolts (6 mm
+    shank, 10 × 5 mm head) down through the foot into the plate. Every grasp of a bolt at
+    its goal meets the foot or the upright: the planner lets go of each bolt 9 mm short,
+    where the foot and the plate keep it upright, and pushes it home."""
+    c = clearance_mm
+    holes = [(-15.0, 0.0), (15.0, 0.0)]
+    plate = box_mm((-40, -30, 0), (40, 30, 10))
+    foot = box_mm((-25, -15, 10), (25, 15, 15))
+    bolts = {}
+    for k, (x, y) in enumerate(holes):
+        plate -= cyl_z_mm(x, y, 2.0, 11.0, 3.0 + c)
+        foot -= cyl_z_mm(x, y, 9.0, 16.0, 3.0 + 2 * c)
+        bolts[f"bolt{k}"] = cyl_z_mm(x, y, 2.0, 15.0, 3.0) + cyl_z_mm(x, y, 15.0, 20.0, 5.0)
+    bracket = foot + box_mm((-25, 10, 15), (25, 15, 47.5))
+    parts = {"plate": plate, "bracket": bracket, **bolts}
+    return {k: mm_to_trimesh(v) for k, v in parts.items()}
+
+
 BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "peg_beam": ("5 parts: posts, beam, two pegs; vertical insertions", peg_beam),
     "shelf_frame": (
@@ -306,6 +329,10 @@ BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "dovetail_slide": (
         "2 parts: a rail, a dovetail slider flush with its top; plans with the rail on its side",
         dovetail_slide,
+    ),
+    "bracket_bolts": (
+        "4 parts: a plate, an L-bracket, two headed bolts pushed home (no grasp reaches)",
+        bracket_bolts,
     ),
 }
 

@@ -86,15 +86,65 @@ def across_fixture(pickups_blocked: float) -> bool:
 
 
 @dataclass(frozen=True)
+class Push:
+    """Assembling by a push (issue 16): the assembling arm lets go of the part
+    ``distance_m`` short of its goal on the straight last stretch of its path (where the
+    parts assembled before it keep it on its line), backs off, closes its jaw and pushes
+    it home with the fingertips on its back face (see :mod:`assemblyopt.solvers.push`)."""
+
+    #: index into the part's dense disassembly path (goal = 0) where it is let go
+    release_index: int
+    distance_m: float
+    #: unit direction of the straight stretch, the way out (assembly frame): the part is
+    #: let go at its goal shifted by ``distance_m`` along it
+    direction: NDArray[np.float64]
+    #: the TCP while pushing, in the part frame (z along the push)
+    T_part_tcp: Mat4
+    #: the jaw's opening while pushing (closed), m
+    aperture_m: float
+    #: joint vectors along the push, the goal first (to the release pose)
+    q_path: tuple[NDArray[np.float64], ...]
+    #: backed off ``retract_m`` along the TCP axis from the push's start, and its end
+    q_approach: NDArray[np.float64]
+    q_retract: NDArray[np.float64]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "release_index": self.release_index,
+            "distance_m": self.distance_m,
+            "direction": np.round(self.direction, 12).tolist(),
+            "T_part_tcp": pose_to_json(self.T_part_tcp),
+            "aperture_m": self.aperture_m,
+            "q_path": [np.round(q, 9).tolist() for q in self.q_path],
+            "q_approach": np.round(self.q_approach, 9).tolist(),
+            "q_retract": np.round(self.q_retract, 9).tolist(),
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Push:
+        return cls(
+            int(data["release_index"]),
+            float(data["distance_m"]),
+            np.asarray(data["direction"], float),
+            pose_from_json(data["T_part_tcp"]),
+            float(data["aperture_m"]),
+            tuple(np.asarray(q, float) for q in data["q_path"]),
+            np.asarray(data["q_approach"], float),
+            np.asarray(data["q_retract"], float),
+        )
+
+
+@dataclass(frozen=True)
 class FeasibleGrasp:
     """A grasp that passed the assembling (Alg. 3) or holding (Alg. 4) checks."""
 
     grasp: Grasp
     role: str  # "assemble" or "hold"
     aperture_m: float
-    #: joint vector at the goal (assembled) pose
+    #: joint vector at the goal (assembled) pose (pushed home: where it is let go)
     q_goal: NDArray[np.float64]
-    #: assembling: joint vectors along the disassembly path (goal first) and at retract
+    #: assembling: joint vectors along the disassembly path (goal first; pushed home:
+    #: from where it is let go) and at retract
     q_path: tuple[NDArray[np.float64], ...] = ()
     q_retract: NDArray[np.float64] | None = None
     #: parts that collide with the arm or gripper (must not be present when used)
@@ -109,6 +159,8 @@ class FeasibleGrasp:
     #: holding: the fraction of probe pickups over the workcell's fixture region at which
     #: the holding arm is in the assembling arm's way (see GraspPlanner.pickups_blocked)
     pickups_blocked: float = 0.0
+    #: assembling: let go short of the goal and pushed home (None: let go at the goal)
+    push: Push | None = None
 
     @property
     def across_fixture(self) -> bool:
@@ -118,7 +170,7 @@ class FeasibleGrasp:
         return across_fixture(self.pickups_blocked)
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out = {
             "grasp": self.grasp.id,
             "role": self.role,
             "aperture_m": self.aperture_m,
@@ -131,6 +183,9 @@ class FeasibleGrasp:
             "release_m": self.release_m,
             "pickups_blocked": self.pickups_blocked,
         }
+        if self.push is not None:  # (only where there is one: older files stay the same)
+            out["push"] = self.push.to_json()
+        return out
 
 
 @dataclass

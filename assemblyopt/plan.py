@@ -26,8 +26,16 @@ from assemblyopt.workcell import workcell_spec
 
 PLAN_FORMAT = "assemblyopt.plan/1"
 
-Kind = Literal["transit", "transfer", "insert", "retract", "regrasp", "gripper"]
-KINDS: tuple[str, ...] = ("transit", "transfer", "insert", "retract", "regrasp", "gripper")
+Kind = Literal["transit", "transfer", "insert", "push", "retract", "regrasp", "gripper"]
+KINDS: tuple[str, ...] = (
+    "transit",
+    "transfer",
+    "insert",
+    "push",
+    "retract",
+    "regrasp",
+    "gripper",
+)
 
 
 @dataclass
@@ -36,7 +44,8 @@ class Trajectory:
 
     arm: str
     kind: Kind
-    #: the part carried (transfer, insert), or gripped / released (gripper); else None
+    #: the part carried (transfer, insert), pushed home by the closed jaw (push), or
+    #: gripped / released (gripper); else None
     part: str | None
     #: parts in their assembled pose when the motion starts
     assembled: tuple[str, ...]
@@ -198,6 +207,13 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
         if s["assembling_grasp"] is not None
     }
     screwed = {s["part"] for s in plan["sequence"]["steps"] if s.get("screw")}
+    # a part pushed home moves with the closed jaw as the step's push puts it
+    pushed = {
+        s["part"]: np.linalg.inv(pose_from_json(s["push"]["T_part_tcp"]))
+        for s in plan["sequence"]["steps"]
+        if s.get("push")
+    }
+    let_go = screwed | set(pushed)  # (let go of partway in)
     q = {role: np.asarray(a["home_q"], float) for role, a in wc["arms"].items()}
     ap = dict.fromkeys(q, 0.04)
     for role in q:  # grippers start as their first motion has them
@@ -216,7 +232,10 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
     active: dict[str, int] = {}  # per arm, its trajectory last started
 
     def carried_of(tr: dict[str, Any]) -> str | None:
-        return tr["part"] if tr["kind"] in ("transfer", "insert") else None
+        return tr["part"] if tr["kind"] in ("transfer", "insert", "push") else None
+
+    def T_tcp_part(tr: dict[str, Any], part: str) -> Mat4:
+        return pushed[part] if tr["kind"] == "push" else grasp[part]
 
     def start(k: int) -> None:
         tr, _, Q, A = trajs[k]
@@ -229,18 +248,22 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
                 grasp[tr["part"]] = np.linalg.inv(robots[role].fk(Q[-1])) @ pose[tr["part"]]
             else:
                 state[tr["part"]] = "placed"
+        elif (
+            tr["kind"] == "gripper" and tr["part"] in pushed and role == "assemble" and A[-1] > A[0]
+        ):
+            state[tr["part"]] = "placed"
 
     def end(k: int) -> None:
         tr, _, Q, A = trajs[k]
         role, carried = tr["arm"], carried_of(tr)
         q[role], ap[role] = Q[-1].copy(), float(A[-1])
         if carried is not None:
-            pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+            pose[carried] = robots[role].fk(q[role]) @ T_tcp_part(tr, carried)
             state[carried] = "carried"
-        if tr["kind"] == "insert" and tr["part"] is not None:
+        if tr["kind"] in ("insert", "push") and tr["part"] is not None:
             at = pose[tr["part"]]
-            if tr["part"] in screwed and np.linalg.norm(at[:3, 3] - goal[tr["part"]][:3, 3]) > 1e-3:
-                return  # screwed partway: it stays where the wrist turned it to
+            if tr["part"] in let_go and np.linalg.norm(at[:3, 3] - goal[tr["part"]][:3, 3]) > 1e-3:
+                return  # partway in: it stays where the wrist turned it to or was let go
             pose[tr["part"]] = goal[tr["part"]]
             state[tr["part"]] = "held" if state.get(tr["part"]) == "held" else "assembled"
 
@@ -264,7 +287,7 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
                 ap[role] = float(A[i - 1] + s * (A[i] - A[i - 1]))
             carried = carried_of(tr)
             if carried is not None:
-                pose[carried] = robots[role].fk(q[role]) @ grasp[carried]
+                pose[carried] = robots[role].fk(q[role]) @ T_tcp_part(tr, carried)
                 state[carried] = "carried"
         frames.append(Frame(tau, dict(q), dict(ap), dict(pose), dict(state)))
     return frames

@@ -30,7 +30,10 @@ when their trajectory ends), and checks, as ../shared/PLAN_FORMAT.md asks:
   the first steps, have no place on the fixture, rest on the table top at their assembled
   pose and are there from the start; a screwed part (its step states the screw) may be
   let go of on its way in only where its screw puts it, and regripped only at the grasps
-  its step lists.
+  its step lists; a part pushed home (its step states the push) may be let go of only on
+  the straight stretch its push states, and a ``push`` trajectory starts with the closed
+  jaw's fingers on it (within ``grasp_tolerance_m``, at the stated push pose), moves it
+  with the TCP along that stretch towards its goal, never back, and ends with it there.
 
 It shares no planning code: collision queries go to Coal directly, kinematics to Pinocchio
 through the robot models rebuilt from the URDFs named in the plan.
@@ -404,6 +407,7 @@ class _Replay:
         self._depth_memo: dict[tuple[str, str], Any] = {}
         self._mated: dict[tuple[str, str], bool] = {}
         self.screwed = {s["part"] for s in self.steps if s.get("screw")}
+        self.pushed = {s["part"]: s["push"] for s in self.steps if s.get("push")}
         #: what the replay found, in order: violations, and configurations to check
         #: (indices into ``configs``, checked by :meth:`settle`)
         self.events: list[Violation | int] = []
@@ -747,10 +751,12 @@ class _Replay:
                 self.fail(
                     "state", f"{kind} of {part!r} but the {role} arm grips {st.grips[role]!r}", k
                 )
-            if kind == "insert" and part in step_of:
+            if kind in ("insert", "push") and part in step_of:
                 s = self.steps[step_of[part]]
                 if s["held"] is not None and st.grips["hold"] != s["held"]:
                     self.fail("sequence", f"{part} inserted while {s['held']} is not held", k)
+            if kind == "push":
+                self.start_push(k, role, part, q, st)
             moving = bool(np.abs(q - q[0]).max() > 1e-9)
             self._start_record[k] = len(self._records) - 1
             runs.append(
@@ -805,12 +811,14 @@ class _Replay:
         if st.grips[role] is not None and x.moving:
             st.part_pose[st.grips[role]] = arm.robot.fk(x.q[-1]) @ st.T_tcp_part[role]
         if (
-            x.kind == "insert"
+            x.kind in ("insert", "push")
             and part is not None
             and part == st.grips[role]
-            and not self.on_its_screw(k, part, st.part_pose)
+            and not self.on_its_way(k, part, st.part_pose)
         ):
             self.arrive(k, part, st.part_pose, st.assembled)
+        if x.kind == "push" and part is not None and st.grips[role] == part:
+            st.grips[role] = None  # (the jaw was never closed on it)
         if x.kind == "gripper" and part is not None:
             closing = x.ap[-1] < x.ap[0]
             if closing:
@@ -821,7 +829,7 @@ class _Replay:
                 if st.grips[role] != part:
                     self.fail("state", f"{role} arm releases {part} it does not grip", k)
                 st.grips[role] = None
-                if part not in st.assembled and not self.on_its_screw(k, part, st.part_pose):
+                if part not in st.assembled and not self.on_its_way(k, part, st.part_pose):
                     self.arrive(k, part, st.part_pose, st.assembled)
         self._records.append((float(x.t[-1]), k, role, st.copy()))
 
@@ -925,6 +933,99 @@ class _Replay:
                 self.fail("fixture", f"{p} has no place on the fixture and is not pre-placed")
                 part_pose[p] = self.goal[p]
         return [p for p in listed if p in self.parts]
+
+    def on_its_way(self, k: int, part: str, part_pose: dict[str, Mat4]) -> bool:
+        """True if ``part`` is let go of (or left) partway in, where its step allows it:
+        on its screw or on its push's stretch (a violation if off them)."""
+        return self.on_its_screw(k, part, part_pose) or self.on_its_push(k, part, part_pose)
+
+    def on_its_push(self, k: int, part: str, part_pose: dict[str, Mat4]) -> bool:
+        """True if ``part`` is pushed home (its step states a push), not yet at its goal
+        and on the push's straight stretch: its goal pose shifted back against the push
+        direction by up to the push's distance, within the grasp tolerance; a part pushed
+        home let go of elsewhere is a violation."""
+        push = self.pushed.get(part)
+        if push is None:
+            return False
+        P, G = part_pose[part], self.goal[part]
+        err = _pose_error(P, G)
+        if err[0] <= self.grasp_m and err[1] <= self.grasp_rad:
+            return False  # at the goal: it arrives
+        off = self.push_offset(part, P)
+        if off is not None:
+            self.fail("grasp", f"{part} is let go {off} its push stretch", k)
+        return True
+
+    def push_offset(self, part: str, P: Mat4, back_m: float = np.inf) -> str | None:
+        """How the part pose ``P`` is off its push's stretch (None if on it): farther out
+        than the push's distance, beyond its goal, across the stretch, turned, or more
+        than ``back_m`` out (pushed backwards)."""
+        push, G = self.pushed[part], self.goal[part]
+        u = -np.asarray(push["direction_world"], float)  # the way out
+        v = P[:3, 3] - G[:3, 3]
+        s = float(v @ u)
+        across = float(np.linalg.norm(v - s * u))
+        turned = float(rotation_distance(P[:3, :3], G[:3, :3]))
+        if across > self.grasp_m or turned > self.grasp_rad:
+            return f"{across * 1e3:.2f} mm / {turned:.4f} rad off"
+        if s > float(push["distance_m"]) + self.grasp_m or s < -self.grasp_m:
+            return f"{s * 1e3:.2f} mm out, beyond the {float(push['distance_m']) * 1e3:.1f} mm of"
+        if s > back_m + 1e-6:
+            return f"pushed back {(s - back_m) * 1e3:.3f} mm along"
+        return None
+
+    def start_push(self, k: int, role: str, part: str | None, q: NDArray, st: _State) -> None:
+        """A push trajectory starts: the part is its step's, let go of on its stretch (not
+        gripped), the TCP at the stated push pose on it with a finger within the grasp
+        tolerance of it; the part then moves with the TCP (``st`` says it is gripped), and
+        every row keeps it on the stretch, never back out."""
+        push = self.pushed.get(part) if part is not None else None
+        if push is None or part is None:
+            self.fail("state", f"push of {part!r}, whose step states no push", k)
+            return
+        if part in st.assembled or any(g == part for g in st.grips.values()):
+            self.fail("state", f"push of {part}, which is assembled or gripped", k)
+            return
+        arm = self.arms[role]
+        P = st.part_pose[part]
+        T_tcp = arm.robot.fk(q[0])
+        err = _pose_error(T_tcp, P @ pose_from_json(push["T_part_tcp"]))
+        if err[0] > self.grasp_m or err[1] > self.grasp_rad:
+            self.fail(
+                "grasp",
+                f"{role} TCP is {err[0] * 1e3:.2f} mm / {err[1]:.4f} rad from the push pose "
+                f"of {part}",
+                k,
+            )
+        ap0 = float(push["aperture_m"])
+        body = self.parts[part]
+        P_arm = self.arm_poses(arm, q[0], ap0)
+        gap = min(
+            coal.distance(
+                arm.geometries[i],
+                to_coal(P_arm[i]),
+                body.geometry,
+                to_coal(P),
+                coal.DistanceRequest(),
+                coal.DistanceResult(),
+            )
+            for i in range(len(arm.geometries))
+            if arm.classes[i] == "finger"
+        )
+        if gap > self.grasp_m:
+            self.fail("grasp", f"the {role} fingers start {gap * 1e3:.2f} mm from {part}", k)
+        T_tcp_part = np.linalg.inv(T_tcp) @ P
+        u = -np.asarray(push["direction_world"], float)
+        out = np.inf
+        for row, x in enumerate(q):
+            P_row = arm.robot.fk(x) @ T_tcp_part
+            why = self.push_offset(part, P_row, out)
+            if why is not None:
+                self.fail("push", f"{part} is pushed {why} its stretch", k, row)
+                break
+            out = min(out, float((P_row[:3, 3] - self.goal[part][:3, 3]) @ u))
+        st.grips[role] = part
+        st.T_tcp_part[role] = T_tcp_part
 
     def on_its_screw(self, k: int, part: str, part_pose: dict[str, Mat4]) -> bool:
         """True if ``part`` is screwed in (its step states a screw), not yet at its goal

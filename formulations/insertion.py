@@ -166,7 +166,8 @@ def resample_path(points: NDArray, n: int) -> NDArray[np.float64]:
 def insertion_tasks(plan: dict[str, Any], n_path: int = 10) -> list[InsertionTask]:
     """Every insertion step of ``plan`` (a ``plan.json`` dict) that can be learned with
     the orientation held: the first step (a placement, nothing to insert into), pre-placed
-    parts and screwed steps (a screw turns the part) are left out; they stay open loop.
+    parts, screwed steps (a screw turns the part) and steps pushed home (let go short of
+    the goal) are left out; they stay open loop.
     The path is the part's disassembly path reversed, the TCP's positions at the planned
     grasp, with the orientation of the assembled pose."""
     goals = {p: pose_from_json(v["T_world_goal"]) for p, v in plan["assembly"]["parts"].items()}
@@ -179,6 +180,7 @@ def insertion_tasks(plan: dict[str, Any], n_path: int = 10) -> list[InsertionTas
             not done
             or step.get("pre_placed")
             or step.get("screw")
+            or step.get("push")
             or step["assembling_grasp"] is None
         ):
             done.append(part)

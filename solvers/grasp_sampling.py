@@ -71,6 +71,13 @@ class GraspConfig:
     #: above the table
     pickup_probe_spacing_m: float = 0.1
     pickup_probe_height_m: float = 0.05
+    #: a part with no assembling grasp to its goal may be let go this far short of it at
+    #: most and pushed home (FeasibleGrasp.push), if the parts assembled before it keep it
+    #: from moving push_lateral_m across its line there; the push is tried with the jaw
+    #: turned push_yaws ways about its axis (over half a turn)
+    push_max_m: float = 0.025
+    push_lateral_m: float = 1e-3
+    push_yaws: int = 4
     seed: int = 0
 
     def openings(self, width_m: float, max_aperture_m: float) -> tuple[float, float] | None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -30,7 +30,7 @@ from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker, Hit, HitMemo, densify_path
 from assemblyopt.contacts import surface_samples
 from assemblyopt.geometry import Mat4, make_pose, rot_z, screw_poses
-from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps, gripper_rows
+from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps, Push, gripper_rows
 from assemblyopt.precedence import PrecedenceGraph
 from assemblyopt.robots import Robot
 from assemblyopt.solvers.grasp_sampling import (
@@ -40,6 +40,7 @@ from assemblyopt.solvers.grasp_sampling import (
     sample_until,
 )
 from assemblyopt.solvers.ik import IKTask, PinocchioIK, PoseRequest, run_batched
+from assemblyopt.solvers.push import ReleasePoint, laterally_held, push_contact, release_points
 from assemblyopt.workcell import Workcell
 
 
@@ -123,13 +124,14 @@ class GraspPlanner:
         aperture: float,
         parts: Sequence[str],
         poses: Any,
+        exact: bool = False,
         **how: Any,
     ) -> list[Hit]:
         """The arm at ``q`` (body poses ``poses``) against ``parts`` at their assembled
-        poses, buffered; ``how``: ``first_only`` or ``first_per_b``."""
+        poses, buffered (``exact``: not); ``how``: ``first_only`` or ``first_per_b``."""
         if not parts:
             return []
-        return self.checker.robot_vs_bodies(
+        return (self.tight if exact else self.checker).robot_vs_bodies(
             robot,
             q,
             aperture,
@@ -140,11 +142,18 @@ class GraspPlanner:
         )
 
     def _soft_hits(
-        self, robot: Robot, q: NDArray, aperture: float, soft: Sequence[str], poses: Any
+        self,
+        robot: Robot,
+        q: NDArray,
+        aperture: float,
+        soft: Sequence[str],
+        poses: Any,
+        exact: bool = False,
     ) -> set[str]:
         """The parts of ``soft`` (at their assembled poses) the arm touches at ``q``: they
         go into the grasp's conditional collision set."""
-        return {h.b for h in self._arm_vs_parts(robot, q, aperture, soft, poses, first_per_b=True)}
+        hits = self._arm_vs_parts(robot, q, aperture, soft, poses, exact, first_per_b=True)
+        return {h.b for h in hits}
 
     def check_pose(
         self,
@@ -156,21 +165,24 @@ class GraspPlanner:
         apertures: Sequence[float],
         initial_guesses: Sequence[NDArray] | None,
         q_prev: NDArray | None = None,
+        exact: bool = False,
     ) -> IKTask[tuple[NDArray | None, str, set[str]]]:
         """Alg. 2 at one pose: (joint vector or None, rejection reason, soft hits).
 
         ``apertures``: the jaw openings checked; two (holding, release) mean the grasp
         is let go here, and the opening from one to the other is checked too
-        (:meth:`opening`)."""
+        (:meth:`opening`). ``exact``: without the workcell's buffers (a push, checked as
+        exactly as the motion stage checks insertions)."""
         T_tcp = T_world_part @ grasp.T_part_tcp
         hard_g = self._group(hard)
+        checker = self.tight if exact else self.checker
         # cheap gripper-only checks first
         for ap in apertures:
-            if self.checker.gripper_vs_bodies(
+            if checker.gripper_vs_bodies(
                 robot, T_tcp, ap, self.table, self.T_world_table, first_only=True
             ):
                 return None, "gripper hits table", set()
-            if hard and self.checker.gripper_vs_bodies(
+            if hard and checker.gripper_vs_bodies(
                 robot, T_tcp, ap, hard_g, self._goal_poses(len(hard)), first_only=True
             ):
                 return None, "gripper hits a preceding part", set()
@@ -186,7 +198,7 @@ class GraspPlanner:
             return None, "ik", set()
         q = res.solution
         why, soft_hits = self.check_config(
-            robot, q, grasp.part, T_world_part, hard, soft, apertures
+            robot, q, grasp.part, T_world_part, hard, soft, apertures, exact
         )
         return (None, why, set()) if why else (q, "", soft_hits)
 
@@ -234,20 +246,23 @@ class GraspPlanner:
         hard: Sequence[str],
         soft: Sequence[str],
         apertures: Sequence[float],
+        exact: bool = False,
     ) -> tuple[str, set[str]]:
         """The collision checks of Alg. 2 at a joint vector: (rejection reason or "", soft
-        hits). The first aperture grips the part (the fingers may touch it)."""
+        hits). The first aperture grips the part (the fingers may touch it); ``exact``:
+        without the workcell's buffers."""
         own = self._group([part])
         soft_hits: set[str] = set()
+        checker = self.tight if exact else self.checker
         for k, ap in enumerate(apertures):
             poses = self.checker.robot_poses(robot, q, ap)
-            if self.checker.self_collisions(robot, q, ap):
+            if checker.self_collisions(robot, q, ap):
                 return "self collision", set()
-            if self.checker.robot_vs_bodies(
+            if checker.robot_vs_bodies(
                 robot, q, ap, self.table, self.T_world_table, robot_poses=poses, first_only=True
             ):
                 return "arm hits table", set()
-            if self._arm_vs_parts(robot, q, ap, hard, poses, first_only=True):
+            if self._arm_vs_parts(robot, q, ap, hard, poses, exact, first_only=True):
                 return "arm hits a preceding part", set()
             # the grasped part: the fingers hold it at the grasp width, clear it at release
             exclude = {"finger"} if k == 0 else set()
@@ -262,7 +277,7 @@ class GraspPlanner:
                 first_only=True,
             ):
                 return "arm hits the grasped part", set()
-            soft_hits |= self._soft_hits(robot, q, ap, soft, poses)
+            soft_hits |= self._soft_hits(robot, q, ap, soft, poses, exact)
         return "", soft_hits
 
     def _back_off(
@@ -276,17 +291,20 @@ class GraspPlanner:
         hard: Sequence[str],
         soft: Sequence[str],
         strict: bool,
+        exact: bool = False,
     ) -> IKTask[tuple[NDArray | None, str, set[str]]]:
         """Back ``retract_m`` along the TCP axis from ``q0`` in 5 IK steps with continuity.
 
         Every step is checked against the gripped part (no buffer) and the ``hard`` parts;
-        ``strict`` adds self-collision and the table. Parts of ``soft`` it touches are
-        returned. Returns (final joint vector or None, "ik" / "collision", soft hits).
+        ``strict`` adds self-collision and the table; ``exact``: without the workcell's
+        buffers. Parts of ``soft`` it touches are returned. Returns (final joint vector or
+        None, "ik" / "collision", soft hits).
         """
         c = self.config
         q = q0
         own = self._group([part])
         soft_hits: set[str] = set()
+        checker = self.tight if exact else self.checker
         for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
             T = T_world_tcp @ make_pose(translation=(0.0, 0.0, -d))
             res = yield PoseRequest(robot, T, [q], q, c.max_joint_step_rad)
@@ -298,8 +316,8 @@ class GraspPlanner:
                 (
                     strict
                     and (
-                        self.checker.self_collisions(robot, q, aperture)
-                        or self.checker.robot_vs_bodies(
+                        checker.self_collisions(robot, q, aperture)
+                        or checker.robot_vs_bodies(
                             robot,
                             q,
                             aperture,
@@ -313,11 +331,11 @@ class GraspPlanner:
                 or self.tight.robot_vs_bodies(
                     robot, q, aperture, own, T_world_part[None], robot_poses=poses, first_only=True
                 )
-                or self._arm_vs_parts(robot, q, aperture, hard, poses, first_only=True)
+                or self._arm_vs_parts(robot, q, aperture, hard, poses, exact, first_only=True)
             ):
                 return None, "collision", set()
             unhit = [p for p in soft if p not in soft_hits]
-            soft_hits |= self._soft_hits(robot, q, aperture, unhit, poses)
+            soft_hits |= self._soft_hits(robot, q, aperture, unhit, poses, exact)
         return q, "", soft_hits
 
     def pickup_probes(self) -> tuple[NDArray, NDArray]:
@@ -396,11 +414,14 @@ class GraspPlanner:
         sampled = self.sample_part(part)
         return merge_checked(sampled, [self.check_candidates(part, sampled.candidates)])
 
-    def goal_filter(self, part: str) -> tuple[Callable[[Grasp, float], bool], LineObstacles]:
-        """What a candidate of ``part`` must clear at its assembled pose, for sampling:
-        ``keep(grasp, aperture)`` checks the gripper alone against the table and the parts
-        that must already be assembled; the same bodies in the part's frame for the
-        grasp-line test."""
+    def goal_filter(
+        self, part: str, T_asm_part: Mat4 | None = None
+    ) -> tuple[Callable[[Grasp, float], bool], LineObstacles]:
+        """What a candidate of ``part`` must clear at its assembled pose (or at
+        ``T_asm_part``, where it is let go), for sampling: ``keep(grasp, aperture)`` checks
+        the gripper alone against the table and the parts that must already be assembled;
+        the same bodies in the part's frame for the grasp-line test."""
+        T_asm_part = np.eye(4) if T_asm_part is None else T_asm_part
         arm_a = self.workcell.robot("assemble")
         before = sorted(self.graph.assembled_before(part))
         hard = self._group(before)
@@ -412,16 +433,22 @@ class GraspPlanner:
         )
         poses = np.concatenate([self.T_world_table, self._goal_poses(len(before))])
 
+        T_world_part = self.T_world_asm @ T_asm_part
+
         def keep(g: Grasp, aperture: float) -> bool:
-            T = self.T_world_asm @ g.T_part_tcp
+            T = T_world_part @ g.T_part_tcp
             return not self.checker.gripper_vs_bodies(
                 arm_a, T, aperture, scene, poses, first_only=True
             )
 
-        T_asm_world = np.linalg.inv(self.T_world_asm)
+        T_part_world = np.linalg.inv(T_world_part)
+        T_part_asm = np.linalg.inv(T_asm_part)
+        meshes = [self.assembly.part(p).mesh for p in before]
+        if not np.allclose(T_part_asm, np.eye(4)):
+            meshes = [m.copy().apply_transform(T_part_asm) for m in meshes]
         obstacles = LineObstacles(
-            boxes=((T_asm_world @ self.T_world_table[0], self.workcell.table.size_m),),
-            meshes=tuple(self.assembly.part(p).mesh for p in before),
+            boxes=((T_part_world @ self.T_world_table[0], self.workcell.table.size_m),),
+            meshes=tuple(meshes),
         )
         return keep, obstacles
 
@@ -723,6 +750,220 @@ class GraspPlanner:
             pickups_blocked=self.pickups_blocked(robot, q, ap_grasp),
         )
 
+    # --- pushed home (issue 16) -------------------------------------------------------
+
+    def push_part(self, part: str, first_id: int) -> PartGrasps:
+        """Assembling grasps that let go of ``part`` short of its goal and push it home,
+        for a part none of whose grasps reaches its goal (a headed bolt whose gripper would
+        meet the bracket it sits on): at the release points of its path's straight last
+        stretch (:func:`~assemblyopt.solvers.push.release_points`)
+        where the parts assembled before it keep it on its line and gravity does not pull
+        it back out, candidates are sampled for the part there and checked
+        (:meth:`pushing`), farthest first; the first release point with a feasible one is
+        kept. Candidate ids start at ``first_id``; rejections are counted under
+        ``"push"``."""
+        t0 = time.perf_counter()
+        c = self.config
+        out = PartGrasps(part, [])
+        counts = out.rejected.setdefault("push", {})
+        if self.graph.paths[part].screw is not None:
+            return out
+        arm_a = self.workcell.robot("assemble")
+        T_asm_world = np.linalg.inv(self.T_world_asm)
+        world_path = self.dense_path(part)
+        before = sorted(self.graph.assembled_before(part))
+        others = [p for p in self.assembly.part_ids if p != part and p not in before]
+        P = self.assembly.part(part)
+        around = [(self.parts.geometries[self.parts.index(b)], self.T_world_asm) for b in before]
+        ap_push = float(arm_a.spec.gripper.aperture_range_m[0])
+        points = release_points([T_asm_world @ T for T in world_path], c.push_max_m)
+        if points and (self.T_world_asm[:3, :3] @ points[0].direction)[2] < -1e-6:
+            out.reject("push", "gravity pulls it back out")
+            points = []
+        held = [
+            rp
+            for rp in points
+            if around
+            and laterally_held(
+                P.collision_geometry,
+                world_path[rp.index],
+                self.T_world_asm[:3, :3] @ rp.direction,
+                around,
+                c.push_lateral_m,
+            )
+        ]
+        if points and not held:
+            out.reject("push", "not held on its line where let go")
+        pushes: list[Mat4] | None = None
+        # farthest from the goal first: the gripper has most room there, and one sampling
+        # round usually finds the grasps (nearer release points are tried if it does not)
+        for rp in held[::-1]:
+            if pushes is None:
+                yaws = np.pi * np.arange(c.push_yaws) / c.push_yaws
+                found = (
+                    push_contact(
+                        arm_a,
+                        P.mesh,
+                        P.collision_geometry,
+                        P.mass.com_m,
+                        rp.direction,
+                        float(yaw),
+                        ap_push,
+                    )
+                    for yaw in yaws
+                )
+                pushes = [T for T in found if T is not None]
+                if not pushes:
+                    out.reject("push", "no fingertip contact on its back face")
+                    break
+            keep, line = self.goal_filter(part, T_asm_world @ world_path[rp.index])
+            candidates, sampling = sample_until(self.assembly, part, arm_a, c, keep, None, line)
+            if not candidates:
+                out.reject("push", f"no candidate {rp.distance_m * 1e3:.0f} mm out")
+                continue
+            n0 = first_id + len(out.candidates)
+            candidates = [replace(g, id=n0 + i) for i, g in enumerate(candidates)]
+            own = PartGrasps(part, candidates)
+            tasks = [
+                self.pushing(arm_a, g, rp, pushes, ap_push, before, others, own) for g in candidates
+            ]
+            feasible = [f for f in run_batched(self.ik, tasks) if f is not None]
+            out.candidates += candidates
+            for reason, n in own.rejected.get("assemble", {}).items():
+                key = f"{rp.distance_m * 1e3:.0f} mm out: {reason}"
+                counts[key] = counts.get(key, 0) + n
+            if feasible:
+                out.assembling = feasible
+                out.rejected["push sampling"] = sampling
+                break
+        out.seconds = time.perf_counter() - t0
+        return out
+
+    def pushing(
+        self,
+        robot: Robot,
+        g: Grasp,
+        rp: ReleasePoint,
+        pushes: Sequence[Mat4],
+        ap_push: float,
+        before: list[str],
+        others: list[str],
+        out: PartGrasps,
+    ) -> IKTask[FeasibleGrasp | None]:
+        """Alg. 3 for a grasp let go at release point ``rp`` and pushed home: the grasp
+        along the path from its free end to there, let go and backed off there, then the
+        closed jaw at one of ``pushes`` (TCP in the part frame): come down onto the part's
+        back face, push it along the stretch to its goal (the fingers touch the part, no
+        other contact), back off, all checked without the workcell's buffers (as the
+        motion stage checks insertions: a slow straight motion whose fingers work next to
+        the parts). Every part it meets goes into the conditional set."""
+        openings = self._openings_or_reject(robot, g, "assemble", out)
+        if openings is None:
+            return None
+        ap_grasp, ap_release = openings
+        full = self.dense_path(g.part)
+        path = full[rp.index :]
+        q, why, soft = yield from self.check_pose(
+            robot, g, path[0], before, others, [ap_grasp, ap_release], None
+        )
+        if q is None:
+            out.reject("assemble", f"release: {why}")
+            return None
+        qs = [q]
+        for T in path[1:]:
+            unhit = [p for p in others if p not in soft]
+            q, why, hits = yield from self.check_pose(
+                robot, g, T, before, unhit, [ap_grasp], None, q_prev=qs[-1]
+            )
+            if q is None:
+                out.reject("assemble", f"path: {why}")
+                return None
+            soft |= hits
+            qs.append(q)
+        q_r, why, _ = yield from self._back_off(
+            robot, qs[0], path[0] @ g.T_part_tcp, ap_release, g.part, path[0], before, [], False
+        )
+        if q_r is None:
+            out.reject("assemble", f"retract: {why}")
+            return None
+        stretch = full[: rp.index + 1][::-1]  # where it is let go, then on to the goal
+        failure = "push: no push"
+        for T_push in pushes:
+            tool = Grasp(-1, g.part, T_push, 0.0, np.zeros((0, 3)), np.zeros((0, 3)), 0.0)
+            unhit = [p for p in others if p not in soft]
+            q_p, why, hits = yield from self.check_pose(
+                robot,
+                tool,
+                stretch[0],
+                before,
+                unhit,
+                [ap_push],
+                [q_r, qs[0], robot.rest_q],
+                exact=True,
+            )
+            if q_p is None:
+                failure = f"push: {why}"
+                continue
+            pushed, push_soft = [q_p], set(hits)
+            for T in stretch[1:]:
+                unhit = [p for p in others if p not in soft | push_soft]
+                q_p, why, hits = yield from self.check_pose(
+                    robot, tool, T, before, unhit, [ap_push], None, q_prev=pushed[-1], exact=True
+                )
+                if q_p is None:
+                    break
+                push_soft |= hits
+                pushed.append(q_p)
+            if q_p is None:
+                failure = f"push: {why}"
+                continue
+            ends = []
+            for q_end, T_part in ((pushed[0], stretch[0]), (pushed[-1], stretch[-1])):
+                unhit = [p for p in others if p not in soft | push_soft]
+                q_b, why, hits = yield from self._back_off(
+                    robot,
+                    q_end,
+                    T_part @ T_push,
+                    ap_push,
+                    g.part,
+                    T_part,
+                    before,
+                    unhit,
+                    True,
+                    exact=True,
+                )
+                if q_b is None:
+                    break
+                push_soft |= hits
+                ends.append(q_b)
+            if len(ends) < 2:
+                failure = f"push: back off {why}"
+                continue
+            push = Push(
+                rp.index,
+                rp.distance_m,
+                rp.direction,
+                T_push,
+                ap_push,
+                tuple(pushed[::-1]),
+                ends[0],
+                ends[1],
+            )
+            return FeasibleGrasp(
+                g,
+                "assemble",
+                ap_grasp,
+                qs[0],
+                tuple(qs),
+                q_r,
+                frozenset(soft | push_soft),
+                frozenset(),
+                release_m=ap_release,
+                push=push,
+            )
+        out.reject("assemble", failure)
+        return None
+
     # --- Alg. 5 ----------------------------------------------------------------------
 
     def pairs(self, a: PartGrasps, h: PartGrasps) -> list[tuple[int, int]]:
@@ -762,14 +1003,17 @@ class GraspPlanner:
         def row(i: int, j: int) -> tuple[NDArray, NDArray, NDArray]:
             if i not in P_a:
                 fa = ga_list[i]
-                qs = (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
-                P_a[i] = np.stack([self.checker.robot_poses(arm_a, q, fa.aperture_m) for q in qs])
+                qs = [(q, fa.aperture_m) for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2])]
+                qs.append((fa.q_path[-1], fa.aperture_m))
+                if fa.push is not None:  # and where it pushes the part home
+                    qs.append((fa.push.q_path[0], fa.push.aperture_m))
+                P_a[i] = np.stack([self.checker.robot_poses(arm_a, q, ap) for q, ap in qs])
             width = n if j < n else len(gh_list)
             if (i, width) not in rows:
-                lo_a, hi_a = group_a.world_aabbs(P_a[i])  # (3, bodies, 3)
+                lo_a, hi_a = group_a.world_aabbs(P_a[i])  # (configurations, bodies, 3)
                 near = table.overlapping(
                     lo_a[:, None], hi_a[:, None], lo_h[None, :width], hi_h[None, :width]
-                )  # (3, width, bodies of a, bodies of h)
+                )  # (configurations, width, bodies of a, bodies of h)
                 rows[i, width] = (near, near.any(axis=(2, 3)))
             return (P_a[i], *rows[i, width])
 
@@ -782,7 +1026,8 @@ class GraspPlanner:
         def free(i: int, j: int) -> bool:
             nonlocal last_k
             P, near, any_near = row(i, j)
-            for k in (last_k, *(k for k in range(3) if k != last_k)):
+            first = last_k if last_k < len(P) else 0
+            for k in (first, *(k for k in range(len(P)) if k != first)):
                 if any_near[k, j] and self.checker.narrow_phase(
                     table, P[k], P_h[j], near[k, j], first_only=True, memo=memo
                 ):
@@ -820,6 +1065,11 @@ def _sample_task(part: str) -> PartGrasps:
 def _check_task(args: tuple[str, list[Grasp]]) -> PartGrasps:
     assert _PLANNER is not None
     return _PLANNER.check_candidates(*args)
+
+
+def _push_task(args: tuple[str, int]) -> PartGrasps:
+    assert _PLANNER is not None
+    return _PLANNER.push_part(*args)
 
 
 def merge_checked(sampled: PartGrasps, pieces: Sequence[PartGrasps]) -> PartGrasps:
@@ -915,10 +1165,21 @@ def plan_grasps(
             )
             for p in ids
         }
+        # parts no grasp brings to their goal: let go short of it and push them home
+        short = [p for p in ids if not parts[p].assembling and graph.paths[p].screw is None]
+        for p, pushed in zip(
+            short, mapper(_push_task, [(p, len(parts[p].candidates)) for p in short]), strict=True
+        ):
+            r = parts[p]
+            r.candidates += pushed.candidates
+            r.assembling = pushed.assembling
+            r.rejected.update(pushed.rejected)
+            r.seconds += pushed.seconds
         for p in ids:
             r = parts[p]
+            how = f" ({len(r.assembling)} pushed home)" if any(f.push for f in r.assembling) else ""
             say(
-                f"{p}: {len(r.candidates)} candidates, {len(r.assembling)} assembling, "
+                f"{p}: {len(r.candidates)} candidates, {len(r.assembling)} assembling{how}, "
                 f"{len(r.holding)} holding ({r.seconds:.1f} s)"
             )
         t_pairs = time.perf_counter()

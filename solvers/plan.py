@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
+from assemblyopt.grasp import Push
 from assemblyopt.plan import Trajectory
 from assemblyopt.solvers.arm_motions import (
     ArmMotions,
@@ -61,6 +62,8 @@ class StepInput:
     q_retract: NDArray[np.float64] | None = None
     #: screwing: indices of q_path after which the wrist regrasps (see FeasibleGrasp)
     regrasp_after: tuple[int, ...] = ()
+    #: let go short of the goal (where q_path starts) and pushed home (see FeasibleGrasp)
+    push: Push | None = None
 
     @property
     def assembling_culprit(self) -> tuple[str, str, int]:
@@ -135,6 +138,7 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
                 q_retract=None
                 if feas[ag["id"]].get("q_retract") is None
                 else np.asarray(feas[ag["id"]]["q_retract"], float),
+                push=Push.from_json(feas[ag["id"]]["push"]) if feas[ag["id"]].get("push") else None,
             )
         )
     return out
@@ -326,7 +330,44 @@ class MotionPlanner:
             self._screw_in(state, s)
             return
         self._carry_in(state, s, s.T_part_tcp, s.q_path[::-1], self.config.insert_speed)
+        if s.push is not None:
+            self._push_home(state, s, s.push)
         state.assembled = [*state.assembled, s.part]
+
+    def _push_home(self, state: MotionState, s: StepInput, push: Push) -> None:
+        """The part is where its grasp lets go of it, short of its goal: let go (the
+        parts around it keep it on its line), back off, close the jaw, come down onto its
+        back face and push it along the straight stretch to its goal."""
+        c = self.config
+        p = s.part
+        robot = self.workcell.robot("assemble")
+        state.placed[p] = robot.fk(state.q["assemble"]) @ np.linalg.inv(s.T_part_tcp)
+        self.arms.gripper(state, "assemble", s.release_m, p, s.index)
+        scene = self.arms.scene(state, "assemble", True)
+        up, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
+        if up is None:
+            raise MotionError(f"step {s.index}: cannot back off from {p!r} ({why}).", "")
+        self.arms.emit(
+            state, "assemble", "retract", None, up, c.cartesian_speed, True, s.index, scene
+        )
+        self.arms.gripper(state, "assemble", push.aperture_m, None, s.index)
+        scene = self.arms.scene(state, "assemble", True)
+        start = push.q_path[-1]  # (the push's joint vectors run from the goal)
+        down, why = self.arms.cartesian(
+            scene, start, robot.fk(start) @ make_pose(translation=(0.0, 0.0, -c.retract_m))
+        )
+        if down is None:
+            raise MotionError(f"step {s.index}: cannot come down to push {p!r} ({why}).", "")
+        self.arms.come_down(state, "assemble", "transit", down, s.index, scene)
+        del state.placed[p]
+        touch = frozenset(state.assembled) | {"table"}
+        T_tcp_part = np.linalg.inv(push.T_part_tcp)
+        scene = self.arms.scene(state, "assemble", True, (p, T_tcp_part), touch)
+        path = list(push.q_path[::-1])
+        hits = scene.path_collisions(path)
+        if hits:
+            raise MotionError(f"step {s.index}: pushing {p!r} home collides ({hits[0]}).", "")
+        self.arms.emit(state, "assemble", "push", p, path, c.insert_speed, True, s.index, scene)
 
     def _carry_in(
         self,
@@ -394,7 +435,8 @@ class MotionPlanner:
     def _leave(self, state: MotionState, s: StepInput) -> None:
         """Release the inserted part and retract."""
         c = self.config
-        self.arms.gripper(state, "assemble", s.release_m, s.part, s.index)
+        if s.push is None:  # (a part pushed home is not gripped)
+            self.arms.gripper(state, "assemble", s.release_m, s.part, s.index)
         scene = self.arms.scene(state, "assemble", True)
         back, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
         if back is None:

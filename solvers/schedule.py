@@ -123,7 +123,7 @@ def _classify(trajectories: list[Trajectory], pre_placed: set[str]) -> list[tupl
             )
             picked.add(tr.part)
             event = not pickup
-        exclusive = tr.kind == "insert"
+        exclusive = tr.kind in ("insert", "push")
         out.append((event or exclusive, exclusive))
     return out
 
@@ -284,7 +284,7 @@ def concurrent_schedule(
         rel_t, q, ap = _samples(workcell.robot(tr.arm), tr, cfg)
         carried = None
         if (
-            tr.kind in ("transfer", "insert")
+            tr.kind in ("transfer", "insert", "push")
             and tr.part is not None
             and tr.T_tcp_carried is not None
         ):
@@ -326,7 +326,7 @@ def concurrent_schedule(
     # the assembled parts at each start (a part arrives when its last insertion ends)
     arrival: dict[str, float] = {}
     for x in timed:
-        if x.traj.kind == "insert" and x.traj.part is not None:
+        if x.traj.kind in ("insert", "push") and x.traj.part is not None:
             arrival[x.traj.part] = x.end
     out = []
     for x in sorted(timed, key=lambda y: y.start):  # (stable: ties keep the plan's order)

@@ -34,7 +34,7 @@ from assemblyopt.formulations.stability import (
     DisturbanceMargin,
     StabilityData,
 )
-from assemblyopt.geometry import pose_from_json, pose_to_json
+from assemblyopt.geometry import make_pose, pose_from_json, pose_to_json
 from assemblyopt.io import write_bytes_atomic, write_json_atomic
 from assemblyopt.parallel import fork_map
 from assemblyopt.pipeline.records import (
@@ -382,6 +382,9 @@ def step_arms(steps: Sequence[StepInput], workcell: Workcell) -> list[StepArms]:
         configs = [("assemble", q, s.aperture_m) for q in qs]
         if s.release_m:  # it lets go at the goal with the jaws opened to this
             configs.append(("assemble", path[0], s.release_m))
+        if s.push is not None:  # (short of the goal) and pushes it home, the jaw closed
+            push = s.push
+            configs += [("assemble", q, push.aperture_m) for q in (push.q_path[0], push.q_approach)]
         if s.hold_q is not None and s.hold_aperture_m is not None:
             configs.append(("hold", s.hold_q, s.hold_aperture_m))
         T_tcp_part = np.linalg.inv(s.T_part_tcp)
@@ -594,6 +597,25 @@ def motion_stage(
             }
         }
 
+    pushes = {s.part: s for s in steps if s.push is not None}
+
+    def push_record(part: str) -> dict[str, Any]:
+        """A step pushed home: where it is let go, how far from its goal, along what."""
+        s = pushes.get(part)
+        if s is None or s.push is None:
+            return {}
+        out = s.push.distance_m * s.push.direction  # the stretch: a shift, no turn
+        T_release = T_asm @ make_pose(translation=out)
+        return {
+            "push": {
+                "distance_m": s.push.distance_m,
+                "direction_world": (T_asm[:3, :3] @ -s.push.direction).tolist(),
+                "T_world_release": pose_to_json(T_release @ T_ps),
+                "T_part_tcp": pose_to_json(T_sp @ s.push.T_part_tcp),
+                "aperture_m": s.push.aperture_m,
+            }
+        }
+
     data = {
         "format": PLAN_FORMAT,
         "seed": config.seed,
@@ -626,6 +648,7 @@ def motion_stage(
                     "assembling_grasp": in_part(s["assembling_grasp"]),
                     "holding_grasp": in_part(s["holding_grasp"]),
                     **screw_record(k, s["part"]),
+                    **push_record(s["part"]),
                 }
                 for k, s in enumerate(seq["steps"])
             ],

@@ -98,6 +98,7 @@ KIND_COLOURS = {
     "transit": "#4C72B0",
     "transfer": "#DD8452",
     "insert": "#C44E52",
+    "push": "#DA8BC3",
     "retract": "#8172B2",
     "regrasp": "#55A868",
     "gripper": "#937860",

@@ -242,10 +242,11 @@ class StepDrawing:
     ) -> None:
         folder = PlanFolder.of(plan)
         self.folder, self.size_px = folder, size_px
-        # the end of each step's insertion (a screwed part's comes in several segments)
+        # the end of each step's insertion (a screwed part's comes in several segments, a
+        # part pushed home ends with its push)
         last: dict[int, dict] = {}
         for t in folder.plan["trajectories"]:
-            if t["kind"] == "insert":
+            if t["kind"] in ("insert", "push"):
                 last[int(t["step"])] = t
         self.inserts = [last[k] for k in sorted(last)]
         self.frames: list[Frame] = []
