@@ -107,8 +107,8 @@ def main() -> None:
         "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) "
         "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair, of those the "
         "precedence allows (of all ordered pairs) "
-        "| smallest stability margin | built | pre-placed |",
-        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 9,
+        "| smallest stability margin | built | pre-placed | screwed / pushed home |",
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 10,
     ]
     for r in rows:
         cells = []
@@ -133,7 +133,7 @@ def main() -> None:
             + " | ".join(_fmt(v) for v in r.get("objective") or ["–"] * 4)
             + f" | {r.get('steps_held', '–')} | {r.get('pair_coverage', '–')} | "
             f"{_fmt(r.get('smallest_margin', '–'))} | {r['orientation']} | "
-            f"{', '.join(r.get('pre_placed') or []) or '–'} |"
+            f"{', '.join(r.get('pre_placed') or []) or '–'} | {r.get('how') or '–'} |"
         )
     failures = [r for r in rows if not r["success"]]
     if failures:
@@ -265,6 +265,19 @@ def _sequence_figures(out: Path) -> dict:
             busy[tr["arm"]] = busy.get(tr["arm"], 0.0) + tr["t"][-1] - tr["t"][0]
         # (rounded as the durations it is set against: it then never reads below them)
         figures["busiest_arm_s"] = round(max(busy.values()), 2) if busy else None
+        steps = plan["sequence"]["steps"]
+        figures["how"] = ", ".join(
+            [
+                f"{s['part']} screwed ({s['screw']['turns']:.1f} turns)"
+                for s in steps
+                if s.get("screw")
+            ]
+            + [
+                f"{s['part']} pushed {s['push']['distance_m'] * 1e3:.0f} mm"
+                for s in steps
+                if s.get("push")
+            ]
+        )
     prec_path = out / "precedence.json"
     if grasps_path.is_file() and prec_path.is_file():
         from assemblyopt.precedence import PrecedenceGraph

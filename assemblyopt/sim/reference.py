@@ -5,7 +5,7 @@ feed-forward and a smoothed acceleration; between an arm's motions it stands at 
 row. The gripper follows the planned aperture, except while it grips a part: from the
 end of a closing action on a part (the fingers at the part's width) until the start of
 the next opening, the fingers squeeze with the rated force (a servo to the planned
-aperture would hold nothing).
+aperture would hold nothing); and while it pushes a part home with the closed jaw.
 """
 
 from __future__ import annotations
@@ -147,6 +147,9 @@ def plan_reference(
                 squeeze[span] = True
                 if role == "assemble" and g.part in carried:
                     payload[span], com_tcp[span] = carried[g.part]
+        for tr in mine:  # pushing a part home: the closed jaw is held shut (a part's edge
+            if tr["kind"] == "push":  # between the fingertips would pry them open)
+                squeeze[(times >= tr["t"][0]) & (times <= tr["t"][-1])] = True
         arms[role] = ArmReference(q, qd, qdd, ap, squeeze, payload, com_tcp)
 
     steps: dict[int, StepWindow] = {}
