@@ -438,6 +438,8 @@ class DisassemblyPlanner:
         blocks is recorded as a blocker (``<ground>``), not taken. No screw is searched
         about an axis the part slides out along straight (either way), clear of the other
         parts: engaged threads stop a straight push both ways (that one met the table).
+        Nor about any axis of a part threaded on two (a turn about one would carry the
+        other's thread across its mate).
         """
         c = self.config
         parts_only = [o for o in obs if o != GROUND]
@@ -460,6 +462,10 @@ class DisassemblyPlanner:
         S = self._samples[part]
         lo, hi = c.pitch_range_m
         grid = lo * c.pitch_ratio ** np.arange(int(np.log(hi / lo) / np.log(c.pitch_ratio)) + 1)
+        if sum(guess is not None and abs(guess) >= lo for _, _, guess, _ in lines) > 1:
+            # threaded onto two screws on different axes (a table top on its legs): a turn
+            # about one would carry the other's thread across its mate, so neither frees it
+            return None
         for u, p, guess, mate in lines:
             if guess is None or abs(guess) < lo:  # no thread: a plain pin, bore or cone
                 continue
@@ -524,6 +530,14 @@ class DisassemblyPlanner:
         found = next((i for i in order if frees(float(grid[i]))), None)
         if found is None:
             return None
+        if GROUND in obstacles:
+            # the table in the way within a quarter turn (a part standing on it, screwed
+            # down into it), where the thread still holds it: the window is not refined
+            pitch = hand * float(grid[found])
+            first = screw_poses(point, d, pitch, fine * np.arange(1, int(np.pi / 2 / fine) + 2))
+            v = self.first_violation(part, first, [GROUND])
+            if v is not None:
+                return pitch, float(v.index * fine), True
         low, high = found, found  # the run of freeing grid pitches
         while low > 0 and frees(float(grid[low - 1])):
             low -= 1

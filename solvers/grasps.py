@@ -497,16 +497,48 @@ class GraspPlanner:
     ) -> IKTask[FeasibleGrasp | None]:
         if self.graph.paths[g.part].screw is not None:
             return (yield from self.screwing(robot, g, before, others, out))
+        carried = yield from self._carried_to(
+            robot, g, self.dense_path(g.part), before, others, out, "goal"
+        )
+        if carried is None:
+            return None
+        ap_grasp, ap_release, qs, q_r, soft = carried
+        return FeasibleGrasp(
+            g,
+            "assemble",
+            ap_grasp,
+            qs[0],
+            tuple(qs),
+            q_r,
+            frozenset(soft),
+            frozenset(),
+            release_m=ap_release,
+        )
+
+    def _carried_to(
+        self,
+        robot: Robot,
+        g: Grasp,
+        path: Sequence[Mat4],
+        before: list[str],
+        others: list[str],
+        out: PartGrasps,
+        end: str,
+    ) -> IKTask[tuple[float, float, list[NDArray], NDArray, set[str]] | None]:
+        """Alg. 3's carrying part: the grasp at every pose of ``path`` (where it is let
+        go first, then out to the free end; IK continuous along it), let go at
+        ``path[0]`` (the jaw opening checked), then retracted along the approach. Returns
+        (holding and release openings, joint vectors along the path, at retract, the
+        parts met) or None (the rejection counted, the first pose named ``end``)."""
         openings = self._openings_or_reject(robot, g, "assemble", out)
         if openings is None:
             return None
         ap_grasp, ap_release = openings
-        path = self.dense_path(g.part)
         q, why, soft = yield from self.check_pose(
             robot, g, path[0], before, others, [ap_grasp, ap_release], None
         )
         if q is None:
-            out.reject("assemble", f"goal: {why}")
+            out.reject("assemble", f"{end}: {why}")
             return None
         qs = [q]
         for T in path[1:]:
@@ -520,24 +552,14 @@ class GraspPlanner:
                 return None
             soft |= hits
             qs.append(q)
-        # release at the goal, then retract along the approach
+        # let go there, then retract along the approach
         q_r, why, _ = yield from self._back_off(
             robot, qs[0], path[0] @ g.T_part_tcp, ap_release, g.part, path[0], before, [], False
         )
         if q_r is None:
             out.reject("assemble", f"retract: {why}")
             return None
-        return FeasibleGrasp(
-            g,
-            "assemble",
-            ap_grasp,
-            qs[0],
-            tuple(qs),
-            q_r,
-            frozenset(soft),
-            frozenset(),
-            release_m=ap_release,
-        )
+        return ap_grasp, ap_release, qs, q_r, soft
 
     def screwing(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
@@ -857,35 +879,13 @@ class GraspPlanner:
         other contact), back off, all checked without the workcell's buffers (as the
         motion stage checks insertions: a slow straight motion whose fingers work next to
         the parts). Every part it meets goes into the conditional set."""
-        openings = self._openings_or_reject(robot, g, "assemble", out)
-        if openings is None:
-            return None
-        ap_grasp, ap_release = openings
         full = self.dense_path(g.part)
-        path = full[rp.index :]
-        q, why, soft = yield from self.check_pose(
-            robot, g, path[0], before, others, [ap_grasp, ap_release], None
+        carried = yield from self._carried_to(
+            robot, g, full[rp.index :], before, others, out, "release"
         )
-        if q is None:
-            out.reject("assemble", f"release: {why}")
+        if carried is None:
             return None
-        qs = [q]
-        for T in path[1:]:
-            unhit = [p for p in others if p not in soft]
-            q, why, hits = yield from self.check_pose(
-                robot, g, T, before, unhit, [ap_grasp], None, q_prev=qs[-1]
-            )
-            if q is None:
-                out.reject("assemble", f"path: {why}")
-                return None
-            soft |= hits
-            qs.append(q)
-        q_r, why, _ = yield from self._back_off(
-            robot, qs[0], path[0] @ g.T_part_tcp, ap_release, g.part, path[0], before, [], False
-        )
-        if q_r is None:
-            out.reject("assemble", f"retract: {why}")
-            return None
+        ap_grasp, ap_release, qs, q_r, soft = carried
         stretch = full[: rp.index + 1][::-1]  # where it is let go, then on to the goal
         failure = "push: no push"
         for T_push in pushes:

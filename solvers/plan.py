@@ -342,14 +342,7 @@ class MotionPlanner:
         p = s.part
         robot = self.workcell.robot("assemble")
         state.placed[p] = robot.fk(state.q["assemble"]) @ np.linalg.inv(s.T_part_tcp)
-        self.arms.gripper(state, "assemble", s.release_m, p, s.index)
-        scene = self.arms.scene(state, "assemble", True)
-        up, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
-        if up is None:
-            raise MotionError(f"step {s.index}: cannot back off from {p!r} ({why}).", "")
-        self.arms.emit(
-            state, "assemble", "retract", None, up, c.cartesian_speed, True, s.index, scene
-        )
+        self._let_go(state, s, True)
         self.arms.gripper(state, "assemble", push.aperture_m, None, s.index)
         scene = self.arms.scene(state, "assemble", True)
         start = push.q_path[-1]  # (the push's joint vectors run from the goal)
@@ -434,8 +427,12 @@ class MotionPlanner:
     @_blames("assemble")
     def _leave(self, state: MotionState, s: StepInput) -> None:
         """Release the inserted part and retract."""
+        self._let_go(state, s, s.push is None)  # (a part pushed home is not gripped)
+
+    def _let_go(self, state: MotionState, s: StepInput, release: bool) -> None:
+        """Open the jaw on the step's part (if ``release``) and retract."""
         c = self.config
-        if s.push is None:  # (a part pushed home is not gripped)
+        if release:
             self.arms.gripper(state, "assemble", s.release_m, s.part, s.index)
         scene = self.arms.scene(state, "assemble", True)
         back, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
