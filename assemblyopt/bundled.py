@@ -22,6 +22,9 @@ They are the demo and the fast test fixtures. Load one with
 - ``dovetail_slide`` (2 parts): a dovetail slider flush with the top of its rail, slid in
   along x, 12 mm out at one end: no grasp places it with the rail lying as given; the
   planner builds it with the rail on its side.
+- ``close_pins`` (3 parts): a plate and two pins 10 mm apart standing 10 mm out of it:
+  the fingers cannot bring the second pin to its goal beside the first (the sequence is
+  stuck there), so the second is let go where its tip is in its hole and pushed home.
 - ``bracket_bolts`` (4 parts): a plate, an L-bracket on it and two headed bolts down
   through the bracket's foot into the plate: no grasp can bring a bolt to its goal (the
   fingers would meet the foot or the upright); each is let go short of it and pushed home.
@@ -300,6 +303,20 @@ def bracket_bolts(clearance_mm: float = 0.05) -> dict[str, trimesh.Trimesh]:
     return {k: mm_to_trimesh(v) for k, v in parts.items()}
 
 
+def close_pins(clearance_mm: float = 0.05, spacing_mm: float = 10.0) -> dict[str, trimesh.Trimesh]:
+    """An 80 × 40 × 15 mm plate with two blind holes 12 mm deep, ``spacing_mm`` apart, and
+    two 6 mm pins standing 10 mm out of them. Either pin goes in first; the second cannot
+    be brought to its goal (the fingers would meet the first, which stands as high), so it
+    is let go where its tip is in its hole and pushed home."""
+    c = clearance_mm
+    plate = box_mm((-40, -20, 0), (40, 20, 15))
+    pins = {}
+    for name, x in (("pin_left", -spacing_mm / 2), ("pin_right", spacing_mm / 2)):
+        plate -= cyl_z_mm(x, 0.0, 3.0, 16.0, 3.0 + c)
+        pins[name] = cyl_z_mm(x, 0.0, 3.0, 25.0, 3.0)
+    return {k: mm_to_trimesh(v) for k, v in {"plate": plate, **pins}.items()}
+
+
 BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "peg_beam": ("5 parts: posts, beam, two pegs; vertical insertions", peg_beam),
     "shelf_frame": (
@@ -329,6 +346,10 @@ BUNDLED: dict[str, tuple[str, Callable[[], dict[str, trimesh.Trimesh]]]] = {
     "dovetail_slide": (
         "2 parts: a rail, a dovetail slider flush with its top; plans with the rail on its side",
         dovetail_slide,
+    ),
+    "close_pins": (
+        "3 parts: a plate, two pins 10 mm apart; the second pushed home",
+        close_pins,
     ),
     "bracket_bolts": (
         "4 parts: a plate, an L-bracket, two headed bolts pushed home (no grasp reaches)",

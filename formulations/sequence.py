@@ -39,6 +39,9 @@ PRE_PLACED = -1
 class InfeasibleSequence(AssemblyOptError):
     """No sequence satisfies the constraints; names the step and part that fails."""
 
+    #: the parts ready at the deepest state the search reached, none with a valid step
+    stuck: tuple[str, ...] = ()
+
 
 @dataclass(frozen=True)
 class GraspOption:
@@ -107,7 +110,9 @@ class SequenceData:
     ) -> SequenceData:
         """From an Assembly, its PrecedenceGraph and the grasp stage's ``grasps.json`` data.
 
-        Keeps the ``max_assembling`` assembling grasps of lowest torque score and the
+        Keeps the ``max_assembling`` assembling grasps of lowest torque score (and the
+        lowest of each conditional set that is not a superset of a kept one's: a grasp
+        that meets fewer parts stays possible) and the
         ``max_holding`` holding grasps that do not reach across the fixture region (where
         the assembling arm picks the parts), then obstruct fewest insertions (one hold can
         then serve many steps: f2), then with the most pad contacts, per part, and for every
@@ -154,6 +159,14 @@ class SequenceData:
                 sorted(hopts, key=lambda g: (g.across_fixture, len(g.blocks), -g.contacts, g.id))
             )
         kept_a = {p: {g.id for g in v[:max_assembling]} for p, v in assembling.items()}
+        for p, v in assembling.items():
+            # and the best grasp of each conditional set not covered by one kept (not a
+            # superset of a kept grasp's): the parts it must go in before stay possible
+            sets = [g.collides_with for g in v if g.id in kept_a[p]]
+            for g in v:
+                if not any(g.collides_with >= c for c in sets):
+                    kept_a[p].add(g.id)
+                    sets.append(g.collides_with)
         kept_h = {p: {g.id for g in v[:max_holding]} for p, v in holding.items()}
         rank_a = {p: {g.id: i for i, g in enumerate(v)} for p, v in assembling.items()}
         rank_h = {p: {g.id: i for i, g in enumerate(v)} for p, v in holding.items()}

@@ -78,6 +78,10 @@ class GraspConfig:
     push_max_m: float = 0.025
     push_lateral_m: float = 1e-3
     push_yaws: int = 4
+    #: parts given grasps that push them home besides those that reach their goal (the
+    #: pipeline names the parts a sequence was stuck on: every grasp of theirs meets a
+    #: part already there)
+    push_parts: tuple[str, ...] = ()
     seed: int = 0
 
     def openings(self, width_m: float, max_aperture_m: float) -> tuple[float, float] | None:

@@ -1165,19 +1165,25 @@ def plan_grasps(
             )
             for p in ids
         }
-        # parts no grasp brings to their goal: let go short of it and push them home
-        short = [p for p in ids if not parts[p].assembling and graph.paths[p].screw is None]
+        # parts no grasp brings to their goal (or named): let go short of it, push them home
+        short = [
+            p
+            for p in ids
+            if graph.paths[p].screw is None
+            and (not parts[p].assembling or p in planner.config.push_parts)
+        ]
         for p, pushed in zip(
             short, mapper(_push_task, [(p, len(parts[p].candidates)) for p in short]), strict=True
         ):
             r = parts[p]
             r.candidates += pushed.candidates
-            r.assembling = pushed.assembling
+            r.assembling += pushed.assembling
             r.rejected.update(pushed.rejected)
             r.seconds += pushed.seconds
         for p in ids:
             r = parts[p]
-            how = f" ({len(r.assembling)} pushed home)" if any(f.push for f in r.assembling) else ""
+            pushed_home = sum(f.push is not None for f in r.assembling)
+            how = f" ({pushed_home} pushed home)" if pushed_home else ""
             say(
                 f"{p}: {len(r.candidates)} candidates, {len(r.assembling)} assembling{how}, "
                 f"{len(r.holding)} holding ({r.seconds:.1f} s)"

@@ -180,6 +180,7 @@ class SequenceDP(_StepwiseSolver):
         if root is None:
             depth = max(dead)
             assembled, ready = dead[depth]
+            stats["stuck"] = list(ready)  # (the parts ready there, none with a valid step)
             return _result(
                 self,
                 problem,
@@ -416,12 +417,15 @@ SOLVERS: dict[str, type[Solver]] = {"dp": SequenceDP, "cpsat": CpSatSequencer}
 
 
 def infeasible_error(result: Result) -> InfeasibleSequence:
-    """The typed error for an infeasible sequence result."""
-    return InfeasibleSequence(
+    """The typed error for an infeasible sequence result (``stuck``: the parts ready where
+    the search got deepest, none with a valid step, if the solver says)."""
+    exc = InfeasibleSequence(
         f"no feasible assembly sequence: {result.message}.",
         "Allow more grasps per part (--grasps), check the workcell's reach, or relax "
         "the constraints.",
     )
+    exc.stuck = tuple(result.stats.get("stuck", ()))
+    return exc
 
 
 __all__ = [

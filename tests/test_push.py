@@ -1,5 +1,6 @@
-"""Parts pushed home (issue 16): the release points, the lateral hold, the push pose, and a
-whole plan of bundled:bracket_bolts through the validator, with plans it must reject."""
+"""Parts pushed home (issue 16): the release points, the lateral hold, the push pose, the
+grasp stage on bundled:bracket_bolts, and a whole plan of bundled:close_pins through the
+validator, with plans it must reject."""
 
 from __future__ import annotations
 
@@ -81,31 +82,45 @@ def test_the_push_pose_puts_the_closed_fingertips_on_the_back_face(bracket, yaw)
     assert nearest(lower)[0] <= 0.0
 
 
-def test_bracket_bolts_plan_with_pushes_and_the_validator_rejects_bad_ones(
-    bracket, tmp_path: Path
+def test_bolts_no_grasp_reaches_are_given_grasps_that_push_them_home(bracket) -> None:
+    """bundled:bracket_bolts: every grasp of a bolt at its goal meets the bracket, so each
+    bolt's assembling grasps let it go short and push it home; the plate's do not."""
+    from assemblyopt.solvers.grasps import plan_grasps
+    from assemblyopt.solvers.precedence import plan_precedence
+
+    wc = load_workcell("dual_panda")
+    result = plan_grasps(bracket, wc, plan_precedence(bracket), jobs=2)
+    for bolt in ("bolt0", "bolt1"):
+        pushed = result.parts[bolt].assembling
+        assert pushed and all(f.push is not None and f.push.distance_m > 0 for f in pushed)
+        f = pushed[0]
+        assert len(f.push.q_path) == f.push.release_index + 1  # goal … release point
+    assert all(f.push is None for f in result.parts["plate"].assembling)
+
+
+def test_a_stuck_sequence_pushes_a_pin_home_and_the_validator_rejects_bad_pushes(
+    tmp_path: Path,
 ) -> None:
-    """The bolts have no grasp to their goals: each is let go short of it and pushed home;
-    the plan validates, and the validator rejects a push that starts off its stated pose,
-    one that pulls the part back out, and a part let go short with no push stated."""
+    """bundled:close_pins: every grasp of the second pin meets the first, so the sequence
+    is stuck; the pipeline adds grasps that push it home and plans. The plan validates;
+    the validator rejects a push pose off where the TCP comes down, a push whose rows run
+    back out, and a pin let go short with no push stated."""
     from assemblyopt.pipeline.run import run_plan
     from assemblyopt.validate import validate_plan
 
-    stats = run_plan("bundled:bracket_bolts", tmp_path, jobs=2)
+    stats = run_plan("bundled:close_pins", tmp_path, jobs=2)
     assert stats["success"], stats.get("failure")
-    grasps = json.loads((tmp_path / "grasps.json").read_text())
-    for bolt in ("bolt0", "bolt1"):
-        pushed = grasps["parts"][bolt]["assembling"]
-        assert pushed and all(f["push"]["distance_m"] > 0 for f in pushed)
-    assert not any("push" in f for f in grasps["parts"]["plate"]["assembling"])
+    assert len(stats["push_parts"]) == 1
+    pin = stats["push_parts"][0]
     assert validate_plan(tmp_path, jobs=2).ok
     plan = json.loads((tmp_path / "plan.json").read_text())
     steps = {s["part"]: s for s in plan["sequence"]["steps"]}
-    assert {p for p, s in steps.items() if s.get("push")} == {"bolt0", "bolt1"}
+    assert [p for p, s in steps.items() if s.get("push")] == [pin]
+    assert list(steps)[-1] == pin  # (the first pin has grasps that reach its goal)
     kinds = [(t["kind"], t["part"]) for t in plan["trajectories"] if t["arm"] == "assemble"]
-    for bolt in ("bolt0", "bolt1"):
-        i = kinds.index(("insert", bolt))
-        # insert to the release point, let go, back off, close, come down, push
-        assert kinds[i + 1] == ("gripper", bolt) and ("push", bolt) in kinds[i + 2 : i + 8]
+    i = kinds.index(("insert", pin))
+    # insert to the release point, let go, back off, close, come down, push
+    assert kinds[i + 1] == ("gripper", pin) and ("push", pin) in kinds[i + 2 : i + 8]
 
     def rejects(edit, check: str) -> None:
         bad = tmp_path.parent / f"bad_{check}"
@@ -123,8 +138,8 @@ def test_bracket_bolts_plan_with_pushes_and_the_validator_rejects_bad_ones(
         return [t for t in p["trajectories"] if t["kind"] == "push"]
 
     def stated_pose_off(p):  # the stated push pose 3 mm off where the TCP comes down
-        T = p["sequence"]["steps"][[s["part"] for s in p["sequence"]["steps"]].index("bolt0")]
-        T["push"]["T_part_tcp"]["xyz"][0] += 0.003
+        step = next(s for s in p["sequence"]["steps"] if s["part"] == pin)
+        step["push"]["T_part_tcp"]["xyz"][0] += 0.003
 
     def pulls_back(p):  # halfway, the push's rows run back: the bolt comes out again
         tr = pushes(p)[0]

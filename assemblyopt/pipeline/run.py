@@ -403,6 +403,8 @@ def run_plan(
             "orientation": orientation.to_json(),
             "orientations_tried": tried,
             "orientations_ranked": ranking,
+            # parts given grasps that push them home because a sequence was stuck on them
+            "push_parts": list(config.grasps.push_parts),
             "stages": {},
             "success": False,
         }
@@ -420,6 +422,15 @@ def run_plan(
                 if run.stability is not None:
                     run.stability[1].cancel()
         except ORIENTATION_DEPENDENT as exc:
+            more = _to_push(run, exc) if isinstance(exc, InfeasibleSequence) else []
+            if more:  # first, the stuck parts let go short of their goals, pushed home
+                pushes = tuple(sorted({*config.grasps.push_parts, *more}))
+                config = dataclasses.replace(
+                    config, grasps=dataclasses.replace(config.grasps, push_parts=pushes)
+                )
+                say(f"sequence: {exc.problem} Adding grasps that push {', '.join(more)} home.")
+                pending.insert(0, orientation)
+                continue
             first_error = first_error or exc
             stage = next(n for n, e in stats["stages"].items() if not e.get("success", True))
             tried.append(
@@ -463,6 +474,23 @@ def run_plan(
             save()
         return stats
     raise AssertionError("unreachable: the orientations list is never empty")
+
+
+def _to_push(run: PlanRun, exc: InfeasibleSequence) -> list[str]:
+    """The parts a failed sequence was stuck on that may still be pushed home: straight
+    (not screwed), with assembling grasps (each meets a part already there; a part with
+    none was tried for pushes already) and not tried for pushes yet."""
+    grasps = run._json("grasps.json")["parts"]
+    paths = run._json("precedence.json")["paths"]
+    return [
+        p
+        for p in exc.stuck
+        if p in grasps
+        and p not in run.config.grasps.push_parts
+        and paths[p].get("screw") is None
+        and grasps[p]["assembling"]
+        and "push" not in grasps[p]["rejected"]
+    ]
 
 
 #: failures another resting orientation of the assembly can remove (on the table, other
