@@ -497,22 +497,10 @@ class GraspPlanner:
     ) -> IKTask[FeasibleGrasp | None]:
         if self.graph.paths[g.part].screw is not None:
             return (yield from self.screwing(robot, g, before, others, out))
-        carried = yield from self._carried_to(
-            robot, g, self.dense_path(g.part), before, others, out, "goal"
-        )
-        if carried is None:
-            return None
-        ap_grasp, ap_release, qs, q_r, soft = carried
-        return FeasibleGrasp(
-            g,
-            "assemble",
-            ap_grasp,
-            qs[0],
-            tuple(qs),
-            q_r,
-            frozenset(soft),
-            frozenset(),
-            release_m=ap_release,
+        return (
+            yield from self._carried_to(
+                robot, g, self.dense_path(g.part), before, others, out, "goal"
+            )
         )
 
     def _carried_to(
@@ -524,12 +512,12 @@ class GraspPlanner:
         others: list[str],
         out: PartGrasps,
         end: str,
-    ) -> IKTask[tuple[float, float, list[NDArray], NDArray, set[str]] | None]:
+    ) -> IKTask[FeasibleGrasp | None]:
         """Alg. 3's carrying part: the grasp at every pose of ``path`` (where it is let
         go first, then out to the free end; IK continuous along it), let go at
         ``path[0]`` (the jaw opening checked), then retracted along the approach. Returns
-        (holding and release openings, joint vectors along the path, at retract, the
-        parts met) or None (the rejection counted, the first pose named ``end``)."""
+        the feasible grasp (the parts it meets its conditional set) or None (the
+        rejection counted, the first pose named ``end``)."""
         openings = self._openings_or_reject(robot, g, "assemble", out)
         if openings is None:
             return None
@@ -559,7 +547,17 @@ class GraspPlanner:
         if q_r is None:
             out.reject("assemble", f"retract: {why}")
             return None
-        return ap_grasp, ap_release, qs, q_r, soft
+        return FeasibleGrasp(
+            g,
+            "assemble",
+            ap_grasp,
+            qs[0],
+            tuple(qs),
+            q_r,
+            frozenset(soft),
+            frozenset(),
+            release_m=ap_release,
+        )
 
     def screwing(
         self, robot: Robot, g: Grasp, before: list[str], others: list[str], out: PartGrasps
@@ -885,7 +883,7 @@ class GraspPlanner:
         )
         if carried is None:
             return None
-        ap_grasp, ap_release, qs, q_r, soft = carried
+        soft, q_r, q_let_go = set(carried.collides_with), carried.q_retract, carried.q_goal
         stretch = full[: rp.index + 1][::-1]  # where it is let go, then on to the goal
         failure = "push: no push"
         for T_push in pushes:
@@ -898,7 +896,7 @@ class GraspPlanner:
                 before,
                 unhit,
                 [ap_push],
-                [q_r, qs[0], robot.rest_q],
+                [q_r, q_let_go, robot.rest_q],
                 exact=True,
             )
             if q_p is None:
@@ -949,18 +947,7 @@ class GraspPlanner:
                 ends[0],
                 ends[1],
             )
-            return FeasibleGrasp(
-                g,
-                "assemble",
-                ap_grasp,
-                qs[0],
-                tuple(qs),
-                q_r,
-                frozenset(soft | push_soft),
-                frozenset(),
-                release_m=ap_release,
-                push=push,
-            )
+            return replace(carried, collides_with=frozenset(soft | push_soft), push=push)
         out.reject("assemble", failure)
         return None
 
