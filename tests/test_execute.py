@@ -393,3 +393,33 @@ def test_kept_runs_are_taken_again_and_only_the_missing_runs_are_run(tmp_path, m
     assert ran[-1:] == [0] and len(ran) == 6  # another plan: run again
     ex.execute_plan(tmp_path, ex.ExecuteConfig(runs=1), keep_runs=kept, record_path="x")
     assert len(ran) == 7  # a recorded run 0 is always run
+
+
+def test_steps_without_a_robot_test_count_by_whether_a_person_helped() -> None:
+    """Screwed and pushed steps go in open loop with no try (the robot has no test of
+    them): within any number of tries they count as done if no person was needed; a
+    placement (nothing to insert into) is left out of the insertion figures."""
+    from assemblyopt.execute.run import summarise_runs
+
+    def step(k: int, mode: str, free: bool, tries: list[str]) -> dict:
+        return {
+            "step": k,
+            "part": f"p{k}",
+            "mode": mode,
+            "without_intervention": free,
+            "placed": free,
+            "unnoticed_failure": False,
+            "tries": [{"outcome": o} for o in tries],
+        }
+
+    steps = [
+        step(0, "placement", False, []),
+        step(1, "open-loop", True, []),
+        step(2, "open-loop", False, []),
+        step(3, "open-loop", True, ["failure", "success"]),
+    ]
+    s = summarise_runs([{"steps": steps}], max_tries=3)
+    assert s["insertion_steps"] == 3
+    assert s["steps_without_intervention"] == pytest.approx(2 / 3, abs=1e-4)
+    by_tries = s["steps_without_intervention_by_tries"]
+    assert by_tries == pytest.approx([1 / 3, 2 / 3, 2 / 3], abs=1e-4)

@@ -396,8 +396,9 @@ class Executor:
             step = int(tr["step"])
             if 0 <= step < len(seq) and step not in records and not seq[step].get("pre_placed"):
                 mode = "policy" if step in self.tasks and self.policy is not None else "open-loop"
-                if step not in self.tasks:
-                    mode = "placement"
+                if step not in self.tasks and not (seq[step].get("screw") or seq[step].get("push")):
+                    mode = "placement"  # (nothing to insert into; screwed and pushed steps are
+                    # insertions the robot makes open loop, judged by the simulation's test)
                 records[step] = StepRecord(step, seq[step]["part"], mode)
             rec = records.get(step)
             task = self.tasks.get(step)
@@ -423,7 +424,11 @@ class Executor:
 
     def _inspect(self, rec: StepRecord) -> None:
         why = None if self.inspect is None else self.inspect(rec)
-        if why is None or rec.mode == "placement":
+        if why is None:
+            return
+        if rec.mode == "placement":  # (not an insertion step: no try, but a person's help)
+            rec.intervention = True
+            rec.intervention_reason = why
             return
         if not rec.intervention:
             rec.unnoticed_failure = True
@@ -699,7 +704,10 @@ def _run_args(args: tuple[str, ExecuteConfig, int]) -> dict[str, Any]:
 
 def _done_within(s: dict[str, Any], k: int) -> bool:
     """A step done without a person within its first ``k`` tries: a try among them
-    succeeded, and the step was right (no failure the robot missed)."""
+    succeeded, and the step was right (no failure the robot missed); a step the robot
+    has no test for (screwed or pushed in open loop: no tries), if it needed no person."""
+    if not s["tries"]:
+        return bool(s["without_intervention"])
     first = next((i for i, t in enumerate(s["tries"]) if t["outcome"] == "success"), None)
     return first is not None and first < k and not s["unnoticed_failure"]
 
