@@ -36,6 +36,10 @@ KINDS: tuple[str, ...] = (
     "regrasp",
     "gripper",
 )
+#: kinds that move a part into its assembled pose (the last of a step's ends there)
+INSERTING: tuple[str, ...] = ("insert", "push")
+#: kinds during which the arm moves a part with it (gripped, or pushed by the closed jaw)
+MOVING_A_PART: tuple[str, ...] = ("transfer", *INSERTING)
 
 
 @dataclass
@@ -232,7 +236,7 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
     active: dict[str, int] = {}  # per arm, its trajectory last started
 
     def carried_of(tr: dict[str, Any]) -> str | None:
-        return tr["part"] if tr["kind"] in ("transfer", "insert", "push") else None
+        return tr["part"] if tr["kind"] in MOVING_A_PART else None
 
     def T_tcp_part(tr: dict[str, Any], part: str) -> Mat4:
         return pushed[part] if tr["kind"] == "push" else grasp[part]
@@ -260,7 +264,7 @@ def timeline(plan: dict[str, Any], robots: dict[str, Any], times: Any) -> list[F
         if carried is not None:
             pose[carried] = robots[role].fk(q[role]) @ T_tcp_part(tr, carried)
             state[carried] = "carried"
-        if tr["kind"] in ("insert", "push") and tr["part"] is not None:
+        if tr["kind"] in INSERTING and tr["part"] is not None:
             at = pose[tr["part"]]
             if tr["part"] in let_go and np.linalg.norm(at[:3, 3] - goal[tr["part"]][:3, 3]) > 1e-3:
                 return  # partway in: it stays where the wrist turned it to or was let go

@@ -66,6 +66,7 @@ from assemblyopt.geometry import (
     transform_points,
 )
 from assemblyopt.parallel import fork_map
+from assemblyopt.plan import INSERTING
 
 __all__ = ["ValidationReport", "Violation", "validate_plan"]
 
@@ -751,12 +752,12 @@ class _Replay:
                 self.fail(
                     "state", f"{kind} of {part!r} but the {role} arm grips {st.grips[role]!r}", k
                 )
-            if kind in ("insert", "push") and part in step_of:
+            if kind in INSERTING and part in step_of:
                 s = self.steps[step_of[part]]
                 if s["held"] is not None and st.grips["hold"] != s["held"]:
                     self.fail("sequence", f"{part} inserted while {s['held']} is not held", k)
             if kind == "push":
-                self.start_push(k, role, part, q, st)
+                self.start_push(k, role, part, q, float(ap[0]), st)
             moving = bool(np.abs(q - q[0]).max() > 1e-9)
             self._start_record[k] = len(self._records) - 1
             runs.append(
@@ -811,7 +812,7 @@ class _Replay:
         if st.grips[role] is not None and x.moving:
             st.part_pose[st.grips[role]] = arm.robot.fk(x.q[-1]) @ st.T_tcp_part[role]
         if (
-            x.kind in ("insert", "push")
+            x.kind in INSERTING
             and part is not None
             and part == st.grips[role]
             and not self.on_its_way(k, part, st.part_pose)
@@ -960,12 +961,8 @@ class _Replay:
         """How the part pose ``P`` is off its push's stretch (None if on it): farther out
         than the push's distance, beyond its goal, across the stretch, turned, or more
         than ``back_m`` out (pushed backwards)."""
-        push, G = self.pushed[part], self.goal[part]
-        u = -np.asarray(push["direction_world"], float)  # the way out
-        v = P[:3, 3] - G[:3, 3]
-        s = float(v @ u)
-        across = float(np.linalg.norm(v - s * u))
-        turned = float(rotation_distance(P[:3, :3], G[:3, :3]))
+        push = self.pushed[part]
+        s, across, turned = self.push_coordinates(part, P)
         if across > self.grasp_m or turned > self.grasp_rad:
             return f"{across * 1e3:.2f} mm / {turned:.4f} rad off"
         if s > float(push["distance_m"]) + self.grasp_m or s < -self.grasp_m:
@@ -974,11 +971,24 @@ class _Replay:
             return f"pushed back {(s - back_m) * 1e3:.3f} mm along"
         return None
 
-    def start_push(self, k: int, role: str, part: str | None, q: NDArray, st: _State) -> None:
-        """A push trajectory starts: the part is its step's, let go of on its stretch (not
-        gripped), the TCP at the stated push pose on it with a finger within the grasp
-        tolerance of it; the part then moves with the TCP (``st`` says it is gripped), and
-        every row keeps it on the stretch, never back out."""
+    def push_coordinates(self, part: str, P: Mat4) -> tuple[float, float, float]:
+        """The part pose ``P`` against its push's stretch: how far out along it from the
+        goal (m), how far across it (m), how far turned from the goal (rad)."""
+        G = self.goal[part]
+        u = -np.asarray(self.pushed[part]["direction_world"], float)  # the way out
+        v = P[:3, 3] - G[:3, 3]
+        out = float(v @ u)
+        across = float(np.linalg.norm(v - out * u))
+        return out, across, float(rotation_distance(P[:3, :3], G[:3, :3]))
+
+    def start_push(
+        self, k: int, role: str, part: str | None, q: NDArray, ap0: float, st: _State
+    ) -> None:
+        """A push trajectory (rows ``q``, jaw opening ``ap0`` at its start) starts: the part
+        is its step's, let go of on its stretch (not gripped), the TCP at the stated push
+        pose on it with a finger within the grasp tolerance of it; the part then moves with
+        the TCP (``st`` says it is gripped), and every row keeps it on the stretch, never
+        back out."""
         push = self.pushed.get(part) if part is not None else None
         if push is None or part is None:
             self.fail("state", f"push of {part!r}, whose step states no push", k)
@@ -997,7 +1007,6 @@ class _Replay:
                 f"of {part}",
                 k,
             )
-        ap0 = float(push["aperture_m"])
         body = self.parts[part]
         P_arm = self.arm_poses(arm, q[0], ap0)
         gap = min(
@@ -1015,7 +1024,6 @@ class _Replay:
         if gap > self.grasp_m:
             self.fail("grasp", f"the {role} fingers start {gap * 1e3:.2f} mm from {part}", k)
         T_tcp_part = np.linalg.inv(T_tcp) @ P
-        u = -np.asarray(push["direction_world"], float)
         out = np.inf
         for row, x in enumerate(q):
             P_row = arm.robot.fk(x) @ T_tcp_part
@@ -1023,7 +1031,7 @@ class _Replay:
             if why is not None:
                 self.fail("push", f"{part} is pushed {why} its stretch", k, row)
                 break
-            out = min(out, float((P_row[:3, 3] - self.goal[part][:3, 3]) @ u))
+            out = min(out, self.push_coordinates(part, P_row)[0])
         st.grips[role] = part
         st.T_tcp_part[role] = T_tcp_part
 

@@ -114,6 +114,10 @@ class GraspPlanner:
             out.reject(role, f"too wide for the {robot.spec.gripper.name} gripper")
         return openings
 
+    def _checker(self, exact: bool) -> CollisionChecker:
+        """The checker with the workcell's buffers, or (``exact``) without them."""
+        return self.tight if exact else self.checker
+
     def _goal_poses(self, n: int) -> NDArray:
         return np.repeat(self.T_world_asm[None], n, axis=0)
 
@@ -131,7 +135,7 @@ class GraspPlanner:
         poses, buffered (``exact``: not); ``how``: ``first_only`` or ``first_per_b``."""
         if not parts:
             return []
-        return (self.tight if exact else self.checker).robot_vs_bodies(
+        return self._checker(exact).robot_vs_bodies(
             robot,
             q,
             aperture,
@@ -175,7 +179,7 @@ class GraspPlanner:
         exactly as the motion stage checks insertions)."""
         T_tcp = T_world_part @ grasp.T_part_tcp
         hard_g = self._group(hard)
-        checker = self.tight if exact else self.checker
+        checker = self._checker(exact)
         # cheap gripper-only checks first
         for ap in apertures:
             if checker.gripper_vs_bodies(
@@ -253,7 +257,7 @@ class GraspPlanner:
         without the workcell's buffers."""
         own = self._group([part])
         soft_hits: set[str] = set()
-        checker = self.tight if exact else self.checker
+        checker = self._checker(exact)
         for k, ap in enumerate(apertures):
             poses = self.checker.robot_poses(robot, q, ap)
             if checker.self_collisions(robot, q, ap):
@@ -304,7 +308,7 @@ class GraspPlanner:
         q = q0
         own = self._group([part])
         soft_hits: set[str] = set()
-        checker = self.tight if exact else self.checker
+        checker = self._checker(exact)
         for d in np.linspace(c.retract_m / 5, c.retract_m, 5):
             T = T_world_tcp @ make_pose(translation=(0.0, 0.0, -d))
             res = yield PoseRequest(robot, T, [q], q, c.max_joint_step_rad)
@@ -990,8 +994,8 @@ class GraspPlanner:
         def row(i: int, j: int) -> tuple[NDArray, NDArray, NDArray]:
             if i not in P_a:
                 fa = ga_list[i]
-                qs = [(q, fa.aperture_m) for q in (fa.q_path[0], fa.q_path[len(fa.q_path) // 2])]
-                qs.append((fa.q_path[-1], fa.aperture_m))
+                path = (fa.q_path[0], fa.q_path[len(fa.q_path) // 2], fa.q_path[-1])
+                qs = [(q, fa.aperture_m) for q in path]
                 if fa.push is not None:  # and where it pushes the part home
                     qs.append((fa.push.q_path[0], fa.push.aperture_m))
                 P_a[i] = np.stack([self.checker.robot_poses(arm_a, q, ap) for q, ap in qs])

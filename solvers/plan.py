@@ -345,10 +345,8 @@ class MotionPlanner:
         self._let_go(state, s, True)
         self.arms.gripper(state, "assemble", push.aperture_m, None, s.index)
         scene = self.arms.scene(state, "assemble", True)
-        start = push.q_path[-1]  # (the push's joint vectors run from the goal)
-        down, why = self.arms.cartesian(
-            scene, start, robot.fk(start) @ make_pose(translation=(0.0, 0.0, -c.retract_m))
-        )
+        # (the push's joint vectors run from the goal: its start is the last)
+        down, why = self.arms.backoff(scene, push.q_path[-1], c.retract_m)
         if down is None:
             raise MotionError(f"step {s.index}: cannot come down to push {p!r} ({why}).", "")
         self.arms.come_down(state, "assemble", "transit", down, s.index, scene)

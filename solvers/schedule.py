@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.geometry import Mat4
-from assemblyopt.plan import Trajectory
+from assemblyopt.plan import INSERTING, MOVING_A_PART, Trajectory
 from assemblyopt.workcell import Workcell
 
 __all__ = ["ScheduleConfig", "concurrent_schedule"]
@@ -123,7 +123,7 @@ def _classify(trajectories: list[Trajectory], pre_placed: set[str]) -> list[tupl
             )
             picked.add(tr.part)
             event = not pickup
-        exclusive = tr.kind in ("insert", "push")
+        exclusive = tr.kind in INSERTING
         out.append((event or exclusive, exclusive))
     return out
 
@@ -283,11 +283,7 @@ def concurrent_schedule(
     for tr, (event, exclusive) in zip(trajectories, flags, strict=True):
         rel_t, q, ap = _samples(workcell.robot(tr.arm), tr, cfg)
         carried = None
-        if (
-            tr.kind in ("transfer", "insert", "push")
-            and tr.part is not None
-            and tr.T_tcp_carried is not None
-        ):
+        if tr.kind in MOVING_A_PART and tr.part is not None and tr.T_tcp_carried is not None:
             carried = (tr.part, tr.T_tcp_carried)
         x = _Timed(tr, rel_t, q, ap, event, exclusive, carried)
         me = arms[tr.arm]
@@ -326,7 +322,7 @@ def concurrent_schedule(
     # the assembled parts at each start (a part arrives when its last insertion ends)
     arrival: dict[str, float] = {}
     for x in timed:
-        if x.traj.kind in ("insert", "push") and x.traj.part is not None:
+        if x.traj.kind in INSERTING and x.traj.part is not None:
             arrival[x.traj.part] = x.end
     out = []
     for x in sorted(timed, key=lambda y: y.start):  # (stable: ties keep the plan's order)

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from assemblyopt.coal_utils import bvh_triangles
 from assemblyopt.geometry import pose_from_json
 from assemblyopt.io import write_bytes_atomic
-from assemblyopt.plan import Frame, PlanFolder, timeline
+from assemblyopt.plan import INSERTING, Frame, PlanFolder, timeline
 
 STATE_COLOURS = {
     "fixture": "#B0B0B0",
@@ -246,7 +246,7 @@ class StepDrawing:
         # part pushed home ends with its push)
         last: dict[int, dict] = {}
         for t in folder.plan["trajectories"]:
-            if t["kind"] in ("insert", "push"):
+            if t["kind"] in INSERTING:
                 last[int(t["step"])] = t
         self.inserts = [last[k] for k in sorted(last)]
         self.frames: list[Frame] = []
