@@ -185,6 +185,7 @@ class CollisionChecker:
         self._robot_groups: dict[int, BodyGroup] = {}
         self._gripper_groups: dict[tuple[int, float], tuple[BodyGroup, NDArray]] = {}
         self._pair_tables: dict[tuple[int, int, frozenset[str]], PairTable] = {}
+        self._self_pairs: dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]] = {}
         self._request = coal.CollisionRequest()
         self._result = coal.CollisionResult()
         self.narrow_phase_calls = 0
@@ -397,11 +398,33 @@ class CollisionChecker:
     def robot_poses(robot: Robot, q: NDArray, aperture_m: float) -> NDArray[np.float64]:
         return robot.geometry_placements(q, aperture_m)
 
-    def self_collisions(self, robot: Robot, q: NDArray, aperture_m: float) -> list[Hit]:
+    def self_pairs_near(self, robot: Robot, robot_poses: NDArray) -> NDArray[np.bool_]:
+        """Whether any active self-collision pair's world AABBs overlap, at the robot's
+        geometry poses (..., n, 4, 4) (from :meth:`robot_poses` or
+        ``Robot.geometry_placements_many``): shape (...). Where none overlap no pair can
+        touch, and :meth:`self_collisions` is empty: the broad phase before Pinocchio's
+        loop over the pairs (most configurations need no narrow phase at all)."""
+        pairs = self._self_pairs.get(id(robot))
+        if pairs is None:
+            ij = np.array(robot.self_collision_pairs, dtype=np.int64).reshape(-1, 2)
+            pairs = self._self_pairs[id(robot)] = (ij[:, 0], ij[:, 1])
+        lo, hi = self.robot_group(robot).world_aabbs(np.asarray(robot_poses, float))
+        i, j = pairs
+        apart = np.any((lo[..., i, :] > hi[..., j, :]) | (lo[..., j, :] > hi[..., i, :]), axis=-1)
+        return ~np.all(apart, axis=-1)
+
+    def self_collisions(
+        self, robot: Robot, q: NDArray, aperture_m: float, robot_poses: NDArray | None = None
+    ) -> list[Hit]:
         """Colliding pairs among the robot's active self-collision pairs (SRDF-filtered).
 
-        No buffer within one robot: adjacent-but-one links are close by design.
+        No buffer within one robot: adjacent-but-one links are close by design. With
+        ``robot_poses`` (from :meth:`robot_poses` at the same ``q`` and aperture), a
+        configuration whose pairs are all apart by their boxes (:meth:`self_pairs_near`)
+        skips the narrow phase.
         """
+        if robot_poses is not None and not self.self_pairs_near(robot, robot_poses):
+            return []
         group = self.robot_group(robot)
         return [
             Hit(group.names[i], group.names[j], group.classes[i], group.classes[j])

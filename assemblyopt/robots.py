@@ -29,6 +29,9 @@ from assemblyopt.errors import FrameNotFound, JointNotFound, WorkcellError
 from assemblyopt.geometry import Mat4
 
 BodyClass = Literal["base", "arm", "hand", "finger"]
+#: fewer configurations than this go through Pinocchio one by one (faster than numpy's
+#: per-call overhead); more through the batched forward kinematics
+BATCH_MIN = 4
 
 
 def robot_data_share_dir() -> Path:
@@ -576,6 +579,110 @@ class Robot:
     def geometry_placements(self, q: NDArray[np.float64], aperture_m: float) -> NDArray[np.float64]:
         """World poses (n, 4, 4) of every collision geometry at arm ``q`` and ``aperture_m``."""
         return self.geometry_placements_full(self.q_full(q, aperture_m))
+
+    # --- kinematics of many configurations at once (numpy) ---------------------------
+
+    @cached_property
+    def _chain(self) -> tuple[tuple[int, int, NDArray, str, NDArray, int], ...] | None:
+        """Per joint of ``model``: (id, parent, joint placement 4×4, kind "R" or "P",
+        unit axis, q index), for :meth:`joint_poses_many`; None if a joint is of a kind
+        other than one-dof revolute or prismatic (then Pinocchio does every configuration)."""
+        m, out = self.model, []
+        for j in range(1, m.njoints):
+            jm = m.joints[j]
+            name = jm.shortname()
+            if m.nqs[j] != 1:
+                return None
+            aligned = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
+            if name in ("JointModelRX", "JointModelRY", "JointModelRZ"):
+                kind, axis = "R", np.array(aligned[name[-1]])
+            elif name in ("JointModelPX", "JointModelPY", "JointModelPZ"):
+                kind, axis = "P", np.array(aligned[name[-1]])
+            elif name in ("JointModelRevoluteUnaligned", "JointModelPrismaticUnaligned"):
+                kind, axis = name[10], np.asarray(jm.extract().axis, float).copy()
+            else:
+                return None
+            M = m.jointPlacements[j].homogeneous.copy()
+            out.append((j, int(m.parents[j]), M, kind, axis, int(m.idx_qs[j])))
+        return tuple(out)
+
+    def q_full_many(
+        self, qs: NDArray[np.float64], aperture_m: float | NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """(m, nq) full-model configurations of arm configurations ``qs`` (m, dof) at one
+        jaw aperture or one per configuration (m,) (m): :meth:`q_full` of each."""
+        qs = np.asarray(qs, float).reshape(-1, self.dof)
+        Q = np.tile(pin.neutral(self.model), (len(qs), 1))
+        Q[:, self._arm_q_idx] = qs
+        lo, hi = self.spec.gripper.aperture_range_m
+        half = np.clip(np.broadcast_to(np.asarray(aperture_m, float), len(qs)), lo, hi) / 2.0
+        Q[:, self._finger_q_idx] = half[:, None]
+        return Q
+
+    def joint_poses_many(self, Q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """World poses (m, njoints, 4, 4) of every joint of ``model`` at full
+        configurations ``Q`` (m, nq): ``oMi`` of Pinocchio's forward kinematics for all of
+        them at once (equal to it to rounding; tested)."""
+        Q = np.asarray(Q, float).reshape(-1, self.model.nq)
+        chain, n = self._chain, len(Q)
+        out = np.empty((n, self.model.njoints, 4, 4))
+        out[:, 0] = np.eye(4)
+        if chain is None:
+            data = self._data
+            for k, q in enumerate(Q):
+                pin.forwardKinematics(self.model, data, q)
+                out[k, 1:] = [M.homogeneous for M in data.oMi[1:]]
+            return out
+        for j, parent, M, kind, axis, iq in chain:
+            T = out[:, parent] @ M
+            x = Q[:, iq]
+            if kind == "P":
+                T[:, :3, 3] += (T[:, :3, :3] @ axis) * x[:, None]
+            else:
+                c, s = np.cos(x), np.sin(x)
+                K = np.array(
+                    [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]]
+                )
+                R = (
+                    c[:, None, None] * np.eye(3)
+                    + s[:, None, None] * K
+                    + (1.0 - c)[:, None, None] * np.outer(axis, axis)
+                )
+                T[:, :3, :3] = T[:, :3, :3] @ R
+            out[:, j] = T
+        return out
+
+    @cached_property
+    def _geometry_frames(self) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Each collision geometry's parent joint (n,) and placement in it (n, 4, 4)."""
+        objs = self.geometry.geometryObjects
+        return (
+            np.array([o.parentJoint for o in objs], dtype=np.int64),
+            np.stack([o.placement.homogeneous for o in objs]),
+        )
+
+    def geometry_placements_many(
+        self, qs: NDArray[np.float64], aperture_m: float | NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """World poses (m, n, 4, 4) of every collision geometry at each arm configuration
+        of ``qs`` (m, dof) and ``aperture_m`` (one, or one per configuration):
+        :meth:`geometry_placements` for all at once."""
+        qs = np.asarray(qs, float).reshape(-1, self.dof)
+        if len(qs) < BATCH_MIN:
+            aps = np.broadcast_to(np.asarray(aperture_m, float), len(qs))
+            return np.stack([self.geometry_placements(q, a) for q, a in zip(qs, aps, strict=True)])
+        oMi = self.joint_poses_many(self.q_full_many(qs, aperture_m))
+        parent, placement = self._geometry_frames
+        return oMi[:, parent] @ placement
+
+    def fk_many(self, qs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """TCP world poses (m, 4, 4) at each arm configuration of ``qs`` (m, dof)."""
+        qs = np.asarray(qs, float).reshape(-1, self.dof)
+        if len(qs) < BATCH_MIN:
+            return np.stack([self.fk(q) for q in qs])
+        frame = self.model.frames[self.model.getFrameId(self.tcp_frame)]
+        oMi = self.joint_poses_many(self.q_full_many(qs, self.spec.gripper.aperture_range_m[1]))
+        return oMi[:, frame.parentJoint] @ frame.placement.homogeneous
 
     def gripper_geometry_in_tcp(
         self, aperture_m: float

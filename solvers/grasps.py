@@ -260,7 +260,7 @@ class GraspPlanner:
         checker = self._checker(exact)
         for k, ap in enumerate(apertures):
             poses = self.checker.robot_poses(robot, q, ap)
-            if checker.self_collisions(robot, q, ap):
+            if checker.self_collisions(robot, q, ap, poses):
                 return "self collision", set()
             if checker.robot_vs_bodies(
                 robot, q, ap, self.table, self.T_world_table, robot_poses=poses, first_only=True
@@ -320,7 +320,7 @@ class GraspPlanner:
                 (
                     strict
                     and (
-                        checker.self_collisions(robot, q, aperture)
+                        checker.self_collisions(robot, q, aperture, poses)
                         or checker.robot_vs_bodies(
                             robot,
                             q,
@@ -379,7 +379,7 @@ class GraspPlanner:
                     continue
                 q = res.solution
                 P = self.tight.robot_poses(robot, q, ap)
-                if self.tight.self_collisions(robot, q, ap) or self.tight.robot_vs_bodies(
+                if self.tight.self_collisions(robot, q, ap, P) or self.tight.robot_vs_bodies(
                     robot, q, ap, self.table, self.T_world_table, robot_poses=P
                 ):
                     continue

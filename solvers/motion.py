@@ -104,10 +104,10 @@ class ArmScene:
         r = self.robot
         if np.any(q < r.lower_limits - 1e-9) or np.any(q > r.upper_limits + 1e-9):
             return ["limits"]
-        if self.checker.self_collisions(r, q, self.aperture_m):
+        poses = self.checker.robot_poses(r, q, self.aperture_m)
+        if self.checker.self_collisions(r, q, self.aperture_m, poses):
             return ["self"]
         static, static_poses = self.static_bodies()
-        poses = self.checker.robot_poses(r, q, self.aperture_m)
         own = self.checker.robot_group(r)
         quick = first_only and not self.robot_may_touch
         hits = self.checker.group_vs_group(own, poses, static, static_poses, first_only=quick)
@@ -160,7 +160,8 @@ class ArmScene:
             chunk = [np.asarray(q, float) for q in qs[start : start + size]]
             qa = np.asarray(chunk)
             bad = np.any((qa < r.lower_limits - 1e-9) | (qa > r.upper_limits + 1e-9), axis=1)
-            P = np.stack([ck.robot_poses(r, q, self.aperture_m) for q in chunk])
+            P = r.geometry_placements_many(qa, self.aperture_m)
+            near_self = ck.self_pairs_near(r, P)
             lo, hi = own.world_aabbs(P)
             near = (
                 table.overlapping(lo, hi, lo_s, hi_s)
@@ -170,7 +171,7 @@ class ArmScene:
             if may_touch:
                 near[:, :, may_touch] = False
             if a is not None:
-                T_att = np.stack([r.fk(q) @ a.T_tcp_body for q in chunk])[:, None]
+                T_att = (r.fk_many(qa) @ a.T_tcp_body)[:, None]
                 lo_b, hi_b = a.group.world_aabbs(T_att)
                 near_att = (
                     t_att.overlapping(lo_b, hi_b, lo_o, hi_o)
@@ -180,7 +181,7 @@ class ArmScene:
                 near_arm = t_arm.overlapping(lo, hi, lo_b, hi_b)
             for k, q in enumerate(chunk):
                 self.checks += 1
-                if bad[k] or ck.self_collisions(r, q, self.aperture_m):
+                if bad[k] or (near_self[k] and ck.self_collisions(r, q, self.aperture_m)):
                     return start + k
                 for i, j in zip(*np.nonzero(near[k]), strict=True):
                     if ck.collide(

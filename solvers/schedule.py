@@ -160,7 +160,9 @@ class _Pairs:
         c = self.checker
         A, B = self.groups["assemble"], self.groups["hold"]
         P = {
-            role: np.stack([self.robots[role].geometry_placements(*x[role][:2]) for x in confs])
+            role: self.robots[role].geometry_placements_many(
+                np.array([x[role][0] for x in confs]), np.array([x[role][1] for x in confs])
+            )
             for role in ("assemble", "hold")
         }
         table = c.pair_table(A, B)

@@ -80,3 +80,36 @@ def test_unknown_frame_and_unsupported_joint(dual_panda):
     model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "floating")
     with pytest.raises(UnsupportedJoint, match="floating"):
         CasadiKinematics.from_pinocchio(model)
+
+
+@pytest.mark.parametrize("role", ["assemble", "hold"])
+def test_batched_forward_kinematics_matches_pinocchio_config_by_config(any_workcell, role):
+    robot = any_workcell.robot(role)
+    rng = np.random.default_rng(3)
+    qs = np.array([robot.random_q(rng) for _ in range(40)])
+    apertures = rng.uniform(0.0, 0.08, len(qs))
+    P = robot.geometry_placements_many(qs, apertures)
+    ref = np.stack([robot.geometry_placements(q, a) for q, a in zip(qs, apertures, strict=True)])
+    assert P.shape == ref.shape and np.abs(P - ref).max() < 1e-12
+    one = robot.geometry_placements_many(qs, 0.03)  # one aperture for all
+    assert np.abs(one[5] - robot.geometry_placements(qs[5], 0.03)).max() < 1e-12
+    T = robot.fk_many(qs)
+    assert np.abs(T - np.stack([robot.fk(q) for q in qs])).max() < 1e-12
+    # fewer configurations than BATCH_MIN go through Pinocchio: the same numbers
+    assert np.abs(robot.geometry_placements_many(qs[:2], 0.03) - one[:2]).max() < 1e-12
+
+
+def test_self_collision_broad_phase_never_hides_a_self_collision(any_workcell):
+    from assemblyopt.collision import CollisionChecker
+
+    robot, checker = any_workcell.robot("assemble"), CollisionChecker()
+    rng = np.random.default_rng(5)
+    qs = np.array([robot.random_q(rng) for _ in range(600)])
+    P = robot.geometry_placements_many(qs, 0.02)
+    near = checker.self_pairs_near(robot, P)
+    hit = np.array([bool(robot.self_collisions_full(robot.q_full(q, 0.02))) for q in qs])
+    assert hit.sum() >= 10 and (~near).sum() >= 10  # both cases are met
+    assert not np.any(hit & ~near)
+    for k in range(0, 600, 37):  # with the poses given, the same verdict as without
+        with_poses = checker.self_collisions(robot, qs[k], 0.02, P[k])
+        assert with_poses == checker.self_collisions(robot, qs[k], 0.02)
