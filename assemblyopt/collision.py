@@ -199,13 +199,17 @@ class CollisionChecker:
     def collide(
         self,
         geom_a: coal.CollisionGeometry,
-        T_a: Mat4,
+        T_a: Mat4 | coal.Transform3s,
         geom_b: coal.CollisionGeometry,
-        T_b: Mat4,
+        T_b: Mat4 | coal.Transform3s,
         margin_m: float = 0.0,
     ) -> bool:
-        """Narrow phase: True if the two geometries are closer than ``margin_m``."""
-        return self._narrow(geom_a, to_coal(T_a), geom_b, to_coal(T_b), margin_m)
+        """Narrow phase: True if the two geometries are closer than ``margin_m``. Poses
+        as 4×4 arrays or as Coal transforms (a caller checking one pose against many
+        converts it once)."""
+        tf_a = T_a if isinstance(T_a, coal.Transform3s) else to_coal(T_a)
+        tf_b = T_b if isinstance(T_b, coal.Transform3s) else to_coal(T_b)
+        return self._narrow(geom_a, tf_a, geom_b, tf_b, margin_m)
 
     def _narrow(
         self,

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from assemblyopt.coal_utils import to_coal
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.geometry import Mat4
 from assemblyopt.robots import Robot
@@ -147,12 +148,14 @@ class ArmScene:
         static, static_poses = self.static_bodies()
         own = ck.robot_group(r)
         lo_s, hi_s = static.world_aabbs(static_poses) if len(static) else (None, None)
+        tf_s = [to_coal(T) for T in static_poses]  # the scene's poses, converted once
         table = ck.pair_table(own, static)
         may_touch = [i for i, n in enumerate(static.names) if n in self.robot_may_touch]
         a = self.attached
         if a is not None:
             others, other_poses = self._static_except(a.may_touch)
             lo_o, hi_o = others.world_aabbs(other_poses) if len(others) else (None, None)
+            tf_o = [to_coal(T) for T in other_poses]
             t_att = ck.pair_table(a.group, others)
             t_arm = ck.pair_table(own, a.group, {"finger"})
         start, size = 0, 1
@@ -188,18 +191,19 @@ class ArmScene:
                         own.geometries[i],
                         P[k, i],
                         static.geometries[j],
-                        static_poses[j],
+                        tf_s[j],
                         float(table.margin[i, j]),
                     ):
                         return start + k
-                if a is None:
+                if a is None or not (near_att[k].any() or near_arm[k].any()):
                     continue
+                tf_att = to_coal(T_att[k, 0])
                 for i, j in zip(*np.nonzero(near_att[k]), strict=True):
                     if ck.collide(
                         a.group.geometries[i],
-                        T_att[k, 0],
+                        tf_att,
                         others.geometries[j],
-                        other_poses[j],
+                        tf_o[j],
                         float(t_att.margin[i, j]),
                     ):
                         return start + k
@@ -208,7 +212,7 @@ class ArmScene:
                         own.geometries[i],
                         P[k, i],
                         a.group.geometries[j],
-                        T_att[k, 0],
+                        tf_att,
                         float(t_arm.margin[i, j]),
                     ):
                         return start + k
