@@ -228,17 +228,17 @@ class ArmScene:
         dq = float(np.max(np.abs(q1 - q0)))
         dp = float(np.linalg.norm(fk(q1)[:3, 3] - fk(q0)[:3, 3]))
         n = max(1, int(np.ceil(max(dq / self.max_joint_step_rad, dp / self.max_tcp_step_m))))
-        out = [q0 + (q1 - q0) * s for s in np.linspace(0.0, 1.0, n + 1)]
+        grid = q0 + (q1 - q0) * np.linspace(0.0, 1.0, n + 1)[:, None]
         # a straight joint line can bow in Cartesian space: refine where the TCP jumps
-        tcp = np.array([fk(q)[:3, 3] for q in out])
+        tcp = self.robot.fk_many(grid)[:, :3, 3]
         jumps = np.linalg.norm(np.diff(tcp, axis=0), axis=1)
         ks = np.maximum(1, np.ceil(jumps / self.max_tcp_step_m).astype(int))
-        refined = [out[0]]
-        for (a, b), k in zip(itertools.pairwise(out), ks, strict=True):
-            if k == 1:
-                refined.append(a + (b - a))  # what the linspace below gives, bit for bit
-            else:
-                refined += [a + (b - a) * s for s in np.linspace(0.0, 1.0, k + 1)[1:]]
+        a, b = grid[:-1], grid[1:]
+        if np.all(ks == 1):
+            return [grid[0], *(a + (b - a))]  # what the linspace below gives, bit for bit
+        refined = [grid[0]]
+        for a_i, b_i, k in zip(a, b, ks, strict=True):
+            refined += [a_i + (b_i - a_i) * s for s in np.linspace(0.0, 1.0, k + 1)[1:]]
         return refined
 
     def segment_free(self, q0: NDArray[np.float64], q1: NDArray[np.float64]) -> bool:
