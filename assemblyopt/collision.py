@@ -3,7 +3,7 @@
 Geometry is built once (:class:`BodyGroup`), narrow-phase functors are cached per
 geometry pair, and only placements change between calls. Every body has a class
 (``arm``, ``hand``, ``finger``, ``part``, ``table``, ``fixture``); two bodies count as
-colliding when closer than the sum of their class buffers (Coal's security margin).
+colliding when closer than the larger of their class buffers (Coal's security margin).
 """
 
 from __future__ import annotations
@@ -153,9 +153,9 @@ def stack_poses(poses: Sequence[Mat4] | NDArray) -> NDArray[np.float64]:
 
 @dataclass(eq=False)
 class PairTable:
-    """Per pair of bodies (i in ``a``, j in ``b``): the security margin (sum of the class
-    buffers, m) and whether the pair is checked at all (ignored class pairs and excluded
-    classes of ``a`` are not)."""
+    """Per pair of bodies (i in ``a``, j in ``b``): the security margin (the larger of the
+    two class buffers, m: :meth:`CollisionChecker.margin`) and whether the pair is checked
+    at all (ignored class pairs and excluded classes of ``a`` are not)."""
 
     a: BodyGroup
     b: BodyGroup
@@ -193,8 +193,12 @@ class CollisionChecker:
     # --- primitives ------------------------------------------------------------------
 
     def margin(self, class_a: str, class_b: str) -> float:
-        """Security margin of a pair: the sum of the two class buffers."""
-        return self.buffers_m.get(class_a, 0.0) + self.buffers_m.get(class_b, 0.0)
+        """Security margin of a pair: the larger of the two class buffers. A class's
+        buffer is the distance its bodies keep from anything, a static obstacle (whose
+        buffer is 0) or the other arm's bodies alike; summing the two would keep the
+        arms twice as far from each other as from a part (2 cm between two hands, which
+        rules out most holds next to the part going in)."""
+        return max(self.buffers_m.get(class_a, 0.0), self.buffers_m.get(class_b, 0.0))
 
     def collide(
         self,
@@ -366,9 +370,9 @@ class CollisionChecker:
         key = (id(A), id(B), frozenset(exclude_classes_a))
         table = self._pair_tables.get(key)
         if table is None or table.a is not A or table.b is not B:
-            buf_a = np.array([self.buffers_m.get(c, 0.0) for c in A.classes])
-            buf_b = np.array([self.buffers_m.get(c, 0.0) for c in B.classes])
-            margin = buf_a[:, None] + buf_b[None, :]
+            margin = np.array(
+                [[self.margin(ca, cb) for cb in B.classes] for ca in A.classes], dtype=float
+            ).reshape(len(A), len(B))
             checked = np.array(
                 [
                     [

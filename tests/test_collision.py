@@ -27,6 +27,26 @@ def test_box_pairs_with_margins_match_the_gap():
         assert d == pytest.approx(gap, abs=1e-9)
 
 
+def test_two_buffered_bodies_keep_the_larger_buffer_apart():
+    """A buffer is the distance a body keeps from anything: two hands (1 cm each) count as
+    colliding closer than 1 cm, not 2 cm; a hand and a finger (2.5 mm) closer than 1 cm."""
+    checker = CollisionChecker({"hand": 0.01, "finger": 0.0025})
+    assert checker.margin("hand", "hand") == 0.01
+    assert checker.margin("finger", "hand") == checker.margin("hand", "finger") == 0.01
+    assert checker.margin("finger", "table") == 0.0025
+    a = BodyGroup.boxes({"a": ("hand", (0.02, 0.02, 0.02))})
+    for cls, gap, expected in (
+        ("hand", 0.015, False),
+        ("hand", 0.009, True),
+        ("finger", 0.011, False),
+        ("finger", 0.009, True),
+    ):
+        b = BodyGroup.boxes({"b": (cls, (0.02, 0.02, 0.02))})
+        T_b = make_pose(translation=(0.02 + gap, 0.0, 0.0))
+        hits = checker.group_vs_group(a, np.eye(4)[None], b, T_b[None])
+        assert bool(hits) is expected, (cls, gap)
+
+
 def test_gripper_alone_around_a_block(dual_panda):
     """A 30 mm block between the Franka fingers: free when open, hit when closing on it."""
     robot = dual_panda.robot("assemble")
