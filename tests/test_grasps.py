@@ -606,3 +606,35 @@ def test_a_holding_gripper_narrower_than_the_sampled_one_rejects_what_it_cannot_
 
     assert run_batched(planner.ik, [hold()]) == [None]
     assert out.rejected["hold"] == {"too wide for the franka_hand gripper": 1}
+
+
+def test_rays_are_cast_by_embree_with_the_hits_of_trimesh_numpy_caster():
+    """Grasp sampling casts its rays through trimesh's Embree intersector (embreex): the
+    same hits, rays and triangles as trimesh's numpy ray_triangle, to 1e-12 m, beyond the
+    0.1 mm from the ray's origin that the sampling ignores (ray_triangle also reports the
+    surface the ray starts 1 um inside of)."""
+    from trimesh.ray import ray_pyembree, ray_triangle
+
+    from assemblyopt import load_assembly
+
+    asm = load_assembly("bundled:peg_beam")
+    for pid in asm.part_ids:
+        mesh = asm.part(pid).mesh
+        assert isinstance(mesh.ray, ray_pyembree.RayMeshIntersector)
+        pts, faces = trimesh.sample.sample_surface(mesh, 300, seed=1)
+        normals = mesh.face_normals[faces]
+        args = (pts - 1e-6 * normals, -normals)
+        got = mesh.ray.intersects_location(*args, multiple_hits=True)
+        want = ray_triangle.RayMeshIntersector(mesh).intersects_location(*args, multiple_hits=True)
+
+        def ordered(hits, pts=pts):
+            loc, ray, tri = hits
+            far = np.linalg.norm(loc - pts[ray], axis=1) >= 1e-4
+            loc, ray, tri = loc[far], ray[far], tri[far]
+            k = np.lexsort((loc[:, 2], loc[:, 1], loc[:, 0], ray))
+            return loc[k], ray[k], tri[k]
+
+        (la, ra, ta), (lb, rb, tb) = ordered(got), ordered(want)
+        assert len(la) == len(lb) > 0, pid
+        assert np.array_equal(ra, rb) and np.array_equal(ta, tb), pid
+        assert np.abs(la - lb).max() < 1e-12, pid
