@@ -29,7 +29,6 @@ from numpy.typing import NDArray
 from assemblyopt.assembly import Assembly
 from assemblyopt.collision import BodyGroup, CollisionChecker, Hit, HitMemo, densify_path
 from assemblyopt.contacts import surface_samples
-from assemblyopt.formulations.sequence import torque_score
 from assemblyopt.geometry import Mat4, make_pose, rot_z, screw_poses
 from assemblyopt.grasp import FeasibleGrasp, Grasp, PartGrasps, Push, gripper_rows
 from assemblyopt.precedence import PrecedenceGraph
@@ -961,11 +960,8 @@ class GraspPlanner:
     def pairs(self, a: PartGrasps, h: PartGrasps) -> list[tuple[int, int]]:
         """(assembling grasp id of a, holding grasp id of h) whose arms do not collide.
 
-        Every combination of the first ``pair_grasps`` grasps of each role, in the order
-        the sequence search ranks them (:meth:`SequenceData.from_stages`: assembling grasps
-        by torque score, Eq. 4; holds that do not reach across the fixture, then that
-        obstruct fewest insertions, then with most pad contacts), so that the grasps it
-        keeps are paired with each other whenever they can be; when
+        Every combination of the first ``pair_grasps`` grasps of each role (holds that do
+        not reach across the fixture, then that obstruct fewest insertions, first); when
         none of those is free, the others in order of the sum of their positions, until
         ``pair_extra`` free ones are found (or none is left): a part pair that can be held
         for at all gets its grasp pairs without checking every combination.
@@ -974,24 +970,12 @@ class GraspPlanner:
             return []
         c = self.config
         arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")
-        d = self.graph.paths[a.part].insertion_direction
-        ga_list = sorted(
-            a.assembling,
-            key=lambda f: (
-                round(torque_score(self.assembly, a.part, f.grasp.pad_points_m, d, self.graph), 9),
-                f.grasp.id,
-            ),
-        )
+        ga_list = a.assembling
         # holds that obstruct fewest insertions first: the same hold can then serve many
         # inserted parts, and the sequence need not switch it (f2)
         gh_list = sorted(
             (f for f in h.holding if a.part not in f.blocks_insertion_of),
-            key=lambda f: (
-                f.across_fixture,
-                len(f.blocks_insertion_of),
-                -len(f.grasp.pad_points_m),
-                f.grasp.id,
-            ),
+            key=lambda f: (f.across_fixture, len(f.blocks_insertion_of)),
         )
         if not ga_list or not gh_list:
             return []

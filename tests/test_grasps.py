@@ -12,7 +12,6 @@ import trimesh
 from assemblyopt.cli import main
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.formulations.ik import pose_error
-from assemblyopt.formulations.sequence import torque_score
 from assemblyopt.geometry import make_pose
 from assemblyopt.grasp import Grasp
 from assemblyopt.solvers.grasps import GraspConfig, GraspPlanner, plan_grasps, sample_grasps
@@ -130,24 +129,10 @@ def test_pair_check_equals_checking_every_combination_one_at_a_time(peg_setup):
             if a == h or a in graph.assembled_before(h):
                 assert got == []
                 continue
-            # in the sequence search's ranking: assembling grasps by torque score, holds
-            # by (across the fixture, insertions obstructed, -pad contacts), then by id
-            d = graph.paths[a].insertion_direction
-            ga = sorted(
-                pa.assembling,
-                key=lambda f: (
-                    round(torque_score(asm, a, f.grasp.pad_points_m, d, graph), 9),
-                    f.grasp.id,
-                ),
-            )
+            ga = pa.assembling
             gh = sorted(
                 (f for f in ph.holding if a not in f.blocks_insertion_of),
-                key=lambda f: (
-                    f.across_fixture,
-                    len(f.blocks_insertion_of),
-                    -len(f.grasp.pad_points_m),
-                    f.grasp.id,
-                ),
+                key=lambda f: (f.across_fixture, len(f.blocks_insertion_of)),
             )
 
             def free(i: int, j: int, ga: list = ga, gh: list = gh) -> bool:
