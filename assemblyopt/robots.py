@@ -509,11 +509,15 @@ class Robot:
         hi = np.minimum(self.upper_limits, np.pi)
         return rng.uniform(lo, hi)
 
+    def _finger_value(self, aperture_m: float | NDArray[np.float64]) -> NDArray[np.float64]:
+        """Each finger joint's value (m) at the jaw opening ``aperture_m`` (one or many),
+        clamped to the gripper's range."""
+        lo, hi = self.spec.gripper.aperture_range_m
+        return np.clip(aperture_m, lo, hi) / 2.0
+
     def finger_q(self, aperture_m: float) -> NDArray[np.float64]:
         """Finger joint values that open the jaws to ``aperture_m`` (clamped to the range)."""
-        lo, hi = self.spec.gripper.aperture_range_m
-        a = float(np.clip(aperture_m, lo, hi))
-        return np.full(len(self._finger_q_idx), a / 2.0)
+        return np.full(len(self._finger_q_idx), float(self._finger_value(float(aperture_m))))
 
     def q_full(self, q_arm: NDArray[np.float64], aperture_m: float) -> NDArray[np.float64]:
         """Configuration of the full model from the arm joints and the jaw aperture."""
@@ -583,17 +587,18 @@ class Robot:
     # --- kinematics of many configurations at once (numpy) ---------------------------
 
     @cached_property
-    def _chain(self) -> tuple[tuple[int, int, NDArray, str, NDArray, int], ...] | None:
+    def _chain(self) -> tuple[tuple[int, int, NDArray, str, NDArray, NDArray, int], ...] | None:
         """Per joint of ``model``: (id, parent, joint placement 4×4, kind "R" or "P",
-        unit axis, q index), for :meth:`joint_poses_many`; None if a joint is of a kind
+        unit axis u, and for "R" the two constant terms of Rodrigues' formula stacked
+        ([u]×, u uᵀ), q index), for :meth:`joint_poses_many`; None if a joint is of a kind
         other than one-dof revolute or prismatic (then Pinocchio does every configuration)."""
         m, out = self.model, []
+        aligned = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
         for j in range(1, m.njoints):
             jm = m.joints[j]
             name = jm.shortname()
             if m.nqs[j] != 1:
                 return None
-            aligned = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
             if name in ("JointModelRX", "JointModelRY", "JointModelRZ"):
                 kind, axis = "R", np.array(aligned[name[-1]])
             elif name in ("JointModelPX", "JointModelPY", "JointModelPZ"):
@@ -602,8 +607,12 @@ class Robot:
                 kind, axis = name[10], np.asarray(jm.extract().axis, float).copy()
             else:
                 return None
+            K = np.array(
+                [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]]
+            )
+            terms = np.stack([K, np.outer(axis, axis)])
             M = m.jointPlacements[j].homogeneous.copy()
-            out.append((j, int(m.parents[j]), M, kind, axis, int(m.idx_qs[j])))
+            out.append((j, int(m.parents[j]), M, kind, axis, terms, int(m.idx_qs[j])))
         return tuple(out)
 
     def q_full_many(
@@ -614,9 +623,8 @@ class Robot:
         qs = np.asarray(qs, float).reshape(-1, self.dof)
         Q = np.tile(pin.neutral(self.model), (len(qs), 1))
         Q[:, self._arm_q_idx] = qs
-        lo, hi = self.spec.gripper.aperture_range_m
-        half = np.clip(np.broadcast_to(np.asarray(aperture_m, float), len(qs)), lo, hi) / 2.0
-        Q[:, self._finger_q_idx] = half[:, None]
+        aps = np.broadcast_to(np.asarray(aperture_m, float), len(qs))
+        Q[:, self._finger_q_idx] = self._finger_value(aps)[:, None]
         return Q
 
     def joint_poses_many(self, Q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -633,20 +641,17 @@ class Robot:
                 pin.forwardKinematics(self.model, data, q)
                 out[k, 1:] = [M.homogeneous for M in data.oMi[1:]]
             return out
-        for j, parent, M, kind, axis, iq in chain:
+        for j, parent, M, kind, axis, (K, uu), iq in chain:
             T = out[:, parent] @ M
             x = Q[:, iq]
             if kind == "P":
                 T[:, :3, 3] += (T[:, :3, :3] @ axis) * x[:, None]
             else:
                 c, s = np.cos(x), np.sin(x)
-                K = np.array(
-                    [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]]
-                )
                 R = (
                     c[:, None, None] * np.eye(3)
                     + s[:, None, None] * K
-                    + (1.0 - c)[:, None, None] * np.outer(axis, axis)
+                    + (1.0 - c)[:, None, None] * uu
                 )
                 T[:, :3, :3] = T[:, :3, :3] @ R
             out[:, j] = T
