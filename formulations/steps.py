@@ -1,7 +1,9 @@
 """The sequence candidate and the step-wise term bases shared by every sequence term.
 
 A candidate is a :class:`SequencePlan`: per step the part inserted, its assembling grasp,
-and the part the holding arm holds (or none) with its grasp. Grasps may be left out
+the part the holding arm holds (or none) with its grasp, and whether the two arms have
+exchanged their roles at that step (``swapped``: the workcell's holding arm inserts and its
+assembling arm holds). Grasps may be left out
 (``None``) where only the order and the holds matter (:meth:`SequencePlan.of`).
 
 Every sequence term is step-wise: a :class:`StepConstraint` checks each step by
@@ -35,12 +37,34 @@ class Step:
     grasp: int | None = None
     held: str | None = None
     hold_grasp: int | None = None
+    #: the arms exchange their roles at this step: the workcell's holding arm inserts the
+    #: part, its assembling arm holds (grasp ids then refer to the exchanged roles' options)
+    swapped: bool = False
 
     @property
     def hold(self) -> tuple[str, int | None] | None:
+        """(held part, holding grasp id), or None; whichever arm holds."""
         if self.held is None:
             return None
         return (self.held, None if self.hold_grasp is None else int(self.hold_grasp))
+
+    @property
+    def hold_state(self) -> tuple[str, int | None, bool] | None:
+        """(held part, holding grasp id, swapped), or None: the hold as the next step
+        sees it (the same part and grasp in the other arm is a different hold)."""
+        if self.held is None:
+            return None
+        return (*self.hold, self.swapped)  # type: ignore[return-value]
+
+    @property
+    def assembling_arm(self) -> str:
+        """The workcell role name of the arm that inserts at this step."""
+        return "hold" if self.swapped else "assemble"
+
+    @property
+    def holding_arm(self) -> str:
+        """The workcell role name of the arm that holds (or would hold) at this step."""
+        return "assemble" if self.swapped else "hold"
 
 
 @dataclass(frozen=True)
@@ -64,7 +88,13 @@ class SequencePlan:
 
     def to_json(self) -> list[dict[str, Any]]:
         return [
-            {"part": s.part, "grasp": s.grasp, "held": s.held, "hold_grasp": s.hold_grasp}
+            {
+                "part": s.part,
+                "grasp": s.grasp,
+                "held": s.held,
+                "hold_grasp": s.hold_grasp,
+                "swapped": s.swapped,
+            }
             for s in self.steps
         ]
 
@@ -94,11 +124,12 @@ class StepConstraint(Constraint):
         raise NotImplementedError
 
     def allowed_holds(
-        self, assembled: frozenset[str], part: str, grasp: int
+        self, assembled: frozenset[str], part: str, grasp: int, swapped: bool = False
     ) -> frozenset[tuple[str, int]] | None:
         """Optional, for speed: the holds (held part, holding grasp id) that can have a
         zero :meth:`step_residual` when ``part`` is inserted with assembling grasp
-        ``grasp`` onto ``assembled`` (a superset is fine; None: any). Stepwise solvers
+        ``grasp`` onto ``assembled`` with the role assignment ``swapped`` (a superset is
+        fine; None: any). Stepwise solvers
         then check only those holds (and no hold). Never changes the answer."""
         return None
 
@@ -114,7 +145,8 @@ class StepObjective(Objective):
 
     ``step_cost(assembled, prev, step)`` may use the parts assembled before the step, the
     step itself and, of the previous step, only its hold (``prev.held``,
-    ``prev.hold_grasp``): that is the state of the dynamic programme.
+    ``prev.hold_grasp``, ``prev.swapped`` when something is held: ``prev.hold_state``):
+    that is the state of the dynamic programme.
     """
 
     LOWERINGS: ClassVar = {Capability.STEPWISE: "step_cost", Capability.CPSAT: "cpsat_terms"}

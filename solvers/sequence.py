@@ -1,8 +1,9 @@
 """Solvers of the sequence-grasp program (Alg. 6): dynamic programming, CP-SAT, brute force.
 
 - :class:`SequenceDP`: exact optimum of any combination of step objectives. The state is
-  (parts assembled, current hold); from each state every precedence-ready part, each of
-  its assembling grasps and each hold (none, or a grasp of an assembled part) is tried,
+  (parts assembled, current hold and the arm holding); from each state every
+  precedence-ready part, each role assignment the data allows, each of its assembling
+  grasps and each hold (none, or a grasp of an assembled part) is tried,
   every step constraint is checked, and the lexicographic (or weighted) cost-to-go is
   memoised. The optimum of a lexicographic sum decomposes stage-wise because vector
   addition preserves the lexicographic order.
@@ -64,10 +65,12 @@ class _StepModel:
         self.tol = tol
         self.lex = problem.objective if isinstance(problem.objective, Lexicographic) else None
 
-    def holds(self, assembled: frozenset[str]) -> Iterator[tuple[str, int] | None]:
+    def holds(
+        self, assembled: frozenset[str], swapped: bool = False
+    ) -> Iterator[tuple[str, int] | None]:
         yield None
         for h in sorted(assembled):
-            for g in self.data.holding.get(h, ()):
+            for g in self.data.holding_of(h, swapped):
                 yield (h, g.id)
 
     def steps(self, assembled: frozenset[str], prev: Step | None) -> Iterator[tuple[Step, Cost]]:
@@ -75,28 +78,30 @@ class _StepModel:
         for p in d.parts:
             if p in assembled or not d.before[p] <= assembled:
                 continue
-            for ga in d.assembling.get(p, ()):
-                if ga.collides_with & assembled:
-                    continue
-                allowed = self.allowed_holds(assembled, p, ga.id)
-                for hold in self.holds(assembled):
-                    if hold is not None and allowed is not None and hold not in allowed:
-                        continue  # a constraint rules it out: no need to ask them all
-                    step = Step(p, ga.id, *(hold or (None, None)))
-                    if any(
-                        c.step_residual(assembled, prev, step) > self.tol for c in self.constraints
-                    ):
+            for r in d.roles:
+                for ga in d.assembling_of(p, r):
+                    if ga.collides_with & assembled:
                         continue
-                    yield step, self.cost(assembled, prev, step)
+                    allowed = self.allowed_holds(assembled, p, ga.id, r)
+                    for hold in self.holds(assembled, r):
+                        if hold is not None and allowed is not None and hold not in allowed:
+                            continue  # a constraint rules it out: no need to ask them all
+                        step = Step(p, ga.id, *(hold or (None, None)), swapped=r)
+                        if any(
+                            c.step_residual(assembled, prev, step) > self.tol
+                            for c in self.constraints
+                        ):
+                            continue
+                        yield step, self.cost(assembled, prev, step)
 
     def allowed_holds(
-        self, assembled: frozenset[str], part: str, grasp: int
+        self, assembled: frozenset[str], part: str, grasp: int, swapped: bool = False
     ) -> frozenset[tuple[str, int]] | None:
         """The holds every constraint allows (:meth:`StepConstraint.allowed_holds`), or
         None if none narrows them."""
         allowed = None
         for c in self.constraints:
-            a = c.allowed_holds(assembled, part, grasp)
+            a = c.allowed_holds(assembled, part, grasp, swapped)
             if a is not None:
                 allowed = a if allowed is None else allowed & a
         return allowed
@@ -126,7 +131,7 @@ def _result(
 
 
 class SequenceDP(_StepwiseSolver):
-    """Exact dynamic programming over (assembled parts, current hold)."""
+    """Exact dynamic programming over (assembled parts, current hold, arm holding)."""
 
     id = "dp"
 
@@ -139,13 +144,14 @@ class SequenceDP(_StepwiseSolver):
         data = model.data
         n = len(data.parts)
         memo: dict[
-            tuple[frozenset[str], tuple[str, int] | None], tuple[Cost, Step | None] | None
+            tuple[frozenset[str], tuple[str, int | None, bool] | None],
+            tuple[Cost, Step | None] | None,
         ] = {}
         dead: dict[int, tuple[frozenset[str], list[str]]] = {}
         edges = 0
         zero: Cost = tuple(0.0 for _ in model.levels)
 
-        def best(assembled: frozenset[str], hold: tuple[str, int] | None):
+        def best(assembled: frozenset[str], hold: tuple[str, int | None, bool] | None):
             nonlocal edges
             key = (assembled, hold)
             if key in memo:
@@ -156,11 +162,11 @@ class SequenceDP(_StepwiseSolver):
                 memo[key] = (zero, None)
                 return memo[key]
             # no previous step at the root; later, a stand-in carrying the previous hold
-            prev = None if not assembled else Step("", -1, *(hold or (None, None)))
+            prev = None if not assembled else _stand_in(hold)
             choice: tuple[Cost, Step] | None = None
             for step, cost in model.steps(assembled, prev):
                 edges += 1
-                tail = best(assembled | {step.part}, step.hold)
+                tail = best(assembled | {step.part}, step.hold_state)
                 if tail is None:
                     continue
                 total = tuple(a + b for a, b in zip(cost, tail[0], strict=True))
@@ -195,8 +201,16 @@ class SequenceDP(_StepwiseSolver):
             assert entry is not None and entry[1] is not None
             step = entry[1]
             steps.append(step)
-            assembled, hold = assembled | {step.part}, step.hold
+            assembled, hold = assembled | {step.part}, step.hold_state
         return _result(self, problem, SequencePlan(tuple(steps)), stats)
+
+
+def _stand_in(hold: tuple[str, int | None, bool] | None) -> Step:
+    """The previous step as the DP state knows it: only its hold (and, with one, which
+    arm holds)."""
+    if hold is None:
+        return Step("", -1)
+    return Step("", -1, hold[0], hold[1], swapped=hold[2])
 
 
 class BruteForceSequencer(_StepwiseSolver):
@@ -214,12 +228,18 @@ class BruteForceSequencer(_StepwiseSolver):
             per_step = []
             assembled: frozenset[str] = frozenset()
             for p in order:
-                holds = list(model.holds(assembled))
-                per_step.append([(p, ga.id, h) for ga in data.assembling.get(p, ()) for h in holds])
+                per_step.append(
+                    [
+                        Step(p, ga.id, *(h or (None, None)), swapped=r)
+                        for r in data.roles
+                        for ga in data.assembling_of(p, r)
+                        for h in model.holds(assembled, r)
+                    ]
+                )
                 assembled = assembled | {p}
             for combo in itertools.product(*per_step):
                 count += 1
-                plan = SequencePlan(tuple(Step(p, g, *(h or (None, None))) for p, g, h in combo))
+                plan = SequencePlan(tuple(combo))
                 ev = problem.evaluate(plan)
                 if not ev.feasible:
                     continue
@@ -238,9 +258,12 @@ class SequenceVariables:
     """The decision variables of the sequence program in a CP-SAT model, and the
     vocabulary terms lower themselves with (``add_to_cpsat``, ``cpsat_terms``).
 
-    Booleans ``at(p, k)`` (part p at step k), ``uses(p, g)`` (its assembling grasp),
-    ``holds[(k, q, g)]`` (the hold at step k); each part has one step and one assembling
-    grasp, each step one part and at most one hold.
+    Booleans ``at(p, k)`` (part p at step k), ``uses(p, g, r)`` (its assembling grasp, with
+    the role assignment r: ``swapped``), ``holds[(k, q, g, r)]`` (the hold at step k, by the
+    arm that holds under r), ``swapped(k)`` (the roles at step k are exchanged); each part
+    has one step and one assembling grasp, each step one part, one role assignment (its
+    part's grasp's) and at most one hold (of that assignment). With fixed roles
+    (``data.roles == (False,)``) every r is False.
     """
 
     def __init__(self, data: SequenceData) -> None:
@@ -250,37 +273,56 @@ class SequenceVariables:
         self.model = m = cp_model.CpModel()
         self.parts = list(data.parts)
         self.steps = range(len(self.parts))
+        self.roles = data.roles
         self._at = {(p, k): m.new_bool_var(f"at[{p},{k}]") for p in self.parts for k in self.steps}
         self._uses = {
-            (p, g.id): m.new_bool_var(f"uses[{p},{g.id}]")
+            (p, g.id, r): m.new_bool_var(f"uses[{p},{g.id},{int(r)}]")
+            for r in self.roles
             for p in self.parts
-            for g in data.assembling.get(p, ())
+            for g in data.assembling_of(p, r)
         }
         self.holds = {
-            (k, q, g.id): m.new_bool_var(f"holds[{k},{q},{g.id}]")
+            (k, q, g.id, r): m.new_bool_var(f"holds[{k},{q},{g.id},{int(r)}]")
+            for r in self.roles
             for k in self.steps
             for q in self.parts
-            for g in data.holding.get(q, ())
+            for g in data.holding_of(q, r)
+        }
+        self._swapped = {
+            k: m.new_bool_var(f"swapped[{k}]") if True in self.roles else m.new_constant(0)
+            for k in self.steps
         }
         self._position = {p: sum(k * self._at[(p, k)] for k in self.steps) for p in self.parts}
         self._held = {
-            (k, q): sum(v for (kk, qq, _), v in self.holds.items() if kk == k and qq == q)
+            (k, q): sum(v for (kk, qq, _, _), v in self.holds.items() if kk == k and qq == q)
             for k in self.steps
             for q in self.parts
         }
         self._before: dict[tuple[str, str], Any] = {}
         for p in self.parts:
+            m.add_exactly_one(v for (pp, _, _), v in self._uses.items() if pp == p)
             m.add_exactly_one(self._at[(p, k)] for k in self.steps)
-            m.add_exactly_one(self._uses[(p, g.id)] for g in data.assembling.get(p, ()))
         for k in self.steps:
             m.add_exactly_one(self._at[(p, k)] for p in self.parts)
-            m.add_at_most_one(v for (kk, _, _), v in self.holds.items() if kk == k)
+            m.add_at_most_one(v for (kk, _, _, _), v in self.holds.items() if kk == k)
+        if True in self.roles:
+            for p in self.parts:  # a step's roles are those of its part's grasp
+                part_swapped = sum(v for (pp, _, r), v in self._uses.items() if pp == p and r)
+                for k in self.steps:
+                    m.add(self._swapped[k] == part_swapped).only_enforce_if(self._at[(p, k)])
+            for (k, _, _, r), hold in self.holds.items():  # and its hold's
+                m.add(self._swapped[k] == int(r)).only_enforce_if(hold)
 
     def at(self, part: str, step: int) -> Any:
         return self._at[(part, step)]
 
-    def uses(self, part: str, grasp: int) -> Any:
-        return self._uses[(part, grasp)]
+    def uses(self, part: str, grasp: int, swapped: bool = False) -> Any:
+        return self._uses[(part, grasp, swapped)]
+
+    def swapped(self, step: int) -> Any:
+        """True iff the roles are exchanged at ``step`` (a literal; the constant 0 when the
+        roles are fixed)."""
+        return self._swapped[step]
 
     def position(self, part: str) -> Any:
         """The step of ``part`` (a linear expression)."""
@@ -315,12 +357,18 @@ class SequenceVariables:
         steps = []
         for k in self.steps:
             p = next(p for p in self.parts if solver.value(self._at[(p, k)]))
-            g = next(g.id for g in self.data.assembling[p] if solver.value(self._uses[(p, g.id)]))
+            g, r = next(
+                (g, r) for (pp, g, r), v in self._uses.items() if pp == p and solver.value(v)
+            )
             hold = next(
-                ((q, gid) for (kk, q, gid), v in self.holds.items() if kk == k and solver.value(v)),
+                (
+                    (q, gid)
+                    for (kk, q, gid, rr), v in self.holds.items()
+                    if kk == k and rr == r and solver.value(v)
+                ),
                 None,
             )
-            steps.append(Step(p, g, *(hold or (None, None))))
+            steps.append(Step(p, g, *(hold or (None, None)), swapped=r))
         return SequencePlan(tuple(steps))
 
 
@@ -356,7 +404,7 @@ class CpSatSequencer(Solver):
 
         t0 = time.perf_counter()
         data = _data_of(problem)
-        empty = [p for p in data.parts if not data.assembling.get(p)]
+        empty = [p for p in data.parts if not any(data.assembling_of(p, r) for r in data.roles)]
         if empty:
             msg = f"no assembling grasp for {empty[0]}"
             return _result(self, problem, None, {"seconds": 0.0}, msg)

@@ -1,6 +1,7 @@
 """Sequence-grasp optimisation: DP vs brute force (and CP-SAT) on random instances."""
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -68,6 +69,47 @@ def random_instance(seed: int, n_parts: int = 4) -> SequenceData:
     )
 
 
+def with_swapped_roles(data: SequenceData, seed: int) -> SequenceData:
+    """``data`` plus random options for the exchanged roles (other grasp ids, torques and
+    pairs than the workcell's roles have)."""
+    from assemblyopt.formulations.sequence import RoleOptions
+
+    rng = np.random.default_rng(1000 + seed)
+    rots = Rotation.random(4 * len(data.parts), random_state=1000 + seed).as_matrix()
+    k = iter(range(len(rots)))
+    assembling, holding = {}, {}
+    for p in data.parts:
+        others = [q for q in data.parts if q != p and q not in data.before[p]]
+        assembling[p] = tuple(
+            GraspOption(
+                20 + g,
+                frozenset(q for q in others if rng.random() < 0.25),
+                torque=float(rng.integers(0, 5)),
+                R_world_tcp=rots[next(k)],
+            )
+            for g in range(int(rng.integers(0, 3)))  # an arm may not reach a part at all
+        )
+        holding[p] = tuple(
+            GraspOption(
+                30 + g,
+                frozenset(q for q in others if rng.random() < 0.15),
+                blocks=frozenset(q for q in data.parts if q != p and rng.random() < 0.15),
+                R_world_tcp=rots[next(k)],
+                contacts=int(rng.integers(1, 20)),
+            )
+            for g in range(2)
+        )
+    pairs = {
+        (a, h): frozenset(
+            (ga.id, gh.id) for ga in assembling[a] for gh in holding[h] if rng.random() < 0.7
+        )
+        for a in data.parts
+        for h in data.parts
+        if a != h
+    }
+    return replace(data, swapped=RoleOptions(assembling, holding, pairs))
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_dp_matches_brute_force(seed):
     data = random_instance(seed)
@@ -82,6 +124,82 @@ def test_dp_matches_brute_force(seed):
         assert np.allclose(cp.cost, dp.cost, atol=1e-5)  # CP-SAT costs scaled to 1e-6
         assert problem.evaluate(dp.solution).feasible
         assert dp.stats["states"] > 0 and dp.stats["edges"] > 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dp_cpsat_and_brute_force_agree_when_the_roles_can_swap(seed):
+    """With options for both role assignments the three solvers find the same optimum,
+    which is never worse than the one with fixed roles."""
+    data = with_swapped_roles(random_instance(seed, n_parts=3), seed)
+    assert data.roles == (False, True)
+    problem = sequence_problem(data)
+    dp = SequenceDP().solve(problem)
+    bf = BruteForceSequencer().solve(problem)
+    cp = CpSatSequencer().solve(problem)
+    assert dp.status == bf.status and cp.success == dp.success
+    fixed = SequenceDP().solve(sequence_problem(replace(data, swapped=None)))
+    assert dp.success or not fixed.success
+    if dp.success:
+        assert np.allclose(dp.cost, bf.cost, atol=1e-9)
+        assert np.allclose(cp.cost, dp.cost, atol=1e-5)
+        assert problem.evaluate(dp.solution).feasible and problem.evaluate(cp.solution).feasible
+        if fixed.success:  # lexicographically no worse: the fixed plans are still allowed
+            key = problem.objective.key
+            assert key(tuple(dp.cost)) <= key(tuple(fixed.cost))
+
+
+def test_only_a_role_swap_makes_the_plan_feasible():
+    """b can be inserted only by the workcell's holding arm (its assembling arm has no
+    grasp of it) and must be held against while it goes in: with fixed roles there is no
+    plan; with swappable roles the plan inserts b with the roles exchanged, a held by the
+    workcell's assembling arm, and the three solvers agree."""
+    from assemblyopt.formulations.sequence import RoleOptions
+
+    R = np.eye(3)
+    a0 = GraspOption(0, torque=1.0, R_world_tcp=R)
+    h0 = GraspOption(10, R_world_tcp=R, contacts=4)
+    data = SequenceData(
+        parts=("a", "b"),
+        before={"a": frozenset(), "b": frozenset({"a"})},
+        assembling={"a": (a0,), "b": ()},
+        holding={"a": (h0,), "b": (h0,)},
+        pairs={},
+        swapped=RoleOptions(
+            assembling={"a": (), "b": (GraspOption(5, torque=2.0, R_world_tcp=R),)},
+            holding={"a": (GraspOption(11, R_world_tcp=R, contacts=6),), "b": ()},
+            pairs={("b", "a"): frozenset({(5, 11)})},
+        ),
+    )
+
+    def problem(d):
+        return sequence_problem(d, screwed={"b": "a"})
+
+    fixed = SequenceDP().solve(problem(replace(data, swapped=None)))
+    assert fixed.status is Status.INFEASIBLE
+    results = [s().solve(problem(data)) for s in (SequenceDP, CpSatSequencer, BruteForceSequencer)]
+    for res in results:
+        assert res.success, res.message
+        a, b = res.solution.steps
+        assert (a.part, a.swapped, a.held) == ("a", False, None)
+        assert (b.part, b.grasp, b.swapped, b.held, b.hold_grasp) == ("b", 5, True, "a", 11)
+        assert (b.assembling_arm, b.holding_arm) == ("hold", "assemble")
+        assert np.allclose(res.cost, results[0].cost)
+    assert results[0].values["f1_supportive_holds"] == 1.0
+
+
+def test_handing_the_hold_to_the_other_arm_is_a_hold_switch():
+    """f2 counts a step whose held part and grasp are the same but held by the other arm
+    (a handover), and not a role swap with nothing held."""
+    from assemblyopt.formulations.sequence import HoldSwitches
+    from assemblyopt.formulations.steps import SequencePlan, Step
+
+    f2 = HoldSwitches(None)
+    same_arm = SequencePlan((Step("a", 0), Step("b", 0, "a", 1), Step("c", 0, "a", 1)))
+    handover = SequencePlan((Step("a", 0), Step("b", 0, "a", 1), Step("c", 0, "a", 1, True)))
+    empty_swap = SequencePlan((Step("a", 0), Step("b", 0, swapped=True), Step("c", 0)))
+    assert f2.evaluate(same_arm) == 1.0
+    assert f2.evaluate(handover) == 2.0
+    assert f2.evaluate(empty_swap) == 0.0
 
 
 @pytest.mark.parametrize("seed", range(4))
