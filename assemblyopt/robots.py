@@ -12,6 +12,7 @@ placement they compute is in the world frame.
 
 from __future__ import annotations
 
+import itertools
 import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -546,6 +547,44 @@ class Robot:
         data = self._arm_data
         pin.forwardKinematics(self.arm_model, data, np.asarray(q, float))
         return pin.updateFramePlacement(self.arm_model, data, fid).homogeneous
+
+    def reach_ball(self, frame: str | None = None) -> tuple[NDArray[np.float64], float] | None:
+        """(centre, radius), world m, of a ball that ``frame`` (default: the TCP) never
+        leaves, whatever the joints do: centred on the first joint of its chain, with the
+        sum of the fixed distances between consecutive joint origins (each joint turns the
+        next origin about an axis through its own) and from the last to the frame as its
+        radius. None if a joint of the chain is not revolute (no such bound)."""
+        if frame is None or frame == self.tcp_frame:
+            return self._tcp_reach
+        return self._reach(self.frame_id(frame))
+
+    @cached_property
+    def _tcp_reach(self) -> tuple[NDArray[np.float64], float] | None:
+        return self._reach(self.tcp_frame_id)
+
+    def _reach(self, fid: int) -> tuple[NDArray[np.float64], float] | None:
+        m = self.arm_model
+        data = m.createData()
+        pin.forwardKinematics(m, data, pin.neutral(m))
+        pin.updateFramePlacements(m, data)
+        chain, j = [], int(m.frames[fid].parentJoint)
+        while j > 0:
+            revolute = m.joints[j].shortname() in (
+                "JointModelRX",
+                "JointModelRY",
+                "JointModelRZ",
+                "JointModelRevoluteUnaligned",
+            )
+            if not revolute:
+                return None
+            chain.append(j)
+            j = int(m.parents[j])
+        if not chain:
+            return None
+        origins = [data.oMi[j].translation.copy() for j in reversed(chain)]
+        origins.append(data.oMf[fid].translation.copy())
+        radius = float(sum(np.linalg.norm(b - a) for a, b in itertools.pairwise(origins)))
+        return origins[0], radius
 
     def frame_jacobian(self, q: NDArray[np.float64], frame: str | None = None) -> NDArray:
         """6×dof Jacobian (linear; angular) of ``frame`` in LOCAL_WORLD_ALIGNED."""

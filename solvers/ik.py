@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Generator, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -166,7 +166,16 @@ class _IKBase(Solver):
         results: list[Result | None] = [None] * m
         best: list[tuple[float, NDArray] | None] = [None] * m
         iterations, tried = [0] * m, [0] * m
-        pending = list(range(m))
+        pending = []
+        for i, spec in enumerate(specs):  # a target out of the arm's reach fails at once
+            ball = spec.robot.reach_ball(spec.task.frame)
+            if ball is not None and spec.task.position_weight > 0:
+                gap = np.linalg.norm(spec.task.T_target[:3, 3] - ball[0]) - ball[1]
+                if gap > self.position_tol_m:
+                    res = self._result(Status.INFEASIBLE, spec.q_ref, spec, t0, 0, 0, None)
+                    results[i] = replace(res, message=f"the target is {gap:.3f} m beyond reach")
+                    continue
+            pending.append(i)
         while pending:
             rows, starts = [], []
             for i in pending:

@@ -213,10 +213,32 @@ def test_tracking_tries_only_the_previous_solution(dual_panda):
         robot, far, initial_guesses=[robot.rest_q], q_prev=robot.rest_q, max_step=0.05
     )
     assert not tracked.success and tracked.stats["starts_tried"] == 1
+    # out of reach, but inside the reach ball (no arm configuration gets there)
+    centre, radius = robot.reach_ball()
     unreachable = far.copy()
-    unreachable[:3, 3] += 5.0
+    unreachable[:3, 3] = centre + np.array([0.0, -1.0, 0.0]) * (radius - 0.05)
     cold = ik.solve_pose(robot, unreachable, initial_guesses=[robot.rest_q])
     assert not cold.success and cold.stats["starts_tried"] == 1 + 1 + 3  # given, rest, random
+    # beyond the ball: failed at once, with no start tried
+    unreachable[:3, 3] = centre + np.array([0.0, -1.0, 0.0]) * (radius + 0.5)
+    out = ik.solve_pose(robot, unreachable, initial_guesses=[robot.rest_q])
+    assert not out.success and out.stats["starts_tried"] == 0 and "beyond reach" in out.message
+
+
+@pytest.mark.parametrize("workcell", ["dual_panda", "dual_ur5", "dual_xarm"])
+def test_the_reach_ball_holds_every_sampled_tcp(workcell):
+    """No configuration (20,000 random ones, FK by Pinocchio) takes the TCP out of the
+    ball; the ball is not loose by more than the chain's offsets (within 40 % of the
+    farthest sample)."""
+    from assemblyopt.workcell import load_workcell
+
+    robot = load_workcell(workcell).robot("assemble")
+    centre, radius = robot.reach_ball()
+    rng = np.random.default_rng(0)
+    Q = np.array([robot.random_q(rng) for _ in range(20_000)])
+    far = np.linalg.norm(robot.fk_many(Q)[:, :3, 3] - centre, axis=1).max()
+    assert far <= radius + 1e-9
+    assert radius < 1.4 * far
 
 
 def test_a_step_out_of_reach_is_refined_and_a_jump_still_fails(dual_panda):
