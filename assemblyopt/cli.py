@@ -364,6 +364,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.one_arm_at_a_time:
         motion = dataclasses.replace(config.motion, concurrent=False)
         config = dataclasses.replace(config, motion=motion)
+    if args.swap_roles:
+        config = dataclasses.replace(
+            config, grasps=dataclasses.replace(config.grasps, swap_roles=True)
+        )
     try:
         stats = run_plan(
             args.assembly,
@@ -781,6 +785,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--one-arm-at-a-time",
         action="store_true",
         help="do not let the two arms' independent motions overlap in time",
+    )
+    p.add_argument(
+        "--swap-roles",
+        action="store_true",
+        help="let each step decide which arm inserts and which holds (grasps are planned "
+        "for both arms in both roles: about twice the grasp stage's time)",
     )
     p.set_defaults(func=cmd_plan)
 

@@ -2,7 +2,7 @@
 
 A :class:`Trajectory` is one motion (or gripper action) of one arm; the two arms'
 trajectories may overlap in time (each arm's follow one another). ``plan.json``
-(``assemblyopt.plan/1``, schema in ``assemblyopt/schemas/plan.schema.json``) holds them
+(``assemblyopt.plan/2``, schema in ``assemblyopt/schemas/plan.schema.json``) holds them
 with everything needed to re-check the plan from the files alone
 (:mod:`assemblyopt.validate`).
 """
@@ -24,7 +24,7 @@ from assemblyopt.geometry import Mat4, pose_from_json
 from assemblyopt.robots import Robot, resolve_urdf
 from assemblyopt.workcell import workcell_spec
 
-PLAN_FORMAT = "assemblyopt.plan/1"
+PLAN_FORMAT = "assemblyopt.plan/2"
 
 Kind = Literal["transit", "transfer", "insert", "push", "retract", "regrasp", "gripper"]
 KINDS: tuple[str, ...] = (

@@ -754,7 +754,7 @@ class _Replay:
                 )
             if kind in INSERTING and part in step_of:
                 s = self.steps[step_of[part]]
-                if s["held"] is not None and st.grips["hold"] != s["held"]:
+                if s["held"] is not None and st.grips[holding_arm(s)] != s["held"]:
                     self.fail("sequence", f"{part} inserted while {s['held']} is not held", k)
             if kind == "push":
                 self.start_push(k, role, part, q, float(ap[0]), st)
@@ -1077,11 +1077,12 @@ class _Replay:
         """The TCP at gripper closing against the part pose × the planned grasp."""
         candidates = []
         for s in self.steps:
-            if role == "assemble" and s["part"] == part and s["assembling_grasp"] is not None:
+            inserts = role == s.get("assembling_arm", "assemble")
+            if inserts and s["part"] == part and s["assembling_grasp"] is not None:
                 candidates.append(s["assembling_grasp"])
                 regrasps = (s.get("screw") or {}).get("regrasps", [])
                 candidates += [{"T_part_tcp": T} for T in regrasps]
-            if role == "hold" and s["held"] == part and s["holding_grasp"] is not None:
+            if not inserts and s["held"] == part and s["holding_grasp"] is not None:
                 candidates.append(s["holding_grasp"])
         if not candidates:
             self.fail("grasp", f"the {role} arm grips {part}, which no step grips with it", k)
@@ -1099,6 +1100,11 @@ class _Replay:
                 f"grasp of {part}",
                 k,
             )
+
+
+def holding_arm(step: dict[str, Any]) -> str:
+    """The workcell arm that holds at a plan.json step (the other one inserts)."""
+    return "assemble" if step.get("assembling_arm", "assemble") == "hold" else "hold"
 
 
 def _pose_error(A: Mat4, B: Mat4) -> tuple[float, float]:

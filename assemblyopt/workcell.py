@@ -121,6 +121,15 @@ class Workcell:
             )
         return self.robots[role]  # type: ignore[index]
 
+    def swapped(self) -> Workcell:
+        """The same cell with the arms' roles exchanged: ``robot("assemble")`` is this
+        cell's holding arm and ``robot("hold")`` its assembling arm (the same Robot
+        objects)."""
+        return Workcell(
+            spec=self.spec,
+            robots={"assemble": self.robots["hold"], "hold": self.robots["assemble"]},
+        )
+
     @property
     def table(self) -> Table:
         return self.spec.table

@@ -7,7 +7,7 @@ Writes ``experiments/results/plan.json`` and ``plan.md``; the plans themselves g
 ``experiments/results/plans/<workcell>/<assembly>/``.
 
     .venv/bin/python experiments/bench_plan.py [--workcell dual_panda dual_ur5 dual_xarm]
-        [--assembly beam car] [--jobs 2] [--seed 0] [--baseline DIR]
+        [--assembly beam car] [--jobs 2] [--seed 0] [--baseline DIR] [--swap-roles]
 
 ``--baseline DIR``: another checkout with its own ``.venv`` (for example
 ``git worktree add /tmp/base 210e1bb && make -C /tmp/base setup``) plans every
@@ -39,6 +39,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--baseline", type=Path, help="a checkout with its own .venv")
+    parser.add_argument(
+        "--swap-roles",
+        action="store_true",
+        help="plan with the arms' roles free per step (assemblyopt plan --swap-roles; the "
+        "baseline as it is)",
+    )
     args = parser.parse_args()
     exe = Path(sys.executable).parent / "assemblyopt"
     base_exe = None if args.baseline is None else args.baseline / ".venv" / "bin" / "assemblyopt"
@@ -56,7 +62,7 @@ def main() -> None:
                 base_out = args.out / "plans_baseline" / cell / name
                 _, base_wall, base_stats = _plan(base_exe, base_out, *run)
             out = args.out / "plans" / cell / name
-            proc, wall, stats = _plan(exe, out, *run)
+            proc, wall, stats = _plan(exe, out, *run, swap_roles=args.swap_roles)
             stages = stats.get("stages", {})
             per_part = (stages.get("grasps", {}).get("counts") or {}).get("per_part") or {}
             row = {
@@ -105,10 +111,11 @@ def main() -> None:
         + " | total (s) | valid | robot time (s): one arm at a time → both (at most: "
         "the busier arm's own motion time) | max accel / limit "
         "| fewest candidates | feedback attempts | timing fallbacks | peak RSS (MB) "
-        "| f1 | f2 | f3 | f4 | steps held | part pairs with a grasp pair, of those the "
+        "| f1 | f2 | f3 | f4 | steps held | steps with the roles swapped "
+        "| part pairs with a grasp pair, of those the "
         "precedence allows (of all ordered pairs) "
         "| smallest stability margin | built | pre-placed | screwed / pushed home |",
-        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 10,
+        "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|---|---|" + "---|" * 11,
     ]
     for r in rows:
         cells = []
@@ -131,7 +138,8 @@ def main() -> None:
             f"{(r['feedback'] or {}).get('attempts', '–')} | "
             f"{motion.get('timing_fallbacks', '–')} | {rss:.0f} | "
             + " | ".join(_fmt(v) for v in r.get("objective") or ["–"] * 4)
-            + f" | {r.get('steps_held', '–')} | {r.get('pair_coverage', '–')} | "
+            + f" | {r.get('steps_held', '–')} | {r.get('role_swaps', '–')} "
+            f"| {r.get('pair_coverage', '–')} | "
             f"{_fmt(r.get('smallest_margin', '–'))} | {r['orientation']} | "
             f"{', '.join(r.get('pre_placed') or []) or '–'} | {r.get('how') or '–'} |"
         )
@@ -145,12 +153,20 @@ def main() -> None:
 
 
 def _plan(
-    exe: Path, out: Path, src: str, units: str, cell: str, jobs: int, seed: int
+    exe: Path,
+    out: Path,
+    src: str,
+    units: str,
+    cell: str,
+    jobs: int,
+    seed: int,
+    swap_roles: bool = False,
 ) -> tuple[subprocess.CompletedProcess, float, dict]:
     """One `assemblyopt plan` from an empty folder: (process, wall seconds, stats.json)."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [str(exe), "plan", src, "--units", units, "--out", str(out)]
     cmd += ["--workcell", cell, "--jobs", str(jobs), "--seed", str(seed)]
+    cmd += ["--swap-roles"] if swap_roles else []
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -254,6 +270,8 @@ def _sequence_figures(out: Path) -> dict:
         figures["pre_placed"] = (seq.get("pre_placed") or {}).get("parts", [])
         held = sum(s["held"] is not None for s in seq["steps"])
         figures["steps_held"] = f"{held} of {len(seq['steps'])}"
+        swapped = sum(s.get("assembling_arm", "assemble") == "hold" for s in seq["steps"])
+        figures["role_swaps"] = f"{swapped} of {len(seq['steps'])}"
     plan_path = out / "plan.json"
     if plan_path.is_file():
         plan = json.loads(plan_path.read_text())
@@ -289,7 +307,9 @@ def _sequence_figures(out: Path) -> dict:
         possible = [
             (a, h) for a in parts for h in parts if a != h and a not in graph.assembled_before(h)
         ]
-        covered = sum(bool(e["grasps"]) for e in grasps["pairs"])
+        # (with the roles free, a pair counts if either role assignment has a grasp pair)
+        entries = grasps["pairs"] + (grasps.get("swapped") or {}).get("pairs", [])
+        covered = len({(e["assemble"], e["hold"]) for e in entries if e["grasps"]})
         figures["pair_coverage"] = f"{covered} of {len(possible)} ({len(parts) * (len(parts) - 1)})"
     return figures
 

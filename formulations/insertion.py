@@ -135,6 +135,8 @@ class InsertionTask:
     part_mass_kg: float = 0.0
     #: the held part during this insertion (the holding arm's), or None
     held: str | None = None
+    #: the workcell arm that inserts ("hold": the roles are exchanged at this step)
+    arm: str = "assemble"
 
     @property
     def name(self) -> str:
@@ -201,6 +203,7 @@ def insertion_tasks(plan: dict[str, Any], n_path: int = 10) -> list[InsertionTas
                 path_tcp_m=resample_path(tcp, n_path),
                 part_mass_kg=float(plan["assembly"]["parts"][part]["mass"]["mass_kg"]),
                 held=step.get("held"),
+                arm=step.get("assembling_arm", "assemble"),
             )
         )
         done.append(part)

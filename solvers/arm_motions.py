@@ -11,6 +11,7 @@ assembly while inserting; the validator bounds the penetration).
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -24,9 +25,10 @@ from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.errors import AssemblyOptError
-from assemblyopt.geometry import Mat4
+from assemblyopt.geometry import Mat4, make_pose
 from assemblyopt.grasp import GRIPPER_STEP_M, gripper_rows
 from assemblyopt.plan import Trajectory
+from assemblyopt.robots import Robot
 from assemblyopt.solvers.ik import PinocchioIK, solve_along
 from assemblyopt.solvers.motion import (
     ArmScene,
@@ -55,7 +57,8 @@ class MotionError(AssemblyOptError):
     ``culprits`` names what most likely caused the failure, as (role, part, grasp id):
     role "assemble" or "hold" for a grasp the sequence search should leave out, "pickup"
     for where the part sits on the fixture with that assembling grasp (the pipeline tries
-    other pickup poses first, then leaves the grasp out).
+    other pickup poses first, then leaves the grasp out); each with the suffix ":swapped"
+    for a grasp of the exchanged roles.
     """
 
     def __init__(
@@ -87,6 +90,11 @@ class MotionConfig:
     #: checking resolution (the validator's)
     max_joint_step_rad: float = 0.02
     max_tcp_step_m: float = 0.005
+    #: a through-timed motion on which the carried part may touch (a lift out of its
+    #: pocket, an insertion) keeps its TCP this close to the checked path, or it stops at
+    #: its waypoints instead (a spline through the waypoints bows off a straight line):
+    #: half the contact depth the validator allows (plan.json validation, 0.5 mm)
+    through_tcp_deviation_m: float = 2.5e-4
     rrt_iterations: int = 3000
     rrt_step_rad: float = 0.3
     rrt_attempts: int = 3
@@ -130,6 +138,8 @@ class MotionState:
     on_fixture: list[str]
     #: what the holding arm grips: (part, T_part_tcp, release aperture, grasp id)
     hold: tuple[str, Mat4, float, int] | None = None
+    #: the workcell arm that grips ``hold`` (the roles may be exchanged at a step)
+    holder: str = "hold"
     t: float = 0.0
     trajectories: list[Trajectory] = field(default_factory=list)
     #: the next part is already at the start of its insertion
@@ -145,6 +155,7 @@ def snapshot(state: MotionState) -> MotionState:
         list(state.assembled),
         list(state.on_fixture),
         state.hold,
+        state.holder,
         state.t,
         list(state.trajectories),
         state.transferred,
@@ -297,7 +308,11 @@ class ArmMotions:
             for k in range(len(path) - 1):
                 dense += scene.interpolate(path[k], path[k + 1])[1:]
             rows = time_parametrize_through(dense, v, a, self.config.dt_s)
-            if rows is not None and not scene.path_collisions(list(rows[1])):
+            if (
+                rows is not None
+                and not scene.path_collisions(list(rows[1]))
+                and self._on_the_line(scene, dense, rows[1])
+            ):
                 t, q = rows
                 timing = "through (toppra)"
             else:
@@ -406,11 +421,47 @@ class ArmMotions:
         )
         if qs is None:
             return None, f"ik fails {bad + 1} of {n} steps along the straight motion"
-        path = [q_start, *qs]
+        path = self._straighten(robot, [q_start, *qs], T0[:3, 3], T_end[:3, 3])
         hits = scene.path_collisions(path)
         if hits:
             return None, f"collision {hits[0]}"
         return path, ""
+
+    def _straighten(
+        self, robot: Robot, path: list[NDArray], p0: NDArray, p1: NDArray, depth: int = 4
+    ) -> list[NDArray]:
+        """``path`` (IK solutions along the line p0 → p1, rotation held) with IK solutions
+        added between two whose joint-linear motion takes the TCP more than
+        ``through_tcp_deviation_m`` off the line (a wrist turning fast near a singularity
+        bows it), halving such a stretch up to ``depth`` times."""
+        tol = self.config.through_tcp_deviation_m
+        d = p1 - p0
+        L2 = max(float(d @ d), 1e-18)
+        R = robot.fk(path[0])[:3, :3]
+
+        def off(qa: NDArray, qb: NDArray) -> bool:
+            mids = qa + np.linspace(0.0, 1.0, 6)[1:-1, None] * (qb - qa)
+            P = robot.fk_many(mids)[:, :3, 3]
+            s = np.clip((P - p0) @ d / L2, 0.0, 1.0)
+            return bool(np.linalg.norm(P - (p0 + s[:, None] * d), axis=1).max() > tol)
+
+        def split(qa: NDArray, qb: NDArray, k: int) -> list[NDArray]:
+            if k == 0 or not off(qa, qb):
+                return [qb]
+            Pa, Pb = robot.fk(qa)[:3, 3], robot.fk(qb)[:3, 3]
+            T = make_pose(R, 0.5 * (Pa + Pb))
+            res = self.ik.solve_pose(
+                robot, T, initial_guesses=[qa], q_prev=qa, max_step=float(np.abs(qb - qa).max())
+            )
+            if not res.success:
+                return [qb]
+            q = res.solution
+            return [*split(qa, q, k - 1), *split(q, qb, k - 1)]
+
+        out = [path[0]]
+        for qa, qb in itertools.pairwise(path):
+            out += split(qa, qb, depth)
+        return out
 
     def backoff(
         self, scene: ArmScene, q: NDArray, distance_m: float
@@ -552,6 +603,26 @@ class ArmMotions:
         self.stats["trajopt_kept"] += int(kept)
         self.stats["trajopt_seconds"] += secs
         return path
+
+    def _on_the_line(self, scene: ArmScene, dense: Sequence[NDArray], rows: NDArray) -> bool:
+        """Whether a through motion's rows keep the TCP within
+        ``MotionConfig.through_tcp_deviation_m`` of its checked polyline where the carried
+        part may touch something (lifting out of its pocket, sliding in): the collision
+        check lets those contacts pass at any depth, the validator bounds their depth."""
+        if scene.attached is None or not scene.attached.may_touch:
+            return True
+        robot = scene.robot
+        P = robot.fk_many(np.asarray(dense))[:, :3, 3]
+        X = robot.fk_many(np.asarray(rows))[:, :3, 3]
+        if len(P) < 2:
+            return bool(
+                np.linalg.norm(X - P[0], axis=1).max() <= self.config.through_tcp_deviation_m
+            )
+        A, D = P[:-1], np.diff(P, axis=0)  # segments A + s D, s in [0, 1]
+        L2 = np.maximum((D * D).sum(axis=1), 1e-18)
+        S = np.clip(np.einsum("rsk,sk->rs", X[:, None, :] - A[None], D) / L2, 0.0, 1.0)
+        gap = np.linalg.norm(X[:, None, :] - (A[None] + S[..., None] * D[None]), axis=2).min(axis=1)
+        return bool(gap.max() <= self.config.through_tcp_deviation_m)
 
     def _obstacle_spheres(
         self, state: MotionState, role: str, carried: tuple[str, Mat4] | None

@@ -82,6 +82,10 @@ class GraspConfig:
     #: pipeline names the parts a sequence was stuck on: every grasp of theirs meets a
     #: part already there)
     push_parts: tuple[str, ...] = ()
+    #: also plan every grasp and pair with the arms' roles exchanged (the workcell's
+    #: holding arm inserting, its assembling arm holding), so that the sequence search
+    #: decides the roles per step (about twice the grasp stage's work)
+    swap_roles: bool = False
     seed: int = 0
 
     def openings(self, width_m: float, max_aperture_m: float) -> tuple[float, float] | None:

@@ -40,6 +40,30 @@ from assemblyopt.solvers.arm_motions import (
 )
 from assemblyopt.workcell import Workcell
 
+#: how a culprit names a grasp of the exchanged roles: "<role>:swapped"
+SWAPPED_SUFFIX = ":swapped"
+
+
+def role_grasps(grasps: dict[str, Any], swapped: bool) -> dict[str, Any]:
+    """The grasp stage's data of one role assignment: grasps.json itself, or its
+    ``swapped`` part (the arms' roles exchanged)."""
+    if not swapped:
+        return grasps
+    if "swapped" not in grasps:
+        raise MotionError(
+            "a step has the arms' roles exchanged, but grasps.json has no grasps for that.",
+            "Plan the grasps again with the roles free (assemblyopt plan --swap-roles).",
+        )
+    return grasps["swapped"]
+
+
+def culprit_role(culprit: str) -> tuple[str, bool]:
+    """(role, swapped) of a culprit's role name ("assemble", "hold", "pickup", each
+    optionally with :data:`SWAPPED_SUFFIX`)."""
+    if culprit.endswith(SWAPPED_SUFFIX):
+        return culprit[: -len(SWAPPED_SUFFIX)], True
+    return culprit, False
+
 
 @dataclass
 class StepInput:
@@ -64,16 +88,30 @@ class StepInput:
     regrasp_after: tuple[int, ...] = ()
     #: let go short of the goal (where q_path starts) and pushed home (see FeasibleGrasp)
     push: Push | None = None
+    #: the workcell arm that inserts ("hold": the roles are exchanged at this step)
+    arm: str = "assemble"
+
+    @property
+    def hold_arm(self) -> str:
+        """The workcell arm that holds at this step."""
+        return "assemble" if self.arm == "hold" else "hold"
+
+    @property
+    def swapped(self) -> bool:
+        return self.arm == "hold"
+
+    def _culprit(self, role: str) -> str:
+        return role + SWAPPED_SUFFIX if self.swapped else role
 
     @property
     def assembling_culprit(self) -> tuple[str, str, int]:
-        return ("assemble", self.part, self.grasp_id)
+        return (self._culprit("assemble"), self.part, self.grasp_id)
 
     @property
     def hold_culprits(self) -> list[tuple[str, str, int]]:
         if self.held is None or self.hold_grasp_id is None:
             return []
-        return [("hold", self.held, self.hold_grasp_id)]
+        return [(self._culprit("hold"), self.held, self.hold_grasp_id)]
 
 
 def _blames(role: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
@@ -107,7 +145,9 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
             continue
         p = s["part"]
         ag = s["assembling_grasp"]
-        feas = {f["grasp"]: f for f in grasps["parts"][p]["assembling"]}
+        arm = s.get("assembling_arm", "assemble")
+        role = role_grasps(grasps, arm == "hold")
+        feas = {f["grasp"]: f for f in role["parts"][p]["assembling"]}
         if ag["id"] not in feas:
             raise MotionError(
                 f"step {i}: grasp {ag['id']} of part {p!r} is not among the feasible "
@@ -117,7 +157,7 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
         hg = s.get("holding_grasp")
         hold_q = None
         if s["held"] is not None:
-            hfeas = {f["grasp"]: f for f in grasps["parts"][s["held"]]["holding"]}
+            hfeas = {f["grasp"]: f for f in role["parts"][s["held"]]["holding"]}
             hold_q = np.asarray(hfeas[hg["id"]]["q_goal"], float)
         out.append(
             StepInput(
@@ -139,6 +179,7 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
                 if feas[ag["id"]].get("q_retract") is None
                 else np.asarray(feas[ag["id"]]["q_retract"], float),
                 push=Push.from_json(feas[ag["id"]]["push"]) if feas[ag["id"]].get("push") else None,
+                arm=arm,
             )
         )
     return out
@@ -177,21 +218,22 @@ class MotionPlanner:
     def _release_hold(self, state: MotionState, step: int, go_home: bool) -> None:
         assert state.hold is not None
         part, _, release_m, _ = state.hold
-        self.arms.gripper(state, "hold", release_m, part, step)
+        arm = state.holder
+        self.arms.gripper(state, arm, release_m, part, step)
         state.hold = None
-        robot = self.workcell.robot("hold")
-        scene = self.arms.scene(state, "hold", True)
-        path, why = self.arms.backoff(scene, state.q["hold"], self.config.retract_m)
+        robot = self.workcell.robot(arm)
+        scene = self.arms.scene(state, arm, True)
+        path, why = self.arms.backoff(scene, state.q[arm], self.config.retract_m)
         if path is None:
             raise MotionError(f"step {step}: holding arm cannot retract ({why}).", "")
         self.arms.emit(
-            state, "hold", "retract", None, path, self.config.cartesian_speed, True, step, scene
+            state, arm, "retract", None, path, self.config.cartesian_speed, True, step, scene
         )
         if go_home:
-            path, stats, free = self.arms.free(state, "hold", robot.rest_q, None, step)
+            path, stats, free = self.arms.free(state, arm, robot.rest_q, None, step)
             self.arms.emit(
                 state,
-                "hold",
+                arm,
                 "transit",
                 None,
                 path,
@@ -205,14 +247,16 @@ class MotionPlanner:
     @_blames("hold")
     def _take_hold(self, state: MotionState, s: StepInput) -> None:
         c = self.config
+        arm = s.hold_arm
         assert s.hold_q is not None and s.hold_release_m is not None and s.held is not None
-        if abs(state.aperture["hold"] - s.hold_release_m) > 1e-9:
-            self.arms.gripper(state, "hold", s.hold_release_m, None, s.index)
+        assert state.hold is None, "the old hold is released first"
+        if abs(state.aperture[arm] - s.hold_release_m) > 1e-9:
+            self.arms.gripper(state, arm, s.hold_release_m, None, s.index)
         # approach backwards from the holding configuration
         probe = copy.copy(state)
         probe.q = dict(state.q)
-        probe.q["hold"] = s.hold_q
-        scene = self.arms.scene(probe, "hold", exact=True)
+        probe.q[arm] = s.hold_q
+        scene = self.arms.scene(probe, arm, exact=True)
         hits = scene.collisions(s.hold_q)
         if hits:
             raise MotionError(
@@ -222,26 +266,19 @@ class MotionPlanner:
         back, why = self.arms.backoff(scene, s.hold_q, c.retract_m)
         if back is None:
             raise MotionError(f"step {s.index}: no approach to the hold of {s.held!r} ({why}).", "")
-        path, stats, free = self.arms.free(state, "hold", back[-1], None, s.index)
+        path, stats, free = self.arms.free(state, arm, back[-1], None, s.index)
+        self.arms.emit(state, arm, "regrasp", None, path, c.free_speed, False, s.index, free, stats)
         self.arms.emit(
-            state, "hold", "regrasp", None, path, c.free_speed, False, s.index, free, stats
+            state, arm, "regrasp", None, back[::-1], c.cartesian_speed, True, s.index, scene
         )
-        self.arms.emit(
-            state, "hold", "regrasp", None, back[::-1], c.cartesian_speed, True, s.index, scene
-        )
-        self.arms.gripper(state, "hold", s.hold_aperture_m, s.held, s.index)  # type: ignore[arg-type]
+        self.arms.gripper(state, arm, s.hold_aperture_m, s.held, s.index)  # type: ignore[arg-type]
         state.hold = (s.held, s.hold_T_part_tcp, s.hold_release_m, s.hold_grasp_id)  # type: ignore[assignment]
+        state.holder = arm
 
     def _switch_hold(self, state: MotionState, s: StepInput | None, step: int) -> None:
-        """Make the holding arm grip what step ``s`` needs (nothing at the end)."""
+        """Make the step's holding arm grip what step ``s`` needs (nothing at the end)."""
         want = None if s is None else s.held
-        if (
-            state.hold is not None
-            and s is not None
-            and want == state.hold[0]
-            and s.hold_T_part_tcp is not None
-            and np.allclose(state.hold[1], s.hold_T_part_tcp)
-        ):
+        if s is not None and not self._needs_switch(state, s):
             return
         if state.hold is not None:
             self._release_hold(state, step, go_home=want is None)
@@ -254,18 +291,20 @@ class MotionPlanner:
     def _pick(self, state: MotionState, s: StepInput) -> None:
         """Transit to the part on the fixture, approach, close, lift it out of its pocket."""
         c = self.config
-        robot = self.workcell.robot("assemble")
+        arm = s.arm
+        robot = self.workcell.robot(arm)
+        assert state.hold is None or state.holder != arm, "the old hold is released first"
         p = s.part
         T_pick_part = self.pickup[p]
         T_pick = T_pick_part @ s.T_part_tcp
         T_tcp_part = np.linalg.inv(s.T_part_tcp)
-        if abs(state.aperture["assemble"] - s.release_m) > 1e-9:
-            self.arms.gripper(state, "assemble", s.release_m, None, s.index)
+        if abs(state.aperture[arm] - s.release_m) > 1e-9:
+            self.arms.gripper(state, arm, s.release_m, None, s.index)
         # pick configurations (exact scene: the hand reaches into the fixture cavities)
         probe = copy.copy(state)
-        probe.aperture = {**state.aperture, "assemble": s.release_m}
-        pick_scene = self.arms.scene(probe, "assemble", exact=True)
-        guesses = [s.q_path[-1], state.q["assemble"], robot.rest_q]
+        probe.aperture = {**state.aperture, arm: s.release_m}
+        pick_scene = self.arms.scene(probe, arm, exact=True)
+        guesses = [s.q_path[-1], state.q[arm], robot.rest_q]
         picks, hits = self.arms.ik_free(pick_scene, T_pick, guesses, c.pick_ik_tries)
         T_pre = T_pick @ make_pose(translation=(0, 0, -c.approach_m))
         failure = "no collision-free IK at the pickup pose" + (
@@ -278,11 +317,11 @@ class MotionPlanner:
                 continue
             # lift with the part, exact scene, touching the fixture pocket allowed
             lift_state = copy.copy(state)
-            lift_state.q = {**state.q, "assemble": q_pick}
-            lift_state.aperture = {**state.aperture, "assemble": s.aperture_m}
+            lift_state.q = {**state.q, arm: q_pick}
+            lift_state.aperture = {**state.aperture, arm: s.aperture_m}
             lift_state.on_fixture = [x for x in state.on_fixture if x != p]
             lift_scene = self.arms.scene(
-                lift_state, "assemble", True, (p, T_tcp_part), frozenset({"fixture"})
+                lift_state, arm, True, (p, T_tcp_part), frozenset({"fixture"})
             )
             T_lift = make_pose(translation=(0, 0, c.lift_m)) @ T_pick
             lift, why = self.arms.cartesian(lift_scene, q_pick, T_lift)
@@ -294,20 +333,21 @@ class MotionPlanner:
             raise MotionError(
                 f"step {s.index}: cannot pick {p!r} from the fixture ({failure}).",
                 "",
-                [("pickup", p, s.grasp_id), *self._other_arm_culprits(state, failure)],
+                [(s._culprit("pickup"), p, s.grasp_id), *self._other_arm_culprits(state, failure)],
             )
-        self.arms.come_down(state, "assemble", "transit", up, s.index, pick_scene)
-        self.arms.gripper(state, "assemble", s.aperture_m, p, s.index)
+        self.arms.come_down(state, arm, "transit", up, s.index, pick_scene)
+        self.arms.gripper(state, arm, s.aperture_m, p, s.index)
         state.on_fixture = [x for x in state.on_fixture if x != p]
         self.arms.emit(
-            state, "assemble", "transfer", p, lift, c.cartesian_speed, True, s.index, lift_scene
+            state, arm, "transfer", p, lift, c.cartesian_speed, True, s.index, lift_scene
         )
 
     @staticmethod
     def _other_arm_culprits(state: MotionState, failure: str) -> list[tuple[str, str, int]]:
         """The hold, when the failure is a collision with the holding arm."""
         if "other arm" in failure and state.hold is not None:
-            return [("hold", state.hold[0], state.hold[3])]
+            role = "hold" if state.holder == "hold" else "hold" + SWAPPED_SUFFIX
+            return [(role, state.hold[0], state.hold[3])]
         return []
 
     @_blames("assemble")
@@ -316,12 +356,8 @@ class MotionPlanner:
         c = self.config
         p = s.part
         T_tcp_part = np.linalg.inv(s.T_part_tcp)
-        path, stats, free = self.arms.free(
-            state, "assemble", s.q_path[-1], (p, T_tcp_part), s.index
-        )
-        self.arms.emit(
-            state, "assemble", "transfer", p, path, c.free_speed, False, s.index, free, stats
-        )
+        path, stats, free = self.arms.free(state, s.arm, s.q_path[-1], (p, T_tcp_part), s.index)
+        self.arms.emit(state, s.arm, "transfer", p, path, c.free_speed, False, s.index, free, stats)
 
     @_blames("assemble")
     def _insert(self, state: MotionState, s: StepInput) -> None:
@@ -340,25 +376,25 @@ class MotionPlanner:
         back face and push it along the straight stretch to its goal."""
         c = self.config
         p = s.part
-        robot = self.workcell.robot("assemble")
-        state.placed[p] = robot.fk(state.q["assemble"]) @ np.linalg.inv(s.T_part_tcp)
+        robot = self.workcell.robot(s.arm)
+        state.placed[p] = robot.fk(state.q[s.arm]) @ np.linalg.inv(s.T_part_tcp)
         self._let_go(state, s, True)
-        self.arms.gripper(state, "assemble", push.aperture_m, None, s.index)
-        scene = self.arms.scene(state, "assemble", True)
+        self.arms.gripper(state, s.arm, push.aperture_m, None, s.index)
+        scene = self.arms.scene(state, s.arm, True)
         # (the push's joint vectors run from the goal: its start is the last)
         down, why = self.arms.backoff(scene, push.q_path[-1], c.retract_m)
         if down is None:
             raise MotionError(f"step {s.index}: cannot come down to push {p!r} ({why}).", "")
-        self.arms.come_down(state, "assemble", "transit", down, s.index, scene)
+        self.arms.come_down(state, s.arm, "transit", down, s.index, scene)
         del state.placed[p]
         touch = frozenset(state.assembled) | {"table"}
         T_tcp_part = np.linalg.inv(push.T_part_tcp)
-        scene = self.arms.scene(state, "assemble", True, (p, T_tcp_part), touch)
+        scene = self.arms.scene(state, s.arm, True, (p, T_tcp_part), touch)
         path = list(push.q_path[::-1])
         hits = scene.path_collisions(path)
         if hits:
             raise MotionError(f"step {s.index}: pushing {p!r} home collides ({hits[0]}).", "")
-        self.arms.emit(state, "assemble", "push", p, path, c.insert_speed, True, s.index, scene)
+        self.arms.emit(state, s.arm, "push", p, path, c.insert_speed, True, s.index, scene)
 
     def _carry_in(
         self,
@@ -371,14 +407,14 @@ class MotionPlanner:
         """One insert motion of the part held at ``T_part_tcp`` along ``path`` (touching
         the assembly is expected)."""
         touch = frozenset(state.assembled) | {"table"}
-        scene = self.arms.scene(state, "assemble", True, (s.part, np.linalg.inv(T_part_tcp)), touch)
+        scene = self.arms.scene(state, s.arm, True, (s.part, np.linalg.inv(T_part_tcp)), touch)
         hits = scene.path_collisions(path)
         if hits:
             raise MotionError(
                 f"step {s.index}: inserting {s.part!r} collides ({hits[0]}).",
                 "Re-plan grasps (the holding arm may block the insertion).",
             )
-        self.arms.emit(state, "assemble", "insert", s.part, path, speed, True, s.index, scene)
+        self.arms.emit(state, s.arm, "insert", s.part, path, speed, True, s.index, scene)
 
     def _screw_in(self, state: MotionState, s: StepInput) -> None:
         """Screw the part in along the reversed screw, in the segments its wrist's range
@@ -387,7 +423,7 @@ class MotionPlanner:
         down onto the same part at the turned grasp, close."""
         c = self.config
         p = s.part
-        robot = self.workcell.robot("assemble")
+        robot = self.workcell.robot(s.arm)
         inward = s.q_path[::-1]  # free end first
         cuts = sorted(len(s.q_path) - 2 - i for i in s.regrasp_after)
         bounds = [0, *[j + 1 for j in cuts], len(inward)]
@@ -396,13 +432,13 @@ class MotionPlanner:
         for k in range(len(bounds) - 1):
             segment = inward[bounds[k] : bounds[k + 1]]
             if k > 0:
-                T_world_part = robot.fk(state.q["assemble"]) @ np.linalg.inv(T_part_tcp)
+                T_world_part = robot.fk(state.q[s.arm]) @ np.linalg.inv(T_part_tcp)
                 state.placed[p] = T_world_part
                 # open wide: the fingers turn back about the TCP, not about the part
                 wide = min(robot.spec.gripper.aperture_range_m[1], s.release_m + 0.02)
-                self.arms.gripper(state, "assemble", wide, p, s.index)
-                scene = self.arms.scene(state, "assemble", True)
-                up, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
+                self.arms.gripper(state, s.arm, wide, p, s.index)
+                scene = self.arms.scene(state, s.arm, True)
+                up, why = self.arms.backoff(scene, state.q[s.arm], c.retract_m)
                 down, why_down = self.arms.backoff(scene, segment[0], c.retract_m)
                 if up is None or down is None:
                     raise MotionError(
@@ -411,11 +447,11 @@ class MotionPlanner:
                         "",
                     )
                 self.arms.emit(
-                    state, "assemble", "regrasp", None, up, c.cartesian_speed, True, s.index, scene
+                    state, s.arm, "regrasp", None, up, c.cartesian_speed, True, s.index, scene
                 )
-                self.arms.come_down(state, "assemble", "regrasp", down, s.index, scene)
-                self.arms.gripper(state, "assemble", s.aperture_m, p, s.index)
-                T_part_tcp = np.linalg.inv(T_world_part) @ robot.fk(state.q["assemble"])
+                self.arms.come_down(state, s.arm, "regrasp", down, s.index, scene)
+                self.arms.gripper(state, s.arm, s.aperture_m, p, s.index)
+                T_part_tcp = np.linalg.inv(T_world_part) @ robot.fk(state.q[s.arm])
                 del state.placed[p]
                 taken.append(T_part_tcp)
             self._carry_in(state, s, T_part_tcp, segment, c.screw_speed)
@@ -431,14 +467,12 @@ class MotionPlanner:
         """Open the jaw on the step's part (if ``release``) and retract."""
         c = self.config
         if release:
-            self.arms.gripper(state, "assemble", s.release_m, s.part, s.index)
-        scene = self.arms.scene(state, "assemble", True)
-        back, why = self.arms.backoff(scene, state.q["assemble"], c.retract_m)
+            self.arms.gripper(state, s.arm, s.release_m, s.part, s.index)
+        scene = self.arms.scene(state, s.arm, True)
+        back, why = self.arms.backoff(scene, state.q[s.arm], c.retract_m)
         if back is None:
             raise MotionError(f"step {s.index}: cannot retract from {s.part!r} ({why}).", "")
-        self.arms.emit(
-            state, "assemble", "retract", None, back, c.cartesian_speed, True, s.index, scene
-        )
+        self.arms.emit(state, s.arm, "retract", None, back, c.cartesian_speed, True, s.index, scene)
 
     def _between(self, state: MotionState, s: StepInput, nxt: StepInput) -> None:
         """Leave step ``s`` and pick the part of step ``nxt``, switching the hold on the way.
@@ -469,7 +503,7 @@ class MotionPlanner:
             ),
             "after home": lambda: (
                 self._leave(state, s),
-                self.arms.home(state, "assemble", s.index),
+                self.arms.home(state, s.arm, s.index),
                 self._switch_hold(state, nxt, s.index),
                 self._pick(state, nxt),
             ),
@@ -485,6 +519,14 @@ class MotionPlanner:
                 self._switch_hold(state, nxt, nxt.index),
             ),
         }
+        if nxt.arm != s.arm:
+            # the roles swap: the arm that inserted holds next, the one that held inserts.
+            # It cannot take the new hold while it grips the part it inserted, nor can the
+            # other pick while it still holds the old one
+            if nxt.held is not None:
+                del variants["while gripping"]
+            if state.hold is not None:
+                del variants["after next pick"], variants["after next transfer"]
         if state.hold is not None:  # the old hold out of the way of the next pick
             variants["holding arm home first"] = lambda: (
                 self._release_hold(state, s.index, go_home=True),
@@ -517,8 +559,8 @@ class MotionPlanner:
                 restore(state, saved)
                 saved = snapshot(state)
         # another place on the fixture is the cheapest change, then the new hold
-        pickups = [c for c in named if c[0] == "pickup"]
-        rest = [c for c in named if c[0] != "pickup" and c not in nxt.hold_culprits]
+        pickups = [c for c in named if culprit_role(c[0])[0] == "pickup"]
+        rest = [c for c in named if c not in pickups and c not in nxt.hold_culprits]
         raise MotionError(
             f"step {nxt.index}: no order of the hold switch works ({'; '.join(errors)}).",
             "Try another --seed, or re-plan the sequence with other holding grasps.",
@@ -530,6 +572,7 @@ class MotionPlanner:
             return s.held is not None
         return not (
             s.held == state.hold[0]
+            and state.holder == s.hold_arm
             and s.hold_T_part_tcp is not None
             and np.allclose(state.hold[1], s.hold_T_part_tcp)
         )
@@ -544,8 +587,10 @@ class MotionPlanner:
         state = MotionState(
             q={"assemble": a.rest_q.copy(), "hold": h.rest_q.copy()},
             aperture={
-                "assemble": first.release_m if first else 0.04,
-                "hold": (first.hold_release_m or 0.04) if first else 0.04,
+                first.arm if first else "assemble": first.release_m if first else 0.04,
+                first.hold_arm if first else "hold": (first.hold_release_m or 0.04)
+                if first
+                else 0.04,
             },
             assembled=list(self.pre_placed),
             on_fixture=[s.part for s in self.steps],

@@ -3,6 +3,7 @@ planted into a valid plan (an obstacle moved into a motion, broken limits, grasp
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import shutil
@@ -692,8 +693,9 @@ def test_a_hold_in_the_way_of_the_next_pick_goes_home_first() -> None:
         return p, calls
 
     state = MotionState(q={}, aperture={}, assembled=["a"], on_fixture=["c"])
-    s = SimpleNamespace(index=1, part="b", held="a", hold_T_part_tcp=np.eye(4))
-    nxt = SimpleNamespace(index=2, part="c", held="b", hold_T_part_tcp=np.eye(4))
+    arms = {"arm": "assemble", "hold_arm": "hold"}
+    s = SimpleNamespace(index=1, part="b", held="a", hold_T_part_tcp=np.eye(4), **arms)
+    nxt = SimpleNamespace(index=2, part="c", held="b", hold_T_part_tcp=np.eye(4), **arms)
     p, calls = planner(hold_blocks_pick=True)
     state.hold = ("a", np.eye(4), 0.04, 1)
     p._between(state, s, nxt)
@@ -705,3 +707,66 @@ def test_a_hold_in_the_way_of_the_next_pick_goes_home_first() -> None:
     p._between(state, s, nxt)
     assert calls == ["release hold", "take b", "leave b", "pick c"]
     assert p.stats["hold_switches"] == {"while gripping": 1}
+    # the roles swap at the next step: the arm that inserted b holds it next, the arm that
+    # held a inserts c. It cannot take b while it still grips b, nor can the other pick c
+    # while it holds a: no switch while gripping, none after the next pick
+    swapped = SimpleNamespace(
+        index=2, part="c", held="b", hold_T_part_tcp=np.eye(4), arm="hold", hold_arm="assemble"
+    )
+    p, calls = planner(hold_blocks_pick=False)
+    state.hold, state.holder = ("a", np.eye(4), 0.04, 1), "hold"
+    p._between(state, s, swapped)
+    assert calls == ["leave b", "release hold", "take b", "pick c"]
+    assert p.stats["hold_switches"] == {"after retract": 1}
+
+
+FAR_ARM_CELL = """\
+name: far_assembling_arm
+arms:
+  assemble:
+    robot: panda
+    base: {xyz: [1.7, 0.2, 0.0], rpy: [0, 0, -1.5707963267948966]}
+  hold:
+    robot: panda
+    base: {xyz: [-0.45, 0.2, 0.0], rpy: [0, 0, -1.5707963267948966]}
+fixture_region: {x_range_m: [-0.3, 0.0], y_range_m: [0.1, 0.45]}
+"""
+
+
+def test_only_swapping_the_roles_makes_this_cell_plan(tmp_path: Path) -> None:
+    """The cell's assembling arm stands out of reach of the assembly and the fixture: with
+    fixed roles no sequence exists; with the roles free (--swap-roles) the holding arm
+    inserts every part, the plan validates, and the simulation's step windows follow that
+    arm."""
+    from assemblyopt.errors import AssemblyOptError
+    from assemblyopt.pipeline.stages import PlanConfig
+    from assemblyopt.plan import PlanFolder
+    from assemblyopt.sim.reference import plan_reference
+
+    cell = tmp_path / "cell.yaml"
+    cell.write_text(FAR_ARM_CELL)
+    base = PlanConfig.seeded(0)
+    config = dataclasses.replace(
+        base, orientations=1, grasps=dataclasses.replace(base.grasps, swap_roles=True)
+    )
+    out = tmp_path / "swap"
+    stats = run_plan("bundled:peg_beam", out, workcell_name=str(cell), config=config)
+    assert stats["success"]
+    plan = json.loads((out / "plan.json").read_text())
+    schema = json.loads(files("assemblyopt").joinpath("schemas/plan.schema.json").read_text())
+    jsonschema.validate(plan, schema)
+    steps = [s for s in plan["sequence"]["steps"] if not s.get("pre_placed")]
+    assert steps and all(s["assembling_arm"] == "hold" for s in steps)
+    moving = {tr["arm"] for tr in plan["trajectories"] if tr["kind"] in ("transfer", "insert")}
+    assert moving == {"hold"}
+    assert validate_plan(out).ok
+    ref = plan_reference(PlanFolder.of(out).plan, 0.01)
+    assert {w.arm for w in ref.steps} == {"hold"} and all(w.releases for w in ref.steps)
+    fixed = tmp_path / "fixed"
+    with pytest.raises(AssemblyOptError, match="no feasible assembly sequence"):
+        run_plan(
+            "bundled:peg_beam",
+            fixed,
+            workcell_name=str(cell),
+            config=dataclasses.replace(base, orientations=1),
+        )

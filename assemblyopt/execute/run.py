@@ -257,7 +257,7 @@ class Executor:
 
     # -- one insertion by the policy ----------------------------------------------------
     def _insert(self, task: InsertionTask, k0: int, k1: int, rec: StepRecord) -> None:
-        cfg, b, role = self.config, self.backend, "assemble"
+        cfg, b, role = self.config, self.backend, task.arm
         env = self.policy.env
         frame = task.frame(env.frame)  # the policy's frame
         pframe = task.frame("path")  # impedance, band and success: always along the path
@@ -327,8 +327,8 @@ class Executor:
         rec.intervention = True
         rec.intervention_reason = reason
         self.log(f"  step {task.step} ({task.part}): intervention ({reason})")
-        b.request_intervention(reason, "assemble", task.step)
-        self._offset["assemble"] = None
+        b.request_intervention(reason, task.arm, task.step)
+        self._offset[task.arm] = None
         # the person left the arm at the planned end of the insertion
         for r in b.roles:
             q = self.ref.arms[r].q[k1]
@@ -440,7 +440,7 @@ class Executor:
         """The robot's test after an open-loop insertion; a failure asks for a person."""
         b = self.backend
         pframe = task.frame("path")
-        tcp = b.tcp_pose("assemble")[:3, 3]
+        tcp = b.tcp_pose(task.arm)[:3, 3]
         left = -float((pframe.R_frame_world @ (task.path_tcp_m[0] - tcp))[2])
         ok = left < self.config.rules.success_along_m
         why = f"{1000 * left:.1f} mm from the goal along the path"
@@ -489,7 +489,7 @@ class SimWorld:
     def true_offset(self, task: InsertionTask, believed_goal_m: NDArray) -> NDArray:
         sc, d = self.trial.scene, self.backend.data
         T_part = sc.part_pose(d, task.part)
-        T_part_tcp = np.linalg.inv(T_part) @ sc.tcp_pose(d, "assemble")  # the actual grasp
+        T_part_tcp = np.linalg.inv(T_part) @ sc.tcp_pose(d, task.arm)  # the actual grasp
         true_tcp_goal = self.assembled_goal(task.part, list(task.assembled)) @ T_part_tcp
         return true_tcp_goal[:3, 3] - np.asarray(believed_goal_m, float)
 
@@ -519,11 +519,11 @@ class SimWorld:
         snap = self._snapshots[frame.t_s]
         self._twin.qpos[:] = snap
         mujoco.mj_kinematics(b.model, self._twin)
-        T_tcp = sc.tcp_pose(self._twin, "assemble")
+        T_tcp = sc.tcp_pose(self._twin, task.arm)
         sc.set_part_pose(self._twin, task.part, T_tcp @ np.linalg.inv(task.T_part_tcp))
         for p in task.assembled:
             sc.set_part_pose(self._twin, p, self.goal[p])
-        return render_wrist_camera(b, "assemble", self._twin, frame.t_s)
+        return render_wrist_camera(b, task.arm, self._twin, frame.t_s)
 
     def inspect(self, rec: StepRecord, config: ExecuteConfig, symmetry: dict) -> str | None:
         """A person looking at the step's end: is the part within the simulation's test
@@ -591,7 +591,11 @@ def simulated_workcell(
     pieces = decompose_parts(folder.assembly, folder.assembly.part_ids, sim_cfg.decomposition)
     rng = np.random.default_rng([config.seed, run])
     variation = TrialVariation.draw(folder.assembly.part_ids, config.randomisation, rng)
-    cameras = {"assemble": WristCameraMount()} if config.advisor != "none" else None
+    # a wrist camera on each arm that inserts a part
+    inserters = sorted(
+        {s.get("assembling_arm", "assemble") for s in folder.plan["sequence"]["steps"]}
+    )
+    cameras = {a: WristCameraMount() for a in inserters} if config.advisor != "none" else None
     symmetry = {}
     for p in folder.assembly.part_ids:
         part = folder.assembly.part(p)

@@ -43,6 +43,7 @@ from assemblyopt.report.pictures import StepDrawing, step_pictures, write_step_p
 from assemblyopt.report.viewer import write_viewer
 from assemblyopt.solvers.arm_motions import MotionError
 from assemblyopt.solvers.fixture import FixtureError
+from assemblyopt.solvers.plan import SWAPPED_SUFFIX, culprit_role
 from assemblyopt.solvers.precedence import paths_through_table
 from assemblyopt.validate import validate_plan
 from assemblyopt.workcell import DEFAULT_WORKCELL, Workcell, load_workcell
@@ -292,7 +293,7 @@ class MotionStage(Stage):
         """The next change for a failure (recorded in ``run``), and the stages to re-plan."""
         pickup = run._json("pickup.json")
         for role, part, gid in exc.culprits:
-            if role == "pickup":
+            if culprit_role(role)[0] == "pickup":
                 tried = [e for e in run.excluded_pickups if e[:2] == (part, gid)]
                 if len(tried) < run.config.max_pickup_changes:
                     k = int(pickup["parts"][part]["yaw_index"])
@@ -305,9 +306,14 @@ class MotionStage(Stage):
                 return f"without {role} grasp {gid} of {part}", (SequenceStage(), FixtureStage())
         # the pickups of these grasps are exhausted: leave the grasps out
         for role, part, gid in exc.culprits:
-            if role == "pickup" and ("assemble", part, gid) not in run.excluded:
-                run.excluded.append(("assemble", part, gid))
-                return f"without assemble grasp {gid} of {part}", (SequenceStage(), FixtureStage())
+            base, swapped = culprit_role(role)
+            grasp = ("assemble" + SWAPPED_SUFFIX if swapped else "assemble", part, gid)
+            if base == "pickup" and grasp not in run.excluded:
+                run.excluded.append(grasp)
+                return f"without {grasp[0]} grasp {gid} of {part}", (
+                    SequenceStage(),
+                    FixtureStage(),
+                )
         return None
 
     def counts(self, run: PlanRun) -> dict[str, Any]:

@@ -53,7 +53,13 @@ from assemblyopt.solvers.arm_motions import MotionConfig
 from assemblyopt.solvers.disassembly import DisassemblyConfig
 from assemblyopt.solvers.fixture import FixtureConfig, FixtureResult, StepArms, design_fixture
 from assemblyopt.solvers.grasps import GraspConfig, GraspResult, plan_grasps
-from assemblyopt.solvers.plan import MotionPlanner, StepInput, steps_from_stages
+from assemblyopt.solvers.plan import (
+    MotionPlanner,
+    StepInput,
+    culprit_role,
+    role_grasps,
+    steps_from_stages,
+)
 from assemblyopt.solvers.precedence import plan_precedence
 from assemblyopt.solvers.schedule import ScheduleConfig, concurrent_schedule
 from assemblyopt.solvers.sequence import SOLVERS, infeasible_error
@@ -180,8 +186,17 @@ def grasps_stage(
     jobs: int = 1,
     progress: Progress | None = None,
 ) -> tuple[GraspResult, dict[str, Any]]:
-    """Grasp generation and filtering; writes grasps.json."""
+    """Grasp generation and filtering; writes grasps.json. With ``config.swap_roles``, the
+    same again with the arms' roles exchanged, under its ``swapped`` key (the same fields
+    as the top level's parts, pairs and stats)."""
     config = config or GraspConfig()
+    grippers = {r.spec.gripper.name for r in workcell.robots.values()}
+    if config.swap_roles and len(grippers) > 1:
+        raise ConfigError(
+            f"the arms' roles can swap only when both carry the same gripper (the pickup "
+            f"fixture's pockets are cut for one); this workcell has {sorted(grippers)}.",
+            "Plan with fixed roles (no --swap-roles), or give both arms the same gripper.",
+        )
     result = plan_grasps(asm, workcell, graph, config, jobs=jobs, progress=progress)
     data = {
         "format": "assemblyopt.grasps/1",
@@ -191,6 +206,11 @@ def grasps_stage(
         "config": dict(config.__dict__),
         **result.to_json(),
     }
+    if config.swap_roles:
+        say = progress or (lambda _m: None)
+        say("grasps with the arms' roles exchanged (the holding arm inserting)")
+        swapped = plan_grasps(asm, workcell.swapped(), graph, config, jobs=jobs, progress=progress)
+        data["swapped"] = swapped.to_json()
     write_json_atomic(out / "grasps.json", data)
     return result, data
 
@@ -215,16 +235,23 @@ def sequence_stage(
         raise ConfigError(f"unknown solver {config.solver!r}.", f"Use one of {', '.join(SOLVERS)}.")
     stages = read_stages(out, ("precedence", "grasps"))
     grasps = stages["grasps"]
-    for role, part, gid in exclude:
+    for culprit, part, gid in exclude:
+        role, swapped = culprit_role(culprit)
         key = "assembling" if role == "assemble" else "holding"
-        entry = grasps["parts"][part]
+        entry = role_grasps(grasps, swapped)["parts"][part]
         entry[key] = [f for f in entry[key] if f["grasp"] != gid]
     graph = PrecedenceGraph.from_json(stages["precedence"])
     asm = _stage_assembly(grasps["assembly"], assembly)
     base = grasps["workcell"].get("T_world_assembly")
     T_world_asm = None if base is None else pose_from_json(base)
     data = SequenceData.from_stages(
-        asm, graph, grasps, T_world_asm, config.max_assembling, config.max_holding
+        asm,
+        graph,
+        grasps,
+        T_world_asm,
+        config.max_assembling,
+        config.max_holding,
+        swapped_grasps=grasps.get("swapped"),  # (planned with GraspConfig.swap_roles)
     )
     pre_placed, why = pre_placed_parts(asm, data, config)
     if pre_placed:
@@ -246,7 +273,7 @@ def sequence_stage(
         p: "pre-placed"
         if m in pre_placed
         else "holding arm"
-        if data.pairs.get((p, m)) or m not in on_table
+        if any(data.pairs_of(p, m, r) for r in data.roles) or m not in on_table
         else "the table it lies on (no hold of it pairs with a screwing grasp)"
         for p, m in screwed.items()
     }
@@ -317,7 +344,11 @@ def pre_placed_parts(
     if not config.auto_base:
         return [], None
     auto = [
-        p for p in data.parts if p in on_table and not data.before[p] and not data.assembling[p]
+        p
+        for p in data.parts
+        if p in on_table
+        and not data.before[p]
+        and not any(data.assembling_of(p, r) for r in data.roles)
     ]
     if not auto:
         return [], None
@@ -327,20 +358,14 @@ def pre_placed_parts(
 def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dict[str, Any]]:
     """sequence.json's steps: grasps with their poses and apertures, per-step objectives."""
     lex = problem.objective
-    cands = {p: {c["id"]: c for c in v["candidates"]} for p, v in grasps["parts"].items()}
-    feasible = {
-        role: {p: {f["grasp"]: f for f in v[role]} for p, v in grasps["parts"].items()}
-        for role in ("assembling", "holding")
-    }
 
-    def grasp(part: str, gid: int, role: str) -> dict[str, Any] | None:
+    def grasp(part: str, gid: int, role: str, swapped: bool) -> dict[str, Any] | None:
         if gid == PRE_PLACED:
             return None
-        return {
-            "id": gid,
-            "T_part_tcp": cands[part][gid]["T_part_tcp"],
-            "aperture_m": feasible[role][part][gid]["aperture_m"],
-        }
+        entry = role_grasps(grasps, swapped)["parts"][part]
+        cand = next(c for c in entry["candidates"] if c["id"] == gid)
+        feasible = next(f for f in entry[role] if f["grasp"] == gid)
+        return {"id": gid, "T_part_tcp": cand["T_part_tcp"], "aperture_m": feasible["aperture_m"]}
 
     steps = []
     assembled: frozenset[str] = frozenset()
@@ -354,9 +379,12 @@ def _sequence_steps(problem: Any, plan: Any, grasps: dict[str, Any]) -> list[dic
             {
                 "part": s.part,
                 "pre_placed": s.grasp == PRE_PLACED,
-                "assembling_grasp": grasp(s.part, s.grasp, "assembling"),
+                "assembling_arm": s.assembling_arm,
+                "assembling_grasp": grasp(s.part, s.grasp, "assembling", s.swapped),
                 "held": s.held,
-                "holding_grasp": None if s.held is None else grasp(s.held, s.hold_grasp, "holding"),
+                "holding_grasp": None
+                if s.held is None
+                else grasp(s.held, s.hold_grasp, "holding", s.swapped),
                 "objective": vector,
             }
         )
@@ -371,22 +399,22 @@ def step_arms(steps: Sequence[StepInput], workcell: Workcell) -> list[StepArms]:
     """Per step picked from the fixture, where the arms are while it is inserted: the
     assembling arm at the start, middle and end of its insertion path and at its retract,
     carrying the part, and at the goal with its jaws opened to let go; the holding arm at
-    its hold."""
-    robot = workcell.robot("assemble")
+    its hold (each the step's: the roles may be exchanged)."""
     out = []
     for s in steps:
+        robot = workcell.robot(s.arm)
         path = s.q_path
         qs = [path[0], path[len(path) // 2], path[-1]]
         if s.q_retract is not None:
             qs.append(s.q_retract)
-        configs = [("assemble", q, s.aperture_m) for q in qs]
+        configs = [(s.arm, q, s.aperture_m) for q in qs]
         if s.release_m:  # it lets go at the goal with the jaws opened to this
-            configs.append(("assemble", path[0], s.release_m))
+            configs.append((s.arm, path[0], s.release_m))
         if s.push is not None:  # (short of the goal) and pushes it home, the jaw closed
             push = s.push
-            configs += [("assemble", q, push.aperture_m) for q in (push.q_path[0], push.q_approach)]
+            configs += [(s.arm, q, push.aperture_m) for q in (push.q_path[0], push.q_approach)]
         if s.hold_q is not None and s.hold_aperture_m is not None:
-            configs.append(("hold", s.hold_q, s.hold_aperture_m))
+            configs.append((s.hold_arm, s.hold_q, s.hold_aperture_m))
         T_tcp_part = np.linalg.inv(s.T_part_tcp)
         out.append(StepArms(tuple(configs), s.part, tuple(robot.fk(q) @ T_tcp_part for q in qs)))
     return out

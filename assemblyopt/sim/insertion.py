@@ -542,5 +542,4 @@ def insertion_scenes(
         for o in plan["workcell"]["obstacles"]
         if o["kind"] == "box"
     ]
-    robot = folder.robots["assemble"]
-    return [build_insertion_scene(t, pieces, robot, tables, config) for t in tasks]
+    return [build_insertion_scene(t, pieces, folder.robots[t.arm], tables, config) for t in tasks]

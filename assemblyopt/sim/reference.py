@@ -55,6 +55,8 @@ class StepWindow:
     #: starts of the assembling arm's openings on this part (the last one lets it go)
     releases: list[float] = field(default_factory=list)
     insert_start: float | None = None
+    #: the workcell arm that inserts the part ("hold": the roles are exchanged)
+    arm: str = "assemble"
 
 
 @dataclass
@@ -87,8 +89,8 @@ def plan_reference(
     times = np.arange(n) * dt_s
     arms: dict[str, ArmReference] = {}
     grips: list[Grip] = []
-    # per part the assembling arm carries: its planned mass and centre in the TCP frame
-    carried: dict[str, tuple[float, NDArray[np.float64]]] = {}
+    # per (arm, part) an arm carries in: the part's planned mass and centre in the TCP frame
+    carried: dict[tuple[str, str], tuple[float, NDArray[np.float64]]] = {}
     for st in plan["sequence"]["steps"]:
         grasp = st.get("assembling_grasp")
         if grasp is None or st.get("pre_placed"):
@@ -96,7 +98,7 @@ def plan_reference(
         mass = plan["assembly"]["parts"][st["part"]]["mass"]
         T_tcp_part = np.linalg.inv(pose_from_json(grasp["T_part_tcp"]))
         com = transform_points(T_tcp_part, [mass["com_m"]])[0]
-        carried[st["part"]] = (float(mass["mass_kg"]), com)
+        carried[(st.get("assembling_arm", "assemble"), st["part"])] = (float(mass["mass_kg"]), com)
     for role, arm in wc["arms"].items():
         mine = [tr for tr in trajs if tr["arm"] == role]
         home = np.asarray(arm["home_q"], float)
@@ -115,7 +117,8 @@ def plan_reference(
         keep = np.r_[True, np.diff(t_all) > 1e-9]
         t_all, q_all, a_all = t_all[keep], q_all[keep], a_all[keep]
         q = np.stack([np.interp(times, t_all, q_all[:, j]) for j in range(q_all.shape[1])], 1)
-        slope = np.diff(q_all, axis=0) / np.diff(t_all)[:, None]
+        # (an arm the plan never moves stands at home: one knot, no slope)
+        slope = np.diff(q_all, axis=0) / np.diff(t_all)[:, None] if len(t_all) > 1 else 0 * q_all
         seg = np.clip(np.searchsorted(t_all, times, side="right") - 1, 0, len(slope) - 1)
         qd = slope[seg]
         qd[times >= t_all[-1]] = 0.0
@@ -145,8 +148,8 @@ def plan_reference(
             if g.role == role:
                 span = (times >= g.t_start) & (times < g.t_end)
                 squeeze[span] = True
-                if role == "assemble" and g.part in carried:
-                    payload[span], com_tcp[span] = carried[g.part]
+                if (role, g.part) in carried:
+                    payload[span], com_tcp[span] = carried[(role, g.part)]
         for tr in mine:  # pushing a part home: the closed jaw is held shut (a part's edge
             if tr["kind"] == "push":  # between the fingertips would pry them open)
                 squeeze[(times >= tr["t"][0]) & (times <= tr["t"][-1])] = True
@@ -158,16 +161,12 @@ def plan_reference(
         k = int(tr["step"])
         if k < 0 or k >= len(seq) or seq[k].get("pre_placed"):
             continue
-        w = steps.setdefault(k, StepWindow(k, seq[k]["part"], tr["t"][0], tr["t"][-1]))
+        arm = seq[k].get("assembling_arm", "assemble")
+        w = steps.setdefault(k, StepWindow(k, seq[k]["part"], tr["t"][0], tr["t"][-1], arm=arm))
         w.t_start = min(w.t_start, tr["t"][0])
         w.t_end = max(w.t_end, tr["t"][-1])
         a = tr["aperture_m"]
-        if (
-            tr["arm"] == "assemble"
-            and tr["kind"] == "gripper"
-            and tr["part"] == w.part
-            and a[-1] > a[0]
-        ):
+        if tr["arm"] == w.arm and tr["kind"] == "gripper" and tr["part"] == w.part and a[-1] > a[0]:
             w.releases.append(float(tr["t"][0]))
         if tr["kind"] == "insert" and tr["part"] == w.part and w.insert_start is None:
             w.insert_start = float(tr["t"][0])

@@ -293,17 +293,19 @@ class Trial:
         rec_q = {r: np.zeros((n_rec, len(a.qpos))) for r, a in sc.arms.items()}
         rec_ap = {r: np.zeros(n_rec) for r in sc.arms}
         force = np.zeros((ref.n_steps, n_parts))
-        releases: dict[int, tuple[float, str]] = {}  # physics step -> (release time, part)
+        # physics step -> (release time, part, the arm letting go)
+        releases: dict[int, tuple[float, str, str]] = {}
         for w in ref.steps:
             for t_rel in w.releases:
-                releases[max(ref.index(t_rel) - 1, 0)] = (t_rel, w.part)
+                releases[max(ref.index(t_rel) - 1, 0)] = (t_rel, w.part, w.arm)
         release_snap: dict[float, tuple[Mat4, Mat4]] = {}
         # fixture "held": each part stays at its placement until the fingers squeeze it
         pinned: list[tuple[slice, slice, NDArray, int]] = []
         if cfg.fixture == "held":
             pre = set(self.folder.plan["sequence"].get("pre_placed", []))
+            inserter = {w.part: w.arm for w in ref.steps}
             for p in parts:
-                grips = [g for g in ref.grips if g.part == p and g.role == "assemble"]
+                grips = [g for g in ref.grips if g.part == p and g.role == inserter.get(p)]
                 if p in pre or not grips:
                     continue
                 h = sc.parts[p]
@@ -333,8 +335,8 @@ class Trial:
                     if ok.any():
                         force[k] += np.bincount(who[ok], weights=fn[ok], minlength=n_parts)
             if k in releases:
-                t_rel, part = releases[k]
-                release_snap[t_rel] = (sc.tcp_pose(data, "assemble"), sc.part_pose(data, part))
+                t_rel, part, arm = releases[k]
+                release_snap[t_rel] = (sc.tcp_pose(data, arm), sc.part_pose(data, part))
             if k % every == 0:
                 rec_t[j] = ref.t(k)
                 for i, p in enumerate(parts):
