@@ -33,22 +33,40 @@ def random_instance(seed: int, n_parts: int = 4) -> SequenceData:
                 before[p].add(r)
                 stack.append(r)
     rots = Rotation.random(4 * n_parts, random_state=seed).as_matrix()
-    k = iter(range(4 * n_parts))
+    before = {p: frozenset(v) for p, v in before.items()}
+    o = random_options(rng, rots, parts, before, 0, lambda: 2)
+    return SequenceData(parts, before, o.assembling, o.holding, o.pairs)
+
+
+def random_options(
+    rng: np.random.Generator,
+    rots: np.ndarray,
+    parts: tuple[str, ...],
+    before: dict[str, frozenset[str]],
+    first_id: int,
+    n_assembling,
+):
+    """Random grasp options of one role assignment: ``n_assembling()`` assembling grasps
+    (ids from ``first_id``) and 2 holds (ids from ``first_id + 10``) per part, 70 % of
+    their combinations paired."""
+    from assemblyopt.formulations.sequence import RoleOptions
+
+    k = iter(range(len(rots)))
     assembling, holding = {}, {}
     for p in parts:
         others = [q for q in parts if q != p and q not in before[p]]
         assembling[p] = tuple(
             GraspOption(
-                g,
+                first_id + g,
                 frozenset(q for q in others if rng.random() < 0.25),
                 torque=float(rng.integers(0, 5)),
                 R_world_tcp=rots[next(k)],
             )
-            for g in range(2)
+            for g in range(n_assembling())
         )
         holding[p] = tuple(
             GraspOption(
-                10 + g,
+                first_id + 10 + g,
                 frozenset(q for q in others if rng.random() < 0.15),
                 blocks=frozenset(q for q in parts if q != p and rng.random() < 0.15),
                 R_world_tcp=rots[next(k)],
@@ -64,50 +82,18 @@ def random_instance(seed: int, n_parts: int = 4) -> SequenceData:
         for h in parts
         if a != h
     }
-    return SequenceData(
-        parts, {p: frozenset(v) for p, v in before.items()}, assembling, holding, pairs
-    )
+    return RoleOptions(assembling, holding, pairs)
 
 
 def with_swapped_roles(data: SequenceData, seed: int) -> SequenceData:
     """``data`` plus random options for the exchanged roles (other grasp ids, torques and
-    pairs than the workcell's roles have)."""
-    from assemblyopt.formulations.sequence import RoleOptions
-
+    pairs than the workcell's roles have; an arm may not reach a part at all)."""
     rng = np.random.default_rng(1000 + seed)
     rots = Rotation.random(4 * len(data.parts), random_state=1000 + seed).as_matrix()
-    k = iter(range(len(rots)))
-    assembling, holding = {}, {}
-    for p in data.parts:
-        others = [q for q in data.parts if q != p and q not in data.before[p]]
-        assembling[p] = tuple(
-            GraspOption(
-                20 + g,
-                frozenset(q for q in others if rng.random() < 0.25),
-                torque=float(rng.integers(0, 5)),
-                R_world_tcp=rots[next(k)],
-            )
-            for g in range(int(rng.integers(0, 3)))  # an arm may not reach a part at all
-        )
-        holding[p] = tuple(
-            GraspOption(
-                30 + g,
-                frozenset(q for q in others if rng.random() < 0.15),
-                blocks=frozenset(q for q in data.parts if q != p and rng.random() < 0.15),
-                R_world_tcp=rots[next(k)],
-                contacts=int(rng.integers(1, 20)),
-            )
-            for g in range(2)
-        )
-    pairs = {
-        (a, h): frozenset(
-            (ga.id, gh.id) for ga in assembling[a] for gh in holding[h] if rng.random() < 0.7
-        )
-        for a in data.parts
-        for h in data.parts
-        if a != h
-    }
-    return replace(data, swapped=RoleOptions(assembling, holding, pairs))
+    swapped = random_options(
+        rng, rots, data.parts, dict(data.before), 20, lambda: int(rng.integers(0, 3))
+    )
+    return replace(data, swapped=swapped)
 
 
 @pytest.mark.parametrize("seed", range(8))
