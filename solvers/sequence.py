@@ -94,6 +94,23 @@ class _StepModel:
                             continue
                         yield step, self.cost(assembled, prev, step)
 
+    def rejections(self, assembled: frozenset[str], prev: Step | None) -> dict[str, int]:
+        """Per constraint, how many of the candidate steps from this state (every ready
+        part, role, assembling grasp and hold) it rules out, most first: why a state has
+        no valid step."""
+        d, count = self.data, {c.name: 0 for c in self.constraints}
+        for p in d.parts:
+            if p in assembled or not d.before[p] <= assembled:
+                continue
+            for r in d.roles:
+                for ga in d.assembling_of(p, r):
+                    for hold in self.holds(assembled, r):
+                        step = Step(p, ga.id, *(hold or (None, None)), swapped=r)
+                        for c in self.constraints:
+                            if c.step_residual(assembled, prev, step) > self.tol:
+                                count[c.name] += 1
+        return dict(sorted(((k, v) for k, v in count.items() if v), key=lambda kv: -kv[1]))
+
     def allowed_holds(
         self, assembled: frozenset[str], part: str, grasp: int, swapped: bool = False
     ) -> frozenset[tuple[str, int]] | None:
@@ -147,7 +164,7 @@ class SequenceDP(_StepwiseSolver):
             tuple[frozenset[str], tuple[str, int | None, bool] | None],
             tuple[Cost, Step | None] | None,
         ] = {}
-        dead: dict[int, tuple[frozenset[str], list[str]]] = {}
+        dead: dict[int, tuple[frozenset[str], list[str], Step | None]] = {}
         edges = 0
         zero: Cost = tuple(0.0 for _ in model.levels)
 
@@ -177,7 +194,7 @@ class SequenceDP(_StepwiseSolver):
                     p for p in data.parts if p not in assembled and data.before[p] <= assembled
                 ]
                 if len(assembled) >= max(dead, default=-1):
-                    dead[len(assembled)] = (assembled, ready)
+                    dead[len(assembled)] = (assembled, ready, prev)
             memo[key] = choice
             return choice
 
@@ -185,15 +202,19 @@ class SequenceDP(_StepwiseSolver):
         stats = {"seconds": time.perf_counter() - t0, "states": len(memo), "edges": edges}
         if root is None:
             depth = max(dead)
-            assembled, ready = dead[depth]
+            assembled, ready, prev = dead[depth]
             stats["stuck"] = list(ready)  # (the parts ready there, none with a valid step)
+            why = model.rejections(assembled, prev)
+            stats["rejected_by"] = why
+            causes = ", ".join(f"{name} {n}" for name, n in why.items())
             return _result(
                 self,
                 problem,
                 None,
                 stats,
                 f"step {depth}: no valid assembling grasp / grasp pair for "
-                f"{', '.join(ready) or 'any part'} with {sorted(assembled) or 'nothing'} assembled",
+                f"{', '.join(ready) or 'any part'} with {sorted(assembled) or 'nothing'} assembled"
+                + (f" (candidate steps ruled out there, by constraint: {causes})" if why else ""),
             )
         steps, assembled, hold = [], frozenset(), None
         while len(assembled) < n:

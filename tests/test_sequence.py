@@ -254,6 +254,8 @@ def test_infeasible_instance_names_step_and_part():
     res = SequenceDP().solve(sequence_problem(data))
     assert res.status is Status.INFEASIBLE
     assert "p1" in res.message and "step" in res.message
+    # and which constraint ruled the candidate steps out there
+    assert "by constraint: grasps" in res.message and res.stats["rejected_by"]["grasps"] > 0
 
 
 def test_weighted_sum_and_unsupported_term():
