@@ -554,13 +554,14 @@ class Robot:
         sum of the fixed distances between consecutive joint origins (each joint turns the
         next origin about an axis through its own) and from the last to the frame as its
         radius. None if a joint of the chain is not revolute (no such bound)."""
-        if frame is None or frame == self.tcp_frame:
-            return self._tcp_reach
-        return self._reach(self.frame_id(frame))
+        fid = self.tcp_frame_id if frame is None else self.frame_id(frame)
+        if fid not in self._reach_balls:  # (asked before every IK solve: once per frame)
+            self._reach_balls[fid] = self._reach(fid)
+        return self._reach_balls[fid]
 
     @cached_property
-    def _tcp_reach(self) -> tuple[NDArray[np.float64], float] | None:
-        return self._reach(self.tcp_frame_id)
+    def _reach_balls(self) -> dict[int, tuple[NDArray[np.float64], float] | None]:
+        return {}
 
     def _reach(self, fid: int) -> tuple[NDArray[np.float64], float] | None:
         m = self.arm_model

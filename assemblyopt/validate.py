@@ -67,6 +67,7 @@ from assemblyopt.geometry import (
 )
 from assemblyopt.parallel import fork_map
 from assemblyopt.plan import INSERTING
+from assemblyopt.workcell import other_arm
 
 __all__ = ["ValidationReport", "Violation", "validate_plan"]
 
@@ -522,7 +523,7 @@ class _Replay:
         results, so configurations can be checked in any order and in several processes."""
         contacts, deepest = 0, 0.0
         arm = self.arms[role]
-        other = self.arms["hold" if role == "assemble" else "assemble"]
+        other = self.arms[other_arm(role)]
         robot = arm.robot
         if robot.self_collisions_full(robot.q_full(q, ap), stop_at_first=True):
             pairs = robot.self_collisions_full(robot.q_full(q, ap))
@@ -606,7 +607,7 @@ class _Replay:
                     deepest,
                 )
         tf_p = to_coal(T_p)
-        other_role = "hold" if role == "assemble" else "assemble"
+        other_role = other_arm(role)
         for arm_x, tf_x, own in ((other, tf_o, False), (arm, tf_P, True)):
             C_x = C_o if arm_x is other else C
             near_i = np.nonzero(np.linalg.norm(C_x - c, axis=1) <= arm_x.radii + part.radius)[0]
@@ -845,7 +846,7 @@ class _Replay:
         rec = recs[i][3]
         if rec is x.start or i <= self._start_record[x.k]:
             return x.start
-        other = "hold" if x.role == "assemble" else "assemble"
+        other = other_arm(x.role)
         T_tcp_part = {r: T for r, T in x.start.T_tcp_part.items() if r == x.role}
         if other in rec.T_tcp_part:
             T_tcp_part[other] = rec.T_tcp_part[other]
@@ -862,7 +863,7 @@ class _Replay:
         part it carries and the state as they are at that instant."""
         R = self.report
         role, k, t = x.role, x.k, x.t
-        other = "hold" if role == "assemble" else "assemble"
+        other = other_arm(role)
         samples = list(x.dense[1:] if first else x.dense)
         extra = timelines[other].sample_times(float(t[0]), float(t[-1]))
         if extra and len(t) > 1:
@@ -1104,7 +1105,7 @@ class _Replay:
 
 def holding_arm(step: dict[str, Any]) -> str:
     """The workcell arm that holds at a plan.json step (the other one inserts)."""
-    return "assemble" if step.get("assembling_arm", "assemble") == "hold" else "hold"
+    return other_arm(step.get("assembling_arm", "assemble"))
 
 
 def _pose_error(A: Mat4, B: Mat4) -> tuple[float, float]:

@@ -36,6 +36,12 @@ from assemblyopt.robots import (
 Role = Literal["assemble", "hold"]
 ROLES: tuple[Role, Role] = ("assemble", "hold")
 
+
+def other_arm(role: str) -> Role:
+    """The other arm of a two-arm cell, by role name ("assemble" <-> "hold")."""
+    return "hold" if role == "assemble" else "assemble"
+
+
 #: collision buffers per body class, metres (finger 2.5 mm, hand and arm 1 cm)
 DEFAULT_BUFFERS_M: dict[str, float] = {
     "finger": 0.0025,

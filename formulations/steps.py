@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.formulations.base import Capability, Constraint, Objective, placeholder
+from assemblyopt.workcell import other_arm
 
 
 class InvalidCandidate(AssemblyOptError):
@@ -64,7 +65,7 @@ class Step:
     @property
     def holding_arm(self) -> str:
         """The workcell role name of the arm that holds (or would hold) at this step."""
-        return "assemble" if self.swapped else "hold"
+        return other_arm(self.assembling_arm)
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ from assemblyopt.solvers.trajopt import (
     optimize_path,
     voxel_spheres,
 )
-from assemblyopt.workcell import Workcell
+from assemblyopt.workcell import Workcell, other_arm
 
 Progress = Callable[[str], None]
 
@@ -242,7 +242,7 @@ class ArmMotions:
     ) -> ArmScene:
         """The arm ``role`` against everything else at the state's configuration."""
         c = self.config
-        other = "hold" if role == "assemble" else "assemble"
+        other = other_arm(role)
         obstacles: list[tuple[BodyGroup, NDArray]] = [(self.table, self.T_world_table)]
         if self.fixture is not None:
             obstacles.append((self.fixture, np.eye(4)[None]))
@@ -614,10 +614,6 @@ class ArmMotions:
         robot = scene.robot
         P = robot.fk_many(np.asarray(dense))[:, :3, 3]
         X = robot.fk_many(np.asarray(rows))[:, :3, 3]
-        if len(P) < 2:
-            return bool(
-                np.linalg.norm(X - P[0], axis=1).max() <= self.config.through_tcp_deviation_m
-            )
         A, D = P[:-1], np.diff(P, axis=0)  # segments A + s D, s in [0, 1]
         L2 = np.maximum((D * D).sum(axis=1), 1e-18)
         S = np.clip(np.einsum("rsk,sk->rs", X[:, None, :] - A[None], D) / L2, 0.0, 1.0)
@@ -637,7 +633,7 @@ class ArmMotions:
                 continue
             T = self.pickup[p]
             pts.append(self._part_points[p] @ T[:3, :3].T + T[:3, 3])
-        other = "hold" if role == "assemble" else "assemble"
+        other = other_arm(role)
         o = self.workcell.robot(other)
         P = o.geometry_placements(state.q[other], state.aperture[other])
         for i, obj in enumerate(o.geometry.geometryObjects):

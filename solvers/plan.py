@@ -38,7 +38,7 @@ from assemblyopt.solvers.arm_motions import (
     restore,
     snapshot,
 )
-from assemblyopt.workcell import Workcell
+from assemblyopt.workcell import Workcell, other_arm
 
 #: how a culprit names a grasp of the exchanged roles: "<role>:swapped"
 SWAPPED_SUFFIX = ":swapped"
@@ -94,7 +94,7 @@ class StepInput:
     @property
     def hold_arm(self) -> str:
         """The workcell arm that holds at this step."""
-        return "assemble" if self.arm == "hold" else "hold"
+        return other_arm(self.arm)
 
     @property
     def swapped(self) -> bool:

@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.geometry import Mat4
 from assemblyopt.plan import INSERTING, MOVING_A_PART, Trajectory
-from assemblyopt.workcell import Workcell
+from assemblyopt.workcell import Workcell, other_arm
 
 __all__ = ["ScheduleConfig", "concurrent_schedule"]
 
@@ -289,7 +289,7 @@ def concurrent_schedule(
             carried = (tr.part, tr.T_tcp_carried)
         x = _Timed(tr, rel_t, q, ap, event, exclusive, carried)
         me = arms[tr.arm]
-        other_role = "hold" if tr.arm == "assemble" else "assemble"
+        other_role = other_arm(tr.arm)
         other = arms[other_role]
         s_min = max(me.free_at, 0.0)
         if event:
@@ -334,7 +334,7 @@ def concurrent_schedule(
     overlapping = sum(
         1
         for x in timed
-        for y in arms["hold" if x.traj.arm == "assemble" else "assemble"].runs
+        for y in arms[other_arm(x.traj.arm)].runs
         if y.start < x.end - _EPS_S and x.start < y.end - _EPS_S and x.traj.duration_s > 0
     )
     stats.update(
