@@ -752,7 +752,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--stability",
         type=float,
         metavar="MU",
-        help="require every partial assembly to stand under gravity with friction MU (DP only)",
+        help="every state the sequence passes through stands under gravity with friction MU "
+        "(default 0.5; 0: no such constraint)",
     )
     p.set_defaults(func=cmd_sequence)
 

@@ -42,6 +42,10 @@ class Capability(enum.Enum):
     #: linear over the boolean variables of the sequence's CP-SAT model (``cpsat_terms`` for
     #: objectives, ``add_to_cpsat`` for constraints)
     CPSAT = "cpsat"
+    #: checked on each CP-SAT solution: the constraint names what the solution violates
+    #: (``cpsat_cuts``) and excludes it from the model (``add_cpsat_cut``), which is solved
+    #: again (lazy constraints)
+    CPSAT_CUTS = "cpsat_cuts"
     #: a frame's target pose for IK (``pose_target()``)
     FRAME_POSE = "frame_pose"
     #: a quadratic pull to a reference configuration (``posture()``)

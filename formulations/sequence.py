@@ -526,7 +526,8 @@ def sequence_problem(
     screwed: Mapping[str, str] | None = None,
 ) -> Problem:
     """The sequence-grasp program with its standard constraints; with a ``stability``
-    oracle, every partial assembly must also stand under gravity; ``pre_placed`` parts
+    oracle, every state the sequence passes through must also stand under gravity (the
+    whole assembly unheld at the end); ``pre_placed`` parts
     (whose only assembling option in ``data`` is :data:`PRE_PLACED`) come first;
     ``screwed`` (part -> the part it screws into) are screwed in with their mate held."""
     constraints: list[Constraint] = [
@@ -538,7 +539,7 @@ def sequence_problem(
     if screwed:
         constraints.append(HoldAgainstTorque(screwed, pre_placed, "hold_against_torque"))
     if stability is not None:
-        constraints.append(StabilityConstraint(stability, "stability"))
+        constraints.append(StabilityConstraint(stability, "stability", parts=data.parts))
     return Problem(default_objective(data) if objective is None else objective, tuple(constraints))
 
 

@@ -15,14 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.assembly import Assembly
 from assemblyopt.contacts import surface_samples
-from assemblyopt.formulations.steps import SequencePlan, Step, StepConstraint
+from assemblyopt.formulations.steps import SequencePlan, Step, StepConstraint, walk
 
 GRAVITY_M_S2 = 9.81
 #: Coulomb friction coefficient between parts (and with the table) unless one is given
@@ -153,19 +153,73 @@ class StabilityOracle(Protocol):
 
 
 class StabilityConstraint(StepConstraint):
-    """Every partial assembly of a sequence stands under gravity (part of C_prec).
+    """Every state a sequence passes through stands under gravity (part of C_prec).
 
-    Residual per step: 1 if the parts assembled so far, with the step's held part fixed,
-    do not stand; else 0.
+    The states of step k, with P_k the parts assembled after it: the assembly before the
+    insertion with the step's hold (the next part on its way: P_(k-1) with ``step.held``),
+    after it with the same hold (P_k with ``step.held``), and, after the last step, the
+    whole assembly with no hold (the arms let go). Residual per step: how many of its
+    states do not stand. A hold switch between two steps (the assembly held by neither
+    arm, or by the part the assembling arm still grips) is the motion planner's to order.
+
+    CP-SAT takes it as lazy cuts (:meth:`cpsat_cuts`): a state found unstable in a
+    solution is excluded from every step where it could occur, and the model is solved
+    again, until a solution passes.
     """
 
-    def __init__(self, oracle: StabilityOracle, name: str = "C_stab") -> None:
+    def __init__(
+        self, oracle: StabilityOracle, name: str = "C_stab", parts: Iterable[str] | None = None
+    ) -> None:
         super().__init__(name)
         self.oracle = oracle
+        #: every part of the assembly (None: the final, unheld state is not checked)
+        self.parts = None if parts is None else frozenset(parts)
+
+    def states(
+        self, assembled: frozenset[str], step: Step
+    ) -> list[tuple[frozenset[str], str | None]]:
+        """The (parts present, held part) states ``step`` passes through."""
+        after = assembled | {step.part}
+        out: list[tuple[frozenset[str], str | None]] = []
+        if assembled and (step.held is None or step.held in assembled):
+            out.append((assembled, step.held))
+        out.append((after, step.held))
+        if self.parts is not None and after == self.parts and step.held is not None:
+            out.append((after, None))
+        return out
+
+    def _stands(self, state: tuple[frozenset[str], str | None]) -> bool:
+        return self.oracle.check(*state).stable
 
     def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
-        verdict = self.oracle.check(assembled | {step.part}, step.held)
-        return 0.0 if verdict.stable else 1.0
+        return float(sum(not self._stands(s) for s in self.states(assembled, step)))
 
     def labels(self, candidate: SequencePlan) -> list[str]:
         return [f"step {i} ({p}) stands" for i, p in enumerate(candidate.order)]
+
+    def cpsat_cuts(self, plan: SequencePlan) -> list[tuple[frozenset[str], str | None]]:
+        """The states of ``plan`` that do not stand, in order (each a cut: see
+        :meth:`add_cpsat_cut`)."""
+        out: list[tuple[frozenset[str], str | None]] = []
+        for assembled, _, step in walk(plan):
+            out += [s for s in self.states(assembled, step) if s not in out and not self._stands(s)]
+        return out
+
+    def add_cpsat_cut(self, v: Any, cut: tuple[frozenset[str], str | None]) -> None:
+        """Exclude the state (parts ``S`` present, ``held``) wherever it can occur: after
+        step |S|-1 with that hold, and before step |S| with that hold; with every part
+        and no hold, the end of the plan, so no plan is left."""
+        present, held = cut
+        n, k = len(v.parts), len(present) - 1
+        if self.parts is not None and present == self.parts and held is None:
+            v.model.add_bool_or([])  # the whole assembly does not stand unheld
+            return
+        missing = [p for p in present if p not in v.parts]
+        if missing:
+            return  # (a state of parts the model does not have: nothing to exclude)
+        for step in (k, k + 1):
+            if step >= n:
+                continue
+            done = sum(v.at(p, j) for p in sorted(present) for j in range(k + 1))
+            hold = v.held(step, held) if held is not None else 1 - v.any_hold(step)
+            v.model.add(done + hold <= len(present))

@@ -16,7 +16,7 @@ lowering implement ``add_to_cpsat`` / ``cpsat_terms`` against the solver's varia
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -112,7 +112,11 @@ def walk(plan: SequencePlan) -> Iterator[tuple[frozenset[str], Step | None, Step
 class StepConstraint(Constraint):
     """A constraint checked step by step: :meth:`step_residual` ≤ 0 for each step."""
 
-    LOWERINGS: ClassVar = {Capability.STEPWISE: "step_residual", Capability.CPSAT: "add_to_cpsat"}
+    LOWERINGS: ClassVar = {
+        Capability.STEPWISE: "step_residual",
+        Capability.CPSAT: "add_to_cpsat",
+        Capability.CPSAT_CUTS: "cpsat_cuts",
+    }
     MEANING: ClassVar = ("step_residual",)
 
     @placeholder
@@ -122,6 +126,16 @@ class StepConstraint(Constraint):
     @placeholder
     def add_to_cpsat(self, v: Any) -> None:
         """Add the constraint to the CP-SAT model of ``v`` (a ``SequenceVariables``)."""
+        raise NotImplementedError
+
+    @placeholder
+    def cpsat_cuts(self, plan: SequencePlan) -> list[Hashable]:
+        """Lazy lowering: what ``plan`` violates, as cuts (hashable; the solver hands each
+        to :meth:`add_cpsat_cut` in every later model); an empty list when it passes."""
+        raise NotImplementedError
+
+    def add_cpsat_cut(self, v: Any, cut: Hashable) -> None:
+        """Exclude ``cut`` (from :meth:`cpsat_cuts`) from the CP-SAT model of ``v``."""
         raise NotImplementedError
 
     def allowed_holds(

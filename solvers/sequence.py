@@ -353,6 +353,10 @@ class SequenceVariables:
         """1 if ``part`` is held at ``step`` (a linear expression of the hold booleans)."""
         return self._held[(step, part)]
 
+    def any_hold(self, step: int) -> Any:
+        """1 if anything is held at ``step`` (a linear expression of the hold booleans)."""
+        return sum(self._held[(step, q)] for q in self.parts)
+
     def before(self, r: str, p: str) -> Any:
         """A boolean that is true iff ``r`` is inserted before ``p``."""
         if (r, p) not in self._before:
@@ -399,39 +403,104 @@ class CpSatSequencer(Solver):
     The decision variables are :class:`SequenceVariables`; every constraint adds itself
     (``add_to_cpsat``) and every objective gives its linear form (``cpsat_terms``), so a
     user's subclass of a built-in term works here too; a term without a lowering is refused
-    by name. Each level is minimised with the earlier levels fixed at their optimum; its
-    costs are scaled to integers, its largest coefficient to ``scale`` (integral costs
-    stay exact). Deterministic: ``workers`` search workers (default 1) and a budget in
-    CP-SAT's deterministic time, not wall seconds.
+    by name. A constraint with only a lazy lowering (``cpsat_cuts``, e.g. stability, whose
+    states are checked by a convex program) is checked on each solution; what it rejects
+    is cut from the model, which is solved again from the last solution (at most
+    ``max_rounds`` models; stats ``rounds``, ``cuts``). Each level is minimised with the
+    earlier levels fixed at their optimum; its costs are scaled to integers, its largest
+    coefficient to ``scale`` (integral costs stay exact). Deterministic: ``workers``
+    search workers (default 1) and a budget in CP-SAT's deterministic time, not wall
+    seconds.
     """
 
     id = "cpsat"
-    constraint_capabilities = frozenset({Capability.CPSAT})
+    constraint_capabilities = frozenset({Capability.CPSAT, Capability.CPSAT_CUTS})
     objective_capabilities = frozenset({Capability.CPSAT})
     alternative = "use SequenceDP"
 
     def __init__(
-        self, deterministic_time: float = 30.0, workers: int = 1, scale: float = 1e7
+        self,
+        deterministic_time: float = 30.0,
+        workers: int = 1,
+        scale: float = 1e7,
+        max_rounds: int = 200,
     ) -> None:
         self.deterministic_time = deterministic_time
         self.workers = workers
         self.scale = scale
+        #: models solved at most for the lazy constraints' cuts (``cpsat_cuts``)
+        self.max_rounds = max_rounds
 
     def unsupported_structure(self, problem: Problem) -> list[str]:
         return [] if problem.objective is not None else ["the problem has no objective"]
 
     def _solve(self, problem: Problem, **_: Any) -> Result:
-        from ortools.sat.python import cp_model
-
         t0 = time.perf_counter()
         data = _data_of(problem)
         empty = [p for p in data.parts if not any(data.assembling_of(p, r) for r in data.roles)]
         if empty:
             msg = f"no assembling grasp for {empty[0]}"
             return _result(self, problem, None, {"seconds": 0.0}, msg)
+        lazy = [
+            c
+            for c in problem.constraints
+            if Capability.CPSAT not in c.capabilities()
+            and Capability.CPSAT_CUTS in c.capabilities()
+        ]
+        cuts: list[tuple[StepConstraint, Any]] = []  # (constraint, cut), in order found
+        hint: list[int] | None = None
+        rounds = 0
+        while True:
+            rounds += 1
+            v, solver, statuses, optimal = self._solve_model(problem, data, cuts, hint)
+            stats = {"seconds": time.perf_counter() - t0, "levels": statuses}
+            if lazy:
+                stats |= {"rounds": rounds, "cuts": len(cuts)}
+            if solver is None:
+                return _result(self, problem, None, stats, f"CP-SAT: {statuses[-1]}")
+            plan = v.plan(solver)
+            found = [(c, cut) for c in lazy for cut in c.cpsat_cuts(plan)]
+            if not found:
+                break
+            if any(f in cuts for f in found):
+                raise RuntimeError(
+                    f"{found[0][0].name}: a cut it asked for did not exclude the solution"
+                )
+            if rounds >= self.max_rounds:
+                msg = f"{len(cuts) + len(found)} lazy cuts in {rounds} rounds, still violated"
+                return _result(self, problem, None, stats, msg)
+            cuts += found
+            hint = [solver.value(lit) for lit in v.decision_literals()]
+        stats |= {
+            "variables": len(v.model.proto.variables),
+            "constraints": len(v.model.proto.constraints),
+        }
+        res = _result(self, problem, plan, stats)
+        if not optimal:
+            res = replace(res, status=Status.FEASIBLE, message="deterministic time limit")
+        return res
+
+    def _solve_model(
+        self,
+        problem: Problem,
+        data: SequenceData,
+        cuts: Sequence[tuple[StepConstraint, Any]],
+        hint: Sequence[int] | None,
+    ) -> tuple[SequenceVariables, Any, list[str], bool]:
+        """One model: the eager lowerings, the cuts so far, every level minimised.
+        Returns (variables, solver or None when a level has no solution, level statuses,
+        all levels optimal)."""
+        from ortools.sat.python import cp_model
+
         v = SequenceVariables(data)
         for c in problem.constraints:
-            c.add_to_cpsat(v)  # type: ignore[attr-defined]
+            if Capability.CPSAT in c.capabilities():
+                c.add_to_cpsat(v)  # type: ignore[attr-defined]
+        for c, cut in cuts:
+            c.add_cpsat_cut(v, cut)
+        if hint is not None:  # the last round's solution: the same variables, in order
+            for lit, value in zip(v.decision_literals(), hint, strict=True):
+                v.model.add_hint(lit, value)
         solver = cp_model.CpSolver()
         solver.parameters.num_workers = self.workers
         solver.parameters.max_deterministic_time = self.deterministic_time
@@ -440,19 +509,9 @@ class CpSatSequencer(Solver):
             status = self._minimise_level(v, solver, level)
             statuses.append(solver.status_name(status))
             if status not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
-                stats = {"seconds": time.perf_counter() - t0, "levels": statuses}
-                return _result(self, problem, None, stats, f"CP-SAT: {statuses[-1]}")
+                return v, None, statuses, False
             optimal &= status == cp_model.OPTIMAL
-        stats = {
-            "seconds": time.perf_counter() - t0,
-            "levels": statuses,
-            "variables": len(v.model.proto.variables),
-            "constraints": len(v.model.proto.constraints),
-        }
-        res = _result(self, problem, v.plan(solver), stats)
-        if not optimal:
-            res = replace(res, status=Status.FEASIBLE, message="deterministic time limit")
-        return res
+        return v, solver, statuses, optimal
 
     def _minimise_level(
         self, v: SequenceVariables, solver: Any, level: list[tuple[float, StepObjective]]

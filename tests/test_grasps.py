@@ -247,8 +247,11 @@ def test_cli_grasps_writes_schema_valid_json(tmp_path, capsys):
     assert main(["sequence", str(tmp_path), "--stability", "0.5"]) == 0
     seq = json.loads((tmp_path / "sequence.json").read_text())
     assert seq["stability_friction"] == 0.5
-    assert main(["sequence", str(tmp_path), "--stability", "0.5", "--solver", "cpsat"]) == 1
-    assert "StabilityConstraint" in capsys.readouterr().err
+    # CP-SAT takes stability as lazy cuts: the same optimum
+    assert main(["sequence", str(tmp_path), "--stability", "0.5", "--solver", "cpsat"]) == 0
+    cpsat = json.loads((tmp_path / "sequence.json").read_text())
+    assert cpsat["objective"]["totals"] == pytest.approx(seq["objective"]["totals"], abs=1e-5)
+    assert cpsat["solver"]["id"] == "cpsat" and cpsat["solver"]["rounds"] >= 1
     assert main(["sequence", str(tmp_path)]) == 0
     seq = json.loads((tmp_path / "sequence.json").read_text())
     order = [s["part"] for s in seq["steps"]]

@@ -1,5 +1,6 @@
 """Sequence-grasp optimisation: DP vs brute force (and CP-SAT) on random instances."""
 
+import hashlib
 import itertools
 from dataclasses import replace
 
@@ -284,27 +285,68 @@ def test_weighted_sum_and_unsupported_term():
     assert SequenceDP().solve(sequence_problem(data, Custom(data, "my_term"))).success
 
 
-def test_stability_constraint_plugs_into_the_dp():
-    """A toy oracle: a partial assembly of two or more parts stands only if something is
-    held. The DP then holds at every later step, as brute force does."""
-    from assemblyopt.formulations.stability import StabilityVerdict
+class HashedStability:
+    """A toy stability oracle: a state stands or not by a hash of (parts present, held
+    part), a fixed share of them standing (and the first part alone and the whole assembly
+    of ``n`` parts always)."""
 
-    class NeedsHolding:
+    def __init__(self, share: float, n: int, salt: int = 0) -> None:
+        self.share, self.n, self.salt = share, n, salt
+
+    def check(self, present, held):
+        from assemblyopt.formulations.stability import StabilityVerdict
+
+        key = f"{self.salt}:{','.join(sorted(present))}:{held}".encode()
+        ok = int(hashlib.sha256(key).hexdigest()[:8], 16) / 16**8 < self.share
+        return StabilityVerdict(ok or len(present) in (1, self.n), None, None, 0.0, "toy")
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_stability_in_dp_cpsat_and_brute_force(seed):
+    """With a stability oracle, DP, brute force (3 parts) and CP-SAT (lazy cuts) agree, with
+    fixed and free roles; every state of the plan stands: before each insertion with its
+    hold, after it, and the whole assembly unheld."""
+    n = 3 if seed < 6 else 5
+    data = random_instance(seed, n_parts=n)
+    if seed % 2:
+        data = with_swapped_roles(data, seed)
+    oracle = HashedStability(0.6, n, salt=seed)
+    problem = sequence_problem(data, stability=oracle)
+    dp = SequenceDP().solve(problem)
+    cp = CpSatSequencer().solve(problem)
+    if n == 3:
+        bf = BruteForceSequencer().solve(problem)
+        assert bf.status == dp.status and (not bf.success or np.allclose(dp.cost, bf.cost))
+    assert cp.success == dp.success, (dp.message, cp.message)
+    free = SequenceDP().solve(sequence_problem(data))
+    assert free.success or not dp.success
+    if not dp.success:
+        return
+    assert np.allclose(cp.cost, dp.cost, atol=1e-5)
+    assert problem.evaluate(cp.solution).feasible
+    assembled = frozenset()
+    for s in cp.solution.steps:
+        if assembled:
+            assert oracle.check(assembled, s.held).stable
+        assembled |= {s.part}
+        assert oracle.check(assembled, s.held).stable
+    assert oracle.check(assembled, None).stable
+
+
+def test_a_state_that_never_stands_makes_the_program_infeasible_in_every_solver():
+    """The whole assembly does not stand unheld: no plan (the arms must let go)."""
+    data = random_instance(3, n_parts=3)
+
+    class EndFalls:
         def check(self, present, held):
-            ok = len(present) == 1 or held is not None
+            from assemblyopt.formulations.stability import StabilityVerdict
+
+            ok = not (len(present) == 3 and held is None)
             return StabilityVerdict(ok, None, None, 0.0, "toy")
 
-    for seed in range(12):
-        data = random_instance(seed, n_parts=3)
-        problem = sequence_problem(data, stability=NeedsHolding())
-        dp = SequenceDP().solve(problem)
-        bf = BruteForceSequencer().solve(problem)
-        assert dp.status == bf.status
-        if dp.success:
-            assert all(s.held is not None for s in dp.solution.steps[1:])
-            assert np.allclose(dp.cost, bf.cost)
-    refused = CpSatSequencer().solve(sequence_problem(data, stability=NeedsHolding()))
-    assert refused.status is Status.UNSUPPORTED and "stability" in refused.message
+    problem = sequence_problem(data, stability=EndFalls())
+    for solver in (SequenceDP(), BruteForceSequencer(), CpSatSequencer()):
+        assert not solver.solve(problem).success
 
 
 def test_subclass_of_a_built_in_term_keeps_its_cpsat_lowering_unless_it_changes_the_cost():
