@@ -361,6 +361,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
             err_console.print("error: --orientations must be at least 1.")
             return EXIT_USAGE
         config = dataclasses.replace(config, orientations=args.orientations)
+    if args.stability is not None:
+        if args.stability < 0:
+            err_console.print("error: --stability must be a friction coefficient ≥ 0.")
+            return EXIT_USAGE
+        sequence = dataclasses.replace(config.sequence, stability_friction=args.stability)
+        config = dataclasses.replace(config, sequence=sequence)
     if args.one_arm_at_a_time:
         motion = dataclasses.replace(config.motion, concurrent=False)
         config = dataclasses.replace(config, motion=motion)
@@ -781,6 +787,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="resting orientations of the assembly tried in turn until one plans "
         "(default 4; 1: only as given)",
+    )
+    p.add_argument(
+        "--stability",
+        type=float,
+        metavar="MU",
+        help="every state the plan passes through stands under gravity with friction MU "
+        "(default 0.5; 0: not required, only reported)",
     )
     p.add_argument(
         "--one-arm-at-a-time",

@@ -185,6 +185,20 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
     return out
 
 
+@dataclass(frozen=True)
+class SwitchSupport:
+    """What holds up the assembly after a step while the hold switches to the next one's."""
+
+    #: its disturbance margin with no hold (a fraction of its weight; None: it does not
+    #: stand, or nothing is free to move)
+    unheld_margin: float | None
+    #: it stands held by nothing (the switch may come after the assembling arm let go)
+    stands_unheld: bool
+    #: it stands held only by the part just inserted (the switch while the assembling arm
+    #: still grips it)
+    stands_gripped: bool
+
+
 class MotionPlanner:
     """Plans every trajectory of a sequence; see the module docstring for the order."""
 
@@ -198,13 +212,15 @@ class MotionPlanner:
         config: MotionConfig | None = None,
         progress: Progress | None = None,
         pre_placed: Sequence[str] = (),
-        unheld_margins: Mapping[int, float | None] | None = None,
+        switch_support: Mapping[int, SwitchSupport] | None = None,
     ) -> None:
         """``steps``: the robots' steps; ``pre_placed``: parts in place from the start;
-        ``unheld_margins``: per step, the disturbance margin of the assembly after its
-        insertion with no hold (None where it does not stand)."""
+        ``switch_support``: per step, what holds up its assembly during a hold switch
+        (a step without an entry: anything, as if it stood unheld)."""
         self.workcell = workcell
-        self.unheld_margins = dict(unheld_margins or {})
+        self.switch_support = dict(switch_support or {})
+        #: per step (its index), the order of the hold switch before it, by name
+        self.switch_orders: dict[int, str] = {}
         self.steps = list(steps)
         self.pre_placed = list(pre_placed)
         self.pickup = pickup_poses
@@ -534,7 +550,25 @@ class MotionPlanner:
                 self._pick(state, nxt),
                 self._switch_hold(state, nxt, nxt.index),
             )
-        margin = self.unheld_margins.get(s.index)
+        support = self.switch_support.get(s.index)
+        if support is not None and state.hold is not None and not support.stands_unheld:
+            # the old hold lets go before the new one is taken: only the assembling arm's
+            # grip on the part it inserted can keep the assembly up meanwhile
+            keep = ("while gripping",) if support.stands_gripped else ()
+            variants = {name: run for name, run in variants.items() if name in keep}
+            if not variants:
+                why = (
+                    "nor held by the part just inserted"
+                    if not support.stands_gripped
+                    else "and the switch while gripping is ruled out by the arms' roles"
+                )
+                raise MotionError(
+                    f"step {nxt.index}: the assembly after step {s.index} does not stand while "
+                    f"the hold switches (not unheld, {why}).",
+                    "Re-plan the sequence with other holding grasps.",
+                    nxt.hold_culprits or [nxt.assembling_culprit],
+                )
+        margin = None if support is None else support.unheld_margin
         if (
             self.config.concurrent
             and margin is not None
@@ -550,6 +584,7 @@ class MotionPlanner:
             try:
                 run()
                 state.transferred = name == "after next transfer"
+                self.switch_orders[nxt.index] = name
                 self.stats.setdefault("hold_switches", {}).setdefault(name, 0)
                 self.stats["hold_switches"][name] += 1
                 return

@@ -65,7 +65,15 @@ def test_plan_reports_every_states_stability_and_margin(planned: Path) -> None:
     plan = json.loads((planned / "plan.json").read_text())
     report = plan["stability"]
     assert len(report["steps"]) == len(plan["sequence"]["steps"])
+    # stability is on by default: every state the plan passes through stands
     assert all(e["with_hold"]["stands"] for e in report["steps"])
+    assert report["steps"][0]["before_insertion"] is None
+    assert all(e["before_insertion"]["stands"] for e in report["steps"][1:])
+    steps = plan["sequence"]["steps"]
+    for e, nxt in zip(report["steps"], steps[1:], strict=False):
+        assert (e["gripping_inserted"] is None) == e["without_hold"]["stands"]
+        if not e["without_hold"]["stands"] and "hold_switch" in nxt:
+            assert nxt["hold_switch"] == "while gripping" and e["gripping_inserted"]["stands"]
     fractions = [
         e[w]["disturbance_fraction"]
         for e in report["steps"]
@@ -669,7 +677,7 @@ def test_a_hold_in_the_way_of_the_next_pick_goes_home_first() -> None:
     def planner(hold_blocks_pick: bool) -> tuple[MotionPlanner, list[str]]:
         calls: list[str] = []
         p = MotionPlanner.__new__(MotionPlanner)
-        p.config, p.unheld_margins, p.stats = MotionConfig(), {}, {}
+        p.config, p.switch_support, p.switch_orders, p.stats = MotionConfig(), {}, {}, {}
         p.arms = SimpleNamespace(home=lambda state, role, step: calls.append(f"home {role}"))
 
         def release(state, step, go_home):
@@ -718,6 +726,38 @@ def test_a_hold_in_the_way_of_the_next_pick_goes_home_first() -> None:
     p._between(state, s, swapped)
     assert calls == ["leave b", "release hold", "take b", "pick c"]
     assert p.stats["hold_switches"] == {"after retract": 1}
+    # the assembly after b does not stand unheld: only the switch while the assembling arm
+    # still grips b is tried (the holding arm's going home first would drop it), even where
+    # the next pick is blocked; where b's grip does not hold it up either, no order works,
+    # and the next hold is named for the sequence to change
+    from assemblyopt.solvers.plan import SwitchSupport
+
+    p, calls = planner(hold_blocks_pick=True)
+    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=True)}
+    state.hold, state.holder = ("a", np.eye(4), 0.04, 1), "hold"
+    nxt_culprits = SimpleNamespace(**vars(nxt), hold_culprits=[("hold", "b", 7)])
+    with pytest.raises(MotionError, match="no order of the hold switch works"):
+        p._between(state, s, nxt_culprits)
+    assert calls == ["release hold", "take b", "leave b"]  # (then the pick failed)
+    p, calls = planner(hold_blocks_pick=False)
+    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=True)}
+    state.hold = ("a", np.eye(4), 0.04, 1)
+    p._between(state, s, nxt)
+    assert calls == ["release hold", "take b", "leave b", "pick c"]
+    assert p.switch_orders == {2: "while gripping"}
+    p, calls = planner(hold_blocks_pick=False)
+    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=False)}
+    state.hold = ("a", np.eye(4), 0.04, 1)
+    with pytest.raises(MotionError, match="does not stand while the hold switches") as err:
+        p._between(state, s, nxt_culprits)
+    assert err.value.culprits == [("hold", "b", 7)] and calls == []
+    # a swap of roles rules out the switch while gripping: nothing keeps it up
+    p, calls = planner(hold_blocks_pick=False)
+    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=True)}
+    state.hold, state.holder = ("a", np.eye(4), 0.04, 1), "hold"
+    swapped_culprits = SimpleNamespace(**vars(swapped), hold_culprits=[("hold", "b", 7)])
+    with pytest.raises(MotionError, match="ruled out by the arms' roles"):
+        p._between(state, s, swapped_culprits)
 
 
 FAR_ARM_CELL = """\

@@ -33,6 +33,7 @@ from assemblyopt.pipeline.stages import (
     held_steps,
     motion_stage,
     precedence_stage,
+    report_friction,
     sequence_stage,
     stability_report,
 )
@@ -79,22 +80,26 @@ class PlanRun:
         self.feedback: list[dict[str, Any]] = []
         #: the motion planner's figures with wall seconds, when it ran in this run
         self.motion_stats: dict[str, Any] | None = None
-        #: the stability report of the sequence's steps (key: their parts and holds),
+        #: the stability report of the sequence's steps (key: their parts and holds, and
+        #: the friction),
         #: made beside the fixture stage
-        self.stability: tuple[list[tuple[str, str | None]], ForkedCall] | None = None
+        self.stability: tuple[Any, ForkedCall] | None = None
 
     def start_stability_report(self) -> None:
         """Start the stability report of sequence.json's steps in a forked process (with
         more than one job), for the motion stage: it depends on the sequence only, and
         the fixture stage's layout search leaves the other core idle."""
-        steps = self._json("sequence.json")["steps"]
-        key = held_steps(steps)
+        sequence = self._json("sequence.json")
+        steps, friction = sequence["steps"], report_friction(sequence)
+        key = (held_steps(steps), friction)
         if self.stability is not None:
             if self.stability[0] == key:
                 return
             self.stability[1].cancel()
         asm = self.assembly
-        call = ForkedCall(lambda: stability_report(asm, steps, jobs=1), enabled=self.jobs > 1)
+        call = ForkedCall(
+            lambda: stability_report(asm, steps, friction, jobs=1), enabled=self.jobs > 1
+        )
         self.stability = (key, call)
 
     def prepared_stability(self) -> dict[str, Any] | None:

@@ -56,6 +56,7 @@ from assemblyopt.solvers.grasps import GraspConfig, GraspResult, plan_grasps
 from assemblyopt.solvers.plan import (
     MotionPlanner,
     StepInput,
+    SwitchSupport,
     culprit_role,
     role_grasps,
     steps_from_stages,
@@ -72,12 +73,13 @@ Progress = Callable[[str], None]
 @dataclass(frozen=True)
 class SequenceConfig:
     """The sequence stage: which solver, how many grasps per part it may choose from, and
-    the friction of the gravity-stability constraint (0: no such constraint)."""
+    the friction of the gravity-stability constraint (every state the sequence passes
+    through stands; 0: no such constraint)."""
 
     solver: str = "dp"
     max_assembling: int = MAX_ASSEMBLING_GRASPS
     max_holding: int = MAX_HOLDING_GRASPS
-    stability_friction: float = 0.0
+    stability_friction: float = DEFAULT_FRICTION
     #: a part set in place on the table before the robots start (None: see ``auto_base``)
     fixed_base: str | None = None
     #: without ``fixed_base``, pre-place the parts that must be first and that no grasp
@@ -512,40 +514,78 @@ def stability_report(
     friction: float = DEFAULT_FRICTION,
     jobs: int = 1,
 ) -> dict[str, Any]:
-    """Per step, the state after the insertion with its hold and without any (as during a
-    hold switch after the assembling arm let go): does it stand under gravity, and its
-    disturbance margin (:meth:`StabilitySolver.disturbance_margin`), the states shared
-    out over ``jobs`` processes (each state's programs are solved in the same order
-    either way: the same report)."""
+    """Per step, the states the plan can pass through, each with whether it stands under
+    gravity and its disturbance margin (:meth:`StabilitySolver.disturbance_margin`): the
+    assembly before the insertion with the step's hold (the part on its way), after it
+    with the hold, after it with no hold (a hold switch after the assembling arm let go),
+    and, where that falls, held only by the part just inserted (a switch while the
+    assembling arm still grips it). The states are shared out over ``jobs`` processes
+    (each state's programs are solved in the same order either way: the same report)."""
     solver = StabilitySolver(StabilityData.from_assembly(asm), friction=friction)
     presents = [frozenset(t["part"] for t in steps[: k + 1]) for k in range(len(steps))]
+    before = [presents[k - 1] if k else frozenset() for k in range(len(steps))]
+
+    def margins(states: list[tuple[frozenset[str], str | None]]) -> dict[Any, Any]:
+        states = list(dict.fromkeys(states))  # (each once)
+        return dict(zip(states, fork_map(_margin, solver, states, jobs), strict=True))
+
     asked = [(p, h) for p, s in zip(presents, steps, strict=True) for h in (s["held"], None)]
-    states = list(dict.fromkeys(asked))  # (unheld, or held by nothing: once each)
-    margin = dict(zip(states, fork_map(_margin, solver, states, jobs), strict=True))
+    asked += [(b, s["held"]) for b, s in zip(before, steps, strict=True) if b]
+    margin = margins(asked)
+    gripped = margins(
+        [(p, s["part"]) for p, s in zip(presents, steps, strict=True) if not margin[p, None].stands]
+    )
     out = []
     for k, (present, s) in enumerate(zip(presents, steps, strict=True)):
+        grip = gripped.get((present, s["part"]))
         out.append(
             {
                 "step": k,
                 "part": s["part"],
                 "held": s["held"],
+                "before_insertion": margin[before[k], s["held"]].to_json() if k else None,
                 "with_hold": margin[present, s["held"]].to_json(),
                 "without_hold": margin[present, None].to_json(),
+                "gripping_inserted": None if grip is None else grip.to_json(),
             }
         )
     fractions = [
         e[w]["disturbance_fraction"]
         for e in out
-        for w in ("with_hold", "without_hold")
-        if e[w]["disturbance_fraction"] is not None  # (None where it does not stand)
-    ]
+        for w in ("before_insertion", "with_hold", "without_hold")
+        if e[w] is not None and e[w]["disturbance_fraction"] is not None
+    ]  # (None where it does not stand or nothing is free)
     return {
         "friction": friction,
-        "meaning": "disturbance_fraction: the largest force, as a fraction of the weight of "
-        "the parts free to move, resisted in the worst direction found",
+        "meaning": "per step: before_insertion (the step's hold, its part on the way), "
+        "with_hold (after the insertion), without_hold (after it, held by nothing, as in a "
+        "hold switch after the assembling arm let go), gripping_inserted (where that falls: "
+        "held only by the part just inserted, as in a hold switch while the assembling arm "
+        "still grips it); disturbance_fraction: the largest force, as a fraction of the "
+        "weight of the parts free to move, resisted in the worst direction found",
         "smallest_margin": min(fractions, default=None),
         "steps": out,
     }
+
+
+def report_friction(sequence: dict[str, Any]) -> float:
+    """The friction of a sequence's stability report: its constraint's, else the default."""
+    return float(sequence.get("stability_friction") or DEFAULT_FRICTION)
+
+
+def switch_support(stability: dict[str, Any]) -> dict[int, SwitchSupport]:
+    """Per step, what holds up its assembly during a hold switch after it (from
+    :func:`stability_report`)."""
+    out = {}
+    for e in stability["steps"]:
+        grip = e.get("gripping_inserted")
+        unheld = e["without_hold"]
+        out[e["step"]] = SwitchSupport(
+            unheld_margin=unheld["disturbance_fraction"],
+            stands_unheld=unheld["stands"],
+            stands_gripped=unheld["stands"] if grip is None else grip["stands"],
+        )
+    return out
 
 
 def motion_stage(
@@ -575,11 +615,23 @@ def motion_stage(
     steps = steps_from_stages(seq, grasps)
     poses = {p: pose_from_json(v["T_world_part"]) for p, v in pickup["parts"].items()}
     placed = [s["part"] for s in seq["steps"] if s.get("pre_placed")]
-    if stability is None or held_steps(stability["steps"]) != held_steps(seq["steps"]):
-        stability = stability_report(asm, seq["steps"], jobs=jobs)
-    unheld = {e["step"]: e["without_hold"]["disturbance_fraction"] for e in stability["steps"]}
+    friction = report_friction(seq)
+    if (
+        stability is None
+        or held_steps(stability["steps"]) != held_steps(seq["steps"])
+        or stability["friction"] != friction
+    ):
+        stability = stability_report(asm, seq["steps"], friction, jobs=jobs)
     planner = MotionPlanner(
-        asm, workcell, steps, poses, mesh, config, progress, placed, unheld_margins=unheld
+        asm,
+        workcell,
+        steps,
+        poses,
+        mesh,
+        config,
+        progress,
+        placed,
+        switch_support=switch_support(stability),
     )
     trajectories, planner.stats["schedule"] = concurrent_schedule(
         planner.plan(),
@@ -677,6 +729,11 @@ def motion_stage(
                     "holding_grasp": in_part(s["holding_grasp"]),
                     **screw_record(k, s["part"]),
                     **push_record(s["part"]),
+                    **(
+                        {"hold_switch": planner.switch_orders[k]}
+                        if k in planner.switch_orders
+                        else {}
+                    ),
                 }
                 for k, s in enumerate(seq["steps"])
             ],
