@@ -5,14 +5,15 @@ budget and seeds, evaluated on randomised insertions beside the open-loop baseli
 
     python experiments/ablation_insertion.py [--assembly beam ...] [--steps 200000]
         [--seed 0] [--episodes 1024] [--tries 3] [--envs 64] [--noise 3] [--jobs 2]
-        [--out DIR]
+        [--out DIR] [--replan]
 
-Plans each assembly (dual_panda; or reuses ``OUT/plans/<name>_dual_panda``), measures the
-training environment's speed (environment steps per second, 64 environments, 1 and 2
-threads), then trains and evaluates the (assembly, design) cells over ``--jobs``
-processes (one thread each). Each policy is evaluated acting both ways: sampled actions
-(drawn from its Gaussian, seeded: the policy PPO optimised) and its mean action. Writes
-``ablation_insertion.json`` and ``.md`` and the policies under ``OUT/policies/<assembly>/``.
+Plans each assembly (dual_panda; or keeps the valid plan in ``OUT/plans/<name>_dual_panda``
+unless ``--replan``), measures the training environment's speed (environment steps per
+second, 64 environments, 1 and 2 threads), then trains and evaluates the (assembly,
+design) cells over ``--jobs`` processes (one thread each). Each policy is evaluated
+acting both ways: sampled actions (drawn from its Gaussian, seeded: the policy PPO
+optimised) and its mean action. Writes ``ablation_insertion.json`` and ``.md`` and the
+policies under ``OUT/policies/<assembly>/``.
 
 Resumable: every finished training and evaluation (and each assembly's speed figure) is
 kept in ``OUT/cells/`` under a key of its settings, its plan's digest and (evaluations)
@@ -174,13 +175,23 @@ def main() -> None:
     ap.add_argument("--noise", type=float, default=3.0, help="true goal offset, ±mm per axis")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument(
+        "--replan",
+        action="store_true",
+        help="plan the assemblies again with this code (default: keep a valid plan in OUT/plans: "
+        "a new plan's digest differs, and every training and evaluation of it is redone)",
+    )
     args = ap.parse_args()
     plans: dict[str, Path] = {}
     speed: dict[str, dict[str, float]] = {}
     for name in args.assembly:
         source, units = source_of(name)
         plan_dir = args.out / "plans" / f"{Path(source).name}_dual_panda"
-        stats = run_plan(source, plan_dir, units=units, workcell_name="dual_panda", jobs=2)
+        done = plan_dir / "stats.json"
+        if done.is_file() and (plan_dir / "plan.json").is_file() and not args.replan:
+            stats = json.loads(done.read_text())  # (a plan of an earlier run, kept)
+        else:
+            stats = run_plan(source, plan_dir, units=units, workcell_name="dual_panda", jobs=2)
         if not stats["success"]:
             print(f"{name}: no valid plan, left out")
             continue
