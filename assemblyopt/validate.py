@@ -34,6 +34,11 @@ when their trajectory ends), and checks, as ../shared/PLAN_FORMAT.md asks:
   the straight stretch its push states, and a ``push`` trajectory starts with the closed
   jaw's fingers on it (within ``grasp_tolerance_m``, at the stated push pose), moves it
   with the TCP along that stretch towards its goal, never back, and ends with it there.
+- gravity, where the plan's stability block says the sequence required it: every state
+  the replay passes through (the parts in place, and the ones of them an arm grips, after
+  every trajectory's end) stands under gravity with the plan's friction, each gripped
+  part in turn fixed (the convex program of :mod:`assemblyopt.solvers.stability`, on the
+  assembly as the plan turned it, gravity in the plan's world frame).
 
 It shares no planning code: collision queries go to Coal directly, kinematics to Pinocchio
 through the robot models rebuilt from the URDFs named in the plan.
@@ -98,6 +103,8 @@ class ValidationReport:
     max_contact_depth_m: float = 0.0
     #: largest joint acceleration found, as a fraction of its limit
     max_acceleration_ratio: float = 0.0
+    #: distinct (parts in place, parts gripped) states checked for gravity stability
+    stability_states: int = 0
     seconds: float = 0.0
     truncated: bool = False
 
@@ -114,6 +121,7 @@ class ValidationReport:
             "contacts_measured": self.contacts,
             "max_contact_depth_m": self.max_contact_depth_m,
             "max_acceleration_ratio": self.max_acceleration_ratio,
+            "stability_states_checked": self.stability_states,
             "seconds": self.seconds,
             "truncated": self.truncated,
         }
@@ -355,6 +363,7 @@ class _Replay:
         self.a_tol = float(v.get("acceleration_tolerance", np.inf))
         rec = plan["assembly"]
         asm = load_assembly(rec["source"], units=rec["unit_scale"])
+        self.assembly = asm  # (as given; turned for the stability check)
         if sorted(asm.part_ids) != sorted(rec["parts"]):
             raise ConfigError(
                 f"the meshes in {rec['source']} are {sorted(asm.part_ids)}, the plan has "
@@ -799,12 +808,53 @@ class _Replay:
                 self.fail("home", f"the {role} arm does not end at home")
             if st.grips[role] is not None:
                 self.fail("home", f"the {role} arm still grips {st.grips[role]}")
+        self.check_stability()
         # the events in replay order: each trajectory's own findings and configurations,
         # then what its end found; last, the whole plan's
         self.events += self._pre[-1]
         for k in range(len(plan["trajectories"])):
             self.events += self._pre.get(k, []) + self._post.get(k, [])
         self.events += self._post[-1]
+
+    def check_stability(self) -> None:
+        """Every state after a trajectory's end stands under gravity (where the plan's
+        stability block says the sequence required it)."""
+        block = self.plan.get("stability") or {}
+        if not block.get("required"):
+            return
+        from assemblyopt.assembly import Orientation
+        from assemblyopt.formulations.stability import StabilityData
+        from assemblyopt.solvers.stability import StabilitySolver
+
+        orientation = Orientation.from_json(self.plan["assembly"].get("orientation"))
+        asm = self.assembly if orientation.is_given else self.assembly.reoriented(orientation)
+        # the world frame of the turned assembly: any part's goal, less the turn
+        part = next(iter(self.goal))
+        T_world_asm = self.goal[part] @ np.linalg.inv(orientation.T_planned_source)
+        gravity = T_world_asm[:3, :3].T @ np.array([0.0, 0.0, -9.81])
+        solver = StabilitySolver(
+            StabilityData.from_assembly(asm),
+            friction=float(block["friction"]),
+            gravity_m_s2=gravity,
+        )
+        seen: set[tuple[frozenset[str], tuple[str, ...]]] = set()
+        for _, k, _, st in self._records:
+            present = frozenset(st.assembled)
+            gripped = tuple(sorted({g for g in st.grips.values() if g in present}))
+            if not present or (present, gripped) in seen:
+                continue
+            seen.add((present, gripped))
+            self.report.stability_states += 1
+            if any(solver.check(present, h).stable for h in (gripped or (None,))):
+                continue
+            self._bucket = self._post.setdefault(k, []) if k >= 0 else self._pre[-1]
+            held = f"{' or '.join(gripped)} gripped" if gripped else "nothing gripped"
+            self.fail(
+                "stability",
+                f"{', '.join(sorted(present))} in place ({held}) do not stand under gravity "
+                f"(friction {block['friction']})",
+                k if k >= 0 else None,
+            )
 
     def _end(self, x: _Run, st: _State) -> None:
         """The state changes trajectory ``x`` makes when it ends (recorded)."""

@@ -15,6 +15,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from assemblyopt.cli import main
 from assemblyopt.geometry import pose_from_json, pose_to_json
@@ -335,6 +336,31 @@ def test_validator_rejects_planted_faults(planned: Path, tmp_path: Path, fault: 
     assert any(v.check == expected for v in report.violations), [
         str(v) for v in report.violations[:5]
     ]
+
+
+def test_validator_checks_that_every_replayed_state_stands(planned: Path, tmp_path: Path) -> None:
+    """The plan asks for stability: the validator checks every state its replay passes
+    through (the parts in place, the ones an arm grips). With the world's gravity turned
+    40° off the assembly's vertical (every goal tilted) the posts slide off at friction
+    0.5, and it says so; a plan whose sequence did not require stability is not checked."""
+    report = validate_plan(planned)
+    assert report.ok and report.stability_states >= len(
+        json.loads((planned / "plan.json").read_text())["sequence"]["steps"]
+    )
+    out, plan = _copy(planned, tmp_path)
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_euler("x", 40, degrees=True).as_matrix()
+    for rec in plan["assembly"]["parts"].values():
+        rec["T_world_goal"] = pose_to_json(tilt @ pose_from_json(rec["T_world_goal"]))
+    _write(out, plan)
+    report = validate_plan(out)
+    falls = [v for v in report.violations if v.check == "stability"]
+    assert falls and "do not stand under gravity" in falls[0].message, [
+        str(v) for v in report.violations[:5]
+    ]
+    plan["stability"]["required"] = False
+    _write(out, plan)
+    assert not any(v.check == "stability" for v in validate_plan(out).violations)
 
 
 def test_validate_without_a_plan_is_a_one_line_error(tmp_path: Path, capsys) -> None:

@@ -739,7 +739,7 @@ def motion_stage(
             ],
             "pre_placed": placed,
         },
-        "stability": stability,
+        "stability": {**stability, "required": seq.get("stability_friction") is not None},
         "objective": seq["objective"],
         "fixture": {
             "stl": pickup["fixture_stl"],
