@@ -33,11 +33,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from common import RESULTS, markdown_table, source_of, write_results
+from common import RESULTS, kept_plan, markdown_table, source_of, write_results
 
 from assemblyopt.formulations.insertion import POLICY_ACTIONS, GoalOffset
 from assemblyopt.io import write_json_atomic
-from assemblyopt.pipeline.run import run_plan
 from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_batch, insertion_scenes
 from assemblyopt.sim.learn import (
     InsertionPolicy,
@@ -187,11 +186,7 @@ def main() -> None:
     for name in args.assembly:
         source, units = source_of(name)
         plan_dir = args.out / "plans" / f"{Path(source).name}_dual_panda"
-        done = plan_dir / "stats.json"
-        if done.is_file() and (plan_dir / "plan.json").is_file() and not args.replan:
-            stats = json.loads(done.read_text())  # (a plan of an earlier run, kept)
-        else:
-            stats = run_plan(source, plan_dir, units=units, workcell_name="dual_panda", jobs=2)
+        stats = kept_plan(source, plan_dir, units, "dual_panda", 2, args.replan)
         if not stats["success"]:
             print(f"{name}: no valid plan, left out")
             continue

@@ -4,9 +4,10 @@ the image advisor, at ±3 mm placement noise (the method's Table 3, in simulatio
 
     python experiments/bench_execute.py [--assembly beam ...] [--runs 100] [--noise 3]
         [--policies DIR] [--train-steps 50000] [--workcell dual_panda] [--jobs 2]
-        [--out DIR]
+        [--out DIR] [--replan]
 
-Per assembly: plans it (or reuses ``OUT/plans/<name>_<workcell>``), takes its
+Per assembly: plans it (or keeps the plan in ``OUT/plans/<name>_<workcell>`` unless
+``--replan``: the kept runs are keyed by the plan), takes its
 path-centric residual specialist from ``--policies DIR/<name>/path_residual.pt`` or the
 plan's ``policies/`` (training one of ``--train-steps`` if there is none), then runs
 ``--runs`` randomised runs of the whole plan (placement ±noise mm and ±2°, friction and
@@ -27,11 +28,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import RESULTS, markdown_table, source_of, write_results
+from common import RESULTS, kept_plan, markdown_table, source_of, write_results
 
 from assemblyopt.errors import AssemblyOptError
 from assemblyopt.execute.run import ExecuteConfig, execute_plan
-from assemblyopt.pipeline.run import run_plan
 from assemblyopt.sim.insertion import InsertionEnvConfig
 from assemblyopt.sim.learn import TrainConfig, train_plan
 from assemblyopt.sim.run import Randomisation
@@ -71,13 +71,18 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=50_000)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument(
+        "--replan", action="store_true", help="plan again (default: keep OUT/plans' plans)"
+    )
     args = ap.parse_args()
     rows: list[dict[str, Any]] = []
     for name in args.assembly:
         source, units = source_of(name)
         plan_dir = args.out / "plans" / f"{Path(source).name}_{args.workcell}"
         try:
-            run_plan(source, plan_dir, units=units, workcell_name=args.workcell, jobs=args.jobs)
+            stats = kept_plan(source, plan_dir, units, args.workcell, args.jobs, args.replan)
+            if not stats["success"]:
+                raise AssemblyOptError(f"no valid plan ({stats['stages']['validate']['reason']})")
         except AssemblyOptError as exc:
             rows.append({"assembly": name, "error": str(exc)})
             continue

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -49,3 +50,17 @@ def write_results(out: Path, name: str, data: Any, lines: list[str]) -> str:
     write_text_atomic(out / f"{name}.md", md)
     print(md)
     return md
+
+
+def kept_plan(
+    source: str, plan_dir: Path, units: str, workcell: str, jobs: int, replan: bool = False
+) -> dict[str, Any]:
+    """The stats of the plan in ``plan_dir``: the one an earlier run left there (when it
+    exists, unless ``replan``), else a new one. Experiments that cache work per plan (by
+    its digest) keep their plans: a plan re-made by changed code voids all of it."""
+    from assemblyopt.pipeline.run import run_plan
+
+    done = plan_dir / "stats.json"
+    if done.is_file() and (plan_dir / "plan.json").is_file() and not replan:
+        return json.loads(done.read_text())
+    return run_plan(source, plan_dir, units=units, workcell_name=workcell, jobs=jobs)
