@@ -221,6 +221,13 @@ class StabilitySolver:
             return self._verdicts[key]
         if not margin and (present, held, True) in self._verdicts:
             return self._verdicts[(present, held, True)]
+        if held is not None and not margin and self.grip is None:
+            # a fixed part only adds support: what stands unheld stands held (one program
+            # for every hold of a state that stands anyway)
+            unheld = self.check(present)
+            if unheld.stable:
+                self._verdicts[key] = unheld
+                return unheld
         prog = self._program(present, held)
         stable, status, seconds = self._feasible(prog, self.friction)
         mu_min = None

@@ -182,3 +182,22 @@ def test_stability_report_is_the_same_over_two_processes(shelf_frame):
     assert one == two
     assert [e["step"] for e in one["steps"]] == [0, 1, 2, 3]
     assert any(e["with_hold"] != e["without_hold"] for e in one["steps"])
+
+
+def test_a_state_that_stands_unheld_stands_with_any_hold(shelf_frame):
+    """check() answers a held state from the unheld one where that stands (a fixed part
+    only adds support): the same verdicts as solving each held program, on every prefix of
+    an order with every hold."""
+    solver = StabilitySolver(StabilityData.from_assembly(shelf_frame))
+    direct = StabilitySolver(StabilityData.from_assembly(shelf_frame))
+    good = ("base", "upright_left", "upright_right", "shelf", "pin_left", "pin_right", "top")
+    bad = ("top", "pin_left", "shelf", "base")  # (the top alone falls)
+    stands = []
+    for order in (good, bad):
+        for k in range(1, len(order) + 1):
+            present = frozenset(order[:k])
+            for held in sorted(present):
+                by_program = direct._feasible(direct._program(present, held), direct.friction)[0]
+                assert solver.check(present, held).stable == by_program, (present, held)
+                stands.append(solver.check(present).stable)
+    assert any(stands) and not all(stands) and solver.solves < direct.solves
