@@ -121,6 +121,10 @@ def test_an_axisymmetric_part_is_judged_by_the_swing_of_its_axis():
     assert angle_error(twist, np.eye(4), axis) < 1e-9
     assert np.rad2deg(angle_error(twist @ tilt, np.eye(4), axis)) == pytest.approx(3.0)
     assert np.rad2deg(angle_error(twist, np.eye(4), None)) == pytest.approx(5.0)
+    # asked again (every run of a plan asks): the same axis from the process's memo, a
+    # copy the caller may change
+    again = symmetry_axis(peg.copy(), peg.center_mass, peg.moment_inertia)
+    assert np.array_equal(again, axis) and again is not axis
 
 
 def test_bad_simulation_settings_are_typed_errors():

@@ -147,17 +147,33 @@ def pose_error(A: Mat4, B: Mat4, point: NDArray | None = None) -> tuple[float, f
     return float(np.linalg.norm(d)), rotation_distance(A[:3, :3], B[:3, :3])
 
 
+#: symmetry axes found in this process, by a digest of the mesh, centre of mass and inertia
+_SYMMETRY: dict[str, NDArray[np.float64] | None] = {}
+
+
 def symmetry_axis(mesh: Any, com_m: NDArray, inertia: NDArray) -> NDArray[np.float64] | None:
     """The part's axis of rotational symmetry (unit, part frame, through its centre of
     mass), if it has one: the principal axis of inertia about which a turn of 5° moves no
     vertex off the part's surface by more than 2 % of its radius about that axis (0.1 mm
     at least; a faceted 16-gon cylinder moves 0.8 %, a square prism 9 %). None if no axis
-    is such."""
-    import igl
-
+    is such. Kept per process by content (every run of a plan asks for the same parts)."""
     V = np.asarray(mesh.vertices, float)
     F = np.asarray(mesh.faces, np.int64)
     c = np.asarray(com_m, float)
+    h = hashlib.sha256()
+    for a in (V, F, c, np.asarray(inertia, float)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    key = h.hexdigest()
+    if key not in _SYMMETRY:
+        _SYMMETRY[key] = _symmetry_axis(V, F, c, np.asarray(inertia, float))
+    axis = _SYMMETRY[key]
+    return None if axis is None else axis.copy()
+
+
+def _symmetry_axis(V: NDArray, F: NDArray, c: NDArray, inertia: NDArray) -> NDArray | None:
+    """The search of :func:`symmetry_axis` (vertices, faces, centre of mass, inertia)."""
+    import igl
+
     _, axes = np.linalg.eigh(np.asarray(inertia, float))
     for k in range(3):
         a = axes[:, k]
