@@ -758,32 +758,31 @@ def test_a_hold_in_the_way_of_the_next_pick_goes_home_first() -> None:
     # and the next hold is named for the sequence to change
     from assemblyopt.solvers.plan import SwitchSupport
 
-    p, calls = planner(hold_blocks_pick=True)
-    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=True)}
-    state.hold, state.holder = ("a", np.eye(4), 0.04, 1), "hold"
-    nxt_culprits = SimpleNamespace(**vars(nxt), hold_culprits=[("hold", "b", 7)])
+    def falls_unheld(gripped_stands: bool, hold_blocks_pick: bool = False):
+        p, calls = planner(hold_blocks_pick)
+        p.switch_support = {1: SwitchSupport(None, False, gripped_stands)}
+        state.hold, state.holder = ("a", np.eye(4), 0.04, 1), "hold"
+        return p, calls
+
+    def naming_its_hold(step: SimpleNamespace) -> SimpleNamespace:
+        return SimpleNamespace(**vars(step), hold_culprits=[("hold", "b", 7)])
+
+    p, calls = falls_unheld(gripped_stands=True, hold_blocks_pick=True)
     with pytest.raises(MotionError, match="no order of the hold switch works"):
-        p._between(state, s, nxt_culprits)
+        p._between(state, s, naming_its_hold(nxt))
     assert calls == ["release hold", "take b", "leave b"]  # (then the pick failed)
-    p, calls = planner(hold_blocks_pick=False)
-    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=True)}
-    state.hold = ("a", np.eye(4), 0.04, 1)
+    p, calls = falls_unheld(gripped_stands=True)
     p._between(state, s, nxt)
     assert calls == ["release hold", "take b", "leave b", "pick c"]
     assert p.switch_orders == {2: "while gripping"}
-    p, calls = planner(hold_blocks_pick=False)
-    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=False)}
-    state.hold = ("a", np.eye(4), 0.04, 1)
+    p, calls = falls_unheld(gripped_stands=False)
     with pytest.raises(MotionError, match="does not stand while the hold switches") as err:
-        p._between(state, s, nxt_culprits)
+        p._between(state, s, naming_its_hold(nxt))
     assert err.value.culprits == [("hold", "b", 7)] and calls == []
     # a swap of roles rules out the switch while gripping: nothing keeps it up
-    p, calls = planner(hold_blocks_pick=False)
-    p.switch_support = {1: SwitchSupport(None, stands_unheld=False, stands_gripped=True)}
-    state.hold, state.holder = ("a", np.eye(4), 0.04, 1), "hold"
-    swapped_culprits = SimpleNamespace(**vars(swapped), hold_culprits=[("hold", "b", 7)])
+    p, calls = falls_unheld(gripped_stands=True)
     with pytest.raises(MotionError, match="ruled out by the arms' roles"):
-        p._between(state, s, swapped_culprits)
+        p._between(state, s, naming_its_hold(swapped))
 
 
 FAR_ARM_CELL = """\
