@@ -158,14 +158,20 @@ class StabilityConstraint(StepConstraint):
     The states of step k, with P_k the parts assembled after it: the assembly before the
     insertion with the step's hold (the next part on its way: P_(k-1) with ``step.held``),
     after it with the same hold (P_k with ``step.held``), and, after the last step, the
-    whole assembly with no hold (the arms let go). Residual per step: how many of its
-    states do not stand. A hold switch between two steps (the assembly held by neither
-    arm, or by the part the assembling arm still grips) is the motion planner's to order.
+    whole assembly with no hold (the arms let go). Where the hold changes between two
+    steps, the old one lets go before the new one is taken: P_k must then stand unheld, or
+    held by the part just inserted (the switch while the assembling arm still grips it,
+    which a swap of roles with a hold next rules out: that arm is to take the new hold).
+    Residual per step: how many of these do not stand.
 
     CP-SAT takes it as lazy cuts (:meth:`cpsat_cuts`): a state found unstable in a
-    solution is excluded from every step where it could occur, and the model is solved
-    again, until a solution passes.
+    solution is excluded from every step where it could occur (a hold switch nothing keeps
+    up: that hold, let go after that part, with those parts in place), and the model is
+    solved again, until a solution passes.
     """
+
+    #: the hold switch depends on the part the previous step inserted
+    READS_PREVIOUS_PART = True
 
     def __init__(
         self, oracle: StabilityOracle, name: str = "C_stab", parts: Iterable[str] | None = None
@@ -188,34 +194,76 @@ class StabilityConstraint(StepConstraint):
             out.append((after, None))
         return out
 
+    def switch_falls(self, assembled: frozenset[str], prev: Step | None, step: Step) -> str | None:
+        """Why the hold switch between ``prev`` and ``step`` drops the assembly (None: no
+        switch, or something keeps it up): "unheld" (it stands neither unheld nor on the
+        part just inserted) or "roles" (it stands only on that part, and the arm gripping
+        it is to take the new hold)."""
+        if prev is None or not prev.part or prev.held is None:
+            return None
+        if prev.hold_state == step.hold_state or self._stands((assembled, None)):
+            return None
+        if not self._stands((assembled, prev.part)):
+            return "unheld"
+        if step.swapped != prev.swapped and step.held is not None:
+            return "roles"
+        return None
+
     def _stands(self, state: tuple[frozenset[str], str | None]) -> bool:
         return self.oracle.check(*state).stable
 
     def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
-        return float(sum(not self._stands(s) for s in self.states(assembled, step)))
+        falls = sum(not self._stands(s) for s in self.states(assembled, step))
+        return float(falls + (self.switch_falls(assembled, prev, step) is not None))
 
     def labels(self, candidate: SequencePlan) -> list[str]:
         return [f"step {i} ({p}) stands" for i, p in enumerate(candidate.order)]
 
-    def cpsat_cuts(self, plan: SequencePlan) -> list[tuple[frozenset[str], str | None]]:
-        """The states of ``plan`` that do not stand, in order (each a cut: see
-        :meth:`add_cpsat_cut`)."""
-        out: list[tuple[frozenset[str], str | None]] = []
-        for assembled, _, step in walk(plan):
-            out += [s for s in self.states(assembled, step) if s not in out and not self._stands(s)]
+    def cpsat_cuts(self, plan: SequencePlan) -> list[tuple[Any, ...]]:
+        """What of ``plan`` does not stand, in order, as cuts (see :meth:`add_cpsat_cut`):
+        ("state", parts present, held part) and ("switch", parts present, the part just
+        inserted, its step's hold state, why)."""
+        out: list[tuple[Any, ...]] = []
+        for assembled, prev, step in walk(plan):
+            for state in self.states(assembled, step):
+                cut = ("state", *state)
+                if cut not in out and not self._stands(state):
+                    out.append(cut)
+            why = self.switch_falls(assembled, prev, step)
+            if why is not None:
+                assert prev is not None and prev.hold_state is not None
+                out.append(("switch", assembled, prev.part, prev.hold_state, why))
         return out
 
-    def add_cpsat_cut(self, v: Any, cut: tuple[frozenset[str], str | None]) -> None:
-        """Exclude the state (parts ``S`` present, ``held``) wherever it can occur: after
-        step |S|-1 with that hold, and before step |S| with that hold; with every part
-        and no hold, the end of the plan, so no plan is left."""
-        present, held = cut
+    def add_cpsat_cut(self, v: Any, cut: tuple[Any, ...]) -> None:
+        """Exclude a cut of :meth:`cpsat_cuts` from the model of ``v``.
+
+        A state (parts ``S`` present, ``held``): after step |S|-1 with that hold, and
+        before step |S| with that hold (with every part and no hold, the end of the plan:
+        no plan is left). A switch: ``S`` in place after step k = |S|-1, ``last`` inserted
+        at k with the hold ``(q, g, r)``, and at k+1 another hold or none ("unheld"), or a
+        hold by the other role assignment ("roles")."""
+        if cut[0] == "state":
+            self._cut_state(v, cut[1], cut[2])
+            return
+        _, present, last, (q, g, r), why = cut
+        k = len(present) - 1
+        if k + 1 >= len(v.parts) or any(p not in v.parts for p in present):
+            return
+        done = sum(v.at(p, j) for p in sorted(present) for j in range(k + 1))
+        lits = done + v.at(last, k) + v.holds[(k, q, g, r)]
+        if why == "unheld":
+            v.model.add(lits - v.holds[(k + 1, q, g, r)] <= len(present) + 1)
+        else:
+            other = sum(h for (kk, _, _, rr), h in v.holds.items() if kk == k + 1 and rr != r)
+            v.model.add(lits + other <= len(present) + 2)
+
+    def _cut_state(self, v: Any, present: frozenset[str], held: str | None) -> None:
         n, k = len(v.parts), len(present) - 1
         if self.parts is not None and present == self.parts and held is None:
             v.model.add_bool_or([])  # the whole assembly does not stand unheld
             return
-        missing = [p for p in present if p not in v.parts]
-        if missing:
+        if any(p not in v.parts for p in present):
             return  # (a state of parts the model does not have: nothing to exclude)
         for step in (k, k + 1):
             if step >= n:

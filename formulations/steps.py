@@ -118,6 +118,9 @@ class StepConstraint(Constraint):
         Capability.CPSAT_CUTS: "cpsat_cuts",
     }
     MEANING: ClassVar = ("step_residual",)
+    #: ``step_residual`` reads the previous step's part (``prev.part``), not only its hold:
+    #: stepwise solvers then keep the last part in their state
+    READS_PREVIOUS_PART: ClassVar[bool] = False
 
     @placeholder
     def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
@@ -159,13 +162,16 @@ class StepObjective(Objective):
     """An objective that is a sum over steps of :meth:`step_cost` (to minimise).
 
     ``step_cost(assembled, prev, step)`` may use the parts assembled before the step, the
-    step itself and, of the previous step, only its hold (``prev.held``,
-    ``prev.hold_grasp``, ``prev.swapped`` when something is held: ``prev.hold_state``):
-    that is the state of the dynamic programme.
+    step itself and, of the previous step, its hold (``prev.held``, ``prev.hold_grasp``,
+    ``prev.swapped`` when something is held: ``prev.hold_state``): that is the state of the
+    dynamic programme. A class that also reads the previous step's part sets
+    ``READS_PREVIOUS_PART`` (the programme then keeps the last part in its state).
     """
 
     LOWERINGS: ClassVar = {Capability.STEPWISE: "step_cost", Capability.CPSAT: "cpsat_terms"}
     MEANING: ClassVar = ("step_cost",)
+    #: ``step_cost`` reads ``prev.part`` (see the class docstring)
+    READS_PREVIOUS_PART: ClassVar[bool] = False
 
     def __init__(self, data: Any, name: str | None = None) -> None:
         super().__init__(name)

@@ -148,7 +148,8 @@ def _result(
 
 
 class SequenceDP(_StepwiseSolver):
-    """Exact dynamic programming over (assembled parts, current hold, arm holding)."""
+    """Exact dynamic programming over (assembled parts, current hold, arm holding; and the
+    last part inserted where a term reads it: ``READS_PREVIOUS_PART``)."""
 
     id = "dp"
 
@@ -160,17 +161,18 @@ class SequenceDP(_StepwiseSolver):
         model = _StepModel(problem)
         data = model.data
         n = len(data.parts)
-        memo: dict[
-            tuple[frozenset[str], tuple[str, int | None, bool] | None],
-            tuple[Cost, Step | None] | None,
-        ] = {}
+        Hold = tuple[str, int | None, bool] | None
+        memo: dict[tuple[frozenset[str], Hold, str], tuple[Cost, Step | None] | None] = {}
         dead: dict[int, tuple[frozenset[str], list[str], Step | None]] = {}
         edges = 0
         zero: Cost = tuple(0.0 for _ in model.levels)
+        # a term that reads the previous step's part: the state keeps the last part too
+        terms = [*model.constraints, *(t for level in model.levels for _, t in level)]
+        keep_last = any(getattr(t, "READS_PREVIOUS_PART", False) for t in terms)
 
-        def best(assembled: frozenset[str], hold: tuple[str, int | None, bool] | None):
+        def best(assembled: frozenset[str], hold: Hold, last: str):
             nonlocal edges
-            key = (assembled, hold)
+            key = (assembled, hold, last)
             if key in memo:
                 return memo[key]
             if len(memo) > self.max_states:
@@ -179,11 +181,14 @@ class SequenceDP(_StepwiseSolver):
                 memo[key] = (zero, None)
                 return memo[key]
             # no previous step at the root; later, a stand-in carrying the previous hold
-            prev = None if not assembled else _stand_in(hold)
+            # (and part, where a term reads it)
+            prev = None if not assembled else _stand_in(hold, last)
             choice: tuple[Cost, Step] | None = None
             for step, cost in model.steps(assembled, prev):
                 edges += 1
-                tail = best(assembled | {step.part}, step.hold_state)
+                tail = best(
+                    assembled | {step.part}, step.hold_state, step.part if keep_last else ""
+                )
                 if tail is None:
                     continue
                 total = tuple(a + b for a, b in zip(cost, tail[0], strict=True))
@@ -198,7 +203,7 @@ class SequenceDP(_StepwiseSolver):
             memo[key] = choice
             return choice
 
-        root = best(frozenset(), None)
+        root = best(frozenset(), None, "")
         stats = {"seconds": time.perf_counter() - t0, "states": len(memo), "edges": edges}
         if root is None:
             depth = max(dead)
@@ -216,22 +221,23 @@ class SequenceDP(_StepwiseSolver):
                 f"{', '.join(ready) or 'any part'} with {sorted(assembled) or 'nothing'} assembled"
                 + (f" (candidate steps ruled out there, by constraint: {causes})" if why else ""),
             )
-        steps, assembled, hold = [], frozenset(), None
+        steps, assembled, hold, last = [], frozenset(), None, ""
         while len(assembled) < n:
-            entry = memo[(assembled, hold)]
+            entry = memo[(assembled, hold, last)]
             assert entry is not None and entry[1] is not None
             step = entry[1]
             steps.append(step)
             assembled, hold = assembled | {step.part}, step.hold_state
+            last = step.part if keep_last else ""
         return _result(self, problem, SequencePlan(tuple(steps)), stats)
 
 
-def _stand_in(hold: tuple[str, int | None, bool] | None) -> Step:
-    """The previous step as the DP state knows it: only its hold (and, with one, which
-    arm holds)."""
+def _stand_in(hold: tuple[str, int | None, bool] | None, part: str = "") -> Step:
+    """The previous step as the DP state knows it: its hold (and, with one, which arm
+    holds), and its part where a term reads it ("" otherwise)."""
     if hold is None:
-        return Step("", -1)
-    return Step("", -1, hold[0], hold[1], swapped=hold[2])
+        return Step(part, -1)
+    return Step(part, -1, hold[0], hold[1], swapped=hold[2])
 
 
 class BruteForceSequencer(_StepwiseSolver):

@@ -333,6 +333,49 @@ def test_stability_in_dp_cpsat_and_brute_force(seed):
     assert oracle.check(assembled, None).stable
 
 
+@pytest.mark.parametrize("seed", [5, 13, 27])
+def test_no_hold_switch_drops_the_assembly(seed):
+    """A toy world where a partial assembly of two parts or more stands only with its
+    first part (by name) held: a switch away from that hold must not happen, since
+    nothing (neither no hold nor the part just inserted) keeps it up meanwhile. DP, brute
+    force and CP-SAT (its switch cuts) agree; without the switch check the optimum differs
+    and has such a switch."""
+    from assemblyopt.formulations.base import Problem
+    from assemblyopt.formulations.stability import StabilityConstraint, StabilityVerdict
+    from assemblyopt.formulations.steps import walk
+
+    class FirstHeld:
+        def check(self, present, held):
+            ok = len(present) in (1, 3) or held == min(present)
+            return StabilityVerdict(ok, None, None, 0.0, "toy")
+
+    class WithoutSwitchCheck(StabilityConstraint):
+        def switch_falls(self, assembled, prev, step):
+            return None
+
+    data = with_swapped_roles(random_instance(seed, n_parts=3), seed)
+    problem = sequence_problem(data, stability=FirstHeld())
+    dp = SequenceDP().solve(problem)
+    bf = BruteForceSequencer().solve(problem)
+    cp = CpSatSequencer().solve(problem)
+    assert dp.status == bf.status and cp.success == dp.success
+    stab = next(c for c in problem.constraints if isinstance(c, StabilityConstraint))
+    weak = Problem(
+        problem.objective,
+        tuple(
+            WithoutSwitchCheck(c.oracle, c.name, c.parts) if c is stab else c
+            for c in problem.constraints
+        ),
+    )
+    loose = SequenceDP().solve(weak)
+    assert loose.success
+    assert any(stab.switch_falls(*state) for state in walk(loose.solution))
+    if dp.success:
+        assert np.allclose(dp.cost, bf.cost) and np.allclose(cp.cost, dp.cost, atol=1e-5)
+        assert not any(stab.switch_falls(*state) for state in walk(cp.solution))
+        assert problem.evaluate(cp.solution).feasible
+
+
 def test_a_state_that_never_stands_makes_the_program_infeasible_in_every_solver():
     """The whole assembly does not stand unheld: no plan (the arms must let go)."""
     data = random_instance(3, n_parts=3)
