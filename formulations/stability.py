@@ -155,14 +155,15 @@ class StabilityOracle(Protocol):
 class StabilityConstraint(StepConstraint):
     """Every state a sequence passes through stands under gravity (part of C_prec).
 
-    The states of step k, with P_k the parts assembled after it: the assembly before the
-    insertion with the step's hold (the next part on its way: P_(k-1) with ``step.held``),
-    after it with the same hold (P_k with ``step.held``), and, after the last step, the
-    whole assembly with no hold (the arms let go). Where the hold changes between two
-    steps, the old one lets go before the new one is taken: P_k must then stand unheld, or
-    held by the part just inserted (the switch while the assembling arm still grips it,
-    which a swap of roles with a hold next rules out: that arm is to take the new hold).
-    Residual per step: how many of these do not stand.
+    With P_k the parts in place after step k: before each insertion, the assembly with
+    the step's hold while its part is on the way (P_(k-1) with ``step.held``); between two
+    steps whose holds differ, while the hold switches: P_k unheld (the switch after the
+    assembling arm let go), or else P_k held by the part just inserted (the switch while
+    that arm still grips it: the new hold is taken before it lets go, which a swap of roles
+    with a hold next rules out, as that arm is to take the new hold); after the last step,
+    the whole assembly with its hold and with none (the arms let go). (Between two steps
+    with the same hold, the assembly stands with it: the next step's state before its
+    insertion.) Residual per step: how many of these do not stand.
 
     CP-SAT takes it as lazy cuts (:meth:`cpsat_cuts`): a state found unstable in a
     solution is excluded from every step where it could occur (a hold switch nothing keeps
@@ -178,30 +179,34 @@ class StabilityConstraint(StepConstraint):
     ) -> None:
         super().__init__(name)
         self.oracle = oracle
-        #: every part of the assembly (None: the final, unheld state is not checked)
+        #: every part of the assembly (None: the states after the last step are not known)
         self.parts = None if parts is None else frozenset(parts)
 
     def states(
         self, assembled: frozenset[str], step: Step
-    ) -> list[tuple[frozenset[str], str | None]]:
-        """The (parts present, held part) states ``step`` passes through."""
+    ) -> list[tuple[str, frozenset[str], str | None]]:
+        """The (kind, parts present, held part) states ``step`` passes through that it
+        alone decides: "before" its insertion (none at the first step); after it, if it is
+        the last, "last" (with its hold) and "end" (with none)."""
         after = assembled | {step.part}
-        out: list[tuple[frozenset[str], str | None]] = []
+        out: list[tuple[str, frozenset[str], str | None]] = []
         if assembled and (step.held is None or step.held in assembled):
-            out.append((assembled, step.held))
-        out.append((after, step.held))
-        if self.parts is not None and after == self.parts and step.held is not None:
-            out.append((after, None))
+            out.append(("before", assembled, step.held))
+        if self.parts is not None and after == self.parts:
+            if step.held is not None:
+                out.append(("last", after, step.held))
+            out.append(("end", after, None))
         return out
 
     def switch_falls(self, assembled: frozenset[str], prev: Step | None, step: Step) -> str | None:
-        """Why the hold switch between ``prev`` and ``step`` drops the assembly (None: no
-        switch, or something keeps it up): "unheld" (it stands neither unheld nor on the
-        part just inserted) or "roles" (it stands only on that part, and the arm gripping
-        it is to take the new hold)."""
-        if prev is None or not prev.part or prev.held is None:
+        """Why the hold switch between ``prev`` and ``step`` (``assembled``: the parts in
+        place after ``prev``) drops the assembly; None: the holds are the same, or something
+        keeps it up. "unheld": it stands neither unheld nor on the part just inserted;
+        "roles": it stands only on that part, and the arm gripping it is to take the new
+        hold."""
+        if prev is None or not prev.part or prev.hold_state == step.hold_state:
             return None
-        if prev.hold_state == step.hold_state or self._stands((assembled, None)):
+        if self._stands((assembled, None)):
             return None
         if not self._stands((assembled, prev.part)):
             return "unheld"
@@ -213,7 +218,7 @@ class StabilityConstraint(StepConstraint):
         return self.oracle.check(*state).stable
 
     def step_residual(self, assembled: frozenset[str], prev: Step | None, step: Step) -> float:
-        falls = sum(not self._stands(s) for s in self.states(assembled, step))
+        falls = sum(not self._stands((S, h)) for _, S, h in self.states(assembled, step))
         return float(falls + (self.switch_falls(assembled, prev, step) is not None))
 
     def labels(self, candidate: SequencePlan) -> list[str]:
@@ -221,53 +226,54 @@ class StabilityConstraint(StepConstraint):
 
     def cpsat_cuts(self, plan: SequencePlan) -> list[tuple[Any, ...]]:
         """What of ``plan`` does not stand, in order, as cuts (see :meth:`add_cpsat_cut`):
-        ("state", parts present, held part) and ("switch", parts present, the part just
-        inserted, its step's hold state, why)."""
+        a state (kind, parts present, held part) of :meth:`states`, or ("switch", parts
+        present, the part just inserted, its step's hold state or None, its roles, why)."""
         out: list[tuple[Any, ...]] = []
         for assembled, prev, step in walk(plan):
-            for state in self.states(assembled, step):
-                cut = ("state", *state)
-                if cut not in out and not self._stands(state):
+            for cut in self.states(assembled, step):
+                if cut not in out and not self._stands(cut[1:]):
                     out.append(cut)
             why = self.switch_falls(assembled, prev, step)
             if why is not None:
-                assert prev is not None and prev.hold_state is not None
-                out.append(("switch", assembled, prev.part, prev.hold_state, why))
+                assert prev is not None
+                out.append(("switch", assembled, prev.part, prev.hold_state, prev.swapped, why))
         return out
 
     def add_cpsat_cut(self, v: Any, cut: tuple[Any, ...]) -> None:
         """Exclude a cut of :meth:`cpsat_cuts` from the model of ``v``.
 
-        A state (parts ``S`` present, ``held``): after step |S|-1 with that hold, and
-        before step |S| with that hold (with every part and no hold, the end of the plan:
-        no plan is left). A switch: ``S`` in place after step k = |S|-1, ``last`` inserted
-        at k with the hold ``(q, g, r)``, and at k+1 another hold or none ("unheld"), or a
-        hold by the other role assignment ("roles")."""
-        if cut[0] == "state":
-            self._cut_state(v, cut[1], cut[2])
-            return
-        _, present, last, (q, g, r), why = cut
-        k = len(present) - 1
-        if k + 1 >= len(v.parts) or any(p not in v.parts for p in present):
-            return
-        done = sum(v.at(p, j) for p in sorted(present) for j in range(k + 1))
-        lits = done + v.at(last, k) + v.holds[(k, q, g, r)]
-        if why == "unheld":
-            v.model.add(lits - v.holds[(k + 1, q, g, r)] <= len(present) + 1)
-        else:
-            other = sum(h for (kk, _, _, rr), h in v.holds.items() if kk == k + 1 and rr != r)
-            v.model.add(lits + other <= len(present) + 2)
-
-    def _cut_state(self, v: Any, present: frozenset[str], held: str | None) -> None:
+        "before" (parts ``S``, hold ``h``): the first |S| steps inserting ``S`` and the
+        next holding ``h``; "last": the last step holding ``h``; "end": every plan. A
+        switch: ``S`` in place after step k = |S|-1, ``last`` inserted at k with that hold
+        (or none), and at k+1 another hold (or, with none at k, any), or ("roles") a hold
+        by the other role assignment."""
+        kind, present = cut[0], cut[1]
         n, k = len(v.parts), len(present) - 1
-        if self.parts is not None and present == self.parts and held is None:
+        if kind == "end":
             v.model.add_bool_or([])  # the whole assembly does not stand unheld
             return
         if any(p not in v.parts for p in present):
             return  # (a state of parts the model does not have: nothing to exclude)
-        for step in (k, k + 1):
-            if step >= n:
-                continue
-            done = sum(v.at(p, j) for p in sorted(present) for j in range(k + 1))
-            hold = v.held(step, held) if held is not None else 1 - v.any_hold(step)
-            v.model.add(done + hold <= len(present))
+        done = sum(v.at(p, j) for p in sorted(present) for j in range(k + 1))
+        if kind in ("before", "last"):
+            step = k + 1 if kind == "before" else k
+            held = cut[2]
+            if step < n:
+                hold = v.held(step, held) if held is not None else 1 - v.any_hold(step)
+                v.model.add(done + hold <= len(present))
+            return
+        _, _, last, hold_state, swapped, why = cut
+        if k + 1 >= n:
+            return
+        if hold_state is None:
+            lits, same = done + v.at(last, k) + (1 - v.any_hold(k)), 1 - v.any_hold(k + 1)
+            if why == "roles":  # (without a hold, the roles are the step's own)
+                lits = lits + (v.swapped(k) if swapped else 1 - v.swapped(k)) - 1
+        else:
+            q, g, r = hold_state
+            lits, same = done + v.at(last, k) + v.holds[(k, q, g, r)], v.holds[(k + 1, q, g, r)]
+        if why == "unheld":
+            v.model.add(lits - same <= len(present) + 1)
+        else:
+            other = sum(h for (kk, _, _, rr), h in v.holds.items() if kk == k + 1 and rr != swapped)
+            v.model.add(lits + other <= len(present) + 2)

@@ -118,8 +118,8 @@ class StepConstraint(Constraint):
         Capability.CPSAT_CUTS: "cpsat_cuts",
     }
     MEANING: ClassVar = ("step_residual",)
-    #: ``step_residual`` reads the previous step's part (``prev.part``), not only its hold:
-    #: stepwise solvers then keep the last part in their state
+    #: ``step_residual`` reads the previous step's part (``prev.part``; and, without a hold,
+    #: its ``swapped``), not only its hold: stepwise solvers then keep them in their state
     READS_PREVIOUS_PART: ClassVar[bool] = False
 
     @placeholder
@@ -164,8 +164,9 @@ class StepObjective(Objective):
     ``step_cost(assembled, prev, step)`` may use the parts assembled before the step, the
     step itself and, of the previous step, its hold (``prev.held``, ``prev.hold_grasp``,
     ``prev.swapped`` when something is held: ``prev.hold_state``): that is the state of the
-    dynamic programme. A class that also reads the previous step's part sets
-    ``READS_PREVIOUS_PART`` (the programme then keeps the last part in its state).
+    dynamic programme. A class that also reads the previous step's part (or, without a
+    hold, its ``swapped``) sets ``READS_PREVIOUS_PART`` (the programme then keeps them in
+    its state).
     """
 
     LOWERINGS: ClassVar = {Capability.STEPWISE: "step_cost", Capability.CPSAT: "cpsat_terms"}

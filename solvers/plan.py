@@ -551,9 +551,10 @@ class MotionPlanner:
                 self._switch_hold(state, nxt, nxt.index),
             )
         support = self.switch_support.get(s.index)
-        if support is not None and state.hold is not None and not support.stands_unheld:
-            # the old hold lets go before the new one is taken: only the assembling arm's
-            # grip on the part it inserted can keep the assembly up meanwhile
+        if support is not None and not support.stands_unheld:
+            # a switch lets the assembly go unheld (the old hold let go before the new one
+            # is taken, or the part just inserted let go before the first): only the
+            # assembling arm's grip on the part it inserted can keep it up meanwhile
             keep = ("while gripping",) if support.stands_gripped else ()
             variants = {name: run for name, run in variants.items() if name in keep}
             if not variants:

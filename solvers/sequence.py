@@ -162,7 +162,8 @@ class SequenceDP(_StepwiseSolver):
         data = model.data
         n = len(data.parts)
         Hold = tuple[str, int | None, bool] | None
-        memo: dict[tuple[frozenset[str], Hold, str], tuple[Cost, Step | None] | None] = {}
+        Last = tuple[str, bool]  # the last step's part and roles, where a term reads them
+        memo: dict[tuple[frozenset[str], Hold, Last], tuple[Cost, Step | None] | None] = {}
         dead: dict[int, tuple[frozenset[str], list[str], Step | None]] = {}
         edges = 0
         zero: Cost = tuple(0.0 for _ in model.levels)
@@ -170,7 +171,7 @@ class SequenceDP(_StepwiseSolver):
         terms = [*model.constraints, *(t for level in model.levels for _, t in level)]
         keep_last = any(getattr(t, "READS_PREVIOUS_PART", False) for t in terms)
 
-        def best(assembled: frozenset[str], hold: Hold, last: str):
+        def best(assembled: frozenset[str], hold: Hold, last: Last):
             nonlocal edges
             key = (assembled, hold, last)
             if key in memo:
@@ -186,9 +187,8 @@ class SequenceDP(_StepwiseSolver):
             choice: tuple[Cost, Step] | None = None
             for step, cost in model.steps(assembled, prev):
                 edges += 1
-                tail = best(
-                    assembled | {step.part}, step.hold_state, step.part if keep_last else ""
-                )
+                after = (step.part, step.swapped) if keep_last else ("", False)
+                tail = best(assembled | {step.part}, step.hold_state, after)
                 if tail is None:
                     continue
                 total = tuple(a + b for a, b in zip(cost, tail[0], strict=True))
@@ -203,7 +203,7 @@ class SequenceDP(_StepwiseSolver):
             memo[key] = choice
             return choice
 
-        root = best(frozenset(), None, "")
+        root = best(frozenset(), None, ("", False))
         stats = {"seconds": time.perf_counter() - t0, "states": len(memo), "edges": edges}
         if root is None:
             depth = max(dead)
@@ -221,22 +221,26 @@ class SequenceDP(_StepwiseSolver):
                 f"{', '.join(ready) or 'any part'} with {sorted(assembled) or 'nothing'} assembled"
                 + (f" (candidate steps ruled out there, by constraint: {causes})" if why else ""),
             )
-        steps, assembled, hold, last = [], frozenset(), None, ""
+        steps, assembled, hold, last = [], frozenset(), None, ("", False)
         while len(assembled) < n:
             entry = memo[(assembled, hold, last)]
             assert entry is not None and entry[1] is not None
             step = entry[1]
             steps.append(step)
             assembled, hold = assembled | {step.part}, step.hold_state
-            last = step.part if keep_last else ""
+            last = (step.part, step.swapped) if keep_last else ("", False)
         return _result(self, problem, SequencePlan(tuple(steps)), stats)
 
 
-def _stand_in(hold: tuple[str, int | None, bool] | None, part: str = "") -> Step:
+def _stand_in(
+    hold: tuple[str, int | None, bool] | None, last: tuple[str, bool] = ("", False)
+) -> Step:
     """The previous step as the DP state knows it: its hold (and, with one, which arm
-    holds), and its part where a term reads it ("" otherwise)."""
+    holds), and where a term reads them its part and roles (``last``; else "" and, with
+    no hold, False)."""
+    part, swapped = last
     if hold is None:
-        return Step(part, -1)
+        return Step(part, -1, swapped=swapped)
     return Step(part, -1, hold[0], hold[1], swapped=hold[2])
 
 

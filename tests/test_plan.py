@@ -66,15 +66,18 @@ def test_plan_reports_every_states_stability_and_margin(planned: Path) -> None:
     plan = json.loads((planned / "plan.json").read_text())
     report = plan["stability"]
     assert len(report["steps"]) == len(plan["sequence"]["steps"])
-    # stability is on by default: every state the plan passes through stands
-    assert all(e["with_hold"]["stands"] for e in report["steps"])
+    # stability is on by default: every state the plan passes through stands (after an
+    # insertion with its hold, unless the next hold is taken before the part is let go)
     assert report["steps"][0]["before_insertion"] is None
     assert all(e["before_insertion"]["stands"] for e in report["steps"][1:])
+    assert report["steps"][-1]["with_hold"]["stands"]
     steps = plan["sequence"]["steps"]
     for e, nxt in zip(report["steps"], steps[1:], strict=False):
         assert (e["gripping_inserted"] is None) == e["without_hold"]["stands"]
+        gripping = nxt.get("hold_switch") == "while gripping"
+        assert e["with_hold"]["stands"] or gripping
         if not e["without_hold"]["stands"] and "hold_switch" in nxt:
-            assert nxt["hold_switch"] == "while gripping" and e["gripping_inserted"]["stands"]
+            assert gripping and e["gripping_inserted"]["stands"]
     fractions = [
         e[w]["disturbance_fraction"]
         for e in report["steps"]

@@ -305,7 +305,8 @@ class HashedStability:
 def test_stability_in_dp_cpsat_and_brute_force(seed):
     """With a stability oracle, DP, brute force (3 parts) and CP-SAT (lazy cuts) agree, with
     fixed and free roles; every state of the plan stands: before each insertion with its
-    hold, after it, and the whole assembly unheld."""
+    hold, during each hold switch (unheld, or on the part just inserted), and the whole
+    assembly with its last hold and unheld."""
     n = 3 if seed < 6 else 5
     data = random_instance(seed, n_parts=n)
     if seed % 2:
@@ -324,13 +325,18 @@ def test_stability_in_dp_cpsat_and_brute_force(seed):
         return
     assert np.allclose(cp.cost, dp.cost, atol=1e-5)
     assert problem.evaluate(cp.solution).feasible
-    assembled = frozenset()
+    stands = lambda present, held: oracle.check(present, held).stable  # noqa: E731
+    assembled, prev = frozenset(), None
     for s in cp.solution.steps:
-        if assembled:
-            assert oracle.check(assembled, s.held).stable
-        assembled |= {s.part}
-        assert oracle.check(assembled, s.held).stable
-    assert oracle.check(assembled, None).stable
+        if prev is not None:
+            assert stands(assembled, s.held)  # its part on the way
+            if prev.hold_state != s.hold_state:  # the switch: unheld, or on the last part
+                swap_needs_grip = s.swapped != prev.swapped and s.held is not None
+                assert stands(assembled, None) or (
+                    stands(assembled, prev.part) and not swap_needs_grip
+                )
+        assembled, prev = assembled | {s.part}, s
+    assert stands(assembled, prev.held) and stands(assembled, None)
 
 
 @pytest.mark.parametrize("seed", [5, 13, 27])

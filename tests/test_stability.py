@@ -123,7 +123,8 @@ def test_c_prec_stability_term(shelf_frame):
     )
     assert c.is_satisfied(good)
     bad = SequencePlan.of(("top", *[p for p in good.order if p != "top"]))
-    assert c.explain(bad)[0].startswith("C_stab[step 0 (top) stands]")
+    # the top alone falls: found when the next part is on its way (the top unheld)
+    assert c.explain(bad)[0].startswith("C_stab[step 1 (base) stands]")
 
 
 def test_support_points_spread_over_a_patch():
