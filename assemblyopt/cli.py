@@ -374,6 +374,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
         config = dataclasses.replace(
             config, grasps=dataclasses.replace(config.grasps, swap_roles=True)
         )
+    if args.fixed_roles:
+        if args.swap_roles:
+            err_console.print("error: --swap-roles and --fixed-roles exclude each other.")
+            return EXIT_USAGE
+        config = dataclasses.replace(config, free_roles_when_stuck=False)
     try:
         stats = run_plan(
             args.assembly,
@@ -403,6 +408,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
         )
         return EXIT_ERROR
     motion = stats["stages"]["motion"]["counts"]
+    if stats.get("roles_freed"):
+        console.print(
+            "with the arms' roles fixed no sequence exists "
+            f"({stats['roles_freed'][0]['reason']}); each step chose which arm inserts",
+            soft_wrap=True,
+        )
     if stats["orientations_tried"]:
         console.print(
             f"the assembly is built {stats['orientation']['label']} (orientation "
@@ -804,7 +815,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--swap-roles",
         action="store_true",
         help="let each step decide which arm inserts and which holds (grasps are planned "
-        "for both arms in both roles: about twice the grasp stage's time)",
+        "for both arms in both roles: about twice the grasp stage's time; by default only "
+        "where fixed roles find no sequence)",
+    )
+    p.add_argument(
+        "--fixed-roles",
+        action="store_true",
+        help="keep the arms' roles fixed even where that leaves no sequence",
     )
     p.set_defaults(func=cmd_plan)
 

@@ -803,9 +803,10 @@ fixture_region: {x_range_m: [-0.3, 0.0], y_range_m: [0.1, 0.45]}
 
 def test_only_swapping_the_roles_makes_this_cell_plan(tmp_path: Path) -> None:
     """The cell's assembling arm stands out of reach of the assembly and the fixture: with
-    fixed roles no sequence exists; with the roles free (--swap-roles) the holding arm
-    inserts every part, the plan validates, and the simulation's step windows follow that
-    arm."""
+    fixed roles no sequence exists; the plan then sets the roles free by itself (as
+    --swap-roles does), the holding arm inserts every part, the plan validates, and the
+    simulation's step windows follow that arm. With the roles kept fixed (--fixed-roles)
+    there is no plan."""
     from assemblyopt.errors import AssemblyOptError
     from assemblyopt.pipeline.stages import PlanConfig
     from assemblyopt.plan import PlanFolder
@@ -814,12 +815,11 @@ def test_only_swapping_the_roles_makes_this_cell_plan(tmp_path: Path) -> None:
     cell = tmp_path / "cell.yaml"
     cell.write_text(FAR_ARM_CELL)
     base = PlanConfig.seeded(0)
-    config = dataclasses.replace(
-        base, orientations=1, grasps=dataclasses.replace(base.grasps, swap_roles=True)
-    )
     out = tmp_path / "swap"
+    config = dataclasses.replace(base, orientations=1)
     stats = run_plan("bundled:peg_beam", out, workcell_name=str(cell), config=config)
-    assert stats["success"]
+    assert stats["success"] and len(stats["roles_freed"]) == 1
+    assert "no valid assembling grasp" in stats["roles_freed"][0]["reason"]
     plan = json.loads((out / "plan.json").read_text())
     schema = json.loads(files("assemblyopt").joinpath("schemas/plan.schema.json").read_text())
     jsonschema.validate(plan, schema)
@@ -836,5 +836,5 @@ def test_only_swapping_the_roles_makes_this_cell_plan(tmp_path: Path) -> None:
             "bundled:peg_beam",
             fixed,
             workcell_name=str(cell),
-            config=dataclasses.replace(base, orientations=1),
+            config=dataclasses.replace(base, orientations=1, free_roles_when_stuck=False),
         )

@@ -396,6 +396,7 @@ def run_plan(
     tried: list[dict[str, Any]] = []
     ranking: list[dict[str, Any]] = []
     first_error: AssemblyOptError | None = None
+    roles_freed: list[dict[str, Any]] = []  # where (and why) the roles were set free
     while pending:
         orientation = pending.pop(0)
         k = len(tried)  # (every orientation before this one failed)
@@ -416,6 +417,8 @@ def run_plan(
             "orientations_ranked": ranking,
             # parts given grasps that push them home because a sequence was stuck on them
             "push_parts": list(config.grasps.push_parts),
+            # the orientation (and the reason) at which fixed roles found no sequence
+            "roles_freed": roles_freed,
             "stages": {},
             "success": False,
         }
@@ -440,6 +443,18 @@ def run_plan(
                     config, grasps=dataclasses.replace(config.grasps, push_parts=pushes)
                 )
                 say(f"sequence: {exc.problem} Adding grasps that push {', '.join(more)} home.")
+                pending.insert(0, orientation)
+                continue
+            if isinstance(exc, InfeasibleSequence) and _may_free_roles(config, workcell):
+                # then the roles free: the other arm may insert where this one cannot
+                config = dataclasses.replace(
+                    config, grasps=dataclasses.replace(config.grasps, swap_roles=True)
+                )
+                say(
+                    f"sequence: {exc.problem} Planning the grasps of both arms' roles, "
+                    "each step to choose which arm inserts."
+                )
+                roles_freed.append({"orientation": orientation.to_json(), "reason": exc.problem})
                 pending.insert(0, orientation)
                 continue
             first_error = first_error or exc
@@ -507,6 +522,12 @@ def _to_push(run: PlanRun, exc: InfeasibleSequence) -> list[str]:
 #: failures another resting orientation of the assembly can remove (on the table, other
 #: parts go first, others rest on the table, the arms reach other sides)
 ORIENTATION_DEPENDENT = (DisassemblyError, InfeasibleSequence, FixtureError, MotionError)
+
+
+def _may_free_roles(config: PlanConfig, workcell: Workcell) -> bool:
+    """The roles are fixed, may be set free, and can be (both arms carry one gripper)."""
+    grippers = {r.spec.gripper.name for r in workcell.robots.values()}
+    return config.free_roles_when_stuck and not config.grasps.swap_roles and len(grippers) == 1
 
 
 def _other_orientation_may_help(exc: AssemblyOptError) -> bool:

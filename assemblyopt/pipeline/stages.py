@@ -104,6 +104,10 @@ class PlanConfig:
     max_pickup_changes: int = 2
     #: resting orientations of the assembly tried in turn until one plans (1: as given)
     orientations: int = 4
+    #: where no sequence exists with the arms' roles fixed, plan the grasps of both role
+    #: assignments and let the sequence choose per step (as ``GraspConfig.swap_roles``),
+    #: before another orientation is tried (both arms must carry the same gripper)
+    free_roles_when_stuck: bool = True
 
     @classmethod
     def seeded(cls, seed: int) -> PlanConfig:
