@@ -37,8 +37,8 @@ when their trajectory ends), and checks, as ../shared/PLAN_FORMAT.md asks:
 - gravity, where the plan's stability block says the sequence required it: every state
   the replay passes through (the parts in place, and the ones of them an arm grips, after
   every trajectory's end) stands under gravity with the plan's friction, each gripped
-  part in turn fixed (the convex program of :mod:`assemblyopt.solvers.stability`, on the
-  assembly as the plan turned it, gravity in the plan's world frame).
+  part in turn fixed (its own convex program, :class:`_Gravity`, on the assembly as the
+  plan turned it, gravity in the plan's world frame).
 
 It shares no planning code: collision queries go to Coal directly, kinematics to Pinocchio
 through the robot models rebuilt from the URDFs named in the plan.
@@ -818,25 +818,20 @@ class _Replay:
 
     def check_stability(self) -> None:
         """Every state after a trajectory's end stands under gravity (where the plan's
-        stability block says the sequence required it)."""
+        stability block says the sequence required it): :class:`_Gravity`, not the
+        planner's program."""
         block = self.plan.get("stability") or {}
         if not block.get("required"):
             return
         from assemblyopt.assembly import Orientation
-        from assemblyopt.formulations.stability import StabilityData
-        from assemblyopt.solvers.stability import StabilitySolver
 
         orientation = Orientation.from_json(self.plan["assembly"].get("orientation"))
         asm = self.assembly if orientation.is_given else self.assembly.reoriented(orientation)
         # the world frame of the turned assembly: any part's goal, less the turn
         part = next(iter(self.goal))
         T_world_asm = self.goal[part] @ np.linalg.inv(orientation.T_planned_source)
-        gravity = T_world_asm[:3, :3].T @ np.array([0.0, 0.0, -9.81])
-        solver = StabilitySolver(
-            StabilityData.from_assembly(asm),
-            friction=float(block["friction"]),
-            gravity_m_s2=gravity,
-        )
+        gravity = _Gravity(asm, T_world_asm[:3, :3].T @ np.array([0.0, 0.0, -9.81]))
+        friction = float(block["friction"])
         seen: set[tuple[frozenset[str], tuple[str, ...]]] = set()
         for _, k, _, st in self._records:
             present = frozenset(st.assembled)
@@ -845,14 +840,14 @@ class _Replay:
                 continue
             seen.add((present, gripped))
             self.report.stability_states += 1
-            if any(solver.check(present, h).stable for h in (gripped or (None,))):
+            if any(gravity.stands(present, h, friction) for h in (gripped or (None,))):
                 continue
             self._bucket = self._post.setdefault(k, []) if k >= 0 else self._pre[-1]
             held = f"{' or '.join(gripped)} gripped" if gripped else "nothing gripped"
             self.fail(
                 "stability",
                 f"{', '.join(sorted(present))} in place ({held}) do not stand under gravity "
-                f"(friction {block['friction']})",
+                f"(friction {friction})",
                 k if k >= 0 else None,
             )
 
@@ -1151,6 +1146,86 @@ class _Replay:
                 f"grasp of {part}",
                 k,
             )
+
+
+class _Gravity:
+    """The validator's own test of whether parts stand under gravity: point contacts with
+    Coulomb friction cones (second-order cones, cvxpy + Clarabel), each free part's force
+    and torque about its centre of mass balanced. Contact points: per pair of touching
+    parts, 48 points of its patch spread by farthest-point order from its centroid; on the
+    table, the corners of the convex hull of each resting part's
+    lowest vertices (no code shared with the planner's program)."""
+
+    def __init__(self, asm: Any, gravity_m_s2: NDArray) -> None:
+        from scipy.spatial import ConvexHull, QhullError
+
+        self.asm, self.g = asm, np.asarray(gravity_m_s2, float)
+        self.points: list[tuple[str | None, str, NDArray, NDArray]] = []  # (a, b, p, n a→b)
+        for (a, b), c in asm.contacts.contacts.items():
+            P, N = np.asarray(c.points_m, float), np.asarray(c.normals, float)
+            if len(P) == 0:
+                continue
+            # spread over the patch (planar or not): the point nearest its centroid, then
+            # each time the one farthest from those taken, 48 in all
+            taken = [int(np.argmin(np.linalg.norm(P - P.mean(axis=0), axis=1)))]
+            gap = np.linalg.norm(P - P[taken[0]], axis=1)
+            while len(taken) < min(48, len(P)):
+                taken.append(int(np.argmax(gap)))
+                gap = np.minimum(gap, np.linalg.norm(P - P[taken[-1]], axis=1))
+            for i in taken:
+                self.points.append((a, b, P[i], N[i]))
+        z0 = float(asm.bounds_m[0][2])
+        up = np.array([0.0, 0.0, 1.0])
+        for pid in asm.resting_on_ground():
+            V = np.asarray(asm.part(pid).mesh.vertices, float)
+            low = V[V[:, 2] <= z0 + asm.contact_eps_m]
+            try:
+                corners = low[ConvexHull(low[:, :2]).vertices] if len(low) >= 3 else low
+            except QhullError:  # (collinear: a line contact)
+                corners = low
+            for q in corners:
+                self.points.append((None, pid, np.array([q[0], q[1], z0]), up))
+
+    def stands(self, present: frozenset[str], fixed: str | None, friction: float) -> bool:
+        import cvxpy as cp
+
+        free = sorted(p for p in present if p != fixed)
+        if not free:
+            return True
+        row = {p: 6 * i for i, p in enumerate(free)}
+        used = [
+            c
+            for c in self.points
+            if c[1] in present
+            and (c[0] is None or c[0] in present)
+            and (c[0] in row or c[1] in row)
+        ]
+        A = np.zeros((6 * len(free), 3 * len(used)))
+        for j, (a, b, point, _) in enumerate(used):
+            for part, sign in ((b, 1.0), (a, -1.0)):
+                if part not in row:
+                    continue
+                r = point - np.asarray(self.asm.part(part).mass.com_m, float)
+                skew = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+                A[row[part] : row[part] + 3, 3 * j : 3 * j + 3] += sign * np.eye(3)
+                A[row[part] + 3 : row[part] + 6, 3 * j : 3 * j + 3] += sign * skew
+        weight = np.zeros(6 * len(free))
+        for p, r0 in row.items():
+            weight[r0 : r0 + 3] = self.asm.part(p).mass.mass_kg * self.g
+        if not used:
+            return False
+        f = cp.Variable((len(used), 3))
+        normals = np.array([c[3] for c in used])
+        normal_part = cp.sum(cp.multiply(f, normals), axis=1)
+        tangential = f - cp.multiply(cp.reshape(normal_part, (len(used), 1), order="C"), normals)
+        cons = [A @ cp.reshape(f, (3 * len(used),), order="C") + weight == 0]
+        cons.append(cp.SOC(friction * normal_part, tangential, axis=1))
+        problem = cp.Problem(cp.Minimize(cp.sum(normal_part)), cons)
+        try:
+            problem.solve(solver=cp.CLARABEL)
+        except cp.SolverError:
+            return False
+        return problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 
 
 def holding_arm(step: dict[str, Any]) -> str:

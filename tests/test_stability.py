@@ -202,3 +202,26 @@ def test_a_state_that_stands_unheld_stands_with_any_hold(shelf_frame):
                 assert solver.check(present, held).stable == by_program, (present, held)
                 stands.append(solver.check(present).stable)
     assert any(stands) and not all(stands) and solver.solves < direct.solves
+
+
+@pytest.mark.parametrize("name", ["bundled:peg_beam", "bundled:shelf_frame"])
+def test_the_validators_gravity_check_agrees_with_the_planners_program(name):
+    """The validator's own stability test (its contact points and program, no planning
+    code) and StabilitySolver give the same verdict on every subset of parts with every
+    part or none held (shelf_frame: 575 states, some that fall)."""
+    import itertools
+
+    from assemblyopt.assembly import load_assembly
+    from assemblyopt.validate import _Gravity
+
+    asm = load_assembly(name)
+    gravity = _Gravity(asm, np.array([0.0, 0.0, -9.81]))
+    solver = StabilitySolver(StabilityData.from_assembly(asm), friction=0.5)
+    parts, verdicts = sorted(asm.part_ids), []
+    for k in range(1, len(parts) + 1):
+        for present in map(frozenset, itertools.combinations(parts, k)):
+            for held in (None, *sorted(present)):
+                ours = gravity.stands(present, held, 0.5)
+                assert ours == solver.check(present, held).stable, (sorted(present), held)
+                verdicts.append(ours)
+    assert any(verdicts) and not all(verdicts)
