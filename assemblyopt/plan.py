@@ -110,6 +110,12 @@ class Trajectory:
         )
 
 
+def assembling_arm(step: dict[str, Any]) -> str:
+    """The workcell arm that inserts a step's part (a sequence.json or plan.json step;
+    files written before the roles could swap have no such field: the assembling arm)."""
+    return str(step.get("assembling_arm", "assemble"))
+
+
 def robots_from_plan(plan: dict[str, Any]) -> dict[str, Any]:
     """Both arms of a plan, rebuilt from the URDFs and base poses it names (by role).
 

@@ -71,7 +71,7 @@ from assemblyopt.geometry import (
     transform_points,
 )
 from assemblyopt.parallel import fork_map
-from assemblyopt.plan import INSERTING
+from assemblyopt.plan import INSERTING, assembling_arm
 from assemblyopt.workcell import other_arm
 
 __all__ = ["ValidationReport", "Violation", "validate_plan"]
@@ -1123,7 +1123,7 @@ class _Replay:
         """The TCP at gripper closing against the part pose × the planned grasp."""
         candidates = []
         for s in self.steps:
-            inserts = role == s.get("assembling_arm", "assemble")
+            inserts = role == assembling_arm(s)
             if inserts and s["part"] == part and s["assembling_grasp"] is not None:
                 candidates.append(s["assembling_grasp"])
                 regrasps = (s.get("screw") or {}).get("regrasps", [])
@@ -1230,7 +1230,7 @@ class _Gravity:
 
 def holding_arm(step: dict[str, Any]) -> str:
     """The workcell arm that holds at a plan.json step (the other one inserts)."""
-    return other_arm(step.get("assembling_arm", "assemble"))
+    return other_arm(assembling_arm(step))
 
 
 def _pose_error(A: Mat4, B: Mat4) -> tuple[float, float]:

@@ -127,6 +127,12 @@ class Workcell:
             )
         return self.robots[role]  # type: ignore[index]
 
+    @property
+    def gripper_names(self) -> frozenset[str]:
+        """The grippers the arms carry (one name: the roles can swap, the fixture's
+        pockets being cut for one gripper)."""
+        return frozenset(r.spec.gripper.name for r in self.robots.values())
+
     def swapped(self) -> Workcell:
         """The same cell with the arms' roles exchanged: ``robot("assemble")`` is this
         cell's holding arm and ``robot("hold")`` its assembling arm (the same Robot

@@ -29,6 +29,7 @@ from pathlib import Path
 from common import RESULTS, benchmark_sources, write_results
 
 from assemblyopt.pipeline import STAGES
+from assemblyopt.plan import assembling_arm
 
 
 def main() -> None:
@@ -270,7 +271,7 @@ def _sequence_figures(out: Path) -> dict:
         figures["pre_placed"] = (seq.get("pre_placed") or {}).get("parts", [])
         held = sum(s["held"] is not None for s in seq["steps"])
         figures["steps_held"] = f"{held} of {len(seq['steps'])}"
-        swapped = sum(s.get("assembling_arm", "assemble") == "hold" for s in seq["steps"])
+        swapped = sum(assembling_arm(s) == "hold" for s in seq["steps"])
         figures["role_swaps"] = f"{swapped} of {len(seq['steps'])}"
     plan_path = out / "plan.json"
     if plan_path.is_file():

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from assemblyopt.errors import ConfigError
 from assemblyopt.formulations.base import Constraint, Objective
 from assemblyopt.geometry import Mat4, pose_from_json, rotation_aligning, transform_points
+from assemblyopt.plan import assembling_arm
 
 FrameName = Literal["path", "world"]
 ActionMode = Literal["residual", "nominal"]
@@ -203,7 +204,7 @@ def insertion_tasks(plan: dict[str, Any], n_path: int = 10) -> list[InsertionTas
                 path_tcp_m=resample_path(tcp, n_path),
                 part_mass_kg=float(plan["assembly"]["parts"][part]["mass"]["mass_kg"]),
                 held=step.get("held"),
-                arm=step.get("assembling_arm", "assemble"),
+                arm=assembling_arm(step),
             )
         )
         done.append(part)

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from assemblyopt.assembly import Assembly
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
 from assemblyopt.grasp import Push
-from assemblyopt.plan import Trajectory
+from assemblyopt.plan import Trajectory, assembling_arm
 from assemblyopt.solvers.arm_motions import (
     ArmMotions,
     MotionConfig,
@@ -55,6 +55,13 @@ def role_grasps(grasps: dict[str, Any], swapped: bool) -> dict[str, Any]:
             "Plan the grasps again with the roles free (assemblyopt plan --swap-roles).",
         )
     return grasps["swapped"]
+
+
+def culprit_name(role: str, swapped: bool) -> str:
+    """A culprit's role name: ``role`` ("assemble", "hold", "pickup"), with
+    :data:`SWAPPED_SUFFIX` for a grasp of the exchanged roles (:func:`culprit_role` reads
+    it back)."""
+    return role + SWAPPED_SUFFIX if swapped else role
 
 
 def culprit_role(culprit: str) -> tuple[str, bool]:
@@ -101,7 +108,7 @@ class StepInput:
         return self.arm == "hold"
 
     def _culprit(self, role: str) -> str:
-        return role + SWAPPED_SUFFIX if self.swapped else role
+        return culprit_name(role, self.swapped)
 
     @property
     def assembling_culprit(self) -> tuple[str, str, int]:
@@ -145,7 +152,7 @@ def steps_from_stages(sequence: dict[str, Any], grasps: dict[str, Any]) -> list[
             continue
         p = s["part"]
         ag = s["assembling_grasp"]
-        arm = s.get("assembling_arm", "assemble")
+        arm = assembling_arm(s)
         role = role_grasps(grasps, arm == "hold")
         feas = {f["grasp"]: f for f in role["parts"][p]["assembling"]}
         if ag["id"] not in feas:
@@ -362,7 +369,7 @@ class MotionPlanner:
     def _other_arm_culprits(state: MotionState, failure: str) -> list[tuple[str, str, int]]:
         """The hold, when the failure is a collision with the holding arm."""
         if "other arm" in failure and state.hold is not None:
-            role = "hold" if state.holder == "hold" else "hold" + SWAPPED_SUFFIX
+            role = culprit_name("hold", state.holder != "hold")
             return [(role, state.hold[0], state.hold[3])]
         return []
 

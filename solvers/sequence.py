@@ -73,42 +73,41 @@ class _StepModel:
             for g in self.data.holding_of(h, swapped):
                 yield (h, g.id)
 
-    def steps(self, assembled: frozenset[str], prev: Step | None) -> Iterator[tuple[Step, Cost]]:
+    def candidates(self, assembled: frozenset[str], pruned: bool = True) -> Iterator[Step]:
+        """Every step from ``assembled``: each ready part, role assignment, assembling
+        grasp and hold (none, or a grasp of an assembled part). ``pruned``: without those
+        that ValidGrasps' collisions or a constraint's :meth:`allowed_holds` rule out
+        before any residual is asked."""
         d = self.data
         for p in d.parts:
             if p in assembled or not d.before[p] <= assembled:
                 continue
             for r in d.roles:
                 for ga in d.assembling_of(p, r):
-                    if ga.collides_with & assembled:
+                    if pruned and ga.collides_with & assembled:
                         continue
-                    allowed = self.allowed_holds(assembled, p, ga.id, r)
+                    allowed = self.allowed_holds(assembled, p, ga.id, r) if pruned else None
                     for hold in self.holds(assembled, r):
                         if hold is not None and allowed is not None and hold not in allowed:
                             continue  # a constraint rules it out: no need to ask them all
-                        step = Step(p, ga.id, *(hold or (None, None)), swapped=r)
-                        if any(
-                            c.step_residual(assembled, prev, step) > self.tol
-                            for c in self.constraints
-                        ):
-                            continue
-                        yield step, self.cost(assembled, prev, step)
+                        yield Step(p, ga.id, *(hold or (None, None)), swapped=r)
+
+    def steps(self, assembled: frozenset[str], prev: Step | None) -> Iterator[tuple[Step, Cost]]:
+        """The valid steps from ``assembled`` after ``prev``, with their cost vectors."""
+        for step in self.candidates(assembled):
+            if any(c.step_residual(assembled, prev, step) > self.tol for c in self.constraints):
+                continue
+            yield step, self.cost(assembled, prev, step)
 
     def rejections(self, assembled: frozenset[str], prev: Step | None) -> dict[str, int]:
         """Per constraint, how many of the candidate steps from this state (every ready
         part, role, assembling grasp and hold) it rules out, most first: why a state has
         no valid step."""
-        d, count = self.data, {c.name: 0 for c in self.constraints}
-        for p in d.parts:
-            if p in assembled or not d.before[p] <= assembled:
-                continue
-            for r in d.roles:
-                for ga in d.assembling_of(p, r):
-                    for hold in self.holds(assembled, r):
-                        step = Step(p, ga.id, *(hold or (None, None)), swapped=r)
-                        for c in self.constraints:
-                            if c.step_residual(assembled, prev, step) > self.tol:
-                                count[c.name] += 1
+        count = {c.name: 0 for c in self.constraints}
+        for step in self.candidates(assembled, pruned=False):
+            for c in self.constraints:
+                if c.step_residual(assembled, prev, step) > self.tol:
+                    count[c.name] += 1
         return dict(sorted(((k, v) for k, v in count.items() if v), key=lambda kv: -kv[1]))
 
     def allowed_holds(

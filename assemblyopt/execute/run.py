@@ -66,7 +66,7 @@ from assemblyopt.formulations.insertion import (
 )
 from assemblyopt.geometry import Mat4, make_pose, pose_from_json
 from assemblyopt.io import file_digest, inputs_key, write_json_atomic, write_text_atomic
-from assemblyopt.plan import PlanFolder
+from assemblyopt.plan import PlanFolder, assembling_arm
 from assemblyopt.sim.reference import PlanReference, plan_reference
 from assemblyopt.sim.run import (
     Randomisation,
@@ -592,9 +592,7 @@ def simulated_workcell(
     rng = np.random.default_rng([config.seed, run])
     variation = TrialVariation.draw(folder.assembly.part_ids, config.randomisation, rng)
     # a wrist camera on each arm that inserts a part
-    inserters = sorted(
-        {s.get("assembling_arm", "assemble") for s in folder.plan["sequence"]["steps"]}
-    )
+    inserters = sorted({assembling_arm(s) for s in folder.plan["sequence"]["steps"]})
     cameras = {a: WristCameraMount() for a in inserters} if config.advisor != "none" else None
     symmetry = {}
     for p in folder.assembly.part_ids:

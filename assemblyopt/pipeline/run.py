@@ -44,7 +44,7 @@ from assemblyopt.report.pictures import StepDrawing, step_pictures, write_step_p
 from assemblyopt.report.viewer import write_viewer
 from assemblyopt.solvers.arm_motions import MotionError
 from assemblyopt.solvers.fixture import FixtureError
-from assemblyopt.solvers.plan import SWAPPED_SUFFIX, culprit_role
+from assemblyopt.solvers.plan import culprit_name, culprit_role
 from assemblyopt.solvers.precedence import paths_through_table
 from assemblyopt.validate import validate_plan
 from assemblyopt.workcell import DEFAULT_WORKCELL, Workcell, load_workcell
@@ -312,7 +312,7 @@ class MotionStage(Stage):
         # the pickups of these grasps are exhausted: leave the grasps out
         for role, part, gid in exc.culprits:
             base, swapped = culprit_role(role)
-            grasp = ("assemble" + SWAPPED_SUFFIX if swapped else "assemble", part, gid)
+            grasp = (culprit_name("assemble", swapped), part, gid)
             if base == "pickup" and grasp not in run.excluded:
                 run.excluded.append(grasp)
                 return f"without {grasp[0]} grasp {gid} of {part}", (
@@ -526,8 +526,8 @@ ORIENTATION_DEPENDENT = (DisassemblyError, InfeasibleSequence, FixtureError, Mot
 
 def _may_free_roles(config: PlanConfig, workcell: Workcell) -> bool:
     """The roles are fixed, may be set free, and can be (both arms carry one gripper)."""
-    grippers = {r.spec.gripper.name for r in workcell.robots.values()}
-    return config.free_roles_when_stuck and not config.grasps.swap_roles and len(grippers) == 1
+    one_gripper = len(workcell.gripper_names) == 1
+    return config.free_roles_when_stuck and not config.grasps.swap_roles and one_gripper
 
 
 def _other_orientation_may_help(exc: AssemblyOptError) -> bool:

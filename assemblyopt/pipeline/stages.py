@@ -196,7 +196,7 @@ def grasps_stage(
     same again with the arms' roles exchanged, under its ``swapped`` key (the same fields
     as the top level's parts, pairs and stats)."""
     config = config or GraspConfig()
-    grippers = {r.spec.gripper.name for r in workcell.robots.values()}
+    grippers = workcell.gripper_names
     if config.swap_roles and len(grippers) > 1:
         raise ConfigError(
             f"the arms' roles can swap only when both carry the same gripper (the pickup "

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from assemblyopt.geometry import pose_from_json, transform_points
+from assemblyopt.plan import assembling_arm
 
 
 @dataclass
@@ -98,7 +99,7 @@ def plan_reference(
         mass = plan["assembly"]["parts"][st["part"]]["mass"]
         T_tcp_part = np.linalg.inv(pose_from_json(grasp["T_part_tcp"]))
         com = transform_points(T_tcp_part, [mass["com_m"]])[0]
-        carried[(st.get("assembling_arm", "assemble"), st["part"])] = (float(mass["mass_kg"]), com)
+        carried[(assembling_arm(st), st["part"])] = (float(mass["mass_kg"]), com)
     for role, arm in wc["arms"].items():
         mine = [tr for tr in trajs if tr["arm"] == role]
         home = np.asarray(arm["home_q"], float)
@@ -161,7 +162,7 @@ def plan_reference(
         k = int(tr["step"])
         if k < 0 or k >= len(seq) or seq[k].get("pre_placed"):
             continue
-        arm = seq[k].get("assembling_arm", "assemble")
+        arm = assembling_arm(seq[k])
         w = steps.setdefault(k, StepWindow(k, seq[k]["part"], tr["t"][0], tr["t"][-1], arm=arm))
         w.t_start = min(w.t_start, tr["t"][0])
         w.t_end = max(w.t_end, tr["t"][-1])
