@@ -5,7 +5,7 @@ budget and seeds, evaluated on randomised insertions beside the open-loop baseli
 
     python experiments/ablation_insertion.py [--assembly beam ...] [--steps 200000]
         [--seed 0] [--episodes 1024] [--tries 3] [--envs 64] [--noise 3] [--jobs 2]
-        [--out DIR] [--replan]
+        [--designs path/residual ...] [--out DIR] [--replan]
 
 Plans each assembly (dual_panda; or keeps the valid plan in ``OUT/plans/<name>_dual_panda``
 unless ``--replan``), measures the training environment's speed (environment steps per
@@ -19,7 +19,9 @@ Resumable: every finished training and evaluation (and each assembly's speed fig
 kept in ``OUT/cells/`` under a key of its settings, its plan's digest and (evaluations)
 its policy file's digest, and a rerun with the same settings takes it from there instead
 of doing it again (the whole ablation is many core-hours; it can be run a piece at a
-time).
+time). A cell's record is named by its assembly and design, not by its settings: a run
+with another ``--steps`` (a budget study of some ``--designs``) belongs in another ``--out``
+(copy ``OUT/plans`` there to keep the plans).
 """
 
 from __future__ import annotations
@@ -173,6 +175,13 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=64)
     ap.add_argument("--noise", type=float, default=3.0, help="true goal offset, ±mm per axis")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument(
+        "--designs",
+        nargs="+",
+        default=[f"{f}/{a}" for f, a in DESIGNS],
+        choices=[f"{f}/{a}" for f, a in DESIGNS],
+        help="frame/action designs to train and evaluate (default: all four)",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument(
         "--replan",
@@ -181,6 +190,8 @@ def main() -> None:
         "a new plan's digest differs, and every training and evaluation of it is redone)",
     )
     args = ap.parse_args()
+    designs = [d for d in DESIGNS if f"{d[0]}/{d[1]}" in args.designs]
+    target = ("path", "residual") in designs
     plans: dict[str, Path] = {}
     speed: dict[str, dict[str, float]] = {}
     for name in args.assembly:
@@ -199,7 +210,7 @@ def main() -> None:
         speed[name] = known
         print(name, "environment steps/s", speed[name], flush=True)
     # the open-loop baselines and the target design first (a partial run has them)
-    order = [("path", "residual")] + [d for d in DESIGNS if d != ("path", "residual")]
+    order = sorted(designs, key=lambda d: d != ("path", "residual"))
     tasks = [(n, p, "open-loop", "", args) for n, p in plans.items()]
     tasks += [(n, p, f, a, args) for f, a in order for n, p in plans.items()]
     rows = []
@@ -235,7 +246,7 @@ def main() -> None:
                         for n in names
                     ],
                 ]
-                for f, a in DESIGNS
+                for f, a in designs
             ],
         ],
     )
@@ -253,6 +264,7 @@ def main() -> None:
                 ("path / residual, sampled actions", "path", "residual", "eval"),
                 ("path / residual, mean action", "path", "residual", "eval_mean"),
             )
+            if f == "open-loop" or target
         ],
     )
     budget = markdown_table(
@@ -275,7 +287,7 @@ def main() -> None:
                 f"{speed[n]['threads_1']:.0f} / {speed[n]['threads_2']:.0f}",
             ]
             for n in names
-            for f, a in DESIGNS
+            for f, a in designs
         ],
     )
 
@@ -284,14 +296,21 @@ def main() -> None:
 
     per_step = markdown_table(
         "Per step, after 1 try (ours)",
-        ["assembly", "step", "open loop", "path / residual, sampled", "path / residual, mean"],
+        ["assembly", "step", "open loop"]
+        + (["path / residual, sampled", "path / residual, mean"] if target else []),
         [
             [
                 n,
                 k,
                 step_rate(n, "open-loop", "", "eval", k),
-                step_rate(n, "path", "residual", "eval", k),
-                step_rate(n, "path", "residual", "eval_mean", k),
+                *(
+                    [
+                        step_rate(n, "path", "residual", "eval", k),
+                        step_rate(n, "path", "residual", "eval_mean", k),
+                    ]
+                    if target
+                    else []
+                ),
             ]
             for n in names
             for k in by[(n, "open-loop", "")]["eval"]["per_step"]
@@ -300,6 +319,7 @@ def main() -> None:
     lines += ["", *tries, "", *budget, "", *per_step]
     data = {
         "steps": args.steps,
+        "designs": [f"{f}/{a}" for f, a in designs],
         "seed": args.seed,
         "episodes": args.episodes,
         "noise_mm": args.noise,

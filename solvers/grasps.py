@@ -957,7 +957,7 @@ class GraspPlanner:
 
     # --- Alg. 5 ----------------------------------------------------------------------
 
-    def pairs(self, a: PartGrasps, h: PartGrasps) -> list[tuple[int, int]]:
+    def pairs(self, a: PartGrasps, h: PartGrasps, any_order: bool = False) -> list[tuple[int, int]]:
         """(assembling grasp id of a, holding grasp id of h) whose arms do not collide.
 
         Every combination of the first ``pair_grasps`` grasps of each role (holds that do
@@ -965,8 +965,12 @@ class GraspPlanner:
         none of those is free, the others in order of the sum of their positions, until
         ``pair_extra`` free ones are found (or none is left): a part pair that can be held
         for at all gets its grasp pairs without checking every combination.
+
+        Part pairs the precedence rules out (``a`` goes in before ``h``) have none, unless
+        ``any_order``: then the same check as for any other pair (the method's count of
+        covered part pairs takes every ordered pair; no sequence can use those).
         """
-        if a.part == h.part or a.part in self.graph.assembled_before(h.part):
+        if a.part == h.part or (not any_order and a.part in self.graph.assembled_before(h.part)):
             return []
         c = self.config
         arm_a, arm_h = self.workcell.robot("assemble"), self.workcell.robot("hold")

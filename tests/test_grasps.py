@@ -115,20 +115,26 @@ def test_pair_check_equals_checking_every_combination_one_at_a_time(peg_setup):
     """The pair check's bulk broad phase and remembered hits change only the work: its
     pairs are those of checking each combination (three assembling configurations
     against the holding one, every body pair) by itself, by the rule its docstring
-    states (the first n x n block, else the rest by the sum of positions)."""
+    states (the first n x n block, else the rest by the sum of positions). A part pair the
+    precedence rules out has none, and with ``any_order`` those of the same rule."""
     asm, wc, graph, result = peg_setup
     planner = GraspPlanner(asm, wc, graph, GraspConfig(max_grasps=40))
     checker = CollisionChecker(wc.buffers_m)
     arm_a, arm_h = wc.robot("assemble"), wc.robot("hold")
     n, extra = planner.config.pair_grasps, planner.config.pair_extra
-    compared = 0
+    compared = ruled_out_compared = 0
     for a in asm.part_ids:
         for h in asm.part_ids:
             pa, ph = result.parts[a], result.parts[h]
             got = planner.pairs(pa, ph)
-            if a == h or a in graph.assembled_before(h):
-                assert got == []
+            if a == h:
+                assert got == [] and planner.pairs(pa, ph, any_order=True) == []
                 continue
+            ruled_out = a in graph.assembled_before(h)
+            if ruled_out:
+                assert got == []
+                got = planner.pairs(pa, ph, any_order=True)
+                ruled_out_compared += 1
             ga = pa.assembling
             gh = sorted(
                 (f for f in ph.holding if a not in f.blocks_insertion_of),
@@ -159,7 +165,7 @@ def test_pair_check_equals_checking_every_combination_one_at_a_time(peg_setup):
                             break
             assert got == [(ga[i].grasp.id, gh[j].grasp.id) for i, j in want], (a, h)
             compared += len(ga) * len(gh) > 0
-    assert compared >= 4
+    assert compared >= 4 and ruled_out_compared >= 2
 
 
 def test_parts_with_few_survivors_are_sampled_denser(peg_beam, dual_panda):
