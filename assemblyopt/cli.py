@@ -594,7 +594,7 @@ def _execute(out: Path, config: ExecuteConfig, record: str | None = None) -> int
 
 def cmd_train(args: argparse.Namespace) -> int:
     try:
-        from assemblyopt.sim.learn import TrainConfig, train_plan
+        from assemblyopt.sim.learn import PPOSettings, TrainConfig, train_plan
     except ImportError as exc:
         raise ConfigError(
             f"training needs the learn extra ({exc.name} is not installed).",
@@ -612,7 +612,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         backend=args.physics,
     )
     config = TrainConfig(
-        steps=args.steps, seed=args.seed, n_envs=args.envs, threads=args.jobs, env=env
+        steps=args.steps,
+        seed=args.seed,
+        n_envs=args.envs,
+        threads=args.jobs,
+        env=env,
+        ppo=PPOSettings(lr_schedule=args.lr_schedule),
     )
     out = Path(args.dir)
     with Progress(console=console, transient=True) as bar:
@@ -873,6 +878,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=3.0, help="true goal offset, ±mm per axis")
     p.add_argument("--eval", type=int, default=256, help="randomised insertions to evaluate")
     p.add_argument("--jobs", type=int, default=1, help="threads stepping the physics")
+    p.add_argument(
+        "--lr-schedule",
+        choices=("adaptive", "fixed"),
+        default="adaptive",
+        help="PPO's learning rate: the method's KL-adaptive schedule (default), or fixed",
+    )
     p.add_argument(
         "--physics",
         choices=("mujoco", "warp"),

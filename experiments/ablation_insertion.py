@@ -5,7 +5,7 @@ budget and seeds, evaluated on randomised insertions beside the open-loop baseli
 
     python experiments/ablation_insertion.py [--assembly beam ...] [--steps 200000]
         [--seed 0] [--episodes 1024] [--tries 3] [--envs 64] [--noise 3] [--jobs 2]
-        [--designs path/residual ...] [--out DIR] [--replan]
+        [--designs path/residual ...] [--lr-schedule adaptive|fixed] [--out DIR] [--replan]
 
 Plans each assembly (dual_panda; or keeps the valid plan in ``OUT/plans/<name>_dual_panda``
 unless ``--replan``), measures the training environment's speed (environment steps per
@@ -41,7 +41,9 @@ from assemblyopt.formulations.insertion import POLICY_ACTIONS, GoalOffset
 from assemblyopt.io import write_json_atomic
 from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_batch, insertion_scenes
 from assemblyopt.sim.learn import (
+    LR_SCHEDULES,
     InsertionPolicy,
+    PPOSettings,
     TrainConfig,
     evaluate_insertions,
     train_specialist,
@@ -101,11 +103,14 @@ def trained(
     label = f"{name}_{env.frame}_{env.action}"
     policy_path = a.out / "policies" / name / f"{env.frame}_{env.action}.pt"
     settings = {k: getattr(a, k) for k in ("steps", "seed", "envs", "noise")}
+    if a.lr_schedule != "fixed":  # (records made before the schedule existed are "fixed")
+        settings["lr_schedule"] = a.lr_schedule
     path, key, done = cached(a, plan_dir, f"{label}_train", settings)
     if done is not None and done["policy_digest"] == _digest(policy_path):
         return InsertionPolicy.load(policy_path), done
     scenes = insertion_scenes(plan_dir, env)
-    config = TrainConfig(steps=a.steps, seed=a.seed, n_envs=a.envs, env=env)
+    ppo = PPOSettings(lr_schedule=a.lr_schedule)
+    config = TrainConfig(steps=a.steps, seed=a.seed, n_envs=a.envs, env=env, ppo=ppo)
     result = train_specialist(scenes, config)
     policy_path.parent.mkdir(parents=True, exist_ok=True)
     result.policy.save(policy_path)
@@ -182,6 +187,13 @@ def main() -> None:
         choices=[f"{f}/{a}" for f, a in DESIGNS],
         help="frame/action designs to train and evaluate (default: all four)",
     )
+    ap.add_argument(
+        "--lr-schedule",
+        default="adaptive",
+        choices=LR_SCHEDULES,
+        help="PPO's learning rate: the method's adaptive schedule (default), or fixed at 1e-4 "
+        "with SB3's early stop at the KL threshold (the training before 2026-12)",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument(
         "--replan",
@@ -233,7 +245,8 @@ def main() -> None:
         f"Insertion ablation: % successful steps without intervention (1 try), "
         f"{args.episodes} randomised insertions per assembly (±{args.noise:g} mm true goal "
         f"offset); each cell: ours with sampled actions / ours with the mean action / the "
-        f"method's Table 2; {args.steps} training steps per policy, seed {args.seed}",
+        f"method's Table 2; {args.steps} training steps per policy ({args.lr_schedule} learning "
+        f"rate), seed {args.seed}",
         ["frame / action", *names],
         [
             ["open loop (ours)", *[first(n, "open-loop", "") for n in names]],
@@ -320,6 +333,7 @@ def main() -> None:
     data = {
         "steps": args.steps,
         "designs": [f"{f}/{a}" for f, a in designs],
+        "lr_schedule": args.lr_schedule,
         "seed": args.seed,
         "episodes": args.episodes,
         "noise_mm": args.noise,

@@ -256,13 +256,13 @@ def test_training_improves_on_the_untrained_policy_and_the_saved_policy_acts_ali
     )
 
     env = InsertionEnvConfig(frame="world", action="nominal")
-    config = TrainConfig(steps=12_288, seed=0, n_envs=32, env=env)
+    config = TrainConfig(steps=24_576, seed=0, n_envs=32, env=env)
     untrained = InsertionPolicy(make_policy(config.ppo), env, {"net_arch": [256, 128, 64]})
     before = evaluate_insertions(scenes, env, untrained, episodes=128, seed=5)
     result = train_specialist(scenes, config)
     after = evaluate_insertions(scenes, env, result.policy, episodes=128, seed=5)
     assert after["success"] >= before["success"] + 0.1, (before, after)
-    assert result.curve and result.steps >= 12_288
+    assert result.curve and result.steps >= 24_576
     path = result.policy.save(tmp_path / "p.pt")
     assert path.stat().st_size < 1_000_000
     loaded = InsertionPolicy.load(path)
@@ -271,3 +271,39 @@ def test_training_improves_on_the_untrained_policy_and_the_saved_policy_acts_ali
     assert loaded.env == env
     with pytest.raises(ConfigError, match="no policy file"):
         InsertionPolicy.load(tmp_path / "missing.pt")
+
+
+def test_kl_adaptive_rate_follows_the_rl_games_rule():
+    from assemblyopt.sim.learn import KLAdaptiveRate, PPOSettings
+
+    s = KLAdaptiveRate(1e-4, 0.016)
+    assert s.update(0.05) == pytest.approx(1e-4 / 1.5)  # over 2 × threshold: slower
+    assert s.update(0.02) == pytest.approx(1e-4 / 1.5)  # within the band: kept
+    assert s.update(0.001) == pytest.approx(1e-4)  # under half the threshold: faster
+    for _ in range(40):
+        s.update(0.0)
+    assert s.rate == 1e-2  # capped
+    for _ in range(60):
+        s.update(1.0)
+    assert s.rate == 1e-6
+    assert len(s.history) == 103 and s.history[0] == (0.05, 1e-4, pytest.approx(1e-4 / 1.5))
+    with pytest.raises(ConfigError, match="learning-rate schedule"):
+        PPOSettings(lr_schedule="cosine")
+
+
+def test_the_adaptive_rate_drives_the_optimiser_after_every_epoch(scenes):
+    """The rate the optimiser ends each update with moves under "adaptive" and stays at
+    the given one under "fixed" (the rule itself: the test above)."""
+    from dataclasses import replace
+
+    from assemblyopt.sim.insertion import InsertionEnvConfig
+    from assemblyopt.sim.learn import PPOSettings, TrainConfig, train_specialist
+
+    env = InsertionEnvConfig()
+    # 8 updates of 8 epochs; each env's second episode ends with the last rollout
+    config = TrainConfig(steps=4096, seed=0, n_envs=16, env=env)
+    adaptive = train_specialist(scenes, config)
+    rates = [row["learning_rate"] for row in adaptive.curve]
+    fixed = train_specialist(scenes, replace(config, ppo=PPOSettings(lr_schedule="fixed")))
+    assert len(rates) == 2 and [row["learning_rate"] for row in fixed.curve] == [1e-4] * 2
+    assert rates != [1e-4] * 2  # it moved (32 and 64 epochs in)

@@ -10,6 +10,9 @@ method needs beyond it is small and lives here:
   masked to zero (a parameter-free extractor), so its output cannot depend on them;
 - :func:`train_specialist`: the method's PPO settings (App. D.3) as defaults, a learning
   curve, the policy saved alone (:class:`InsertionPolicy`, a few hundred kB);
+- :class:`KLAdaptiveRate`: the method's learning-rate schedule (rl_games' adaptive one, set
+  by its KL threshold), which SB3 does not have: its ``target_kl`` stops an update's epochs
+  early instead;
 - :func:`evaluate_insertions`: randomised insertions, success per step.
 
 Needs the ``learn`` extra: ``pip install assemblyopt[learn]``.
@@ -126,6 +129,12 @@ class AsymmetricPolicy(ActorCriticPolicy):
         self.pi_features_extractor = ActorInputs(self.observation_space)
 
 
+#: learning-rate schedules: "adaptive" (the method's: :class:`KLAdaptiveRate` from
+#: ``learning_rate``), "fixed" (``learning_rate`` throughout, ``kl_threshold`` as SB3's
+#: ``target_kl``, stopping an update's epochs early: this project's training until 2026-12)
+LR_SCHEDULES = ("adaptive", "fixed")
+
+
 @dataclass(frozen=True)
 class PPOSettings:
     """The method's PPO settings (App. D.3, Table 1) in SB3's terms."""
@@ -140,8 +149,67 @@ class PPOSettings:
     batch_size: int = 512
     n_epochs: int = 8
     vf_coef: float = 2.0
-    target_kl: float = 0.016
+    kl_threshold: float = 0.016
     clip_range: float = 0.2
+    lr_schedule: str = "adaptive"
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(
+                f"unknown learning-rate schedule {self.lr_schedule!r}.",
+                f"Use one of {', '.join(LR_SCHEDULES)}.",
+            )
+
+
+@dataclass
+class KLAdaptiveRate:
+    """rl_games' adaptive learning rate, the method's schedule (rates in SB3's units).
+
+    After each epoch of an update, the epoch's KL divergence of the policy from the
+    rollout's (SB3's estimator on each minibatch as the epoch reaches it, before its
+    step, averaged: rl_games' "standard" schedule) sets the rate for what follows:
+    divided by ``factor`` above ``2 × kl_threshold``, multiplied by it below
+    ``kl_threshold / 2``, kept within [``min_rate``, ``max_rate``]. ``history`` keeps
+    (KL, rate before, rate after) per epoch.
+    """
+
+    rate: float
+    kl_threshold: float
+    factor: float = 1.5
+    min_rate: float = 1e-6
+    max_rate: float = 1e-2
+    history: list[tuple[float, float, float]] = field(default_factory=list)
+
+    def update(self, kl: float) -> float:
+        """The rate after an epoch whose minibatches were ``kl`` from the rollout's policy."""
+        before = self.rate
+        if kl > 2.0 * self.kl_threshold:
+            self.rate = max(self.rate / self.factor, self.min_rate)
+        elif kl < 0.5 * self.kl_threshold:
+            self.rate = min(self.rate * self.factor, self.max_rate)
+        self.history.append((float(kl), before, self.rate))
+        return self.rate
+
+    def attach(self, model: PPO) -> None:
+        """Drive ``model``'s rate: its schedule reads :attr:`rate`, and its rollout buffer's
+        epoch pass (``get``, one call per epoch) measures each minibatch's KL as it hands
+        it out and ends with an :meth:`update` and the new rate set on the optimiser."""
+        model.lr_schedule = lambda _progress: self.rate
+        one_pass = model.rollout_buffer.get
+
+        def epoch(batch_size: int | None = None):  # type: ignore[no-untyped-def]
+            kls = []
+            for batch in one_pass(batch_size):
+                with torch.no_grad():
+                    dist = model.policy.get_distribution(batch.observations)
+                    log_ratio = dist.log_prob(batch.actions) - batch.old_log_prob
+                    kls.append(float(torch.mean(torch.exp(log_ratio) - 1.0 - log_ratio)))
+                yield batch
+            rate = self.update(float(np.mean(kls)))
+            for group in model.policy.optimizer.param_groups:
+                group["lr"] = rate
+
+        model.rollout_buffer.get = epoch  # type: ignore[method-assign]
 
 
 @dataclass(frozen=True)
@@ -253,8 +321,15 @@ def make_policy(ppo: PPOSettings) -> AsymmetricPolicy:
 class _Curve(BaseCallback):
     """Success rate of the episodes finished in each rollout, and a progress callback."""
 
-    def __init__(self, env: InsertionVecEnv, total: int, progress: Callable[[int, int], None]):
+    def __init__(
+        self,
+        env: InsertionVecEnv,
+        total: int,
+        progress: Callable[[int, int], None],
+        model: PPO | None = None,
+    ):
         super().__init__()
+        self.learner = model
         self.env = env
         self.total = total
         self.progress = progress
@@ -268,9 +343,10 @@ class _Curve(BaseCallback):
         new = self.env.finished[self._seen :]
         self._seen = len(self.env.finished)
         if new:
-            self.rows.append(
-                {"steps": int(self.num_timesteps), "success": float(np.mean(new)), "n": len(new)}
-            )
+            row = {"steps": int(self.num_timesteps), "success": float(np.mean(new)), "n": len(new)}
+            if self.learner is not None:  # the rate the last update ended with
+                row["learning_rate"] = float(self.learner.policy.optimizer.param_groups[0]["lr"])
+            self.rows.append(row)
         self.progress(int(self.num_timesteps), self.total)
 
 
@@ -311,7 +387,7 @@ def train_specialist(
         ent_coef=p.ent_coef,
         vf_coef=p.vf_coef,
         max_grad_norm=p.max_grad_norm,
-        target_kl=p.target_kl,
+        target_kl=p.kl_threshold if p.lr_schedule == "fixed" else None,
         policy_kwargs=_policy_kwargs(p),
         seed=config.seed,
         device="cpu",
@@ -319,7 +395,11 @@ def train_specialist(
     )
     # SB3's default logger makes a folder SB3-<date> in the temporary directory per run
     model.set_logger(Logger(folder=None, output_formats=[]))
-    curve = _Curve(venv, config.steps, progress or (lambda a, b: None))
+    schedule = None
+    if p.lr_schedule == "adaptive":
+        schedule = KLAdaptiveRate(p.learning_rate, p.kl_threshold)
+        schedule.attach(model)
+    curve = _Curve(venv, config.steps, progress or (lambda a, b: None), model)
     start = time.perf_counter()
     model.learn(total_timesteps=config.steps, callback=curve)
     wall = time.perf_counter() - start
@@ -466,6 +546,7 @@ def train_plan(
         "seed": config.seed,
         "n_envs": config.n_envs,
         "goal_offset_m": config.env.goal_offset.range_m,
+        "ppo": {**asdict(config.ppo), "net_arch": list(config.ppo.net_arch)},
         "open_loop": before,
         "trained": after["sample"],
         "trained_mean": after["mean"],
