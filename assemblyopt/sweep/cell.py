@@ -154,7 +154,7 @@ def _simulate(cell: Cell, folder: Path, seconds: dict[str, float]) -> dict[str, 
 
 def _train(cell: Cell, folder: Path, seconds: dict[str, float]) -> dict[str, Any]:
     try:
-        from assemblyopt.sim.learn import TrainConfig, train_plan
+        from assemblyopt.sim.learn import PPOSettings, TrainConfig, train_plan
     except ImportError as exc:
         from assemblyopt.errors import ConfigError
 
@@ -177,6 +177,7 @@ def _train(cell: Cell, folder: Path, seconds: dict[str, float]) -> dict[str, Any
         n_envs=o.get("envs", 64),
         threads=cell.cpus,
         env=env,
+        ppo=PPOSettings(lr_schedule=o.get("lr_schedule", "adaptive")),
     )
     record = train_plan(folder, config, o.get("eval", 256))
     return {

@@ -50,6 +50,7 @@ _OPTIONS: dict[str, dict[str, type]] = {
         "noise_mm": float,
         "frame": str,
         "action": str,
+        "lr_schedule": str,
     },
 }
 _TOP = {"assemblies", "workcells", "seeds", "commands", "cpus", "retries", *COMMANDS}
