@@ -20,7 +20,7 @@ from rich.table import Table
 from assemblyopt import __version__
 from assemblyopt.assembly import AssemblyWarning
 from assemblyopt.errors import AssemblyOptError, ConfigError
-from assemblyopt.formulations.insertion import POLICY_ACTIONS
+from assemblyopt.formulations.insertion import LR_SCHEDULES, POLICY_ACTIONS
 from assemblyopt.workcell import DEFAULT_WORKCELL
 
 if TYPE_CHECKING:
@@ -880,7 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="threads stepping the physics")
     p.add_argument(
         "--lr-schedule",
-        choices=("adaptive", "fixed"),
+        choices=LR_SCHEDULES,
         default="adaptive",
         help="PPO's learning rate: the method's KL-adaptive schedule (default), or fixed",
     )

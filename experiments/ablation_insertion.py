@@ -37,11 +37,10 @@ from typing import Any
 import numpy as np
 from common import RESULTS, kept_plan, markdown_table, source_of, write_results
 
-from assemblyopt.formulations.insertion import POLICY_ACTIONS, GoalOffset
+from assemblyopt.formulations.insertion import LR_SCHEDULES, POLICY_ACTIONS, GoalOffset
 from assemblyopt.io import write_json_atomic
 from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_batch, insertion_scenes
 from assemblyopt.sim.learn import (
-    LR_SCHEDULES,
     InsertionPolicy,
     PPOSettings,
     TrainConfig,

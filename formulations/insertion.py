@@ -43,6 +43,9 @@ ACTIONS: tuple[str, ...] = ("residual", "nominal")
 #: offset is hidden from the actor, and a memoryless policy that cannot see it may need
 #: its spread to get out of a jam), "mean" takes its mean
 POLICY_ACTIONS: tuple[str, ...] = ("sample", "mean")
+#: how a specialist's PPO sets its learning rate (assemblyopt.sim.learn.PPOSettings):
+#: "adaptive" (the method's KL-adaptive schedule), "fixed"
+LR_SCHEDULES: tuple[str, ...] = ("adaptive", "fixed")
 
 
 def check_policy_actions(actions: str) -> None:

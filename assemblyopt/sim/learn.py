@@ -40,7 +40,11 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
 from assemblyopt.errors import ConfigError
-from assemblyopt.formulations.insertion import POLICY_ACTIONS, check_policy_actions
+from assemblyopt.formulations.insertion import (
+    LR_SCHEDULES,
+    POLICY_ACTIONS,
+    check_policy_actions,
+)
 from assemblyopt.io import write_json_atomic
 from assemblyopt.sim.insertion import (
     InsertionBatch,
@@ -129,12 +133,6 @@ class AsymmetricPolicy(ActorCriticPolicy):
         self.pi_features_extractor = ActorInputs(self.observation_space)
 
 
-#: learning-rate schedules: "adaptive" (the method's: :class:`KLAdaptiveRate` from
-#: ``learning_rate``), "fixed" (``learning_rate`` throughout, ``kl_threshold`` as SB3's
-#: ``target_kl``, stopping an update's epochs early: this project's training until 2026-12)
-LR_SCHEDULES = ("adaptive", "fixed")
-
-
 @dataclass(frozen=True)
 class PPOSettings:
     """The method's PPO settings (App. D.3, Table 1) in SB3's terms."""
@@ -151,6 +149,10 @@ class PPOSettings:
     vf_coef: float = 2.0
     kl_threshold: float = 0.016
     clip_range: float = 0.2
+    #: :data:`~assemblyopt.formulations.insertion.LR_SCHEDULES`: "adaptive" (the method's,
+    #: :class:`KLAdaptiveRate` from ``learning_rate``), "fixed" (``learning_rate``
+    #: throughout, ``kl_threshold`` as SB3's ``target_kl``, which stops an update's epochs
+    #: early: this project's training until 2026-12)
     lr_schedule: str = "adaptive"
 
     def __post_init__(self) -> None:
