@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import RESULTS, benchmark_sources, write_results
+from common import RESULTS, benchmark_sources, holdable_pairs, write_results
 
 from assemblyopt.pipeline import STAGES
 from assemblyopt.plan import assembling_arm
@@ -304,10 +304,7 @@ def _sequence_figures(out: Path) -> dict:
         grasps = json.loads(grasps_path.read_text())
         graph = PrecedenceGraph.from_json(json.loads(prec_path.read_text()))
         parts = sorted(grasps["parts"])
-        # a part can be held while another goes in only if it may be assembled first
-        possible = [
-            (a, h) for a in parts for h in parts if a != h and a not in graph.assembled_before(h)
-        ]
+        possible = holdable_pairs(graph, parts)
         # (with the roles free, a pair counts if either role assignment has a grasp pair)
         entries = grasps["pairs"] + (grasps.get("swapped") or {}).get("pairs", [])
         covered = len({(e["assemble"], e["hold"]) for e in entries if e["grasps"]})

@@ -36,6 +36,12 @@ def source_of(name: str) -> tuple[str, str]:
     raise SystemExit(f"unknown assembly {name!r}")
 
 
+def holdable_pairs(graph: Any, parts: Sequence[str]) -> list[tuple[str, str]]:
+    """Ordered part pairs (inserted, held) the precedence allows: a part can be held while
+    another goes in only if it may be assembled first (``graph``: a PrecedenceGraph)."""
+    return [(a, h) for a in parts for h in parts if a != h and a not in graph.assembled_before(h)]
+
+
 def markdown_table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> list[str]:
     """A titled Markdown table: one row per item of ``rows`` (cells formatted already)."""
     lines = [f"# {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]

@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import RESULTS, markdown_table, source_of, write_results
+from common import RESULTS, holdable_pairs, markdown_table, source_of, write_results
 
 from assemblyopt.assembly import load_assembly
 from assemblyopt.pipeline.stages import load_or_plan_precedence
@@ -43,7 +43,7 @@ def coverage(name: str, cell: str, jobs: int, seed: int) -> dict:
     seconds = time.perf_counter() - t0
     ids = asm.part_ids
     ordered = [(a, h) for a in ids for h in ids if a != h]
-    allowed = [(a, h) for a, h in ordered if a not in graph.assembled_before(h)]
+    allowed = holdable_pairs(graph, ids)
     covered = {pair for pair, lst in result.pairs.items() if lst}
     planner = GraspPlanner(asm, workcell, graph, config)
     ruled_out = {}

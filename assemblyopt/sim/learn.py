@@ -323,15 +323,8 @@ def make_policy(ppo: PPOSettings) -> AsymmetricPolicy:
 class _Curve(BaseCallback):
     """Success rate of the episodes finished in each rollout, and a progress callback."""
 
-    def __init__(
-        self,
-        env: InsertionVecEnv,
-        total: int,
-        progress: Callable[[int, int], None],
-        model: PPO | None = None,
-    ):
+    def __init__(self, env: InsertionVecEnv, total: int, progress: Callable[[int, int], None]):
         super().__init__()
-        self.learner = model
         self.env = env
         self.total = total
         self.progress = progress
@@ -346,8 +339,8 @@ class _Curve(BaseCallback):
         self._seen = len(self.env.finished)
         if new:
             row = {"steps": int(self.num_timesteps), "success": float(np.mean(new)), "n": len(new)}
-            if self.learner is not None:  # the rate the last update ended with
-                row["learning_rate"] = float(self.learner.policy.optimizer.param_groups[0]["lr"])
+            # the rate the last update ended with (SB3 sets the callback's model)
+            row["learning_rate"] = float(self.model.policy.optimizer.param_groups[0]["lr"])
             self.rows.append(row)
         self.progress(int(self.num_timesteps), self.total)
 
@@ -397,11 +390,9 @@ def train_specialist(
     )
     # SB3's default logger makes a folder SB3-<date> in the temporary directory per run
     model.set_logger(Logger(folder=None, output_formats=[]))
-    schedule = None
     if p.lr_schedule == "adaptive":
-        schedule = KLAdaptiveRate(p.learning_rate, p.kl_threshold)
-        schedule.attach(model)
-    curve = _Curve(venv, config.steps, progress or (lambda a, b: None), model)
+        KLAdaptiveRate(p.learning_rate, p.kl_threshold).attach(model)
+    curve = _Curve(venv, config.steps, progress or (lambda a, b: None))
     start = time.perf_counter()
     model.learn(total_timesteps=config.steps, callback=curve)
     wall = time.perf_counter() - start
