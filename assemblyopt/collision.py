@@ -131,17 +131,29 @@ class HitMemo:
         return pairs
 
 
-#: meshes with at least this many triangles are first checked by their convex hulls
-HULL_MIN_TRIANGLES = 1000
+#: meshes with at least this many triangles are first checked by their convex hulls: on
+#: beam's grasp checks (dual_panda) a GJK call on two hulls took 6.6 µs against 39 µs for
+#: Coal's BVH check of a Panda link's mesh against a part's, and 74 % of the pairs the
+#: broad phase kept had hulls apart
+HULL_MIN_TRIANGLES = 64
 #: hulls are checked at the pair's margin plus this (m)
 HULL_SLACK_M = 1e-6
 
 
-def _hull_of(geom: coal.CollisionGeometry) -> coal.ConvexBase | None:
-    """The convex hull of a large triangle mesh (built once, kept on the mesh), else None."""
+def _hull_of(geom: coal.CollisionGeometry) -> coal.CollisionGeometry | None:
+    """What stands for ``geom`` in the pre-check of :meth:`CollisionChecker.collide`: a
+    convex shape itself; a triangle mesh of ``HULL_MIN_TRIANGLES`` or more its convex hull
+    (built once, kept on the mesh); None for a smaller mesh or a flat one (Coal's Qhull
+    call crashes the process on coplanar points)."""
+    if isinstance(geom, coal.ShapeBase):
+        return geom
     if not isinstance(geom, coal.BVHModelBase) or geom.num_tris < HULL_MIN_TRIANGLES:
         return None
     if geom.convex is None:
+        V = np.asarray(geom.vertices(), float)
+        spread = np.linalg.svd(V - V.mean(axis=0), compute_uv=False)
+        if len(V) < 4 or spread[2] <= 1e-9 * max(spread[0], 1e-300):
+            return None
         geom.buildConvexHull(False, "Qt")
     return geom.convex
 
@@ -227,9 +239,11 @@ class CollisionChecker:
         fns = self._functors.get(key)
         if fns is None:
             hull_a, hull_b = _hull_of(geom_a), _hull_of(geom_b)
+            # (two convex shapes: Coal's check is a GJK call already)
+            pre = not (hull_a is None or hull_b is None or (hull_a is geom_a and hull_b is geom_b))
             fns = self._functors[key] = (
                 coal.ComputeCollision(geom_a, geom_b),
-                None if hull_a is None or hull_b is None else coal.ComputeCollision(hull_a, hull_b),
+                coal.ComputeCollision(hull_a, hull_b) if pre else None,
             )
         fn, hull_fn = fns
         self.narrow_phase_calls += 1

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import trimesh
 
 from assemblyopt.collision import BodyGroup, CollisionChecker, densify_path
 from assemblyopt.geometry import make_pose, rot_x
@@ -146,39 +147,57 @@ def test_gripper_sweep_gives_each_pose_the_single_check_verdict(dual_panda, peg_
 
 
 def test_hull_prefilter_gives_the_mesh_verdicts():
-    """Large meshes are checked by their convex hulls first: the verdicts equal Coal's
-    mesh-vs-mesh ones at every pose and margin (the hulls only skip pairs apart)."""
+    """Meshes are checked by their convex hulls first (a box or another convex shape as
+    itself): the verdicts equal Coal's exact ones at every pose and margin, for large
+    meshes (the xArm's links), small ones (the Panda's), a box against a mesh, and a flat
+    mesh (no hull: checked exactly, and no Qhull crash)."""
     import coal
 
+    from assemblyopt.coal_utils import bvh_from_mesh
     from assemblyopt.collision import HULL_MIN_TRIANGLES
     from assemblyopt.workcell import load_workcell
 
-    arm = load_workcell("dual_xarm").robot("assemble")
-    big = [
-        o.geometry
-        for o in arm.geometry.geometryObjects
-        if getattr(o.geometry, "num_tris", 0) >= HULL_MIN_TRIANGLES
+    def meshes(workcell: str) -> list:
+        arm = load_workcell(workcell).robot("assemble")
+        return [
+            o.geometry
+            for o in arm.geometry.geometryObjects
+            if getattr(o.geometry, "num_tris", 0) >= HULL_MIN_TRIANGLES
+        ]
+
+    xarm, panda = meshes("dual_xarm"), meshes("dual_panda")
+    assert len(xarm) >= 2 and len(panda) >= 2
+    assert min(g.num_tris for g in panda) < 1000  # (below the old threshold)
+    plate = trimesh.creation.box([0.08, 0.06, 0.02])
+    V = plate.vertices.copy()
+    V[:, 2] = 0.0  # a flat mesh of 12 triangles: every vertex in one plane
+    flat = bvh_from_mesh(V, np.repeat(plate.faces, 6, axis=0))  # (72 triangles)
+    cases = [
+        (xarm[0], xarm[-1]),
+        (panda[0], panda[-1]),
+        (coal.Box(0.05, 0.02, 0.08), panda[-1]),
+        (flat, panda[-1]),
     ]
-    assert len(big) >= 2
-    a, b = big[0], big[-1]
     checker = CollisionChecker({})
     rng = np.random.default_rng(3)
-    verdicts = []
-    for _ in range(300):
-        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-        T = make_pose(R * np.sign(np.linalg.det(R)), rng.normal(size=3) * 0.06)
-        margin = float(rng.choice([0.0, 0.002, 0.01]))
-        req, res = coal.CollisionRequest(), coal.CollisionResult()
-        req.security_margin = margin
-        tf = coal.Transform3s()
-        tf.setRotation(T[:3, :3])
-        tf.setTranslation(T[:3, 3])
-        want = bool(coal.collide(a, coal.Transform3s(), b, tf, req, res))
-        got = checker.collide(a, np.eye(4), b, T, margin)
-        assert got == want
-        verdicts.append(want)
-    assert 0.2 < np.mean(verdicts) < 0.8
-    assert a.convex is not None  # the hull was built and used
+    for a, b in cases:
+        verdicts = []
+        for _ in range(150):
+            R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+            T = make_pose(R * np.sign(np.linalg.det(R)), rng.normal(size=3) * 0.06)
+            margin = float(rng.choice([0.0, 0.002, 0.01]))
+            req, res = coal.CollisionRequest(), coal.CollisionResult()
+            req.security_margin = margin
+            tf = coal.Transform3s()
+            tf.setRotation(T[:3, :3])
+            tf.setTranslation(T[:3, 3])
+            want = bool(coal.collide(a, coal.Transform3s(), b, tf, req, res))
+            got = checker.collide(a, np.eye(4), b, T, margin)
+            assert got == want
+            verdicts.append(want)
+        assert 0.1 < np.mean(verdicts) < 0.9
+    assert xarm[0].convex is not None and panda[-1].convex is not None  # hulls built
+    assert flat.convex is None  # checked exactly
 
 
 def _cramped_pandas():
