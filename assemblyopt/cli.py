@@ -20,7 +20,7 @@ from rich.table import Table
 from assemblyopt import __version__
 from assemblyopt.assembly import AssemblyWarning
 from assemblyopt.errors import AssemblyOptError, ConfigError
-from assemblyopt.formulations.insertion import LR_SCHEDULES, POLICY_ACTIONS
+from assemblyopt.formulations.insertion import LR_SCHEDULES, POLICY_ACTIONS, POLICY_KEEPS
 from assemblyopt.workcell import DEFAULT_WORKCELL
 
 if TYPE_CHECKING:
@@ -617,7 +617,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         n_envs=args.envs,
         threads=args.jobs,
         env=env,
-        ppo=PPOSettings(lr_schedule=args.lr_schedule),
+        ppo=PPOSettings(lr_schedule=args.lr_schedule, keep=args.keep),
     )
     out = Path(args.dir)
     with Progress(console=console, transient=True) as bar:
@@ -883,6 +883,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=LR_SCHEDULES,
         default="adaptive",
         help="PPO's learning rate: the method's KL-adaptive schedule (default), or fixed",
+    )
+    p.add_argument(
+        "--keep",
+        choices=POLICY_KEEPS,
+        default="last",
+        help="the policy saved: after the last update (default), or the best by the success "
+        "of the last 100 training episodes (rl_games' best checkpoint)",
     )
     p.add_argument(
         "--physics",

@@ -37,7 +37,12 @@ from typing import Any
 import numpy as np
 from common import RESULTS, kept_plan, markdown_table, source_of, write_results
 
-from assemblyopt.formulations.insertion import LR_SCHEDULES, POLICY_ACTIONS, GoalOffset
+from assemblyopt.formulations.insertion import (
+    LR_SCHEDULES,
+    POLICY_ACTIONS,
+    POLICY_KEEPS,
+    GoalOffset,
+)
 from assemblyopt.io import write_json_atomic
 from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_batch, insertion_scenes
 from assemblyopt.sim.learn import (
@@ -104,11 +109,13 @@ def trained(
     settings = {k: getattr(a, k) for k in ("steps", "seed", "envs", "noise")}
     if a.lr_schedule != "fixed":  # (records made before the schedule existed are "fixed")
         settings["lr_schedule"] = a.lr_schedule
+    if a.keep != "last":  # (and before the choice, "last")
+        settings["keep"] = a.keep
     path, key, done = cached(a, plan_dir, f"{label}_train", settings)
     if done is not None and done["policy_digest"] == _digest(policy_path):
         return InsertionPolicy.load(policy_path), done
     scenes = insertion_scenes(plan_dir, env)
-    ppo = PPOSettings(lr_schedule=a.lr_schedule)
+    ppo = PPOSettings(lr_schedule=a.lr_schedule, keep=a.keep)
     config = TrainConfig(steps=a.steps, seed=a.seed, n_envs=a.envs, env=env, ppo=ppo)
     result = train_specialist(scenes, config)
     policy_path.parent.mkdir(parents=True, exist_ok=True)
@@ -193,6 +200,13 @@ def main() -> None:
         help="PPO's learning rate: the method's adaptive schedule (default), or fixed at 1e-4 "
         "with SB3's early stop at the KL threshold (the training before 2026-12)",
     )
+    ap.add_argument(
+        "--keep",
+        default="last",
+        choices=POLICY_KEEPS,
+        help="the policy each training keeps: after its last update (default), or the best by "
+        "the success of its last 100 training episodes (rl_games' best checkpoint)",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument(
         "--replan",
@@ -245,7 +259,7 @@ def main() -> None:
         f"{args.episodes} randomised insertions per assembly (±{args.noise:g} mm true goal "
         f"offset); each cell: ours with sampled actions / ours with the mean action / the "
         f"method's Table 2; {args.steps} training steps per policy ({args.lr_schedule} learning "
-        f"rate), seed {args.seed}",
+        f"rate, the {args.keep} policy kept), seed {args.seed}",
         ["frame / action", *names],
         [
             ["open loop (ours)", *[first(n, "open-loop", "") for n in names]],
@@ -333,6 +347,7 @@ def main() -> None:
         "steps": args.steps,
         "designs": [f"{f}/{a}" for f, a in designs],
         "lr_schedule": args.lr_schedule,
+        "keep": args.keep,
         "seed": args.seed,
         "episodes": args.episodes,
         "noise_mm": args.noise,

@@ -46,6 +46,10 @@ POLICY_ACTIONS: tuple[str, ...] = ("sample", "mean")
 #: how a specialist's PPO sets its learning rate (assemblyopt.sim.learn.PPOSettings):
 #: "adaptive" (the method's KL-adaptive schedule), "fixed"
 LR_SCHEDULES: tuple[str, ...] = ("adaptive", "fixed")
+#: which of a training run's policies a specialist keeps (assemblyopt.sim.learn.PPOSettings):
+#: "last" (the policy after the last update), "best" (rl_games' best checkpoint: the policy
+#: after the update with the highest success over the last episodes of training)
+POLICY_KEEPS: tuple[str, ...] = ("last", "best")
 
 
 def check_policy_actions(actions: str) -> None:

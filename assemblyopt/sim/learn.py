@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -43,6 +43,7 @@ from assemblyopt.errors import ConfigError
 from assemblyopt.formulations.insertion import (
     LR_SCHEDULES,
     POLICY_ACTIONS,
+    POLICY_KEEPS,
     check_policy_actions,
 )
 from assemblyopt.io import write_json_atomic
@@ -154,6 +155,11 @@ class PPOSettings:
     #: throughout, ``kl_threshold`` as SB3's ``target_kl``, which stops an update's epochs
     #: early: this project's training until 2026-12)
     lr_schedule: str = "adaptive"
+    #: :data:`~assemblyopt.formulations.insertion.POLICY_KEEPS`: the policy after the last
+    #: update, or the best one (:class:`BestPolicy`)
+    keep: str = "last"
+    #: "best": success over this many of the last training episodes (rl_games' 100 games)
+    best_window: int = 100
 
     def __post_init__(self) -> None:
         if self.lr_schedule not in LR_SCHEDULES:
@@ -161,6 +167,36 @@ class PPOSettings:
                 f"unknown learning-rate schedule {self.lr_schedule!r}.",
                 f"Use one of {', '.join(LR_SCHEDULES)}.",
             )
+        if self.keep not in POLICY_KEEPS:
+            raise ConfigError(
+                f"unknown policy to keep {self.keep!r}.", f"Use one of {', '.join(POLICY_KEEPS)}."
+            )
+        if self.best_window < 1:
+            raise ConfigError(f"best_window {self.best_window}.", "Give a positive number.")
+
+
+@dataclass
+class BestPolicy:
+    """rl_games' best checkpoint: after each update, the success over the last ``window``
+    finished training episodes (once there are that many); the policy's state when it is
+    the highest so far (strictly: the earlier of equals), with the step it was reached at.
+    The episodes are those the training rollouts finished, never an evaluation's."""
+
+    window: int
+    success: float = -1.0
+    steps: int = -1
+    state: dict[str, Any] | None = None
+
+    def offer(self, steps: int, finished: Sequence[bool], policy: torch.nn.Module) -> bool:
+        """Keep ``policy``'s state if the last ``window`` of ``finished`` beat the best."""
+        if len(finished) < self.window:
+            return False
+        success = float(np.mean(finished[-self.window :]))
+        if success <= self.success:
+            return False
+        self.success, self.steps = success, int(steps)
+        self.state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        return True
 
 
 @dataclass
@@ -323,11 +359,18 @@ def make_policy(ppo: PPOSettings) -> AsymmetricPolicy:
 class _Curve(BaseCallback):
     """Success rate of the episodes finished in each rollout, and a progress callback."""
 
-    def __init__(self, env: InsertionVecEnv, total: int, progress: Callable[[int, int], None]):
+    def __init__(
+        self,
+        env: InsertionVecEnv,
+        total: int,
+        progress: Callable[[int, int], None],
+        best: BestPolicy | None = None,
+    ):
         super().__init__()
         self.env = env
         self.total = total
         self.progress = progress
+        self.best = best
         self.rows: list[dict[str, float]] = []
         self._seen = 0
 
@@ -342,6 +385,8 @@ class _Curve(BaseCallback):
             # the rate the last update ended with (SB3 sets the callback's model)
             row["learning_rate"] = float(self.model.policy.optimizer.param_groups[0]["lr"])
             self.rows.append(row)
+        if self.best is not None:  # (before the update: the policy that played them)
+            self.best.offer(int(self.num_timesteps), self.env.finished, self.model.policy)
         self.progress(int(self.num_timesteps), self.total)
 
 
@@ -392,17 +437,27 @@ def train_specialist(
     model.set_logger(Logger(folder=None, output_formats=[]))
     if p.lr_schedule == "adaptive":
         KLAdaptiveRate(p.learning_rate, p.kl_threshold).attach(model)
-    curve = _Curve(venv, config.steps, progress or (lambda a, b: None))
+    best = BestPolicy(p.best_window) if p.keep == "best" else None
+    curve = _Curve(venv, config.steps, progress or (lambda a, b: None), best)
     start = time.perf_counter()
     model.learn(total_timesteps=config.steps, callback=curve)
     wall = time.perf_counter() - start
     venv.close()
-    meta = {
+    meta: dict[str, Any] = {
         "net_arch": list(p.net_arch),
         "steps": int(model.num_timesteps),
         "seed": config.seed,
         "tasks": [s.task.name for s in scenes],
+        "kept": {"policy": "last", "steps": int(model.num_timesteps)},
     }
+    if best is not None and best.state is not None:
+        model.policy.load_state_dict(best.state)
+        meta["kept"] = {
+            "policy": "best",
+            "steps": best.steps,
+            "training_success": best.success,
+            "window": best.window,
+        }
     return TrainResult(
         InsertionPolicy(model.policy, config.env, meta), curve.rows, int(model.num_timesteps), wall
     )

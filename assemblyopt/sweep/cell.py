@@ -177,7 +177,7 @@ def _train(cell: Cell, folder: Path, seconds: dict[str, float]) -> dict[str, Any
         n_envs=o.get("envs", 64),
         threads=cell.cpus,
         env=env,
-        ppo=PPOSettings(lr_schedule=o.get("lr_schedule", "adaptive")),
+        ppo=PPOSettings(lr_schedule=o.get("lr_schedule", "adaptive"), keep=o.get("keep", "last")),
     )
     record = train_plan(folder, config, o.get("eval", 256))
     return {

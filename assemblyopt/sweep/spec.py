@@ -51,6 +51,7 @@ _OPTIONS: dict[str, dict[str, type]] = {
         "frame": str,
         "action": str,
         "lr_schedule": str,
+        "keep": str,
     },
 }
 _TOP = {"assemblies", "workcells", "seeds", "commands", "cpus", "retries", *COMMANDS}
