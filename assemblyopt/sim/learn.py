@@ -177,10 +177,12 @@ class PPOSettings:
 
 @dataclass
 class BestPolicy:
-    """rl_games' best checkpoint: after each update, the success over the last ``window``
-    finished training episodes (once there are that many); the policy's state when it is
-    the highest so far (strictly: the earlier of equals), with the step it was reached at.
-    The episodes are those the training rollouts finished, never an evaluation's."""
+    """rl_games' best checkpoint: after each rollout (before the update that follows it),
+    the success over the last ``window`` finished training episodes (once there are that
+    many); the state of the policy that played the rollout when that is the highest so
+    far (strictly: the earlier of equals), with the step it was reached at. The episodes
+    are those the training rollouts finished, never an evaluation's; a training that
+    finishes fewer than ``window`` keeps its last policy."""
 
     window: int
     success: float = -1.0
