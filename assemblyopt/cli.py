@@ -888,7 +888,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--keep",
         choices=POLICY_KEEPS,
         default="last",
-        help="the policy saved: after the last update (default), or the best by the success "
+        help="the policy saved: after the last update (default), or the best by the mean return "
         "of the last 100 training episodes (rl_games' best checkpoint)",
     )
     p.add_argument(

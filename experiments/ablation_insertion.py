@@ -205,7 +205,7 @@ def main() -> None:
         default="last",
         choices=POLICY_KEEPS,
         help="the policy each training keeps: after its last update (default), or the best by "
-        "the success of its last 100 training episodes (rl_games' best checkpoint)",
+        "the mean return of its last 100 training episodes (rl_games' best checkpoint)",
     )
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument(

@@ -48,7 +48,7 @@ POLICY_ACTIONS: tuple[str, ...] = ("sample", "mean")
 LR_SCHEDULES: tuple[str, ...] = ("adaptive", "fixed")
 #: which of a training run's policies a specialist keeps (assemblyopt.sim.learn.PPOSettings):
 #: "last" (the policy after the last update), "best" (rl_games' best checkpoint: the policy
-#: after the update with the highest success over the last episodes of training)
+#: that played the rollout with the highest mean return over the last 100 training episodes)
 POLICY_KEEPS: tuple[str, ...] = ("last", "best")
 
 

@@ -309,31 +309,32 @@ def test_the_adaptive_rate_drives_the_optimiser_after_every_epoch(scenes):
     assert rates != [1e-4] * 2  # it moved (32 and 64 epochs in)
 
 
-def test_best_policy_keeps_the_first_highest_window_success():
-    """rl_games' best checkpoint: the success over the last ``window`` training episodes,
-    offered after each rollout; the first of equals kept, a copy of the state."""
+def test_best_policy_keeps_the_first_highest_window_return():
+    """rl_games' best checkpoint: the mean return of the last ``window`` training
+    episodes, offered after each rollout; the first of equals kept, a copy of the state."""
     import torch
 
     from assemblyopt.sim.learn import BestPolicy, PPOSettings
 
     net = torch.nn.Linear(2, 1)
     best = BestPolicy(window=4)
-    assert not best.offer(10, [True, True, True], net)  # fewer episodes than the window
-    assert best.offer(20, [True, False, True, False], net) and best.success == 0.5
+    assert not best.offer(10, [-1.0, -2.0, -3.0], net)  # fewer episodes than the window
+    assert best.offer(20, [-9.0, -1.0, -2.0, -3.0, -2.0], net) and best.mean_return == -2.0
     kept = {k: v.clone() for k, v in net.state_dict().items()}
     with torch.no_grad():
         net.weight.add_(1.0)  # an update: the kept state must not follow it
-    assert not best.offer(30, [True, False, True, False, True, False], net)  # 0.5 again
+    assert not best.offer(30, [-4.0, -2.0, -1.0, -1.0], net)  # -2.0 again
     assert all(torch.equal(best.state[k], v) for k, v in kept.items())
-    assert best.offer(40, [False] * 6 + [True, True, True, False], net) and best.steps == 40
-    assert best.success == 0.75 and torch.equal(best.state["weight"], net.weight)
+    assert best.offer(40, [-1.0, -1.0, -2.0, -0.5], net) and best.steps == 40
+    assert best.mean_return == -1.125 and torch.equal(best.state["weight"], net.weight)
     with pytest.raises(ConfigError, match="policy to keep"):
         PPOSettings(keep="median")
 
 
 def test_training_keeps_the_policy_of_its_best_rollout(scenes):
     """With ``keep="best"`` and a window of one rollout's episodes, the policy kept is
-    the one that played the first rollout of the highest success on the learning curve."""
+    the one that played the first rollout of the highest mean return on the learning
+    curve."""
     from assemblyopt.sim.insertion import InsertionEnvConfig
     from assemblyopt.sim.learn import PPOSettings, TrainConfig, train_specialist
 
@@ -344,7 +345,7 @@ def test_training_keeps_the_policy_of_its_best_rollout(scenes):
     kept = result.policy.meta["kept"]
     rows = result.curve
     assert len(rows) == 4 and all(r["n"] == 16 for r in rows)
-    first_best = max(rows, key=lambda r: r["success"])  # (max returns the first of equals)
+    first_best = max(rows, key=lambda r: r["return"])  # (max returns the first of equals)
     assert kept["policy"] == "best" and kept["window"] == 16
     assert kept["steps"] == first_best["steps"]
-    assert kept["training_success"] == pytest.approx(first_best["success"])
+    assert kept["training_return"] == pytest.approx(first_best["return"])

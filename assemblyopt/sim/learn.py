@@ -70,8 +70,11 @@ class InsertionVecEnv(VecEnv):
         self.render_mode = None
         super().__init__(batch.n, *_spaces())
         self._actions: NDArray | None = None
-        #: success of every finished episode, in order (read by the training callback)
+        #: success and return (the method's reward, summed) of every finished episode, in
+        #: order (read by the training callback)
         self.finished: list[bool] = []
+        self.returns: list[float] = []
+        self._return = np.zeros(self.num_envs)
 
     def reset(self) -> NDArray[np.float32]:
         _, critic = self.batch.reset(self._seeds[0] if self._seeds else None)
@@ -84,6 +87,7 @@ class InsertionVecEnv(VecEnv):
     def step_wait(self):
         assert self._actions is not None
         _, critic, reward, done, success, info = self.batch.step(self._actions)
+        self._return += reward
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         for i in np.nonzero(done)[0]:
             infos[i] = {
@@ -92,6 +96,8 @@ class InsertionVecEnv(VecEnv):
                 "is_success": bool(success[i]),
             }
             self.finished.append(bool(success[i]))
+            self.returns.append(float(self._return[i]))
+            self._return[i] = 0.0
         r = (reward * self.batch.config.reward_scale).astype(np.float32)
         return critic.astype(np.float32), r, done.copy(), infos
 
@@ -158,7 +164,7 @@ class PPOSettings:
     #: :data:`~assemblyopt.formulations.insertion.POLICY_KEEPS`: the policy after the last
     #: update, or the best one (:class:`BestPolicy`)
     keep: str = "last"
-    #: "best": success over this many of the last training episodes (rl_games' 100 games)
+    #: "best": the mean return of this many of the last training episodes (rl_games' 100)
     best_window: int = 100
 
     def __post_init__(self) -> None:
@@ -178,25 +184,27 @@ class PPOSettings:
 @dataclass
 class BestPolicy:
     """rl_games' best checkpoint: after each rollout (before the update that follows it),
-    the success over the last ``window`` finished training episodes (once there are that
-    many); the state of the policy that played the rollout when that is the highest so
-    far (strictly: the earlier of equals), with the step it was reached at. The episodes
-    are those the training rollouts finished, never an evaluation's; a training that
-    finishes fewer than ``window`` keeps its last policy."""
+    the mean return (the method's reward summed over an episode) of the last ``window``
+    finished training episodes (once there are that many); the state of the policy that
+    played the rollout when that is the highest so far (strictly: the earlier of equals),
+    with the step it was reached at. The return, not the success: success saturates at 1
+    over 100 episodes early in a residual policy's training, which would keep the first
+    such policy. The episodes are those the training rollouts finished, never an
+    evaluation's; a training that finishes fewer than ``window`` keeps its last policy."""
 
     window: int
-    success: float = -1.0
+    mean_return: float = -np.inf
     steps: int = -1
     state: dict[str, Any] | None = None
 
-    def offer(self, steps: int, finished: Sequence[bool], policy: torch.nn.Module) -> bool:
-        """Keep ``policy``'s state if the last ``window`` of ``finished`` beat the best."""
-        if len(finished) < self.window:
+    def offer(self, steps: int, returns: Sequence[float], policy: torch.nn.Module) -> bool:
+        """Keep ``policy``'s state if the last ``window`` of ``returns`` beat the best."""
+        if len(returns) < self.window:
             return False
-        success = float(np.mean(finished[-self.window :]))
-        if success <= self.success:
+        mean = float(np.mean(returns[-self.window :]))
+        if mean <= self.mean_return:
             return False
-        self.success, self.steps = success, int(steps)
+        self.mean_return, self.steps = mean, int(steps)
         self.state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         return True
 
@@ -381,14 +389,16 @@ class _Curve(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         new = self.env.finished[self._seen :]
+        returns = self.env.returns[self._seen :]
         self._seen = len(self.env.finished)
         if new:
             row = {"steps": int(self.num_timesteps), "success": float(np.mean(new)), "n": len(new)}
+            row["return"] = float(np.mean(returns))
             # the rate the last update ended with (SB3 sets the callback's model)
             row["learning_rate"] = float(self.model.policy.optimizer.param_groups[0]["lr"])
             self.rows.append(row)
         if self.best is not None:  # (before the update: the policy that played them)
-            self.best.offer(int(self.num_timesteps), self.env.finished, self.model.policy)
+            self.best.offer(int(self.num_timesteps), self.env.returns, self.model.policy)
         self.progress(int(self.num_timesteps), self.total)
 
 
@@ -457,7 +467,7 @@ def train_specialist(
         meta["kept"] = {
             "policy": "best",
             "steps": best.steps,
-            "training_success": best.success,
+            "training_return": best.mean_return,
             "window": best.window,
         }
     return TrainResult(
