@@ -151,8 +151,10 @@ def _hull_of(geom: coal.CollisionGeometry) -> coal.CollisionGeometry | None:
         return None
     if geom.convex is None:
         V = np.asarray(geom.vertices(), float)
+        if len(V) < 4:
+            return None
         spread = np.linalg.svd(V - V.mean(axis=0), compute_uv=False)
-        if len(V) < 4 or spread[2] <= 1e-9 * max(spread[0], 1e-300):
+        if spread[2] <= 1e-9 * max(spread[0], 1e-300):
             return None
         geom.buildConvexHull(False, "Qt")
     return geom.convex
