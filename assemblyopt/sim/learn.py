@@ -79,6 +79,7 @@ class InsertionVecEnv(VecEnv):
     def reset(self) -> NDArray[np.float32]:
         _, critic = self.batch.reset(self._seeds[0] if self._seeds else None)
         self._reset_seeds()
+        self._return[:] = 0.0  # (every episode starts again)
         return critic.astype(np.float32)
 
     def step_async(self, actions: NDArray) -> None:
