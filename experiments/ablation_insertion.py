@@ -12,8 +12,10 @@ unless ``--replan``), measures the training environment's speed (environment ste
 second, 64 environments, 1 and 2 threads), then trains and evaluates the (assembly,
 design) cells over ``--jobs`` processes (one thread each). Each policy is evaluated
 acting both ways: sampled actions (drawn from its Gaussian, seeded: the policy PPO
-optimised) and its mean action. Writes ``ablation_insertion.json`` and ``.md`` and the
-policies under ``OUT/policies/<assembly>/``.
+optimised) and its mean action. A control beside them: the path / residual policy before
+any training, sampled (its unit spread around the planned line: how much of the trained
+policy's success is the exploration noise alone). Writes ``ablation_insertion.json`` and
+``.md`` and the policies under ``OUT/policies/<assembly>/``.
 
 Resumable: every finished training and evaluation (and each assembly's speed figure) is
 kept in ``OUT/cells/`` under a key of its settings, its plan's digest and (evaluations)
@@ -157,7 +159,8 @@ def evaluated(
 
 def cell(args: tuple[str, Path, str, str, argparse.Namespace]) -> dict[str, Any]:
     """Train and evaluate one (assembly, design) (each piece taken from its record when an
-    earlier run did it with the same settings); ``frame`` "open-loop" only evaluates, a
+    earlier run did it with the same settings); ``frame`` "open-loop" (a zero residual) and
+    "untrained" (the path / residual policy before training, sampled) only evaluate, a
     trained policy is evaluated acting both ways (sampled actions and its mean)."""
     name, plan_dir, frame, action, a = args
     row: dict[str, Any] = {"assembly": name, "frame": frame, "action": action}
@@ -165,6 +168,12 @@ def cell(args: tuple[str, Path, str, str, argparse.Namespace]) -> dict[str, Any]
     if frame == "open-loop":  # a zero residual: tracking the planned line
         env = InsertionEnvConfig(action="residual", goal_offset=offset)
         row["eval"] = evaluated(a, f"{name}_open-loop_eval", plan_dir, env, None)
+        return row
+    if frame == "untrained":  # the target design before training: its exploration noise
+        env = InsertionEnvConfig(goal_offset=offset)
+        policy = InsertionPolicy.untrained(env, seed=a.seed)
+        digest = f"untrained-{a.seed}"
+        row["eval"] = evaluated(a, f"{name}_untrained_eval", plan_dir, env, policy, digest)
         return row
     env = InsertionEnvConfig(frame=frame, action=action, goal_offset=offset)
     policy, row["train"] = trained(a, name, plan_dir, env)
@@ -237,6 +246,8 @@ def main() -> None:
     # the open-loop baselines and the target design first (a partial run has them)
     order = sorted(designs, key=lambda d: d != ("path", "residual"))
     tasks = [(n, p, "open-loop", "", args) for n, p in plans.items()]
+    if target:  # the control: how much of the target design's success is its noise
+        tasks += [(n, p, "untrained", "", args) for n, p in plans.items()]
     tasks += [(n, p, f, a, args) for f, a in order for n, p in plans.items()]
     rows = []
     with ProcessPoolExecutor(args.jobs) as pool:
@@ -263,6 +274,16 @@ def main() -> None:
         ["frame / action", *names],
         [
             ["open loop (ours)", *[first(n, "open-loop", "") for n in names]],
+            *(
+                [
+                    [
+                        "path / residual untrained, sampled (ours)",
+                        *[first(n, "untrained", "") for n in names],
+                    ]
+                ]
+                if target
+                else []
+            ),
             *[
                 [
                     f"{f} / {a}",
@@ -287,6 +308,7 @@ def main() -> None:
             [label, *[by_tries(n, f, a, kind) for n in names]]
             for label, f, a, kind in (
                 ("open loop", "open-loop", "", "eval"),
+                ("path / residual untrained, sampled actions", "untrained", "", "eval"),
                 ("path / residual, sampled actions", "path", "residual", "eval"),
                 ("path / residual, mean action", "path", "residual", "eval_mean"),
             )
@@ -323,7 +345,11 @@ def main() -> None:
     per_step = markdown_table(
         "Per step, after 1 try (ours)",
         ["assembly", "step", "open loop"]
-        + (["path / residual, sampled", "path / residual, mean"] if target else []),
+        + (
+            ["path / residual untrained", "path / residual, sampled", "path / residual, mean"]
+            if target
+            else []
+        ),
         [
             [
                 n,
@@ -331,6 +357,7 @@ def main() -> None:
                 step_rate(n, "open-loop", "", "eval", k),
                 *(
                     [
+                        step_rate(n, "untrained", "", "eval", k),
                         step_rate(n, "path", "residual", "eval", k),
                         step_rate(n, "path", "residual", "eval_mean", k),
                     ]

@@ -314,12 +314,10 @@ def test_a_recorded_run_replays_to_the_same_end_and_the_record_is_complete(
     it."""
     from assemblyopt.execute.run import ExecuteConfig, replay_check, run_once
     from assemblyopt.sim.insertion import InsertionEnvConfig
-    from assemblyopt.sim.learn import InsertionPolicy, PPOSettings, make_policy
+    from assemblyopt.sim.learn import InsertionPolicy
 
     pol = tmp_path / "untrained.pt"
-    InsertionPolicy(
-        make_policy(PPOSettings()), InsertionEnvConfig(), {"net_arch": [256, 128, 64]}
-    ).save(pol)
+    InsertionPolicy.untrained(InsertionEnvConfig()).save(pol)
     config = ExecuteConfig(controller="policy", policy_path=str(pol), tries=2)
     rec = tmp_path / "commands.jsonl.gz"
     run = run_once(planned, config, 0, rec)

@@ -251,13 +251,12 @@ def test_training_improves_on_the_untrained_policy_and_the_saved_policy_acts_ali
         InsertionPolicy,
         TrainConfig,
         evaluate_insertions,
-        make_policy,
         train_specialist,
     )
 
     env = InsertionEnvConfig(frame="world", action="nominal")
     config = TrainConfig(steps=24_576, seed=0, n_envs=32, env=env)
-    untrained = InsertionPolicy(make_policy(config.ppo), env, {"net_arch": [256, 128, 64]})
+    untrained = InsertionPolicy.untrained(env, config.ppo, seed=0)
     before = evaluate_insertions(scenes, env, untrained, episodes=128, seed=5)
     result = train_specialist(scenes, config)
     after = evaluate_insertions(scenes, env, result.policy, episodes=128, seed=5)
@@ -349,3 +348,26 @@ def test_training_keeps_the_policy_of_its_best_rollout(scenes):
     assert kept["policy"] == "best" and kept["window"] == 16
     assert kept["steps"] == first_best["steps"]
     assert kept["training_return"] == pytest.approx(first_best["return"])
+
+
+def test_the_untrained_policy_is_seeded_and_leaves_torch_alone() -> None:
+    """The ablation's control: the same weights for the same seed, whatever torch's
+    global generator did before, and that generator unchanged; its spread is 1."""
+    import torch
+
+    from assemblyopt.sim.insertion import InsertionEnvConfig
+    from assemblyopt.sim.learn import InsertionPolicy
+
+    env = InsertionEnvConfig()
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    a = InsertionPolicy.untrained(env, seed=3)
+    assert torch.equal(torch.get_rng_state(), before)
+    torch.rand(5)
+    b = InsertionPolicy.untrained(env, seed=3)
+    c = InsertionPolicy.untrained(env, seed=4)
+    x = np.random.default_rng(0).normal(size=(16, 3))
+    assert np.array_equal(a.act(x), b.act(x))
+    assert not np.array_equal(a.act(x), c.act(x))
+    assert np.allclose(a.policy.log_std.detach().numpy(), 0.0)
+    assert np.abs(a.act(x)).max() < 0.1  # SB3's action layer starts near zero

@@ -304,6 +304,19 @@ class InsertionPolicy:
             a = a + std * rng.standard_normal(a.shape)
         return np.clip(a, -1.0, 1.0)
 
+    @classmethod
+    def untrained(
+        cls, env: InsertionEnvConfig, ppo: PPOSettings | None = None, seed: int = 0
+    ) -> InsertionPolicy:
+        """The policy before any training (``seed`` draws its initial weights; torch's
+        global generator is left as it was): a mean close to zero (SB3 initialises the
+        action layer with gain 0.01) and a spread of 1, the exploration noise alone."""
+        ppo = ppo or PPOSettings()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = make_policy(ppo)
+        return cls(net, env, {"net_arch": list(ppo.net_arch), "untrained_seed": seed})
+
     def save(self, path: Path | str) -> Path:
         path = Path(path)
         keep = ("mlp_extractor.policy_net.", "action_net.", "log_std")
