@@ -154,6 +154,21 @@ def test_exact_insertions_succeed_open_loop_and_offsets_make_them_fail(scenes):
     off = evaluate_insertions(scenes, InsertionEnvConfig(), None, episodes=64, seed=0)
     pegs = [v for k, v in off["per_step"].items() if "peg" in k]
     assert max(pegs) < 0.5, off  # ±3 mm offsets: open loop jams on the 0.2 mm clearance
+    # the details of each insertion, in the path frame: the true offset as drawn (within
+    # the box), a success ends within 5 mm of the true goal, a jammed one short of it
+    d = evaluate_insertions(scenes, InsertionEnvConfig(), None, episodes=64, seed=0, details=True)
+    assert {k: v for k, v in d.items() if k != "insertions"} == off
+    ins = d["insertions"]
+    assert len(ins) == 64 and [x["step"] for x in ins] == [i % len(scenes) for i in range(64)]
+    for x in ins:
+        task = scenes[x["step"]].task
+        R = task.frame("path").R_frame_world
+        assert np.abs(R.T @ np.array(x["offset_mm"])).max() <= 3.0 + 1e-3
+        end = np.array(x["end_mm"])
+        if x["success"]:  # the success test is 5 mm in the scaled frame (z / scale)
+            assert np.linalg.norm(end * [1, 1, 1 / task.frame("path").scale]) < 5.0 + 1e-3
+        elif "peg" in task.name:
+            assert end[2] > 1.0  # stopped short of the goal, back along the path (+z)
 
 
 def test_the_warp_backend_steps_the_same_insertions(scenes, monkeypatch):

@@ -498,12 +498,16 @@ def evaluate_insertions(
     threads: int = 1,
     tries: int = 1,
     actions: str = "sample",
+    details: bool = False,
 ) -> dict[str, Any]:
     """``episodes`` randomised insertions, spread evenly over the scenes (the steps),
     with ``policy`` (None: a zero action, i.e. open-loop tracking with ``residual``) acting
     as ``actions`` says (:data:`POLICY_ACTIONS`; the draws are seeded), with up to
     ``tries`` tries each (back off along the path and retry, the same true goal).
-    Success per step and overall (the share of successful steps), after each try."""
+    Success per step and overall (the share of successful steps), after each try. With
+    ``details``, also ``"insertions"``: per insertion its step's index, whether it
+    succeeded, the true goal offset and where it ended (TCP − true goal), both in the
+    path frame unscaled (mm; +z points back along the path to its free end)."""
     check_policy_actions(actions)
     draws = np.random.default_rng([seed, 1]) if actions == "sample" else None
     n = max(episodes, len(scenes))
@@ -524,6 +528,20 @@ def evaluate_insertions(
             success |= ok
         after.append(success.copy())
     batch.close()
+    insertions = []
+    if details:
+        for i in range(n):
+            R = batch.scenes[batch.scene_of[i]].task.frame("path").R_frame_world
+            insertions.append(
+                {
+                    "step": int(batch.scene_of[i]),
+                    "success": bool(success[i]),
+                    "offset_mm": [round(float(x), 4) for x in 1e3 * R @ batch.offset[i]],
+                    "end_mm": [
+                        round(float(x), 4) for x in 1e3 * R @ (batch.tcp[i] - batch.goal_true[i])
+                    ],
+                }
+            )
 
     def rates(ok: NDArray) -> dict[str, float]:
         return {s.task.name: float(ok[batch.scene_of == i].mean()) for i, s in enumerate(scenes)}
@@ -534,7 +552,7 @@ def evaluate_insertions(
         "per_step": rates(success),
         "success_by_tries": [float(ok.mean()) for ok in after],
         "per_step_by_tries": [rates(ok) for ok in after],
-    }
+    } | ({"insertions": insertions} if details else {})
 
 
 def write_learning_curve(path: Path, curve: list[dict[str, float]], title: str) -> None:
