@@ -139,8 +139,8 @@ class DisassemblyError(AssemblyOptError):
 
     Attributes:
         stuck: part id -> the parts that block it (in its candidate directions).
-        on_ground: the stuck parts that some direction would free but for the table (the
-            ground) alone.
+        on_ground: the stuck parts that some direction meets the table (the ground) in
+            first: built another way up, they may come free.
     """
 
     def __init__(self, stuck: dict[str, list[str]], on_ground: Iterable[str] = ()) -> None:
@@ -149,8 +149,16 @@ class DisassemblyError(AssemblyOptError):
         text = "; ".join(
             f"{p!r} blocked by {', '.join(map(repr, b)) or 'the ground'}" for p, b in stuck.items()
         )
-        super().__init__(
-            f"{len(stuck)} part(s) cannot be disassembled: {text}.",
+        problem = f"{len(stuck)} part(s) cannot be disassembled: {text}."
+        fix = (
             "Check for interlocked or overlapping parts, or raise the work budget "
-            "(--max-pushes) and allow compliant (multi-segment) paths.",
+            "(--max-pushes) and allow compliant (multi-segment) paths."
         )
+        if self.on_ground:
+            ground = ", ".join(map(repr, sorted(self.on_ground)))
+            problem = problem[:-1] + f"; the table is the first thing in the way of {ground}."
+            fix = (
+                "Another way up may free them: `assemblyopt plan` tries the assembly's resting "
+                "orientations in turn (--orientations N). " + fix
+            )
+        super().__init__(problem, fix)

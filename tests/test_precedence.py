@@ -124,6 +124,9 @@ def test_trapped_part_gives_an_error_naming_it():
         plan_precedence(asm, DisassemblyConfig(max_pushes=100, compliant_max_segments=2))
     assert info.value.stuck == {"cube": ["shell"], "shell": ["cube"]}
     assert "'cube' blocked by 'shell'" in str(info.value)
+    # the shell's way down meets the table before the cube: another way up may help
+    assert info.value.on_ground == {"shell"}
+    assert "the table is the first thing in the way of 'shell'" in info.value.problem
 
 
 # --- bundled and shared assemblies -----------------------------------------------------
@@ -266,6 +269,10 @@ def test_splayed_legs_come_out_along_their_tilted_axes_upside_down() -> None:
     with pytest.raises(DisassemblyError) as info:
         plan_precedence(stool, DisassemblyConfig(max_pushes=60, compliant_max_segments=1))
     assert info.value.on_ground == {"leg_1", "leg_2", "leg_3"}
+    assert "the table is the first thing in the way of 'leg_1', 'leg_2', 'leg_3'" in (
+        info.value.problem
+    )
+    assert "--orientations" in info.value.fix
     turned = stool.reoriented(stool.resting_orientations()[1])
     graph = plan_precedence(turned)
     assert list(graph.tiers[-1]) == ["seat"]
