@@ -17,25 +17,28 @@ class MeshSDF:
     """Signed distance to one mesh in its own frame: negative inside, metres."""
 
     def __init__(self, mesh: trimesh.Trimesh, max_edge_m: float | None = None) -> None:
-        """``max_edge_m``: the closest-point tree is built over the triangles split until
-        no edge is longer (the surface, and so every distance, is unchanged; signs come
-        from the original mesh's features). A mesh with slivers across its whole extent
-        (a fixture's flat top beside millimetre pocket walls) otherwise gives a tree whose
-        boxes all overlap: queries 6-9x slower."""
+        """The closest-point tree is built over the triangles split until no edge is longer
+        than ``max_edge_m`` (the surface, and so every distance, is unchanged; signs come
+        from the original mesh's features); None: :func:`tree_edge_m` of the mesh. A mesh
+        with slivers across its extent (a fixture's flat top beside millimetre pocket walls,
+        the fan of triangles from a threaded hole to a block's corners) otherwise gives a
+        tree whose boxes overlap where the queries are: 2-9x slower."""
         self.V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         self.F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
         self.bounds = np.asarray(mesh.bounds, float)
         self._tree = igl.AABB()
         self._tree_V, self._tree_F = self.V, self.F
         self._tree_face: NDArray | None = None  # tree triangle -> original face
-        if max_edge_m is not None:
+        if max_edge_m is None:
+            V, F, idx = _split_for_tree(self.V, self.F)
+        else:
             V, F, idx = trimesh.remesh.subdivide_to_size(
                 self.V, self.F, max_edge=max_edge_m, return_index=True
             )
-            if len(F) > len(self.F):
-                self._tree_V = np.ascontiguousarray(V, dtype=np.float64)
-                self._tree_F = np.ascontiguousarray(F, dtype=np.int64)
-                self._tree_face = np.asarray(idx, dtype=np.int64)
+        if len(F) > len(self.F):
+            self._tree_V = np.ascontiguousarray(V, dtype=np.float64)
+            self._tree_F = np.ascontiguousarray(F, dtype=np.int64)
+            self._tree_face = np.asarray(idx, dtype=np.int64)
         self._tree.init(self._tree_V, self._tree_F)
         self._FN = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
         self._VN = igl.per_vertex_normals(
@@ -81,6 +84,35 @@ class MeshSDF:
         side = np.einsum("ij,ij->i", P - C, N)
         dist = np.sqrt(np.maximum(sqr, 0.0))
         return np.where(side < 0.0, -dist, dist), C, N, n_zero == 0
+
+
+#: :func:`_split_for_tree`: slivers are split to this many times the median edge, ...
+TREE_EDGE_FACTOR = 4.0
+#: ... or a longer length (doubled until) the tree has at most this many times the faces
+TREE_FACE_GROWTH = 3.0
+
+
+def _split_for_tree(V: NDArray, F: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """The triangles the closest-point tree is built over: the mesh's, with every edge
+    longer than ``TREE_EDGE_FACTOR`` × the median edge split, that length doubled until
+    the faces grow at most ``TREE_FACE_GROWTH``-fold (a fine mesh with a few long slivers
+    has them split; a coarse cylinder, all long sides, is left alone), and the original
+    face of each."""
+    if len(F) == 0:
+        return V, F, np.arange(0)
+    edges = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2)
+    longest = edges.max(axis=1)
+    length = TREE_EDGE_FACTOR * float(np.median(edges))
+    if not length > 0.0:
+        return V, F, np.arange(len(F))
+    while length < longest.max():
+        # each split quarters a face and halves its edges: 4^k faces for 2^k too long
+        halvings = np.ceil(np.log2(np.maximum(longest / length, 1.0)))
+        if float(np.sum(4.0**halvings)) <= TREE_FACE_GROWTH * len(F):
+            Vs, Fs, idx = trimesh.remesh.subdivide_to_size(V, F, max_edge=length, return_index=True)
+            return Vs, Fs, np.asarray(idx)
+        length *= 2.0
+    return V, F, np.arange(len(F))
 
 
 def _barycentric(p: NDArray, tri: NDArray) -> NDArray:
