@@ -283,12 +283,38 @@ def test_sdf_on_split_triangles_equals_the_original():
             mesh.vertices + rng.normal(0.0, 2e-4, mesh.vertices.shape),
         ]
     )
-    a, b = MeshSDF(mesh), MeshSDF(mesh, max_edge_m=0.01)
-    assert len(b._tree_F) > 10 * len(a.F)
+    a, b = MeshSDF(mesh, max_edge_m=np.inf), MeshSDF(mesh, max_edge_m=0.01)
+    assert len(a._tree_F) == len(a.F) and len(b._tree_F) > 10 * len(a.F)
+    auto = MeshSDF(mesh)  # its own split (the long slivers)
+    assert len(a.F) <= len(auto._tree_F) <= 3 * len(a.F)
     da, db = a.query_features(P), b.query_features(P)
-    assert np.allclose(da[0], db[0], atol=1e-12)
-    assert np.array_equal(np.sign(da[0]), np.sign(db[0]))
-    assert np.allclose(da[2], db[2], atol=1e-9)
+    for d in (db, auto.query_features(P)):
+        assert np.allclose(da[0], d[0], atol=1e-12)
+        assert np.array_equal(np.sign(da[0]), np.sign(d[0]))
+        assert np.allclose(da[2], d[2], atol=1e-9)
     # and against trimesh's own inside test
     inside = mesh.contains(P[:2000])
     assert np.array_equal(inside, db[0][:2000] < 0)
+
+
+def test_sdf_splits_a_threaded_blocks_slivers_and_keeps_its_distances():
+    """The bundled bolt_block's block: the fan of long triangles from its threaded hole to
+    its corners is split for the tree (at most 3x the faces); near the thread and far
+    from it, the same signed distances and normals as the unsplit tree."""
+    from assemblyopt.sdf import MeshSDF
+
+    mesh = load_assembly("bundled:bolt_block").part("block").mesh
+    plain, split = MeshSDF(mesh, max_edge_m=np.inf), MeshSDF(mesh)
+    assert 1.2 * len(mesh.faces) < len(split._tree_F) <= 3 * len(mesh.faces)
+    rng = np.random.default_rng(0)
+    surface, _ = trimesh.sample.sample_surface(mesh, 3000, seed=1)
+    P = np.vstack(
+        [
+            surface + rng.normal(0.0, 2e-4, surface.shape),
+            rng.uniform(mesh.bounds[0] - 0.005, mesh.bounds[1] + 0.005, (3000, 3)),
+        ]
+    )
+    d0, d1 = plain.query_features(P), split.query_features(P)
+    assert np.allclose(d0[0], d1[0], atol=1e-12)
+    assert np.array_equal(np.sign(d0[0]), np.sign(d1[0]))
+    assert np.allclose(d0[2], d1[2], atol=1e-9)
