@@ -19,10 +19,11 @@ class MeshSDF:
     def __init__(self, mesh: trimesh.Trimesh, max_edge_m: float | None = None) -> None:
         """The closest-point tree is built over the triangles split until no edge is longer
         than ``max_edge_m`` (the surface, and so every distance, is unchanged; signs come
-        from the original mesh's features); None: :func:`tree_edge_m` of the mesh. A mesh
-        with slivers across its extent (a fixture's flat top beside millimetre pocket walls,
-        the fan of triangles from a threaded hole to a block's corners) otherwise gives a
-        tree whose boxes overlap where the queries are: 2-9x slower."""
+        from the original mesh's features); None: a length of the mesh's own
+        (:func:`_split_for_tree`). A mesh with slivers across its extent (a fixture's flat
+        top beside millimetre pocket walls, the fan of triangles from a threaded hole to a
+        block's corners) otherwise gives a tree whose boxes overlap where the queries are:
+        2-9x slower."""
         self.V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         self.F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
         self.bounds = np.asarray(mesh.bounds, float)
@@ -95,9 +96,9 @@ TREE_FACE_GROWTH = 3.0
 def _split_for_tree(V: NDArray, F: NDArray) -> tuple[NDArray, NDArray, NDArray]:
     """The triangles the closest-point tree is built over: the mesh's, with every edge
     longer than ``TREE_EDGE_FACTOR`` × the median edge split, that length doubled until
-    the faces grow at most ``TREE_FACE_GROWTH``-fold (a fine mesh with a few long slivers
-    has them split; a coarse cylinder, all long sides, is left alone), and the original
-    face of each."""
+    the faces grow at most ``TREE_FACE_GROWTH``-fold (a fine mesh's few long slivers are
+    split to a few median edges; a mesh of long triangles throughout, such as a coarse
+    cylinder, at a longer length), and the original face of each."""
     if len(F) == 0:
         return V, F, np.arange(0)
     edges = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2)
