@@ -73,6 +73,18 @@ class Violation:
     normal: NDArray[np.float64]
 
 
+@dataclass(frozen=True)
+class ScrewSearch:
+    """A screw search (:meth:`DisassemblyPlanner._helical`) that found no way out: among
+    which obstacles, the blockers it recorded and the pushes it spent. A later call among
+    the same obstacles skips the search with the same outcome (the search is deterministic
+    and outside the push budget's checks)."""
+
+    obstacles: tuple[str, ...]
+    blockers: dict[str, list[str]]
+    pushes: int
+
+
 @dataclass
 class PartResult:
     """Outcome of planning one part: its path, or what blocked each direction."""
@@ -83,6 +95,8 @@ class PartResult:
     directions_tried: int = 0
     compliant_used: bool = False
     seconds: float = 0.0
+    #: the screw search that found nothing, to hand to a later call (``known_screw``)
+    screw_search: ScrewSearch | None = None
 
     @property
     def success(self) -> bool:
@@ -361,6 +375,7 @@ class DisassemblyPlanner:
         obstacles: Iterable[str],
         known_blockers: dict[str, list[str]] | None = None,
         compliant: bool | None = None,
+        known_screw: ScrewSearch | None = None,
     ) -> PartResult:
         """Disassembly path of ``part`` out of ``obstacles`` (+ the ground), or the blockers.
 
@@ -368,8 +383,9 @@ class DisassemblyPlanner:
         one wins. ``known_blockers`` (direction label -> obstacles, from an earlier call)
         skips directions whose first blocker is still present: with fewer obstacles a push
         can only get farther, and the same blocker stops it at the same place. If no
-        straight push frees the part and ``compliant`` (default: the config), a bounded
-        multi-segment search follows.
+        straight push frees the part, a screw (:meth:`_helical`; skipped with the outcome
+        of ``known_screw`` when that searched among the same obstacles), then, with
+        ``compliant`` (default: the config), a bounded multi-segment search.
         """
         c = self.config
         t0 = time.perf_counter()
@@ -408,7 +424,16 @@ class DisassemblyPlanner:
                 tuple(o for o in obs if o != GROUND),
             )
         if path is None and c.helical:
-            path = self._helical(part, obs, result)
+            if known_screw is not None and known_screw.obstacles == tuple(obs):
+                result.blockers.update(known_screw.blockers)
+                self._pushes += known_screw.pushes  # (the compliant budget sees the same)
+                result.screw_search = known_screw
+            else:
+                pushes, before = self._pushes, set(result.blockers)
+                path = self._helical(part, obs, result)
+                if path is None:
+                    added = {k: v for k, v in result.blockers.items() if k not in before}
+                    result.screw_search = ScrewSearch(tuple(obs), added, self._pushes - pushes)
         if path is None and (c.compliant if compliant is None else compliant):
             result.compliant_used = True
             if not blocked:  # all directions known blocked: re-run them for the contact normals

@@ -33,15 +33,18 @@ from assemblyopt.solvers.disassembly import (
     DisassemblyConfig,
     DisassemblyPlanner,
     PartResult,
+    ScrewSearch,
 )
 
 _PLANNER: DisassemblyPlanner | None = None  # set in the parent before forking workers
 
 
-def _plan_task(args: tuple[str, tuple[str, ...], dict[str, list[str]], bool]) -> PartResult:
-    part, obstacles, hints, compliant = args
+def _plan_task(
+    args: tuple[str, tuple[str, ...], dict[str, list[str]], bool, ScrewSearch | None],
+) -> PartResult:
+    part, obstacles, hints, compliant, screw = args
     assert _PLANNER is not None
-    return _PLANNER.plan(part, obstacles, hints, compliant)
+    return _PLANNER.plan(part, obstacles, hints, compliant, screw)
 
 
 def _edge_task(args: tuple[str, Any, tuple[str, ...]]) -> tuple[str, set[str]]:
@@ -90,19 +93,20 @@ def plan_precedence(
     try:
         remaining = list(assembly.part_ids)
         hints: dict[str, dict[str, list[str]]] = {p: {} for p in remaining}
+        screws: dict[str, ScrewSearch] = {}  # a part's last fruitless screw search
         tiers: list[list[str]] = []
         results: dict[str, PartResult] = {}
         tier_seconds: list[float] = []
         compliant_parts: list[str] = []
         while remaining:
             t_tier = time.perf_counter()
-            tier, round_results = _round(runner, remaining, hints, compliant=False)
+            tier, round_results = _round(runner, remaining, hints, screws, compliant=False)
             if not tier and planner.config.compliant:
                 say(
                     f"tier {len(tiers)}: no straight escape; compliant search for "
                     f"{len(remaining)} parts"
                 )
-                tier, round_results = _round(runner, remaining, hints, compliant=True)
+                tier, round_results = _round(runner, remaining, hints, screws, compliant=True)
                 compliant_parts += tier
             if not tier:
                 stuck = {
@@ -128,7 +132,7 @@ def plan_precedence(
             # the resting parts were planned with the floating ones present; they will be
             # inserted before those, so plan their paths among themselves
             resting = tiers[-1]
-            tasks = [(p, tuple(q for q in resting if q != p), {}, False) for p in resting]
+            tasks = [(p, tuple(q for q in resting if q != p), {}, False, None) for p in resting]
             for p, r in zip(resting, runner.map(_plan_task, tasks), strict=True):
                 if r.success:
                     results[p] = r
@@ -176,12 +180,18 @@ def _round(
     runner: _Runner,
     remaining: list[str],
     hints: dict[str, dict[str, list[str]]],
+    screws: dict[str, ScrewSearch],
     compliant: bool,
 ) -> tuple[list[str], dict[str, PartResult]]:
-    tasks = [(p, tuple(q for q in remaining if q != p), hints[p], compliant) for p in remaining]
+    tasks = [
+        (p, tuple(q for q in remaining if q != p), hints[p], compliant, screws.get(p))
+        for p in remaining
+    ]
     out = dict(zip(remaining, runner.map(_plan_task, tasks), strict=True))
     for p, r in out.items():
         hints[p].update(r.blockers)
+        if r.screw_search is not None:
+            screws[p] = r.screw_search
     return [p for p in remaining if out[p].success], out
 
 

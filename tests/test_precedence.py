@@ -1,5 +1,6 @@
 """Precedence planning on synthetic cases with known answers, re-checked independently."""
 
+import dataclasses
 import json
 from importlib.resources import files
 
@@ -400,3 +401,31 @@ def test_the_deep_point_search_skips_only_what_the_distance_bound_rules_out(seed
         j = int(np.argmin(np.where(bad & (kk == k), sd, np.inf)))
         assert got is not None and got[0] == k
         assert got[1] == float(-sd[j]) and np.array_equal(got[2], N[j])
+
+
+def test_a_fruitless_screw_search_is_not_repeated_among_the_same_parts(monkeypatch) -> None:
+    """bolt_block's block among the bolt: its screw search finds the table in the way
+    (a blocker, no path). Handed back (``known_screw``), the search is skipped with the
+    same outcome and the same pushes spent; among other obstacles it runs again."""
+    asm = load_assembly("bundled:bolt_block")
+    planner = DisassemblyPlanner(asm)
+    first = planner.plan("block", ["bolt"], compliant=False)
+    known = first.screw_search
+    assert not first.success and known is not None
+    assert known.blockers and all(b == ["<ground>"] for b in known.blockers.values())
+    assert known.pushes > 0
+    again = planner.plan("block", ["bolt"], compliant=False)
+    pushes = planner._pushes
+    calls = []
+    real = DisassemblyPlanner._helical
+    monkeypatch.setattr(
+        DisassemblyPlanner, "_helical", lambda self, *a: calls.append(a) or real(self, *a)
+    )
+    skipped = planner.plan("block", ["bolt"], compliant=False, known_screw=known)
+    assert not calls and planner._pushes == pushes
+    assert skipped.blockers == again.blockers and skipped.screw_search == known
+    assert list(skipped.blockers) == list(again.blockers)  # in the same order
+    assert known.obstacles == ("bolt", "<ground>")
+    other = dataclasses.replace(known, obstacles=("bolt",))  # a search among other obstacles
+    redone = planner.plan("block", ["bolt"], compliant=False, known_screw=other)
+    assert len(calls) == 1 and redone.screw_search == known
