@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ import numpy as np
 from common import RESULTS, markdown_table, source_of, write_results
 
 from assemblyopt.formulations.insertion import GoalOffset
-from assemblyopt.sim.insertion import InsertionEnvConfig, insertion_scenes
+from assemblyopt.sim.insertion import insertion_scenes
 from assemblyopt.sim.learn import InsertionPolicy, evaluate_insertions
 
 DEFAULT = ("beam", "plumbers_block", "car", "cooling_manifold")
@@ -56,7 +57,8 @@ def main() -> None:
             print(f"{name}: no {policy_file}, left out")
             continue
         trained = InsertionPolicy.load(policy_file)
-        env = InsertionEnvConfig(goal_offset=GoalOffset(args.noise / 1e3))
+        # the environment the policy was trained in, at this noise
+        env = replace(trained.env, goal_offset=GoalOffset(args.noise / 1e3))
         scenes = insertion_scenes(plan_dir, env)
         lengths = [s.task.length_m * 1e3 for s in scenes]
         record: dict[str, Any] = {}
