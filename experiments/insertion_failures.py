@@ -60,7 +60,6 @@ def main() -> None:
         # the environment the policy was trained in, at this noise
         env = replace(trained.env, goal_offset=GoalOffset(args.noise / 1e3))
         scenes = insertion_scenes(plan_dir, env)
-        lengths = [s.task.length_m * 1e3 for s in scenes]
         record: dict[str, Any] = {}
         for label, policy in (
             ("trained", trained),
@@ -88,7 +87,7 @@ def main() -> None:
                         scene.task.name,
                         label,
                         f"{100 * ok[m].mean():.1f}",
-                        f"{lengths[s]:.1f}",
+                        f"{scene.task.length_m * 1e3:.1f}",
                         _median(short),
                         _median(np.linalg.norm(end[f, :2], axis=1)),
                         _median(side[f]),

@@ -530,16 +530,16 @@ def evaluate_insertions(
     batch.close()
     insertions = []
     if details:
+        R = np.stack([s.task.frame("path").R_frame_world for s in scenes])[batch.scene_of]
+        offset_mm = 1e3 * np.einsum("nij,nj->ni", R, batch.offset)
+        end_mm = 1e3 * np.einsum("nij,nj->ni", R, batch.tcp - batch.goal_true)
         for i in range(n):
-            R = batch.scenes[batch.scene_of[i]].task.frame("path").R_frame_world
             insertions.append(
                 {
                     "step": int(batch.scene_of[i]),
                     "success": bool(success[i]),
-                    "offset_mm": [round(float(x), 4) for x in 1e3 * R @ batch.offset[i]],
-                    "end_mm": [
-                        round(float(x), 4) for x in 1e3 * R @ (batch.tcp[i] - batch.goal_true[i])
-                    ],
+                    "offset_mm": [round(float(x), 4) for x in offset_mm[i]],
+                    "end_mm": [round(float(x), 4) for x in end_mm[i]],
                 }
             )
 
