@@ -190,3 +190,51 @@ def pose_from_json(data: Mapping[str, Any]) -> Mat4:
     if len(xyz) != 3 or len(quat) != 4:
         raise ValueError("pose 'xyz' needs 3 numbers and 'quat_wxyz' needs 4")
     return make_pose(matrix_from_quat_wxyz(quat), xyz)
+
+
+def grid_envelope(
+    triangles: ArrayLike,
+    xs: ArrayLike,
+    ys: ArrayLike,
+    spacing_m: float,
+    lowest: bool = True,
+    chunk_pairs: int = 2_000_000,
+) -> NDArray[np.float64]:
+    """Per point of the grid ``xs`` × ``ys`` (spaced ``spacing_m`` apart) the lowest (or highest)
+    height of the triangles ``(n, 3, 3)`` above or below it: a ray cast up from below (or
+    down from above), rasterised: each triangle's height at the grid points inside its xy
+    projection, the least (or greatest) kept; nan where no triangle is. Vertical
+    triangles (no xy area) are skipped. Returns heights (len(ys), len(xs)); works in
+    chunks of about ``chunk_pairs`` (triangle, grid point) pairs to bound the memory."""
+    T = np.asarray(triangles, float)
+    xs, ys = np.asarray(xs, float), np.asarray(ys, float)
+    nx, ny = len(xs), len(ys)
+    dx = dy = spacing_m
+    e1, e2 = T[:, 1, :2] - T[:, 0, :2], T[:, 2, :2] - T[:, 0, :2]
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    T, det = T[np.abs(det) > 1e-18], det[np.abs(det) > 1e-18]
+    i0 = np.clip(np.ceil((T[:, :, 0].min(1) - xs[0]) / dx), 0, nx).astype(np.int64)
+    i1 = np.clip(np.floor((T[:, :, 0].max(1) - xs[0]) / dx), -1, nx - 1).astype(np.int64)
+    j0 = np.clip(np.ceil((T[:, :, 1].min(1) - ys[0]) / dy), 0, ny).astype(np.int64)
+    j1 = np.clip(np.floor((T[:, :, 1].max(1) - ys[0]) / dy), -1, ny - 1).astype(np.int64)
+    w, h = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+    n = w * h  # grid points in each triangle's bounding box
+    sign = 1.0 if lowest else -1.0  # the highest height is the least of the negated
+    Z = np.full(nx * ny, np.inf)
+    chunk = (np.cumsum(n) - n) // chunk_pairs
+    for sel in np.split(np.arange(len(n)), np.flatnonzero(np.diff(chunk)) + 1):
+        m = n[sel]
+        tri = np.repeat(sel, m)
+        k = np.arange(m.sum()) - np.repeat(np.cumsum(m) - m, m)
+        ii = i0[tri] + k % np.maximum(w[tri], 1)
+        jj = j0[tri] + k // np.maximum(w[tri], 1)
+        A, B, C, d = T[tri, 0], T[tri, 1], T[tri, 2], det[tri]
+        px, py = xs[ii] - A[:, 0], ys[jj] - A[:, 1]
+        l1 = (px * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * py) / d
+        l2 = ((B[:, 0] - A[:, 0]) * py - px * (B[:, 1] - A[:, 1])) / d
+        l0 = 1.0 - l1 - l2
+        inside = (l0 >= -1e-12) & (l1 >= -1e-12) & (l2 >= -1e-12)
+        z = l0 * A[:, 2] + l1 * B[:, 2] + l2 * C[:, 2]
+        np.minimum.at(Z, (jj * nx + ii)[inside], sign * z[inside])
+    Z[np.isinf(Z)] = np.nan
+    return sign * Z.reshape(ny, nx)

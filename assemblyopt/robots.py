@@ -112,6 +112,8 @@ class GripperSpec:
     #: finger pad (width across the finger, length along the approach), for grasp sampling
     finger_pad_m: tuple[float, float] = (0.0175, 0.0185)
     max_force_n: float = 70.0
+    #: each finger's top speed (m/s; the Franka Hand's 50 mm/s)
+    finger_speed_m_s: float = 0.05
 
     def __post_init__(self) -> None:
         lo, hi = self.aperture_range_m
@@ -176,6 +178,7 @@ def generic_gripper(mount_frame: str, name: str = "generic_2f85") -> GripperSpec
         generic=GenericGripperGeometry(),
         finger_pad_m=(0.022, 0.02),
         max_force_n=85.0,
+        finger_speed_m_s=0.075,  # the 2F-85's 150 mm/s of aperture
     )
 
 

@@ -36,7 +36,7 @@ from assemblyopt.assembly import Assembly
 from assemblyopt.coal_utils import bvh_from_mesh
 from assemblyopt.collision import BodyGroup, CollisionChecker
 from assemblyopt.errors import AssemblyOptError
-from assemblyopt.geometry import Mat4, make_pose, rot_z
+from assemblyopt.geometry import Mat4, grid_envelope, make_pose, rot_z
 from assemblyopt.robots import Robot
 from assemblyopt.workcell import Workcell
 
@@ -523,34 +523,7 @@ def _lower_envelope(
     xs = lo[0] + (np.arange(nx) - phase) * cell_m
     ys = lo[1] + (np.arange(ny) - phase) * cell_m
     T = np.asarray(mesh.vertices, float)[np.asarray(mesh.faces)]
-    e1, e2 = T[:, 1, :2] - T[:, 0, :2], T[:, 2, :2] - T[:, 0, :2]
-    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    T, det = T[np.abs(det) > 1e-18], det[np.abs(det) > 1e-18]  # vertical faces: no area
-    i0 = np.clip(np.ceil((T[:, :, 0].min(1) - xs[0]) / cell_m), 0, nx).astype(np.int64)
-    i1 = np.clip(np.floor((T[:, :, 0].max(1) - xs[0]) / cell_m), -1, nx - 1).astype(np.int64)
-    j0 = np.clip(np.ceil((T[:, :, 1].min(1) - ys[0]) / cell_m), 0, ny).astype(np.int64)
-    j1 = np.clip(np.floor((T[:, :, 1].max(1) - ys[0]) / cell_m), -1, ny - 1).astype(np.int64)
-    w, h = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
-    n = w * h  # grid points in each triangle's bounding box
-    Z = np.full(nx * ny, np.inf)
-    # in chunks of about chunk_pairs (triangle, grid point) pairs, to bound the memory
-    chunk = (np.cumsum(n) - n) // chunk_pairs
-    for sel in np.split(np.arange(len(n)), np.flatnonzero(np.diff(chunk)) + 1):
-        m = n[sel]
-        tri = np.repeat(sel, m)
-        k = np.arange(m.sum()) - np.repeat(np.cumsum(m) - m, m)
-        ii = i0[tri] + k % np.maximum(w[tri], 1)
-        jj = j0[tri] + k // np.maximum(w[tri], 1)
-        A, B, C, d = T[tri, 0], T[tri, 1], T[tri, 2], det[tri]
-        px, py = xs[ii] - A[:, 0], ys[jj] - A[:, 1]
-        l1 = (px * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * py) / d
-        l2 = ((B[:, 0] - A[:, 0]) * py - px * (B[:, 1] - A[:, 1])) / d
-        l0 = 1.0 - l1 - l2
-        inside = (l0 >= -1e-12) & (l1 >= -1e-12) & (l2 >= -1e-12)
-        z = l0 * A[:, 2] + l1 * B[:, 2] + l2 * C[:, 2]
-        np.minimum.at(Z, (jj * nx + ii)[inside], z[inside])
-    Z[np.isinf(Z)] = np.nan
-    return xs, ys, Z.reshape(ny, nx)
+    return xs, ys, grid_envelope(T, xs, ys, cell_m, lowest=True, chunk_pairs=chunk_pairs)
 
 
 def _heightfield_solid(xs: NDArray, ys: NDArray, H: NDArray, z_bottom: float) -> mf.Manifold:

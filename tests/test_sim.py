@@ -256,36 +256,86 @@ def test_parts_rest_in_their_pockets_and_a_misplaced_pad_carries_its_part(planne
             assert np.linalg.norm(moved) < 5e-4, (p, offset, moved)
 
 
-def test_height_field_boxes_rebuild_the_field_cell_by_cell():
-    """Brute force: every cell centre lies in exactly one box, whose top is the cell's
-    height rounded down to the level step (none where that is zero)."""
-    from assemblyopt.sim.scene import height_field_boxes
+def test_surface_pieces_stay_under_the_surface_and_follow_its_planes():
+    """Brute force over every sample: no piece rises above the sampled surface; every
+    cell is under one piece at most, whose top at the cell's samples is within a level
+    step (plus the slope rounding) of the surface where the surface is planar there; a
+    plateau is one box and a sloped plane one prism (the old boxes rounded a slope into
+    a staircase one level deep, and the erosion before them lowered it by a cell)."""
+    from assemblyopt.sim.scene import cell_planes, surface_pieces
 
     rng = np.random.default_rng(3)
     cell, level = 1e-3, 1e-4
-    H = np.round(rng.uniform(0, 6e-4, (23, 31)), 4)
-    H[5:15, 4:20] = 3e-3  # a plateau: few large boxes
-    H[0, :] = H[:, 0] = 0.0
-    boxes = height_field_boxes(H, cell, level)
-    ny, nx = H.shape
-    xs, ys = (np.arange(nx) - (nx - 1) / 2) * cell, (np.arange(ny) - (ny - 1) / 2) * cell
-    expected = np.floor(H / level + 1e-9) * level
-    for r in range(ny):
-        for c in range(nx):
-            inside = [
-                (ctr, half)
-                for ctr, half in boxes
-                if abs(xs[c] - ctr[0]) < half[0] and abs(ys[r] - ctr[1]) < half[1]
-            ]
-            if expected[r, c] == 0:
-                assert not inside
-                continue
-            assert len(inside) == 1
-            ctr, half = inside[0]
-            assert ctr[2] - half[2] == pytest.approx(0.0, abs=1e-12)
-            assert ctr[2] + half[2] == pytest.approx(expected[r, c], abs=1e-12)
-    plateau = [half for _, half in boxes if half[2] == pytest.approx(1.5e-3)]
-    assert len(plateau) == 1 and np.allclose(plateau[0][:2], [8e-3, 5e-3])  # one box
+    h = cell / 2
+    ny, nx = 31, 41
+    sy, sx = (np.arange(2 * ny + 1) - ny) * h, (np.arange(2 * nx + 1) - nx) * h
+    X, Y = np.meshgrid(sx, sy)
+    S = np.zeros_like(X)
+    S[4:21, 6:31] = 3e-3  # a plateau (samples 4..20, 6..30: cells 2..9, 3..14)
+    slope = (slice(26, 59), slice(4, 77))  # cells 13..28, 2..37
+    S[slope] = 8e-3 + 0.3 * X[slope] + 0.1 * Y[slope]
+    S[4:21, 40:80] = rng.uniform(0, 2e-3, (17, 40))  # rough: cell by cell
+    pieces = surface_pieces(S, cell, level)
+    tops = []  # (x range, y range, height at (x, y))
+    for c, half in pieces.boxes:
+        tops.append(
+            (
+                c[0] - half[0],
+                c[0] + half[0],
+                c[1] - half[1],
+                c[1] + half[1],
+                lambda x, y, z=c[2] + half[2]: np.full_like(x, z),
+            )
+        )
+        assert c[2] - half[2] == pytest.approx(0.0, abs=1e-12)
+    for V in pieces.prisms:
+        top = V[4:]
+        A = np.c_[top[:, :2], np.ones(4)]
+        coef = np.linalg.lstsq(A, top[:, 2], rcond=None)[0]
+        assert np.allclose(A @ coef, top[:, 2], atol=1e-12)  # a plane
+        assert np.allclose(V[:4, 2], 0.0)
+        tops.append(
+            (
+                top[:, 0].min(),
+                top[:, 0].max(),
+                top[:, 1].min(),
+                top[:, 1].max(),
+                lambda x, y, k=coef: k[0] * x + k[1] * y + k[2],
+            )
+        )
+    cover = np.zeros((ny, nx), int)
+    xc, yc = (np.arange(nx) - (nx - 1) / 2) * cell, (np.arange(ny) - (ny - 1) / 2) * cell
+    for x0, x1, y0, y1, f in tops:
+        inside = (x0 - 1e-12 <= X) & (x1 + 1e-12 >= X) & (y0 - 1e-12 <= Y) & (y1 + 1e-12 >= Y)
+        assert np.all(f(X[inside], Y[inside]) <= S[inside] + 1e-12)  # under the surface
+        cover += np.outer((yc > y0) & (yc < y1), (xc > x0) & (xc < x1))
+    assert cover.max() <= 1
+    a, b, c = cell_planes(S, cell, 1e-4)
+    W = np.lib.stride_tricks.sliding_window_view(S, (3, 3))[::2, ::2]
+    planar = (W.max((2, 3)) - W.min((2, 3)) > 0) & (W.min((2, 3)) > 2 * level)
+    for r, q in zip(*np.nonzero(planar), strict=True):
+        x, y = xc[q], yc[r]
+        f = next(f for x0, x1, y0, y1, f in tops if x0 < x < x1 and y0 < y < y1)
+        gap = W[r, q] - f(
+            X[2 * r : 2 * r + 3, 2 * q : 2 * q + 3], Y[2 * r : 2 * r + 3, 2 * q : 2 * q + 3]
+        )
+        if (
+            np.ptp(
+                W[r, q]
+                - (
+                    c[r, q]
+                    + a[r, q] * (X[2 * r : 2 * r + 3, 2 * q : 2 * q + 3] - x)
+                    + b[r, q] * (Y[2 * r : 2 * r + 3, 2 * q : 2 * q + 3] - y)
+                )
+            )
+            < 1e-9
+        ):
+            assert gap.min() <= level + 5e-4 * 0.04 + 1e-12, (r, q, gap.min())
+    plateau = [half for _, half in pieces.boxes if half[2] == pytest.approx(1.5e-3)]
+    assert len(plateau) == 1
+    assert len(pieces.prisms) >= 1
+    big = max(pieces.prisms, key=lambda V: np.ptp(V[:, 0]) * np.ptp(V[:, 1]))
+    assert np.ptp(big[:, 0]) * np.ptp(big[:, 1]) >= 0.9 * (36 * 16) * cell * cell
 
 
 def test_a_wide_flat_part_rests_flat_in_its_pocket():
@@ -390,3 +440,71 @@ def test_the_reference_carries_each_parts_planned_weight_in_the_hand(planned: Pa
     free = ~arm.squeeze
     assert np.all(arm.payload_kg[free] == 0.0)
     assert np.all(ref.arms["hold"].payload_kg == 0.0)
+
+
+def _gripped_box(dual_panda, stiction: bool):
+    """The assemble arm squeezing a 30 x 12 x 40 mm box at its TCP (no gravity: the loads
+    are the test's), after half a second of closing; (scene, data, backend, box body)."""
+    from assemblyopt.execute.backend import MujocoBackend
+    from assemblyopt.sim.scene import PhysicsConfig
+
+    box = _box((-15, -6, -20), (15, 6, 20))
+    asm = Assembly.from_meshes("box", {"box": box}, source="test")
+    cfg = PhysicsConfig(grip_stiction=stiction)
+    robots = {"assemble": dual_panda.robot("assemble")}
+    scene = build_scene(robots, asm, {"box": convex_pieces(box)}, [], None, cfg)
+    scene.model.opt.gravity[:] = 0.0
+    data = scene.new_data()
+    arm = scene.arms["assemble"]
+    q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    data.qpos[arm.qpos] = q0
+    data.qpos[arm.finger_qpos] = 0.01
+    mujoco.mj_forward(scene.model, data)
+    # the box's centre 12 mm beyond the TCP along the approach: the pads hold its end
+    scene.set_part_pose(
+        data, "box", scene.tcp_pose(data, "assemble") @ make_pose(translation=[0, 0, 0.012])
+    )
+    b = MujocoBackend(scene, data)
+    b.command_joints("assemble", q0, np.zeros(7))
+    b.gripper("assemble", 0.0, arm.finger_max_force_n)
+    for _ in range(250):
+        b.tick()
+    body = scene.model.body("part/box").id
+    return scene, data, b, body
+
+
+def _in_hand(scene, data) -> np.ndarray:
+    return np.linalg.inv(scene.tcp_pose(data, "assemble")) @ scene.part_pose(data, "box")
+
+
+def test_a_grip_holds_a_part_inside_its_friction_limit_and_lets_it_slip_beyond(dual_panda):
+    """Static friction of a grip (GripStiction): squeezed with the rated 70 N per finger
+    (μ = 1), a box pushed across the pads with a quarter of the 140 N the grip can hold,
+    while the arm swings, stays within 0.25 mm in the hand; MuJoCo's own friction (no
+    state of rest) lets it creep; pushed with twice the limit it slides out."""
+    drift = {}
+    for stiction in (True, False):
+        scene, data, b, body = _gripped_box(dual_panda, stiction)
+        arm = scene.arms["assemble"]
+        G0 = _in_hand(scene, data)
+        q0 = data.qpos[arm.qpos].copy()
+        for k in range(300):  # joint 1 swings at up to 1.5 rad/s
+            s = k / 300
+            q = q0.copy()
+            q[0] += 0.45 * (s - np.sin(2 * np.pi * s) / (2 * np.pi))
+            qd = np.zeros(7)
+            qd[0] = 0.45 * (1 - np.cos(2 * np.pi * s)) / 0.6
+            b.command_joints("assemble", q, qd)
+            data.xfrc_applied[body, :3] = scene.tcp_pose(data, "assemble")[:3, 0] * 35.0
+            b.tick()
+        drift[stiction] = float(np.linalg.norm((_in_hand(scene, data) - G0)[:3, 3]))
+        if stiction:
+            G1 = _in_hand(scene, data)
+            for _ in range(50):  # 0.1 s at twice the limit
+                data.xfrc_applied[body, :3] = scene.tcp_pose(data, "assemble")[:3, 0] * 280.0
+                b.tick()
+            slid = float(np.linalg.norm((_in_hand(scene, data) - G1)[:3, 3]))
+            assert slid > 5e-3, slid
+    # the weld's own give under 35 N: 0.15 mm; MuJoCo's friction alone: 1.9 mm
+    assert drift[True] < 2.5e-4, drift
+    assert drift[False] > 5 * drift[True], drift

@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 from assemblyopt.errors import ConfigError
 from assemblyopt.geometry import Mat4
 from assemblyopt.sim.controllers import payload_torque
-from assemblyopt.sim.scene import SimScene, WristCameraMount
+from assemblyopt.sim.scene import FingerDrive, GripStiction, SimScene, WristCameraMount
 
 RECORD_FORMAT = "assemblyopt.commands/1"
 
@@ -168,6 +168,8 @@ class MujocoBackend:
             self._payload[role] = (0.0, np.zeros(3))
             self._grip[role] = (float(data.qpos[arm.finger_qpos].sum()), 0.0)
         self._renderer: mujoco.Renderer | None = None
+        self._stiction = GripStiction(scene)
+        self._fingers = FingerDrive(scene, data)
         self._effort = {
             role: self.model.actuator_forcerange[arm.actuators, 1].copy()
             for role, arm in scene.arms.items()
@@ -217,6 +219,7 @@ class MujocoBackend:
         """Put the simulated world in a state (what a person did, replayed)."""
         self.data.qpos[:] = qpos
         self.data.qvel[:] = qvel
+        self.scene.release_grips(self.data)
         mujoco.mj_forward(self.model, self.data)
 
     # -- the servo loop -----------------------------------------------------------------
@@ -262,7 +265,7 @@ class MujocoBackend:
             if force > 0.0:  # squeeze: a target inside the width, the force limit binds
                 squeeze = 1.5 * arm.finger_max_force_n if force >= arm.finger_max_force_n else force
                 half -= squeeze / self._finger_k
-            data.ctrl[arm.finger_actuators] = half
+            self._fingers.command(data, role, half)
         mujoco.mj_mulM(model, data, self._tau, self._qdd)
         for role, arm in self.scene.arms.items():
             if self._mode[role] == "joint":  # the planned acceleration's inertial torque
@@ -274,6 +277,10 @@ class MujocoBackend:
             lim = self._effort[role]
             data.qfrc_applied[arm.qvel] = np.clip(tau, -lim, lim)
         mujoco.mj_step(model, data)
+        self._stiction.update(data)  # (judged on the step's contacts and poses)
+        # the state a robot reports is the present one: MuJoCo's poses after a step are
+        # those the step began from
+        mujoco.mj_kinematics(model, data)
         self._k += 1
 
     # -- camera -------------------------------------------------------------------------

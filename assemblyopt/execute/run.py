@@ -473,6 +473,7 @@ class SimWorld:
 
     def _person_done(self) -> None:
         d = self.backend.data
+        self.trial.scene.release_grips(d)  # the grips are judged again from now on
         mujoco.mj_forward(self.backend.model, d)
         if self.recorder is not None:
             self.recorder.note_state(d.qpos, d.qvel)

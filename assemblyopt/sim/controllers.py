@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from assemblyopt.errors import UnknownController
 from assemblyopt.geometry import transform_points
 from assemblyopt.sim.reference import PlanReference
-from assemblyopt.sim.scene import SimScene
+from assemblyopt.sim.scene import FingerDrive, SimScene
 
 
 class Controller(Protocol):
@@ -49,6 +49,9 @@ class OpenLoopTracking:
         self._qdd = np.zeros(scene.model.nv)  # only the arms' entries are ever set
         self._tau = np.zeros(scene.model.nv)
         self._jac = np.zeros((3, scene.model.nv))
+        # the finger drive of the state being run (made on its first step)
+        self._fingers: FingerDrive | None = None
+        self._fingers_of: mujoco.MjData | None = None
 
     def apply(self, k: int, data: mujoco.MjData) -> None:
         for role, arm in self.scene.arms.items():
@@ -56,7 +59,9 @@ class OpenLoopTracking:
             data.ctrl[arm.actuators] = r.q[k] + self._lead[role] * r.qd[k]
             self._qdd[arm.qvel] = r.qdd[k]
             half = r.aperture[k] / 2.0
-            data.ctrl[arm.finger_actuators] = half - self._squeeze[role] if r.squeeze[k] else half
+            if self._fingers is None or self._fingers_of is not data:
+                self._fingers, self._fingers_of = FingerDrive(self.scene, data), data
+            self._fingers.command(data, role, half - self._squeeze[role] if r.squeeze[k] else half)
         mujoco.mj_mulM(self.scene.model, data, self._tau, self._qdd)
         for role, arm in self.scene.arms.items():
             data.qfrc_applied[arm.qvel] = self._tau[arm.qvel]

@@ -41,6 +41,7 @@ from assemblyopt.sim.decompose import ConvexPieces, DecompositionConfig, convex_
 from assemblyopt.sim.reference import PlanReference, StepWindow, plan_reference
 from assemblyopt.sim.scene import (
     FixtureModel,
+    GripStiction,
     PhysicsConfig,
     SimScene,
     WristCameraMount,
@@ -327,16 +328,19 @@ class Trial:
                 h = sc.parts[p]
                 qs, vs = slice(h.qpos, h.qpos + 7), slice(h.qvel, h.qvel + 6)
                 pinned.append((qs, vs, data.qpos[qs].copy(), ref.index(grips[0].t_start)))
+        stiction = GripStiction(sc)
         start = time.perf_counter()
         for _ in range(round(cfg.settle_s / dt)):
             self.controller.apply(0, data)
             mujoco.mj_step(model, data)
+            stiction.update(data)
             for qs, vs, q0, _ in pinned:
                 data.qpos[qs], data.qvel[vs] = q0, 0.0
         j = 0
         for k in range(ref.n_steps):
             self.controller.apply(k, data)
             mujoco.mj_step(model, data)
+            stiction.update(data)
             for qs, vs, q0, until in pinned:
                 if k < until:
                     data.qpos[qs], data.qvel[vs] = q0, 0.0

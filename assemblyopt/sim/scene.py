@@ -9,16 +9,23 @@ URDFs name ``package://`` meshes in formats it does not read, and a generic grip
 
 Arms follow position servos (stiffness and damping per joint, torques within the URDF's
 effort limits) with gravity compensated; each finger is a force-limited servo (the
-gripper's rated grip force) and the two fingers are coupled like the real mimic joint.
+gripper's rated grip force) whose target moves at the hand's top speed
+(:class:`FingerDrive`), and the two fingers are coupled like the real mimic joint. A grip
+has static friction (:class:`GripStiction`): MuJoCo's regularised friction has none.
 Parts are free bodies made of convex pieces (:mod:`assemblyopt.sim.decompose`) with the
-domain's mass properties; the fixture is its top surface sampled as a height field (a
-pickup mould is carved from above, so its surface is one height per point, and a height
-field keeps every cavity, where a convex decomposition would fill the shallow ones), one
-per part's pad so that a trial can misplace a pad with its part, and built as boxes: the
-field's cells merged into rectangles of one height (a step of ``fixture_level_m``).
-MuJoCo's own height fields are not used: it keeps at most 50 contacts per geom pair
-(mjMAXCONPAIR), taken in grid order, so a flat-bottomed part on a 1 mm field was held
-along its first rows only and tipped over them (car's part 2, 7.5° before the pick).
+domain's mass properties. The fixture is its top surface, sampled every half cell (a
+pickup mould is carved from above, so its surface is one height per point, and sampling
+it keeps every cavity, where a convex decomposition would fill the shallow ones), one
+pad per part so that a trial can misplace a pad with its part, built of convex pieces
+under the surface: per cell the plane of its samples (a flat top at its lowest sample
+where a wall or a crease crosses it), and the cells of one plane merged into rectangles
+(:func:`surface_pieces`): boxes where flat, prisms with a sloped top where not. (Boxes
+at one height per cell, the field eroded by a cell so that they stayed under the
+surface, lowered a sloped floor by up to a cell: beam's posts, which lie on two slanted
+faces, sank 5 mm into the widened trough and tipped 7° before the pick.) MuJoCo's own
+height fields are not used: it keeps at most 50 contacts per geom pair (mjMAXCONPAIR),
+taken in grid order, so a flat-bottomed part on a 1 mm field was held along its first
+rows only and tipped over them (car's part 2, 7.5° before the pick).
 
 Contacts: parts touch everything; the table and fixture touch parts and hands; an arm
 touches parts and the other arm; an arm does not touch itself (the plan is
@@ -36,11 +43,16 @@ import numpy as np
 import pinocchio as pin
 import trimesh
 from numpy.typing import NDArray
-from scipy.ndimage import grey_erosion
 
 from assemblyopt.assembly import Assembly, MassProperties
 from assemblyopt.coal_utils import bvh_triangles
-from assemblyopt.geometry import Mat4, make_pose, matrix_from_quat_wxyz, quat_wxyz_from_matrix
+from assemblyopt.geometry import (
+    Mat4,
+    grid_envelope,
+    make_pose,
+    matrix_from_quat_wxyz,
+    quat_wxyz_from_matrix,
+)
 from assemblyopt.robots import Robot
 from assemblyopt.sim.decompose import ConvexPieces
 
@@ -139,6 +151,15 @@ class PhysicsConfig:
     solver_iterations: int = 100
     #: MuJoCo's no-slip pass after the main solver: keeps a grip from creeping
     noslip_iterations: int = 0
+    #: static friction of the grips (:class:`GripStiction`): MuJoCo's friction is
+    #: regularised, with no state of rest, so a part held far inside its friction cone
+    #: still creeps through the fingers (beam's part 1: 3 mm over a 3 s transfer, whatever
+    #: the friction coefficient, impratio or no-slip iterations)
+    grip_stiction: bool = True
+    #: a grip holds when each finger presses the part with this share of its rated force
+    grip_min_force_share: float = 0.3
+    #: a slipping grip sticks again below this relative speed at its contacts (m/s)
+    grip_stick_speed_m_s: float = 1e-3
     #: MuJoCo's sleeping islands: bodies at rest (parts waiting on the fixture) skip the
     #: dynamics until something touches them (3x faster on peg_beam, same outcomes)
     sleep: bool = True
@@ -159,6 +180,9 @@ class ArmHandles:
     kp: NDArray[np.float64]
     kv: NDArray[np.float64]
     finger_max_force_n: float
+    #: each finger's top speed (m/s) and its servo's damping over stiffness (s)
+    finger_speed_m_s: float = 0.05
+    finger_lead_s: float = 0.0
 
 
 @dataclass
@@ -178,9 +202,18 @@ class SimScene:
     arms: dict[str, ArmHandles]
     parts: dict[str, PartHandles]
     config: PhysicsConfig
+    #: per (arm role, part) the weld of :class:`GripStiction` (inactive at first)
+    grip_welds: dict[tuple[str, str], int] = field(default_factory=dict)
 
     def new_data(self) -> mujoco.MjData:
         return mujoco.MjData(self.model)
+
+    def release_grips(self, data: mujoco.MjData, part: str | None = None) -> None:
+        """Let go of the static friction of every grip (of ``part``'s): after a state
+        was set by hand, the grips are judged again from their contacts."""
+        for (_, p), i in self.grip_welds.items():
+            if part is None or p == part:
+                data.eq_active[i] = 0
 
     def part_pose(self, data: mujoco.MjData, part: str) -> Mat4:
         h = self.parts[part]
@@ -192,6 +225,7 @@ class SimScene:
         data.qpos[h.qpos : h.qpos + 3] = T[:3, 3]
         data.qpos[h.qpos + 3 : h.qpos + 7] = quat_wxyz_from_matrix(T[:3, :3])
         data.qvel[h.qvel : h.qvel + 6] = 0.0
+        self.release_grips(data, part)
 
     def tcp_pose(self, data: mujoco.MjData, role: str) -> Mat4:
         s = self.arms[role].tcp_site
@@ -202,6 +236,200 @@ class SimScene:
 
     def aperture(self, data: mujoco.MjData, role: str) -> float:
         return float(data.qpos[self.arms[role].finger_qpos].sum())
+
+
+def _cross(a: NDArray, b: NDArray) -> NDArray:
+    """a × b over the last axis (numpy's cross costs 20 µs a call, ten times this)."""
+    a, b = np.broadcast_arrays(np.asarray(a, float), np.asarray(b, float))
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
+
+
+class FingerDrive:
+    """The grippers' finger servos, as fast as the real hands and no faster: each
+    finger's servo target moves toward its command at its top speed (with the servo's
+    velocity lead), so a closing hand meets a part at that speed (a step of the target
+    slammed the fingers into beam's part 2 at 0.3 m/s, 1.5 mm deep, and turned it 4.5°
+    in its socket); once the fingers are held back by what they grip (the target
+    ``stall_m`` past them), the target goes to the command and the force limit
+    squeezes."""
+
+    def __init__(self, scene: SimScene, data: mujoco.MjData, stall_m: float = 1e-3):
+        self.scene = scene
+        self.stall_m = stall_m
+        self.dt = float(scene.model.opt.timestep)
+        self.target = {r: data.qpos[a.finger_qpos].copy() for r, a in scene.arms.items()}
+
+    def command(self, data: mujoco.MjData, role: str, half_width_m: float) -> None:
+        """Drive ``role``'s fingers toward ``half_width_m`` each (m, a target inside
+        the part for a squeeze) for one physics step."""
+        arm = self.scene.arms[role]
+        step = arm.finger_speed_m_s * self.dt
+        s = self.target[role]
+        q = data.qpos[arm.finger_qpos]
+        moved = np.clip(half_width_m - s, -step, step)
+        s = s + moved
+        held = np.abs(s - q) > self.stall_m
+        s = np.where(held, half_width_m, s)
+        self.target[role] = s
+        lead = np.where(held, 0.0, arm.finger_lead_s * moved / self.dt)
+        data.ctrl[arm.finger_actuators] = s + lead
+
+
+class GripStiction:
+    """Static friction for the grips of a scene (MuJoCo's friction has none: a part held
+    far inside its friction cone creeps through the fingers at a speed that grows with
+    the load). After each physics step, :meth:`update` judges each arm's grip on each
+    part from the finger contacts of that step:
+
+    - a part that both fingers press with at least ``grip_min_force_share`` of their
+      rated force, and that does not slip, is held by a weld to the hand at the pose it
+      is in (its ``grip_welds`` entry, activated);
+    - the weld lets go when a finger's force drops below that share (the hand opens) or
+      when the load it carries leaves the grip's friction limit: its force across the
+      closing direction over μ ΣN and its torque about the contacts' centre over
+      μ Σ Nᵢ ρᵢ (ρᵢ: each contact's distance from that centre), combined as an ellipse
+      (the limit surface of a pad's patch); the part then slides under MuJoCo's
+      friction, and sticks again once it moves less than ``grip_stick_speed_m_s``
+      against the hand at its contacts.
+
+    Everything is read from the simulation's state, so a run is the same whether its
+    commands come live or from a recording."""
+
+    def __init__(self, scene: SimScene):
+        m, cfg = scene.model, scene.config
+        self.scene = scene
+        self.roles = list(scene.arms)
+        self.part_ids = list(scene.parts)
+        # geom -> (arm index, finger side); geom -> part index
+        self.side = np.full(m.ngeom, -1, np.int64)
+        for a, role in enumerate(self.roles):
+            geoms = sorted(scene.arms[role].finger_geoms)
+            bodies = sorted({int(m.geom_bodyid[g]) for g in geoms})
+            for g in geoms:
+                self.side[g] = 2 * a + min(bodies.index(int(m.geom_bodyid[g])), 1)
+        self.part_of = np.full(m.ngeom, -1, np.int64)
+        for k, p in enumerate(self.part_ids):
+            self.part_of[list(scene.parts[p].geoms)] = k
+        self.min_force = np.array(
+            [cfg.grip_min_force_share * scene.arms[r].finger_max_force_n for r in self.roles]
+        )
+        self.weld = np.full((len(self.roles), len(self.part_ids)), -1, np.int64)
+        for (role, p), i in scene.grip_welds.items():
+            self.weld[self.roles.index(role), self.part_ids.index(p)] = i
+        self.friction = np.asarray(m.geom_friction[:, 0], float)
+        self._v = np.zeros(6)
+        self._w = np.zeros(6)
+
+    def update(self, data: mujoco.MjData) -> None:
+        """Judge the grips after a physics step (see the class docstring)."""
+        if not self.scene.grip_welds:
+            return
+        nc = data.ncon
+        exists = self.weld >= 0
+        active = np.zeros(self.weld.shape, bool)
+        active[exists] = data.eq_active[self.weld[exists]] > 0
+        if nc == 0:
+            if active.any():
+                self.scene.release_grips(data)
+            return
+        geom = data.contact.geom[:nc]
+        side = np.where(self.side[geom[:, 0]] >= 0, self.side[geom[:, 0]], self.side[geom[:, 1]])
+        part = np.where(
+            self.part_of[geom[:, 0]] >= 0, self.part_of[geom[:, 0]], self.part_of[geom[:, 1]]
+        )
+        grip = (side >= 0) & (part >= 0)
+        if not grip.any() and not active.any():
+            return
+        adr = data.contact.efc_address[:nc]
+        fn = np.where(adr >= 0, data.efc_force[np.maximum(adr, 0)], 0.0)
+        grip &= fn > 0
+        N = np.zeros((2 * len(self.roles), len(self.part_ids)))
+        np.add.at(N, (side[grip], part[grip]), fn[grip])
+        squeezed = np.minimum(N[0::2], N[1::2]) >= self.min_force[:, None]
+        for a, k in zip(*np.nonzero((squeezed | active) & exists), strict=True):
+            i = int(self.weld[a, k])
+            if not squeezed[a, k]:
+                data.eq_active[i] = 0  # the hand opened
+                continue
+            sel = np.flatnonzero(grip & (part == k) & (side // 2 == a))
+            if active[a, k] and self._slips(data, i, sel, fn):
+                data.eq_active[i] = 0
+            elif not active[a, k] and self._sticks(data, int(a), int(k), sel):
+                w = fn[sel]
+                self._hold(data, i, (w[:, None] * data.contact.pos[sel]).sum(0) / w.sum())
+
+    def _limits(
+        self, data: mujoco.MjData, sel: NDArray, fn: NDArray
+    ) -> tuple[float, float, NDArray, NDArray]:
+        """The grip's friction limits (force N, torque N·m), its contacts' centre and mean
+        normal (world)."""
+        c = data.contact
+        g = c.geom[sel]
+        mu = np.maximum(self.friction[g[:, 0]], self.friction[g[:, 1]])
+        w = fn[sel]
+        pos = c.pos[sel]
+        centre = (w[:, None] * pos).sum(0) / w.sum()
+        # each normal from its finger into the part, those of the second finger turned
+        finger_first = self.side[g[:, 0]] >= 0
+        parity = np.where(finger_first, self.side[g[:, 0]], self.side[g[:, 1]]) % 2
+        sign = np.where(finger_first, 1.0, -1.0) * np.where(parity == 0, 1.0, -1.0)
+        n = (c.frame[sel, :3] * sign[:, None]).sum(0)
+        n = n / max(float(np.linalg.norm(n)), 1e-12)
+        rho = np.linalg.norm(_cross(pos - centre, n), axis=1)
+        return float((mu * w).sum()), float((mu * w * rho).sum()), centre, n
+
+    def _slips(self, data: mujoco.MjData, i: int, sel: NDArray, fn: NDArray) -> bool:
+        rows = np.flatnonzero(data.efc_id[: data.ne] == i)  # (equality rows come first)
+        if len(rows) < 6 or len(sel) == 0:
+            return False
+        # the weld's wrench on the hand: its force (world), its torque (its rows are
+        # half the rotation error in body 2's frame)
+        body = self.scene.model.eq_obj2id[i]
+        f = data.efc_force[rows[:3]]
+        tau = 0.5 * data.xmat[body].reshape(3, 3) @ data.efc_force[rows[3:6]]
+        F_cap, T_cap, centre, n = self._limits(data, sel, fn)
+        anchor = data.xpos[body] + data.xmat[body].reshape(3, 3) @ self.scene.model.eq_data[i, :3]
+        tau_c = tau + _cross(anchor - centre, f)
+        f_t = f - (f @ n) * n
+        load = (np.linalg.norm(f_t) / max(F_cap, 1e-12)) ** 2
+        load += (np.linalg.norm(tau_c) / max(T_cap, 1e-12)) ** 2
+        return bool(load > 1.0)
+
+    def _sticks(self, data: mujoco.MjData, a: int, k: int, sel: NDArray) -> bool:
+        """Whether the part moves less than the sticking speed against the hand at the
+        grip's contacts."""
+        m = self.scene.model
+        i = int(self.weld[a, k])
+        hand, body = int(m.eq_obj1id[i]), int(m.eq_obj2id[i])
+        mujoco.mj_objectVelocity(m, data, mujoco.mjtObj.mjOBJ_BODY, hand, self._v, 0)
+        mujoco.mj_objectVelocity(m, data, mujoco.mjtObj.mjOBJ_BODY, body, self._w, 0)
+        pos = data.contact.pos[sel]
+        # velocities at the contacts (world): v + ω × (x − body origin), part minus hand
+        vp = self._w[3:] + _cross(self._w[:3], pos - data.xpos[body])
+        vh = self._v[3:] + _cross(self._v[:3], pos - data.xpos[hand])
+        return bool(np.linalg.norm(vp - vh, axis=1).max() < self.scene.config.grip_stick_speed_m_s)
+
+    def _hold(self, data: mujoco.MjData, i: int, centre: NDArray) -> None:
+        """Weld the part to the hand as they are now, at the grip's centre (world): the
+        anchor there in both bodies' frames, body 2's orientation in body 1's."""
+        m = self.scene.model
+        b1, b2 = int(m.eq_obj1id[i]), int(m.eq_obj2id[i])
+        R1, R2 = data.xmat[b1].reshape(3, 3), data.xmat[b2].reshape(3, 3)
+        q, q1n = np.zeros(4), np.zeros(4)
+        mujoco.mju_negQuat(q1n, data.xquat[b1])
+        mujoco.mju_mulQuat(q, q1n, data.xquat[b2])
+        m.eq_data[i, :3] = R2.T @ (centre - data.xpos[b2])  # in body 2
+        m.eq_data[i, 3:6] = R1.T @ (centre - data.xpos[b1])  # in body 1
+        m.eq_data[i, 6:10] = q
+        m.eq_data[i, 10] = 1.0
+        data.eq_active[i] = 1
 
 
 def _body_inertia(body: mujoco.MjsBody, mass: float, com: NDArray, inertia: NDArray) -> None:
@@ -218,6 +446,25 @@ def _body_inertia(body: mujoco.MjsBody, mass: float, com: NDArray, inertia: NDAr
         J[0, 2],
         J[1, 2],
     ]
+
+
+#: the faces of a prism's 8 vertices (bottom 0-3, top 4-7, both anticlockwise from above)
+_PRISM_FACES = np.array(
+    [
+        [0, 2, 1],
+        [0, 3, 2],
+        [4, 5, 6],
+        [4, 6, 7],
+        [0, 1, 5],
+        [0, 5, 4],
+        [1, 2, 6],
+        [1, 6, 5],
+        [2, 3, 7],
+        [2, 7, 6],
+        [3, 0, 4],
+        [3, 4, 7],
+    ]
+)
 
 
 def _add_mesh_geom(
@@ -426,40 +673,152 @@ class FixtureModel:
     pad_error: dict[str, Mat4] = field(default_factory=dict)
 
 
-def fixture_heightfield(
+@dataclass(frozen=True)
+class PadPieces:
+    """The convex pieces of one pad of the fixture, in the pad's frame (m; its grid
+    centred on the origin, heights from z = 0): boxes (centre, half extents) where the
+    surface is flat, and prisms (8 vertices: a rectangle on z = 0 and, above it, the
+    same rectangle on a plane) where it slopes."""
+
+    boxes: list[tuple[NDArray[np.float64], NDArray[np.float64]]]
+    prisms: list[NDArray[np.float64]]
+
+
+def fixture_surface(
     mesh: trimesh.Trimesh, cell_m: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float]:
-    """Top-surface heights of a fixture mesh on a grid (rows along y), with a border of
-    zero height; returns (heights (nrow, ncol) m above z_min, cell centres' x, y, z_min)."""
+    """The fixture's top surface on a grid of cells with a border of empty ones, sampled
+    at every cell's corners, edge midpoints and centre (a point every half cell: cell
+    (r, c) has the samples [2r : 2r + 3, 2c : 2c + 3]); returns (samples (2 nrow + 1,
+    2 ncol + 1), m above the mould's lowest point, 0 off it; the cell centres' x, y;
+    z_min). Exact (the highest triangle above each point, rasterised)."""
     lo, hi = mesh.bounds
     nx = int(np.ceil((hi[0] - lo[0]) / cell_m)) + 3
     ny = int(np.ceil((hi[1] - lo[1]) / cell_m)) + 3
     cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
     xs = cx + (np.arange(nx) - (nx - 1) / 2) * cell_m
     ys = cy + (np.arange(ny) - (ny - 1) / 2) * cell_m
-    X, Y = np.meshgrid(xs, ys)
-    origins = np.c_[X.ravel(), Y.ravel(), np.full(X.size, hi[2] + 0.01)]
-    dirs = np.tile([0.0, 0.0, -1.0], (len(origins), 1))
-    caster = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
-    loc, idx, _ = caster.intersects_location(origins, dirs, multiple_hits=False)
-    H = np.zeros(X.size)
-    H[idx] = loc[:, 2] - lo[2]
-    # each cell at the lowest of its neighbours: a height field interpolates across a
-    # cell, which would slant a vertical cavity wall inwards and lift a curved floor into
-    # the part; eroded, a cavity is at most one cell wider than the mould's, never narrower
-    H = grey_erosion(H.reshape(ny, nx), size=(3, 3))
-    H[0, :] = H[-1, :] = H[:, 0] = H[:, -1] = 0.0
-    return np.clip(H, 0.0, None), xs, ys, float(lo[2])
+    half = cell_m / 2
+    sx = xs[0] - half + np.arange(2 * nx + 1) * half
+    sy = ys[0] - half + np.arange(2 * ny + 1) * half
+    T = np.asarray(mesh.vertices, float)[np.asarray(mesh.faces)]
+    S = grid_envelope(T, sx, sy, half, lowest=False) - lo[2]
+    return np.clip(np.nan_to_num(S, nan=0.0), 0.0, None), xs, ys, float(lo[2])
 
 
-def pad_heightfields(
-    mesh: trimesh.Trimesh, footprints: dict[str, tuple[NDArray, NDArray]], cell_m: float
-) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    """The fixture's height field split into one per part (the cells nearer that part's
-    xy footprint (lo, hi) than any other's), each cropped to its cells with a border of
-    zero height, so that a pad can be moved with its part; per part (heights m above the
-    mould's lowest point, the world pose of the field's centre at that height)."""
-    H, xs, ys, z0 = fixture_heightfield(mesh, cell_m)
+def cell_planes(
+    S: NDArray[np.float64], cell_m: float, planar_tol_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per cell of the samples ``S`` (:func:`fixture_surface`) a plane z = c + a u + b v
+    (u, v from the cell's centre) under all nine of its samples and touching one: the
+    least-squares plane lowered, where the samples lie within ``planar_tol_m`` of one
+    plane; else (a wall or a crease runs through the cell) level at the lowest sample.
+    Returns (a, b, c), each (nrow, ncol)."""
+    W = np.lib.stride_tricks.sliding_window_view(S, (3, 3))[::2, ::2]
+    h = cell_m / 2
+    u = np.array([-h, 0.0, h])
+    a = (W * u[None, None, None, :]).sum((2, 3)) / (6 * h * h)
+    b = (W * u[None, None, :, None]).sum((2, 3)) / (6 * h * h)
+    c = W.mean((2, 3))
+    R = W - (c[..., None, None] + a[..., None, None] * u + b[..., None, None] * u[:, None])
+    planar = R.max((2, 3)) - R.min((2, 3)) <= planar_tol_m
+    c = np.where(planar, c + R.min((2, 3)), W.min((2, 3)))
+    return np.where(planar, a, 0.0), np.where(planar, b, 0.0), c
+
+
+def _merged_rectangles(labels: NDArray[np.int64]) -> list[tuple[int, int, int, int, int]]:
+    """Rectangles of equal nonzero labels (rows r0..r1, columns c0..c1, label): per row
+    the runs of one label, each merged with the identical runs of the rows after it."""
+    ny, nx = labels.shape
+    rects: list[tuple[int, int, int, int, int]] = []
+    open_runs: dict[tuple[int, int, int], int] = {}  # (c0, c1, label) -> first row
+    for r in range(ny + 1):
+        runs: list[tuple[int, int, int]] = []
+        if r < ny:
+            row = labels[r]
+            edges = np.flatnonzero(np.diff(row)) + 1
+            for c0, c1 in zip(np.r_[0, edges], np.r_[edges, nx] - 1, strict=True):
+                if row[c0] != 0:
+                    runs.append((int(c0), int(c1), int(row[c0])))
+        still = {run: open_runs.pop(run) for run in runs if run in open_runs}
+        for (c0, c1, q), r0 in open_runs.items():
+            rects.append((r0, r - 1, c0, c1, q))
+        open_runs = still | {run: r for run in runs if run not in still}
+    return sorted(rects)
+
+
+def surface_pieces(
+    S: NDArray[np.float64],
+    cell_m: float,
+    level_m: float,
+    mask: NDArray[np.bool_] | None = None,
+    planar_tol_m: float = 1e-4,
+    slope_step: float = 5e-4,
+) -> PadPieces:
+    """Convex pieces standing on z = 0 under the sampled surface ``S`` (its cells, those
+    of ``mask``; frame: the grid centred on the origin), none above any sample: each
+    cell's plane (:func:`cell_planes`); a cell whose plane rises less than ``level_m``
+    across it is flat, at its lowest corner rounded down to a multiple of ``level_m``;
+    runs of flat cells of one level, and of sloped cells of one plane (slopes rounded to
+    ``slope_step``, heights to ``level_m``), are merged into rectangles, as a box or as a
+    prism whose top plane is lowered to touch the highest of its samples it must stay
+    under. Cells lower than one level get no piece."""
+    ny, nx = (S.shape[0] - 1) // 2, (S.shape[1] - 1) // 2
+    a, b, c = cell_planes(S, cell_m, planar_tol_m)
+    h = cell_m / 2
+    rise = (np.abs(a) + np.abs(b)) * h  # from the centre to the highest corner
+    flat = 2 * rise < level_m
+    level = np.floor((c - rise) / level_m + 1e-9).astype(np.int64)
+    labels = np.where(flat & (level > 0), level, 0)
+    x = (np.arange(nx) - (nx - 1) / 2) * cell_m
+    y = (np.arange(ny) - (ny - 1) / 2) * cell_m
+    # sloped cells: a label per plane (its slopes and its height at the origin)
+    qa, qb = np.round(a / slope_step), np.round(b / slope_step)
+    qd = np.round((c - a * x[None, :] - b * y[:, None]) / level_m)
+    sloped = ~flat & (c + rise > level_m)
+    if mask is not None:
+        labels = np.where(mask, labels, 0)
+        sloped &= mask
+    offset = int(labels.max()) + 1
+    keys = np.stack([qa[sloped], qb[sloped], qd[sloped]], axis=1)
+    planes: NDArray = np.zeros((0, 3))
+    if len(keys):
+        planes, inverse = np.unique(keys, axis=0, return_inverse=True)
+        labels[sloped] = offset + inverse.ravel()
+    sx = (np.arange(2 * nx + 1) - nx) * h
+    sy = (np.arange(2 * ny + 1) - ny) * h
+    boxes, prisms = [], []
+    for r0, r1, c0, c1, q in _merged_rectangles(labels):
+        xlo, xhi = x[c0] - h, x[c1] + h
+        ylo, yhi = y[r0] - h, y[r1] + h
+        if q < offset:
+            half = np.array([(xhi - xlo) / 2, (yhi - ylo) / 2, q * level_m / 2])
+            boxes.append((np.array([(xlo + xhi) / 2, (ylo + yhi) / 2, half[2]]), half))
+            continue
+        pa, pb = planes[q - offset, 0] * slope_step, planes[q - offset, 1] * slope_step
+        Sr = S[2 * r0 : 2 * r1 + 3, 2 * c0 : 2 * c1 + 3]
+        X, Y = np.meshgrid(sx[2 * c0 : 2 * c1 + 3], sy[2 * r0 : 2 * r1 + 3])
+        d = float((Sr - pa * X - pb * Y).min())  # the plane under every sample
+        cx = np.array([xlo, xhi, xhi, xlo])
+        cy = np.array([ylo, ylo, yhi, yhi])
+        top = np.maximum(d + pa * cx + pb * cy, 1e-5)
+        if top.max() <= level_m:
+            continue
+        prisms.append(np.r_[np.c_[cx, cy, np.zeros(4)], np.c_[cx, cy, top]])
+    return PadPieces(boxes, prisms)
+
+
+def pad_pieces(
+    mesh: trimesh.Trimesh,
+    footprints: dict[str, tuple[NDArray, NDArray]],
+    cell_m: float,
+    level_m: float,
+) -> dict[str, tuple[PadPieces, Mat4]]:
+    """The fixture's surface split into one pad per part (the cells nearer that part's
+    xy footprint (lo, hi) than any other's), each cropped to its cells, as convex pieces
+    (:func:`surface_pieces`), so that a pad can be moved with its part; per part (its
+    pieces, the world pose of its grid's centre at the mould's lowest point)."""
+    S, xs, ys, z0 = fixture_surface(mesh, cell_m)
     X, Y = np.meshgrid(xs, ys)
     names = sorted(footprints)
     dist = np.stack(
@@ -475,62 +834,24 @@ def pad_heightfields(
     out = {}
     for k, p in enumerate(names):
         rows, cols = np.nonzero(label == k)
-        r0, r1 = max(rows.min() - 1, 0), min(rows.max() + 2, H.shape[0])
-        c0, c1 = max(cols.min() - 1, 0), min(cols.max() + 2, H.shape[1])
-        Hk = np.where(label == k, H, 0.0)[r0:r1, c0:c1]
-        Hk[0, :] = Hk[-1, :] = Hk[:, 0] = Hk[:, -1] = 0.0
+        r0, r1 = max(rows.min() - 1, 0), min(rows.max() + 2, len(ys))
+        c0, c1 = max(cols.min() - 1, 0), min(cols.max() + 2, len(xs))
+        mask = (label == k)[r0:r1, c0:c1]
+        crop = S[2 * r0 : 2 * r1 + 1, 2 * c0 : 2 * c1 + 1]
         centre = ((xs[c0] + xs[c1 - 1]) / 2, (ys[r0] + ys[r1 - 1]) / 2, z0)
-        out[p] = (Hk, make_pose(translation=centre))
+        out[p] = (surface_pieces(crop, cell_m, level_m, mask), make_pose(translation=centre))
     return out
 
 
-def height_field_boxes(
-    H: NDArray[np.float64], cell_m: float, level_m: float
-) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    """Boxes (centre, half extents; m, in the field's frame: its grid centred on the
-    origin, heights from z = 0) standing on z = 0 whose tops are the field ``H`` (rows
-    along y) rounded down to a multiple of ``level_m``: per row the runs of cells of
-    one level, each run merged with the identical runs of the rows after it. Cells lower
-    than one level get no box."""
-    ny, nx = H.shape
-    Q = np.floor(H / level_m + 1e-9).astype(np.int64)
-    rects: list[tuple[int, int, int, int, int]] = []  # rows r0..r1, columns c0..c1, level
-    open_runs: dict[tuple[int, int, int], int] = {}  # (c0, c1, level) -> first row
-    for r in range(ny + 1):
-        runs: list[tuple[int, int, int]] = []
-        if r < ny:
-            row = Q[r]
-            edges = np.flatnonzero(np.diff(row)) + 1
-            for c0, c1 in zip(np.r_[0, edges], np.r_[edges, nx] - 1, strict=True):
-                if row[c0] > 0:
-                    runs.append((int(c0), int(c1), int(row[c0])))
-        still = {run: open_runs.pop(run) for run in runs if run in open_runs}
-        for (c0, c1, q), r0 in open_runs.items():
-            rects.append((r0, r - 1, c0, c1, q))
-        open_runs = still | {run: r for run in runs if run not in still}
-    boxes = []
-    for r0, r1, c0, c1, q in sorted(rects):
-        half = np.array([(c1 - c0 + 1) * cell_m / 2, (r1 - r0 + 1) * cell_m / 2, q * level_m / 2])
-        centre = np.array(
-            [
-                ((c0 + c1) / 2 - (nx - 1) / 2) * cell_m,
-                ((r0 + r1) / 2 - (ny - 1) / 2) * cell_m,
-                half[2],
-            ]
-        )
-        boxes.append((centre, half))
-    return boxes
-
-
-_PAD_CACHE: dict[str, dict[str, tuple[list[tuple[NDArray, NDArray]], Mat4]]] = {}
+_PAD_CACHE: dict[str, dict[str, tuple[PadPieces, Mat4]]] = {}
 
 
 def _pad_boxes(
     fixture: FixtureModel, assembly: Assembly | None, cfg: PhysicsConfig
-) -> dict[str, tuple[list[tuple[NDArray, NDArray]], Mat4]]:
-    """Per part its pad's boxes and the pad's planned pose (:func:`pad_heightfields`,
-    :func:`height_field_boxes`), computed once per process for a fixture, its pickup
-    poses and the grid settings (the trials of a plan only move the pads)."""
+) -> dict[str, tuple[PadPieces, Mat4]]:
+    """Per part its pad's pieces and the pad's planned pose (:func:`pad_pieces`),
+    computed once per process for a fixture, its pickup poses and the grid settings
+    (the trials of a plan only move the pads)."""
     assert assembly is not None
     h = hashlib.sha256()
     h.update(np.asarray(fixture.mesh.vertices, float).tobytes())
@@ -544,12 +865,9 @@ def _pad_boxes(
     key = h.hexdigest()
     if key not in _PAD_CACHE:
         _PAD_CACHE.clear()  # one fixture at a time
-        _PAD_CACHE[key] = {
-            p: (height_field_boxes(H, cfg.fixture_cell_m, cfg.fixture_level_m), T_centre)
-            for p, (H, T_centre) in pad_heightfields(
-                fixture.mesh, footprints, cfg.fixture_cell_m
-            ).items()
-        }
+        _PAD_CACHE[key] = pad_pieces(
+            fixture.mesh, footprints, cfg.fixture_cell_m, cfg.fixture_level_m
+        )
     return _PAD_CACHE[key]
 
 
@@ -608,17 +926,21 @@ def build_scene(
 
     add_table_boxes(spec, table_boxes, _ENV, cfg.friction_table * friction_scale)
     if fixture is not None:
-        for p, (boxes, T_centre) in _pad_boxes(fixture, assembly, cfg).items():
+        friction = cfg.friction_table * friction_scale
+        for p, (pad_geo, T_centre) in _pad_boxes(fixture, assembly, cfg).items():
             pad = spec.worldbody.add_body()
             pad.name = f"fixture/{p}"
             T = fixture.pad_error.get(p, np.eye(4)) @ T_centre
             pad.pos, pad.quat = T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])
-            for k, (centre, half) in enumerate(boxes):
+            for k, (centre, half) in enumerate(pad_geo.boxes):
                 geom = pad.add_geom()
                 geom.name = f"fixture/{p}/{k}"
                 geom.type = mujoco.mjtGeom.mjGEOM_BOX
                 geom.size, geom.pos = half, centre
-                _set_group(geom, _ENV, cfg.friction_table * friction_scale)
+                _set_group(geom, _ENV, friction)
+            for k, V in enumerate(pad_geo.prisms, start=len(pad_geo.boxes)):
+                geom = _add_mesh_geom(spec, pad, f"fixture/{p}/{k}", V, _PRISM_FACES)
+                _set_group(geom, _ENV, friction)
 
     handles = {role: _add_robot(spec, role, r, cfg, friction_scale) for role, r in robots.items()}
     for role, mount in (cameras or {}).items():
@@ -652,6 +974,22 @@ def build_scene(
             names.append(name)
         part_geoms[pid] = names
 
+    weld_names: dict[tuple[str, str], str] = {}
+    if cfg.grip_stiction:
+        for role, h in handles.items():
+            for pid in part_geoms:
+                eq = spec.add_equality()
+                eq.name = weld_names[role, pid] = f"{role}/grip/{pid}"
+                eq.type = mujoco.mjtEq.mjEQ_WELD
+                eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+                eq.name1, eq.name2 = h["tcp_body"], f"part/{pid}"
+                eq.active = False
+                # as stiff as the step allows, and harder than the finger contacts: it
+                # carries what they push the part with (a squeeze on faces that are not
+                # quite parallel)
+                eq.solref = [2 * cfg.timestep_s, 1.0]
+                eq.solimp = [0.99, 0.999, 0.001, 0.5, 2.0]
+
     model = spec.compile()
     set_contact_parameters(model, cfg.contact_solref, cfg.contact_solimp)
 
@@ -682,6 +1020,8 @@ def build_scene(
             kp=h["kp"],
             kv=np.zeros(len(jids)),
             finger_max_force_n=float(h["max_force"]),
+            finger_speed_m_s=float(spec_r.gripper.finger_speed_m_s),
+            finger_lead_s=cfg.finger_damping_n_s_m / cfg.finger_stiffness_n_m,
         )
     # servo damping: critical for each joint's own inertia at the rest configuration
     data = mujoco.MjData(model)
@@ -703,9 +1043,7 @@ def build_scene(
             geoms=frozenset(gid(n) for n in names),
             rgb=part_rgb[pid],
         )
-    return SimScene(
-        model=model,
-        arms=arms,
-        parts=parts,
-        config=cfg,
-    )
+    welds = {
+        k: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, n) for k, n in weld_names.items()
+    }
+    return SimScene(model=model, arms=arms, parts=parts, config=cfg, grip_welds=welds)
