@@ -549,18 +549,49 @@ def _heightfield_solid(xs: NDArray, ys: NDArray, H: NDArray, z_bottom: float) ->
 
 
 def pocket_floor(
-    mesh: trimesh.Trimesh, cell_m: float, phase: float = _FLOOR_PHASES[0]
+    mesh: trimesh.Trimesh,
+    cell_m: float,
+    phase: float = _FLOOR_PHASES[0],
+    refine: int = 4,
+    crease_m: float = 5e-5,
 ) -> tuple[mf.Manifold, NDArray[np.float64]]:
-    """The floor of a part's pocket, fitted to its underside: a solid whose top lies, at
-    each grid point under the part, at the lowest point of the part's underside within
-    one cell (so that it stays below the underside between grid points), and 1.7 mm
-    below the part's lowest point off its footprint. Returns (the solid, its top's points
-    under the part)."""
+    """The floor of a part's pocket, fitted to its underside: a solid whose top, linear
+    over each half cell, meets the underside at each grid point under the part where the
+    underside is planar there, and stays below it everywhere: each grid point is lowered
+    by the most any of its triangles rises above the underside at ``refine`` × finer
+    samples, and where that is more than ``crease_m`` (an edge, a step or a crease of
+    the underside near it) to the lowest point of the underside within one cell, too. Off
+    its footprint the floor is 1.7 mm below the part's lowest point. Returns (the solid,
+    its top's points under the part). (Lowering every grid point to the lowest within a
+    cell, as before, set a floor under a slope of s a cell × s × √2 low: beam's posts lay
+    in their pockets on a third of their undersides and tipped 2°.)"""
     xs, ys, Z = _lower_envelope(mesh, cell_m, phase=phase)
     z_floor = float(np.asarray(mesh.vertices)[:, 2].min())
     under = ~np.isnan(Z)
-    H = grey_erosion(np.where(under, Z, np.inf), size=(3, 3))
-    H = np.where(under, H, z_floor - 1.7e-3)
+    H = np.where(under, Z, z_floor - 1.7e-3)
+    # the underside at the finer samples of every cell: (cell rows, cell cols, r+1, r+1)
+    r = refine
+    fx = xs[0] + np.arange((len(xs) - 1) * r + 1) * (cell_m / r)
+    fy = ys[0] + np.arange((len(ys) - 1) * r + 1) * (cell_m / r)
+    T = np.asarray(mesh.vertices, float)[np.asarray(mesh.faces)]
+    U = grid_envelope(T, fx, fy, cell_m / r, lowest=True)
+    Uc = np.lib.stride_tricks.sliding_window_view(U, (r + 1, r + 1))[::r, ::r]
+    t = np.arange(r + 1) / r
+    u, v = t[None, :], t[:, None]  # along x (columns), along y (rows)
+    a, b = H[:-1, :-1, None, None], H[:-1, 1:, None, None]
+    c, d = H[1:, :-1, None, None], H[1:, 1:, None, None]
+    # the two triangles of a cell: (a, b, d) where v <= u, (a, d, c) where v >= u
+    excess_abd = np.where(v <= u, a + u * (b - a) + v * (d - b) - Uc, -np.inf)
+    excess_adc = np.where(v >= u, a + v * (c - a) + u * (d - c) - Uc, -np.inf)
+    e1 = np.nan_to_num(excess_abd, nan=-np.inf).max((2, 3)).clip(0.0)
+    e2 = np.nan_to_num(excess_adc, nan=-np.inf).max((2, 3)).clip(0.0)
+    drop = np.zeros_like(H)
+    np.maximum(drop[:-1, :-1], np.maximum(e1, e2), out=drop[:-1, :-1])  # a
+    np.maximum(drop[:-1, 1:], e1, out=drop[:-1, 1:])  # b
+    np.maximum(drop[1:, 1:], np.maximum(e1, e2), out=drop[1:, 1:])  # d
+    np.maximum(drop[1:, :-1], e2, out=drop[1:, :-1])  # c
+    eroded = grey_erosion(np.where(under, Z, np.inf), size=(3, 3))
+    H = np.where(drop > crease_m, np.minimum(H - drop, np.where(under, eroded, H)), H - drop)
     X, Y = np.meshgrid(xs, ys)
     points = np.c_[X[under], Y[under], H[under]]
     return _heightfield_solid(xs, ys, H, z_floor - 3e-3), points

@@ -298,7 +298,8 @@ def test_excluded_pickup_poses_are_not_used(planned):
 def test_pocket_depth_of_a_tilted_bar_against_its_geometry():
     """A bar tilted 30° stands on its pocket's conforming floor once the floor reaches past
     its centre of mass: depth = tan 30° × (horizontal distance from the low end to the
-    centre of mass + margin), from the box's own geometry."""
+    centre of mass + margin), from the box's own geometry; the floor stays under the bar
+    and meets its sloped underside."""
     from assemblyopt.solvers.fixture import pocket_floor, stable_depth
 
     L, t, tilt = 0.10, 0.012, np.radians(30.0)
@@ -320,6 +321,11 @@ def test_pocket_depth_of_a_tilted_bar_against_its_geometry():
         floor - [0.0, 0.0, 1e-3], np.tile([0.0, 0.0, 1.0], (len(floor), 1)), multiple_hits=False
     )
     assert np.all(hit[:, 2] >= floor[ray, 2] - 1e-7)
+    # and meets it where the underside is a plane: the bar's bottom face, its crease with
+    # the low end face and the outline aside (lowering every point to the lowest within a
+    # cell set it tan 30° × √2 × 0.5 mm = 0.4 mm low)
+    gap = hit[:, 2] - floor[ray, 2]
+    assert np.quantile(gap, 0.8) < 1e-6, np.quantile(gap, [0.5, 0.8, 0.9])
 
 
 def test_rasterised_underside_equals_ray_casting(peg_beam):
