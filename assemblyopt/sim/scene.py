@@ -136,9 +136,10 @@ class PhysicsConfig:
     finger_stiffness_n_m: float = 2000.0
     finger_damping_n_s_m: float = 100.0
     finger_armature_kg: float = 0.5
-    #: height-field cell size of the fixture (m)
+    #: cell of the fixture's pieces (m; its surface is sampled every half cell)
     fixture_cell_m: float = 0.001
-    #: the fixture's boxes are the field's cells rounded down to a multiple of this (m)
+    #: flat pieces' tops are rounded down to a multiple of this, sloped ones' heights
+    #: are grouped by it (m)
     fixture_level_m: float = 1e-4
     #: contact solver softness (time constant s, damping ratio): stiffer than MuJoCo's
     #: default 0.02 s so that a 70 N grip sinks well under a millimetre
@@ -846,7 +847,7 @@ def pad_pieces(
 _PAD_CACHE: dict[str, dict[str, tuple[PadPieces, Mat4]]] = {}
 
 
-def _pad_boxes(
+def _pad_pieces(
     fixture: FixtureModel, assembly: Assembly | None, cfg: PhysicsConfig
 ) -> dict[str, tuple[PadPieces, Mat4]]:
     """Per part its pad's pieces and the pad's planned pose (:func:`pad_pieces`),
@@ -927,7 +928,7 @@ def build_scene(
     add_table_boxes(spec, table_boxes, _ENV, cfg.friction_table * friction_scale)
     if fixture is not None:
         friction = cfg.friction_table * friction_scale
-        for p, (pad_geo, T_centre) in _pad_boxes(fixture, assembly, cfg).items():
+        for p, (pad_geo, T_centre) in _pad_pieces(fixture, assembly, cfg).items():
             pad = spec.worldbody.add_body()
             pad.name = f"fixture/{p}"
             T = fixture.pad_error.get(p, np.eye(4)) @ T_centre
