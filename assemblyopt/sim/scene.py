@@ -181,9 +181,8 @@ class ArmHandles:
     kp: NDArray[np.float64]
     kv: NDArray[np.float64]
     finger_max_force_n: float
-    #: each finger's top speed (m/s) and its servo's damping over stiffness (s)
+    #: each finger's top speed (m/s)
     finger_speed_m_s: float = 0.05
-    finger_lead_s: float = 0.0
 
 
 @dataclass
@@ -265,6 +264,8 @@ class FingerDrive:
         self.scene = scene
         self.stall_m = stall_m
         self.dt = float(scene.model.opt.timestep)
+        cfg = scene.config
+        self.lead_s = cfg.finger_damping_n_s_m / cfg.finger_stiffness_n_m  # the servo's kv/kp
         self.target = {r: data.qpos[a.finger_qpos].copy() for r, a in scene.arms.items()}
 
     def command(self, data: mujoco.MjData, role: str, half_width_m: float) -> None:
@@ -279,7 +280,7 @@ class FingerDrive:
         held = np.abs(s - q) > self.stall_m
         s = np.where(held, half_width_m, s)
         self.target[role] = s
-        lead = np.where(held, 0.0, arm.finger_lead_s * moved / self.dt)
+        lead = np.where(held, 0.0, self.lead_s * moved / self.dt)
         data.ctrl[arm.finger_actuators] = s + lead
 
 
@@ -1022,7 +1023,6 @@ def build_scene(
             kv=np.zeros(len(jids)),
             finger_max_force_n=float(h["max_force"]),
             finger_speed_m_s=float(spec_r.gripper.finger_speed_m_s),
-            finger_lead_s=cfg.finger_damping_n_s_m / cfg.finger_stiffness_n_m,
         )
     # servo damping: critical for each joint's own inertia at the rest configuration
     data = mujoco.MjData(model)
